@@ -1,0 +1,1 @@
+"""diffsusp: a differentiable simulator of hydraulic suspensions of heavy transport vehicles."""

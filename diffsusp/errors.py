@@ -1,0 +1,13 @@
+"""The one error type that the CLI turns into a one-line message and exit code 2."""
+
+
+class ConfigError(ValueError):
+    """Bad user input: names the key, the value and what is allowed.
+
+    Raised by the config loader, the road-profile reader and the checks run before a simulation.
+    The CLI prints ``error: <message>`` on one line and exits with code 2; library users catch it.
+    """
+
+    def __init__(self, key: str, value, allowed: str):
+        self.key, self.value, self.allowed = key, value, allowed
+        super().__init__(f"{key} = {value!r}: {allowed}")
