@@ -1,0 +1,29 @@
+# diffsusp: `make run` installs and runs the main job; `make test` installs and runs the fast tests.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+OUT ?= results
+
+.PHONY: run test test-all venv clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --upgrade pip
+
+$(VENV)/.installed: $(BIN)/python pyproject.toml
+	$(BIN)/python -m pip install -e '.[test]'
+	touch $@
+
+venv: $(VENV)/.installed
+
+run: venv
+	MPLBACKEND=Agg $(BIN)/diffsusp simulate --out $(OUT)
+
+test: venv
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q
+
+test-all: venv
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m ''
+
+clean:
+	rm -rf $(VENV) $(OUT) .pytest_cache

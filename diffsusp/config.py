@@ -1,0 +1,584 @@
+"""Configuration files: one schema, engineering units, validation before anything runs.
+
+A run is described by a TOML file whose sections and keys are listed in :data:`SCHEMA` (also printed by
+``diffsusp config`` and :func:`schema_markdown`). Every key is optional: a missing key takes the value of
+the default vehicle (model spec section 8, i.e. the defaults of :class:`diffsusp.params.Params` and
+:class:`diffsusp.params.Options` converted to engineering units). Every key name carries its unit
+(``volume_L``, ``precharge_bar``, ``speed_kmh``); the model itself works in SI (:mod:`diffsusp.units`).
+
+Three steps, each raising :class:`diffsusp.errors.ConfigError` (one line naming ``section.key``, the value
+and what is allowed) on bad input:
+
+- :func:`load_config` reads the file and the ``section.key=value`` overrides, checks names, types, ranges
+  and the cross-key rules that need no model (groups partition the corners, n_min < n_max, dt divides the
+  duration, the linkage geometry is valid) and returns the resolved config (a dict of sections).
+- :func:`build` converts it to SI (``Params``, ``Options``, wheel input), then checks what needs the model:
+  the step against the fastest mode of the linearised model (``model.linearise``; refused beyond
+  ``integrate.STABILITY_LIMIT``, warned within a factor 2 of it), the precharge against the static cylinder
+  pressure (a warning: the accumulators would stay empty), and the road profile file.
+
+Precedence: defaults < file < overrides. Relative ``road.profile_csv`` paths resolve against the config
+file's folder when they come from the file, against the working directory when they come from an override.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import os
+import sys
+import tomllib
+from typing import Any, Callable, Optional, Sequence
+
+from . import params as P
+from . import units as U
+from .errors import ConfigError
+
+CORNERS = ("FL", "FR", "RL", "RR")
+GROUP_PRESETS = {"3-point": [[1, 2], [3], [4]], "4-point": [[1], [2], [3], [4]]}
+ROAD_KINDS = ("iso8608", "flat", "profile")
+ROAD_CLASSES = tuple("ABCDEFGH")
+METHODS = ("rosenbrock", "rk4")
+ROAD_DS_M = 0.05  # spacing of the generated ISO 8608 road: its Nyquist wavenumber 10 /m bounds n_max
+WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
+DT_TOLERANCE = 1e-9  # relative: duration / dt may differ from an integer by this much
+
+
+# --------------------------------------------------------------------------------------------------- schema
+@dataclasses.dataclass(frozen=True)
+class Key:
+    """One configuration key.
+
+    kind: "float" (int or float, never bool, finite), "int", "bool", "str", "path" (a file name, "" unset),
+        "groups" (list of lists of corners 1..4, or "3-point" / "4-point").
+    allowed: the rule in words, as printed in messages, ``--help`` and the README; ``ok`` tests it.
+    target: where the value goes: ("params", section, field, factor to SI) or ("options", field); None for
+        the road section, which builds the wheel input.
+    """
+
+    section: str
+    key: str
+    kind: str
+    default: Any
+    unit: str
+    allowed: str
+    description: str
+    ok: Optional[Callable[[Any], bool]] = None
+    target: Optional[tuple] = None
+
+    @property
+    def name(self) -> str:
+        return f"{self.section}.{self.key}"
+
+
+def _si_default(section, field, factor=1.0):
+    """Default of a Params field in engineering units, rounded to 12 digits (75.00000000000001 -> 75.0)."""
+    value = getattr(getattr(P.Params(), section), field) / factor
+    return float(f"{value:.12g}")
+
+
+_OPT = P.Options()
+_POS, _NONNEG = (lambda v: v > 0, "> 0"), (lambda v: v >= 0, ">= 0")
+
+
+def _p(section, key, unit, rule, description, field=None, factor=1.0, psection=None):
+    """A float key mapped to Params.<psection>.<field> = value * factor."""
+    psection, field = psection or section, field or key
+    ok, allowed = rule
+    return Key(section, key, "float", _si_default(psection, field, factor), unit, allowed, description, ok,
+               ("params", psection, field, factor))
+
+
+def _range(lo, hi, lo_open=True, hi_open=True):
+    text = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    return (lambda v: (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)), f"in {text}"
+
+
+SCHEMA: tuple[Key, ...] = (
+    # vehicle: platform, unsprung masses, tyres (seed Eqs. 21-25)
+    _p("vehicle", "sprung_mass_kg", "kg", _POS, "sprung mass M (platform + payload)"),
+    _p("vehicle", "roll_inertia_kgm2", "kg m^2", _POS, "roll inertia I_x of the sprung mass"),
+    _p("vehicle", "pitch_inertia_kgm2", "kg m^2", _POS, "pitch inertia I_y of the sprung mass"),
+    _p("vehicle", "track_m", "m", _POS, "track: lateral distance between the suspension points"),
+    _p("vehicle", "wheelbase_m", "m", _POS, "wheelbase: longitudinal distance between the suspension points"),
+    _p("vehicle", "unsprung_mass_kg", "kg", _POS, "unsprung mass per corner (balance arm + wheels)"),
+    _p("vehicle", "tyre_stiffness_N_per_m", "N/m", _POS, "tyre vertical stiffness per corner"),
+    _p("vehicle", "tyre_damping_Ns_per_m", "N s/m", _NONNEG, "tyre vertical damping per corner"),
+    _p("vehicle", "seal_damping_Ns_per_m", "N s/m", _NONNEG, "cylinder seal damping, referred to the wheel"),
+    # linkage: balance arm geometry (seed Fig. 3, Eqs. 1-6)
+    _p("linkage", "L_AB_m", "m", _POS, "frame pivot B to cylinder head A"),
+    _p("linkage", "L_BC_m", "m", _POS, "pivot B to the rod eye C on the balance arm"),
+    _p("linkage", "L_BD_m", "m", _POS, "pivot B to the wheel axle D"),
+    _p("linkage", "a_deg", "deg", _range(0.0, 180.0), "angle ABC at rest, from the frame line BA",
+       "a_rad", U.DEG),
+    _p("linkage", "j_deg", "deg", _range(-180.0, 180.0), "angle of the arm BD in Eq. 5, L2 = L_BD cos(a - j)",
+       "j_rad", U.DEG),
+    _p("linkage", "b_deg", "deg", _range(-180.0, 180.0), "mounting offset b of the cylinder (Eqs. 1, 3, 4)",
+       "b_rad", U.DEG),
+    # cylinder
+    _p("cylinder", "bore_mm", "mm", _POS, "plunger bore d, area A = pi d^2 / 4", "bore_m", U.MM),
+    _p("cylinder", "oil_column_m", "m", _POS, "oil column length x0 in the cylinder at rest"),
+    _p("cylinder", "dead_volume_L", "L", _POS, "line and port oil volume per cylinder", "dead_volume_m3",
+       U.LITRE),
+    # oil
+    _p("oil", "density_kg_m3", "kg/m^3", _POS, "oil density rho"),
+    _p("oil", "bulk_modulus_Pa", "Pa", _POS, "effective bulk modulus K_eff (oil + hose compliance)"),
+    _p("oil", "viscosity_Pa_s", "Pa s", _POS, "dynamic viscosity mu (laminar line resistance)"),
+    # accumulator: one per cylinder, on that cylinder's node
+    Key("accumulator", "connected", "bool", P.Accumulator().connected > 0.5, "-", "true or false",
+        "2/2 valve: true connects the accumulators, false isolates them", None,
+        ("params", "accumulator", "connected", 1.0)),
+    _p("accumulator", "volume_L", "L", _POS, "gas volume V0 of each accumulator (one per cylinder)",
+       "volume_m3", U.LITRE),
+    _p("accumulator", "precharge_bar", "bar", _POS, "gas precharge p0, gauge, at the wall temperature",
+       "precharge_Pa", U.BAR),
+    _p("accumulator", "line_length_m", "m", _POS, "line length l_a from cylinder to accumulator"),
+    _p("accumulator", "line_bore_mm", "mm", _POS, "line bore d_a (inertance, laminar resistance)",
+       "line_bore_m", U.MM),
+    _p("accumulator", "orifice_mm", "mm", _POS, "throttle orifice diameter d", "orifice_m", U.MM),
+    _p("accumulator", "discharge_coefficient", "-", _range(0.0, 1.0, hi_open=False),
+       "orifice discharge coefficient Cd"),
+    _p("accumulator", "gamma", "-", (lambda v: v > 1, "> 1"), "ratio of specific heats of the gas (N2: 1.4)"),
+    _p("accumulator", "wall_temperature_K", "K", _POS, "wall temperature T_w (precharge temperature)"),
+    _p("accumulator", "thermal_time_constant_s", "s", _POS,
+       "gas-to-wall heat exchange time constant tau (large: adiabatic, small: isothermal)"),
+    # hydraulics
+    Key("hydraulics", "groups", "groups", GROUP_PRESETS["3-point"], "-",
+        'a partition of the corners 1..4 (1 FL, 2 FR, 3 RL, 4 RR), or "3-point" / "4-point"',
+        "cylinders linked into one pressure node; default 3-point: (FL+FR), (RL), (RR)", None,
+        ("options", "groups")),
+    # road
+    Key("road", "kind", "str", "iso8608", "-", "one of " + ", ".join(ROAD_KINDS),
+        "iso8608: random road of road.class; flat: no road input; profile: road.profile_csv",
+        lambda v: v in ROAD_KINDS),
+    Key("road", "class", "str", "B", "-", "one of A, B, C, D, E, F, G, H (ISO 8608)",
+        "ISO 8608 roughness class (class mean Gd(0.1 /m))", lambda v: v.upper() in ROAD_CLASSES),
+    Key("road", "speed_kmh", "float", 10.0, "km/h", "> 0", "vehicle speed", _POS[0]),
+    Key("road", "seed", "int", 0, "-", "an integer in [0, 2^32)", "random seed of the ISO 8608 road",
+        lambda v: 0 <= v < 2**32),
+    Key("road", "n_min_per_m", "float", 0.011, "1/m", "> 0 and < road.n_max_per_m",
+        "lowest spatial frequency of the ISO 8608 band", _POS[0]),
+    Key("road", "n_max_per_m", "float", 2.83, "1/m", f"in (0, {0.5 / ROAD_DS_M:g}]",
+        f"highest spatial frequency of the band (road sampled every {ROAD_DS_M:g} m)",
+        lambda v: 0 < v <= 0.5 / ROAD_DS_M),
+    Key("road", "profile_csv", "path", "", "-", 'a CSV file "s_m,left_mm,right_mm", required for kind "profile"',
+        "measured road profile (relative to the config file's folder)"),
+    # impact: external load on the platform centre
+    Key("impact", "force_N", "float", _si_default("impact", "force_N"), "N", "of any sign",
+        "downward force on the platform centre (rectangular pulse); 0: none", None, ("params", "impact", "force_N", 1.0)),
+    Key("impact", "time_s", "float", _si_default("impact", "time_s"), "s", ">= 0",
+        "start of the pulse (at or after the end of the run: no impact)", _NONNEG[0], ("params", "impact", "time_s", 1.0)),
+    Key("impact", "duration_s", "float", _si_default("impact", "duration_s"), "s", ">= 0",
+        "length of the pulse", _NONNEG[0], ("params", "impact", "duration_s", 1.0)),
+    # solver
+    Key("solver", "duration_s", "float", _OPT.duration_s, "s", "> 0", "simulated time", _POS[0],
+        ("options", "duration_s")),
+    Key("solver", "dt_s", "float", _OPT.dt_s, "s", "> 0, divides solver.duration_s, within the stability limit",
+        "fixed integration step", _POS[0], ("options", "dt_s")),
+    Key("solver", "method", "str", _OPT.method, "-", "one of " + ", ".join(METHODS),
+        "rosenbrock: linearly implicit, stable with stiff orifices; rk4: explicit, cheaper",
+        lambda v: v in METHODS, ("options", "method")),
+)
+
+SECTIONS: tuple[str, ...] = tuple(dict.fromkeys(k.section for k in SCHEMA))
+_BY_NAME = {k.name: k for k in SCHEMA}
+SECTION_TITLES = {
+    "vehicle": "platform, unsprung masses and tyres (seed Eqs. 21-25)",
+    "linkage": "balance-arm geometry (seed Fig. 3, Eqs. 1-6)",
+    "cylinder": "suspension cylinder",
+    "oil": "hydraulic oil",
+    "accumulator": "diaphragm gas accumulator, one per cylinder, behind a line and an orifice",
+    "hydraulics": "hydraulic grouping of the cylinders",
+    "road": "road input",
+    "impact": "external load pressing down on the platform centre",
+    "solver": "fixed-step integration",
+}
+
+
+def defaults() -> dict:
+    """The default config, by section: the default vehicle in engineering units."""
+    out = {s: {} for s in SECTIONS}
+    for k in SCHEMA:
+        out[k.section][k.key] = _copy(k.default)
+    return out
+
+
+def _copy(v):
+    return [list(g) for g in v] if isinstance(v, list) else v
+
+
+# ------------------------------------------------------------------------------------------------ loading
+def _read_toml(path) -> dict:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except OSError as e:
+        raise ConfigError("--config", str(path), f"a readable TOML file ({e.strerror or type(e).__name__})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("--config", str(path), f"valid TOML: {_one_line(str(e))}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError("--config", str(path), f"a UTF-8 text file ({e.reason})") from None
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def parse_override(text: str):
+    """``"section.key=value"`` -> (section, key, value); the value is a TOML value, or a bare word as string."""
+    if not isinstance(text, str) or "=" not in text:
+        raise ConfigError("--set", text, 'section.key=value, e.g. accumulator.volume_L=1.0 or road.class="C"')
+    name, raw = (s.strip() for s in text.split("=", 1))
+    parts = name.split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError("--set", text, 'section.key=value with one dot in the name, e.g. accumulator.volume_L=1.0')
+    try:
+        doc = tomllib.loads(f"v = {raw}")
+        if set(doc) != {"v"}:
+            raise ValueError
+        value = doc["v"]
+    except (tomllib.TOMLDecodeError, ValueError):
+        value = raw  # a bare word (road.class=C, solver.method=rk4, a path): the type check judges it
+    return parts[0], parts[1], value
+
+
+def _unknown(name: str, choices: Sequence[str], what: str, value):
+    close = difflib.get_close_matches(name.split(".")[-1], list(choices), n=1)
+    hint = f"did you mean {close[0]}? " if close else ""
+    raise ConfigError(name, value, f"unknown {what}; {hint}known: {', '.join(choices)}")
+
+
+def _place(raw: dict, section: str, key: str, value, source: str, base_dir: str):
+    if section not in SECTIONS:
+        _unknown(section, SECTIONS, "section", f"[{section}]")
+    keys = [k.key for k in SCHEMA if k.section == section]
+    if key not in keys:
+        _unknown(f"{section}.{key}", keys, f"key of [{section}]", value)
+    if _BY_NAME[f"{section}.{key}"].kind == "path" and isinstance(value, str) and value:
+        value = os.path.normpath(os.path.join(base_dir, os.path.expanduser(value)))
+    raw[section][key] = (value, source)
+
+
+def load_config(path=None, overrides: Sequence[str] = ()) -> dict:
+    """Resolved config (engineering units) from an optional TOML file and ``section.key=value`` overrides.
+
+    Returns ``{section: {key: value}}`` with every key of :data:`SCHEMA`; raises ConfigError on the first
+    problem found. The checks that need the model (time step, precharge) run in :func:`build`.
+    """
+    raw = {s: {} for s in SECTIONS}
+    if path is not None:
+        doc = _read_toml(path)
+        base = os.path.dirname(os.path.abspath(path))
+        for section, table in doc.items():
+            if section not in SECTIONS:
+                _unknown(section, SECTIONS, "section", f"[{section}]")
+            if not isinstance(table, dict):
+                raise ConfigError(section, table, f"a table: write it as [{section}] followed by its keys")
+            for key, value in table.items():
+                _place(raw, section, key, value, str(path), base)
+    for text in overrides:
+        section, key, value = parse_override(text)
+        _place(raw, section, key, value, "--set", os.getcwd())
+
+    cfg = defaults()
+    for k in SCHEMA:
+        if k.key in raw[k.section]:
+            cfg[k.section][k.key] = _check_value(k, raw[k.section][k.key][0])
+    _check_relations(cfg)
+    return cfg
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_value(k: Key, v):
+    """Type and range of one value; returns it normalised (floats as float, road class upper case)."""
+    unit = "" if k.unit == "-" else f" ({k.unit})"
+    if k.kind == "float":
+        if not _is_number(v):
+            raise ConfigError(k.name, v, f"a number {k.allowed}{unit}, not {_type_name(v)}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise ConfigError(k.name, v, f"a finite number {k.allowed}{unit}")
+    elif k.kind == "int":
+        if not (isinstance(v, int) and not isinstance(v, bool)):
+            raise ConfigError(k.name, v, f"{k.allowed}, not {_type_name(v)}")
+    elif k.kind == "bool":
+        if not isinstance(v, bool):
+            raise ConfigError(k.name, v, f"true or false, not {_type_name(v)}")
+        return v
+    elif k.kind in ("str", "path"):
+        if not isinstance(v, str):
+            raise ConfigError(k.name, v, f"a string: {k.allowed}; not {_type_name(v)}")
+        if k.name == "road.class":
+            v = v.strip().upper() if v.strip().upper() in ROAD_CLASSES else v
+    elif k.kind == "groups":
+        return _check_groups(k, v)
+    if k.ok is not None and not k.ok(v):
+        raise ConfigError(k.name, v, k.allowed if k.kind in ("str", "int") else f"a number {k.allowed}{unit}")
+    return v
+
+
+def _type_name(v) -> str:
+    return {bool: "a boolean", str: "a string", int: "an integer", float: "a float", list: "an array",
+            dict: "a table"}.get(type(v), type(v).__name__)
+
+
+def _check_groups(k: Key, v):
+    if isinstance(v, str) and v in GROUP_PRESETS:
+        return _copy(GROUP_PRESETS[v])
+    if not (isinstance(v, list) and v and all(isinstance(g, list) for g in v)):
+        raise ConfigError(k.name, v, k.allowed + ", e.g. [[1, 2], [3], [4]]")
+    flat = [c for g in v for c in g]
+    bad = [c for c in flat if not (isinstance(c, int) and not isinstance(c, bool) and 1 <= c <= 4)]
+    if bad:
+        raise ConfigError(k.name, v, f"{k.allowed}: {bad[0]!r} is not a corner number 1..4")
+    if any(len(g) == 0 for g in v):
+        raise ConfigError(k.name, v, f"{k.allowed}: a group is empty")
+    twice = sorted({c for c in flat if flat.count(c) > 1})
+    missing = [c for c in (1, 2, 3, 4) if c not in flat]
+    if twice or missing:
+        what = "; ".join(
+            ([f"corner {', '.join(map(str, twice))} in more than one place"] if twice else [])
+            + ([f"corner {', '.join(map(str, missing))} missing"] if missing else [])
+        )
+        raise ConfigError(k.name, v, f"{k.allowed}: {what}")
+    return [list(g) for g in v]
+
+
+def _check_relations(cfg: dict):
+    """Rules between keys that need no model."""
+    road = cfg["road"]
+    if not road["n_min_per_m"] < road["n_max_per_m"]:
+        raise ConfigError("road.n_min_per_m", road["n_min_per_m"],
+                          f"< road.n_max_per_m = {road['n_max_per_m']:g} (1/m)")
+    if road["kind"] == "profile" and not road["profile_csv"]:
+        raise ConfigError("road.profile_csv", road["profile_csv"],
+                          'a CSV file "s_m,left_mm,right_mm", required when road.kind = "profile"')
+
+    sol = cfg["solver"]
+    dur, dt = sol["duration_s"], sol["dt_s"]
+    if dt > dur * (1 + DT_TOLERANCE):
+        raise ConfigError("solver.dt_s", dt, f"a step (s) at most solver.duration_s = {dur:g} s")
+    n = dur / dt
+    if abs(n - round(n)) > DT_TOLERANCE * n:
+        raise ConfigError("solver.dt_s", dt, f"a step (s) that divides solver.duration_s = {dur:g} s "
+                                             f"(within {DT_TOLERANCE:g} relative), e.g. {dur / math.ceil(n):.6g}")
+
+    _check_geometry(cfg["linkage"])
+
+
+def _check_geometry(link: dict):
+    """The balance arm's static position must exist and carry load: |sin(a - j)| < 1, L1 > 0, L2 > 0."""
+    a, j, b = (link[k] * U.DEG for k in ("a_deg", "j_deg", "b_deg"))
+    ab, bc = link["L_AB_m"], link["L_BC_m"]
+    s = math.sin(a - j)
+    if not -1.0 < s < 1.0:
+        raise ConfigError("linkage.j_deg", link["j_deg"],
+                          f"an angle with |sin(a - j)| < 1 (a_deg = {link['a_deg']:g}): the arm has no wheel travel")
+    if not math.cos(a - j) > 0:
+        raise ConfigError("linkage.j_deg", link["j_deg"],
+                          f"an angle with cos(a - j) > 0 (a_deg = {link['a_deg']:g}): the wheel lever arm "
+                          "L2 = L_BD cos(a - j) must be positive at rest")
+    ac = math.sqrt(max(ab**2 + bc**2 - 2 * ab * bc * math.cos(a - b), 0.0))
+    if not (ac > 0 and ab * bc * math.sin(a - b) / ac > 0):
+        raise ConfigError("linkage.a_deg", link["a_deg"],
+                          f"an angle with sin(a - b) > 0 and a cylinder length AC > 0 at rest (b_deg = "
+                          f"{link['b_deg']:g}): the cylinder lever arm L1 = L_AB L_BC sin(a - b) / AC must be positive")
+
+
+# ------------------------------------------------------------------------------------------------ building
+def _warn(message: str):
+    print(f"warning: {_one_line(message)}", file=sys.stderr)
+
+
+_LINEARISE = None
+
+
+def _linearised(params, groups):
+    """Eigenvalues (1/s) of the linearised model at rest; jitted once per grouping (and cached)."""
+    global _LINEARISE
+    import jax
+    import numpy as np
+
+    from . import model
+
+    if _LINEARISE is None:
+        _LINEARISE = jax.jit(model.linearise, static_argnums=1)
+    J = np.asarray(_LINEARISE(params, P.Options(groups=groups)))
+    if not np.all(np.isfinite(J)):
+        raise ConfigError("vehicle", "non-finite Jacobian", "parameters whose model is finite at rest")
+    return np.linalg.eigvals(J)
+
+
+def step_check(params, opts, warn: Callable[[str], None] = _warn) -> float:
+    """|lambda| dt of the fastest relevant mode over the method's limit (1 at the limit); raises beyond it.
+
+    rk4: every mode (explicit stability, |lambda| dt < 2.78); rosenbrock (L-stable): the oscillatory modes
+    (|Im| > |Re|), which it damps instead of following when |lambda| dt > 1.
+    """
+    import numpy as np
+
+    from .integrate import STABILITY_LIMIT
+
+    lam = _linearised(params, opts.groups)
+    limit = STABILITY_LIMIT[opts.method]
+    if opts.method == "rosenbrock":
+        lam, what = lam[np.abs(lam.imag) > np.abs(lam.real)], "oscillatory mode"
+    else:
+        what = "mode"
+    if lam.size == 0:
+        return 0.0
+    fastest = lam[np.argmax(np.abs(lam))]
+    rate = float(np.abs(fastest))
+    ratio = rate * opts.dt_s / limit
+    detail = (f"the fastest {what} of the linearised model has |lambda| = {rate:.4g} 1/s "
+              f"({abs(fastest.imag) / (2 * math.pi):.3g} Hz)")
+    if ratio > 1.0:
+        raise ConfigError("solver.dt_s", opts.dt_s,
+                          f"|lambda| dt <= {limit:g} for method {opts.method}: {detail}, so dt_s <= "
+                          f"{limit / rate:.3g} s")
+    if ratio * WARN_FACTOR > 1.0:
+        warn(f"solver.dt_s = {opts.dt_s:g} s gives |lambda| dt = {rate * opts.dt_s:.3g}, within a factor "
+             f"{WARN_FACTOR:g} of the {opts.method} limit {limit:g} ({detail}); consider dt_s <= "
+             f"{limit / (WARN_FACTOR * rate):.2g} s")
+    return ratio
+
+
+def to_params(cfg: dict):
+    """``Params`` (SI, float64 leaves like ``default_params()``) from a resolved config."""
+    import jax.numpy as jnp
+
+    changes = {}
+    for k in SCHEMA:
+        if k.target and k.target[0] == "params":
+            _, section, field, factor = k.target
+            changes[f"{section}__{field}"] = jnp.asarray(float(cfg[k.section][k.key]) * factor, dtype=float)
+    return P.replace(P.default_params(), **changes)
+
+
+def to_options(cfg: dict) -> P.Options:
+    """``Options`` from a resolved config; outputs are saved about every 10 ms of simulated time."""
+    sol = cfg["solver"]
+    groups = tuple(tuple(c - 1 for c in g) for g in cfg["hydraulics"]["groups"])
+    save_every = max(1, int(round(0.01 / sol["dt_s"])))
+    return P.Options(groups=groups, duration_s=sol["duration_s"], dt_s=sol["dt_s"], method=sol["method"],
+                     save_every=save_every)
+
+
+def wheel_input(cfg: dict):
+    """Wheel input of the road section (ISO 8608 random road, flat road, or a CSV profile)."""
+    import jax
+    import numpy as np
+
+    from . import road as R
+
+    road, duration = cfg["road"], cfg["solver"]["duration_s"]
+    speed = road["speed_kmh"] * U.KMH
+    if road["kind"] == "flat":
+        return R.flat_road()
+    if road["kind"] == "profile":
+        wheel = R.profile_from_csv(road["profile_csv"], speed)
+        end = float(np.asarray(wheel.origin) + np.asarray(wheel.step) * (wheel.h.shape[-1] - 1))
+        if end < speed * duration:
+            _warn(f"road.profile_csv ends at s = {end:g} m but the front axle travels {speed * duration:g} m in "
+                  f"solver.duration_s = {duration:g} s: the road is flat beyond")
+        return wheel
+    return R.iso8608_road(jax.random.PRNGKey(road["seed"]), road["class"],
+                          length_m=R.road_length_m(duration, speed), speed_mps=speed, ds_m=ROAD_DS_M,
+                          n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
+
+
+def build(cfg: dict, warn: Callable[[str], None] = _warn):
+    """(Params, Options, wheel input) in SI from a resolved config, after the checks that need the model.
+
+    Raises ConfigError for a time step beyond the stability limit or a bad road profile; warns (one
+    ``warning: ...`` line on stderr, or through ``warn``) for a step near the limit, a precharge that keeps the
+    accumulators empty, a run too short for the metric windows or an impact after the end of the run.
+    """
+    import numpy as np
+
+    from . import model
+
+    params, opts = to_params(cfg), to_options(cfg)
+    static_bar = float(np.asarray(model.static_pressure(params))) / U.BAR
+    if not (math.isfinite(static_bar) and static_bar > 0):
+        raise ConfigError("vehicle.sprung_mass_kg", cfg["vehicle"]["sprung_mass_kg"],
+                          f"a load and geometry giving a positive static pressure (got {static_bar:g} bar)")
+    acc = cfg["accumulator"]
+    if acc["connected"] and acc["precharge_bar"] >= static_bar:
+        warn(f"accumulator.precharge_bar = {acc['precharge_bar']:g} bar is not below the static cylinder "
+             f"pressure {static_bar:.1f} bar: the accumulators stay empty (inactive) at rest")
+    step_check(params, opts, warn)
+    dur, imp = opts.duration_s, cfg["impact"]
+    if dur <= opts.metrics_from_s:
+        warn(f"solver.duration_s = {dur:g} s ends before the metric window (t >= {opts.metrics_from_s:g} s): "
+             "pressure band and height change are 0")
+    if imp["force_N"] != 0 and imp["time_s"] >= dur:
+        warn(f"impact.time_s = {imp['time_s']:g} s is not within the run (solver.duration_s = {dur:g} s): no impact")
+    return params, opts, wheel_input(cfg)
+
+
+# ------------------------------------------------------------------------------------------------ printing
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        text = repr(v)
+        if "e" not in text and math.isfinite(v) and abs(v) >= 1e6:  # 1200000000.0 -> 1.2e9
+            mantissa, exponent = f"{v:.15e}".split("e")
+            mantissa = mantissa.rstrip("0")
+            text = f"{mantissa}{'0' if mantissa.endswith('.') else ''}e{int(exponent)}"
+        return text
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(v)
+
+
+def to_toml(cfg: Optional[dict] = None) -> str:
+    """A resolved config as TOML, one commented line per key (unit, allowed values, meaning)."""
+    cfg = defaults() if cfg is None else cfg
+    lines = ["# diffsusp configuration (engineering units; every key is optional, a missing key takes the",
+             "# default vehicle's value). Run it with: diffsusp simulate --config FILE"]
+    for section in SECTIONS:
+        lines += ["", f"# {SECTION_TITLES[section]}", f"[{section}]"]
+        keys = [k for k in SCHEMA if k.section == section]
+        body = [(f"{k.key} = {_toml_value(cfg[section][k.key])}", k) for k in keys]
+        width = max(len(b) for b, _ in body)
+        for text, k in body:
+            unit = "" if k.unit == "-" else f"[{k.unit}] "
+            lines.append(f"{text:<{width}}  # {unit}{k.description}; {k.allowed}")
+    return "\n".join(lines) + "\n"
+
+
+def _md_default(v) -> str:
+    return "(none)" if v == "" else f"`{_toml_value(v)}`"
+
+
+def schema_markdown() -> str:
+    """The schema as a Markdown table (for the README)."""
+    rows = ["| section | key | type | default | unit | allowed | description |",
+            "|---|---|---|---|---|---|---|"]
+    for k in SCHEMA:
+        rows.append(f"| `[{k.section}]` | `{k.key}` | {k.kind} | {_md_default(k.default)} | {k.unit} | "
+                    f"{k.allowed.replace('|', '/')} | {k.description.replace('|', '/')} |")
+    return "\n".join(rows) + "\n"
+
+
+def help_text() -> str:
+    """Compact list of the keys for ``--help``."""
+    lines = []
+    for section in SECTIONS:
+        lines.append(f"  [{section}]")
+        for k in (k for k in SCHEMA if k.section == section):
+            default = "none" if k.default == "" else _toml_value(k.default)
+            lines.append(f"    {k.key:<24} {default:<18} {k.description}")
+    return "\n".join(lines)
+
+

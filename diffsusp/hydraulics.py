@@ -1,0 +1,192 @@
+"""Hydraulics: cylinder nodes, accumulator branch, gas, hard stops, surge (seed Eqs. 7-20, model spec section 4).
+
+Pressures are gauge (relative to the vented rod side) except where a name says ``_abs``; the gas law uses
+absolute pressure, ``p_abs = p + P_ATM``.
+
+- Node (one per hydraulic group): ``dp/dt = K_eff / V_node * (-sum_i A dx_i/dt - sum_k Q_k)`` with
+  ``V_node = sum_i (V_dead + A (x0 + x_i))``.
+- Accumulator branch (seed Eqs. 15-18 as corrected): ``I dQ/dt = p_node - p_acc - R Q - dp_orifice(Q)``,
+  ``I = rho l_a / A_a`` (A_a the line's bore area; the seed divides by the orifice area),
+  ``R = 128 mu l_a / (pi d_a^4)`` (Hagen-Poiseuille; the seed prints d_a^2),
+  ``dp_orifice = rho Q |Q| / (2 Cd^2 A_d^2)`` (Eq. 15 inverted: smooth at Q = 0, unlike sqrt(dp)).
+- Gas (nitrogen, ideal, thermal time constant tau; contains the seed's isothermal charge and adiabatic
+  discharge as the limits tau -> 0 and tau -> inf): ``dT/dt = (T_w - T)/tau - (gamma - 1) T dV_g/dt / V_g``,
+  ``p_gas_abs = m R_s T / V_g`` with ``m R_s = p0_abs V0 / T_w``.
+- Diaphragm stops: oil volume ``V_oil = V0 - V_g`` kept in ``[0, V0 (1 - min_gas_fraction)]`` by smooth stiff
+  penalty pressures on the oil side (empty: the port closes and the oil side falls below the gas pressure;
+  full: the gas cannot shrink further).
+"""
+
+import jax
+import jax.numpy as jnp
+
+from .units import P_ATM
+
+
+def piston_area(cyl):
+    """Plunger area A of a cylinder, m^2."""
+    return jnp.pi * cyl.bore_m**2 / 4.0
+
+
+def node_volumes(x, cyl, corner_group, n_groups):
+    """Oil volume of each group node, ``sum_i (V_dead + A (x0 + x_i))``, m^3. x: stroke per corner, m."""
+    per_cylinder = cyl.dead_volume_m3 + piston_area(cyl) * (cyl.oil_column_m + x)
+    return jax.ops.segment_sum(per_cylinder, jnp.asarray(corner_group), num_segments=n_groups)
+
+
+def line_inertance(acc, oil):
+    """Fluid inertance of the accumulator line ``I = rho l_a / A_a``, Pa s^2/m^3 (seed Eq. 17, corrected)."""
+    return oil.density_kg_m3 * acc.line_length_m / (jnp.pi * acc.line_bore_m**2 / 4.0)
+
+
+def line_resistance(acc, oil):
+    """Laminar resistance of the line ``R = 128 mu l_a / (pi d_a^4)``, Pa s/m^3 (seed Eq. 18, corrected)."""
+    return 128.0 * oil.viscosity_Pa_s * acc.line_length_m / (jnp.pi * acc.line_bore_m**4)
+
+
+def orifice_drop(Q, acc, oil):
+    """Pressure drop over the throttle orifice for flow Q (m^3/s), Pa (seed Eq. 15 inverted)."""
+    area = jnp.pi * acc.orifice_m**2 / 4.0
+    return oil.density_kg_m3 * Q * jnp.abs(Q) / (2.0 * acc.discharge_coefficient**2 * area**2)
+
+
+def gas_constant_mass(acc):
+    """``m R_s = p0_abs V0 / T_w`` of the nitrogen charge, J/K."""
+    return (acc.precharge_Pa + P_ATM) * acc.volume_m3 / acc.wall_temperature_K
+
+
+def gas_pressure_abs(gas_volume, temperature, acc):
+    """Ideal-gas pressure ``m R_s T / V_g``, Pa absolute."""
+    return gas_constant_mass(acc) * temperature / gas_volume
+
+
+def _softplus(x):
+    return jnp.logaddexp(x, 0.0)
+
+
+def stop_pressure(oil_volume, acc):
+    """Smooth hard stops of the diaphragm on the oil side, Pa.
+
+    Zero inside ``[0, V0 (1 - min_gas_fraction)]``; outside it grows by ``stop_stiffness_Pa`` per unit
+    overlap (as a fraction of V0), with a smooth corner ``stop_smoothing`` wide. Positive when over-full,
+    negative when the oil runs out (port closed).
+    """
+    v0 = acc.volume_m3
+    w = acc.stop_smoothing
+    over = (oil_volume / v0 - (1.0 - acc.min_gas_fraction)) / w
+    under = -(oil_volume / v0) / w
+    return acc.stop_stiffness_Pa * w * (_softplus(over) - _softplus(under))
+
+
+def accumulator_pressure(gas_volume, temperature, acc):
+    """Gauge pressure on the oil side of the accumulator: gas plus stops, Pa."""
+    return gas_pressure_abs(gas_volume, temperature, acc) - P_ATM + stop_pressure(acc.volume_m3 - gas_volume, acc)
+
+
+def valve_open(t, acc):
+    """Opening of the 2/2 valve at time t: ``connected`` unless inside the isolation window."""
+    isolated = (t >= acc.isolated_from_s) & (t < acc.isolated_until_s)
+    return acc.connected * jnp.where(isolated, 0.0, 1.0)
+
+
+def branch_rates(p_node, Q, gas_volume, temperature, open_, acc, oil):
+    """Right-hand side of one accumulator branch (line + orifice + gas), arrays per accumulator.
+
+    Returns (dQ/dt, dV_g/dt, dT/dt). When the valve is closed the line flow decays with
+    ``valve_time_constant_s`` and no oil reaches the gas.
+    """
+    p_acc = accumulator_pressure(gas_volume, temperature, acc)
+    drive = p_node - p_acc - line_resistance(acc, oil) * Q - orifice_drop(Q, acc, oil)
+    dQ = open_ * drive / line_inertance(acc, oil) - (1.0 - open_) * Q / acc.valve_time_constant_s
+    dVg = -open_ * Q
+    dT = (acc.wall_temperature_K - temperature) / acc.thermal_time_constant_s - (
+        acc.gamma - 1.0
+    ) * temperature * dVg / gas_volume
+    return dQ, dVg, dT
+
+
+def static_gas_volume(p_node, acc, iterations=40):
+    """Isothermal charge at a node pressure p_node (gauge, Pa): gas volume V_g, m^3.
+
+    ``V_g = V0 p0_abs / p_abs`` while p > p0, else V0 (empty, inactive); solved exactly with the smooth stops
+    by Newton's method from that closed form, so that the initial state is an exact equilibrium.
+    """
+    v0 = acc.volume_m3
+    guess = jnp.clip(v0 * (acc.precharge_Pa + P_ATM) / (p_node + P_ATM), acc.min_gas_fraction * v0, v0)
+
+    def residual(vg):
+        return accumulator_pressure(vg, acc.wall_temperature_K, acc) - p_node
+
+    def newton(_, vg):
+        r, dr = jax.jvp(residual, (vg,), (jnp.ones_like(vg),))
+        return jnp.clip(vg - r / dr, 0.01 * acc.min_gas_fraction * v0, 2.0 * v0)
+
+    return jax.lax.fori_loop(0, iterations, newton, guess)
+
+
+# --- Closed forms of the seed's hydraulic-impact analysis (Eqs. 7-14) and sizing helpers (Eqs. 19-20) ---
+
+
+def wave_speed(oil):
+    """Pressure-wave speed ``c = sqrt(K_eff / rho)``, m/s (seed Eq. 8)."""
+    return jnp.sqrt(oil.bulk_modulus_Pa / oil.density_kg_m3)
+
+
+def joukowsky_surge(velocity_mps, oil):
+    """Joukowsky surge of a sudden flow stop ``dP = rho c v``, Pa (seed Eqs. 7-8)."""
+    return oil.density_kg_m3 * wave_speed(oil) * velocity_mps
+
+
+def linked_cylinder_surge(road_rate_mps, oil):
+    """Two linked cylinders (seed Eqs. 9-14): ``v = 0.5 dY/dt`` and ``dP = 0.5 rho c dY/dt``, Pa."""
+    return joukowsky_surge(0.5 * road_rate_mps, oil)
+
+
+def shock_volume_L(flow_L_per_min, p_min, p_max, line_length_m, impact_time_s):
+    """The seed's empirical shock-absorber volume (Eq. 19), litres.
+
+    ``V_a = 0.004 Q P2 (0.0164 l_a - t) / (P2 - P1)`` with Q the line flow in L/min, l_a the line length in
+    m, t the time from the start to the end of the impact in s, P1 the working and P2 the largest allowed
+    pressure, both in one consistent unit (any: only their ratio enters). An empirical formula, kept as the
+    seed prints it; it is negative when t > 0.0164 l_a, i.e. it only applies to very short impacts.
+    """
+    return 0.004 * flow_L_per_min * p_max * (0.0164 * line_length_m - impact_time_s) / (p_max - p_min)
+
+
+def gas_spring_stiffness(area_m2, gas_pressure_abs_Pa, gas_volume_m3, gamma=1.4):
+    """Gas-spring stiffness at the cylinder ``K = A^2 gamma p_abs / V_g``, N/m (seed Eq. 20, adiabatic).
+
+    The seed's Eq. 20 mixes the initial and impact volumes; this is the derivative ``A^2 dp/dV`` of the
+    adiabatic law at the current state. gamma = 1 gives the isothermal stiffness.
+    """
+    return area_m2**2 * gamma * gas_pressure_abs_Pa / gas_volume_m3
+
+
+# --- Segmented line for pressure-wave studies ---
+
+
+def line_segments(length_m, bore_m, n_segments, oil):
+    """Lumped constants of a line cut into N segments: (inertance, capacitance, laminar resistance) each."""
+    area = jnp.pi * bore_m**2 / 4.0
+    seg = length_m / n_segments
+    inertance = oil.density_kg_m3 * seg / area
+    capacitance = area * seg / oil.bulk_modulus_Pa
+    resistance = 128.0 * oil.viscosity_Pa_s * seg / (jnp.pi * bore_m**4)
+    return inertance, capacitance, resistance
+
+
+def segmented_line_rates(state, inlet_pressure_Pa, outlet_flow_m3s, constants):
+    """Right-hand side of a line of N inertance-capacitance segments fed at a fixed inlet pressure.
+
+    state = (q_0..q_{N-1}, p_1..p_N): q_k the flow into node k+1, p_k the node pressures; the outlet takes
+    ``outlet_flow_m3s`` from node N (0 for a closed valve). A sudden stop of a flow q0 gives the Joukowsky
+    surge rho c v at the valve with a period 4 l / c.
+    """
+    inertance, capacitance, resistance = constants
+    n = state.shape[0] // 2
+    q, p = state[:n], state[n:]
+    upstream = jnp.concatenate([jnp.reshape(inlet_pressure_Pa, (1,)), p[:-1]])
+    dq = (upstream - p - resistance * q) / inertance
+    outflow = jnp.concatenate([q[1:], jnp.reshape(outlet_flow_m3s, (1,))])
+    dp = (q - outflow) / capacitance
+    return jnp.concatenate([dq, dp])

@@ -1,0 +1,59 @@
+"""Linkage kinematics of one suspension: balance arm, cylinder and wheel (seed Eqs. 1-6).
+
+Pivot B of the balance arm sits on the suspension frame, A is the cylinder head on the frame, C the rod eye
+and D the wheel axle on the arm. Angles are measured from the frame line BA. With c the arm's rotation from
+the static position and b an optional mounting offset (default 0):
+
+- Eq. 1   cylinder length  ``AC(c) = sqrt(L_AB^2 + L_BC^2 - 2 L_AB L_BC cos(a + c - b))``,
+          stroke ``x(c) = AC(c) - AC(0)`` (x > 0 extends).
+- Eqs. 3-4 lever arm of the cylinder force about B ``L1(c) = L_AB L_BC sin(a + c - b) / AC(c)``.
+          (The seed prints ``a + c - b`` in Eqs. 3-4 and ``a + c`` in Eq. 1; one triangle has one angle at B,
+          so the same angle is used in all three.)
+- Eq. 5   lever arm of the wheel load ``L2(c) = L_BD cos(a + c - j)``. (Eq. 6 prints ``b`` for ``j``: a typo.)
+- Eq. 2   ``F L1 = G L2``; virtual work gives the same: ``dx/du = -L1/L2`` with u the wheel's upward
+          displacement relative to the frame, ``sin(a + c - j) = sin(a - j) - u / L_BD``.
+
+All functions are pure jnp and accept arrays of any shape (one entry per corner).
+"""
+
+import jax.numpy as jnp
+
+
+def arm_rotation(u, link):
+    """Arm rotation c (rad) for a wheel displacement u (m, up relative to the frame)."""
+    a, j = link.a_rad, link.j_rad
+    return jnp.arcsin(jnp.sin(a - j) - u / link.L_BD_m) - (a - j)
+
+
+def cylinder_length(c, link):
+    """Eq. 1: length AC (m) of the cylinder at arm rotation c (rad)."""
+    ang = link.a_rad + c - link.b_rad
+    return jnp.sqrt(link.L_AB_m**2 + link.L_BC_m**2 - 2.0 * link.L_AB_m * link.L_BC_m * jnp.cos(ang))
+
+
+def lever_arms(c, link):
+    """Eqs. 3-5: lever arms (L1 of the cylinder force, L2 of the wheel load) about B, m."""
+    ang = link.a_rad + c - link.b_rad
+    arm_cylinder = link.L_AB_m * link.L_BC_m * jnp.sin(ang) / cylinder_length(c, link)
+    arm_load = link.L_BD_m * jnp.cos(link.a_rad + c - link.j_rad)
+    return arm_cylinder, arm_load
+
+
+def stroke(u, link):
+    """Cylinder stroke x (m, > 0 extends) for wheel displacement u (m); x(0) = 0."""
+    c = arm_rotation(u, link)
+    return cylinder_length(c, link) - cylinder_length(jnp.zeros_like(c), link)
+
+
+def stroke_and_ratio(u, link):
+    """Stroke x(u) (m) and lever ratio L1/L2 (-), so that dx/du = -L1/L2 and G = F L1/L2 (Eq. 2)."""
+    c = arm_rotation(u, link)
+    arm_cylinder, arm_load = lever_arms(c, link)
+    x = cylinder_length(c, link) - cylinder_length(jnp.zeros_like(c), link)
+    return x, arm_cylinder / arm_load
+
+
+def static_cylinder_force(wheel_load_N, link):
+    """Eq. 6 at the static position (c = 0): cylinder force F = G L2 / L1, N."""
+    arm_cylinder, arm_load = lever_arms(jnp.zeros_like(jnp.asarray(wheel_load_N, dtype=float)), link)
+    return wheel_load_N * arm_load / arm_cylinder

@@ -1,0 +1,197 @@
+"""Metrics reduced online from every integration step (model spec section 7), hard and smooth.
+
+Like the seed's 1 ms sampling, every metric sees every step, never the decimated outputs. Per cylinder
+(FL, FR, RL, RR) unless stated:
+
+- pressure band: max - min of the node pressure over t >= ``metrics_from_s`` (5 s), bar;
+- impact pressure: max over [t_imp, t_imp + 1 s] minus the mean over [t_imp - 1 s, t_imp), bar;
+- minimum and peak pressure over the whole run, bar;
+- platform height change: max - min of Z over t >= 5 s, mm (one number);
+- ISO 2631-1 Wk-weighted RMS vertical acceleration of the platform over t >= 5 s, m/s^2 (one number);
+- dynamic tyre load coefficient: RMS of the tyre-force fluctuation / static tyre force, over t >= 5 s;
+- suspension travel: max - min of the cylinder stroke over t >= 5 s, mm;
+- empty time: time with the accumulator's oil below 1% of V0, s.
+
+Smooth versions replace max/min by a mean-log-sum-exp ``tau log(mean exp(v / tau))`` (which lies between
+``max - tau log n`` and ``max`` and tends to max as tau -> 0; tau = ``Options.smooth_bar`` for pressures and
+``smooth_mm`` for heights and travel) and the empty indicator by a logistic of width 0.1% of V0.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .units import BAR, MM
+
+EMPTY_FRACTION = 0.01
+IMPACT_WINDOW_S = 1.0
+
+
+def _bilinear(b, a, dt):
+    """Discrete biquad (b, a) of the analog H(s) = (b0 s^2 + b1 s + b2) / (a0 s^2 + a1 s + a2)."""
+    k = 2.0 / dt
+    bz = np.array([b[0] * k**2 + b[1] * k + b[2], 2 * (b[2] - b[0] * k**2), b[0] * k**2 - b[1] * k + b[2]])
+    az = np.array([a[0] * k**2 + a[1] * k + a[2], 2 * (a[2] - a[0] * k**2), a[0] * k**2 - a[1] * k + a[2]])
+    return bz / az[0], az / az[0]
+
+
+def wk_sections(dt):
+    """Analog ISO 2631-1 Wk weighting (band limits, a-v transition, upward step) as biquads at step dt."""
+    w = lambda f: 2 * np.pi * f  # noqa: E731
+    q1 = 1 / np.sqrt(2)
+    w1, w2, w3, w4, w5, w6 = w(0.4), w(100.0), w(12.5), w(12.5), w(2.37), w(3.35)
+    q4, q5, q6 = 0.63, 0.91, 0.91
+    analog = [
+        ([1.0, 0.0, 0.0], [1.0, w1 / q1, w1**2]),  # high pass
+        ([0.0, 0.0, w2**2], [1.0, w2 / q1, w2**2]),  # low pass
+        ([0.0, w4**2 / w3, w4**2], [1.0, w4 / q4, w4**2]),  # acceleration-velocity transition
+        ([w6**2 / w5**2, w6**2 / w5**2 * w5 / q5, w6**2], [1.0, w6 / q6, w6**2]),  # upward step
+    ]
+    return [_bilinear(b, a, dt) for b, a in analog]
+
+
+def wk_gain(f_hz):
+    """|Wk| of the analog weighting at frequencies f (Hz), for tests and plots."""
+    s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+    w = lambda f: 2 * np.pi * f  # noqa: E731
+    q1 = 1 / np.sqrt(2)
+    w1, w2, w3, w4, w5, w6 = w(0.4), w(100.0), w(12.5), w(12.5), w(2.37), w(3.35)
+    h = s**2 / (s**2 + w1 / q1 * s + w1**2) * w2**2 / (s**2 + w2 / q1 * s + w2**2)
+    h *= (s + w3) / w3 * w4**2 / (s**2 + w4 / 0.63 * s + w4**2)
+    h *= (s**2 + w5 / 0.91 * s + w5**2) / w5**2 * w6**2 / (s**2 + w6 / 0.91 * s + w6**2)
+    return np.abs(h)
+
+
+class SoftExtreme(NamedTuple):
+    """Running hard max and mean-log-sum-exp of ``v / tau`` over the samples with weight 1."""
+
+    hard: jax.Array
+    log_shift: jax.Array
+    sum_exp: jax.Array
+    count: jax.Array
+
+    @staticmethod
+    def start(v, tau):
+        v = jnp.asarray(v, dtype=float)
+        return SoftExtreme(jnp.full_like(v, -1e30), v / tau, jnp.zeros_like(v), jnp.zeros_like(v))
+
+    def add(self, v, w, tau):
+        shift = jnp.maximum(self.log_shift, jnp.where(w > 0, v / tau, self.log_shift))
+        return SoftExtreme(
+            jnp.maximum(self.hard, jnp.where(w > 0, v, -1e30)),
+            shift,
+            self.sum_exp * jnp.exp(self.log_shift - shift) + w * jnp.exp(v / tau - shift),
+            self.count + w,
+        )
+
+    def value(self, tau):
+        """(hard, smooth); 0 for an empty window (no samples) rather than -inf."""
+        seen = self.count > 0
+        soft = tau * (self.log_shift + jnp.log(jnp.maximum(self.sum_exp, 1e-300) / jnp.maximum(self.count, 1.0)))
+        return jnp.where(seen, self.hard, 0.0), jnp.where(seen, soft, 0.0)
+
+
+class Running(NamedTuple):
+    p_max: SoftExtreme  # window t >= metrics_from, bar
+    p_min: SoftExtreme  # of -p
+    p_low: SoftExtreme  # whole run, of -p
+    p_peak: SoftExtreme  # whole run
+    imp_max: SoftExtreme  # [t_imp, t_imp + 1 s]
+    pre_sum: jax.Array  # sum of p over [t_imp - 1 s, t_imp)
+    pre_count: jax.Array
+    z_max: SoftExtreme  # mm
+    z_min: SoftExtreme
+    x_max: SoftExtreme  # stroke, mm
+    x_min: SoftExtreme
+    wk_state: jax.Array  # (4 sections, 2) direct-form-II-transposed states
+    wk_sq: jax.Array
+    tyre_sq: jax.Array  # (4,) sum of squared relative tyre-force fluctuation
+    window_count: jax.Array
+    empty_steps: jax.Array  # (4,)
+    empty_soft: jax.Array  # (4,)
+
+
+def start(p_bar, z_mm, x_mm, opts) -> Running:
+    tb, tm = opts.smooth_bar, opts.smooth_mm
+    p = jnp.asarray(p_bar) * jnp.ones(4)
+    return Running(
+        SoftExtreme.start(p, tb), SoftExtreme.start(-p, tb), SoftExtreme.start(-p, tb), SoftExtreme.start(p, tb),
+        SoftExtreme.start(p, tb), jnp.zeros(4), jnp.zeros(()),
+        SoftExtreme.start(z_mm, tm), SoftExtreme.start(-z_mm, tm),
+        SoftExtreme.start(x_mm, tm), SoftExtreme.start(-x_mm, tm),
+        jnp.zeros((4, 2)), jnp.zeros(()), jnp.zeros(4), jnp.zeros(()), jnp.zeros(4), jnp.zeros(4),
+    )  # fmt: skip
+
+
+def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sections) -> Running:
+    """Fold the sample at time t (a :class:`diffsusp.model.Frame` and the heave Z, m) into the reductions."""
+    tb, tm = opts.smooth_bar, opts.smooth_mm
+    p = fr.corner_pressure / BAR
+    z = Z / MM
+    x = fr.travel / MM
+    win = jnp.where(t >= opts.metrics_from_s - 1e-9 * opts.dt_s, 1.0, 0.0)
+    one = jnp.ones(())
+    imp = jnp.where((t >= impact_time_s) & (t <= impact_time_s + IMPACT_WINDOW_S), 1.0, 0.0)
+    pre = jnp.where((t >= impact_time_s - IMPACT_WINDOW_S) & (t < impact_time_s), 1.0, 0.0)
+
+    # Wk filter (direct form II transposed, cascaded biquads) of the platform acceleration.
+    sig = fr.platform_accel
+    states = []
+    for k, (b, a) in enumerate(sections):
+        s1, s2 = r.wk_state[k, 0], r.wk_state[k, 1]
+        out = b[0] * sig + s1
+        states.append(jnp.stack([b[1] * sig - a[1] * out + s2, b[2] * sig - a[2] * out]))
+        sig = out
+    oil = fr.accumulator_oil / v0_m3
+    return Running(
+        r.p_max.add(p, win, tb), r.p_min.add(-p, win, tb), r.p_low.add(-p, one, tb), r.p_peak.add(p, one, tb),
+        r.imp_max.add(p, imp, tb), r.pre_sum + pre * p, r.pre_count + pre,
+        r.z_max.add(z, win, tm), r.z_min.add(-z, win, tm), r.x_max.add(x, win, tm), r.x_min.add(-x, win, tm),
+        jnp.stack(states), r.wk_sq + win * sig**2,
+        r.tyre_sq + win * (fr.tyre_force / tyre_static_N - 1.0) ** 2, r.window_count + win,
+        r.empty_steps + jnp.where(oil < EMPTY_FRACTION, 1.0, 0.0),
+        r.empty_soft + jax.nn.sigmoid((EMPTY_FRACTION - oil) / 1e-3),
+    )  # fmt: skip
+
+
+def finish(r: Running, static_bar, opts):
+    """(hard, smooth) dicts of metrics in engineering units; keys carry units."""
+    tb, tm = opts.smooth_bar, opts.smooth_mm
+    (pmax, pmax_s), (nmin, nmin_s) = r.p_max.value(tb), r.p_min.value(tb)
+    (nlow, nlow_s), (peak, peak_s) = r.p_low.value(tb), r.p_peak.value(tb)
+    (imax, imax_s) = r.imp_max.value(tb)
+    pre_mean = r.pre_sum / jnp.maximum(r.pre_count, 1.0)
+    (zmax, zmax_s), (nzmin, nzmin_s) = r.z_max.value(tm), r.z_min.value(tm)
+    (xmax, xmax_s), (nxmin, nxmin_s) = r.x_max.value(tm), r.x_min.value(tm)
+    n = jnp.maximum(r.window_count, 1.0)
+    has_imp = r.imp_max.count > 0
+    common = {
+        "static_pressure_bar": jnp.asarray(static_bar) * jnp.ones(4),
+        "wk_rms_accel_mps2": jnp.sqrt(r.wk_sq / n),
+        "dynamic_tyre_load": jnp.sqrt(r.tyre_sq / n),
+    }
+    hard = dict(
+        common,
+        pressure_band_bar=pmax + nmin,
+        impact_pressure_bar=jnp.where(has_imp, imax - pre_mean, 0.0),
+        min_pressure_bar=-nlow,
+        peak_pressure_bar=peak,
+        height_change_mm=zmax + nzmin,
+        suspension_travel_mm=xmax + nxmin,
+        empty_time_s=r.empty_steps * opts.dt_s,
+    )
+    smooth = dict(
+        common,
+        pressure_band_bar=pmax_s + nmin_s,
+        impact_pressure_bar=jnp.where(has_imp, imax_s - pre_mean, 0.0),
+        min_pressure_bar=-nlow_s,
+        peak_pressure_bar=peak_s,
+        height_change_mm=zmax_s + nzmin_s,
+        suspension_travel_mm=xmax_s + nxmin_s,
+        empty_time_s=r.empty_soft * opts.dt_s,
+    )
+    return hard, smooth

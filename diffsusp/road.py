@@ -1,0 +1,309 @@
+"""Road profiles and wheel inputs (section 2 of the model specification).
+
+ISO 8608 road (one-sided displacement PSD, n in cycles/m)::
+
+    Gd(n) = Gd(n0) (n / n0)^-w,   n0 = 0.1 /m,  w = 2,  Gd(n0) = 16e-6 * 4^i m^3 for classes A..H
+
+(class mean values).  Band variance, closed form for w = 2::
+
+    sigma^2 = integral_{n1}^{n2} Gd dn = Gd(n0) n0^2 (1/n1 - 1/n2)   (class B, 0.011..2.83 /m: 7.61 mm RMS)
+
+Generation, O(N log N): the N needed samples (spacing ds) are the head of one period of
+M = next_pow2(max(N, 4 / (n1 ds))) points, so dn = 1/(M ds) <= n1/4 resolves the low band edge.
+Bin k covers [(k - 1/2) dn, (k + 1/2) dn] and gets the power P_k = integral of Gd over the bin
+intersected with the band (exact, so E[h^2] = sum P_k = sigma^2 exactly, not just as dn -> 0)::
+
+    h_j = sum_k sqrt(P_k) (a_k cos(2 pi k j / M) + b_k sin(2 pi k j / M)),   a_k, b_k ~ N(0, 1)
+
+drawn from a ``jax.random`` key and summed by one irfft (DC and Nyquist bins are real, weight M, the
+others M/2: this is where a factor 2 is easily lost).  The slope dh/ds is the exact spectral derivative
+(coefficients times 2 pi i n_k) of the same sum.  Left and right tracks are independent.
+
+Surface mode (``surface=True``): isotropic 2D two-sided PSD G2(n) = Gd(n0) n0^2 / (4 |n|^3), whose band
+variance (n1 < |n| < n2) is pi/2 sigma^2.  The tracks are its sections y = -/+ track/2.  A stationary
+Gaussian field restricted to two parallel lines is fully described by the auto-spectrum along a line,
+G1(nx) = 2 int G2 dny (closed form, integrated exactly over each bin, so the expected variance is exactly
+pi/2 sigma^2), and the cross-spectrum 2 int G2 cos(2 pi ny track) dny (real by symmetry).  So instead of
+gridding the surface in y we sample those two lines exactly in distribution: per bin the two tracks are
+u sqrt(P(1+rho)/2) +/- v sqrt(P(1-rho)/2) with independent u, v.  The only grid is the ny quadrature of the
+coherence rho (cells of 0.002 /m with exact G2 weights, 3 Gauss points per nx bin; error < 1e-3 against
+the Bessel-J0 form), which is numpy work at trace time, cached.  The surface keeps its DC bin: for nx -> 0
+the field still varies across y, so each track gets a (faded-in) random offset.
+
+Lead-in: the road is flat (0) for s < 0 (s = distance travelled by the front axle) and is faded in over
+[0, fade_m) by h *= 0.5 (1 - cos(pi s / fade_m)); dh includes the fade's derivative, so h and dh are 0 at s=0.
+
+Wheel inputs: ``WheelInput`` holds h and dh on a uniform grid; ``evaluate`` returns the elevation and its
+time derivative at the corners FL, FR, RL, RR at time t (front at s = v t, rear at s = v t - wheelbase,
+left corners on track 0, right on track 1), or explicit per-corner histories in time (speed 1).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import ConfigError
+
+N0_PER_M = 0.1
+ISO_CLASSES: dict[str, float] = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
+_CSV_KEY = "road.profile_csv"
+_CSV_HEADER = "s_m,left_mm,right_mm"
+_MAX_PROFILE_POINTS = 200_001
+_ROAD_TRACKS, _ROAD_DELAYED = (0, 1, 0, 1), (False, False, True, True)
+
+
+def class_roughness(road_class: str) -> float:
+    """Gd(n0) in m^3 of ISO 8608 class "A".."H" (case-insensitive)."""
+    name = road_class.strip().upper() if isinstance(road_class, str) else None
+    if name not in ISO_CLASSES:
+        raise ConfigError("road.class", road_class, "one of A, B, C, D, E, F, G, H (ISO 8608)")
+    return ISO_CLASSES[name]
+
+
+def band_variance(gd_n0_m3, n_min_per_m=0.011, n_max_per_m=2.83):
+    """Closed-form variance (m^2) of the w = 2 road between n_min and n_max (cycles/m); gd_n0_m3 in m^3."""
+    return gd_n0_m3 * N0_PER_M**2 * (1.0 / n_min_per_m - 1.0 / n_max_per_m)
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["h", "dh", "step", "origin", "speed"],
+                   meta_fields=["tracks", "delayed", "interp"])
+@dataclasses.dataclass(frozen=True)
+class WheelInput:
+    """Elevation samples on a uniform grid plus how the four corners read them.
+
+    h, dh: (n_tracks, N) elevation (m) and its derivative w.r.t. the grid coordinate (dimensionless for
+    roads, m/s for time histories); step, origin: grid spacing and coordinate of sample 0 (m or s);
+    speed: m/s, the front axle is at coordinate speed * t (1.0 for time histories).
+    tracks: track row of each corner FL, FR, RL, RR; delayed: corner lags by the wheelbase;
+    interp: "hermite" (cubic from h and dh, C1) or "linear" (in h; slope piecewise constant).
+    """
+    h: jax.Array
+    dh: jax.Array
+    step: jax.Array
+    origin: jax.Array
+    speed: jax.Array
+    tracks: tuple = _ROAD_TRACKS
+    delayed: tuple = _ROAD_DELAYED
+    interp: str = "hermite"
+
+
+def evaluate(wheel: WheelInput, t, wheelbase_m):
+    """(y, ydot), each (4,), in m and m/s at time t (s) for corners FL, FR, RL, RR; wheelbase_m in m.
+
+    Zero outside the grid range.  Cheap (a gather and a cubic), jit/vmap/grad-compatible.
+    """
+    lag = np.array([float(d) for d in wheel.delayed])
+    u = (wheel.speed * t - lag * wheelbase_m - wheel.origin) / wheel.step
+    n = wheel.h.shape[-1]
+    inside = (u >= 0) & (u <= n - 1)
+    k0 = jnp.clip(jnp.floor(u), 0, n - 2)
+    k = k0.astype(jnp.int32)
+    tau = u - k0
+    rows = np.array(wheel.tracks)
+    h0, h1 = wheel.h[rows, k], wheel.h[rows, k + 1]
+    if wheel.interp == "linear":
+        y, dydu = h0 + tau * (h1 - h0), h1 - h0
+    else:
+        m0, m1 = wheel.dh[rows, k] * wheel.step, wheel.dh[rows, k + 1] * wheel.step
+        t2, t3 = tau * tau, tau * tau * tau
+        y = (2 * t3 - 3 * t2 + 1) * h0 + (t3 - 2 * t2 + tau) * m0 + (3 * t2 - 2 * t3) * h1 + (t3 - t2) * m1
+        dydu = 6 * (t2 - tau) * (h0 - h1) + (3 * t2 - 4 * tau + 1) * m0 + (3 * t2 - 2 * tau) * m1
+    ydot = wheel.speed * dydu / wheel.step
+    return jnp.where(inside, y, 0.0), jnp.where(inside, ydot, 0.0)
+
+
+def _grid(length_m, ds_m, n1, n2):
+    """Validated (N needed points, M FFT length)."""
+    if not ds_m > 0:
+        raise ConfigError("road.ds_m", ds_m, "a positive sample spacing in m")
+    if not length_m > 0:
+        raise ConfigError("road.length_m", length_m, "a positive length in m")
+    if not 0 < n1 < n2:
+        raise ConfigError("road.n_min_per_m", n1, f"0 < n_min_per_m < n_max_per_m = {n2}")
+    if n2 > 0.5 / ds_m:
+        raise ConfigError("road.n_max_per_m", n2, f"at most the Nyquist wavenumber 1/(2 ds_m) = {0.5 / ds_m:g} /m")
+    n = int(math.ceil(length_m / ds_m - 1e-9)) + 1
+    return n, 1 << (max(n, int(math.ceil(4.0 / (n1 * ds_m)))) - 1).bit_length()
+
+
+def _surface_cumulative(x, n1, n2):
+    """int_0^x G1(nx) dnx per unit Gd(n0), G1 the one-sided line spectrum of the 2D band (closed form)."""
+    def part(x, a):  # int_0^x -du / (a (sqrt(a^2 - u^2) + a)), x <= a, with u = a sin(t)
+        t = np.arcsin(np.minimum(x, a) / a)
+        return -(t - np.tan(t / 2)) / a
+    xc = np.minimum(x, n2)
+    inner = part(np.minimum(xc, n1), n1) + np.where(xc > n1, 1 / np.maximum(xc, n1) - 1 / n1, 0.0)
+    return N0_PER_M**2 * (part(xc, n2) - inner)
+
+
+def _surface_coherence(edges, n1, n2, track_m, dny=0.002, chunk=256):
+    """Left/right correlation of each nx bin of the 2D band (quadrature over ny)."""
+    g, w = np.polynomial.legendre.leggauss(3)
+    ny = np.arange(0.0, n2 + dny, dny)
+    lo_e, hi_e = edges[:-1], np.minimum(edges[1:], n2)
+    rho = np.zeros(len(lo_e))
+    count = int(np.sum(hi_e > lo_e))  # bins above n2 are empty and stay 0
+    for i in range(0, count, chunk):
+        j = min(i + chunk, count)
+        a, b = lo_e[i:j, None], hi_e[i:j, None]
+        x = 0.5 * (a + b) + 0.5 * (b - a) * g
+        lo, hi = np.sqrt(np.maximum(n1**2 - x**2, 0)), np.sqrt(n2**2 - x**2)
+        e = np.clip(ny, lo[..., None], hi[..., None])
+        r = np.hypot(x[..., None], e)
+        wts = np.diff(-1.0 / (r * (e + r)), axis=-1)  # exact int of |n|^-3 dny per cell, stable at nx -> 0
+        cos = np.cos(np.pi * track_m * (e[..., 1:] + e[..., :-1]))
+        rho[i:j] = (w * (wts * cos).sum(-1)).sum(-1) / (w * wts.sum(-1)).sum(-1)
+    return rho
+
+
+@functools.lru_cache(maxsize=32)
+def _bin_powers(m, ds_m, n1, n2, surface, track_m):
+    """(P, rho) for the M/2 + 1 rfft bins: band power per unit Gd(n0) (m^2 / m^3) and left/right correlation."""
+    dn = 1.0 / (m * ds_m)
+    edges = np.clip((np.arange(m // 2 + 2) - 0.5) * dn, 0.0, m // 2 * dn)  # DC and Nyquist are half bins
+    if not surface:
+        lo, hi = np.clip(edges[:-1], n1, n2), np.clip(edges[1:], n1, n2)
+        return N0_PER_M**2 * (1 / lo - 1 / hi), np.zeros(m // 2 + 1)
+    return np.diff(_surface_cumulative(edges, n1, n2)), _surface_coherence(edges, n1, n2, track_m)
+
+
+def _spectra(key, gd, m, ds_m, n1, n2, surface, track_m):
+    """rfft coefficients X (2, M/2 + 1) of the two tracks, scaled for jnp.fft.irfft(X, n=M)."""
+    p, rho = _bin_powers(m, ds_m, n1, n2, surface, track_m)
+    weight = np.full(m // 2 + 1, m / 2.0)
+    weight[[0, -1]] = m
+    imag = np.ones(m // 2 + 1)
+    imag[[0, -1]] = 0.0  # DC and Nyquist coefficients of a real signal are real
+    common, differ = weight * np.sqrt(p * (1 + rho) / 2), weight * np.sqrt(p * (1 - rho) / 2)
+    z = jax.random.normal(key, (2, 2, m // 2 + 1))
+    u, v = z[:, 0] + 1j * imag * z[:, 1]
+    return jnp.sqrt(gd) * jnp.stack([common * u + differ * v, common * u - differ * v])
+
+
+def iso8608_tracks(key, road_class="B", *, length_m, ds_m=0.05, n_min_per_m=0.011, n_max_per_m=2.83,
+                   fade_m=5.0, gd_n0_m3=None, surface=False, track_m=2.4):
+    """(h, dh), each (2, N), tracks left/right at s = ds_m * k, k < N = ceil(length_m / ds_m) + 1.
+
+    key: jax.random key; road_class: "A".."H", or gd_n0_m3 (m^3, may be traced) overrides it; length_m,
+    ds_m, fade_m, track_m in m; band n_min..n_max in cycles/m; all but key and gd_n0_m3 are static.
+    h in m, dh = dh/ds dimensionless.  fade_m <= 0: no lead-in fade.
+    """
+    n, m = _grid(length_m, ds_m, n_min_per_m, n_max_per_m)
+    if surface and not track_m > 0:
+        raise ConfigError("road.track_m", track_m, "a positive track width in m")
+    gd = class_roughness(road_class) if gd_n0_m3 is None else gd_n0_m3
+    x = _spectra(key, jnp.asarray(gd), m, float(ds_m), float(n_min_per_m), float(n_max_per_m), bool(surface),
+                 float(track_m))
+    n_k = np.arange(m // 2 + 1) / (m * ds_m)
+    n_k[-1] = 0.0  # the Nyquist cosine has zero slope at the samples
+    h = jnp.fft.irfft(x, n=m)[:, :n]
+    dh = jnp.fft.irfft(x * (2j * np.pi * n_k), n=m)[:, :n]
+    if fade_m > 0:
+        s = ds_m * np.arange(n)
+        phase = np.pi * np.minimum(s / fade_m, 1.0)
+        fade, dfade = 0.5 * (1 - np.cos(phase)), np.where(s < fade_m, 0.5 * np.pi / fade_m * np.sin(phase), 0.0)
+        h, dh = h * fade, dh * fade + h * dfade
+    return h, dh
+
+
+def iso8608_road(key, road_class="B", *, length_m, speed_mps, ds_m=0.05, n_min_per_m=0.011, n_max_per_m=2.83,
+                 fade_m=5.0, gd_n0_m3=None, surface=False, track_m=2.4) -> WheelInput:
+    """ISO 8608 road as a WheelInput (Hermite); speed_mps in m/s (may be traced); see iso8608_tracks."""
+    h, dh = iso8608_tracks(key, road_class, length_m=length_m, ds_m=ds_m, n_min_per_m=n_min_per_m,
+                           n_max_per_m=n_max_per_m, fade_m=fade_m, gd_n0_m3=gd_n0_m3, surface=surface,
+                           track_m=track_m)
+    return WheelInput(h, dh, jnp.asarray(float(ds_m)), jnp.asarray(0.0), jnp.asarray(speed_mps, dtype=h.dtype),
+                      _ROAD_TRACKS, _ROAD_DELAYED, "hermite")
+
+
+def flat_road() -> WheelInput:
+    """Flat road: all wheel inputs are zero at all times."""
+    z = jnp.zeros((2, 2))
+    return WheelInput(z, z, jnp.asarray(1.0), jnp.asarray(0.0), jnp.asarray(0.0), _ROAD_TRACKS, _ROAD_DELAYED,
+                      "linear")
+
+
+def profile_from_arrays(s_m, left_m, right_m, speed_mps, *, _key="road.profile") -> WheelInput:
+    """Explicit profile used as given (no fade): s_m strictly increasing (m), left/right elevations (m).
+
+    Resampled linearly onto a uniform grid spanning [s_m[0], s_m[-1]] whose spacing is at most the smallest
+    row spacing (capped at 200 001 points); flat (0) outside.  speed_mps in m/s.
+    """
+    s, rows = np.asarray(s_m, float), np.stack([np.asarray(left_m, float), np.asarray(right_m, float)])
+    if s.ndim != 1 or rows.shape != (2, s.size) or s.size < 2:
+        raise ConfigError(_key, f"shapes {s.shape}, {np.shape(left_m)}, {np.shape(right_m)}",
+                          "three 1-D arrays of equal length >= 2")
+    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(rows))):
+        raise ConfigError(_key, "non-finite value", "finite numbers only")
+    if np.any(np.diff(s) <= 0):
+        i = int(np.argmax(np.diff(s) <= 0)) + 1
+        raise ConfigError(_key, f"s_m[{i}] = {s[i]:g} after {s[i - 1]:g}", "strictly increasing s_m")
+    span = s[-1] - s[0]
+    n = min(int(math.ceil(span / np.min(np.diff(s)) - 1e-9)) + 1, _MAX_PROFILE_POINTS)
+    step = span / (n - 1)
+    grid = s[0] + step * np.arange(n)
+    h = np.stack([np.interp(grid, s, r) for r in rows])
+    return WheelInput(jnp.asarray(h), jnp.asarray(np.gradient(h, step, axis=1)), jnp.asarray(step),
+                      jnp.asarray(s[0]), jnp.asarray(speed_mps, dtype=float), _ROAD_TRACKS, _ROAD_DELAYED, "linear")
+
+
+def profile_from_csv(path, speed_mps) -> WheelInput:
+    """Profile from a CSV with header ``s_m,left_mm,right_mm`` (m, mm, mm), see profile_from_arrays."""
+    try:
+        with open(path, encoding="utf-8-sig") as f:
+            lines = f.read().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(_CSV_KEY, str(path), f"a readable UTF-8 CSV file ({type(e).__name__})") from None
+    if not lines or lines[0].strip() != _CSV_HEADER:
+        raise ConfigError(_CSV_KEY, f"{path} line 1: {lines[0] if lines else '<empty file>'}",
+                          f"the header line must be exactly {_CSV_HEADER}")
+    rows = []
+    for no, line in enumerate(lines[1:], start=2):
+        if not line.strip():
+            continue
+        try:
+            vals = [float(v) for v in line.split(",")]
+        except ValueError:
+            vals = []
+        if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+            raise ConfigError(_CSV_KEY, f"{path} line {no}: {line.strip()}",
+                              "three finite numbers s_m,left_mm,right_mm")
+        if rows and vals[0] <= rows[-1][0]:
+            raise ConfigError(_CSV_KEY, f"{path} line {no}: {line.strip()}",
+                              f"s_m strictly increasing (previous row has s_m = {rows[-1][0]:g})")
+        rows.append(vals)
+    if len(rows) < 2:
+        raise ConfigError(_CSV_KEY, f"{path}: {len(rows)} data row(s)", "at least 2 data rows")
+    a = np.array(rows)
+    return profile_from_arrays(a[:, 0], 1e-3 * a[:, 1], 1e-3 * a[:, 2], speed_mps, _key=_CSV_KEY)
+
+
+def corner_history(y_m, dt_s, ydot_mps=None) -> WheelInput:
+    """Explicit inputs y (4, N) in m at t = dt_s * k (s) for FL, FR, RL, RR; zero outside [0, (N-1) dt_s].
+
+    ydot_mps (4, N) in m/s gives a C1 Hermite input; without it ydot = np.gradient-style differences and
+    the input is linear between samples (its slope the segment slope, consistent with y).
+    """
+    y = jnp.asarray(y_m, dtype=float)
+    if y.ndim != 2 or y.shape[0] != 4 or y.shape[1] < 2:
+        raise ConfigError("road.corner_history", f"shape {y.shape}", "an array of shape (4, N) with N >= 2")
+    if isinstance(dt_s, (int, float)) and not dt_s > 0:
+        raise ConfigError("road.corner_history.dt_s", dt_s, "a positive time step in s")
+    if ydot_mps is None:
+        dh, interp = jnp.gradient(y, dt_s, axis=1), "linear"
+    else:
+        dh, interp = jnp.asarray(ydot_mps, dtype=y.dtype), "hermite"
+        if dh.shape != y.shape:
+            raise ConfigError("road.corner_history.ydot", f"shape {dh.shape}", f"the shape of y, {y.shape}")
+    return WheelInput(y, dh, jnp.asarray(dt_s, dtype=y.dtype), jnp.asarray(0.0, dtype=y.dtype),
+                      jnp.asarray(1.0, dtype=y.dtype), (0, 1, 2, 3), (False,) * 4, interp)
+
+
+def road_length_m(duration_s, speed_mps, margin_m=1.0) -> float:
+    """Road length (m) the front axle needs for duration_s (s) at speed_mps (m/s), plus margin_m (m)."""
+    return speed_mps * duration_s + margin_m

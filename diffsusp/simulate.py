@@ -1,0 +1,158 @@
+"""``simulate``: one pure function from parameters and wheel inputs to metrics and decimated outputs.
+
+``simulate(params, wheel, opts)`` is jit-, vmap- and grad-compatible: ``params`` (a :class:`Params`
+pytree) and ``wheel`` (a :class:`diffsusp.road.WheelInput`) are numeric pytrees, ``opts`` (an
+:class:`Options`) is static. It starts from the static equilibrium, advances the scaled state with the
+chosen fixed-step method in a checkpointed ``lax.scan``, reduces the metrics online at every step and
+returns the outputs decimated every ``opts.save_every`` steps.
+
+A run that blows up (a non-finite state or a deviation beyond 1e6 scaled units: a kilometre, a megabar)
+freezes its state at the last good step and reports the step and the state entry in
+``Result.diverged_step`` / ``diverged_entry``, so that no NaN reaches the outputs; :func:`check` turns that
+into a :class:`SimulationError` with what to change.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import integrate as I
+from . import metrics as M
+from . import model
+from . import road as R
+from . import vehicle as V
+from .params import Options, Params
+from .units import BAR, LITRE, MM
+
+BLOWUP = 1.0e6
+
+
+class Result(NamedTuple):
+    metrics: dict  # hard metrics, engineering units (see diffsusp.metrics)
+    smooth: dict  # differentiable versions, same keys
+    trace: dict  # decimated time series, engineering units
+    final_state: jax.Array  # SI state at the end
+    diverged_step: jax.Array  # -1 if the run stayed finite
+    diverged_entry: jax.Array  # index of the state entry that blew up first
+
+
+class SimulationError(RuntimeError):
+    """A run diverged: says when, which state and what to change."""
+
+
+class _Carry(NamedTuple):
+    y: jax.Array
+    running: M.Running
+    bad_step: jax.Array
+    bad_entry: jax.Array
+
+
+def _sample(t, y, x, fr, wheel, params):
+    yr, _ = R.evaluate(wheel, t, params.vehicle.wheelbase_m)
+    return {
+        "t_s": t,
+        "pressure_bar": fr.corner_pressure / BAR,
+        "height_mm": x[0] / MM,
+        "roll_mrad": x[1] * 1e3,
+        "pitch_mrad": x[2] * 1e3,
+        "wheel_mm": x[3:7] / MM,
+        "road_mm": yr / MM,
+        "stroke_mm": fr.travel / MM,
+        "tyre_force_kN": fr.tyre_force / 1e3,
+        "accumulator_oil_L": fr.accumulator_oil / LITRE,
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("opts",))
+def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
+    """Simulate the vehicle on ``wheel`` inputs for ``opts.duration_s`` from rest.
+
+    Args:
+        params: numeric parameters, SI (``diffsusp.params.default_params()`` for the default vehicle).
+        wheel: road or wheel-input history (``diffsusp.road``).
+        opts: static structure (groups, step, method, decimation).
+    Returns:
+        :class:`Result` with metrics in bar, mm, s, m/s^2 and decimated traces.
+    """
+    dt = opts.dt_s
+    lay = model.layout(opts)
+    ref = model.static_state(params, opts)
+    scale = model.state_scale(lay)
+    static_bar = model.static_pressure(params) / BAR
+    tyre_static = V.static_corner_load(params.vehicle) + params.vehicle.unsprung_mass_kg * 9.81
+    sections = M.wk_sections(dt)
+
+    def frame_scaled(t, y):
+        x = ref + scale * y
+        fr = model.frame(t, x, params, wheel, opts)
+        return fr.rates / scale, (x, fr)
+
+    def f(t, y):
+        return frame_scaled(t, y)[0]
+
+    def step(k, c: _Carry) -> _Carry:
+        t = k * dt
+        if opts.method == "rosenbrock":
+            J, (k1, (x, fr)) = _jac_and_value(frame_scaled, t, c.y)
+            y_new = I.rosenbrock_step(f, t, c.y, dt, J=J, k1=k1)
+        else:
+            k1, (x, fr) = frame_scaled(t, c.y)
+            y_new = I.rk4_step(f, t, c.y, dt, k1=k1)
+        running = M.update(
+            c.running, t, fr, x[0], tyre_static, params.accumulator.volume_m3, params.impact.time_s, opts, sections
+        )
+        ok = jnp.all(jnp.isfinite(y_new) & (jnp.abs(y_new) < BLOWUP))
+        fresh = (c.bad_step < 0) & ~ok
+        worst = jnp.argmax(jnp.where(jnp.isfinite(y_new), jnp.abs(y_new), jnp.inf))
+        bad_step = jnp.where(fresh, k, c.bad_step)
+        bad_entry = jnp.where(fresh, worst, c.bad_entry)
+        y_next = jnp.where((bad_step < 0), y_new, c.y)
+        return _Carry(y_next, running, bad_step, bad_entry)
+
+    y0 = jnp.zeros(lay.size)
+    x0 = ref
+    fr0 = model.frame(jnp.asarray(0.0), x0, params, wheel, opts)
+    carry0 = _Carry(y0, M.start(static_bar, 0.0, fr0.travel / MM, opts), jnp.asarray(-1), jnp.asarray(-1))
+
+    def saved(c: _Carry, k):
+        t = k * dt
+        x = ref + scale * c.y
+        return _sample(t, c.y, x, model.frame(t, x, params, wheel, opts), wheel, params)
+
+    carry, trace = I.scan_steps(
+        step, carry0, opts.n_steps, opts.save_every, opts.checkpoint_every, sample=saved if opts.save_every else None
+    )
+    hard, smooth = M.finish(carry.running, static_bar, opts)
+    return Result(hard, smooth, trace or {}, ref + scale * carry.y, carry.bad_step, carry.bad_entry)
+
+
+def _jac_and_value(frame_scaled, t, y):
+    """Jacobian of the scaled rates in y, the rates and the frame, from one forward-mode pass."""
+
+    def rates(yy):
+        r, aux = frame_scaled(t, yy)
+        return r, (r, aux)
+
+    J, aux = jax.jacfwd(rates, has_aux=True)(y)
+    return J, aux
+
+
+def check(result: Result, opts: Options):
+    """Raise :class:`SimulationError` if the run diverged (outside jit; single, unbatched result)."""
+    step = int(np.asarray(result.diverged_step))
+    if step < 0:
+        return
+    names = model.layout(opts).names()
+    entry = names[int(np.asarray(result.diverged_entry))]
+    hint = (
+        "use solver method 'rosenbrock'" if opts.method == "rk4" else "halve solver.dt_s"
+    ) + ", or enlarge accumulator.orifice_mm / check the hard stops (accumulator.volume_L, precharge_bar)"
+    raise SimulationError(
+        f"the simulation diverged at t = {step * opts.dt_s:.4f} s: {entry} blew up (dt_s = {opts.dt_s:g}, "
+        f"method {opts.method}); {hint}"
+    )

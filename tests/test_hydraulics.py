@@ -1,0 +1,119 @@
+"""Hydraulics (seed Eqs. 7-20, model spec section 4): gas law limits, Eq. 20, stops, branch constants."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffsusp
+from diffsusp import hydraulics as H
+from diffsusp import integrate as I
+from diffsusp import road as R
+from diffsusp.units import BAR, LITRE, P_ATM
+
+
+@pytest.fixture
+def p():
+    return diffsusp.default_params()
+
+
+def _compress(acc, v1, v2, duration, n=2000):
+    """Integrate the gas temperature ODE along a prescribed volume ramp v1 -> v2; returns p_abs(end)."""
+    rate = (v2 - v1) / duration
+    dt = duration / n
+
+    def f(t, y):  # y = (V_g, T)
+        vg, T = y[0], y[1]
+        dT = (acc.wall_temperature_K - T) / acc.thermal_time_constant_s - (acc.gamma - 1.0) * T * rate / vg
+        return jnp.stack([rate, dT])
+
+    def step(y, k):
+        return I.rosenbrock_step(f, k * dt, y, dt), None
+
+    y, _ = jax.lax.scan(step, jnp.stack([v1, acc.wall_temperature_K]), jnp.arange(n))
+    return H.gas_pressure_abs(y[0], y[1], acc)
+
+
+@pytest.mark.parametrize("tau, exponent", [(1e-7, 1.0), (1e9, 1.4)])
+def test_gas_law_limits(p, tau, exponent):
+    """tau -> 0 gives p V = const (isothermal), tau -> inf gives p V^gamma = const (adiabatic)."""
+    acc = diffsusp.replace(p, accumulator__thermal_time_constant_s=jnp.asarray(tau)).accumulator
+    v1, v2 = acc.volume_m3, 0.3 * acc.volume_m3
+    p1 = H.gas_pressure_abs(v1, acc.wall_temperature_K, acc)
+    assert float(p1) == pytest.approx(30 * BAR + P_ATM, rel=1e-12)
+    p2 = _compress(acc, v1, v2, 0.05)
+    assert float(p2 / p1) == pytest.approx((1 / 0.3) ** exponent, rel=1e-4)
+
+
+def test_eq20_stiffness_against_finite_difference(p):
+    """Eq. 20 ``K = A^2 gamma p_abs / V_g`` equals A^2 |dp/dV| of the adiabatic (and isothermal) law."""
+    A = H.piston_area(p.cylinder)
+    v, p_abs = 0.2 * LITRE, 150 * BAR
+    for gamma in (1.4, 1.0):
+        law = lambda vv: p_abs * (v / vv) ** gamma  # noqa: E731
+        h = 1e-6 * v
+        fd = -(law(v + h) - law(v - h)) / (2 * h)
+        assert float(H.gas_spring_stiffness(A, p_abs, v, gamma)) == pytest.approx(float(A**2 * fd), rel=1e-8)
+
+
+def test_static_charge_is_isothermal(p):
+    """V_g = V0 p0_abs / p_abs above the precharge, V0 (empty) below it."""
+    acc = p.accumulator
+    for p_bar in (100.0, 213.0, 300.0):
+        vg = H.static_gas_volume(jnp.asarray(p_bar * BAR), acc)
+        assert float(vg) == pytest.approx(float(acc.volume_m3 * (30 * BAR + P_ATM) / (p_bar * BAR + P_ATM)), rel=1e-9)
+    vg = H.static_gas_volume(jnp.asarray(20 * BAR), acc)  # below the precharge: empty, port closed
+    assert float(vg) == pytest.approx(float(acc.volume_m3), rel=2e-3)
+    # and it is an exact equilibrium of the smooth stop: oil-side pressure equals the node pressure
+    assert float(H.accumulator_pressure(vg, acc.wall_temperature_K, acc)) == pytest.approx(20 * BAR, rel=1e-9)
+
+
+def test_branch_constants(p):
+    """I = rho l / A_line, R = 128 mu l / (pi d^4), orifice drop rho Q|Q| / (2 Cd^2 A_d^2), by hand."""
+    acc, oil = p.accumulator, p.oil
+    assert float(H.line_inertance(acc, oil)) == pytest.approx(870 * 0.5 / (np.pi * 0.006**2), rel=1e-12)
+    assert float(H.line_resistance(acc, oil)) == pytest.approx(128 * 0.04 * 0.5 / (np.pi * 0.012**4), rel=1e-12)
+    Q = -1e-4
+    expect = -870 * Q**2 / (2 * 0.7**2 * (np.pi * 0.002**2) ** 2)
+    assert float(H.orifice_drop(jnp.asarray(Q), acc, oil)) == pytest.approx(expect, rel=1e-12)
+
+
+def test_eq19_and_surge_closed_forms(p):
+    """Eq. 19 as printed and the Joukowsky surge rho c v of the default oil."""
+    v = H.shock_volume_L(60.0, 213.0, 233.0, 0.5, 0.001)
+    assert float(v) == pytest.approx(0.004 * 60 * 233 * (0.0164 * 0.5 - 0.001) / 20.0, rel=1e-12)
+    c = np.sqrt(1.2e9 / 870)
+    assert float(H.wave_speed(p.oil)) == pytest.approx(c, rel=1e-12)
+    assert float(H.joukowsky_surge(1.0, p.oil)) == pytest.approx(870 * c, rel=1e-12)
+
+
+def _oil_history(params, seconds=8.0):
+    opts = diffsusp.Options(duration_s=seconds, save_every=1)
+    speed = 10 / 3.6
+    wheel = R.iso8608_road(jax.random.PRNGKey(3), "C", length_m=R.road_length_m(seconds, speed), speed_mps=speed)
+    res = diffsusp.simulate(params, wheel, opts)
+    assert int(res.diverged_step) == -1
+    return np.asarray(res.trace["accumulator_oil_L"]) * LITRE, np.asarray(res.trace["pressure_bar"])
+
+
+def test_empty_stop_holds(p):
+    """Precharge above the working pressure (250 bar vs 213 bar): the accumulator is empty at rest and its
+    oil volume overshoots below 0 by less than 1% of V0 while the node pressure swings down to < 200 bar
+    on a class C road (peaks above 250 bar do fill it for a moment, which is physical)."""
+    params = diffsusp.replace(p, accumulator__precharge_Pa=jnp.asarray(250 * BAR))
+    oil, pressure = _oil_history(params)
+    v0 = float(params.accumulator.volume_m3)
+    assert pressure.min() < 200.0  # the stop is really loaded
+    assert oil.min() > -0.01 * v0
+    assert oil.min() < -1e-4 * v0  # and it did press against it
+
+
+def test_full_stop_holds(p):
+    """A 5 bar precharge at 213 bar would squeeze the gas below min_gas_fraction: the full stop holds
+    the oil volume within 1% of V0 above V0 (1 - min_gas_fraction)."""
+    params = diffsusp.replace(p, accumulator__precharge_Pa=jnp.asarray(5 * BAR))
+    oil, pressure = _oil_history(params)
+    v0 = float(params.accumulator.volume_m3)
+    full = v0 * (1 - float(params.accumulator.min_gas_fraction))
+    assert pressure.max() > 225.0
+    assert oil.max() < full + 0.01 * v0

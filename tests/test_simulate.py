@@ -1,0 +1,130 @@
+"""simulate(): static equilibrium, jit/vmap/grad, divergence handling."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffsusp
+from diffsusp import road as R
+from diffsusp.units import BAR
+
+SPEED = 10 / 3.6
+
+
+def _road(key, seconds, road_class="B"):
+    return R.iso8608_road(key, road_class, length_m=R.road_length_m(seconds, SPEED), speed_mps=SPEED)
+
+
+@pytest.mark.parametrize("groups", [diffsusp.THREE_POINT, diffsusp.FOUR_POINT, ((0, 1, 2, 3),), ((0, 2), (1, 3))])
+def test_rest_on_flat_road(groups):
+    """No road, no impact: the static state is an exact equilibrium (drift < 1e-6 m over 20 s)."""
+    p = diffsusp.replace(diffsusp.default_params(), impact__force_N=jnp.asarray(0.0))
+    opts = diffsusp.Options(groups=groups, duration_s=20.0, save_every=100)
+    res = diffsusp.simulate(p, R.flat_road(), opts)
+    assert np.max(np.abs(res.trace["height_mm"])) * 1e-3 < 1e-6
+    assert np.max(np.abs(res.trace["wheel_mm"])) * 1e-3 < 1e-6
+    assert np.max(np.abs(res.final_state[:14])) < 1e-6
+    assert np.allclose(res.metrics["static_pressure_bar"], 213.0, atol=0.05)
+    assert np.allclose(res.trace["pressure_bar"], float(diffsusp.static_pressure(p)) / BAR, atol=1e-6)
+
+
+def test_vmap_over_keys_equals_single_runs():
+    """A batch of 8 roads (vmap over keys) equals 8 single runs to 1e-12."""
+    opts = diffsusp.Options(duration_s=3.0, save_every=50, metrics_from_s=1.0, method="rk4")
+    p = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(2.0))
+    keys = jax.random.split(jax.random.PRNGKey(0), 8)
+    batch = jax.vmap(lambda k: diffsusp.simulate(p, _road(k, 3.0), opts))(keys)
+    bands = []
+    for i, k in enumerate(keys):
+        one = diffsusp.simulate(p, _road(k, 3.0), opts)
+        for name, value in one.metrics.items():
+            np.testing.assert_allclose(batch.metrics[name][i], value, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(batch.trace["pressure_bar"][i], one.trace["pressure_bar"], rtol=1e-12)
+        bands.append(float(one.metrics["pressure_band_bar"][0]))
+    assert len(set(bands)) == 8  # different roads, different answers
+
+
+def test_vmap_over_a_parameter():
+    """vmap over a numeric parameter (volume) equals the loop; connected on/off is vmappable too."""
+    opts = diffsusp.Options(duration_s=2.0, save_every=0, metrics_from_s=0.5, method="rk4")
+    p = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(1.0))
+    wheel = _road(jax.random.PRNGKey(2), 2.0)
+    vols = jnp.array([0.5e-3, 1.0e-3])
+    on = jnp.array([1.0, 0.0])
+
+    def band(v, c):
+        pp = diffsusp.replace(p, accumulator__volume_m3=v, accumulator__connected=c)
+        return diffsusp.simulate(pp, wheel, opts).metrics["pressure_band_bar"]
+
+    batch = jax.vmap(band)(vols, on)
+    for i in range(2):
+        np.testing.assert_allclose(batch[i], band(vols[i], on[i]), rtol=1e-12)
+    assert float(batch[1][0]) > float(batch[0][0])  # isolated accumulator: larger band
+
+
+def _objective(names, opts, wheel, base):
+    def f(*values):
+        pp = diffsusp.replace(base, **dict(zip(names, values)))
+        return jnp.mean(diffsusp.simulate(pp, wheel, opts).smooth["pressure_band_bar"])
+
+    return f
+
+
+def test_gradients_match_central_differences():
+    """jax.grad of a smooth metric w.r.t. volume, precharge, orifice and tyre stiffness agrees with
+    central finite differences within 1e-4 relative (measured: ~1e-9)."""
+    seconds = 6.0
+    opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=3.0)
+    base = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(4.0))
+    names = ["accumulator__volume_m3", "accumulator__precharge_Pa", "accumulator__orifice_m",
+             "vehicle__tyre_stiffness_N_per_m"]  # fmt: skip
+    x0 = [base.accumulator.volume_m3, base.accumulator.precharge_Pa, base.accumulator.orifice_m,
+          base.vehicle.tyre_stiffness_N_per_m]  # fmt: skip
+    f = _objective(names, opts, _road(jax.random.PRNGKey(1), seconds), base)
+    grads = jax.jit(jax.grad(f, argnums=(0, 1, 2, 3)))(*x0)
+    fj = jax.jit(f)
+    for i in range(4):
+        h = 1e-5 * x0[i]
+        up, down = list(x0), list(x0)
+        up[i], down[i] = x0[i] + h, x0[i] - h
+        fd = (fj(*up) - fj(*down)) / (2 * h)
+        assert abs(float(fd)) > 0
+        assert float(grads[i]) == pytest.approx(float(fd), rel=1e-4), names[i]
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"accumulator__connected": 0.0}, {"accumulator__precharge_Pa": 250 * BAR}],
+    ids=["isolated", "empty"],
+)
+def test_gradients_finite_when_isolated_or_empty(changes):
+    """With the accumulator isolated or empty the gradient is finite (zero-ish w.r.t. its size)."""
+    seconds = 3.0
+    opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=1.0)
+    base = diffsusp.replace(
+        diffsusp.default_params(), impact__time_s=jnp.asarray(2.0), **{k: jnp.asarray(v) for k, v in changes.items()}
+    )
+    names = ["accumulator__volume_m3", "accumulator__precharge_Pa", "accumulator__orifice_m"]
+    x0 = [base.accumulator.volume_m3, base.accumulator.precharge_Pa, base.accumulator.orifice_m]
+    f = _objective(names, opts, _road(jax.random.PRNGKey(4), seconds, "C"), base)
+    value, grads = jax.value_and_grad(f, argnums=(0, 1, 2))(*x0)
+    assert np.isfinite(float(value))
+    assert all(np.isfinite(float(g)) for g in grads)
+
+
+def test_divergence_is_reported_without_nan():
+    """RK4 with a 2 mm orifice at dt = 1e-3 diverges (the spec's measured fact): the state freezes, the
+    outputs stay finite and check() names the time and the state."""
+    seconds = 6.0
+    opts = diffsusp.Options(duration_s=seconds, save_every=10, method="rk4", metrics_from_s=1.0)
+    p = diffsusp.replace(diffsusp.default_params(), accumulator__orifice_m=jnp.asarray(2e-3))
+    res = diffsusp.simulate(p, _road(jax.random.PRNGKey(0), seconds), opts)
+    assert int(res.diverged_step) >= 0
+    for tree in (res.metrics, res.trace):
+        assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(tree))
+    with pytest.raises(diffsusp.SimulationError, match=r"diverged at t = .* s: .* blew up"):
+        diffsusp.check(res, opts)
+    stable = diffsusp.simulate(p, _road(jax.random.PRNGKey(0), seconds), diffsusp.Options(duration_s=seconds))
+    assert int(stable.diverged_step) == -1
+    diffsusp.check(stable, opts)
