@@ -49,7 +49,7 @@ def wk_sections(dt):
         ([1.0, 0.0, 0.0], [1.0, w1 / q1, w1**2]),  # high pass
         ([0.0, 0.0, w2**2], [1.0, w2 / q1, w2**2]),  # low pass
         ([0.0, w4**2 / w3, w4**2], [1.0, w4 / q4, w4**2]),  # acceleration-velocity transition
-        ([w6**2 / w5**2, w6**2 / w5**2 * w5 / q5, w6**2], [1.0, w6 / q6, w6**2]),  # upward step
+        ([1.0, w5 / q5, w5**2], [1.0, w6 / q6, w6**2]),  # upward step: (f5/f6)^2 below, 1 above
     ]
     return [_bilinear(b, a, dt) for b, a in analog]
 
@@ -62,8 +62,19 @@ def wk_gain(f_hz):
     w1, w2, w3, w4, w5, w6 = w(0.4), w(100.0), w(12.5), w(12.5), w(2.37), w(3.35)
     h = s**2 / (s**2 + w1 / q1 * s + w1**2) * w2**2 / (s**2 + w2 / q1 * s + w2**2)
     h *= (s + w3) / w3 * w4**2 / (s**2 + w4 / 0.63 * s + w4**2)
-    h *= (s**2 + w5 / 0.91 * s + w5**2) / w5**2 * w6**2 / (s**2 + w6 / 0.91 * s + w6**2)
+    h *= (s**2 + w5 / 0.91 * s + w5**2) / (s**2 + w6 / 0.91 * s + w6**2)
     return np.abs(h)
+
+
+def wk_step(state, sample, sections):
+    """One sample through the Wk biquads (direct form II transposed); state (4, 2). Returns (state, out)."""
+    sig = sample
+    states = []
+    for k, (b, a) in enumerate(sections):
+        out = b[0] * sig + state[k, 0]
+        states.append(jnp.stack([b[1] * sig - a[1] * out + state[k, 1], b[2] * sig - a[2] * out]))
+        sig = out
+    return jnp.stack(states), sig
 
 
 class SoftExtreme(NamedTuple):
@@ -84,7 +95,8 @@ class SoftExtreme(NamedTuple):
         return SoftExtreme(
             jnp.maximum(self.hard, jnp.where(w > 0, v, -1e30)),
             shift,
-            self.sum_exp * jnp.exp(self.log_shift - shift) + w * jnp.exp(v / tau - shift),
+            # v / tau may exceed the shift only where w = 0: keep that exponent finite (no inf * 0).
+            self.sum_exp * jnp.exp(self.log_shift - shift) + w * jnp.exp(jnp.where(w > 0, v / tau - shift, -1e3)),
             self.count + w,
         )
 
@@ -138,20 +150,13 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
     imp = jnp.where((t >= impact_time_s) & (t <= impact_time_s + IMPACT_WINDOW_S), 1.0, 0.0)
     pre = jnp.where((t >= impact_time_s - IMPACT_WINDOW_S) & (t < impact_time_s), 1.0, 0.0)
 
-    # Wk filter (direct form II transposed, cascaded biquads) of the platform acceleration.
-    sig = fr.platform_accel
-    states = []
-    for k, (b, a) in enumerate(sections):
-        s1, s2 = r.wk_state[k, 0], r.wk_state[k, 1]
-        out = b[0] * sig + s1
-        states.append(jnp.stack([b[1] * sig - a[1] * out + s2, b[2] * sig - a[2] * out]))
-        sig = out
+    wk_state, sig = wk_step(r.wk_state, fr.platform_accel, sections)
     oil = fr.accumulator_oil / v0_m3
     return Running(
         r.p_max.add(p, win, tb), r.p_min.add(-p, win, tb), r.p_low.add(-p, one, tb), r.p_peak.add(p, one, tb),
         r.imp_max.add(p, imp, tb), r.pre_sum + pre * p, r.pre_count + pre,
         r.z_max.add(z, win, tm), r.z_min.add(-z, win, tm), r.x_max.add(x, win, tm), r.x_min.add(-x, win, tm),
-        jnp.stack(states), r.wk_sq + win * sig**2,
+        wk_state, r.wk_sq + win * sig**2,
         r.tyre_sq + win * (fr.tyre_force / tyre_static_N - 1.0) ** 2, r.window_count + win,
         r.empty_steps + jnp.where(oil < EMPTY_FRACTION, 1.0, 0.0),
         r.empty_soft + jax.nn.sigmoid((EMPTY_FRACTION - oil) / 1e-3),

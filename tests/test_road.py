@@ -1,22 +1,12 @@
 """Tests of diffsusp.road (section 2 of the model specification: ISO 8608 roads and wheel inputs)."""
-import pathlib
-import sys
-
 import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import integrate, special
 
-jax.config.update("jax_enable_x64", True)
-
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from scipy import integrate, special  # noqa: E402
-
-_ROOT = str(pathlib.Path(__file__).resolve().parents[1])
-if _ROOT not in sys.path:  # the repo is not installed into the venv
-    sys.path.insert(0, _ROOT)
-
-from diffsusp import road  # noqa: E402
-from diffsusp.errors import ConfigError  # noqa: E402
+from diffsusp import road
+from diffsusp.errors import ConfigError
 
 N1, N2 = 0.011, 2.83
 LONG = dict(length_m=1000.0, ds_m=0.1, fade_m=0.0)  # Nyquist 5 /m > 2.83 /m; 10 001 points, FFT 16 384

@@ -1,0 +1,83 @@
+"""Metrics (model spec section 7): online reductions equal offline ones, smooth -> hard, Wk weighting."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffsusp
+from diffsusp import metrics as M
+from diffsusp import road as R
+
+SPEED = 10 / 3.6
+SECONDS = 3.0
+
+
+@pytest.fixture(scope="module")
+def setup():
+    p = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(2.0))
+    wheel = R.iso8608_road(jax.random.PRNGKey(5), "C", length_m=R.road_length_m(SECONDS, SPEED), speed_mps=SPEED)
+    return p, wheel
+
+
+def _run(setup, **kw):
+    p, wheel = setup
+    opts = diffsusp.Options(duration_s=SECONDS, save_every=1, metrics_from_s=1.0, method="rk4", **kw)
+    return diffsusp.simulate(p, wheel, opts)
+
+
+def test_online_metrics_equal_offline_ones(setup):
+    """Every-step online reductions equal the same formulas applied to the every-step trace."""
+    res = _run(setup)
+    t = np.asarray(res.trace["t_s"])
+    p = np.asarray(res.trace["pressure_bar"])
+    z = np.asarray(res.trace["height_mm"])
+    win = t >= 1.0 - 1e-12
+    np.testing.assert_allclose(res.metrics["pressure_band_bar"], np.ptp(p[win], axis=0), rtol=1e-12)
+    np.testing.assert_allclose(res.metrics["height_change_mm"], np.ptp(z[win]), rtol=1e-12)
+    np.testing.assert_allclose(res.metrics["min_pressure_bar"], p.min(axis=0), rtol=1e-12)
+    imp = (t >= 2.0) & (t <= 3.0)
+    pre = (t >= 1.0) & (t < 2.0)
+    expect = p[imp].max(axis=0) - p[pre].mean(axis=0)
+    np.testing.assert_allclose(res.metrics["impact_pressure_bar"], expect, rtol=1e-10)
+    stroke = np.asarray(res.trace["stroke_mm"])
+    np.testing.assert_allclose(res.metrics["suspension_travel_mm"], np.ptp(stroke[win], axis=0), rtol=1e-12)
+
+
+def test_smooth_metrics_converge_to_hard_ones(setup):
+    """The mean-log-sum-exp soft extremes approach the hard ones as the temperature falls."""
+    errors = []
+    for tau in (1.0, 0.1, 0.01):
+        res = _run(setup, smooth_bar=tau, smooth_mm=tau)
+        errors.append(
+            [
+                float(np.max(np.abs(res.smooth[k] - res.metrics[k])))
+                for k in ("pressure_band_bar", "impact_pressure_bar", "height_change_mm")
+            ]
+        )
+    errors = np.array(errors)
+    assert np.all(errors[1] < errors[0]) and np.all(errors[2] < errors[1])
+    band = float(np.max(_run(setup).metrics["pressure_band_bar"]))
+    assert errors[2, 0] < 0.01 * band
+
+
+def test_wk_weighting_matches_iso_2631():
+    """The discrete Wk biquads reproduce the analog ISO 2631-1 Wk gain at 1 ms steps (within 2%)."""
+    dt = 1e-3
+    sections = M.wk_sections(dt)
+    t = np.arange(0, 40.0, dt)
+    for f in (0.5, 1.0, 4.0, 8.0, 16.0, 40.0):
+        x = jnp.sin(2 * np.pi * f * t)
+
+        def body(state, s):
+            return M.wk_step(state, s, sections)
+
+        _, y = jax.lax.scan(body, jnp.zeros((4, 2)), x)
+        y = np.asarray(y)[len(t) // 2 :]
+        gain = np.sqrt(2 * np.mean(y**2))
+        assert gain == pytest.approx(float(M.wk_gain(f)), rel=0.02), f
+    # Tabulated Wk (ISO 2631-1 Table 3): 0.482 at 1 Hz, 1.036 at 5 Hz, 0.513 at 25 Hz, 0.405 at 31.5 Hz.
+    assert float(M.wk_gain(1.0)) == pytest.approx(0.482, abs=0.01)
+    assert float(M.wk_gain(5.0)) == pytest.approx(1.036, abs=0.02)
+    assert float(M.wk_gain(25.0)) == pytest.approx(0.513, abs=0.005)
+    assert float(M.wk_gain(31.5)) == pytest.approx(0.405, abs=0.005)
