@@ -247,7 +247,8 @@ def _plot(f, trace, metrics, cfg, opts):
     acc_text = (f"accumulators {acc['volume_L']:g} L at {acc['precharge_bar']:g} bar, orifice {acc['orifice_mm']:g} mm"
                 if acc["connected"] else "accumulators isolated")
     imp = cfg["impact"]
-    title = (f"{road_text} at {road['speed_kmh']:g} km/h, {acc_text}, groups {_groups_text(cfg['hydraulics']['groups'])}"
+    groups = _groups_text(cfg["hydraulics"]["groups"])
+    title = (f"{road_text} at {road['speed_kmh']:g} km/h, {acc_text}, groups {groups}"
              f"\nimpact {imp['force_N']:g} N at {imp['time_s']:g} s for {imp['duration_s']:g} s")
     plots.plot_simulation(trace, metrics, f, title=title,
                           impact_time_s=imp["time_s"] if imp["force_N"] != 0 else None,

@@ -166,9 +166,11 @@ SCHEMA: tuple[Key, ...] = (
         "measured road profile (relative to the config file's folder)"),
     # impact: external load on the platform centre
     Key("impact", "force_N", "float", _si_default("impact", "force_N"), "N", "of any sign",
-        "downward force on the platform centre (rectangular pulse); 0: none", None, ("params", "impact", "force_N", 1.0)),
+        "downward force on the platform centre (rectangular pulse); 0: none", None,
+        ("params", "impact", "force_N", 1.0)),
     Key("impact", "time_s", "float", _si_default("impact", "time_s"), "s", ">= 0",
-        "start of the pulse (at or after the end of the run: no impact)", _NONNEG[0], ("params", "impact", "time_s", 1.0)),
+        "start of the pulse (at or after the end of the run: no impact)", _NONNEG[0],
+        ("params", "impact", "time_s", 1.0)),
     Key("impact", "duration_s", "float", _si_default("impact", "duration_s"), "s", ">= 0",
         "length of the pulse", _NONNEG[0], ("params", "impact", "duration_s", 1.0)),
     # solver
@@ -353,7 +355,7 @@ def _check_relations(cfg: dict):
     road = cfg["road"]
     if not road["n_min_per_m"] < road["n_max_per_m"]:
         raise ConfigError("road.n_min_per_m", road["n_min_per_m"],
-                          f"< road.n_max_per_m = {road['n_max_per_m']:g} (1/m)")
+                          f"a value below road.n_max_per_m = {road['n_max_per_m']:g} (1/m)")
     if road["kind"] == "profile" and not road["profile_csv"]:
         raise ConfigError("road.profile_csv", road["profile_csv"],
                           'a CSV file "s_m,left_mm,right_mm", required when road.kind = "profile"')
@@ -468,7 +470,7 @@ def to_options(cfg: dict) -> P.Options:
                      save_every=save_every)
 
 
-def wheel_input(cfg: dict):
+def wheel_input(cfg: dict, warn: Callable[[str], None] = _warn):
     """Wheel input of the road section (ISO 8608 random road, flat road, or a CSV profile)."""
     import jax
     import numpy as np
@@ -483,7 +485,7 @@ def wheel_input(cfg: dict):
         wheel = R.profile_from_csv(road["profile_csv"], speed)
         end = float(np.asarray(wheel.origin) + np.asarray(wheel.step) * (wheel.h.shape[-1] - 1))
         if end < speed * duration:
-            _warn(f"road.profile_csv ends at s = {end:g} m but the front axle travels {speed * duration:g} m in "
+            warn(f"road.profile_csv ends at s = {end:g} m but the front axle travels {speed * duration:g} m in "
                   f"solver.duration_s = {duration:g} s: the road is flat beyond")
         return wheel
     return R.iso8608_road(jax.random.PRNGKey(road["seed"]), road["class"],
@@ -511,6 +513,7 @@ def build(cfg: dict, warn: Callable[[str], None] = _warn):
     if acc["connected"] and acc["precharge_bar"] >= static_bar:
         warn(f"accumulator.precharge_bar = {acc['precharge_bar']:g} bar is not below the static cylinder "
              f"pressure {static_bar:.1f} bar: the accumulators stay empty (inactive) at rest")
+    wheel = wheel_input(cfg, warn)  # before the step check: a bad profile is reported without compiling
     step_check(params, opts, warn)
     dur, imp = opts.duration_s, cfg["impact"]
     if dur <= opts.metrics_from_s:
@@ -518,7 +521,7 @@ def build(cfg: dict, warn: Callable[[str], None] = _warn):
              "pressure band and height change are 0")
     if imp["force_N"] != 0 and imp["time_s"] >= dur:
         warn(f"impact.time_s = {imp['time_s']:g} s is not within the run (solver.duration_s = {dur:g} s): no impact")
-    return params, opts, wheel_input(cfg)
+    return params, opts, wheel
 
 
 # ------------------------------------------------------------------------------------------------ printing

@@ -42,7 +42,7 @@ def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact
     z = np.asarray(trace["height_mm"], dtype=float)
     t_end = float(t[-1]) if t.size else 0.0
 
-    fig = Figure(figsize=(10.0, 6.6), layout="constrained")
+    fig = Figure(figsize=(11.5, 6.6), layout="constrained")
     FigureCanvasAgg(fig)
     ax_p, ax_z = fig.subplots(2, 1, sharex=True, height_ratios=(3, 2))
     fig.suptitle(title, fontsize=12)
@@ -79,12 +79,12 @@ def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact
                 ax.axvspan(impact_time_s, impact_time_s + impact_duration_s, color="#7b3294", alpha=0.15,
                            linewidth=0)
     if window_from_s and 0 < window_from_s < t_end:
-        ax_p.text(0.5 * window_from_s, 0.02, "settling (outside the metric window)", transform=ax_p.get_xaxis_transform(),
-                  ha="center", va="bottom", fontsize=8, color="0.35")
+        ax_p.text(0.5 * window_from_s, 0.02, "settling (outside the metric window)", ha="center", va="bottom",
+                  fontsize=8, color="0.35", transform=ax_p.get_xaxis_transform())
     if t.size:
         ax_z.set_xlim(t[0], t_end)
-    ax_p.legend(loc="upper left", fontsize=8.5, ncol=3, framealpha=0.9)
-    ax_z.legend(loc="upper left", fontsize=8.5, ncol=2, framealpha=0.9)
+    for ax in (ax_p, ax_z):  # outside the axes: the traces stay visible
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8.5, framealpha=0.9)
 
     fig.savefig(path, format=fmt, dpi=dpi)
     return path

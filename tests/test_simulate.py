@@ -93,24 +93,20 @@ def test_gradients_match_central_differences():
         assert float(grads[i]) == pytest.approx(float(fd), rel=1e-4), names[i]
 
 
-@pytest.mark.parametrize(
-    "changes",
-    [{"accumulator__connected": 0.0}, {"accumulator__precharge_Pa": 250 * BAR}],
-    ids=["isolated", "empty"],
-)
-def test_gradients_finite_when_isolated_or_empty(changes):
-    """With the accumulator isolated or empty the gradient is finite (zero-ish w.r.t. its size)."""
+def test_gradients_finite_when_isolated_or_empty():
+    """With the accumulator isolated (valve closed) or empty (precharge 250 bar above the 213 bar working
+    pressure) the gradient w.r.t. its volume, precharge and orifice is finite; both cases in one vmap."""
     seconds = 3.0
     opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=1.0)
-    base = diffsusp.replace(
-        diffsusp.default_params(), impact__time_s=jnp.asarray(2.0), **{k: jnp.asarray(v) for k, v in changes.items()}
-    )
-    names = ["accumulator__volume_m3", "accumulator__precharge_Pa", "accumulator__orifice_m"]
-    x0 = [base.accumulator.volume_m3, base.accumulator.precharge_Pa, base.accumulator.orifice_m]
+    base = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(2.0))
+    names = ["accumulator__connected", "accumulator__volume_m3", "accumulator__precharge_Pa", "accumulator__orifice_m"]
     f = _objective(names, opts, _road(jax.random.PRNGKey(4), seconds, "C"), base)
-    value, grads = jax.value_and_grad(f, argnums=(0, 1, 2))(*x0)
-    assert np.isfinite(float(value))
-    assert all(np.isfinite(float(g)) for g in grads)
+    connected = jnp.array([0.0, 1.0])
+    precharge = jnp.array([30 * BAR, 250 * BAR])
+    v0, d0 = base.accumulator.volume_m3, base.accumulator.orifice_m
+    value, grads = jax.vmap(lambda c, p0: jax.value_and_grad(f, argnums=(1, 2, 3))(c, v0, p0, d0))(connected, precharge)
+    assert np.all(np.isfinite(np.asarray(value)))
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
 
 
 def test_divergence_is_reported_without_nan():

@@ -1,0 +1,232 @@
+"""Tests of the command line (diffsusp.cli): bad input -> one line and exit 2, nothing written; a short run."""
+
+import csv
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tomllib
+
+import jax.numpy as jnp
+import pytest
+
+import diffsusp  # noqa: F401  (float64)
+from diffsusp import cli
+from diffsusp import config as C
+
+CSV_HEADER = "s_m,left_mm,right_mm"
+PROFILES = {
+    "good.csv": f"{CSV_HEADER}\n0,0,0\n5,2,-2\n10,0,0\n",
+    "bad_header.csv": "s,left,right\n0,0,0\n10,0,0\n",
+    "one_row.csv": f"{CSV_HEADER}\n0,0,0\n",
+    "non_numeric.csv": f"{CSV_HEADER}\n0,0,0\n5,abc,0\n10,0,0\n",
+    "decreasing.csv": f"{CSV_HEADER}\n0,0,0\n5,0,0\n4,0,0\n",
+    "empty.csv": "",
+}
+PROFILE = '[road]\nkind = "profile"\nprofile_csv = "{}"\n'
+
+# (config file text or None, extra arguments, key the message must name)
+BAD = {
+    "unknown section": ("[accumulators]\nvolume_L = 1.0\n", [], "accumulators"),
+    "unknown key": ("[accumulator]\nvolume_l = 1.0\n", [], "accumulator.volume_l"),
+    "wrong type (array)": ("[accumulator]\nvolume_L = [1.0]\n", [], "accumulator.volume_L"),
+    "wrong type (groups)": ("[hydraulics]\ngroups = 3\n", [], "hydraulics.groups"),
+    "string for number": ('[vehicle]\nsprung_mass_kg = "68000"\n', [], "vehicle.sprung_mass_kg"),
+    "bool for number": ("[accumulator]\nvolume_L = true\n", [], "accumulator.volume_L"),
+    "NaN": ("[oil]\ndensity_kg_m3 = nan\n", [], "oil.density_kg_m3"),
+    "inf": ("[oil]\nbulk_modulus_Pa = inf\n", [], "oil.bulk_modulus_Pa"),
+    "negative mass": ("[vehicle]\nunsprung_mass_kg = -600\n", [], "vehicle.unsprung_mass_kg"),
+    "negative inertia": ("[vehicle]\nroll_inertia_kgm2 = -1\n", [], "vehicle.roll_inertia_kgm2"),
+    "zero volume": ("[accumulator]\nvolume_L = 0.0\n", [], "accumulator.volume_L"),
+    "negative bore": ("[cylinder]\nbore_mm = -151.2\n", [], "cylinder.bore_mm"),
+    "zero orifice": ("[accumulator]\norifice_mm = 0\n", [], "accumulator.orifice_mm"),
+    "gamma <= 1": ("[accumulator]\ngamma = 1.0\n", [], "accumulator.gamma"),
+    "Cd > 1": ("[accumulator]\ndischarge_coefficient = 1.2\n", [], "accumulator.discharge_coefficient"),
+    "corner twice": ("[hydraulics]\ngroups = [[1, 2], [2, 3], [4]]\n", [], "hydraulics.groups"),
+    "corner 5": ("[hydraulics]\ngroups = [[1, 2], [3, 4], [5]]\n", [], "hydraulics.groups"),
+    "missing corner": ("[hydraulics]\ngroups = [[1, 2], [3]]\n", [], "hydraulics.groups"),
+    "unknown road class": ('[road]\nclass = "Z"\n', [], "road.class"),
+    "unknown road kind": ('[road]\nkind = "gravel"\n', [], "road.kind"),
+    "n_min >= n_max": ("[road]\nn_min_per_m = 3.0\n", [], "road.n_min_per_m"),
+    "profile without csv": ('[road]\nkind = "profile"\n', [], "road.profile_csv"),
+    "missing csv": (PROFILE.format("nope.csv"), [], "road.profile_csv"),
+    "malformed csv header": (PROFILE.format("bad_header.csv"), [], "road.profile_csv"),
+    "too-short csv": (PROFILE.format("one_row.csv"), [], "road.profile_csv"),
+    "non-numeric csv": (PROFILE.format("non_numeric.csv"), [], "road.profile_csv"),
+    "decreasing csv": (PROFILE.format("decreasing.csv"), [], "road.profile_csv"),
+    "empty csv": (PROFILE.format("empty.csv"), [], "road.profile_csv"),
+    "dt too large (rk4)": ('[solver]\ndt_s = 0.05\nmethod = "rk4"\n', [], "solver.dt_s"),
+    "dt too large (rosenbrock)": ("[solver]\ndt_s = 0.004\n", [], "solver.dt_s"),
+    "dt does not divide": ("[solver]\ndt_s = 0.003\n", [], "solver.dt_s"),
+    "negative duration": ("[solver]\nduration_s = -20\n", [], "solver.duration_s"),
+    "negative impact duration": ("[impact]\nduration_s = -0.1\n", [], "impact.duration_s"),
+    "invalid geometry": ("[linkage]\nj_deg = -30.0\n", [], "linkage.j_deg"),
+    "float seed": ("[road]\nseed = 1.5\n", [], "road.seed"),
+    "unknown method": ('[solver]\nmethod = "euler"\n', [], "solver.method"),
+    "unparseable TOML": ("[accumulator\nvolume_L = 1\n", [], "--config"),
+    "duplicate TOML key": ("[oil]\ndensity_kg_m3 = 870\ndensity_kg_m3 = 880\n", [], "--config"),
+    "missing config file": (None, ["--config", "missing.toml"], "--config"),
+    "bad --set syntax (no =)": (None, ["--set", "accumulator.volume_L"], "--set"),
+    "bad --set syntax (no section)": (None, ["--set", "volume_L=1.0"], "--set"),
+    "--set unknown key": (None, ["--set", "accumulator.volume=1.0"], "accumulator.volume"),
+    "--set bad value": (None, ["--set", "accumulator.volume_L=1,0"], "accumulator.volume_L"),
+    "--set bad class": (None, ["--set", "road.class=Z"], "road.class"),
+    "--set negative tau": (None, ["--set", "accumulator.thermal_time_constant_s=-3"],
+                           "accumulator.thermal_time_constant_s"),
+}
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch):
+    for name, text in PROFILES.items():
+        (tmp_path / name).write_text(text)
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def _args(workdir, text, extra):
+    args = []
+    if text is not None:
+        (workdir / "bad.toml").write_text(text)
+        args += ["--config", str(workdir / "bad.toml")]
+    return ["simulate", *args, *extra, "--out", str(workdir / "out")]
+
+
+def _assert_input_error(rc, out, err, key, out_dir):
+    assert rc == 2, (out, err)
+    assert "Traceback" not in out + err
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, err
+    assert key in errors[0], errors[0]
+    assert not out_dir.exists()
+
+
+def test_at_least_25_malformed_inputs():
+    assert len(BAD) >= 25
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_exits_2_in_process(case, workdir, capsys):
+    text, extra, key = BAD[case]
+    rc = cli.main(_args(workdir, text, extra))
+    captured = capsys.readouterr()
+    _assert_input_error(rc, captured.out, captured.err, key, workdir / "out")
+    assert captured.err.strip().startswith("error: ") and captured.err.strip().count("\n") == 0
+    assert f"error: {key}" in captured.err  # the message starts with the key
+
+
+def _run(args, cwd):
+    env = {**os.environ, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"}
+    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=120, env=env)
+
+
+def _entry_point():
+    script = pathlib.Path(sys.executable).with_name("diffsusp")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "diffsusp.cli"]
+
+
+@pytest.mark.parametrize("case, runner", [
+    ("unknown key", "module"),
+    ("malformed csv header", "module"),
+    ("unparseable TOML", "entry"),
+    ("bad --set syntax (no =)", "entry"),
+])
+def test_bad_input_exits_2_as_a_process(case, runner, workdir):
+    text, extra, key = BAD[case]
+    exe = [sys.executable, "-m", "diffsusp.cli"] if runner == "module" else _entry_point()
+    proc = _run(exe + _args(workdir, text, extra), workdir)
+    _assert_input_error(proc.returncode, proc.stdout, proc.stderr, key, workdir / "out")
+
+
+def test_help(capsys):
+    assert cli.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "exit codes" in out and "simulate" in out and "config" in out
+    assert cli.main(["simulate", "--help"]) == 0
+    out = capsys.readouterr().out
+    for word in ("--config", "--set", "--out", "summary.json", "timeseries.csv", "simulate.png", "volume_L",
+                 "precharge_bar", "exit codes"):
+        assert word in out
+    assert cli.main([]) == 0
+
+
+def test_help_as_a_process(tmp_path):
+    proc = _run([sys.executable, "-m", "diffsusp.cli", "--help"], tmp_path)
+    assert proc.returncode == 0 and "usage: diffsusp" in proc.stdout
+
+
+def test_usage_error_is_one_line(capsys):
+    assert cli.main(["simulate", "--bogus"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: unrecognized arguments: --bogus") and "\n" not in err
+
+
+def test_out_is_a_file(workdir, capsys):
+    (workdir / "taken").write_text("")
+    assert cli.main(["simulate", "--out", str(workdir / "taken")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --out") and err.count("\n") == 1
+
+
+def test_config_command_prints_the_resolved_defaults(capsys):
+    assert cli.main(["config"]) == 0
+    out = capsys.readouterr().out
+    assert tomllib.loads(out) == C.load_config()
+    assert "[accumulator]" in out and "# [bar]" in out
+    assert cli.main(["config", "--set", "accumulator.volume_L=2"]) == 0
+    assert tomllib.loads(capsys.readouterr().out)["accumulator"]["volume_L"] == 2.0
+    assert cli.main(["config", "--markdown"]) == 0
+    assert capsys.readouterr().out == C.schema_markdown()
+
+
+def test_divergence_exits_3(workdir, capsys, monkeypatch):
+    sim = sys.modules["diffsusp.simulate"]
+
+    def diverging(params, wheel, opts):
+        return sim.Result({}, {}, {}, jnp.zeros(1), jnp.asarray(1234), jnp.asarray(14))
+
+    monkeypatch.setattr(sim, "simulate", diverging)
+    rc = cli.main(["simulate", "--out", str(workdir / "out"), "--set", "solver.duration_s=2",
+                   "--set", "impact.time_s=1"])
+    err = capsys.readouterr().err
+    assert rc == 3 and "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "diverged at t = 1.2340 s" in lines[0] and "p_node1" in lines[0]
+    assert not (workdir / "out").exists()
+
+
+def test_simulate_end_to_end(workdir, capsys):
+    out_dir = workdir / "run"
+    rc = cli.main(["simulate", "--out", str(out_dir), "--set", "solver.duration_s=2", "--set", "impact.time_s=1"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "Traceback" not in captured.err
+    for stage in ("[1/3] loading", "[2/3] compiling and running", "wall time", "[3/3] writing"):
+        assert stage in captured.out
+    assert "static pressure [bar]" in captured.out and "height change [mm]" in captured.out
+    assert sorted(p.name for p in out_dir.iterdir()) == ["simulate.png", "summary.json", "timeseries.csv"]
+
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert summary["corners"] == ["FL", "FR", "RL", "RR"]
+    m = summary["metrics"]
+    for key in ("static_pressure_bar", "pressure_band_bar", "impact_pressure_bar", "min_pressure_bar"):
+        assert len(m[key]) == 4 and all(isinstance(x, float) for x in m[key]), key
+    assert isinstance(m["height_change_mm"], float)
+    assert m["static_pressure_bar"][0] == pytest.approx(213.03, abs=0.01)
+    assert m["impact_pressure_bar"][0] > 0  # the 1e4 N pulse at 1 s raises the pressure
+    assert set(m["smooth"]) >= {"pressure_band_bar", "height_change_mm"}
+    assert summary["config"]["solver"]["duration_s"] == 2.0 and summary["config"]["impact"]["time_s"] == 1.0
+    assert summary["config"].keys() == C.defaults().keys() and summary["units"]["min_pressure_bar"] == "bar"
+
+    with open(out_dir / "timeseries.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    header = rows[0]
+    assert header[:8] == ["t_s", "p_FL_bar", "p_FR_bar", "p_RL_bar", "p_RR_bar", "height_mm", "roll_mrad",
+                          "pitch_mrad"]
+    assert {"road_FL_mm", "road_RR_mm"} <= set(header)
+    assert len(rows) == 1 + 200 and all(len(r) == len(header) for r in rows)
+    assert float(rows[1][1]) == pytest.approx(213.03, abs=0.01)
+    png = (out_dir / "simulate.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    assert not [p for p in out_dir.iterdir() if p.name.startswith(".")]  # no temporary files left

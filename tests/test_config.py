@@ -1,0 +1,195 @@
+"""Tests of diffsusp.config: schema, defaults = the default vehicle, overrides, validation, build."""
+
+import math
+import tomllib
+
+import jax
+import numpy as np
+import pytest
+
+import diffsusp  # noqa: F401  (float64)
+from diffsusp import config as C
+from diffsusp import params as P
+from diffsusp import road as R
+from diffsusp.errors import ConfigError
+
+
+def _write(tmp_path, text, name="c.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _leaves(params):
+    return jax.tree_util.tree_leaves_with_path(params)
+
+
+def test_defaults_resolve_to_the_default_vehicle():
+    cfg = C.load_config()
+    assert cfg == C.defaults()
+    params, opts, wheel = C.build(cfg)
+    ref = dict((jax.tree_util.keystr(k), v) for k, v in _leaves(P.default_params()))
+    got = dict((jax.tree_util.keystr(k), v) for k, v in _leaves(params))
+    assert got.keys() == ref.keys()
+    for name, value in ref.items():
+        a, b = float(got[name]), float(value)
+        assert got[name].dtype == value.dtype, name
+        assert a == b or (math.isinf(a) and a == b) or abs(a - b) <= 1e-12 * abs(b), name
+    default = P.Options()
+    assert (opts.groups, opts.duration_s, opts.dt_s, opts.method, opts.save_every) == (
+        default.groups, default.duration_s, default.dt_s, default.method, default.save_every)
+    assert wheel.h.shape[0] == 2 and float(wheel.speed) == pytest.approx(10 / 3.6)
+
+
+def test_schema_defaults_in_engineering_units():
+    d = C.defaults()
+    assert d["cylinder"]["bore_mm"] == 151.2 and d["cylinder"]["dead_volume_L"] == 1.0
+    assert d["linkage"]["a_deg"] == 75.0 and d["linkage"]["j_deg"] == 60.5
+    assert d["accumulator"]["volume_L"] == 0.75 and d["accumulator"]["precharge_bar"] == 30.0
+    assert d["accumulator"]["connected"] is True and d["hydraulics"]["groups"] == [[1, 2], [3], [4]]
+    assert d["road"] == {"kind": "iso8608", "class": "B", "speed_kmh": 10.0, "seed": 0, "n_min_per_m": 0.011,
+                         "n_max_per_m": 2.83, "profile_csv": ""}
+    assert d["impact"] == {"force_N": 1e4, "time_s": 10.0, "duration_s": 0.1}
+    assert d["solver"] == {"duration_s": 20.0, "dt_s": 1e-3, "method": "rosenbrock"}
+    assert len({k.name for k in C.SCHEMA}) == len(C.SCHEMA)
+
+
+def test_toml_output_round_trips(tmp_path):
+    text = C.to_toml()
+    assert tomllib.loads(text) == C.defaults()
+    assert C.load_config(_write(tmp_path, text)) == C.defaults()
+    changed = C.load_config(overrides=["accumulator.volume_L=1.5", "hydraulics.groups=4-point"])
+    assert C.load_config(_write(tmp_path, C.to_toml(changed), "d.toml")) == changed
+
+
+def test_schema_markdown_lists_every_key():
+    md = C.schema_markdown()
+    assert md.startswith("| section | key | type | default | unit | allowed | description |")
+    for k in C.SCHEMA:
+        assert f"`{k.key}`" in md
+    assert md.count("\n") == len(C.SCHEMA) + 2
+
+
+def test_overrides_and_precedence(tmp_path):
+    path = _write(tmp_path, '[accumulator]\nvolume_L = 2.0\nprecharge_bar = 40\n[road]\nclass = "D"\n')
+    cfg = C.load_config(path, ["accumulator.volume_L=1.0", "solver.method=rk4"])
+    assert cfg["accumulator"]["volume_L"] == 1.0  # --set wins over the file
+    assert cfg["accumulator"]["precharge_bar"] == 40.0 and isinstance(cfg["accumulator"]["precharge_bar"], float)
+    assert cfg["road"]["class"] == "D" and cfg["solver"]["method"] == "rk4"
+    for text in ('road.class="C"', "road.class=C", "road.class = c"):
+        assert C.load_config(overrides=[text])["road"]["class"] == "C"
+    assert C.load_config(overrides=["accumulator.connected=false"])["accumulator"]["connected"] is False
+    assert C.load_config(overrides=["hydraulics.groups=[[1],[2],[3,4]]"])["hydraulics"]["groups"] == [[1], [2], [3, 4]]
+    assert C.load_config(overrides=['hydraulics.groups="4-point"'])["hydraulics"]["groups"] == [[1], [2], [3], [4]]
+    params = C.to_params(C.load_config(overrides=["accumulator.volume_L=1.0", "cylinder.bore_mm=160"]))
+    assert float(params.accumulator.volume_m3) == pytest.approx(1e-3, rel=1e-15)
+    assert float(params.cylinder.bore_m) == pytest.approx(0.16, rel=1e-15)
+    opts = C.to_options(C.load_config(overrides=["hydraulics.groups=4-point", "solver.dt_s=0.002"]))
+    assert opts.groups == P.FOUR_POINT and opts.n_steps == 10000 and opts.save_every == 5
+
+
+def test_dt_tolerance():
+    assert C.load_config(overrides=["solver.duration_s=0.3", "solver.dt_s=0.1"])["solver"]["dt_s"] == 0.1
+    with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.0015"):
+        C.load_config(overrides=["solver.dt_s=0.0015", "solver.duration_s=1.0001"])
+
+
+def test_profile_path_resolves_against_the_config_folder(tmp_path, monkeypatch):
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    path = _write(sub, '[road]\nkind = "profile"\nprofile_csv = "p.csv"\n')
+    monkeypatch.chdir(tmp_path)
+    assert C.load_config(path)["road"]["profile_csv"] == str(sub / "p.csv")
+    assert C.load_config(path, ["road.profile_csv=q.csv"])["road"]["profile_csv"] == str(tmp_path / "q.csv")
+
+
+def test_profile_and_flat_roads_build(tmp_path):
+    csv = tmp_path / "p.csv"
+    csv.write_text("s_m,left_mm,right_mm\n0,0,0\n10,5,-5\n20,0,0\n")
+    cfg = C.load_config(overrides=["road.kind=profile", f'road.profile_csv="{csv}"', "solver.duration_s=2"])
+    warnings = []
+    wheel = C.wheel_input(cfg, warnings.append)
+    assert isinstance(wheel, R.WheelInput) and wheel.interp == "linear" and not warnings
+    y, _ = R.evaluate(wheel, 10.0 / (10 / 3.6), 5.0)
+    assert float(y[0]) == pytest.approx(5e-3) and float(y[1]) == pytest.approx(-5e-3)
+    long = C.load_config(overrides=["road.kind=profile", f'road.profile_csv="{csv}"', "solver.duration_s=60"])
+    C.wheel_input(long, warnings.append)
+    assert len(warnings) == 1 and "road.profile_csv" in warnings[0]
+    flat = C.wheel_input(C.load_config(overrides=["road.kind=flat"]))
+    assert float(np.abs(np.asarray(flat.h)).max()) == 0.0
+
+
+def test_iso_road_follows_the_seed():
+    cfg = C.load_config(overrides=["solver.duration_s=2"])
+    a, b = C.wheel_input(cfg), C.wheel_input(cfg)
+    c = C.wheel_input(C.load_config(overrides=["solver.duration_s=2", "road.seed=1"]))
+    assert np.array_equal(np.asarray(a.h), np.asarray(b.h)) and not np.array_equal(np.asarray(a.h), np.asarray(c.h))
+
+
+def test_precharge_warning(capsys):
+    C.build(C.load_config(overrides=["accumulator.precharge_bar=250"]))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert all(line.startswith("warning: ") for line in err)  # the empty accumulator's stop also warns on dt
+    mine = [line for line in err if "precharge_bar" in line]
+    assert len(mine) == 1 and mine[0].startswith("warning: accumulator.precharge_bar = 250")
+    assert "213.0 bar" in mine[0] and "empty" in mine[0]
+    C.build(C.load_config(overrides=["accumulator.precharge_bar=200"]))
+    assert capsys.readouterr().err == ""  # below the static pressure: no warning
+
+
+def test_step_limit_refused_and_warned():
+    warnings = []
+    with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.05: \|lambda\| dt <= 2\.78 for method rk4"):
+        C.build(C.load_config(overrides=["solver.method=rk4", "solver.dt_s=0.05"]), warnings.append)
+    with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.004: .*rosenbrock"):
+        C.build(C.load_config(overrides=["solver.dt_s=0.004"]), warnings.append)
+    assert not warnings
+    C.build(C.load_config(overrides=["solver.dt_s=0.002"]), warnings.append)  # |lambda| dt = 0.84 of 1
+    assert len(warnings) == 1 and warnings[0].startswith("solver.dt_s = 0.002") and "factor 2" in warnings[0]
+    params, opts, _ = C.build(C.load_config(), warnings.append)
+    assert len(warnings) == 1 and 0 < C.step_check(params, opts) < 0.5
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[vehicle]\nsprung_mass_kg = -1\n", "vehicle.sprung_mass_kg"),
+        ("[vehicle]\nsprung_mass_kg = 0\n", "vehicle.sprung_mass_kg"),
+        ("[vehicle]\ntyre_damping_Ns_per_m = -1.0\n", "vehicle.tyre_damping_Ns_per_m"),
+        ("[linkage]\nL_BD_m = 0.0\n", "linkage.L_BD_m"),
+        ("[linkage]\na_deg = 190\n", "linkage.a_deg"),
+        ("[linkage]\nj_deg = -30\n", "linkage.j_deg"),
+        ("[linkage]\nb_deg = 75\n", "linkage.a_deg"),
+        ("[oil]\nviscosity_Pa_s = 0\n", "oil.viscosity_Pa_s"),
+        ("[accumulator]\nwall_temperature_K = -5\n", "accumulator.wall_temperature_K"),
+        ("[accumulator]\nthermal_time_constant_s = 0\n", "accumulator.thermal_time_constant_s"),
+        ("[accumulator]\nprecharge_bar = -3\n", "accumulator.precharge_bar"),
+        ("[accumulator]\nconnected = 1\n", "accumulator.connected"),
+        ("[accumulator]\ndischarge_coefficient = 0\n", "accumulator.discharge_coefficient"),
+        ("[hydraulics]\ngroups = [[1, 2], [], [3, 4]]\n", "hydraulics.groups"),
+        ('[hydraulics]\ngroups = "2-point"\n', "hydraulics.groups"),
+        ("[hydraulics]\ngroups = [[1, 2], [3, true], [4]]\n", "hydraulics.groups"),
+        ("[road]\nseed = -1\n", "road.seed"),
+        ("[road]\nn_max_per_m = 20.0\n", "road.n_max_per_m"),
+        ("[road]\nspeed_kmh = 0\n", "road.speed_kmh"),
+        ("[impact]\ntime_s = -1\n", "impact.time_s"),
+        ("[solver]\ndt_s = 30\n", "solver.dt_s"),
+        ("[solver]\nmethod = 'euler'\n", "solver.method"),
+        ("vehicle = 3\n", "vehicle"),
+        ("[vehicle.extra]\nx = 1\n", "vehicle.extra"),
+    ],
+)
+def test_load_config_errors_name_the_key(tmp_path, text, key):
+    with pytest.raises(ConfigError) as e:
+        C.load_config(_write(tmp_path, text))
+    msg = str(e.value)
+    assert e.value.key == key and msg.startswith(key + " = ") and "\n" not in msg
+
+
+def test_missing_and_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match=r"^--config = .*nope\.toml.*readable TOML file"):
+        C.load_config(tmp_path / "nope.toml")
+    with pytest.raises(ConfigError, match=r"^--config = .*valid TOML"):
+        C.load_config(_write(tmp_path, "[vehicle\n"))
+    with pytest.raises(ConfigError, match=r"^--config = .*readable TOML file"):
+        C.load_config(tmp_path)  # a folder
