@@ -103,7 +103,20 @@ def _parser() -> argparse.ArgumentParser:
                      help="print the schema as a Markdown table (section, key, type, default, unit, allowed, "
                           "description) instead")
     cfg.set_defaults(func=_cmd_config)
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if e.name != name:
+                raise
+            continue
+        module.register(sub, common)
     return top
+
+
+# Modules that add their own subcommands: each has ``register(subparsers, common)``, where ``common(p)``
+# adds --config/--set, and sets ``func`` (args -> exit code; raises ConfigError for bad input).
+_COMMAND_MODULES = ("diffsusp.paper", "diffsusp.calibration", "diffsusp.design", "diffsusp.montecarlo")
 
 
 def main(argv=None) -> int:
