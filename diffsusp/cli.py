@@ -116,7 +116,9 @@ def _parser() -> argparse.ArgumentParser:
 
 # Modules that add their own subcommands: each has ``register(subparsers, common)``, where ``common(p)``
 # adds --config/--set, and sets ``func`` (args -> exit code; raises ConfigError for bad input).
-_COMMAND_MODULES = ("diffsusp.paper", "diffsusp.calibration", "diffsusp.design", "diffsusp.montecarlo")
+_COMMAND_MODULES = (
+    "diffsusp.paper", "diffsusp.calibration", "diffsusp.design", "diffsusp.montecarlo", "diffsusp.bench",
+)
 
 
 def main(argv=None) -> int:

@@ -39,7 +39,7 @@ CORNERS = ("FL", "FR", "RL", "RR")
 GROUP_PRESETS = {"3-point": [[1, 2], [3], [4]], "4-point": [[1], [2], [3], [4]]}
 ROAD_KINDS = ("iso8608", "flat", "profile")
 ROAD_CLASSES = tuple("ABCDEFGH")
-METHODS = ("rosenbrock", "rk4")
+METHODS = P.METHODS
 ROAD_DS_M = 0.05  # spacing of the generated ISO 8608 road: its Nyquist wavenumber 10 /m bounds n_max
 WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
 DT_TOLERANCE = 1e-9  # relative: duration / dt may differ from an integer by this much
@@ -179,7 +179,8 @@ SCHEMA: tuple[Key, ...] = (
     Key("solver", "dt_s", "float", _OPT.dt_s, "s", "> 0, divides solver.duration_s, within the stability limit",
         "fixed integration step", _POS[0], ("options", "dt_s")),
     Key("solver", "method", "str", _OPT.method, "-", "one of " + ", ".join(METHODS),
-        "rosenbrock: linearly implicit, stable with stiff orifices; rk4: explicit, cheaper",
+        "rosenbrock: linearly implicit in the hydraulics (stiff orifices, stops), explicit in the mechanics; "
+        "rosenbrock-dense: the same with the full Jacobian (slower reference); rk4: explicit",
         lambda v: v in METHODS, ("options", "method")),
 )
 
@@ -418,8 +419,9 @@ def _linearised(params, groups):
 def step_check(params, opts, warn: Callable[[str], None] = _warn) -> float:
     """|lambda| dt of the fastest relevant mode over the method's limit (1 at the limit); raises beyond it.
 
-    rk4: every mode (explicit stability, |lambda| dt < 2.78); rosenbrock (L-stable): the oscillatory modes
-    (|Im| > |Re|), which it damps instead of following when |lambda| dt > 1.
+    rk4: every mode (explicit stability, |lambda| dt < 2.78); rosenbrock and rosenbrock-dense: the oscillatory
+    modes (|Im| > |Re|), which they damp instead of following when |lambda| dt > 1; rosenbrock also must not
+    amplify the linearised model in one step (its mechanical part is explicit).
     """
     import numpy as np
 
@@ -428,6 +430,8 @@ def step_check(params, opts, warn: Callable[[str], None] = _warn) -> float:
     lam = _linearised(params, opts.groups)
     limit = STABILITY_LIMIT[opts.method]
     if opts.method == "rosenbrock":
+        _amplification_check(params, opts, warn)
+    if opts.method.startswith("rosenbrock"):
         lam, what = lam[np.abs(lam.imag) > np.abs(lam.real)], "oscillatory mode"
     else:
         what = "mode"
@@ -447,6 +451,20 @@ def step_check(params, opts, warn: Callable[[str], None] = _warn) -> float:
              f"{WARN_FACTOR:g} of the {opts.method} limit {limit:g} ({detail}); consider dt_s <= "
              f"{limit / (WARN_FACTOR * rate):.2g} s")
     return ratio
+
+
+def _amplification_check(params, opts, warn):
+    """The default method's explicit part: its step on the linearised model must not amplify (radius <= 1);
+    warn when twice the step would."""
+    from .model import step_amplification
+
+    rho = float(step_amplification(params, opts, opts.dt_s))
+    if rho > 1.0 + 1e-9:
+        raise ConfigError("solver.dt_s", opts.dt_s, f"a step that does not amplify the linearised model for method "
+                          f"rosenbrock (spectral radius {rho:.6f} > 1): halve dt_s or use method rosenbrock-dense")
+    if float(step_amplification(params, opts, WARN_FACTOR * opts.dt_s)) > 1.0 + 1e-9:
+        warn(f"solver.dt_s = {opts.dt_s:g} s is within a factor {WARN_FACTOR:g} of the rosenbrock stability limit "
+             f"of the linearised model")
 
 
 def to_params(cfg: dict):

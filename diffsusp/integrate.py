@@ -52,8 +52,11 @@ ROS_NODES = _ALPHA.sum(axis=1)
 # rk4: the explicit method's stability boundary. rosenbrock is A-stable with the exact Jacobian; its limit
 # is one of resolution: an oscillatory mode with |lambda| dt > 1 (fewer than 2 pi steps a period) is damped
 # numerically rather than followed.
-STABILITY_LIMIT = {"rk4": 2.78, "rosenbrock": 1.0}
-ORDER = {"rk4": 4, "rosenbrock": 3}
+# "rosenbrock" (the default) treats the hydraulic sub-system implicitly and the mechanical part explicitly
+# (ROS34PW2 with a zero Jacobian there is stable to |lambda| dt = 1.6 on the imaginary axis and 2.0 on the
+# real one); the config loader also checks it by the spectral radius of its step on the linearised model.
+STABILITY_LIMIT = {"rk4": 2.78, "rosenbrock": 1.0, "rosenbrock-dense": 1.0}
+ORDER = {"rk4": 4, "rosenbrock": 3, "rosenbrock-dense": 3}
 
 
 def rk4_step(f, t, y, dt, k1=None):
@@ -65,32 +68,83 @@ def rk4_step(f, t, y, dt, k1=None):
     return y + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-def rosenbrock_step(f, t, y, dt, J=None, k1=None):
+def dense_solver(J, dt):
+    """``v -> (I / (dt gamma) - J)^-1 v`` with one LU of the full matrix (exact-Jacobian Rosenbrock)."""
+    W = jnp.eye(J.shape[0], dtype=J.dtype) / (dt * _GAMMA) - J
+    lu = jax.scipy.linalg.lu_factor(W)
+    return lambda v: jax.scipy.linalg.lu_solve(lu, v)
+
+
+def _inverse3(m):
+    """Inverse of a batch (..., 3, 3) by the adjugate: elementwise, cheap under vmap on any backend."""
+    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    co = jnp.stack(
+        [
+            jnp.stack([e * i - f * h, c * h - b * i, b * f - c * e], -1),
+            jnp.stack([f * g - d * i, a * i - c * g, c * d - a * f], -1),
+            jnp.stack([d * h - e * g, b * g - a * h, a * e - b * d], -1),
+        ],
+        -2,
+    )
+    det = a * co[..., 0, 0] + b * co[..., 1, 0] + c * co[..., 2, 0]
+    return co / det[..., None, None]
+
+
+def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf, J_hub, dt):
+    """``v -> W^-1 v`` for a W-method whose Jacobian approximation couples hubs and 3-entry leaves.
+
+    The approximated Jacobian A is zero except on a set of hub entries (``hub_index``, (nh,)) and leaf
+    blocks (``leaf_index``, (nl, 3)), each leaf attached to one hub (``leaf_hub``, (nl,), static):
+    ``J_leaf`` (nl, 3, 3) within a leaf, ``J_leaf_hub`` (nl, 3) the leaf's dependence on its hub,
+    ``J_hub_leaf`` (nl, 3) the hub's dependence on the leaf, ``J_hub`` (nh,) the hub's own diagonal. With
+    c = 1/(dt gamma) and B_i = c I - J_leaf_i, the Schur complement on the hubs is scalar:
+    ``x_hub = (v_hub + sum_i J_hub_leaf_i . B_i^-1 v_i) / (c - J_hub - sum_i J_hub_leaf_i . B_i^-1 J_leaf_hub_i)``,
+    then ``x_i = B_i^-1 (v_i + J_leaf_hub_i x_hub)``. Elsewhere W = c I. Everything is elementwise.
+    """
+    hub_index, leaf_index, leaf_hub = np.asarray(hub_index), np.asarray(leaf_index), np.asarray(leaf_hub)
+    c = 1.0 / (dt * _GAMMA)
+    inv = _inverse3(c * jnp.eye(3, dtype=J_leaf.dtype) - J_leaf)
+    w = jnp.einsum("bij,bj->bi", inv, J_leaf_hub)
+    n_hub = hub_index.shape[0]
+    denom = c - J_hub - jax.ops.segment_sum(jnp.sum(J_hub_leaf * w, -1), leaf_hub, num_segments=n_hub)
+
+    def solve(v):
+        u = jnp.einsum("bij,bj->bi", inv, v[leaf_index])
+        x_hub = (v[hub_index] + jax.ops.segment_sum(jnp.sum(J_hub_leaf * u, -1), leaf_hub, num_segments=n_hub)) / denom
+        x_leaf = u + w * x_hub[leaf_hub][:, None]
+        return (v / c).at[hub_index].set(x_hub).at[leaf_index].set(x_leaf)
+
+    return solve
+
+
+def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None):
     """One ROS34PW2 step of ``y' = f(t, y)``.
 
-    ``J`` (the Jacobian df/dy, or any approximation of it: a W-method) defaults to ``jax.jacfwd`` of f;
+    The linear solves use ``solve`` (``v -> (I / (dt gamma) - A)^-1 v`` for a Jacobian approximation A: a
+    W-method keeps order 3 for any A), else the dense exact Jacobian ``J`` (default ``jax.jacfwd`` of f).
     ``k1 = f(t, y)`` may be passed in if already known.
     """
-    J = jax.jacfwd(f, argnums=1)(t, y) if J is None else J
-    n = y.shape[0]
-    W = jnp.eye(n, dtype=y.dtype) / (dt * _GAMMA) - J
-    lu = jax.scipy.linalg.lu_factor(W)
+    if solve is None:
+        solve = dense_solver(jax.jacfwd(f, argnums=1)(t, y) if J is None else J, dt)
     us = []
     for i in range(4):
         yi = y
         rhs_extra = jnp.zeros_like(y)
         for j in range(i):
-            yi = yi + ROS_A[i, j] * us[j]
-            rhs_extra = rhs_extra + (ROS_C[i, j] / dt) * us[j]
-        fi = k1 if (i == 0 and k1 is not None) else f(t + ROS_NODES[i] * dt, yi)
-        us.append(jax.scipy.linalg.lu_solve(lu, fi + rhs_extra))
+            # Python floats (weakly typed) so that a float32 state stays float32.
+            yi = yi + float(ROS_A[i, j]) * us[j]
+            rhs_extra = rhs_extra + float(ROS_C[i, j] / dt) * us[j]
+        fi = k1 if (i == 0 and k1 is not None) else f(t + float(ROS_NODES[i]) * dt, yi)
+        us.append(solve(fi + rhs_extra))
     out = y
     for i in range(4):
-        out = out + ROS_M[i] * us[i]
+        out = out + float(ROS_M[i]) * us[i]
     return out
 
 
-STEPPERS = {"rk4": rk4_step, "rosenbrock": rosenbrock_step}
+STEPPERS = {"rk4": rk4_step, "rosenbrock": rosenbrock_step, "rosenbrock-dense": rosenbrock_step}
 
 
 def chunk_length(n_steps: int, save_every: int, checkpoint_every: int = 0) -> int:
@@ -98,6 +152,8 @@ def chunk_length(n_steps: int, save_every: int, checkpoint_every: int = 0) -> in
     k = max(save_every, 1)
     if checkpoint_every > 0:
         return max(k, int(math.ceil(checkpoint_every / k)) * k)
+    if checkpoint_every < 0:  # no checkpointing: chunking is irrelevant
+        return max(k, int(math.ceil(n_steps / k)) * k) if n_steps > 0 else k
     target = max(1.0, math.sqrt(n_steps))
     return max(k, int(round(target / k)) * k)
 
@@ -107,7 +163,8 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
 
     The steps are grouped in chunks of about sqrt(n_steps); reverse mode keeps one carry per chunk and
     recomputes the chunk (``jax.checkpoint``), so memory grows as O(sqrt(n_steps)). Steps past n_steps (the
-    last chunk is padded) leave the carry unchanged. If ``sample(carry, k)`` is given, it is recorded before
+    last chunk is padded) leave the carry unchanged. ``checkpoint_every < 0`` turns checkpointing off (reverse
+    mode then stores every step: for comparisons). If ``sample(carry, k)`` is given, it is recorded before
     steps 0, save_every, 2 save_every, ... and returned stacked (decimated outputs).
     """
     k_save = max(save_every, 1)
@@ -124,9 +181,11 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
         c = jax.lax.fori_loop(0, k_save, lambda i, cc: guarded(k0 + i, cc), c)
         return c, out
 
-    @jax.checkpoint
     def chunk_body(c, k0):
         return jax.lax.scan(block, c, k0 + k_save * jnp.arange(n_inner))
+
+    if checkpoint_every >= 0:
+        chunk_body = jax.checkpoint(chunk_body)
 
     carry, outs = jax.lax.scan(chunk_body, carry, chunk * jnp.arange(n_chunks))
     if sample is None:

@@ -55,5 +55,5 @@ def stroke_and_ratio(u, link):
 
 def static_cylinder_force(wheel_load_N, link):
     """Eq. 6 at the static position (c = 0): cylinder force F = G L2 / L1, N."""
-    arm_cylinder, arm_load = lever_arms(jnp.zeros_like(jnp.asarray(wheel_load_N, dtype=float)), link)
+    arm_cylinder, arm_load = lever_arms(jnp.zeros_like(jnp.asarray(wheel_load_N)), link)
     return wheel_load_N * arm_load / arm_cylinder

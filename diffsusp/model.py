@@ -77,17 +77,22 @@ def layout(opts: Options) -> Layout:
     return Layout(len(opts.groups))
 
 
-def state_scale(lay: Layout):
+def state_scale(lay: Layout, dtype=float):
     return jnp.concatenate(
         [
-            jnp.full(7, 1e-3),
-            jnp.full(7, 1e-2),
-            jnp.full(lay.n_groups, 1e5),
-            jnp.full(4, 1e-3),
-            jnp.full(4, 1e-3),
-            jnp.full(4, 1.0),
+            jnp.full(7, 1e-3, dtype),
+            jnp.full(7, 1e-2, dtype),
+            jnp.full(lay.n_groups, 1e5, dtype),
+            jnp.full(4, 1e-3, dtype),
+            jnp.full(4, 1e-3, dtype),
+            jnp.full(4, 1.0, dtype),
         ]
     )
+
+
+def dtype_of(params: Params):
+    """The floating type of the parameters (float64 by default; float32 if all leaves are float32)."""
+    return jnp.result_type(*jax.tree.leaves(params))
 
 
 def static_pressure(params: Params):
@@ -102,14 +107,15 @@ def static_state(params: Params, opts: Options):
     lay = layout(opts)
     p = static_pressure(params)
     acc = params.accumulator
-    vg = H.static_gas_volume(p, acc) * jnp.ones(4)
+    dt = dtype_of(params)
+    vg = H.static_gas_volume(p, acc) * jnp.ones(4, dt)
     return jnp.concatenate(
         [
-            jnp.zeros(N_MECH),
-            jnp.full(lay.n_groups, 1.0) * p,
-            jnp.zeros(4),
+            jnp.zeros(N_MECH, dt),
+            jnp.ones(lay.n_groups, dt) * p,
+            jnp.zeros(4, dt),
             vg,
-            jnp.full(4, 1.0) * acc.wall_temperature_K,
+            jnp.ones(4, dt) * acc.wall_temperature_K,
         ]
     )
 
@@ -166,7 +172,7 @@ def scaled_rhs(params: Params, wheel, opts: Options):
     """``f(t, y)`` of the scaled deviation state, and the maps between y and the SI state."""
     lay = layout(opts)
     ref = static_state(params, opts)
-    scale = state_scale(lay)
+    scale = state_scale(lay, ref.dtype)
 
     def to_si(y):
         return ref + scale * y
@@ -185,3 +191,81 @@ def linearise(params: Params, opts: Options):
     quiet = replace(params, impact__force_N=0.0 * params.impact.force_N)
     f, _ = scaled_rhs(quiet, R.flat_road(), opts)
     return jax.jacfwd(f, argnums=1)(jnp.asarray(0.0), jnp.zeros(layout(opts).size))
+
+
+def hydraulic_structure(opts: Options):
+    """Static indices of the stiff hydraulic sub-system: node pressures (hubs) and the four accumulator
+    branches (leaves of 3 entries: Q_i, V_g,i, T_i), each attached to its cylinder's node."""
+    lay = layout(opts)
+    q, v, T = lay.flow.start, lay.gas_volume.start, lay.temperature.start
+    hubs = tuple(range(lay.pressure.start, lay.pressure.stop))
+    leaves = tuple((q + i, v + i, T + i) for i in range(4))
+    return hubs, leaves, tuple(opts.corner_group)
+
+
+def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None):
+    """Jacobian pieces of the stiff hydraulic sub-system in scaled units, for ``integrate.arrow_solver``.
+
+    The stiff modes live here: the orifice's flow-dependent resistance, the diaphragm stops, a short
+    thermal time constant, and their coupling with the node pressure through the line (dQ/dt depends on
+    p_node, dp_node/dt on Q). The linearly implicit method treats this part implicitly; the mechanical part
+    (platform, wheels, cylinder strokes) explicitly. Returns (J_leaf (4,3,3), J_leaf_hub (4,3),
+    J_hub_leaf (4,3), J_hub (G,)).
+    """
+    lay = layout(opts)
+    acc, oil, cyl = params.accumulator, params.oil, params.cylinder
+    cg = jnp.asarray(opts.corner_group)
+    p = x[lay.pressure][cg]
+    open_ = H.valve_open(t, acc)
+    s_p, s = 1e5, jnp.array([1e-3, 1e-3, 1.0], x.dtype)  # the scales of p and (Q, V_g, T) in state_scale
+
+    def local(z, p_i, q, vg, T):
+        dq, dvg, dT = H.branch_rates(p_i + s_p * z[0], q + s[0] * z[1], vg + s[1] * z[2], T + s[2] * z[3], open_, acc, oil)
+        return jnp.stack([dq, dvg, dT]) / s
+
+    jac = jax.vmap(jax.jacfwd(local), in_axes=(None, 0, 0, 0, 0))(
+        jnp.zeros(4, x.dtype), p, x[lay.flow], x[lay.gas_volume], x[lay.temperature]
+    )
+    stroke, _ = K.stroke_and_ratio(x[3:7] - V.attachment_heights(x[0], x[1], x[2], params.vehicle), params.linkage)
+    v_node = H.node_volumes(stroke, cyl, cg, lay.n_groups)
+    dp_dq = -oil.bulk_modulus_Pa / v_node[cg] * open_ * s[0] / s_p
+    J_hub_leaf = jnp.stack([dp_dq, jnp.zeros_like(dp_dq), jnp.zeros_like(dp_dq)], -1)
+    J_leaf = jac[:, :, 1:]
+    if rates is not None:
+        # The orifice's resistance 2 k |Q| vanishes at Q = 0 and grows with the flow: a Jacobian taken where
+        # the flow reverses sees no stiffness, and the step then overshoots into a period-2 oscillation that
+        # grows. A W-method keeps its order for any approximation, so W takes the orifice at the largest
+        # flow the step can reach, |Q| + dt |dQ/dt|, which errs on the damped side.
+        q = x[lay.flow]
+        reach = dt * jnp.abs(rates[lay.flow])
+        k_orifice = oil.density_kg_m3 / (2.0 * acc.discharge_coefficient**2 * (jnp.pi * acc.orifice_m**2 / 4.0) ** 2)
+        extra = open_ * 2.0 * k_orifice * reach / H.line_inertance(acc, oil)
+        J_leaf = J_leaf.at[:, 0, 0].add(-extra)
+    return J_leaf, jac[:, :, 0], J_hub_leaf, jnp.zeros(lay.n_groups, x.dtype)
+
+
+def step_amplification(params: Params, opts: Options, dt: float):
+    """Spectral radius of one step of ``opts.method`` on the model linearised at rest, step dt.
+
+    A linear system ``y' = J y`` advances by ``y_{n+1} = R y_n``; the step is stable for the linearised
+    model when every eigenvalue of R lies in the unit disc. This measures the method actually used (for
+    "rosenbrock", its partly explicit W) rather than a bound for one eigenvalue at a time.
+    """
+    from . import integrate as I
+
+    J = linearise(params, opts)
+    n = J.shape[0]
+
+    def f(t, y):
+        return J @ y
+
+    if opts.method == "rk4":
+        step = lambda y: I.rk4_step(f, 0.0, y, dt)  # noqa: E731
+    elif opts.method == "rosenbrock-dense":
+        step = lambda y: I.rosenbrock_step(f, 0.0, y, dt, J=J)  # noqa: E731
+    else:
+        pieces = hydraulic_jacobian(jnp.asarray(0.0), static_state(params, opts), params, opts)
+        solve = I.arrow_solver(*hydraulic_structure(opts), *pieces, dt)
+        step = lambda y: I.rosenbrock_step(f, 0.0, y, dt, solve=solve)  # noqa: E731
+    R = jax.vmap(step, out_axes=1)(jnp.eye(n))
+    return jnp.max(jnp.abs(jnp.linalg.eigvals(R)))

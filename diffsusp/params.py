@@ -135,6 +135,7 @@ def replace(params: Params, **changes) -> Params:
     )
 
 
+METHODS = ("rosenbrock", "rosenbrock-dense", "rk4")
 THREE_POINT: Tuple[Tuple[int, ...], ...] = ((0, 1), (2,), (3,))
 FOUR_POINT: Tuple[Tuple[int, ...], ...] = ((0,), (1,), (2,), (3,))
 
@@ -149,7 +150,7 @@ class Options:
         or "rk4" (classical explicit, cheaper, stable only for |lambda| dt < 2.78).
     save_every: decimation of the returned time series (every k-th step); 0 returns none.
     checkpoint_every: steps per checkpointed chunk of the scan (reverse mode stores one state per chunk and
-        recomputes inside it); 0 picks about sqrt(n_steps).
+        recomputes inside it); 0 picks about sqrt(n_steps); -1 turns checkpointing off (memory O(n_steps)).
     metrics_from_s: start of the window of the pressure band and height change (seed: "after 5 s").
     smooth_bar / smooth_mm: temperatures of the soft max/min of the smooth metrics.
     """
@@ -181,5 +182,5 @@ class Options:
         flat = sorted(i for g in self.groups for i in g)
         if flat != [0, 1, 2, 3] or any(len(g) == 0 for g in self.groups):
             raise ValueError(f"groups must partition the corners 0..3, got {self.groups}")
-        if self.method not in ("rosenbrock", "rk4"):
-            raise ValueError(f"method must be 'rosenbrock' or 'rk4', got {self.method!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")

@@ -97,7 +97,7 @@ def evaluate(wheel: WheelInput, t, wheelbase_m):
 
     Zero outside the grid range.  Cheap (a gather and a cubic), jit/vmap/grad-compatible.
     """
-    lag = np.array([float(d) for d in wheel.delayed])
+    lag = jnp.asarray([float(d) for d in wheel.delayed], dtype=jnp.result_type(wheel.h))
     u = (wheel.speed * t - lag * wheelbase_m - wheel.origin) / wheel.step
     n = wheel.h.shape[-1]
     inside = (u >= 0) & (u <= n - 1)

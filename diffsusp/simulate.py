@@ -82,10 +82,11 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     dt = opts.dt_s
     lay = model.layout(opts)
     ref = model.static_state(params, opts)
-    scale = model.state_scale(lay)
+    scale = model.state_scale(lay, ref.dtype)
     static_bar = model.static_pressure(params) / BAR
     tyre_static = V.static_corner_load(params.vehicle) + params.vehicle.unsprung_mass_kg * 9.81
     sections = M.wk_sections(dt)
+    hydraulics = model.hydraulic_structure(opts)
 
     def frame_scaled(t, y):
         x = ref + scale * y
@@ -96,8 +97,12 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         return frame_scaled(t, y)[0]
 
     def step(k, c: _Carry) -> _Carry:
-        t = k * dt
+        t = k.astype(ref.dtype) * dt
         if opts.method == "rosenbrock":
+            k1, (x, fr) = frame_scaled(t, c.y)
+            solve = I.arrow_solver(*hydraulics, *model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt), dt)
+            y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve)
+        elif opts.method == "rosenbrock-dense":
             J, (k1, (x, fr)) = _jac_and_value(frame_scaled, t, c.y)
             y_new = I.rosenbrock_step(f, t, c.y, dt, J=J, k1=k1)
         else:
@@ -114,13 +119,13 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         y_next = jnp.where((bad_step < 0), y_new, c.y)
         return _Carry(y_next, running, bad_step, bad_entry)
 
-    y0 = jnp.zeros(lay.size)
+    y0 = jnp.zeros(lay.size, ref.dtype)
     x0 = ref
     fr0 = model.frame(jnp.asarray(0.0), x0, params, wheel, opts)
     carry0 = _Carry(y0, M.start(static_bar, 0.0, fr0.travel / MM, opts), jnp.asarray(-1), jnp.asarray(-1))
 
     def saved(c: _Carry, k):
-        t = k * dt
+        t = k.astype(ref.dtype) * dt
         x = ref + scale * c.y
         return _sample(t, c.y, x, model.frame(t, x, params, wheel, opts), wheel, params)
 

@@ -16,14 +16,19 @@ import jax.numpy as jnp
 
 from .units import GRAVITY
 
-SX = jnp.array([-1.0, 1.0, -1.0, 1.0])
-SY = jnp.array([-1.0, -1.0, 1.0, 1.0])
+# Python tuples, turned into arrays of the state's dtype where used (float32 runs stay float32).
+SX = (-1.0, 1.0, -1.0, 1.0)
+SY = (-1.0, -1.0, 1.0, 1.0)
+
+
+def _signs(signs, like):
+    return jnp.asarray(signs, dtype=jnp.result_type(like))
 CORNERS = ("FL", "FR", "RL", "RR")
 
 
 def attachment_heights(Z, theta_x, theta_y, veh):
     """Seed Eq. 22: heights of the four suspension points on the platform, m (also for velocities)."""
-    return Z + SX * (0.5 * veh.track_m) * theta_x + SY * (0.5 * veh.wheelbase_m) * theta_y
+    return Z + _signs(SX, Z) * (0.5 * veh.track_m) * theta_x + _signs(SY, Z) * (0.5 * veh.wheelbase_m) * theta_y
 
 
 def smooth_relu(x, eps):
@@ -65,7 +70,7 @@ def impact_force(t, imp):
 def accelerations(G, F_tyre, F_ext, veh, imp):
     """Seed Eqs. 23-24: (Z'', theta_x'', theta_y'', z_i'') from suspension forces G and tyre forces."""
     Zdd = (jnp.sum(G) - F_ext) / veh.sprung_mass_kg - GRAVITY
-    thxdd = (0.5 * veh.track_m * jnp.sum(SX * G) - F_ext * imp.lateral_m) / veh.roll_inertia_kgm2
-    thydd = (0.5 * veh.wheelbase_m * jnp.sum(SY * G) - F_ext * imp.longitudinal_m) / veh.pitch_inertia_kgm2
+    thxdd = (0.5 * veh.track_m * jnp.sum(_signs(SX, G) * G) - F_ext * imp.lateral_m) / veh.roll_inertia_kgm2
+    thydd = (0.5 * veh.wheelbase_m * jnp.sum(_signs(SY, G) * G) - F_ext * imp.longitudinal_m) / veh.pitch_inertia_kgm2
     zdd = (F_tyre - G) / veh.unsprung_mass_kg - GRAVITY
     return Zdd, thxdd, thydd, zdd

@@ -1,4 +1,5 @@
-"""Why the default integrator is ROS34PW2: RK4 against ROS34PW2 over orifice diameters (docs/model.md).
+"""Why the default integrator is ROS34PW2 with a hydraulic W: RK4, ROS34PW2 (hydraulic W) and ROS34PW2
+(dense exact Jacobian) over orifice diameters (docs/model.md).
 
 Runs the default vehicle on one class B road at 10 km/h for 20 s with each method and orifice, and prints
 the front-left pressure band, the divergence time (if any) and the median wall time of 3 runs after
@@ -30,10 +31,10 @@ def main(argv=None):
     params = diffsusp.default_params()
     wheel = road.iso8608_road(jax.random.PRNGKey(0), "B", length_m=road.road_length_m(20.0, SPEED), speed_mps=SPEED)
     rows = []
-    print(f"{'orifice mm':>10} {'method':>10} {'band FL bar':>12} {'diverged at s':>14} {'wall s':>8}")
+    print(f"{'orifice mm':>10} {'method':>16} {'band FL bar':>12} {'diverged at s':>14} {'wall s':>8}")
     for d_mm in (6.0, 4.0, 3.0, 2.0, 1.0):
         p = diffsusp.replace(params, accumulator__orifice_m=jnp.asarray(d_mm * 1e-3))
-        for method in ("rk4", "rosenbrock"):
+        for method in ("rk4", "rosenbrock", "rosenbrock-dense"):
             opts = diffsusp.Options(method=method, save_every=0)
             res = jax.block_until_ready(diffsusp.simulate(p, wheel, opts))
             walls = []
@@ -52,7 +53,7 @@ def main(argv=None):
             rows.append(row)
             band = "-" if row["pressure_band_FL_bar"] is None else f"{row['pressure_band_FL_bar']:.4f}"
             div = "-" if row["diverged_at_s"] is None else f"{row['diverged_at_s']:.3f}"
-            print(f"{d_mm:>10.1f} {method:>10} {band:>12} {div:>14} {row['wall_s_median']:>8.2f}")
+            print(f"{d_mm:>10.1f} {method:>16} {band:>12} {div:>14} {row['wall_s_median']:>8.2f}")
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "integrator_choice.json").write_text(json.dumps(rows, indent=2))

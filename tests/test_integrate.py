@@ -1,0 +1,92 @@
+"""Integrators (model spec section 6): orders, the W-method property, the arrow solver, checkpointing."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffsusp
+from diffsusp import integrate as I
+from diffsusp import road as R
+
+
+def _oscillator(t, y):
+    """A forced, damped, mildly nonlinear oscillator with a known smooth solution to converge to."""
+    return jnp.stack([y[1], -4.0 * y[0] - 0.3 * y[1] - 0.5 * y[0] ** 3 + jnp.sin(3.0 * t)])
+
+
+def _solve(step, dt, t_end=2.0):
+    n = int(round(t_end / dt))
+    y = jnp.array([1.0, 0.0])
+    body = lambda y, k: (step(_oscillator, k * dt, y, dt), None)  # noqa: E731
+    return jax.lax.scan(body, y, jnp.arange(n))[0]
+
+
+@pytest.mark.parametrize(
+    "name, step, order",
+    [
+        ("rk4", I.rk4_step, 4),
+        ("ros34pw2 exact J", I.rosenbrock_step, 3),
+        # A W-method keeps its order with any Jacobian approximation, here none at all.
+        ("ros34pw2 W = I/(h gamma)", lambda f, t, y, dt: I.rosenbrock_step(f, t, y, dt, J=jnp.zeros((2, 2))), 3),
+    ],
+)
+def test_order_of_convergence(name, step, order):
+    ref = _solve(I.rk4_step, 1e-4)
+    errs = [float(jnp.max(jnp.abs(_solve(step, dt) - ref))) for dt in (0.02, 0.01, 0.005)]
+    observed = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(observed > order - 0.3), (name, observed)
+
+
+def test_arrow_solver_equals_a_dense_solve():
+    """The Schur-complement solve of the hub-and-leaf W equals numpy's solve of the assembled matrix."""
+    rng = np.random.default_rng(0)
+    n, dt = 12, 1e-3
+    hubs, leaves, leaf_hub = (0, 1), ((2, 3, 4), (5, 6, 7), (8, 9, 10)), (0, 0, 1)
+    J_leaf = jnp.asarray(rng.normal(size=(3, 3, 3)) * 500)
+    J_leaf_hub = jnp.asarray(rng.normal(size=(3, 3)) * 50)
+    J_hub_leaf = jnp.asarray(rng.normal(size=(3, 3)) * 50)
+    J_hub = jnp.asarray(rng.normal(size=2) * 10)
+    A = np.zeros((n, n))
+    for b, (idx, h) in enumerate(zip(leaves, leaf_hub)):
+        A[np.ix_(idx, idx)] = J_leaf[b]
+        A[list(idx), hubs[h]] = J_leaf_hub[b]
+        A[hubs[h], list(idx)] = J_hub_leaf[b]
+    A[hubs, hubs] = J_hub
+    W = np.eye(n) / (dt * I._GAMMA) - A
+    v = rng.normal(size=n)
+    solve = I.arrow_solver(hubs, leaves, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf, J_hub, dt)
+    np.testing.assert_allclose(np.asarray(solve(jnp.asarray(v))), np.linalg.solve(W, v), rtol=1e-10, atol=1e-14)
+
+
+def _gradient(opts, seconds):
+    p = diffsusp.default_params()
+    speed = 10 / 3.6
+    wheel = R.iso8608_road(jax.random.PRNGKey(0), "B", length_m=R.road_length_m(seconds, speed), speed_mps=speed)
+
+    def obj(v, p0):
+        pp = diffsusp.replace(p, accumulator__volume_m3=v, accumulator__precharge_Pa=p0)
+        return jnp.mean(diffsusp.simulate(pp, wheel, opts).smooth["pressure_band_bar"])
+
+    return jax.jit(jax.grad(obj, argnums=(0, 1))), (p.accumulator.volume_m3, p.accumulator.precharge_Pa)
+
+
+def test_checkpointed_gradient_equals_the_plain_one():
+    seconds = 2.0
+    grads = []
+    for ck in (0, -1):
+        opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=0.5, method="rk4", checkpoint_every=ck)
+        g, x = _gradient(opts, seconds)
+        grads.append(np.array(g(*x)))
+    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-10)
+
+
+def test_checkpointing_bounds_gradient_memory():
+    """For 20 000 steps the compiled gradient's temporary memory with checkpointing (chunks of ~sqrt(N)
+    steps) is at most 1/10 of the unchecked one (measured: 1.3 MB against 173 MB with rosenbrock)."""
+    temps = []
+    for ck in (0, -1):
+        opts = diffsusp.Options(duration_s=20.0, save_every=0, method="rk4", checkpoint_every=ck)
+        g, x = _gradient(opts, 20.0)
+        temps.append(g.lower(*x).compile().memory_analysis().temp_size_in_bytes)
+    assert temps[0] <= temps[1] / 10, temps
