@@ -135,7 +135,7 @@ def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None):
         for j in range(i):
             # Python floats (weakly typed) so that a float32 state stays float32.
             yi = yi + float(ROS_A[i, j]) * us[j]
-            rhs_extra = rhs_extra + float(ROS_C[i, j] / dt) * us[j]
+            rhs_extra = rhs_extra + (float(ROS_C[i, j]) / dt) * us[j]
         fi = k1 if (i == 0 and k1 is not None) else f(t + float(ROS_NODES[i]) * dt, yi)
         us.append(solve(fi + rhs_extra))
     out = y

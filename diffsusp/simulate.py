@@ -6,10 +6,11 @@ pytree) and ``wheel`` (a :class:`diffsusp.road.WheelInput`) are numeric pytrees,
 chosen fixed-step method in a checkpointed ``lax.scan``, reduces the metrics online at every step and
 returns the outputs decimated every ``opts.save_every`` steps.
 
-A run that blows up (a non-finite state or a deviation beyond 1e6 scaled units: a kilometre, a megabar)
+A run that blows up (a non-finite state or a deviation beyond 1e4 scaled units: 10 m, 10 000 bar)
 freezes its state at the last good step and reports the step and the state entry in
 ``Result.diverged_step`` / ``diverged_entry``, so that no NaN reaches the outputs; :func:`check` turns that
-into a :class:`SimulationError` with what to change.
+into a :class:`SimulationError` with what to change. The metrics of a diverged run cover only the steps
+before it and must not be used: test ``diverged_step >= 0`` (batched studies must drop or flag such runs).
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ from . import vehicle as V
 from .params import Options, Params
 from .units import BAR, LITRE, MM
 
-BLOWUP = 1.0e6
+# A scaled deviation beyond this is no physical state: 10 m, 10 000 bar, 100 m/s, 10 m^3 of oil.
+BLOWUP = 1.0e4
 
 
 class Result(NamedTuple):
