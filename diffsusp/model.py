@@ -19,6 +19,7 @@ mrad, cm/s, bar, L/s, L and K, all O(1), which keeps float32 usable and the Jaco
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -244,6 +245,7 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None)
     return J_leaf, jac[:, :, 0], J_hub_leaf, jnp.zeros(lay.n_groups, x.dtype)
 
 
+@functools.partial(jax.jit, static_argnames=("opts",))
 def step_amplification(params: Params, opts: Options, dt: float):
     """Spectral radius of one step of ``opts.method`` on the model linearised at rest, step dt.
 

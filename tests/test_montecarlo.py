@@ -1,0 +1,445 @@
+"""Tests of diffsusp.montecarlo: config checks, Wilson intervals, kill-and-resume, chunk-size and device-count
+invariance, chunk-file checks, and the per-road metrics against direct simulate() calls.
+
+The study is small (8 cases x 3 roads of 2 s, RK4 with the default 4 mm orifice) and the batched model is
+compiled twice: here with chunks of 4 on one device, and in a subprocess with 4 fake CPU devices
+(``--xla_force_host_platform_device_count``, set before JAX is imported), which runs in parallel with the
+in-process tests. On 4 devices chunks of 3 and of 4 are both padded to one road per device, so the
+chunk-size check there needs no second compilation; the subprocess also simulates two roads directly.
+"""
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import diffsusp  # noqa: F401  (float64)
+from diffsusp import cli
+from diffsusp import montecarlo as MC
+from diffsusp.errors import ConfigError
+
+STUDY = """\
+[solver]
+duration_s = 2.0
+method = "rk4"
+
+[impact]
+time_s = 1.0
+
+[montecarlo]
+n_roads = 3
+chunk_size = 4
+seed = 7
+classes = ["A", "C"]
+speeds_kmh = [5.0, 15.0]
+metrics_from_s = 0.5
+metrics = ["peak_pressure_bar", "impact_pressure_bar", "height_change_mm"]
+criteria = ["impact_pressure_bar > 10", "min_pressure_bar < 205"]
+figures = false
+
+[[montecarlo.designs]]
+name = "off"
+"accumulator.connected" = false
+
+[[montecarlo.designs]]
+name = "0.75 L"
+accumulator.volume_L = 0.75
+"""
+N_CASES, N_ROADS = 8, 3
+TOL = 1e-12  # bar and mm: the same seeds must give the same numbers
+
+# Run in a fresh interpreter with 4 fake CPU devices: the study with chunks of 4 (one road per device per
+# call), and two roads computed directly with diffsusp.simulate (no montecarlo code on that path).
+DEVICE_SCRIPT = textwrap.dedent("""\
+    import sys
+    import numpy as np
+    import jax
+    import diffsusp
+    from diffsusp import montecarlo as MC, road as R
+    config_path, out = sys.argv[1], sys.argv[2]
+    assert jax.device_count() == 4, jax.devices()
+    for chunk in (4, 3):  # both padded to 4 items per call: one compilation
+        study = MC.load(config_path, [f"montecarlo.chunk_size={chunk}"])
+        outcome = MC.run(study, out + f"/dev4_c{chunk}", log=lambda text: None)
+        assert outcome.run["padded_batch"] == 4 and outcome.computed_chunks == -(-24 // chunk)
+        np.savez(out + f"/dev4_c{chunk}.npz", devices=outcome.run["device_count"], **outcome.results)
+
+    # direct: case "off, class C, 15 km/h" road 2 and "0.75 L, class A, 5 km/h" road 1
+    opts = diffsusp.Options(duration_s=2.0, method="rk4", save_every=0, metrics_from_s=0.5)
+    base = diffsusp.replace(diffsusp.default_params(), impact__time_s=jax.numpy.asarray(1.0))
+    length = R.road_length_m(2.0, 15 / 3.6)
+    def one(road, gd, speed_mps, connected):
+        key = jax.random.fold_in(jax.random.PRNGKey(7), road)
+        wheel = R.iso8608_road(key, length_m=length, speed_mps=speed_mps, gd_n0_m3=gd)
+        p = diffsusp.replace(base, accumulator__connected=connected)
+        return diffsusp.simulate(p, wheel, opts).metrics
+    m = jax.jit(jax.vmap(one))(np.array([2, 1]), np.array([256e-6, 16e-6]), np.array([15 / 3.6, 5 / 3.6]),
+                               np.array([0.0, 1.0]))
+    np.savez(out + "/direct.npz", **{k: np.asarray(v) for k, v in m.items()})
+""")
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mc")
+    path = root / "study.toml"
+    path.write_text(STUDY)
+    return root, str(path)
+
+
+@pytest.fixture(scope="module")
+def four_devices(workspace):
+    """Start the 4-device subprocess now; ``.wait()`` returns its results."""
+    root, path = workspace
+    script = root / "devices.py"
+    script.write_text(DEVICE_SCRIPT)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, str(script), path, str(root)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+    class Handle:
+        def wait(self):
+            out, _ = proc.communicate(timeout=600)
+            assert proc.returncode == 0, out[-3000:]
+            return {name: dict(np.load(root / f"{name}.npz")) for name in ("dev4_c4", "dev4_c3", "direct")}
+
+    yield Handle()
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
+@pytest.fixture(scope="module")
+def base(workspace, four_devices):
+    """The uninterrupted run, through the command line (figures off: they are checked once, below)."""
+    root, path = workspace
+    out = root / "full"
+    assert cli.main(["montecarlo", "--config", path, "--out", str(out)]) == 0
+    return out
+
+
+def _load(path, *extra):
+    return MC.load(path, list(extra))
+
+
+def _results(out):
+    with np.load(out / "roads.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+# ----------------------------------------------------------------------------------------------- config
+BAD = {
+    "unknown key": ("montecarlo.n_road=10", "montecarlo.n_road"),
+    "zero roads": ("montecarlo.n_roads=0", "montecarlo.n_roads"),
+    "float roads": ("montecarlo.n_roads=10.5", "montecarlo.n_roads"),
+    "zero chunk": ("montecarlo.chunk_size=0", "montecarlo.chunk_size"),
+    "seed too big": ("montecarlo.seed=4294967296", "montecarlo.seed"),
+    "bad class": ('montecarlo.classes=["B", "Z"]', "montecarlo.classes"),
+    "class twice": ('montecarlo.classes=["B", "b"]', "montecarlo.classes"),
+    "negative speed": ("montecarlo.speeds_kmh=[5, -1]", "montecarlo.speeds_kmh"),
+    "empty speeds": ("montecarlo.speeds_kmh=[]", "montecarlo.speeds_kmh"),
+    "unknown metric": ('montecarlo.metrics=["peak_pressure"]', "montecarlo.metrics"),
+    "bad criterion": ('montecarlo.criteria=["impact_pressure_bar above 20"]', "montecarlo.criteria[0]"),
+    "criterion metric": ('montecarlo.criteria=["impact_bar > 20"]', "montecarlo.criteria[0]"),
+    "window after end": ("montecarlo.metrics_from_s=25", "montecarlo.metrics_from_s"),
+    "precision": ("montecarlo.precision_probability=0", "montecarlo.precision_probability"),
+    "figures": ('montecarlo.figures="yes"', "montecarlo.figures"),
+    "fallback method": ("montecarlo.fallback_method=euler", "montecarlo.fallback_method"),
+    "fallback = method": ("montecarlo.fallback_method=rosenbrock", "montecarlo.fallback_method"),
+    "design solver key": ('montecarlo.designs=[{name="x", "solver.method"="rk4"}]',
+                          "montecarlo.designs[0].solver.method"),
+    "design unknown key": ('montecarlo.designs=[{name="x", "accumulator.volume"=1.0}]',
+                           "montecarlo.designs[0].accumulator.volume"),
+    "design bad value": ('montecarlo.designs=[{name="x", "accumulator.volume_L"=-1.0}]',
+                         "montecarlo.designs[0].accumulator.volume_L"),
+    "design names": ('montecarlo.designs=[{name="x"}, {name="x"}]', "montecarlo.designs[1].name"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_montecarlo_input_names_the_key(case):
+    override, key = BAD[case]
+    with pytest.raises(ConfigError) as e:
+        MC.load(None, [override])
+    assert e.value.key == key, str(e.value)
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
+    out = tmp_path / "never"
+    assert cli.main(["montecarlo", "--out", str(out), "--set", "montecarlo.chunk_size=-3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: montecarlo.chunk_size = -3")
+    assert not out.exists()
+
+
+def test_profile_road_is_refused():
+    with pytest.raises(ConfigError) as e:
+        MC.load(None, ["road.kind=flat"])
+    assert e.value.key == "road.kind"
+
+
+def test_config_file_sections_and_precedence(workspace):
+    _, path = workspace
+    study = _load(path, "montecarlo.n_roads=5", "accumulator.orifice_mm=4.5")
+    assert study.n_roads == 5 and study.n_cases == N_CASES
+    assert [c.label for c in study.cases[:2]] == ["off, class A, 5 km/h", "off, class A, 15 km/h"]
+    assert study.cfg["solver"]["duration_s"] == 2.0 and study.cfg["accumulator"]["orifice_mm"] == 4.5
+    assert study.params.accumulator.connected.tolist() == [0.0, 1.0]
+    np.testing.assert_allclose(study.params.accumulator.orifice_m, [4.5e-3, 4.5e-3], rtol=1e-15)
+    assert "min_pressure_bar" in study.metrics  # a criterion's metric is kept
+    # the road count and chunk size do not enter the specification the chunks are checked against
+    same = _load(path, "montecarlo.n_roads=9", "montecarlo.chunk_size=2", "accumulator.orifice_mm=4.5")
+    assert study.spec_hash == same.spec_hash
+    assert study.spec_hash != _load(path, "montecarlo.n_roads=5", "accumulator.orifice_mm=4.5",
+                                    "montecarlo.seed=8").spec_hash
+    assert study.spec_hash != _load(path, "montecarlo.n_roads=5").spec_hash  # the orifice
+
+
+# ------------------------------------------------------------------------------------------- statistics
+def test_wilson_interval_covers_the_true_probability():
+    """Binomial draws: the 95% Wilson interval contains p in about 95% of them (the Wald one does not)."""
+    rng = np.random.default_rng(2024)
+    draws = 20_000
+    coverage = {}
+    for n in (100, 1000):
+        for p in (0.01, 0.02, 0.05, 0.1, 0.3, 0.5):
+            k = rng.binomial(n, p, size=draws)
+            lo, hi = MC.wilson_interval(k, n)
+            assert np.all((0 <= lo) & (lo <= k / n) & (k / n <= hi) & (hi <= 1))
+            coverage[n, p] = np.mean((lo <= p) & (p <= hi))
+    assert min(coverage.values()) > 0.90, coverage
+    assert 0.935 < np.mean(list(coverage.values())) < 0.965, coverage
+    # sensitivity: the normal (Wald) interval undercovers for small n p, and this check would see it
+    k = rng.binomial(100, 0.01, size=draws)
+    half = MC.Z95 * np.sqrt(k / 100 * (1 - k / 100) / 100)
+    assert np.mean((k / 100 - half <= 0.01) & (0.01 <= k / 100 + half)) < 0.8
+
+
+def test_wilson_interval_closed_form():
+    # k = 0: the upper bound is z^2 / (n + z^2)
+    lo, hi = MC.wilson_interval(0, 100)
+    assert lo == 0.0 and hi == pytest.approx(MC.Z95**2 / (100 + MC.Z95**2), rel=1e-12)
+    assert MC.Z95 == pytest.approx(1.959963984540054, rel=1e-12)
+
+
+def test_roads_needed():
+    # classic sample size for +/- 1 point at p = 0.5: z^2 / (4 h^2) = 9604 (Wilson needs a few fewer)
+    n = MC.roads_for_probability(0.5, 0.01)
+    assert abs(n - MC.Z95**2 / (4 * 0.01**2)) < 10
+    assert MC.wilson_halfwidth(0.5, n) <= 0.01 < MC.wilson_halfwidth(0.5, n - 1)
+    n = MC.roads_for_probability(0.05, 0.01)
+    assert MC.wilson_halfwidth(0.05, n) <= 0.01 < MC.wilson_halfwidth(0.05, n - 1)
+    assert abs(n - MC.Z95**2 * 0.05 * 0.95 / 0.01**2) / n < 0.02
+    assert MC.roads_for_mean(200.0, 10.0, 0.01) == int(np.ceil((MC.Z95 * 10.0 / 2.0) ** 2))
+    assert MC.roads_for_mean(0.0, 1.0, 0.01) is None
+
+
+def test_describe_matches_numpy():
+    x = np.random.default_rng(1).normal(210.0, 5.0, 500)
+    s = MC.describe(x, 0.01)
+    assert s["mean"] == pytest.approx(np.mean(x), rel=1e-14) and s["std"] == pytest.approx(np.std(x, ddof=1), rel=1e-14)
+    for q in MC.PERCENTILES:
+        assert s[f"p{q}"] == pytest.approx(np.percentile(x, q), rel=1e-14)
+    assert s["mean_ci95"][1] - s["mean"] == pytest.approx(MC.Z95 * np.std(x, ddof=1) / np.sqrt(500), rel=1e-12)
+
+
+# ------------------------------------------------------------------------------------- runs and chunks
+def test_outputs_agree_with_the_per_road_csv(base):
+    stats = json.loads((base / "stats.json").read_text())
+    with open(base / "roads.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == N_CASES * N_ROADS
+    for name in ("roads.npz", "run.json", "plan.json"):
+        assert (base / name).stat().st_size > 0, name
+    for i, case in enumerate(stats["cases"]):
+        mine = [r for r in rows if int(r["case"]) == i]
+        assert {r["design"] for r in mine} == {case["design"]} and len(mine) == N_ROADS
+        peak = np.array([max(float(r[f"peak_pressure_{c}_bar"]) for c in MC.CORNERS) for r in mine])
+        assert peak.tolist() == [float(r["peak_pressure_worst_bar"]) for r in mine]
+        assert case["metrics"]["peak_pressure_bar"]["p50"] == pytest.approx(np.median(peak), rel=1e-14)
+        low = np.array([float(r["min_pressure_worst_bar"]) for r in mine])
+        assert case["criteria"]["min_pressure_bar < 205"]["count"] == int(np.sum(low < 205))
+        assert case["n_diverged"] == 0 and case["n_fallback"] == 0
+        assert {r["diverged"] for r in mine} == {"0"} and {r["fallback"] for r in mine} == {"0"}
+    # physics sanity: rougher roads and higher speeds give larger peaks (paired roads, class C = 2x class A)
+    by = {(c["design"], c["road_class"], c["speed_kmh"]): c["metrics"]["peak_pressure_bar"]["mean"]
+          for c in stats["cases"]}
+    for d in ("off", "0.75 L"):
+        assert by[d, "C", 15.0] > by[d, "A", 15.0] and by[d, "C", 15.0] > by[d, "C", 5.0]
+
+
+def test_figures(tmp_path):
+    """The four kinds of figure, from synthetic per-road numbers (no simulation needed)."""
+    study = MC.load(None, ["solver.method=rk4", "solver.duration_s=2.0", "impact.time_s=1.0",
+                           "montecarlo.metrics_from_s=0.5", "montecarlo.n_roads=200", 'montecarlo.classes=["C"]',
+                           "montecarlo.speeds_kmh=[5, 15]",
+                           'montecarlo.designs=[{name="off", "accumulator.connected"=false}, {name="on"}]',
+                           'montecarlo.metrics=["impact_pressure_bar"]',
+                           'montecarlo.criteria=["impact_pressure_bar > 20"]'])
+    rng = np.random.default_rng(0)
+    scale = np.array([1.0 + (c.design == "off") + c.speed_kmh / 10 for c in study.cases])
+    results = {"impact_pressure_bar": rng.gamma(4.0, 3.0, (study.n_cases, study.n_roads, 4)) * scale[:, None, None],
+               "diverged_step": -np.ones((study.n_cases, study.n_roads), dtype=int),
+               "fallback": np.zeros((study.n_cases, study.n_roads), dtype=np.int8)}
+    results["diverged_step"][-1, :3] = 1500  # three roads lost: the speed charts must say so
+    stats = MC.statistics(study, results)
+    for name, fn, extra in (("hist.png", MC.plot_histograms, ("impact_pressure_bar",)),
+                            ("exceedance.png", MC.plot_exceedance, ()), ("speed.png", MC.plot_speed, ()),
+                            ("speed_exceedance.png", MC.plot_speed_exceedance, ())):
+        with open(tmp_path / name, "wb") as f:
+            MC._fig_write(fn, study, results, stats, *extra, f)
+        assert (tmp_path / name).stat().st_size > 20_000, name
+    assert stats["cases"][-1]["n_diverged"] == 3 and stats["cases"][-1]["metrics"]["impact_pressure_bar"]["n"] == 197
+
+
+def test_statistics_of_the_chunks_equal_stats_json(workspace, base):
+    _, path = workspace
+    study = _load(path)
+    results = MC.assemble(study, dict(MC.read_chunk(study, p) for p in MC.existing_chunks(str(base))))
+    assert MC._json(MC.statistics(study, results)) == (base / "stats.json").read_text()
+
+
+@pytest.mark.slow
+def test_fallback_method_recomputes_diverged_roads(tmp_path):
+    """RK4 diverges with a 2 mm orifice on a class C road at 15 km/h: those roads get the ROS34PW2 numbers,
+    the same as a study run with ROS34PW2 alone."""
+    common = ["solver.duration_s=2.0", "impact.time_s=1.0", "accumulator.orifice_mm=2.0",
+              "montecarlo.metrics_from_s=0.5", "montecarlo.n_roads=4", "montecarlo.chunk_size=4",
+              'montecarlo.classes=["C"]', "montecarlo.speeds_kmh=[15]", "montecarlo.figures=false"]
+    plain = MC.run(MC.load(None, common + ["solver.method=rk4"]), str(tmp_path / "rk4"), log=lambda text: None)
+    assert np.all(plain.results["diverged_step"] >= 0)
+    assert plain.stats["cases"][0]["metrics"]["peak_pressure_bar"]["n"] == 0
+    mixed = MC.run(MC.load(None, common + ["solver.method=rk4", "montecarlo.fallback_method=rosenbrock"]),
+                   str(tmp_path / "mixed"), log=lambda text: None)
+    ref = MC.run(MC.load(None, common + ["solver.method=rosenbrock"]), str(tmp_path / "ros"), log=lambda text: None)
+    assert np.all(mixed.results["fallback"] == 1) and np.all(mixed.results["diverged_step"] < 0)
+    assert mixed.stats["cases"][0]["n_fallback"] == 4 and mixed.stats["cases"][0]["n_diverged"] == 0
+    for m in ("peak_pressure_bar", "impact_pressure_bar", "height_change_mm"):
+        np.testing.assert_allclose(mixed.results[m], ref.results[m], rtol=TOL, atol=TOL, err_msg=m)
+
+
+def test_kill_and_resume_gives_the_same_stats(workspace, base):
+    root, path = workspace
+    out = root / "resumed"
+    args = ["montecarlo", "--config", path, "--out", str(out)]
+    assert cli.main(args + ["--max-chunks", "2"]) == 0
+    assert len(MC.existing_chunks(str(out))) == 2 and not (out / "stats.json").exists()
+    # a temporary file left by a kill during a write is neither used nor in the way
+    (out / "chunks" / ".chunk_000000008-000000012.npz.999.tmp").write_bytes(b"partial")
+    assert cli.main(args) == 2  # chunks present: refused without --resume
+    assert cli.main(args + ["--resume", "--max-chunks", "1"]) == 0
+    assert len(MC.existing_chunks(str(out))) == 3
+    assert not list((out / "chunks").glob(".*.tmp"))
+    assert cli.main(args + ["--resume"]) == 0
+    assert (out / "stats.json").read_text() == (base / "stats.json").read_text()
+    assert (out / "roads.csv").read_text() == (base / "roads.csv").read_text()
+    run = json.loads((out / "run.json").read_text())
+    assert run["chunks_reused"] == 3 and run["chunks_computed"] == 3
+
+
+def _fresh_copy(base, root, name):
+    out = root / name
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(base / "chunks", out / "chunks")
+    return out
+
+
+def _resume_error(path, out):
+    study = _load(path, "montecarlo.figures=false")
+    with pytest.raises(ConfigError) as e:
+        MC.run(study, str(out), resume=True, log=lambda text: None)
+    return str(e.value)
+
+
+def test_corrupt_chunk_is_refused(workspace, base):
+    root, path = workspace
+    out = _fresh_copy(base, root, "corrupt")
+    victim = MC.existing_chunks(str(out))[1]
+    with open(victim, "r+b") as f:  # truncated: not a readable archive
+        f.truncate(os.path.getsize(victim) // 2)
+    msg = _resume_error(path, out)
+    assert victim in msg and "corrupt or truncated" in msg
+
+    # a valid archive whose numbers were changed after the hash was recorded
+    shutil.copy(MC.existing_chunks(str(base))[1], victim)
+    with np.load(victim) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["peak_pressure_bar"] = arrays["peak_pressure_bar"] + 1e-9
+    np.savez(victim, **arrays)
+    msg = _resume_error(path, out)
+    assert victim in msg and "SHA-256" in msg and "corrupt" in msg
+    assert not (out / "stats.json").exists()
+
+
+def test_foreign_and_misaligned_chunks_are_refused(workspace, base):
+    root, path = workspace
+    # a chunk of another study (other seed): same name, same shapes, different specification
+    other = _load(path, "montecarlo.seed=8", "montecarlo.figures=false")
+    out = _fresh_copy(base, root, "foreign")
+    arrays = {k: v for k, v in np.load(MC.existing_chunks(str(base))[0]).items() if k not in ("meta", "item")}
+    MC.write_chunk(other, str(out), 0, 4, arrays)
+    msg = _resume_error(path, out)
+    assert "chunk_000000000-000000004.npz" in msg and "another study" in msg
+
+    # a chunk of this study cut with another chunk size
+    out = _fresh_copy(base, root, "misaligned")
+    study = _load(path, "montecarlo.figures=false")
+    MC.write_chunk(study, str(out), 4, 6, {k: v[:2] for k, v in arrays.items()})
+    msg = _resume_error(path, out)
+    assert "chunk_000000004-000000006.npz" in msg and "montecarlo.chunk_size" in msg
+
+    # any other file with the chunk extension
+    out = _fresh_copy(base, root, "stray")
+    np.savez(out / "chunks" / "notes.npz", x=np.zeros(3))
+    msg = _resume_error(path, out)
+    assert "notes.npz" in msg and "no valid header" in msg
+
+
+# ------------------------------------------------- the 4-device subprocess (last: these wait for it)
+def test_device_count_does_not_change_the_roads(base, four_devices):
+    dev4 = four_devices.wait()["dev4_c4"]
+    assert int(dev4["devices"]) == 4
+    ref = _results(base)
+    for m in ("peak_pressure_bar", "impact_pressure_bar", "height_change_mm", "min_pressure_bar"):
+        assert dev4[m].shape == ref[m].shape
+        np.testing.assert_allclose(dev4[m], ref[m], rtol=TOL, atol=TOL, err_msg=m)
+
+
+def test_chunk_size_does_not_change_the_roads(base, four_devices):
+    runs = four_devices.wait()
+    ref = _results(base)
+    for m in ("peak_pressure_bar", "impact_pressure_bar", "height_change_mm", "min_pressure_bar"):
+        np.testing.assert_allclose(runs["dev4_c3"][m], runs["dev4_c4"][m], rtol=TOL, atol=TOL, err_msg=m)
+        np.testing.assert_allclose(runs["dev4_c3"][m], ref[m], rtol=TOL, atol=TOL, err_msg=m)
+
+
+@pytest.mark.slow
+def test_chunk_size_does_not_change_the_roads_on_one_device(workspace, base):
+    """Chunks of 3 on one device: another batch size, so another compilation (slow)."""
+    root, path = workspace
+    study = _load(path, "montecarlo.chunk_size=3")
+    outcome = MC.run(study, str(root / "chunk3"), log=lambda text: None)
+    ref = _results(base)
+    for m in study.metrics:
+        np.testing.assert_allclose(outcome.results[m], ref[m], rtol=TOL, atol=TOL, err_msg=m)
+
+
+def test_roads_equal_direct_simulations(base, four_devices):
+    """Road r of a case is simulate() on iso8608_road(fold_in(PRNGKey(seed), r)), built without this module.
+
+    That is another XLA program (no shard_map, no gathers), whose fusions may round differently: it is held
+    to 1e-9 relative (measured: 1e-11), the same program under other chunkings and devices to 1e-12.
+    """
+    direct = four_devices.wait()["direct"]
+    ref = _results(base)
+    study_cases = [(d, c, v) for d in ("off", "0.75 L") for c in "AC" for v in (5.0, 15.0)]
+    picks = [(study_cases.index(("off", "C", 15.0)), 2), (study_cases.index(("0.75 L", "A", 5.0)), 1)]
+    for j, (case, road) in enumerate(picks):
+        for m in ("peak_pressure_bar", "impact_pressure_bar", "height_change_mm", "min_pressure_bar"):
+            np.testing.assert_allclose(ref[m][case, road], direct[m][j], rtol=1e-9, atol=1e-9, err_msg=m)
