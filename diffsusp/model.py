@@ -133,8 +133,13 @@ class Frame(NamedTuple):
     platform_accel: jax.Array  # Z'', m/s^2
 
 
-def frame(t, x, params: Params, wheel, opts: Options) -> Frame:
-    """Evaluate the model at time t and SI state x."""
+def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None) -> Frame:
+    """Evaluate the model at time t and SI state x.
+
+    ``t_pulse``: time at which a rectangular impact pulse is read (default t). A fixed-step integrator passes
+    the midpoint of its step, so that a pulse edge on a step boundary acts on exactly the steps it covers
+    (reading it at each stage would make the error first order in dt); smooth pulses are read at t.
+    """
     lay = layout(opts)
     veh, cyl, acc, oil = params.vehicle, params.cylinder, params.accumulator, params.oil
     cg = jnp.asarray(opts.corner_group)
@@ -155,8 +160,9 @@ def frame(t, x, params: Params, wheel, opts: Options) -> Frame:
 
     y_road, yd_road = R.evaluate(wheel, t, veh.wheelbase_m)
     F_tyre = V.tyre_force(V.static_tyre_deflection(veh) + y_road - z, yd_road - zd, veh)
-    F_ext = V.impact_force(t, params.impact)
-    Zdd, thxdd, thydd, zdd = V.accelerations(G, F_tyre, F_ext, veh, params.impact)
+    imp = params.impact
+    F_ext = V.impact_force(t if t_pulse is None else jnp.where(imp.rise_s > 0, t, t_pulse), imp)
+    Zdd, thxdd, thydd, zdd = V.accelerations(G, F_tyre, F_ext, veh, imp)
 
     open_ = H.valve_open(t, acc)
     dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil)

@@ -90,25 +90,27 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     sections = M.wk_sections(dt)
     hydraulics = model.hydraulic_structure(opts)
 
-    def frame_scaled(t, y):
+    def frame_scaled(t, y, t_pulse):
         x = ref + scale * y
-        fr = model.frame(t, x, params, wheel, opts)
+        fr = model.frame(t, x, params, wheel, opts, t_pulse)
         return fr.rates / scale, (x, fr)
-
-    def f(t, y):
-        return frame_scaled(t, y)[0]
 
     def step(k, c: _Carry) -> _Carry:
         t = k.astype(ref.dtype) * dt
+        mid = t + 0.5 * dt  # the step's rectangular-pulse reading time (see model.frame)
+
+        def f(tt, y):
+            return frame_scaled(tt, y, mid)[0]
+
         if opts.method == "rosenbrock":
-            k1, (x, fr) = frame_scaled(t, c.y)
+            k1, (x, fr) = frame_scaled(t, c.y, mid)
             solve = I.arrow_solver(*hydraulics, *model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt), dt)
             y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve)
         elif opts.method == "rosenbrock-dense":
-            J, (k1, (x, fr)) = _jac_and_value(frame_scaled, t, c.y)
+            J, (k1, (x, fr)) = _jac_and_value(lambda tt, yy: frame_scaled(tt, yy, mid), t, c.y)
             y_new = I.rosenbrock_step(f, t, c.y, dt, J=J, k1=k1)
         else:
-            k1, (x, fr) = frame_scaled(t, c.y)
+            k1, (x, fr) = frame_scaled(t, c.y, mid)
             y_new = I.rk4_step(f, t, c.y, dt, k1=k1)
         running = M.update(
             c.running, t, fr, x[0], tyre_static, params.accumulator.volume_m3, params.impact.time_s, opts, sections

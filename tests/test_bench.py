@@ -1,0 +1,151 @@
+"""The benchmark's machinery (diffsusp.bench): fits, targets and their PASS/MISS, the float64 detector, the
+window of the band, bad input, and two cheap sections end to end. The whole benchmark (--quick) runs in a
+slow test."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffsusp
+from diffsusp import bench, cli
+
+
+def test_fit_exponent_recovers_power_laws():
+    x = np.array([5.0, 10.0, 20.0, 40.0])
+    assert bench.fit_exponent(x, 3.0 * x) == pytest.approx(1.0, abs=1e-12)
+    assert bench.fit_exponent(x, 7.0 * np.sqrt(x)) == pytest.approx(0.5, abs=1e-12)
+    assert bench.fit_exponent(x, 1.0 + 0 * x) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_band_window_is_simulates_metric_window():
+    """t_k = k dt for k < n_steps with t_k >= 5 s (20 s runs): the samples simulate's band sees."""
+    t = bench.window_times(20.0)
+    assert t[0] == pytest.approx(5.0) and t[-1] == pytest.approx(19.999) and len(t) == 15000
+    opts = bench.scenario_options(20.0)
+    assert opts.metrics_from_s == 5.0 and opts.save_every == 0 and opts.n_steps == 20000
+    assert float(bench.scenario_params(20.0).impact.time_s) == 10.0
+    assert bench.window_times(2.0)[0] == pytest.approx(0.5)  # short runs: a quarter of the run
+
+
+def test_knot_times_are_front_and_rear_crossings():
+    t = bench.knot_times(2.0, 200, 0.05, 5.0)
+    assert np.all(np.diff(t) > 1e-9) and t[0] > 0 and t[-1] < 2.0
+    assert t[0] == pytest.approx(0.05 / bench.SPEED_MPS)
+    # the rear knots (s + 5 m) fall on front knots (5 m = 100 grid steps): only the front ones are left
+    assert len(t) == int(np.floor(2.0 * bench.SPEED_MPS / 0.05))
+    t = bench.knot_times(2.0, 200, 0.05, 5.01)  # rear wheels between front knots: s_k + 5.01 m < 5.56 m, k <= 10
+    assert len(t) == int(np.floor(2.0 * bench.SPEED_MPS / 0.05)) + 11
+
+
+def _fake_results(**values):
+    """A results dict with one row per section, the numbers given (defaults meet every target)."""
+    v = dict(sim=5000.0, diffrax_sim=500.0, scipy_s=60.0, grad_ratio=2.0, mem_exp=0.3, rss=1.5e9, compile_fwd=3.0,
+             compile_grad=10.0, roads_s=0.2, d_exp=1.0, b_exp=1.0)
+    v.update(values)
+    fw = {"method": "rosenbrock", "devices": 2, "batch": 1024, "duration_s": 20.0, "wall_s": 1024 * 20.0 / v["sim"],
+          "sim_s_per_wall_s": v["sim"], "compile_total_s": v["compile_fwd"], "band_error_bar": 1e-4}
+    ds = {"method": "rosenbrock", "devices": 1, "batch": 256, "sim_s_per_wall_s": 5000.0,
+          "band_error_bar": 1e-4}
+    return {"settings": {}, "sections": {
+        "forward": {"rows": [fw]},
+        "diffrax": {"rows": [{"method": "diffrax Tsit5 PID", "sim_s_per_wall_s": v["diffrax_sim"], "band_error_bar": 1e-4},
+                             {"method": "diffrax Tsit5 constant", "sim_s_per_wall_s": 1e6, "band_error_bar": 1.0}],
+                    "diffsusp_same_batch": ds},
+        "scipy": {"rows": [{"wall_per_trajectory_s": v["scipy_s"], "duration_s": 20.0}]},
+        "gradient": {"rows": [{"checkpoint": True, "batch": 64, "duration_s": 20.0, "grad_over_forward": v["grad_ratio"],
+                               "grad_wall_s": 1.0, "rss_peak_bytes": v["rss"], "grad_compile_total_s": v["compile_grad"],
+                               "grad_memory": {"peak_bytes": 1e8}}],
+                     "memory_exponent": {"checkpoint": v["mem_exp"], "no_checkpoint": 1.0}},
+        "roads": {"rows": [{"wall_s": v["roads_s"], "devices": 1, "length_m": 56.6}]},
+        "scaling": {"duration_exponent": v["d_exp"], "batch_exponent": v["b_exp"], "batch_fit_range": [64, 1024],
+                    "duration_rows": [{"duration_s": 5.0}, {"duration_s": 40.0}]},
+    }}
+
+
+def test_every_target_passes_when_met_and_misses_when_not():
+    targets = bench.evaluate_targets(_fake_results(), bench.Settings())
+    assert len(targets) == 11
+    assert [t["status"] for t in targets] == ["PASS"] * 11, targets
+    # diffrax: the inaccurate constant-step row (1e6 sim s/s) does not count; 10 x the accurate one
+    assert targets[1]["measured"] == pytest.approx(10.0)
+    per_traj = 20.0 / 5000.0
+    assert targets[2]["measured"] == pytest.approx(60.0 / per_traj)
+    bad = _fake_results(sim=2999.0, diffrax_sim=5000.0, scipy_s=1.0, grad_ratio=3.5, mem_exp=0.7, rss=2.5e9,
+                        compile_fwd=6.0, compile_grad=16.0, roads_s=1.5, d_exp=1.2, b_exp=0.8)
+    assert [t["status"] for t in bench.evaluate_targets(bad, bench.Settings())] == ["MISS"] * 11
+
+
+def test_missing_sections_are_not_run_and_the_table_says_so():
+    results = {"settings": {"duration_s": 20.0, "repeats": 5}, "sections": {}}
+    results["targets"] = bench.evaluate_targets(results, bench.Settings())
+    assert {t["status"] for t in results["targets"]} == {"NOT RUN"}
+    text = bench.report(results)
+    for t in results["targets"]:
+        assert t["target"] in text
+    assert text.count("NOT RUN") == 11
+
+
+def test_float64_detector_points_at_the_promoting_line():
+    def f(x):
+        return x * jnp.ones(3, dtype=jnp.float64)  # a float64 constant promotes the float32 argument
+
+    found = bench.float_promotions(f, (jnp.ones(3, dtype=jnp.float32),))
+    assert any("test_bench.py" in where for where, _ in found), found
+    assert bench.float_promotions(lambda x: 2.0 * x, (jnp.ones(3, dtype=jnp.float32),)) == []
+
+
+def test_env_with_devices_replaces_the_flag_and_keeps_the_others():
+    env = bench.env_with_devices(4, {"XLA_FLAGS": "--xla_foo=1 --xla_force_host_platform_device_count=2"})
+    assert env["XLA_FLAGS"].split() == ["--xla_foo=1", "--xla_force_host_platform_device_count=4"]
+    assert bench.has_device_flag(4, env) and not bench.has_device_flag(2, env)
+
+
+@pytest.mark.parametrize("args", [["--repeats", "0"], ["--devices", "0"], ["--sections", "forwards"],
+                                  ["--batches", "0"]])
+def test_bad_options_exit_2_with_one_line(args, capsys):
+    assert cli.main(["bench", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --")
+
+
+def test_roads_and_scipy_sections_end_to_end(tmp_path):
+    """Two cheap sections on a 0.3 s run: JSON written, the table lists every target, these two measured."""
+    lines = []
+    s = bench.Settings(duration_s=0.3, repeats=1, road_batch=4, devices=1, sections=("roads", "scipy"))
+    results = bench.run(s, str(tmp_path), log=lines.append)
+    doc = json.loads((tmp_path / "benchmark.json").read_text())
+    assert set(doc["sections"]) == {"roads", "scipy"}
+    sp = doc["sections"]["scipy"]["rows"][0]
+    assert sp["success"] and sp["rhs_evaluations"] > 100 and np.all(np.isfinite(sp["band_bar"]))
+    assert sp["band_error_bar"] is None  # no reference section
+    roads = doc["sections"]["roads"]["rows"][0]
+    assert roads["roads"] == 4 and roads["wall_s"] > 0
+    status = {t["target"]: t["status"] for t in doc["targets"]}
+    assert status["road generation (4 roads)"] in ("PASS", "MISS")
+    assert sum(v == "NOT RUN" for v in status.values()) == 10
+    text = "\n".join(lines)
+    assert "[targets]" in text and "[roads]" in text and "[scipy]" in text
+    assert results["machine"]["device_count"] >= 1
+
+
+@pytest.mark.slow
+def test_quick_benchmark_runs_end_to_end_on_two_devices(tmp_path):
+    """``diffsusp bench --quick --devices 2``: restarts itself with two CPU devices, runs every section and
+    prints every target with PASS or MISS (several minutes)."""
+    out = tmp_path / "bench"
+    proc = subprocess.run([sys.executable, "-m", "diffsusp.cli", "bench", "--quick", "--devices", "2", "--out", str(out)],
+                          capture_output=True, text=True, env=dict(os.environ, MPLBACKEND="Agg"))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads((out / "benchmark.json").read_text())
+    assert set(doc["sections"]) == set(bench.SECTIONS)
+    assert doc["machine"]["device_count"] == 2
+    assert {r["devices"] for r in doc["sections"]["forward"]["rows"]} == {1, 2}
+    assert all(t["status"] in ("PASS", "MISS") for t in doc["targets"]), doc["targets"]
+    for t in doc["targets"]:
+        assert t["target"] in proc.stdout
+    assert diffsusp.__version__ == doc["machine"]["diffsusp"]
