@@ -17,7 +17,8 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 venv: $(VENV)/.installed
 
 run: venv
-	MPLBACKEND=Agg $(BIN)/diffsusp simulate --out $(OUT)
+	MPLBACKEND=Agg $(BIN)/diffsusp simulate --out $(OUT)/simulate
+	MPLBACKEND=Agg $(BIN)/diffsusp paper --out $(OUT)/paper
 
 test: venv
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q

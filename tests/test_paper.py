@@ -1,0 +1,206 @@
+"""The paper study (diffsusp.paper): batched sweeps equal single runs, the files are what is plotted,
+off and on share their roads, equal V0 x p0_abs designs are equal gas springs, bad options exit 2.
+
+One short study (3 s runs, 2 roads, 2 + 2 designs, RK4) is run once for the module; every run uses the
+same compiled batch program."""
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+import diffsusp
+from diffsusp import cli, paper
+from diffsusp import config as C
+from diffsusp.units import BAR
+
+DURATION_S, IMPACT_S, WINDOW_S = 3.0, 2.0, 1.0
+STUDY = paper.Study(volumes_L=(0.5, 1.0), precharges_bar=(30.0, 100.0), seeds=2, batch=4, corner="RL",
+                    duration_s=DURATION_S, metrics_from_s=WINDOW_S, dpi=40)
+# RK4: accurate for the 4 mm orifice and cheaper to compile; the default ROS34PW2 runs in `diffsusp paper`
+SETTINGS = [f"impact.time_s={IMPACT_S}", "road.seed=7", "solver.method=rk4"]
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    cfg = C.load_config(None, SETTINGS)
+    result = paper.run_study(cfg, STUDY, str(out), log=lambda s: None)
+    return out, result, paper.read_csv(out / "sweeps.csv"), paper.read_csv(out / "traces.csv")
+
+
+def _row(sweeps, **match):
+    t = paper._select(sweeps, **match)
+    assert len(t["design"]) == 1, match
+    return {k: v[0] for k, v in t.items()}
+
+
+def test_outputs_and_rows(study):
+    out, _, sweeps, _ = study
+    for name in ("sweeps.csv", "traces.csv", "summary.json") + paper._OUTPUT_FIGURES:
+        assert (out / name).stat().st_size > 0, name
+    assert not (out / ".paper-partial").exists()  # work files are removed at the end
+    # 2 + 2 designs x 2 roads, off/on x (2 roads + flat), 2 equal-product designs (0.5, 1.0 L) x 2 roads
+    assert len(sweeps["design"]) == 4 + 4 + 6 + 4
+    assert set(sweeps["road_seed"][np.isfinite(sweeps["road_seed"])]) == {7.0, 8.0}
+    assert not np.any(np.isfinite(sweeps["diverged_at_s"]))
+
+
+def test_sweep_equals_individual_runs(study):
+    """Rows of the batched study equal `config -> build -> simulate` runs of the same design and road."""
+    _, _, sweeps, _ = study
+    cases = [
+        ("volume", "1 L at 30 bar", 8, ["accumulator.volume_L=1.0"]),
+        ("precharge", "0.75 L at 100 bar", 7, ["accumulator.precharge_bar=100.0"]),
+        ("offon", "off", 8, ["accumulator.connected=false"]),
+    ]
+    for stage, design, seed, sets in cases:
+        cfg = C.load_config(None, SETTINGS + [f"road.seed={seed}", f"solver.duration_s={DURATION_S}"] + sets)
+        params, opts, wheel = C.build(cfg, warn=lambda m: None)
+        opts = dataclasses.replace(opts, metrics_from_s=WINDOW_S)
+        res = diffsusp.simulate(params, wheel, opts)
+        row = _row(sweeps, stage=stage, design=design, road_seed=float(seed))
+        for key, stem, unit in paper._METRICS_PER_CORNER:
+            for i, c in enumerate(paper.CORNERS):
+                np.testing.assert_allclose(row[f"{stem}_{c}_{unit}"], float(res.metrics[key][i]), rtol=1e-9,
+                                           atol=1e-9, err_msg=f"{stage} {design} {key} {c}")
+        np.testing.assert_allclose(row["height_change_mm"], float(res.metrics["height_change_mm"]), rtol=1e-9)
+
+
+def test_plotted_arrays_are_the_csv_numbers(study):
+    """Every line of the figures, found by its gid, holds exactly the numbers of the CSV files on disk."""
+    _, result, sweeps, traces = study
+    figs = result.figures
+    lines = {}
+    for fig in figs.values():
+        for ax in fig.axes:
+            for line in ax.get_lines():
+                if line.get_gid():
+                    lines.setdefault(line.get_gid(), []).append(line)
+    c = STUDY.corner
+    for stage, fig_name in (("volume", "fig11_volume_sweep.png"), ("precharge", "fig12_precharge_sweep.png")):
+        for design in paper._in_order(list(paper._select(traces, stage=stage)["design"])):
+            t = paper._select(traces, stage=stage, design=design, road="0")
+            for line in lines[f"{stage}|{design}"]:
+                np.testing.assert_array_equal(line.get_xdata(), t["t_s"])
+                np.testing.assert_array_equal(line.get_ydata(), t[f"p_{c}_bar"])
+        # summary: the median line over the roads, from sweeps.csv
+        for key in (f"pressure_band_{c}_bar", f"impact_pressure_{c}_bar", "height_change_mm"):
+            (line,) = lines[f"{stage}|median|{key}"]
+            t = paper._select(sweeps, stage=stage)
+            xkey = "volume_L" if stage == "volume" else "precharge_bar"
+            xs = sorted(set(t[xkey].tolist()))
+            np.testing.assert_array_equal(line.get_xdata(), xs)
+            np.testing.assert_array_equal(line.get_ydata(), [np.median(t[key][t[xkey] == x]) for x in xs])
+    for design, col in (("off", f"p_{c}_bar"), ("0.75 L at 30 bar", f"p_{c}_bar")):
+        t = paper._select(traces, stage="offon", design=design, road="0")
+        pressure, height = lines[f"offon|{design}"]  # fig16 then fig17
+        np.testing.assert_array_equal(pressure.get_ydata(), t[col])
+        np.testing.assert_array_equal(height.get_ydata(), t["height_mm"])
+    # the degeneracy figure: mean band per design against V0
+    (line,) = lines[f"degeneracy|mean|pressure_band_{c}_bar"]
+    t = paper._select(sweeps, stage="degeneracy")
+    vols = paper._in_order(t["volume_L"].tolist())
+    np.testing.assert_array_equal(line.get_xdata(), vols)
+    np.testing.assert_allclose(line.get_ydata(), [np.mean(t[f"pressure_band_{c}_bar"][t["volume_L"] == v])
+                                                  for v in vols], rtol=1e-15)
+
+
+def test_summary_is_computed_from_the_csv(study):
+    out, _, sweeps, _ = study
+    summary = json.loads((out / "summary.json").read_text())
+    c = STUDY.corner
+    for entry in summary["stages"]["volume"]:
+        t = paper._select(sweeps, stage="volume", design=entry["design"])
+        assert entry["pressure_band_bar"][c]["median"] == pytest.approx(np.median(t[f"pressure_band_{c}_bar"]),
+                                                                        rel=1e-12)
+        assert entry["roads"] == 2
+    off = paper._select(sweeps, stage="offon", accumulator="off")
+    on = paper._select(sweeps, stage="offon", accumulator="on")
+    keep = off["road"] != "flat"
+    reduction = off[f"impact_pressure_{c}_bar"][keep] - on[f"impact_pressure_{c}_bar"][keep]
+    assert summary["ours"][f"impact_reduction_{c}_bar"]["max"] == pytest.approx(np.max(reduction), rel=1e-12)
+    assert summary["ours"]["static_pressure_bar"] == pytest.approx(213.0, abs=0.05)  # seed: 21.3 MPa
+    assert summary["ours"]["static_cylinder_force_kN"] == pytest.approx(382.5, abs=0.1)  # seed: 382.52 "N"
+
+
+def test_off_on_use_the_same_road(study):
+    """Accumulator off and on see the same road profile at every corner sample, different per seed."""
+    _, _, sweeps, traces = study
+    off = paper._select(traces, stage="offon", design="off", road="0")
+    on = paper._select(traces, stage="offon", design="0.75 L at 30 bar", road="0")
+    for col in ("road_left_mm", "road_right_mm", "t_s"):
+        np.testing.assert_array_equal(off[col], on[col])
+    assert np.max(np.abs(off["road_left_mm"])) > 1.0  # a real road, not zeros (class B: mm)
+    assert not np.allclose(off["road_left_mm"], off["road_right_mm"])
+    flat = paper._select(traces, stage="offon", design="off", road="flat")
+    assert np.all(flat["road_left_mm"] == 0)
+    s_off = paper._select(sweeps, stage="offon", accumulator="off")
+    s_on = paper._select(sweeps, stage="offon", accumulator="on")
+    np.testing.assert_array_equal(s_off["road_seed"], s_on["road_seed"])
+    np.testing.assert_array_equal(s_off["road"], s_on["road"])
+    # different roads give different answers (not one road repeated)
+    assert len(set(s_off[f"pressure_band_{STUDY.corner}_bar"].tolist())) == 3
+
+
+def test_flat_road_impact_within_the_step_response_bound(study):
+    """The impact alone (flat road): a linear suspension answers a rectangular pulse of force F with at
+    most twice the static pressure rise (F/4 per corner, times L2/L1 / A): the seed's 12 bar is out of reach."""
+    _, _, sweeps, _ = study
+    a, j = math.radians(75.0), math.radians(60.5)  # the default linkage (model spec section 8)
+    ac = math.sqrt(0.7**2 + 0.3**2 - 2 * 0.7 * 0.3 * math.cos(a))
+    L1, L2 = 0.7 * 0.3 * math.sin(a) / ac, 0.7 * math.cos(a - j)
+    static_rise = 1.0e4 / 4 * (L2 / L1) / (math.pi / 4 * 0.1512**2) / BAR  # 3.19 bar
+    for design in ("off", "0.75 L at 30 bar"):
+        row = _row(sweeps, stage="offon", design=design, road="flat")
+        for c in paper.CORNERS:
+            assert 0.5 * static_rise < row[f"impact_pressure_{c}_bar"] < 2.0 * static_rise
+
+
+def test_equal_gas_springs_give_equal_bands(study):
+    """Equal V0 x p0_abs with isothermal charging: the same gas volume and stiffness at the working point
+    (V_g = V0 p0_abs / p_abs), so while no stop is reached the runs agree (model spec section 4)."""
+    _, _, sweeps, _ = study
+    assert paper.degenerate_precharge_bar(0.75, 0.75, 30.0) == pytest.approx(30.0)
+    t = paper._select(sweeps, stage="degeneracy")
+    for seed in (7.0, 8.0):
+        a = _row(t, volume_L=0.5, road_seed=seed)
+        b = _row(t, volume_L=1.0, road_seed=seed)
+        assert a["precharge_bar"] != b["precharge_bar"]
+        for c in paper.CORNERS:
+            assert a[f"pressure_band_{c}_bar"] == pytest.approx(b[f"pressure_band_{c}_bar"], rel=1e-6)
+
+
+def test_resume_from_saved_chunks(tmp_path):
+    """Chunks saved by an interrupted run are loaded, not rerun (the loaded arrays are the saved ones)."""
+    cfg = C.load_config(None, SETTINGS)
+    params, opts = diffsusp.default_params(), diffsusp.Options(duration_s=DURATION_S)
+    wheels, _ = paper.road_batch(cfg, 1)
+    stage = paper.Stage("volume", "v", (paper.Design(1.0, 30.0),))
+    saved = {"m:pressure_band_bar": np.full((4, 4), 42.0), "t:height_mm": np.zeros((4, 3)),
+             "diverged_step": np.full(4, -1)}
+    np.savez(tmp_path / "volume-000.npz", **saved)
+    notes = []
+    jobs, metrics, traces, diverged = paper.run_stage(stage, params, wheels, 1, opts, 4, str(tmp_path), notes.append)
+    assert jobs == [(0, 0)] and metrics["pressure_band_bar"][0, 0] == 42.0 and "loaded" in notes[0]
+
+
+@pytest.mark.parametrize("argv, key", [
+    (["paper", "--seeds", "0"], "--seeds"),
+    (["paper", "--batch", "0"], "--batch"),
+    (["paper", "--cylinder", "XX"], "--cylinder"),
+    (["paper", "--set", "accumulator.volume_L=-1"], "accumulator.volume_L"),
+])
+def test_bad_options_exit_2(argv, key, capsys, tmp_path):
+    assert cli.main(argv + ["--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and key in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_help_lists_the_stages(capsys):
+    assert cli.main(["paper", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "--quick" in text and "degeneracy" in text and "sweeps.csv" in text
