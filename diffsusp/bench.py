@@ -257,22 +257,27 @@ def _short_path(path):
 
 # ------------------------------------------------------------------------------------------------ programs
 def forward_program(duration_s, method, n_devices, dtype=None):
-    """jit(vmap(key -> road -> simulate -> (band, diverged_step))), batch sharded over n_devices."""
+    """jit(shard_map(keys -> roads -> simulate(batch) -> (band, diverged_step))) over n_devices.
+
+    Each device generates its share of the roads (vmapped) and simulates them as one native batch
+    (``simulate`` with a batch of wheel inputs keeps the batch on the trailing axis of the state)."""
     import jax
 
     from .simulate import simulate
 
     opts = scenario_options(duration_s, method)
 
-    def one(key, params):
-        wheel = make_road(key, duration_s)
+    def local(keys, params):
+        wheels = jax.vmap(lambda k: make_road(k, duration_s))(keys)
         if dtype is not None:
-            wheel = jax.tree.map(lambda a: a.astype(dtype), wheel)
-        res = simulate(params, wheel, opts)
+            wheels = jax.tree.map(lambda a: a.astype(dtype), wheels)
+        res = simulate(params, wheels, opts)
         return res.metrics["pressure_band_bar"], res.diverged_step
 
     batch, rep = _mesh(n_devices)
-    return jax.jit(jax.vmap(one, in_axes=(0, None)), in_shardings=(batch, rep), out_shardings=(batch, batch)), batch, rep
+    spec_b, spec_r = batch.spec, rep.spec
+    fn = jax.shard_map(local, mesh=batch.mesh, in_specs=(spec_b, spec_r), out_specs=(spec_b, spec_b))
+    return jax.jit(fn, in_shardings=(batch, rep), out_shardings=(batch, batch)), batch, rep
 
 
 def diffrax_program(duration_s, adaptive, step_onto_knots=False):

@@ -479,7 +479,7 @@ def _outputs(z, base, wheels, consts, spec: Spec):
 
     x = jnp.exp(z)
     params = P.replace(base, **{f: x[i] * spec.factors[i] for i, f in enumerate(spec.fields)})
-    res = jax.vmap(lambda w: simulate(params, w, spec.opts))(wheels)
+    res = simulate(params, wheels, spec.opts)  # the road batch as one native batch
     opts = spec.opts
     log_n = math.log(max(opts.n_steps, 2))
     tb, tm = opts.smooth_bar, opts.smooth_mm

@@ -28,10 +28,24 @@ def piston_area(cyl):
     return jnp.pi * cyl.bore_m**2 / 4.0
 
 
+def group_sum(values, corner_group, n_groups):
+    """Sum of per-corner values (axis 0: 4 corners, then any batch axes) over each group of the static
+    ``corner_group`` tuple. Static slices and adds rather than ``segment_sum`` (a scatter, slow in a loop
+    on CPU)."""
+    groups = [[i for i, g in enumerate(corner_group) if g == k] for k in range(n_groups)]
+    return jnp.stack([sum(values[i] for i in members) for members in groups])
+
+
+def group_take(node_values, corner_group):
+    """Per-corner values (axis 0) of the node each corner belongs to (static ``corner_group``)."""
+    return jnp.stack([node_values[g] for g in corner_group])
+
+
 def node_volumes(x, cyl, corner_group, n_groups):
-    """Oil volume of each group node, ``sum_i (V_dead + A (x0 + x_i))``, m^3. x: stroke per corner, m."""
+    """Oil volume of each group node, ``sum_i (V_dead + A (x0 + x_i))``, m^3. x: stroke per corner, m;
+    corner_group: the static group of each corner (``Options.corner_group``)."""
     per_cylinder = cyl.dead_volume_m3 + piston_area(cyl) * (cyl.oil_column_m + x)
-    return jax.ops.segment_sum(per_cylinder, jnp.asarray(corner_group), num_segments=n_groups)
+    return group_sum(per_cylinder, tuple(int(g) for g in corner_group), n_groups)
 
 
 def line_inertance(acc, oil):

@@ -76,20 +76,45 @@ def dense_solver(J, dt):
 
 
 def _inverse3(m):
-    """Inverse of a batch (..., 3, 3) by the adjugate: elementwise, cheap under vmap on any backend."""
-    a, b, c = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
-    d, e, f = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
-    g, h, i = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
-    co = jnp.stack(
-        [
-            jnp.stack([e * i - f * h, c * h - b * i, b * f - c * e], -1),
-            jnp.stack([f * g - d * i, a * i - c * g, c * d - a * f], -1),
-            jnp.stack([d * h - e * g, b * g - a * h, a * e - b * d], -1),
-        ],
-        -2,
-    )
-    det = a * co[..., 0, 0] + b * co[..., 1, 0] + c * co[..., 2, 0]
-    return co / det[..., None, None]
+    """Inverse of 3 x 3 blocks given as a nested list of entries (nl, *batch), by the adjugate, as the same
+    nested list: elementwise, cheap under vmap and batched on any backend."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    co = [[e * i - f * h, c * h - b * i, b * f - c * e], [f * g - d * i, a * i - c * g, c * d - a * f],
+          [d * h - e * g, b * g - a * h, a * e - b * d]]  # fmt: skip
+    inv_det = 1.0 / (a * co[0][0] + b * co[1][0] + c * co[2][0])
+    return [[entry * inv_det for entry in row] for row in co]
+
+
+def _take(v, idx):
+    """``v[idx]`` for a static index array: a slice where idx is a contiguous ascending run."""
+    idx = np.asarray(idx)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return v[int(idx[0]) : int(idx[0]) + idx.size]
+    return v[idx]
+
+
+def _segment_sum(x, ids, n):
+    """Static ``segment_sum`` along axis 0 by slices and adds (a scatter is slow in a vmapped CPU loop)."""
+    members = [[i for i, g in enumerate(ids) if g == k] for k in range(n)]
+    zero = jnp.zeros(x.shape[1:], x.dtype)
+    return jnp.stack([sum((x[i] for i in m), zero) for m in members])
+
+
+def _assemble(n, pieces):
+    """The length-n vector with ``out[idx] = values`` for static (idx, values) pieces covering 0..n-1 once,
+    built from contiguous runs of the pieces by slicing and one concatenation (no scatter)."""
+    source = np.full((n, 2), -1)
+    for p, (idx, _) in enumerate(pieces):
+        idx = np.asarray(idx)
+        source[idx, 0], source[idx, 1] = p, np.arange(idx.size)
+    assert (source >= 0).all(), "the pieces must cover every entry"
+    runs, start = [], 0
+    for i in range(1, n + 1):
+        if i == n or source[i, 0] != source[start, 0] or source[i, 1] != source[i - 1, 1] + 1:
+            p, j = source[start]
+            runs.append(pieces[p][1][j : j + i - start])
+            start = i
+    return jnp.concatenate(runs)
 
 
 def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf, J_hub, dt):
@@ -98,23 +123,41 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
     The approximated Jacobian A is zero except on a set of hub entries (``hub_index``, (nh,)) and leaf
     blocks (``leaf_index``, (nl, 3)), each leaf attached to one hub (``leaf_hub``, (nl,), static):
     ``J_leaf`` (nl, 3, 3) within a leaf, ``J_leaf_hub`` (nl, 3) the leaf's dependence on its hub,
-    ``J_hub_leaf`` (nl, 3) the hub's dependence on the leaf, ``J_hub`` (nh,) the hub's own diagonal. With
+    ``J_hub_leaf`` (nl, 3) the hub's dependence on the leaf, ``J_hub`` (nh,) the hub's own diagonal (each
+    with any batch axes trailing, as the vectors v the solver is applied to; the first three may also be
+    given as nested lists of their (nl, ...) entries, ``J_leaf[i][j]``, which avoids materialising stacks).
+    With
     c = 1/(dt gamma) and B_i = c I - J_leaf_i, the Schur complement on the hubs is scalar:
     ``x_hub = (v_hub + sum_i J_hub_leaf_i . B_i^-1 v_i) / (c - J_hub - sum_i J_hub_leaf_i . B_i^-1 J_leaf_hub_i)``,
-    then ``x_i = B_i^-1 (v_i + J_leaf_hub_i x_hub)``. Elsewhere W = c I. Everything is elementwise.
+    then ``x_i = B_i^-1 (v_i + J_leaf_hub_i x_hub)``. Elsewhere W = c I. Everything is elementwise, with
+    static slices in place of gathers and scatters.
     """
     hub_index, leaf_index, leaf_hub = np.asarray(hub_index), np.asarray(leaf_index), np.asarray(leaf_hub)
-    c = 1.0 / (dt * _GAMMA)
-    inv = _inverse3(c * jnp.eye(3, dtype=J_leaf.dtype) - J_leaf)
-    w = jnp.einsum("bij,bj->bi", inv, J_leaf_hub)
     n_hub = hub_index.shape[0]
-    denom = c - J_hub - jax.ops.segment_sum(jnp.sum(J_hub_leaf * w, -1), leaf_hub, num_segments=n_hub)
+    c = 1.0 / (dt * _GAMMA)
+    # Kept as lists of (nl,) arrays, one per matrix entry: under vmap every operation below is then an
+    # elementwise one on (batch, nl) arrays, which XLA fuses (stacked (nl, 3, 3) blocks cost transposes).
+    if not isinstance(J_leaf, (list, tuple)):  # arrays (nl, 3, 3, ...), (nl, 3, ...) -> lists of entries
+        J_leaf = [[J_leaf[:, i, j] for j in range(3)] for i in range(3)]
+        J_leaf_hub = [J_leaf_hub[:, j] for j in range(3)]
+        J_hub_leaf = [J_hub_leaf[:, j] for j in range(3)]
+    B = _inverse3([[(c if i == j else 0.0) - J_leaf[i][j] for j in range(3)] for i in range(3)])
+    a, h = list(J_leaf_hub), list(J_hub_leaf)
+    w = [B[i][0] * a[0] + B[i][1] * a[1] + B[i][2] * a[2] for i in range(3)]
+    denom = c - J_hub - _segment_sum(h[0] * w[0] + h[1] * w[1] + h[2] * w[2], leaf_hub, n_hub)
+    hub_of_leaf = [int(k) for k in leaf_hub]
+    covered = set(hub_index.tolist()) | set(leaf_index.ravel().tolist())
 
     def solve(v):
-        u = jnp.einsum("bij,bj->bi", inv, v[leaf_index])
-        x_hub = (v[hub_index] + jax.ops.segment_sum(jnp.sum(J_hub_leaf * u, -1), leaf_hub, num_segments=n_hub)) / denom
-        x_leaf = u + w * x_hub[leaf_hub][:, None]
-        return (v / c).at[hub_index].set(x_hub).at[leaf_index].set(x_leaf)
+        n = v.shape[0]
+        vl = [_take(v, leaf_index[:, k]) for k in range(3)]
+        u = [B[i][0] * vl[0] + B[i][1] * vl[1] + B[i][2] * vl[2] for i in range(3)]
+        x_hub = (_take(v, hub_index) + _segment_sum(h[0] * u[0] + h[1] * u[1] + h[2] * u[2], leaf_hub, n_hub)) / denom
+        x_at_leaf = jnp.stack([x_hub[k] for k in hub_of_leaf])
+        rest = np.array([i for i in range(n) if i not in covered], dtype=int)
+        pieces = [(rest, _take(v, rest) / c), (hub_index, x_hub)]
+        pieces += [(leaf_index[:, k], u[k] + w[k] * x_at_leaf) for k in range(3)]
+        return _assemble(n, pieces)
 
     return solve
 

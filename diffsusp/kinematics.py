@@ -46,11 +46,27 @@ def stroke(u, link):
 
 
 def stroke_and_ratio(u, link):
-    """Stroke x(u) (m) and lever ratio L1/L2 (-), so that dx/du = -L1/L2 and G = F L1/L2 (Eq. 2)."""
-    c = arm_rotation(u, link)
-    arm_cylinder, arm_load = lever_arms(c, link)
-    x = cylinder_length(c, link) - cylinder_length(jnp.zeros_like(c), link)
-    return x, arm_cylinder / arm_load
+    """Stroke x(u) (m) and lever ratio L1/L2 (-), so that dx/du = -L1/L2 and G = F L1/L2 (Eq. 2).
+
+    The same triangle as :func:`arm_rotation`, :func:`cylinder_length` and :func:`lever_arms`, evaluated by
+    the angle-sum identities instead of inverse trigonometry (this runs at every stage of every step): with
+    ``s = sin(a + c - j) = sin(a - j) - u / L_BD`` and ``k = cos(a + c - j) = sqrt(1 - s^2)`` (the arcsin
+    branch, L2 > 0), the cylinder angle ``a + c - b = (a + c - j) + (j - b)`` has
+    ``sin = s cos(j - b) + k sin(j - b)`` and ``cos = k cos(j - b) - s sin(j - b)``. Two square roots and no
+    arcsin, sin or cos of the state; equal to the direct formulas to rounding (tested).
+    """
+    s = jnp.sin(link.a_rad - link.j_rad) - u / link.L_BD_m
+    k = jnp.sqrt(1.0 - s * s)
+    d = link.j_rad - link.b_rad
+    cd, sd = jnp.cos(d), jnp.sin(d)
+    sin_ang = s * cd + k * sd
+    cos_ang = k * cd - s * sd
+    two_ab = 2.0 * link.L_AB_m * link.L_BC_m
+    ac = jnp.sqrt(link.L_AB_m**2 + link.L_BC_m**2 - two_ab * cos_ang)
+    ac0 = jnp.sqrt(link.L_AB_m**2 + link.L_BC_m**2 - two_ab * jnp.cos(link.a_rad - link.b_rad))
+    # x = AC - AC0 written without the cancellation: (AC^2 - AC0^2) / (AC + AC0).
+    x = two_ab * (jnp.cos(link.a_rad - link.b_rad) - cos_ang) / (ac + ac0)
+    return x, 0.5 * two_ab * sin_ang / (ac * link.L_BD_m * k)
 
 
 def static_cylinder_force(wheel_load_N, link):

@@ -142,7 +142,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None) -> Frame:
     """
     lay = layout(opts)
     veh, cyl, acc, oil = params.vehicle, params.cylinder, params.accumulator, params.oil
-    cg = jnp.asarray(opts.corner_group)
+    cg = opts.corner_group
     Z, thx, thy = x[0], x[1], x[2]
     z = x[3:7]
     Zd, thxd, thyd = x[7], x[8], x[9]
@@ -155,7 +155,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None) -> Frame:
     stroke, ratio = K.stroke_and_ratio(u, params.linkage)
     stroke_rate = -ratio * ud
     area = H.piston_area(cyl)
-    p = p_node[cg]
+    p = H.group_take(p_node, cg)
     G = p * area * ratio + veh.seal_damping_Ns_per_m * ud
 
     y_road, yd_road = R.evaluate(wheel, t, veh.wheelbase_m)
@@ -166,7 +166,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None) -> Frame:
 
     open_ = H.valve_open(t, acc)
     dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil)
-    net_out = jax.ops.segment_sum(area * stroke_rate + open_ * Q, cg, num_segments=lay.n_groups)
+    net_out = H.group_sum(area * stroke_rate + open_ * Q, cg, lay.n_groups)
     dp = -oil.bulk_modulus_Pa / H.node_volumes(stroke, cyl, cg, lay.n_groups) * net_out
 
     rates = jnp.concatenate(
@@ -216,39 +216,45 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None)
     The stiff modes live here: the orifice's flow-dependent resistance, the diaphragm stops, a short
     thermal time constant, and their coupling with the node pressure through the line (dQ/dt depends on
     p_node, dp_node/dt on Q). The linearly implicit method treats this part implicitly; the mechanical part
-    (platform, wheels, cylinder strokes) explicitly. Returns (J_leaf (4,3,3), J_leaf_hub (4,3),
-    J_hub_leaf (4,3), J_hub (G,)).
+    (platform, wheels, cylinder strokes) explicitly. Returns (J_leaf, J_leaf_hub, J_hub_leaf, J_hub): nested
+    lists of the entries J_leaf[i][j], J_leaf_hub[i], J_hub_leaf[i] (each (4,) per corner) and J_hub (G,),
+    each with the batch axes of x (if any) trailing.
     """
     lay = layout(opts)
     acc, oil, cyl = params.accumulator, params.oil, params.cylinder
-    cg = jnp.asarray(opts.corner_group)
-    p = x[lay.pressure][cg]
+    cg = opts.corner_group
+    p = H.group_take(x[lay.pressure], cg)
     open_ = H.valve_open(t, acc)
-    s_p, s = 1e5, jnp.array([1e-3, 1e-3, 1.0], x.dtype)  # the scales of p and (Q, V_g, T) in state_scale
+    s_p, s = 1e5, (1e-3, 1e-3, 1.0)  # the scales of p and (Q, V_g, T) in state_scale
 
-    def local(z, p_i, q, vg, T):
-        dq, dvg, dT = H.branch_rates(p_i + s_p * z[0], q + s[0] * z[1], vg + s[1] * z[2], T + s[2] * z[3], open_, acc, oil)
-        return jnp.stack([dq, dvg, dT]) / s
+    def local(p_i, q, vg, T):
+        dq, dvg, dT = H.branch_rates(p_i, q, vg, T, open_, acc, oil)
+        return dq / s[0], dvg / s[1], dT / s[2]
 
-    jac = jax.vmap(jax.jacfwd(local), in_axes=(None, 0, 0, 0, 0))(
-        jnp.zeros(4, x.dtype), p, x[lay.flow], x[lay.gas_volume], x[lay.temperature]
-    )
+    # Every branch is elementwise in its corner (and in any batch axes), so one forward-mode pass per input,
+    # with a unit tangent on every corner at once, gives that input's column of all four 3 x 4 blocks.
+    primals = (p, x[lay.flow], x[lay.gas_volume], x[lay.temperature])
+    scales = (s_p,) + s
+    columns = []
+    for j in range(4):
+        tangents = tuple(jnp.full_like(a, scales[j]) if i == j else jnp.zeros_like(a) for i, a in enumerate(primals))
+        columns.append(jax.jvp(local, primals, tangents)[1])
+    J_leaf = [[columns[1 + j][i] for j in range(3)] for i in range(3)]  # entry (i, j): (4, ...)
+    J_leaf_hub = [columns[0][i] for i in range(3)]
     stroke, _ = K.stroke_and_ratio(x[3:7] - V.attachment_heights(x[0], x[1], x[2], params.vehicle), params.linkage)
     v_node = H.node_volumes(stroke, cyl, cg, lay.n_groups)
-    dp_dq = -oil.bulk_modulus_Pa / v_node[cg] * open_ * s[0] / s_p
-    J_hub_leaf = jnp.stack([dp_dq, jnp.zeros_like(dp_dq), jnp.zeros_like(dp_dq)], -1)
-    J_leaf = jac[:, :, 1:]
+    dp_dq = -oil.bulk_modulus_Pa / H.group_take(v_node, cg) * open_ * s[0] / s_p
+    J_hub_leaf = [dp_dq, jnp.zeros_like(dp_dq), jnp.zeros_like(dp_dq)]
     if rates is not None:
         # The orifice's resistance 2 k |Q| vanishes at Q = 0 and grows with the flow: a Jacobian taken where
         # the flow reverses sees no stiffness, and the step then overshoots into a period-2 oscillation that
         # grows. A W-method keeps its order for any approximation, so W takes the orifice at the largest
         # flow the step can reach, |Q| + dt |dQ/dt|, which errs on the damped side.
-        q = x[lay.flow]
         reach = dt * jnp.abs(rates[lay.flow])
         k_orifice = oil.density_kg_m3 / (2.0 * acc.discharge_coefficient**2 * (jnp.pi * acc.orifice_m**2 / 4.0) ** 2)
         extra = open_ * 2.0 * k_orifice * reach / H.line_inertance(acc, oil)
-        J_leaf = J_leaf.at[:, 0, 0].add(-extra)
-    return J_leaf, jac[:, :, 0], J_hub_leaf, jnp.zeros(lay.n_groups, x.dtype)
+        J_leaf[0][0] = J_leaf[0][0] - extra
+    return J_leaf, J_leaf_hub, J_hub_leaf, jnp.zeros_like(x[lay.pressure])
 
 
 @functools.partial(jax.jit, static_argnames=("opts",))

@@ -17,7 +17,8 @@ Roads and seeds
 
 Work units
     The (case, road) pairs are numbered road-major, ``item = road * n_cases + case``, and cut into chunks of
-    ``chunk_size`` items (the last one shorter). One chunk is one jitted call: ``vmap`` over its items inside
+    ``chunk_size`` items (the last one shorter). One chunk is one jitted call: ``simulate`` on its items as one
+    native batch (per-item roads and design parameters) inside
     ``jax.shard_map`` over a one-axis :class:`jax.sharding.Mesh` of all devices (``jax.devices()``), items
     split along the batch axis (the chunk is padded to a multiple of the device count; padding is computed
     and dropped). It runs unchanged on one CPU, on several GPUs, and on several hosts.
@@ -590,17 +591,17 @@ def _program(opts, road_length_m: float, ds_m: float, n_min: float, n_max: float
 
     mesh = Mesh(np.array(devices, dtype=object), (AXIS,))
 
-    def one(road_idx, case, key, gd, speed, design_of_case, params):
-        wheel = R.iso8608_road(jax.random.fold_in(key, road_idx), length_m=road_length_m, speed_mps=speed[case],
-                               ds_m=ds_m, n_min_per_m=n_min, n_max_per_m=n_max, gd_n0_m3=gd[case])
-        p = jax.tree.map(lambda a: a[design_of_case[case]], params)
-        res = simulate(p, wheel, opts)
+    def road(road_idx, case, key, gd, speed):
+        return R.iso8608_road(jax.random.fold_in(key, road_idx), length_m=road_length_m, speed_mps=speed[case],
+                              ds_m=ds_m, n_min_per_m=n_min, n_max_per_m=n_max, gd_n0_m3=gd[case])
+
+    def local(road_idx, case, key, gd, speed, design_of_case, params):  # this device's share of the chunk
+        wheels = jax.vmap(road, in_axes=(0, 0, None, None, None))(road_idx, case, key, gd, speed)
+        p = jax.tree.map(lambda a: a[design_of_case[case]], params)  # per-item design: (items,) leaves
+        res = simulate(p, wheels, opts)  # one native batch (trajectories on the trailing axis of the state)
         out = {m: res.metrics[m] for m in metrics}
         out["diverged_step"] = res.diverged_step
         return out
-
-    def local(road_idx, case, *tables):  # this device's share of the chunk
-        return jax.vmap(one, in_axes=(0, 0) + (None,) * len(tables))(road_idx, case, *tables)
 
     batch, rep = P(AXIS), P()
     # check_vma off: the model's scans start from constants (zeros) that the type check would call replicated

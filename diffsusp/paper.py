@@ -169,20 +169,18 @@ def _one_run(base, volume_m3, precharge_Pa, connected, wheel, opts):
                        accumulator__connected=connected)
     res = simulate(params, wheel, opts)
     trace = {"t_s": res.trace["t_s"], "pressure_bar": res.trace["pressure_bar"], "height_mm": res.trace["height_mm"],
-             "road_mm": res.trace["road_mm"][:, :2]}
+             "road_mm": res.trace["road_mm"][..., :2]}
     return res.metrics, trace, res.diverged_step
 
 
 @functools.partial(jax.jit, static_argnames=("opts",))
 def run_chunk(base, volume_m3, precharge_Pa, connected, wheels, road_index, opts):
-    """One compiled, vmapped batch: trajectory b runs design (volume_m3[b], precharge_Pa[b],
+    """One compiled batch: trajectory b runs design (volume_m3[b], precharge_Pa[b],
     connected[b]) (SI) on road ``road_index[b]`` of the stacked ``wheels``; ``base`` gives the rest."""
 
-    def one(v, p0, c, k):
-        wheel = jax.tree.map(lambda a: a[k], wheels)
-        return _one_run(base, v, p0, c, wheel, opts)
-
-    return jax.vmap(one)(volume_m3, precharge_Pa, connected, road_index)
+    # One native batch (simulate with a batch of wheel inputs and per-trajectory design parameters).
+    wheel = jax.tree.map(lambda a: a[road_index], wheels)
+    return _one_run(base, volume_m3, precharge_Pa, connected, wheel, opts)
 
 
 def _jobs(stage: Stage, n_roads: int):

@@ -95,21 +95,40 @@ class WheelInput:
 def evaluate(wheel: WheelInput, t, wheelbase_m):
     """(y, ydot), each (4,), in m and m/s at time t (s) for corners FL, FR, RL, RR; wheelbase_m in m.
 
-    Zero outside the grid range.  Cheap (a gather and a cubic), jit/vmap/grad-compatible.
+    Zero outside the grid range.  Cheap (a gather and a cubic), jit/vmap/grad-compatible. A batch of
+    wheel inputs (h, dh: (B, n_tracks, N); step, origin, speed: (B,)) gives (4, B) arrays: the batched
+    simulation keeps the batch on the last axis.
     """
-    lag = jnp.asarray([float(d) for d in wheel.delayed], dtype=jnp.result_type(wheel.h))
+    batch = wheel.h.shape[:-2]
+    if len(batch) > 1:
+        raise ValueError(f"wheel inputs with batch shape {batch}: at most one batch axis")
+    lag = jnp.asarray([float(d) for d in wheel.delayed], dtype=jnp.result_type(wheel.h)).reshape((4,) + (1,) * len(batch))
     u = (wheel.speed * t - lag * wheelbase_m - wheel.origin) / wheel.step
     n = wheel.h.shape[-1]
     inside = (u >= 0) & (u <= n - 1)
-    k0 = jnp.clip(jnp.floor(u), 0, n - 2)
+    # The segment is chosen a small fraction of a step ahead (floor(u + nudge)), so that knots are not where
+    # the choice flips: the integration times hit knots exactly (every 18 steps at 10 km/h, 5 cm, 1 ms), and
+    # XLA may compute u in two fused kernels with rounding that differs by an ulp (vectorised or not); a
+    # gather from one and a fraction from the other would then read the wrong segment. With the nudge,
+    # tau lies in [-nudge, 1 - nudge) and the cubic is continued by at most that much past its knot.
+    nudge = 1e-7 if jnp.result_type(u) == jnp.float64 else 4e-3
+    k0 = jnp.clip(jnp.floor(u + nudge), 0, n - 2)
     k = k0.astype(jnp.int32)
     tau = u - k0
     rows = np.array(wheel.tracks)
-    h0, h1 = wheel.h[rows, k], wheel.h[rows, k + 1]
+    if batch:
+        # One flat gather per table: entry (corner i, trajectory b) reads h[b, rows[i], k[i, b]].
+        n_tracks = wheel.h.shape[-2]
+        flat = (np.arange(batch[0]) * n_tracks)[None, :] + rows[:, None]
+        idx = flat * n + k
+        take = lambda table, j: table.reshape(-1)[idx + j]  # noqa: E731
+    else:
+        take = lambda table, j: table[rows, k + j]  # noqa: E731
+    h0, h1 = take(wheel.h, 0), take(wheel.h, 1)
     if wheel.interp == "linear":
         y, dydu = h0 + tau * (h1 - h0), h1 - h0
     else:
-        m0, m1 = wheel.dh[rows, k] * wheel.step, wheel.dh[rows, k + 1] * wheel.step
+        m0, m1 = take(wheel.dh, 0) * wheel.step, take(wheel.dh, 1) * wheel.step
         t2, t3 = tau * tau, tau * tau * tau
         y = (2 * t3 - 3 * t2 + 1) * h0 + (t3 - 2 * t2 + tau) * m0 + (3 * t2 - 2 * t3) * h1 + (t3 - t2) * m1
         dydu = 6 * (t2 - tau) * (h0 - h1) + (3 * t2 - 4 * tau + 1) * m0 + (3 * t2 - 2 * tau) * m1

@@ -76,24 +76,46 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
 
     Args:
         params: numeric parameters, SI (``diffsusp.params.default_params()`` for the default vehicle).
-        wheel: road or wheel-input history (``diffsusp.road``).
+        wheel: road or wheel-input history (``diffsusp.road``); a batch of them (arrays with a leading axis
+            of B, e.g. ``jax.vmap(iso8608_road)(keys)``) simulates B trajectories; each params leaf is then
+            shared (a scalar) or per trajectory (shape (B,)).
         opts: static structure (groups, step, method, decimation).
     Returns:
-        :class:`Result` with metrics in bar, mm, s, m/s^2 and decimated traces.
+        :class:`Result` with metrics in bar, mm, s, m/s^2 and decimated traces; for a batch every leaf has
+        a leading axis of B, as ``jax.vmap(simulate)`` over the batched leaves would give (and equal to it).
+
+    A batch runs natively rather than through vmap: the state is (n, B), every operation of a step is
+    elementwise over the trailing batch axis, which XLA's CPU backend vectorises (a vmapped step puts the
+    batch first and the 4 corners last). ``rosenbrock-dense`` (a dense Jacobian per trajectory) is vmapped.
     """
+    batched = wheel.h.ndim == 3
+    # In a batch, a params leaf is shared (a scalar) or per trajectory (shape (B,)).
+    p_axes = jax.tree.map(lambda a: 0 if jnp.ndim(a) else None, params)
+    if batched and opts.method == "rosenbrock-dense":
+        return jax.vmap(simulate, in_axes=(p_axes, 0, None))(params, wheel, opts)
+    n_batch = wheel.h.shape[0] if batched else None
+    if any(jnp.shape(a) not in ((), (n_batch,)) for a in jax.tree.leaves(params)):
+        shapes = sorted({jnp.shape(a) for a in jax.tree.leaves(params)})
+        raise ValueError(f"params leaves of shapes {shapes}: scalars, or (B,) = ({n_batch},) for a batch of B roads")
     dt = opts.dt_s
     lay = model.layout(opts)
-    ref = model.static_state(params, opts)
+    if batched:
+        ref_b = jax.vmap(lambda p: model.static_state(p, opts), in_axes=(p_axes,), out_axes=-1, axis_size=n_batch)(params)
+        ref = ref_b[:, 0]  # for the dtype only
+    else:
+        ref = ref_b = model.static_state(params, opts)
     scale = model.state_scale(lay, ref.dtype)
     static_bar = model.static_pressure(params) / BAR
     tyre_static = V.static_corner_load(params.vehicle) + params.vehicle.unsprung_mass_kg * 9.81
     sections = M.wk_sections(dt)
     hydraulics = model.hydraulic_structure(opts)
+    # Per-entry constants broadcast against the trailing batch axis of the state.
+    scale_b = scale[:, None] if batched else scale
 
     def frame_scaled(t, y, t_pulse):
-        x = ref + scale * y
+        x = ref_b + scale_b * y
         fr = model.frame(t, x, params, wheel, opts, t_pulse)
-        return fr.rates / scale, (x, fr)
+        return fr.rates / scale_b, (x, fr)
 
     def step(k, c: _Carry) -> _Carry:
         t = k.astype(ref.dtype) * dt
@@ -115,29 +137,58 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         running = M.update(
             c.running, t, fr, x[0], tyre_static, params.accumulator.volume_m3, params.impact.time_s, opts, sections
         )
-        ok = jnp.all(jnp.isfinite(y_new) & (jnp.abs(y_new) < BLOWUP))
-        fresh = (c.bad_step < 0) & ~ok
-        worst = jnp.argmax(jnp.where(jnp.isfinite(y_new), jnp.abs(y_new), jnp.inf))
+        size, worst = _largest_entry(y_new)
+        fresh = (c.bad_step < 0) & ~(size < BLOWUP)  # NaN compares False: caught too
         bad_step = jnp.where(fresh, k, c.bad_step)
         bad_entry = jnp.where(fresh, worst, c.bad_entry)
         y_next = jnp.where((bad_step < 0), y_new, c.y)
         return _Carry(y_next, running, bad_step, bad_entry)
 
-    y0 = jnp.zeros(lay.size, ref.dtype)
-    x0 = ref
-    fr0 = model.frame(jnp.asarray(0.0), x0, params, wheel, opts)
-    carry0 = _Carry(y0, M.start(static_bar, 0.0, fr0.travel / MM, opts), jnp.asarray(-1), jnp.asarray(-1))
+    def start(w, p):
+        x0 = model.static_state(p, opts)
+        fr0 = model.frame(jnp.asarray(0.0), x0, p, w, opts)
+        running = M.start(model.static_pressure(p) / BAR, 0.0, fr0.travel / MM, opts)
+        return _Carry(jnp.zeros(lay.size, ref.dtype), running, jnp.asarray(-1), jnp.asarray(-1))
 
-    def saved(c: _Carry, k):
-        t = k.astype(ref.dtype) * dt
-        x = ref + scale * c.y
-        return _sample(t, c.y, x, model.frame(t, x, params, wheel, opts), wheel, params)
+    def sample_one(t, y, w, p):
+        x = model.static_state(p, opts) + scale * y
+        return _sample(t, y, x, model.frame(t, x, p, w, opts), w, p)
+
+    if batched:
+        carry0 = jax.vmap(start, in_axes=(0, p_axes), out_axes=-1)(wheel, params)  # trailing batch axis
+
+        def saved(c: _Carry, k):
+            t = k.astype(ref.dtype) * dt
+            return jax.vmap(lambda y, w, p: sample_one(t, y, w, p), in_axes=(-1, 0, p_axes))(c.y, wheel, params)
+
+    else:
+        carry0 = start(wheel, params)
+
+        def saved(c: _Carry, k):
+            return sample_one(k.astype(ref.dtype) * dt, c.y, wheel, params)
 
     carry, trace = I.scan_steps(
         step, carry0, opts.n_steps, opts.save_every, opts.checkpoint_every, sample=saved if opts.save_every else None
     )
+    if batched:
+        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts), in_axes=(-1, 0 if jnp.ndim(static_bar) else None))(
+            carry.running, static_bar
+        )
+        trace = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), trace) if trace else {}
+        final = (ref_b + scale_b * carry.y).T
+        return Result(hard, smooth, trace, final, carry.bad_step, carry.bad_entry)
     hard, smooth = M.finish(carry.running, static_bar, opts)
     return Result(hard, smooth, trace or {}, ref + scale * carry.y, carry.bad_step, carry.bad_entry)
+
+
+def _largest_entry(y):
+    """(max_i |y_i|, argmax) over axis 0 with NaN as the largest: an unrolled elementwise pass over the
+    entries (a reduction over the leading axis of a (n, B) state is slow on CPU)."""
+    a = jnp.abs(y)
+    a = jnp.where(jnp.isnan(a), jnp.inf, a)
+    if y.ndim == 2:  # (n, B): reduce along the contiguous minor axis of the transpose
+        a = a.T
+    return jnp.max(a, axis=-1), jnp.argmax(a, axis=-1)
 
 
 def _jac_and_value(frame_scaled, t, y):

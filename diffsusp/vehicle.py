@@ -21,13 +21,18 @@ SX = (-1.0, 1.0, -1.0, 1.0)
 SY = (-1.0, -1.0, 1.0, 1.0)
 
 
-def _signs(signs, like):
-    return jnp.asarray(signs, dtype=jnp.result_type(like))
+def _signs(signs, like, per_corner=False):
+    """The four corner signs as an array of like's dtype, shaped (4, 1, ...) to broadcast against trailing
+    batch axes: like is a per-trajectory scalar (shape = batch) or, with per_corner, a (4, *batch) array."""
+    batch_ndim = jnp.ndim(like) - (1 if per_corner else 0)
+    return jnp.asarray(signs, dtype=jnp.result_type(like)).reshape((4,) + (1,) * batch_ndim)
 CORNERS = ("FL", "FR", "RL", "RR")
 
 
 def attachment_heights(Z, theta_x, theta_y, veh):
-    """Seed Eq. 22: heights of the four suspension points on the platform, m (also for velocities)."""
+    """Seed Eq. 22: heights of the four suspension points on the platform, m (also for velocities).
+
+    Z, theta_x, theta_y: scalars, or arrays of a batch shape; the result is (4, *batch)."""
     return Z + _signs(SX, Z) * (0.5 * veh.track_m) * theta_x + _signs(SY, Z) * (0.5 * veh.wheelbase_m) * theta_y
 
 
@@ -68,9 +73,13 @@ def impact_force(t, imp):
 
 
 def accelerations(G, F_tyre, F_ext, veh, imp):
-    """Seed Eqs. 23-24: (Z'', theta_x'', theta_y'', z_i'') from suspension forces G and tyre forces."""
-    Zdd = (jnp.sum(G) - F_ext) / veh.sprung_mass_kg - GRAVITY
-    thxdd = (0.5 * veh.track_m * jnp.sum(_signs(SX, G) * G) - F_ext * imp.lateral_m) / veh.roll_inertia_kgm2
-    thydd = (0.5 * veh.wheelbase_m * jnp.sum(_signs(SY, G) * G) - F_ext * imp.longitudinal_m) / veh.pitch_inertia_kgm2
+    """Seed Eqs. 23-24: (Z'', theta_x'', theta_y'', z_i'') from suspension forces G and tyre forces.
+
+    G and F_tyre: (4,) per corner, or (4, *batch) for a batch with trailing axes."""
+    Zdd = (jnp.sum(G, axis=0) - F_ext) / veh.sprung_mass_kg - GRAVITY
+    thxdd = (0.5 * veh.track_m * jnp.sum(_signs(SX, G, True) * G, axis=0) - F_ext * imp.lateral_m) / veh.roll_inertia_kgm2
+    thydd = (
+        0.5 * veh.wheelbase_m * jnp.sum(_signs(SY, G, True) * G, axis=0) - F_ext * imp.longitudinal_m
+    ) / veh.pitch_inertia_kgm2
     zdd = (F_tyre - G) / veh.unsprung_mass_kg - GRAVITY
     return Zdd, thxdd, thydd, zdd

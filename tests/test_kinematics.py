@@ -56,3 +56,16 @@ def test_mounting_offset_enters_eqs_1_3_4_alike(link):
     ref = diffsusp.replace(diffsusp.default_params(), linkage__a_rad=link.a_rad - b).linkage
     assert float(K.cylinder_length(c, shifted)) == pytest.approx(float(K.cylinder_length(c, ref)), rel=1e-14)
     assert float(K.lever_arms(c, shifted)[0]) == pytest.approx(float(K.lever_arms(c, ref)[0]), rel=1e-14)
+
+
+@pytest.mark.parametrize("b_deg", [0.0, 7.0])
+def test_stroke_and_ratio_equal_the_direct_formulas(link, b_deg):
+    """The angle-sum form of stroke_and_ratio equals Eqs. 1-5 through arcsin, cos and sin to rounding."""
+    link = diffsusp.replace(diffsusp.default_params(), linkage__b_rad=b_deg * U.DEG).linkage
+    us = jnp.linspace(-0.15, 0.15, 301)
+    c = K.arm_rotation(us, link)
+    L1, L2 = K.lever_arms(c, link)
+    x_direct = K.cylinder_length(c, link) - K.cylinder_length(jnp.zeros_like(c), link)
+    x, ratio = K.stroke_and_ratio(us, link)
+    np.testing.assert_allclose(x, x_direct, rtol=1e-11, atol=1e-15)
+    np.testing.assert_allclose(ratio, L1 / L2, rtol=1e-13)

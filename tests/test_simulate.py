@@ -45,6 +45,27 @@ def test_vmap_over_keys_equals_single_runs():
     assert len(set(bands)) == 8  # different roads, different answers
 
 
+@pytest.mark.parametrize("method", ["rk4", "rosenbrock"])
+def test_native_batch_equals_vmap(method):
+    """simulate on a batch of wheel inputs (the state batch-last, per-trajectory design parameters) equals
+    jax.vmap of single runs to 1e-12 in metrics, smooth metrics, traces, final state and divergence."""
+    opts = diffsusp.Options(duration_s=3.0, save_every=50, metrics_from_s=1.0, method=method)
+    p = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(2.0),
+                         accumulator__volume_m3=jnp.array([0.4e-3, 0.75e-3, 1.5e-3]),
+                         accumulator__precharge_Pa=jnp.array([2e6, 3e6, 8e6]))
+    wheels = jax.vmap(lambda k: _road(k, 3.0, "C"))(jax.random.split(jax.random.PRNGKey(3), 3))
+    axes = jax.tree.map(lambda a: 0 if jnp.ndim(a) else None, p)
+    ref = jax.vmap(diffsusp.simulate, in_axes=(axes, 0, None))(p, wheels, opts)
+    got = diffsusp.simulate(p, wheels, opts)
+    for a, b in zip(jax.tree.leaves((ref.metrics, ref.smooth, ref.trace, ref.final_state, ref.diverged_step)),
+                    jax.tree.leaves((got.metrics, got.smooth, got.trace, got.final_state, got.diverged_step))):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * (1.0 + float(np.max(np.abs(a)))))
+    assert len({float(b) for b in got.metrics["pressure_band_bar"][:, 0]}) == 3
+    with pytest.raises(ValueError, match="params leaves"):
+        diffsusp.simulate(diffsusp.replace(p, accumulator__volume_m3=jnp.ones(2) * 1e-3), wheels, opts)
+
+
 def test_vmap_over_a_parameter():
     """vmap over a numeric parameter (volume) equals the loop; connected on/off is vmappable too."""
     opts = diffsusp.Options(duration_s=2.0, save_every=0, metrics_from_s=0.5, method="rk4")
