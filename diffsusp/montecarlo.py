@@ -159,7 +159,7 @@ _CRITERION = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=|>|<)\s*([-+]?[0-
 # key -> (default or None for "from the config", allowed in words, description)
 KEYS = {
     "n_roads": (100, "an integer >= 1", "random roads per case"),
-    "chunk_size": (64, "an integer >= 1", "simulations per chunk (one vmapped, sharded call; one chunk file)"),
+    "chunk_size": (64, "an integer >= 1", "simulations per chunk (one sharded call; one chunk file)"),
     "seed": (None, "an integer in [0, 2^32)", "base seed: road r of every case uses fold_in(PRNGKey(seed), r); "
              "default road.seed"),
     "classes": (None, "a non-empty list of ISO 8608 classes A..H, each once", "road classes; default [road.class]"),

@@ -17,13 +17,12 @@ orifice: those roads are recomputed with ROS34PW2 (``montecarlo.fallback_method`
 roads are not dropped from the statistics; stats.json counts them (n_fallback).
 
 ``--benchmark 8,32,128`` measures roads per second at each batch size and stops; the progress bar prints
-the rate and the time left during a run. On the shared 2-core development CPU the measured rate was at best
-4.8 roads/s (batch 128), so the full study, 27 000 roads of 20 s, takes about 1.5 hours, not 15 minutes;
-``--roads 100`` (10 minutes there) is what fits. The default stays the study's 1000 roads per case: run it
-in pieces with --max-chunks / --resume, or on a GPU machine (docs/montecarlo.md has the numbers).
+the rate and the time left during a run. On an idle 2-core CPU the full study, 27 000 roads of 20 s, ran in
+13.5 minutes (33.8 roads/s, chunks of 512 over two CPU devices; docs/montecarlo.md). Unless XLA_FLAGS
+already fixes it, this script asks XLA for one CPU device per core before JAX starts.
 
     python studies/monte_carlo_roads.py [--roads 1000] [--out results/monte_carlo_roads] [--resume]
-        [--max-chunks N] [--chunk-size 128] [--sized-volume-L 1.5] [--sized-precharge-bar 30]
+        [--max-chunks N] [--chunk-size 512] [--sized-volume-L 1.5] [--sized-precharge-bar 30]
         [--sized-orifice-mm 4] [--method rk4|rosenbrock] [--benchmark 8,32,128]
 """
 
@@ -33,8 +32,12 @@ import os
 import sys
 import time
 
-from diffsusp import montecarlo as MC
-from diffsusp.errors import ConfigError
+if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):  # before JAX starts
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
+
+from diffsusp import montecarlo as MC  # noqa: E402
+from diffsusp.errors import ConfigError  # noqa: E402
 
 SPEEDS_KMH = (5.0, 10.0, 15.0)
 CLASSES = ("A", "B", "C")
@@ -74,8 +77,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="results/monte_carlo_roads", help="output folder")
     ap.add_argument("--roads", type=int, default=1000, help="roads per case (default 1000)")
-    ap.add_argument("--chunk-size", type=int, default=128,
-                    help="simulations per chunk (default 128, the fastest batch measured on a 2-core CPU)")
+    ap.add_argument("--chunk-size", type=int, default=512,
+                    help="simulations per chunk (default 512: 256 per device on a 2-core CPU)")
     ap.add_argument("--seed", type=int, default=0, help="base seed of the roads (default 0)")
     ap.add_argument("--duration-s", dest="duration_s", type=float, default=20.0, help="simulated time per road, s")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out")
