@@ -276,7 +276,9 @@ def forward_program(duration_s, method, n_devices, dtype=None):
 
     batch, rep = _mesh(n_devices)
     spec_b, spec_r = batch.spec, rep.spec
-    fn = jax.shard_map(local, mesh=batch.mesh, in_specs=(spec_b, spec_r), out_specs=(spec_b, spec_b))
+    # check_vma off, as in diffsusp.montecarlo: the scans start from constants that the type check would call
+    # replicated while their updates vary along the batch axis; nothing is communicated.
+    fn = jax.shard_map(local, mesh=batch.mesh, in_specs=(spec_b, spec_r), out_specs=(spec_b, spec_b), check_vma=False)
     return jax.jit(fn, in_shardings=(batch, rep), out_shardings=(batch, batch)), batch, rep
 
 

@@ -149,3 +149,21 @@ def test_quick_benchmark_runs_end_to_end_on_two_devices(tmp_path):
     for t in doc["targets"]:
         assert t["target"] in proc.stdout
     assert diffsusp.__version__ == doc["machine"]["diffsusp"]
+
+
+def test_forward_program_on_two_devices_equals_one():
+    """The sharded forward program (a native batch per device under shard_map) on two fake CPU devices gives
+    the bands of one device to 1e-12 (a subprocess: the device count is fixed when JAX starts)."""
+    code = (
+        "import numpy as np, jax; from diffsusp import bench as B\n"
+        "keys = B.road_keys(4); p = B.scenario_params(1.0); out = []\n"
+        "for n in (1, 2):\n"
+        "    fn, bsh, rep = B.forward_program(1.0, 'rk4', n)\n"
+        "    bands, div = fn(jax.device_put(keys, bsh), jax.device_put(p, rep))\n"
+        "    out.append(np.asarray(bands)); assert (np.asarray(div) < 0).all()\n"
+        "np.testing.assert_allclose(out[1], out[0], rtol=1e-12); print('ok', out[0][:, 0])\n"
+    )
+    env = bench.env_with_devices(2, dict(os.environ))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.startswith("ok")
