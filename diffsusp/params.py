@@ -153,6 +153,9 @@ class Options:
         recomputes inside it); 0 picks about sqrt(n_steps); -1 turns checkpointing off (memory O(n_steps)).
     metrics_from_s: start of the window of the pressure band and height change (seed: "after 5 s").
     smooth_bar / smooth_mm: temperatures of the soft max/min of the smooth metrics.
+    batch_block: trajectories per native block of a batched ``simulate``: a larger batch runs as a sequence
+        of equal blocks of at most this many (the step's working set then stays in the core's cache; see
+        docs/performance.md); 0 runs the whole batch as one block. Results do not depend on it.
     """
 
     groups: Tuple[Tuple[int, ...], ...] = THREE_POINT
@@ -164,6 +167,7 @@ class Options:
     metrics_from_s: float = 5.0
     smooth_bar: float = 0.05
     smooth_mm: float = 0.05
+    batch_block: int = 128
 
     @property
     def n_steps(self) -> int:
@@ -184,3 +188,5 @@ class Options:
             raise ValueError(f"groups must partition the corners 0..3, got {self.groups}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.batch_block < 0:
+            raise ValueError(f"batch_block must be >= 0 (0: one block), got {self.batch_block}")

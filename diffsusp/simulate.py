@@ -97,6 +97,8 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     if any(jnp.shape(a) not in ((), (n_batch,)) for a in jax.tree.leaves(params)):
         shapes = sorted({jnp.shape(a) for a in jax.tree.leaves(params)})
         raise ValueError(f"params leaves of shapes {shapes}: scalars, or (B,) = ({n_batch},) for a batch of B roads")
+    if batched and 0 < opts.batch_block < n_batch:
+        return _in_blocks(params, wheel, opts, n_batch)
     dt = opts.dt_s
     lay = model.layout(opts)
     if batched:
@@ -179,6 +181,32 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         return Result(hard, smooth, trace, final, carry.bad_step, carry.bad_entry)
     hard, smooth = M.finish(carry.running, static_bar, opts)
     return Result(hard, smooth, trace or {}, ref + scale * carry.y, carry.bad_step, carry.bad_entry)
+
+
+def _in_blocks(params: Params, wheel, opts: Options, n_batch: int) -> Result:
+    """A batch of B trajectories as ceil(B / batch_block) equal native blocks, one after the other
+    (``lax.map``): each block's step works on (n, b) arrays that stay in the core's cache, where one
+    (n, B) batch of a thousand trajectories spills (docs/performance.md). The batch is padded with copies
+    of its last trajectory to a whole number of blocks and the padding dropped from the results."""
+    n_blocks = -(-n_batch // opts.batch_block)
+    size = -(-n_batch // n_blocks)  # equal blocks, at most n_blocks - 1 padded trajectories
+    pad = n_blocks * size - n_batch
+
+    def split(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+        return a.reshape((n_blocks, size) + a.shape[1:])
+
+    per_traj = jax.tree.map(lambda a: jnp.ndim(a) > 0, params)
+    blocked_params = jax.tree.map(lambda a, b: split(a) if b else None, params, per_traj)
+    blocks = (jax.tree.map(split, wheel), blocked_params)
+
+    def one(block):
+        w, bp = block
+        p = jax.tree.map(lambda a, b, pb: pb if b else a, params, per_traj, bp)
+        return simulate(p, w, opts)
+
+    out = jax.lax.map(one, blocks)
+    return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n_batch], out)
 
 
 def _largest_entry(y):

@@ -6,9 +6,9 @@ roads (default 1000, the study's target). It is an ordinary ``diffsusp montecarl
 roads sharded over all devices, each chunk saved atomically, so ``--resume`` continues a killed or
 ``--max-chunks``-limited run and loses nothing; the statistics, figures and per-road tables land in --out.
 
-The "sized" design is a placeholder: the accumulator sizing study is not finished, so its volume,
-precharge and orifice are parameters (default 1.5 L at 30 bar, 4 mm orifice: NOT a sizing result). Pass the
-sized values with --sized-volume-L / --sized-precharge-bar / --sized-orifice-mm when they exist.
+The "sized" design defaults to the answer of the sizing study (``studies/size_accumulator.py``, docs/design.md:
+4 L at 178.9 bar with the 4 mm orifice, from 64 class B roads at 10 km/h); another design is given with
+--sized-volume-L / --sized-precharge-bar / --sized-orifice-mm.
 
 Cost. The default method is RK4 at 1 ms (0.04% from a Radau reference on the pressure band with the 4 mm
 orifice; it diverges below about 3 mm, so a smaller sized orifice switches to the default ROS34PW2, several
@@ -22,7 +22,7 @@ the rate and the time left during a run. On an idle 2-core CPU the full study, 2
 already fixes it, this script asks XLA for one CPU device per core before JAX starts.
 
     python studies/monte_carlo_roads.py [--roads 1000] [--out results/monte_carlo_roads] [--resume]
-        [--max-chunks N] [--chunk-size 512] [--sized-volume-L 1.5] [--sized-precharge-bar 30]
+        [--max-chunks N] [--chunk-size 512] [--sized-volume-L 4] [--sized-precharge-bar 178.9]
         [--sized-orifice-mm 4] [--method rk4|rosenbrock] [--benchmark 8,32,128]
 """
 
@@ -41,15 +41,14 @@ from diffsusp.errors import ConfigError  # noqa: E402
 
 SPEEDS_KMH = (5.0, 10.0, 15.0)
 CLASSES = ("A", "B", "C")
-PLACEHOLDER = {"volume_L": 1.5, "precharge_bar": 30.0, "orifice_mm": 4.0}
+# The answer of studies/size_accumulator.py (docs/design.md).
+SIZED = {"volume_L": 4.0, "precharge_bar": 178.9, "orifice_mm": 4.0}
 RK4_MIN_ORIFICE_MM = 3.0  # below it RK4 at 1 ms diverges (docs/model.md)
 
 
 def overrides(args) -> list:
     """The study as ``section.key=value`` overrides of the default vehicle."""
-    placeholder = (args.sized_volume_L, args.sized_precharge_bar, args.sized_orifice_mm) == tuple(PLACEHOLDER.values())
-    sized = (f"sized {args.sized_volume_L:g} L / {args.sized_precharge_bar:g} bar"
-             + (" (placeholder)" if placeholder else ""))
+    sized = f"sized {args.sized_volume_L:g} L / {args.sized_precharge_bar:g} bar"
     designs = [
         '{name = "accumulator off", "accumulator.connected" = false}',
         '{name = "0.75 L / 30 bar", "accumulator.volume_L" = 0.75, "accumulator.precharge_bar" = 30.0}',
@@ -86,13 +85,13 @@ def main(argv=None) -> int:
     ap.add_argument("--method", choices=("rk4", "rosenbrock"), default=None,
                     help="integrator (default rk4, or rosenbrock if the sized orifice is below "
                          f"{RK4_MIN_ORIFICE_MM:g} mm)")
-    ap.add_argument("--sized-volume-L", dest="sized_volume_L", type=float, default=PLACEHOLDER["volume_L"],
-                    help=f"volume of the sized design, L (placeholder default {PLACEHOLDER['volume_L']:g})")
+    ap.add_argument("--sized-volume-L", dest="sized_volume_L", type=float, default=SIZED["volume_L"],
+                    help=f"volume of the sized design, L (default {SIZED['volume_L']:g}, the sizing study's answer)")
     ap.add_argument("--sized-precharge-bar", dest="sized_precharge_bar", type=float,
-                    default=PLACEHOLDER["precharge_bar"],
-                    help=f"precharge of the sized design, bar (placeholder default {PLACEHOLDER['precharge_bar']:g})")
-    ap.add_argument("--sized-orifice-mm", dest="sized_orifice_mm", type=float, default=PLACEHOLDER["orifice_mm"],
-                    help=f"orifice of the sized design, mm (placeholder default {PLACEHOLDER['orifice_mm']:g})")
+                    default=SIZED["precharge_bar"],
+                    help=f"precharge of the sized design, bar (default {SIZED['precharge_bar']:g}, the sizing study's answer)")
+    ap.add_argument("--sized-orifice-mm", dest="sized_orifice_mm", type=float, default=SIZED["orifice_mm"],
+                    help=f"orifice of the sized design, mm (default {SIZED['orifice_mm']:g}, the sizing study's answer)")
     ap.add_argument("--benchmark", metavar="SIZES", default=None,
                     help="comma-separated batch sizes: measure roads per second at each, write benchmark.json, stop")
     args = ap.parse_args(argv)

@@ -1,5 +1,7 @@
 """simulate(): static equilibrium, jit/vmap/grad, divergence handling."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,6 +66,32 @@ def test_native_batch_equals_vmap(method):
     assert len({float(b) for b in got.metrics["pressure_band_bar"][:, 0]}) == 3
     with pytest.raises(ValueError, match="params leaves"):
         diffsusp.simulate(diffsusp.replace(p, accumulator__volume_m3=jnp.ones(2) * 1e-3), wheels, opts)
+
+
+def test_batch_in_blocks_equals_one_block():
+    """A batch run as equal blocks (5 roads in blocks of at most 2: sizes 2, 2, 1 + 1 padded) gives the
+    one-block results to 1e-13, with per-trajectory parameters, and its gradient through the blocks equals
+    the one-block gradient."""
+    opts = diffsusp.Options(duration_s=1.5, save_every=50, metrics_from_s=0.5, method="rk4", batch_block=0)
+    p = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(1.0),
+                         accumulator__volume_m3=jnp.linspace(0.5e-3, 1.5e-3, 5))
+    wheels = jax.vmap(lambda k: _road(k, 1.5, "C"))(jax.random.split(jax.random.PRNGKey(5), 5))
+    blocked = dataclasses.replace(opts, batch_block=2)
+    ref, got = diffsusp.simulate(p, wheels, opts), diffsusp.simulate(p, wheels, blocked)
+    for a, b in zip(jax.tree.leaves((ref.metrics, ref.smooth, ref.trace, ref.final_state, ref.diverged_step)),
+                    jax.tree.leaves((got.metrics, got.smooth, got.trace, got.final_state, got.diverged_step))):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(b, a, rtol=1e-13, atol=1e-13 * (1.0 + float(np.max(np.abs(a)))))
+    assert len({float(b) for b in got.metrics["pressure_band_bar"][:, 0]}) == 5
+
+    def loss(v0, o):
+        pp = diffsusp.replace(p, accumulator__volume_m3=p.accumulator.volume_m3 * v0)
+        return jnp.mean(diffsusp.simulate(pp, wheels, o).smooth["pressure_band_bar"])
+
+    g_ref, g_got = jax.grad(loss)(1.0, opts), jax.grad(loss)(1.0, blocked)
+    np.testing.assert_allclose(g_got, g_ref, rtol=1e-12)
+    with pytest.raises(ValueError, match="batch_block"):
+        diffsusp.Options(batch_block=-1)
 
 
 def test_vmap_over_a_parameter():
