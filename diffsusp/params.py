@@ -154,8 +154,8 @@ class Options:
     metrics_from_s: start of the window of the pressure band and height change (seed: "after 5 s").
     smooth_bar / smooth_mm: temperatures of the soft max/min of the smooth metrics.
     batch_block: trajectories per native block of a batched ``simulate``: a larger batch runs as a sequence
-        of equal blocks of at most this many (the step's working set then stays in the core's cache; see
-        docs/performance.md); 0 runs the whole batch as one block. Results do not depend on it.
+        of equal blocks of at most this many (on CPU the cost per trajectory grows above about 128-256 per
+        device, see docs/performance.md); 0 runs the whole batch as one block. Results do not depend on it.
     """
 
     groups: Tuple[Tuple[int, ...], ...] = THREE_POINT
@@ -188,5 +188,5 @@ class Options:
             raise ValueError(f"groups must partition the corners 0..3, got {self.groups}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
-        if self.batch_block < 0:
+        if not isinstance(self.batch_block, int) or self.batch_block < 0:
             raise ValueError(f"batch_block must be >= 0 (0: one block), got {self.batch_block}")

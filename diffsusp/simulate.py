@@ -98,7 +98,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         shapes = sorted({jnp.shape(a) for a in jax.tree.leaves(params)})
         raise ValueError(f"params leaves of shapes {shapes}: scalars, or (B,) = ({n_batch},) for a batch of B roads")
     if batched and 0 < opts.batch_block < n_batch:
-        return _in_blocks(params, wheel, opts, n_batch)
+        return _in_blocks(params, p_axes, wheel, opts, n_batch)
     dt = opts.dt_s
     lay = model.layout(opts)
     if batched:
@@ -183,11 +183,10 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     return Result(hard, smooth, trace or {}, ref + scale * carry.y, carry.bad_step, carry.bad_entry)
 
 
-def _in_blocks(params: Params, wheel, opts: Options, n_batch: int) -> Result:
+def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int) -> Result:
     """A batch of B trajectories as ceil(B / batch_block) equal native blocks, one after the other
-    (``lax.map``): each block's step works on (n, b) arrays that stay in the core's cache, where one
-    (n, B) batch of a thousand trajectories spills (docs/performance.md). The batch is padded with copies
-    of its last trajectory to a whole number of blocks and the padding dropped from the results."""
+    (``lax.map``), padded with copies of the last trajectory to a whole number of blocks; the padding is
+    dropped from the results. ``p_axes``: 0 for the per-trajectory params leaves, None for shared ones."""
     n_blocks = -(-n_batch // opts.batch_block)
     size = -(-n_batch // n_blocks)  # equal blocks, at most n_blocks - 1 padded trajectories
     pad = n_blocks * size - n_batch
@@ -196,27 +195,25 @@ def _in_blocks(params: Params, wheel, opts: Options, n_batch: int) -> Result:
         a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
         return a.reshape((n_blocks, size) + a.shape[1:])
 
-    per_traj = jax.tree.map(lambda a: jnp.ndim(a) > 0, params)
-    blocked_params = jax.tree.map(lambda a, b: split(a) if b else None, params, per_traj)
-    blocks = (jax.tree.map(split, wheel), blocked_params)
+    # lax.map maps every leaf it is given: shared leaves stay outside, as None in the mapped tree.
+    def over_axes(f, *trees):
+        return jax.tree.map(f, p_axes, *trees, is_leaf=lambda x: x is None)
+
+    mapped = over_axes(lambda ax, a: None if ax is None else split(a), params)
 
     def one(block):
         w, bp = block
-        p = jax.tree.map(lambda a, b, pb: pb if b else a, params, per_traj, bp)
-        return simulate(p, w, opts)
+        return simulate(over_axes(lambda ax, a, b: a if ax is None else b, params, bp), w, opts)
 
-    out = jax.lax.map(one, blocks)
+    out = jax.lax.map(one, (jax.tree.map(split, wheel), mapped))
     return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n_batch], out)
 
 
 def _largest_entry(y):
-    """(max_i |y_i|, argmax) over axis 0 with NaN as the largest: an unrolled elementwise pass over the
-    entries (a reduction over the leading axis of a (n, B) state is slow on CPU)."""
+    """(max_i |y_i|, argmax) over the state axis 0 with NaN as the largest (works for (n,) and (n, B))."""
     a = jnp.abs(y)
     a = jnp.where(jnp.isnan(a), jnp.inf, a)
-    if y.ndim == 2:  # (n, B): reduce along the contiguous minor axis of the transpose
-        a = a.T
-    return jnp.max(a, axis=-1), jnp.argmax(a, axis=-1)
+    return jnp.max(a, axis=0), jnp.argmax(a, axis=0)
 
 
 def _jac_and_value(frame_scaled, t, y):

@@ -90,8 +90,9 @@ def test_batch_in_blocks_equals_one_block():
 
     g_ref, g_got = jax.grad(loss)(1.0, opts), jax.grad(loss)(1.0, blocked)
     np.testing.assert_allclose(g_got, g_ref, rtol=1e-12)
-    with pytest.raises(ValueError, match="batch_block"):
-        diffsusp.Options(batch_block=-1)
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="batch_block"):
+            diffsusp.Options(batch_block=bad)
 
 
 def test_vmap_over_a_parameter():
