@@ -17,11 +17,14 @@ lowering, then XLA compilation). Sections (``docs/performance.md`` says what eac
 4. ``diffrax``: the same JAX right-hand side (``model.scaled_rhs``) through ``diffrax.diffeqsolve``, Tsit5
    with a PID controller at rtol = atol = 1e-6 (restarting at the impact's edges) and Tsit5 at a constant
    1 ms step, vmapped over the batch, saving the corner pressures every 1 ms.
-5. ``gradient``: ``value_and_grad`` of the mean smooth pressure band over a batch w.r.t. accumulator
-   volume and precharge, checkpointed (default) and not (``checkpoint_every=-1``), each in a fresh process
-   so that its peak RSS is its own: time against the forward pass of the same objective, memory from the
-   compiled executable's memory analysis and from ``resource.getrusage``; and the compiled memory against
-   the number of steps (durations of the scaling section).
+5. ``gradient``: value and gradient of the mean smooth pressure band over a batch w.r.t. accumulator
+   volume and precharge (:data:`GRADIENT_MODES`): reverse mode (``jax.value_and_grad``) checkpointed
+   (default) and not (``checkpoint_every=-1``), forward mode (both parameters as tangents of one pass) with
+   the W-matrix held constant (``Options.sensitivity = "w-method"``) and exact; each in a fresh process so
+   that its peak RSS is its own: time against the forward pass of the same objective (called alternately),
+   derivatives against the exact reverse-mode ones, memory from the compiled executable's memory analysis
+   and from ``resource.getrusage``; and the compiled memory against the number of steps (durations of the
+   scaling section).
 6. ``scaling``: wall time against duration (fixed batch) and against batch (forward rows), log-log
    exponents.
 7. ``roads``: road generation alone, ``vmap`` of ``road.iso8608_tracks`` over keys.
@@ -333,8 +336,9 @@ def road_program(duration_s, n_devices):
     return jax.jit(jax.vmap(one), in_shardings=(batch,), out_shardings=(batch, batch)), batch
 
 
-def objective(duration_s, checkpoint):
-    """J(volume_m3, precharge_Pa, keys): mean over the batch (and corners) of the smooth pressure band, bar."""
+def objective(duration_s, checkpoint, sensitivity="exact"):
+    """J(volume_m3, precharge_Pa, keys): mean over the batch (and corners) of the smooth pressure band, bar,
+    the batch of roads simulated as one native batch."""
     import jax
     import jax.numpy as jnp
 
@@ -342,15 +346,46 @@ def objective(duration_s, checkpoint):
 
     from .simulate import simulate
 
-    opts = scenario_options(duration_s, checkpoint_every=0 if checkpoint else -1)
+    opts = scenario_options(duration_s, checkpoint_every=0 if checkpoint else -1, sensitivity=sensitivity)
     base = scenario_params(duration_s)
 
     def J(volume_m3, precharge_Pa, keys):
         p = diffsusp.replace(base, accumulator__volume_m3=volume_m3, accumulator__precharge_Pa=precharge_Pa)
-        bands = jax.vmap(lambda k: simulate(p, make_road(k, duration_s), opts).smooth["pressure_band_bar"])(keys)
-        return jnp.mean(bands)
+        wheels = jax.vmap(lambda k: make_road(k, duration_s))(keys)
+        return jnp.mean(simulate(p, wheels, opts).smooth["pressure_band_bar"])
 
     return J, opts
+
+
+# The gradient configurations of the gradient section: (label, mode, checkpointed, sensitivity).
+GRADIENT_MODES = (
+    ("reverse, checkpointed", "reverse", True, "exact"),
+    ("reverse, not checkpointed", "reverse", False, "exact"),
+    ("forward, W held", "forward", True, "w-method"),
+    ("forward, exact", "forward", True, "exact"),
+)
+
+
+def value_and_gradient(J, mode):
+    """``(volume, precharge, keys) -> (J, (dJ/dvolume, dJ/dprecharge))``: ``jax.value_and_grad`` (reverse
+    mode) or, for ``mode == "forward"``, one forward-mode pass with both parameters as tangents
+    (``jax.jacfwd`` on unit-scaled inputs: L and bar), whose memory does not grow with the duration."""
+    import jax
+    import jax.numpy as jnp
+
+    if mode == "reverse":
+        return jax.value_and_grad(J, argnums=(0, 1))
+    scale = (1.0e-3, BAR)
+
+    def both(volume_m3, precharge_Pa, keys):
+        def scaled(z):
+            value = J(z[0] * scale[0], z[1] * scale[1], keys)
+            return value, value
+
+        jac, value = jax.jacfwd(scaled, has_aux=True)(jnp.stack([volume_m3 / scale[0], precharge_Pa / scale[1]]))
+        return value, (jac[0] / scale[0], jac[1] / scale[1])
+
+    return both
 
 
 # ------------------------------------------------------------------------------------------------ the run
@@ -569,21 +604,21 @@ def section_diffrax(run: Run):
     run.section("diffrax", {"rows": rows, "diffsusp_same_batch": ds})
 
 
-def _compile_gradient(duration_s, batch, checkpoint, seed):
-    """(compiled value_and_grad, its args, timing and memory dict) of the sizing objective."""
+def _compile_gradient(duration_s, batch, mode, checkpoint, sensitivity, seed):
+    """(compiled value and gradient, its args, timing and memory dict, the objective) of the sizing objective."""
     import jax
     import jax.numpy as jnp
 
-    J, opts = objective(duration_s, checkpoint)
+    J, opts = objective(duration_s, checkpoint, sensitivity)
     args = (jnp.asarray(0.75e-3), jnp.asarray(30.0 * BAR), road_keys(batch, seed))
     t0 = time.perf_counter()
-    lowered = jax.jit(jax.value_and_grad(J, argnums=(0, 1))).lower(*args)
+    lowered = jax.jit(value_and_gradient(J, mode)).lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
-    info = {"duration_s": duration_s, "batch": batch, "checkpoint": checkpoint, "n_steps": opts.n_steps,
-            "grad_trace_lower_s": t1 - t0, "grad_compile_s": t2 - t1, "grad_compile_total_s": t2 - t0,
-            "grad_memory": memory_stats(compiled)}
+    info = {"duration_s": duration_s, "batch": batch, "mode": mode, "checkpoint": checkpoint,
+            "sensitivity": sensitivity, "n_steps": opts.n_steps, "grad_trace_lower_s": t1 - t0,
+            "grad_compile_s": t2 - t1, "grad_compile_total_s": t2 - t0, "grad_memory": memory_stats(compiled)}
     return compiled, args, info, J
 
 
@@ -596,14 +631,29 @@ def _median_calls(fn, args, repeats):
     return statistics.median(walls), walls
 
 
+def _interleaved_calls(fn_a, fn_b, args, repeats):
+    """Median wall times of fn_a and fn_b called alternately (a, b, a, b, ...) and the median of the
+    ratios a / b of each adjacent pair: a drift of the machine's speed over the run cancels in the ratio."""
+    a, b = [], []
+    for _ in range(repeats):
+        for fn, walls in ((fn_a, a), (fn_b, b)):
+            t = time.perf_counter()
+            _block(fn(*args))
+            walls.append(time.perf_counter() - t)
+    return statistics.median(a), a, statistics.median(b), b, statistics.median(x / y for x, y in zip(a, b))
+
+
 def _gradient_worker(spec):
-    """In a fresh process (so that the peak RSS is this configuration's own): compile and time
-    value_and_grad and the forward pass of the objective at spec['duration_s'], then compile (only, for the
-    memory analysis) the gradient at each of spec['memory_durations_s']. Returns {"timed": .., "memory": [..]}."""
+    """In a fresh process (so that the peak RSS is this configuration's own): compile and time the value
+    and gradient (spec['mode'], 'reverse' or 'forward') and the forward pass of the objective at
+    spec['duration_s'], called alternately, then compile (only, for the memory analysis) the gradient at each
+    of spec['memory_durations_s']. Returns {"timed": .., "memory": [..]}."""
     import jax
 
-    D, b, ckpt, seed = spec["duration_s"], spec["batch"], spec["checkpoint"], spec["seed"]
-    compiled, args, out, J = _compile_gradient(D, b, ckpt, seed)
+    D, b, seed = spec["duration_s"], spec["batch"], spec["seed"]
+    how = (spec["mode"], spec["checkpoint"], spec["sensitivity"])
+    compiled, args, out, J = _compile_gradient(D, b, *how, seed)
+    out["label"] = spec["label"]
     need = (out["grad_memory"] or {}).get("peak_bytes", 0)
     avail = available_memory_bytes()
     if avail is not None and need > 0.5 * avail:
@@ -612,27 +662,25 @@ def _gradient_worker(spec):
         t = time.perf_counter()
         value, grads = _block(compiled(*args))
         out["grad_warmup_s"] = time.perf_counter() - t
-        out["grad_wall_s"], out["grad_walls_s"] = _median_calls(compiled, args, spec["repeats"])
-        out["rss_peak_bytes"] = peak_rss_bytes()
-        out.update(value_bar=float(value), dJ_dvolume_bar_per_L=float(grads[0]) * 1e-3,
-                   dJ_dprecharge_bar_per_bar=float(grads[1]) * BAR)
         t = time.perf_counter()
         fc = jax.jit(J).lower(*args).compile()
         out["forward_compile_total_s"] = time.perf_counter() - t
         out["forward_memory"] = memory_stats(fc)
         _block(fc(*args))
-        out["forward_wall_s"], out["forward_walls_s"] = _median_calls(fc, args, spec["repeats"])
-        out["grad_over_forward"] = out["grad_wall_s"] / out["forward_wall_s"]
+        (out["grad_wall_s"], out["grad_walls_s"], out["forward_wall_s"], out["forward_walls_s"],
+         out["grad_over_forward"]) = _interleaved_calls(compiled, fc, args, spec["repeats"])
+        out["rss_peak_bytes"] = peak_rss_bytes()
+        out.update(value_bar=float(value), dJ_dvolume_bar_per_L=float(grads[0]) * 1e-3,
+                   dJ_dprecharge_bar_per_bar=float(grads[1]) * BAR)
     del compiled
     memory = []
     for d in spec["memory_durations_s"]:
+        keep = ("duration_s", "n_steps", "mode", "checkpoint", "sensitivity", "grad_compile_total_s", "grad_memory")
         if d == D:
-            memory.append({k: out[k] for k in ("duration_s", "n_steps", "checkpoint", "grad_compile_total_s",
-                                               "grad_memory")})
+            memory.append({k: out[k] for k in keep} | {"label": spec["label"]})
             continue
-        _, _, info, _ = _compile_gradient(d, b, ckpt, seed)
-        memory.append({k: info[k] for k in ("duration_s", "n_steps", "checkpoint", "grad_compile_total_s",
-                                            "grad_memory")})
+        _, _, info, _ = _compile_gradient(d, b, *how, seed)
+        memory.append({k: info[k] for k in keep} | {"label": spec["label"]})
     return {"timed": out, "memory": memory}
 
 
@@ -646,44 +694,73 @@ def run_worker(spec, log):
             return json.loads(line[len(_RESULT_TAG):])
     tail = " | ".join(proc.stderr.strip().splitlines()[-5:])
     log(f"      worker failed (exit {proc.returncode}): {tail}")
-    return {"timed": {"error": f"exit {proc.returncode}: {tail}", "checkpoint": spec["checkpoint"],
+    return {"timed": {"error": f"exit {proc.returncode}: {tail}", "label": spec["label"], "mode": spec["mode"],
+                      "sensitivity": spec["sensitivity"], "checkpoint": spec["checkpoint"],
                       "batch": spec["batch"], "duration_s": spec["duration_s"]}, "memory": []}
+
+
+def _gradient_differences(rows):
+    """Add to each executed row the largest relative difference of its two derivatives from those of the
+    exact reverse-mode row (the exact derivative of the computed solution)."""
+    exact = next((r for r in rows if r.get("mode") == "reverse" and r.get("sensitivity") == "exact"
+                  and "grad_wall_s" in r), None)
+    for r in rows:
+        if exact is None or "grad_wall_s" not in r:
+            continue
+        keys = ("dJ_dvolume_bar_per_L", "dJ_dprecharge_bar_per_bar")
+        r["grad_rel_diff"] = max(abs(r[k] - exact[k]) / max(abs(exact[k]), 1e-300) for k in keys)
 
 
 def section_gradient(run: Run):
     s = run.s
     rows, scaling = [], []
     durations = sorted(set(s.scaling_durations_s) | {s.duration_s})
-    for checkpoint in (True, False):
-        spec = {"duration_s": s.duration_s, "batch": s.gradient_batch, "checkpoint": checkpoint, "repeats": s.repeats,
-                "seed": s.seed, "memory_durations_s": durations}
-        run.log(f"      gradient, batch {s.gradient_batch}, {s.duration_s:g} s, checkpointing "
-                f"{'on' if checkpoint else 'off'} (fresh process; then compile only at "
-                f"{', '.join(format(d, 'g') for d in durations)} s for the memory analysis) ...")
+    for label, mode, checkpoint, sensitivity in GRADIENT_MODES:
+        # the memory scaling of every mode but the exact forward one (its memory is the held-W one's)
+        mem_d = durations if (mode, sensitivity) != ("forward", "exact") else [s.duration_s]
+        spec = {"label": label, "mode": mode, "checkpoint": checkpoint, "sensitivity": sensitivity,
+                "duration_s": s.duration_s, "batch": s.gradient_batch, "repeats": s.repeats, "seed": s.seed,
+                "memory_durations_s": mem_d}
+        run.log(f"      gradient {label}, batch {s.gradient_batch}, {s.duration_s:g} s (fresh process; then compile "
+                f"only at {', '.join(format(d, 'g') for d in mem_d)} s for the memory analysis) ...")
         res = run_worker(spec, run.log)
         r = res["timed"]
+        r.setdefault("label", label)
         rows.append(r)
         scaling += res["memory"]
         mem = r.get("grad_memory") or {}
         if "grad_wall_s" in r:
-            run.log(f"        -> value_and_grad {r['grad_wall_s']:.3f} s, forward {r['forward_wall_s']:.3f} s, ratio "
-                    f"{r['grad_over_forward']:.2f}; compile {r['grad_compile_total_s']:.1f} s (forward "
-                    f"{r['forward_compile_total_s']:.1f} s); compiled peak {mem.get('peak_bytes', 0) / GB:.3f} GB, "
-                    f"process peak RSS {r['rss_peak_bytes'] / GB:.3f} GB")
+            run.log(f"        -> value and gradient {r['grad_wall_s']:.3f} s, forward {r['forward_wall_s']:.3f} s (called "
+                    f"alternately), ratio {r['grad_over_forward']:.2f}; compile {r['grad_compile_total_s']:.1f} s "
+                    f"(forward {r['forward_compile_total_s']:.1f} s); compiled peak {mem.get('peak_bytes', 0) / GB:.3f} "
+                    f"GB, process peak RSS {r['rss_peak_bytes'] / GB:.3f} GB")
         elif "not_run" in r:
             run.log(f"        -> {r['not_run']}")
         for m in res["memory"]:
             mm = m.get("grad_memory") or {}
             run.log(f"        memory at {m['n_steps']:6d} steps: temp {mm.get('temp_size_in_bytes', 0) / GB:.4f} GB, "
                     f"peak {mm.get('peak_bytes', 0) / GB:.4f} GB (compile {m['grad_compile_total_s']:.1f} s)")
+        _gradient_differences(rows)
         run.section("gradient", {"rows": rows, "scaling": scaling})
     fits = {}
-    for checkpoint in (True, False):
+    for label, *_ in GRADIENT_MODES:
         pts = [(m["n_steps"], m["grad_memory"]["temp_size_in_bytes"]) for m in scaling
-               if m["checkpoint"] == checkpoint and m.get("grad_memory")]
+               if m.get("label") == label and m.get("grad_memory")]
         if len(pts) >= 2:
-            fits["checkpoint" if checkpoint else "no_checkpoint"] = fit_exponent(*zip(*pts))
+            fits[label] = fit_exponent(*zip(*pts))
     run.section("gradient", {"rows": rows, "scaling": scaling, "memory_exponent": fits})
+
+
+# A gradient row counts for the targets if its derivatives are this close to the exact ones (relative).
+GRADIENT_AGREEMENT = 1.0e-3
+
+
+def _best_gradient(rows):
+    """The fastest executed gradient row within GRADIENT_AGREEMENT of the exact derivatives (a row without
+    that comparison, because the exact reverse-mode row did not run, does not count)."""
+    ok = [r for r in rows if "grad_over_forward" in r and r.get("grad_rel_diff") is not None
+          and r["grad_rel_diff"] <= GRADIENT_AGREEMENT]
+    return min(ok, key=lambda r: r["grad_over_forward"]) if ok else {}
 
 
 def section_scaling(run: Run):
@@ -890,24 +967,32 @@ def evaluate_targets(results, settings: Settings):
             note += f" (scipy timed on {sp[0]['duration_s']:g} s and scaled)"
     add("forward vs scipy LSODA", ">= 1000x", ratio, "x", lambda v: v >= 1000, note)
 
-    grad = [r for r in sec.get("gradient", {}).get("rows", []) if r.get("checkpoint")]
-    g = grad[0] if grad else {}
-    gnote = f"batch {g.get('batch')}, {g.get('duration_s', 0):g} s" if g else ""
+    gsec = sec.get("gradient", {})
+    g = _best_gradient(gsec.get("rows", []))
+    rev = next((r for r in gsec.get("rows", []) if r.get("label") == GRADIENT_MODES[0][0] and "grad_wall_s" in r), {})
+    gnote = f"{g.get('label')}, batch {g.get('batch')}, {g.get('duration_s', 0):g} s" if g else ""
+    if rev and rev is not g:
+        gnote += f" (reverse checkpointed: {rev['grad_over_forward']:.2f}x, compile {rev['grad_compile_total_s']:.1f} s)"
+    if g.get("grad_rel_diff"):
+        gnote += f"; derivatives within {g['grad_rel_diff']:.1e} of the exact"
     add("gradient time / forward time", "<= 3", g.get("grad_over_forward"), "x", lambda v: v <= 3, gnote)
-    fits = sec.get("gradient", {}).get("memory_exponent", {})
-    add("gradient memory vs steps (exponent)", "<= 0.5 (sqrt)", fits.get("checkpoint"), "-", lambda v: v <= 0.5,
-        "compiled temp memory, checkpointed; without checkpointing: "
-        + (f"{fits['no_checkpoint']:.2f}" if "no_checkpoint" in fits else "-"))
+    fits = gsec.get("memory_exponent", {})
+    others = "; ".join(f"{k}: {v:.2f}" for k, v in fits.items() if k != g.get("label"))
+    add("gradient memory vs steps (exponent)", "<= 0.5 (sqrt)", fits.get(g.get("label")), "-", lambda v: v <= 0.5,
+        f"compiled temp memory, {g.get('label', '-')}" + (f"; {others}" if others else ""))
     rss = g.get("rss_peak_bytes") if "grad_wall_s" in g else None
     mem = (g.get("grad_memory") or {}).get("peak_bytes")
     add(f"gradient peak memory (batch {settings.gradient_batch} x {settings.duration_s:g} s)", "< 2 GB",
         None if rss is None else rss / GB, "GB",
-        lambda v: v < 2.0, gnote + ("" if mem is None else f"; process peak RSS; compiled executable {mem / GB:.3f} GB"))
+        lambda v: v < 2.0, (f"{g.get('label')}; process peak RSS" if g else "")
+        + ("" if mem is None else f"; compiled executable {mem / GB:.3f} GB"))
 
     fwd_rows = [r for r in sec.get("forward", {}).get("rows", []) if r["method"] == "rosenbrock"]
     add("compile forward", "< 5 s", max((r["compile_total_s"] for r in fwd_rows), default=None), "s",
         lambda v: v < 5, "trace + XLA compile, slowest rosenbrock forward row")
-    add("compile gradient", "< 15 s", g.get("grad_compile_total_s"), "s", lambda v: v < 15, gnote)
+    add("compile gradient", "< 15 s", g.get("grad_compile_total_s"), "s", lambda v: v < 15,
+        f"{g.get('label')}" + (f" (reverse checkpointed: {rev['grad_compile_total_s']:.1f} s)" if rev and rev is not g
+                               else "") if g else "")
 
     roads = sec.get("roads", {}).get("rows", [])
     rbest = min(roads, key=lambda r: r["wall_s"]) if roads else None
@@ -998,28 +1083,30 @@ def report(results) -> str:
         L.append(f"\n[diffrax] not run: {dfx['skipped']}")
     gr = sec.get("gradient", {})
     if gr.get("rows"):
-        L.append("\n[gradient] value_and_grad of the mean smooth pressure band w.r.t. volume and precharge")
-        L.append(f"  {'checkpointing':<14} {'batch':>5} {'compile s':>9} {'grad s':>8} {'fwd s':>8} {'ratio':>6} "
-                 f"{'compiled GB':>11} {'temp GB':>8} {'RSS GB':>7}")
+        L.append("\n[gradient] value and gradient of the mean smooth pressure band w.r.t. volume and precharge; the "
+                 "forward pass of the same objective called alternately with it")
+        L.append(f"  {'mode':<26} {'batch':>5} {'compile s':>9} {'grad s':>8} {'fwd s':>8} {'ratio':>6} "
+                 f"{'compiled GB':>11} {'temp GB':>8} {'RSS GB':>7} {'vs exact':>8}")
         for r in gr["rows"]:
             mem = r.get("grad_memory") or {}
-            L.append(f"  {'on' if r.get('checkpoint') else 'off':<14} {r.get('batch', 0):>5} "
+            L.append(f"  {r.get('label', '-'):<26} {r.get('batch', 0):>5} "
                      f"{_fmt(r.get('grad_compile_total_s'), '9.1f')} {_fmt(r.get('grad_wall_s'), '8.2f')} "
                      f"{_fmt(r.get('forward_wall_s'), '8.2f')} {_fmt(r.get('grad_over_forward'), '6.2f')} "
                      f"{_fmt(mem.get('peak_bytes', 0) / GB if mem else None, '11.3f')} "
                      f"{_fmt(mem.get('temp_size_in_bytes', 0) / GB if mem else None, '8.3f')} "
-                     f"{_fmt(r['rss_peak_bytes'] / GB if r.get('rss_peak_bytes') and 'grad_wall_s' in r else None, '7.3f')}"
+                     f"{_fmt(r['rss_peak_bytes'] / GB if r.get('rss_peak_bytes') and 'grad_wall_s' in r else None, '7.3f')} "
+                     f"{_fmt(r.get('grad_rel_diff'), '8.1e')}"
                      + (f"  ({r['not_run']})" if r.get("not_run") else "") + (f"  (error {r['error']})" if r.get("error") else ""))
+        L.append("  (vs exact: largest relative difference of the two derivatives from the exact reverse-mode ones; "
+                 "forward, W held: the W-matrix held constant under differentiation, Options.sensitivity = \"w-method\")")
         if gr.get("scaling"):
-            cells = []
-            for r in gr["scaling"]:
-                mem = r.get("grad_memory") or {}
-                cells.append(f"{r['n_steps']} steps {'ckpt' if r['checkpoint'] else 'full'} "
-                             f"{_fmt(mem.get('temp_size_in_bytes', 0) / GB if mem else None, '.4f')}")
-            L.append("  compiled temp memory [GB]: " + "; ".join(cells))
             fits = gr.get("memory_exponent", {})
-            L.append(f"  exponent of memory vs steps: checkpointed {_fmt(fits.get('checkpoint'), '.3f')}, "
-                     f"not {_fmt(fits.get('no_checkpoint'), '.3f')}")
+            for label, *_ in GRADIENT_MODES:
+                cells = [f"{m['n_steps']} steps {_fmt((m.get('grad_memory') or {}).get('temp_size_in_bytes', 0) / GB, '.4f')}"
+                         for m in gr["scaling"] if m.get("label") == label and m.get("grad_memory")]
+                if len(cells) >= 2:
+                    L.append(f"  compiled temp memory [GB], {label}: " + "; ".join(cells)
+                             + f"; exponent {_fmt(fits.get(label), '.3f')}")
     sc = sec.get("scaling", {})
     if sc.get("duration_rows"):
         L.append(f"\n[scaling] rosenbrock, batch {sc['batch']}, {sc['devices']} device(s)")

@@ -40,6 +40,7 @@ GROUP_PRESETS = {"3-point": [[1, 2], [3], [4]], "4-point": [[1], [2], [3], [4]]}
 ROAD_KINDS = ("iso8608", "flat", "profile")
 ROAD_CLASSES = tuple("ABCDEFGH")
 METHODS = P.METHODS
+SENSITIVITIES = P.SENSITIVITIES
 ROAD_DS_M = 0.05  # spacing of the generated ISO 8608 road: its Nyquist wavenumber 10 /m bounds n_max
 WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
 DT_TOLERANCE = 1e-9  # relative: duration / dt may differ from an integer by this much
@@ -182,6 +183,10 @@ SCHEMA: tuple[Key, ...] = (
         "rosenbrock: linearly implicit in the hydraulics (stiff orifices, stops), explicit in the mechanics; "
         "rosenbrock-dense: the same with the full Jacobian (slower reference); rk4: explicit",
         lambda v: v in METHODS, ("options", "method")),
+    Key("solver", "sensitivity", "str", _OPT.sensitivity, "-", "one of " + ", ".join(SENSITIVITIES),
+        "derivatives of the rosenbrock methods (sizing, calibration): exact: of the computed solution; "
+        "w-method: the W-matrix held constant, the same order 3, about 1.5x cheaper in forward mode",
+        lambda v: v in SENSITIVITIES, ("options", "sensitivity")),
 )
 
 SECTIONS: tuple[str, ...] = tuple(dict.fromkeys(k.section for k in SCHEMA))
@@ -485,7 +490,7 @@ def to_options(cfg: dict) -> P.Options:
     groups = tuple(tuple(c - 1 for c in g) for g in cfg["hydraulics"]["groups"])
     save_every = max(1, int(round(0.01 / sol["dt_s"])))
     return P.Options(groups=groups, duration_s=sol["duration_s"], dt_s=sol["dt_s"], method=sol["method"],
-                     save_every=save_every)
+                     save_every=save_every, sensitivity=sol["sensitivity"])
 
 
 def wheel_input(cfg: dict, warn: Callable[[str], None] = _warn):

@@ -136,6 +136,7 @@ def replace(params: Params, **changes) -> Params:
 
 
 METHODS = ("rosenbrock", "rosenbrock-dense", "rk4")
+SENSITIVITIES = ("exact", "w-method")
 THREE_POINT: Tuple[Tuple[int, ...], ...] = ((0, 1), (2,), (3,))
 FOUR_POINT: Tuple[Tuple[int, ...], ...] = ((0,), (1,), (2,), (3,))
 
@@ -156,6 +157,13 @@ class Options:
     batch_block: trajectories per native block of a batched ``simulate``: a larger batch runs as a sequence
         of equal blocks of at most this many (on CPU the cost per trajectory grows above about 128-256 per
         device, see docs/performance.md); 0 runs the whole batch as one block. Results do not depend on it.
+    sensitivity: what derivatives (``jax.grad``, ``jax.jvp``) of the Rosenbrock methods differentiate.
+        "exact": the W-matrix too, giving the exact derivative of the computed solution. "w-method": the
+        W-matrix is held constant; the derivatives are then the same W-method applied to the sensitivity
+        equations (a W-method keeps its order for any W), so they converge to the true sensitivities with
+        order 3 like the solution itself, differ from the exact derivative of the computed solution by
+        about the integration error, and skip the second derivatives of the hydraulics (about 1.5x cheaper
+        in forward mode, see docs/performance.md). The values are the same; no effect with "rk4".
     """
 
     groups: Tuple[Tuple[int, ...], ...] = THREE_POINT
@@ -168,6 +176,7 @@ class Options:
     smooth_bar: float = 0.05
     smooth_mm: float = 0.05
     batch_block: int = 128
+    sensitivity: str = "exact"
 
     @property
     def n_steps(self) -> int:
@@ -188,5 +197,7 @@ class Options:
             raise ValueError(f"groups must partition the corners 0..3, got {self.groups}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.sensitivity not in SENSITIVITIES:
+            raise ValueError(f"sensitivity must be one of {SENSITIVITIES}, got {self.sensitivity!r}")
         if not isinstance(self.batch_block, int) or self.batch_block < 0:
             raise ValueError(f"batch_block must be >= 0 (0: one block), got {self.batch_block}")

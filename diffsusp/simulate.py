@@ -128,11 +128,12 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
 
         if opts.method == "rosenbrock":
             k1, (x, fr) = frame_scaled(t, c.y, mid)
-            solve = I.arrow_solver(*hydraulics, *model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt), dt)
+            jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt), opts)
+            solve = I.arrow_solver(*hydraulics, *jac, dt)
             y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve)
         elif opts.method == "rosenbrock-dense":
             J, (k1, (x, fr)) = _jac_and_value(lambda tt, yy: frame_scaled(tt, yy, mid), t, c.y)
-            y_new = I.rosenbrock_step(f, t, c.y, dt, J=J, k1=k1)
+            y_new = I.rosenbrock_step(f, t, c.y, dt, J=_held(J, opts), k1=k1)
         else:
             k1, (x, fr) = frame_scaled(t, c.y, mid)
             y_new = I.rk4_step(f, t, c.y, dt, k1=k1)
@@ -207,6 +208,11 @@ def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int) -> Re
 
     out = jax.lax.map(one, (jax.tree.map(split, wheel), mapped))
     return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n_batch], out)
+
+
+def _held(jacobian, opts: Options):
+    """The W-matrix's Jacobian as derivatives see it: constant for ``opts.sensitivity == "w-method"``."""
+    return jax.lax.stop_gradient(jacobian) if opts.sensitivity == "w-method" else jacobian
 
 
 def _largest_entry(y):

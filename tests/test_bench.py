@@ -45,7 +45,7 @@ def test_knot_times_are_front_and_rear_crossings():
 def _fake_results(**values):
     """A results dict with one row per section, the numbers given (defaults meet every target)."""
     v = dict(sim=5000.0, diffrax_sim=500.0, scipy_s=60.0, grad_ratio=2.0, mem_exp=0.3, rss=1.5e9, compile_fwd=3.0,
-             compile_grad=10.0, roads_s=0.2, d_exp=1.0, b_exp=1.0)
+             compile_grad=10.0, roads_s=0.2, d_exp=1.0, b_exp=1.0, grad_diff=1e-5)
     v.update(values)
     fw = {"method": "rosenbrock", "devices": 2, "batch": 1024, "duration_s": 20.0, "wall_s": 1024 * 20.0 / v["sim"],
           "sim_s_per_wall_s": v["sim"], "compile_total_s": v["compile_fwd"], "band_error_bar": 1e-4}
@@ -57,10 +57,16 @@ def _fake_results(**values):
                              {"method": "diffrax Tsit5 constant", "sim_s_per_wall_s": 1e6, "band_error_bar": 1.0}],
                     "diffsusp_same_batch": ds},
         "scipy": {"rows": [{"wall_per_trajectory_s": v["scipy_s"], "duration_s": 20.0}]},
-        "gradient": {"rows": [{"checkpoint": True, "batch": 64, "duration_s": 20.0, "grad_over_forward": v["grad_ratio"],
+        "gradient": {"rows": [{"label": "reverse, checkpointed", "mode": "reverse", "sensitivity": "exact",
+                               "checkpoint": True, "batch": 64, "duration_s": 20.0, "grad_over_forward": 9.0,
+                               "grad_wall_s": 1.0, "rss_peak_bytes": 1.0e9, "grad_compile_total_s": 30.0,
+                               "grad_memory": {"peak_bytes": 1e8}, "grad_rel_diff": 0.0},
+                              {"label": "forward, W held", "mode": "forward", "sensitivity": "w-method",
+                               "checkpoint": True, "batch": 64, "duration_s": 20.0, "grad_over_forward": v["grad_ratio"],
                                "grad_wall_s": 1.0, "rss_peak_bytes": v["rss"], "grad_compile_total_s": v["compile_grad"],
-                               "grad_memory": {"peak_bytes": 1e8}}],
-                     "memory_exponent": {"checkpoint": v["mem_exp"], "no_checkpoint": 1.0}},
+                               "grad_memory": {"peak_bytes": 1e8}, "grad_rel_diff": v["grad_diff"]}],
+                     "memory_exponent": {"forward, W held": v["mem_exp"], "reverse, checkpointed": 0.5,
+                                         "reverse, not checkpointed": 1.0}},
         "roads": {"rows": [{"wall_s": v["roads_s"], "devices": 1, "length_m": 56.6}]},
         "scaling": {"duration_exponent": v["d_exp"], "batch_exponent": v["b_exp"], "batch_fit_range": [64, 1024],
                     "duration_rows": [{"duration_s": 5.0}, {"duration_s": 40.0}]},
@@ -78,6 +84,11 @@ def test_every_target_passes_when_met_and_misses_when_not():
     bad = _fake_results(sim=2999.0, diffrax_sim=5000.0, scipy_s=1.0, grad_ratio=3.5, mem_exp=0.7, rss=2.5e9,
                         compile_fwd=6.0, compile_grad=16.0, roads_s=1.5, d_exp=1.2, b_exp=0.8)
     assert [t["status"] for t in bench.evaluate_targets(bad, bench.Settings())] == ["MISS"] * 11
+    # a gradient row whose derivatives are off the exact ones does not count: the exact reverse row is judged
+    off = {t["target"]: t for t in bench.evaluate_targets(_fake_results(grad_diff=0.01), bench.Settings())}
+    assert off["gradient time / forward time"]["measured"] == 9.0
+    assert off["gradient time / forward time"]["status"] == "MISS"
+    assert off["gradient memory vs steps (exponent)"]["measured"] == 0.5
 
 
 def test_missing_sections_are_not_run_and_the_table_says_so():

@@ -50,7 +50,7 @@ def test_schema_defaults_in_engineering_units():
     assert d["road"] == {"kind": "iso8608", "class": "B", "speed_kmh": 10.0, "seed": 0, "n_min_per_m": 0.011,
                          "n_max_per_m": 2.83, "profile_csv": ""}
     assert d["impact"] == {"force_N": 1e4, "time_s": 10.0, "duration_s": 0.1}
-    assert d["solver"] == {"duration_s": 20.0, "dt_s": 1e-3, "method": "rosenbrock"}
+    assert d["solver"] == {"duration_s": 20.0, "dt_s": 1e-3, "method": "rosenbrock", "sensitivity": "exact"}
     assert len({k.name for k in C.SCHEMA}) == len(C.SCHEMA)
 
 

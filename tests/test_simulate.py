@@ -143,6 +143,34 @@ def test_gradients_match_central_differences():
         assert float(grads[i]) == pytest.approx(float(fd), rel=1e-4), names[i]
 
 
+def test_w_method_sensitivities_converge_to_the_exact_ones():
+    """sensitivity="w-method" holds the W-matrix constant under differentiation: the values stay those of
+    "exact" (to rounding), and the derivatives differ from the exact derivative of the computed solution by
+    a third-order term, so halving dt shrinks the difference about 8-fold (at least 5-fold asked)."""
+    p0 = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(0.1))
+    wheel = _road(jax.random.PRNGKey(3), 0.4, "C")
+
+    def tangents(dt, sensitivity):
+        opts = diffsusp.Options(duration_s=0.4, dt_s=dt, save_every=0, metrics_from_s=0.0, sensitivity=sensitivity)
+
+        def f(volume, precharge):
+            p = diffsusp.replace(p0, accumulator__volume_m3=volume, accumulator__precharge_Pa=precharge)
+            return diffsusp.simulate(p, wheel, opts).final_state
+
+        return jax.jvp(f, (jnp.asarray(0.75e-3), jnp.asarray(30e5)), (jnp.asarray(1e-3), jnp.asarray(1e5)))
+
+    diff = []
+    for dt in (1e-3, 5e-4):
+        (x_e, t_e), (x_w, t_w) = tangents(dt, "exact"), tangents(dt, "w-method")
+        np.testing.assert_allclose(x_w, x_e, rtol=1e-10, atol=1e-14)
+        d = float(np.max(np.abs(t_w - t_e)) / np.max(np.abs(t_e)))
+        assert 0 < d < 1e-3
+        diff.append(d)
+    assert diff[0] / diff[1] > 5.0, diff
+    with pytest.raises(ValueError, match="sensitivity"):
+        diffsusp.Options(sensitivity="frozen")
+
+
 def test_gradients_finite_when_isolated_or_empty():
     """With the accumulator isolated (valve closed) or empty (precharge 250 bar above the 213 bar working
     pressure) the gradient w.r.t. its volume, precharge and orifice is finite; both cases in one vmap."""
