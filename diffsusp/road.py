@@ -191,6 +191,21 @@ def _bin_powers(m, ds_m, n1, n2, surface, track_m):
     return np.diff(_surface_cumulative(edges, n1, n2)), _surface_coherence(edges, n1, n2, track_m)
 
 
+def _normal(key, shape):
+    """``jax.random.normal(key, shape)``, drawn key by key (``lax.map``) when vmapped over keys: the same
+    numbers, and XLA's CPU compilation of threefry batched over keys takes about 1 s, of a loop 0.2 s."""
+
+    @jax.custom_batching.custom_vmap
+    def draw(k):
+        return jax.random.normal(k, shape)
+
+    @draw.def_vmap
+    def _batched(axis_size, in_batched, keys):
+        return (jax.lax.map(draw, keys), True) if in_batched[0] else (draw(keys), False)
+
+    return draw(key)
+
+
 def _spectra(key, gd, m, ds_m, n1, n2, surface, track_m):
     """rfft coefficients X (2, M/2 + 1) of the two tracks, scaled for jnp.fft.irfft(X, n=M)."""
     p, rho = _bin_powers(m, ds_m, n1, n2, surface, track_m)
@@ -199,7 +214,7 @@ def _spectra(key, gd, m, ds_m, n1, n2, surface, track_m):
     imag = np.ones(m // 2 + 1)
     imag[[0, -1]] = 0.0  # DC and Nyquist coefficients of a real signal are real
     common, differ = weight * np.sqrt(p * (1 + rho) / 2), weight * np.sqrt(p * (1 - rho) / 2)
-    z = jax.random.normal(key, (2, 2, m // 2 + 1))
+    z = _normal(key, (2, 2, m // 2 + 1))
     u, v = z[:, 0] + 1j * imag * z[:, 1]
     return jnp.sqrt(gd) * jnp.stack([common * u + differ * v, common * u - differ * v])
 

@@ -75,6 +75,21 @@ def test_keys_determinism_and_track_independence(batch_b):
     assert abs(pooled) < 0.08
 
 
+def test_vmapped_draws_are_the_single_key_draws():
+    """Under vmap the normals are drawn key by key (road._normal): the same bits as one key at a time, for
+    raw and typed keys, nested vmaps, and with the roughness differentiated through the batch."""
+    kw = dict(length_m=20.0, ds_m=0.05)
+    raw = jax.random.split(jax.random.PRNGKey(3), 6).reshape(2, 3, 2)
+    nested = jax.jit(jax.vmap(jax.vmap(lambda k: road.iso8608_tracks(k, "C", **kw)[0])))(raw)
+    for i in range(2):
+        for j in range(3):
+            np.testing.assert_array_equal(nested[i, j], road.iso8608_tracks(raw[i, j], "C", **kw)[0])
+    typed = jax.vmap(lambda k: road.iso8608_tracks(k, "B", **kw)[1])(KEYS[:3])
+    np.testing.assert_array_equal(typed[2], road.iso8608_tracks(KEYS[2], "B", **kw)[1])
+    energy = lambda g: jnp.sum(jax.vmap(lambda k: road.iso8608_tracks(k, gd_n0_m3=g, **kw)[0])(KEYS[:3]) ** 2)
+    assert jax.grad(energy)(64e-6) == pytest.approx(float(energy(64e-6)) / 64e-6, rel=1e-10)
+
+
 def test_surface_variance_and_physical_coherence():
     h = _batch("B", surface=True, track_m=2.4)
     ratio = np.mean(h**2) / (np.pi / 2 * road.band_variance(64e-6))
