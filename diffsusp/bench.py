@@ -78,6 +78,7 @@ class Settings:
     duration_s: float = 20.0
     batches: tuple = (1, 64, 256, 1024)
     repeats: int = 5
+    compile_repeats: int = 3  # compilations of each forward row (from cleared caches); median reported
     devices: int = 1  # largest mesh; rows are run on 1 and on this many devices
     methods: tuple = METHODS
     reference_roads: int = 4
@@ -93,8 +94,9 @@ class Settings:
     quick: bool = False
 
 
-QUICK = Settings(duration_s=2.0, batches=(1, 8), repeats=2, reference_roads=1, diffrax_batch=8, gradient_batch=8,
-                 scaling_batch=8, scaling_durations_s=(1.0, 2.0), road_batch=64, float32_batch=8, quick=True)
+QUICK = Settings(duration_s=2.0, batches=(1, 8), repeats=2, compile_repeats=1, reference_roads=1, diffrax_batch=8,
+                 gradient_batch=8, scaling_batch=8, scaling_durations_s=(1.0, 2.0), road_batch=64, float32_batch=8,
+                 quick=True)
 
 
 # ------------------------------------------------------------------------------------------------ scenario
@@ -179,14 +181,23 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
-def time_program(jitted, args, repeats, log=None, label=""):
-    """Compile ``jitted`` for ``args`` (timed: trace + lower, then compile), one warm-up call, then the
-    median of ``repeats`` timed calls. Returns (timing dict, last output, compiled)."""
-    t0 = time.perf_counter()
-    lowered = jitted.lower(*args)
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
+def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1):
+    """Compile ``jitted`` for ``args`` (timed: trace + lower, then compile; ``compile_repeats`` times from
+    cleared caches, the median reported), one warm-up call, then the median of ``repeats`` timed calls.
+    Returns (timing dict, last output, compiled)."""
+    import jax
+
+    traces, compiles = [], []
+    for i in range(max(1, compile_repeats)):
+        if compile_repeats > 1:
+            jax.clear_caches()  # every compilation from scratch: no trace of an earlier one is reused
+        t0 = time.perf_counter()
+        lowered = jitted.lower(*args)
+        t1 = time.perf_counter()
+        compiled = lowered.compile()
+        t2 = time.perf_counter()
+        traces.append(t1 - t0)
+        compiles.append(t2 - t1)
     out = _block(compiled(*args))
     t3 = time.perf_counter()
     walls = []
@@ -194,12 +205,16 @@ def time_program(jitted, args, repeats, log=None, label=""):
         t = time.perf_counter()
         out = _block(compiled(*args))
         walls.append(time.perf_counter() - t)
-    timing = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "first_call_s": t3 - t0,
+    totals = [a + b for a, b in zip(traces, compiles)]
+    pick = totals.index(statistics.median_low(totals))
+    timing = {"trace_lower_s": traces[pick], "compile_s": compiles[pick], "compile_totals_s": totals,
               "warmup_s": t3 - t2, "wall_s": statistics.median(walls), "walls_s": walls}
     timing["compile_total_s"] = timing["trace_lower_s"] + timing["compile_s"]
+    timing["first_call_s"] = timing["compile_total_s"] + timing["warmup_s"]
     if log:
+        of = f" (median of {len(totals)}: {', '.join(f'{x:.1f}' for x in totals)} s)" if len(totals) > 1 else ""
         log(f"      {label}: compile {timing['compile_total_s']:.1f} s (trace {timing['trace_lower_s']:.1f} + "
-            f"XLA {timing['compile_s']:.1f}), warm-up {timing['warmup_s']:.2f} s, median of {repeats}: "
+            f"XLA {timing['compile_s']:.1f}){of}, warm-up {timing['warmup_s']:.2f} s, median of {repeats}: "
             f"{timing['wall_s']:.3f} s")
     return timing, out, compiled
 
@@ -435,7 +450,8 @@ class Run:
         params = jax.device_put(params, rep)
         label = (f"{tag} {method:<10} {n_devices} device(s) batch {batch:5d} {D:g} s"
                  + (f" {np.dtype(dtype).name}" if dtype is not None else ""))
-        timing, (bands, diverged), _ = time_program(fn, (keys, params), self.s.repeats, self.log, label)
+        timing, (bands, diverged), _ = time_program(fn, (keys, params), self.s.repeats, self.log, label,
+                                                    self.s.compile_repeats)
         bands = np.asarray(bands, dtype=float)
         row = {"method": method, "devices": n_devices, "batch": batch, "duration_s": D,
                "dtype": "float64" if dtype is None else str(np.dtype(dtype)), **timing,
@@ -989,7 +1005,7 @@ def evaluate_targets(results, settings: Settings):
 
     fwd_rows = [r for r in sec.get("forward", {}).get("rows", []) if r["method"] == "rosenbrock"]
     add("compile forward", "< 5 s", max((r["compile_total_s"] for r in fwd_rows), default=None), "s",
-        lambda v: v < 5, "trace + XLA compile, slowest rosenbrock forward row")
+        lambda v: v < 5, "trace + XLA compile (median of the row's compilations), slowest rosenbrock forward row")
     add("compile gradient", "< 15 s", g.get("grad_compile_total_s"), "s", lambda v: v < 15,
         f"{g.get('label')}" + (f" (reverse checkpointed: {rev['grad_compile_total_s']:.1f} s)" if rev and rev is not g
                                else "") if g else "")
