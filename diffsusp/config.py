@@ -185,7 +185,7 @@ SCHEMA: tuple[Key, ...] = (
         lambda v: v in METHODS, ("options", "method")),
     Key("solver", "sensitivity", "str", _OPT.sensitivity, "-", "one of " + ", ".join(SENSITIVITIES),
         "derivatives of the rosenbrock methods (sizing, calibration): exact: of the computed solution; "
-        "w-method: the W-matrix held constant, the same order 3, about 1.5x cheaper in forward mode",
+        "w-method: the W-matrix held constant, the same order 3, about 3x cheaper in forward mode",
         lambda v: v in SENSITIVITIES, ("options", "sensitivity")),
 )
 

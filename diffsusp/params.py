@@ -162,7 +162,7 @@ class Options:
         W-matrix is held constant; the derivatives are then the same W-method applied to the sensitivity
         equations (a W-method keeps its order for any W), so they converge to the true sensitivities with
         order 3 like the solution itself, differ from the exact derivative of the computed solution by
-        about the integration error, and skip the second derivatives of the hydraulics (about 1.5x cheaper
+        about the integration error, and skip the second derivatives of the hydraulics (about 3x cheaper
         in forward mode, see docs/performance.md). The values are the same; no effect with "rk4".
     """
 
