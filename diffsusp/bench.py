@@ -188,7 +188,7 @@ def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1):
     import jax
 
     traces, compiles = [], []
-    for i in range(max(1, compile_repeats)):
+    for _ in range(max(1, compile_repeats)):
         if compile_repeats > 1:
             jax.clear_caches()  # every compilation from scratch: no trace of an earlier one is reused
         t0 = time.perf_counter()
@@ -383,22 +383,20 @@ GRADIENT_MODES = (
 
 def value_and_gradient(J, mode):
     """``(volume, precharge, keys) -> (J, (dJ/dvolume, dJ/dprecharge))``: ``jax.value_and_grad`` (reverse
-    mode) or, for ``mode == "forward"``, one forward-mode pass with both parameters as tangents
-    (``jax.jacfwd`` on unit-scaled inputs: L and bar), whose memory does not grow with the duration."""
+    mode) or, for ``mode == "forward"``, ``jax.jacfwd``: one forward-mode pass with both parameters as
+    tangents, whose memory does not grow with the duration."""
     import jax
-    import jax.numpy as jnp
 
     if mode == "reverse":
         return jax.value_and_grad(J, argnums=(0, 1))
-    scale = (1.0e-3, BAR)
 
     def both(volume_m3, precharge_Pa, keys):
-        def scaled(z):
-            value = J(z[0] * scale[0], z[1] * scale[1], keys)
-            return value, value
+        def with_value(v, p):
+            j = J(v, p, keys)
+            return j, j
 
-        jac, value = jax.jacfwd(scaled, has_aux=True)(jnp.stack([volume_m3 / scale[0], precharge_Pa / scale[1]]))
-        return value, (jac[0] / scale[0], jac[1] / scale[1])
+        grads, value = jax.jacfwd(with_value, argnums=(0, 1), has_aux=True)(volume_m3, precharge_Pa)
+        return value, grads
 
     return both
 
@@ -638,15 +636,6 @@ def _compile_gradient(duration_s, batch, mode, checkpoint, sensitivity, seed):
     return compiled, args, info, J
 
 
-def _median_calls(fn, args, repeats):
-    walls = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        _block(fn(*args))
-        walls.append(time.perf_counter() - t)
-    return statistics.median(walls), walls
-
-
 def _interleaved_calls(fn_a, fn_b, args, repeats):
     """Median wall times of fn_a and fn_b called alternately (a, b, a, b, ...) and the median of the
     ratios a / b of each adjacent pair: a drift of the machine's speed over the run cancels in the ratio."""
@@ -690,8 +679,8 @@ def _gradient_worker(spec):
                    dJ_dprecharge_bar_per_bar=float(grads[1]) * BAR)
     del compiled
     memory = []
+    keep = ("duration_s", "n_steps", "mode", "checkpoint", "sensitivity", "grad_compile_total_s", "grad_memory")
     for d in spec["memory_durations_s"]:
-        keep = ("duration_s", "n_steps", "mode", "checkpoint", "sensitivity", "grad_compile_total_s", "grad_memory")
         if d == D:
             memory.append({k: out[k] for k in keep} | {"label": spec["label"]})
             continue
@@ -715,11 +704,17 @@ def run_worker(spec, log):
                       "batch": spec["batch"], "duration_s": spec["duration_s"]}, "memory": []}
 
 
+def _exact_gradient_row(rows):
+    """The executed reverse-mode row with exact derivatives (the exact derivative of the computed solution),
+    or {}."""
+    return next((r for r in rows if r.get("mode") == "reverse" and r.get("sensitivity") == "exact"
+                 and "grad_wall_s" in r), {})
+
+
 def _gradient_differences(rows):
-    """Add to each executed row the largest relative difference of its two derivatives from those of the
-    exact reverse-mode row (the exact derivative of the computed solution)."""
-    exact = next((r for r in rows if r.get("mode") == "reverse" and r.get("sensitivity") == "exact"
-                  and "grad_wall_s" in r), None)
+    """Add to each executed row the largest relative difference of its two derivatives from those of
+    :func:`_exact_gradient_row`."""
+    exact = _exact_gradient_row(rows) or None
     for r in rows:
         if exact is None or "grad_wall_s" not in r:
             continue
@@ -985,10 +980,10 @@ def evaluate_targets(results, settings: Settings):
 
     gsec = sec.get("gradient", {})
     g = _best_gradient(gsec.get("rows", []))
-    rev = next((r for r in gsec.get("rows", []) if r.get("label") == GRADIENT_MODES[0][0] and "grad_wall_s" in r), {})
+    rev = _exact_gradient_row(gsec.get("rows", []))
     gnote = f"{g.get('label')}, batch {g.get('batch')}, {g.get('duration_s', 0):g} s" if g else ""
     if rev and rev is not g:
-        gnote += f" (reverse checkpointed: {rev['grad_over_forward']:.2f}x, compile {rev['grad_compile_total_s']:.1f} s)"
+        gnote += f" ({rev['label']}: {rev['grad_over_forward']:.2f}x, compile {rev['grad_compile_total_s']:.1f} s)"
     if g.get("grad_rel_diff"):
         gnote += f"; derivatives within {g['grad_rel_diff']:.1e} of the exact"
     add("gradient time / forward time", "<= 3", g.get("grad_over_forward"), "x", lambda v: v <= 3, gnote)
@@ -1007,7 +1002,7 @@ def evaluate_targets(results, settings: Settings):
     add("compile forward", "< 5 s", max((r["compile_total_s"] for r in fwd_rows), default=None), "s",
         lambda v: v < 5, "trace + XLA compile (median of the row's compilations), slowest rosenbrock forward row")
     add("compile gradient", "< 15 s", g.get("grad_compile_total_s"), "s", lambda v: v < 15,
-        f"{g.get('label')}" + (f" (reverse checkpointed: {rev['grad_compile_total_s']:.1f} s)" if rev and rev is not g
+        f"{g.get('label')}" + (f" ({rev['label']}: {rev['grad_compile_total_s']:.1f} s)" if rev and rev is not g
                                else "") if g else "")
 
     roads = sec.get("roads", {}).get("rows", [])

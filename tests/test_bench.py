@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -89,6 +90,21 @@ def test_every_target_passes_when_met_and_misses_when_not():
     assert off["gradient time / forward time"]["measured"] == 9.0
     assert off["gradient time / forward time"]["status"] == "MISS"
     assert off["gradient memory vs steps (exponent)"]["measured"] == 0.5
+
+
+def test_gradient_modes_agree_on_a_short_run():
+    """The benchmark's forward-mode gradient equals its reverse-mode one (exact derivatives, to 1e-9), and
+    holding W moves the derivatives by a small, non-zero amount (0.2 s run, 2 roads)."""
+    args = (jnp.asarray(0.75e-3), jnp.asarray(30e5), bench.road_keys(2))
+    out = {}
+    for mode, sensitivity in (("reverse", "exact"), ("forward", "exact"), ("forward", "w-method")):
+        J, _ = bench.objective(0.2, True, sensitivity)
+        out[mode, sensitivity] = jax.jit(bench.value_and_gradient(J, mode))(*args)
+    (v_r, g_r), (v_f, g_f), (v_w, g_w) = out.values()
+    assert float(v_f) == pytest.approx(float(v_r), rel=1e-12) and float(v_w) == pytest.approx(float(v_r), rel=1e-10)
+    for a, b, w in zip(g_r, g_f, g_w):
+        assert float(b) == pytest.approx(float(a), rel=1e-9)
+        assert 0 < abs(float(w) - float(a)) < 1e-3 * abs(float(a))
 
 
 def test_missing_sections_are_not_run_and_the_table_says_so():
