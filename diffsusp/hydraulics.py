@@ -58,6 +58,12 @@ def line_resistance(acc, oil):
     return 128.0 * oil.viscosity_Pa_s * acc.line_length_m / (jnp.pi * acc.line_bore_m**4)
 
 
+def orifice_coefficient(acc, oil):
+    """``k = rho / (2 Cd^2 A_d^2)`` of the throttle orifice, Pa s^2/m^6: its drop is ``k Q |Q|``."""
+    area = jnp.pi * acc.orifice_m**2 / 4.0
+    return oil.density_kg_m3 / (2.0 * acc.discharge_coefficient**2 * area**2)
+
+
 def orifice_drop(Q, acc, oil):
     """Pressure drop over the throttle orifice for flow Q (m^3/s), Pa (seed Eq. 15 inverted)."""
     area = jnp.pi * acc.orifice_m**2 / 4.0
@@ -74,8 +80,49 @@ def gas_pressure_abs(gas_volume, temperature, acc):
     return gas_constant_mass(acc) * temperature / gas_volume
 
 
-def _softplus(x):
-    return jnp.logaddexp(x, 0.0)
+@jax.custom_jvp
+def _softplus_difference(a, b):
+    """``softplus(a) - softplus(b)`` (softplus(x) = log(1 + e^x)) with one logarithm instead of two.
+
+    With ``e_a = exp(-|a|)``: softplus(a) = max(a, 0) + log1p(e_a), and
+    ``log1p(e_a) - log1p(e_b) = log1p((e_a - e_b) / (1 + e_b))``, as accurate as the difference of the two
+    (to an ulp of the larger log1p). The derivatives are the sigmoids of a and -b, from the same
+    exponentials (also at 0, where max and abs have none). The log1p is the dearest operation of the
+    right-hand side on CPU (about 6 ns an element, ``docs/performance.md``).
+    """
+    return _softplus_difference_and_sigmoids(a, b)[0]
+
+
+def _softplus_difference_and_sigmoids(a, b):
+    ea, eb = jnp.exp(-jnp.abs(a)), jnp.exp(-jnp.abs(b))
+    value = jnp.maximum(a, 0.0) - jnp.maximum(b, 0.0) + jnp.log1p((ea - eb) / (1.0 + eb))
+    return value, _sigmoid(a), _sigmoid(b)
+
+
+@jax.custom_jvp
+def _sigmoid(a):
+    """``1 / (1 + e^-a)`` from ``exp(-|a|)`` (the exponential the stops' softplus takes too)."""
+    ea = jnp.exp(-jnp.abs(a))
+    return jnp.where(a >= 0, 1.0, ea) / (1.0 + ea)
+
+
+@_sigmoid.defjvp
+def _sigmoid_jvp(primals, tangents):
+    s = _sigmoid(*primals)
+    return s, s * (1.0 - s) * tangents[0]
+
+
+@_softplus_difference.defjvp
+def _softplus_difference_jvp(primals, tangents):
+    value, sigmoid_a, sigmoid_b = _softplus_difference_and_sigmoids(*primals)
+    da, db = tangents
+    return value, sigmoid_a * da - sigmoid_b * db
+
+
+def _stop_arguments(oil_volume, acc):
+    """The softplus arguments of the full and the empty stop (see :func:`stop_pressure`)."""
+    fraction = oil_volume / acc.volume_m3
+    return (fraction - (1.0 - acc.min_gas_fraction)) / acc.stop_smoothing, -fraction / acc.stop_smoothing
 
 
 def stop_pressure(oil_volume, acc):
@@ -85,11 +132,8 @@ def stop_pressure(oil_volume, acc):
     overlap (as a fraction of V0), with a smooth corner ``stop_smoothing`` wide. Positive when over-full,
     negative when the oil runs out (port closed).
     """
-    v0 = acc.volume_m3
-    w = acc.stop_smoothing
-    over = (oil_volume / v0 - (1.0 - acc.min_gas_fraction)) / w
-    under = -(oil_volume / v0) / w
-    return acc.stop_stiffness_Pa * w * (_softplus(over) - _softplus(under))
+    over, under = _stop_arguments(oil_volume, acc)
+    return acc.stop_stiffness_Pa * acc.stop_smoothing * _softplus_difference(over, under)
 
 
 def accumulator_pressure(gas_volume, temperature, acc):
@@ -117,6 +161,37 @@ def branch_rates(p_node, Q, gas_volume, temperature, open_, acc, oil):
         acc.gamma - 1.0
     ) * temperature * dVg / gas_volume
     return dQ, dVg, dT
+
+
+def branch_jacobian(p_node, Q, gas_volume, temperature, open_, acc, oil):
+    """Derivatives of :func:`branch_rates` (dQ/dt, dV_g/dt, dT/dt) with respect to (p_node, Q, V_g, T), SI.
+
+    Returns rows[i][j]: d rate_i / d input_j, each an array like the inputs (0.0 where a derivative
+    vanishes identically). Written out rather than by forward mode, which carried zero tangents through the
+    whole branch once per input (14 % of a ROS34PW2 step); equal to ``jax.jacfwd(branch_rates)`` to
+    rounding (``tests/test_hydraulics.py``).
+    """
+    inertance = line_inertance(acc, oil)
+    k_orifice = orifice_coefficient(acc, oil)
+    m_rs = gas_constant_mass(acc)
+    over, under = _stop_arguments(acc.volume_m3 - gas_volume, acc)
+    # d p_acc / d V_g: the gas law's -m R_s T / V_g^2, and the stops through d V_oil = -d V_g.
+    dpacc_dvg = -m_rs * temperature / gas_volume**2 - acc.stop_stiffness_Pa * (_sigmoid(over) + _sigmoid(under)) / (
+        acc.volume_m3
+    )
+    drive = open_ / inertance
+    dvg = -open_ * Q
+    heat = (acc.gamma - 1.0) * temperature / gas_volume  # d(dT/dt) / d(-dV_g/dt)
+    zero = jnp.zeros_like(Q)
+    d_q = [
+        drive + zero,
+        -drive * (line_resistance(acc, oil) + 2.0 * k_orifice * jnp.abs(Q)) - (1.0 - open_) / acc.valve_time_constant_s,
+        -drive * dpacc_dvg,
+        -drive * m_rs / gas_volume,
+    ]
+    d_vg = [zero, -open_ + zero, zero, zero]
+    d_t = [zero, heat * open_, heat * dvg / gas_volume, -1.0 / acc.thermal_time_constant_s - (acc.gamma - 1.0) * dvg / gas_volume]
+    return [d_q, d_vg, d_t]
 
 
 def static_gas_volume(p_node, acc, iterations=40):

@@ -59,12 +59,35 @@ STABILITY_LIMIT = {"rk4": 2.78, "rosenbrock": 1.0, "rosenbrock-dense": 1.0}
 ORDER = {"rk4": 4, "rosenbrock": 3, "rosenbrock-dense": 3}
 
 
-def rk4_step(f, t, y, dt, k1=None):
-    """One classical RK4 step of ``y' = f(t, y)``; ``k1 = f(t, y)`` may be passed in if already known."""
-    k1 = f(t, y) if k1 is None else k1
-    k2 = f(t + 0.5 * dt, y + 0.5 * dt * k1)
-    k3 = f(t + 0.5 * dt, y + 0.5 * dt * k2)
-    k4 = f(t + dt, y + dt * k3)
+# Stage times of each method as fractions of the step: stage i evaluates f at ``t + NODES[method][i] * dt``.
+NODES = {"rk4": (0.0, 0.5, 0.5, 1.0)}
+
+
+def _staged(f, inputs):
+    """``f(t, y)`` for stage i: ``f(t, y, inputs[i])`` if per-stage inputs are given, else f itself."""
+    if inputs is None:
+        return lambda i, t, y: f(t, y)
+    return lambda i, t, y: f(t, y, inputs[i])
+
+
+def stage_times(t, dt, method):
+    """The times of the stages of a step of ``method`` from t, shape ``t.shape + (4,)``, as the steppers
+    compute them (``t + node * dt`` with ``node * dt`` a Python float), so that inputs sampled ahead at
+    these times are the ones a stage would read itself."""
+    return jnp.stack([t + float(node) * dt if node else t for node in NODES[method]], axis=-1)
+
+
+def rk4_step(f, t, y, dt, k1=None, inputs=None):
+    """One classical RK4 step of ``y' = f(t, y)``; ``k1 = f(t, y)`` may be passed in if already known.
+
+    ``inputs``: optional per-stage inputs (a sequence of 4, e.g. the road sampled ahead at
+    :func:`stage_times`); stage i then calls ``f(t_i, y_i, inputs[i])``.
+    """
+    g = _staged(f, inputs)
+    k1 = g(0, t, y) if k1 is None else k1
+    k2 = g(1, t + 0.5 * dt, y + 0.5 * dt * k1)
+    k3 = g(2, t + 0.5 * dt, y + 0.5 * dt * k2)
+    k4 = g(3, t + dt, y + dt * k3)
     return y + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
@@ -162,14 +185,18 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
     return solve
 
 
-def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None):
+def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None, inputs=None):
     """One ROS34PW2 step of ``y' = f(t, y)``.
 
     The linear solves use ``solve`` (``v -> (I / (dt gamma) - A)^-1 v`` for a Jacobian approximation A: a
     W-method keeps order 3 for any A), else the dense exact Jacobian ``J`` (default ``jax.jacfwd`` of f).
-    ``k1 = f(t, y)`` may be passed in if already known.
+    ``k1 = f(t, y)`` may be passed in if already known. ``inputs``: optional per-stage inputs, as for
+    :func:`rk4_step`.
     """
+    g = _staged(f, inputs)
     if solve is None:
+        if J is None and inputs is not None:
+            raise ValueError("the default Jacobian (jacfwd of f at the first stage) needs f(t, y) without inputs")
         solve = dense_solver(jax.jacfwd(f, argnums=1)(t, y) if J is None else J, dt)
     us = []
     for i in range(4):
@@ -179,7 +206,7 @@ def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None):
             # Python floats (weakly typed) so that a float32 state stays float32.
             yi = yi + float(ROS_A[i, j]) * us[j]
             rhs_extra = rhs_extra + (float(ROS_C[i, j]) / dt) * us[j]
-        fi = k1 if (i == 0 and k1 is not None) else f(t + float(ROS_NODES[i]) * dt, yi)
+        fi = k1 if (i == 0 and k1 is not None) else g(i, t + float(ROS_NODES[i]) * dt if i else t, yi)
         us.append(solve(fi + rhs_extra))
     out = y
     for i in range(4):
@@ -188,6 +215,7 @@ def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None):
 
 
 STEPPERS = {"rk4": rk4_step, "rosenbrock": rosenbrock_step, "rosenbrock-dense": rosenbrock_step}
+NODES["rosenbrock"] = NODES["rosenbrock-dense"] = tuple(float(a) for a in ROS_NODES)
 
 
 def chunk_length(n_steps: int, save_every: int, checkpoint_every: int = 0) -> int:
@@ -201,7 +229,7 @@ def chunk_length(n_steps: int, save_every: int, checkpoint_every: int = 0) -> in
     return max(k, int(round(target / k)) * k)
 
 
-def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None):
+def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None, prepare=None):
     """Run ``carry = step(k, carry)`` for k = 0..n_steps-1 in a checkpointed scan.
 
     The steps are grouped in chunks of about sqrt(n_steps); reverse mode keeps one carry per chunk and
@@ -209,23 +237,36 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
     last chunk is padded) leave the carry unchanged. ``checkpoint_every < 0`` turns checkpointing off (reverse
     mode then stores every step: for comparisons). If ``sample(carry, k)`` is given, it is recorded before
     steps 0, save_every, 2 save_every, ... and returned stacked (decimated outputs).
+
+    ``prepare(ks)``: optional inputs of the steps ks (an int array of one chunk's step numbers), a pytree
+    with a leading axis of len(ks), computed once per chunk, ahead of its steps, as one vectorised
+    operation (the road at every stage of every step, in place of a lookup per stage); the steps are then
+    called as ``step(k, carry, inputs_k)``.
     """
     k_save = max(save_every, 1)
     chunk = chunk_length(n_steps, k_save, checkpoint_every)
     n_chunks = -(-n_steps // chunk)
     n_inner = chunk // k_save
 
-    def guarded(k, c):
-        new = step(k, c)
+    def guarded(k, c, x):
+        new = step(k, c) if prepare is None else step(k, c, x)
         return jax.tree.map(lambda a, b: jnp.where(k < n_steps, a, b), new, c)
 
-    def block(c, k0):
+    def block(c, k0_and_inputs):
+        k0, xs = k0_and_inputs
         out = sample(c, k0) if sample is not None else None
-        c = jax.lax.fori_loop(0, k_save, lambda i, cc: guarded(k0 + i, cc), c)
+        if k_save == 1:
+            c = guarded(k0, c, None if xs is None else jax.tree.map(lambda a: a[0], xs))
+        else:
+            at = lambda i: None if xs is None else jax.tree.map(lambda a: a[i], xs)  # noqa: E731
+            c = jax.lax.fori_loop(0, k_save, lambda i, cc: guarded(k0 + i, cc, at(i)), c)
         return c, out
 
     def chunk_body(c, k0):
-        return jax.lax.scan(block, c, k0 + k_save * jnp.arange(n_inner))
+        xs = None
+        if prepare is not None:
+            xs = jax.tree.map(lambda a: a.reshape((n_inner, k_save) + a.shape[1:]), prepare(k0 + jnp.arange(chunk)))
+        return jax.lax.scan(block, c, (k0 + k_save * jnp.arange(n_inner), xs))
 
     if checkpoint_every >= 0:
         chunk_body = jax.checkpoint(chunk_body)

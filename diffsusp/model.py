@@ -133,12 +133,14 @@ class Frame(NamedTuple):
     platform_accel: jax.Array  # Z'', m/s^2
 
 
-def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None) -> Frame:
+def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None) -> Frame:
     """Evaluate the model at time t and SI state x.
 
     ``t_pulse``: time at which a rectangular impact pulse is read (default t). A fixed-step integrator passes
     the midpoint of its step, so that a pulse edge on a step boundary acts on exactly the steps it covers
     (reading it at each stage would make the error first order in dt); smooth pulses are read at t.
+    ``road``: the wheel inputs ``road.evaluate(wheel, t, wheelbase)`` if already sampled (the simulation
+    samples them ahead for a whole chunk of steps); default: looked up here.
     """
     lay = layout(opts)
     veh, cyl, acc, oil = params.vehicle, params.cylinder, params.accumulator, params.oil
@@ -158,7 +160,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None) -> Frame:
     p = H.group_take(p_node, cg)
     G = p * area * ratio + veh.seal_damping_Ns_per_m * ud
 
-    y_road, yd_road = R.evaluate(wheel, t, veh.wheelbase_m)
+    y_road, yd_road = R.evaluate(wheel, t, veh.wheelbase_m) if road is None else road
     F_tyre = V.tyre_force(V.static_tyre_deflection(veh) + y_road - z, yd_road - zd, veh)
     imp = params.impact
     F_ext = V.impact_force(t if t_pulse is None else jnp.where(imp.rise_s > 0, t, t_pulse), imp)
@@ -226,21 +228,12 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None)
     p = H.group_take(x[lay.pressure], cg)
     open_ = H.valve_open(t, acc)
     s_p, s = 1e5, (1e-3, 1e-3, 1.0)  # the scales of p and (Q, V_g, T) in state_scale
-
-    def local(p_i, q, vg, T):
-        dq, dvg, dT = H.branch_rates(p_i, q, vg, T, open_, acc, oil)
-        return dq / s[0], dvg / s[1], dT / s[2]
-
-    # Every branch is elementwise in its corner (and in any batch axes), so one forward-mode pass per input,
-    # with a unit tangent on every corner at once, gives that input's column of all four 3 x 4 blocks.
-    primals = (p, x[lay.flow], x[lay.gas_volume], x[lay.temperature])
+    # Every branch is elementwise in its corner (and in any batch axes): entry [i][j] of the four 3 x 4
+    # blocks is one (4, ...) array, in scaled units d(rate_i / s_i) / d(input_j / s_j).
+    rows = H.branch_jacobian(p, x[lay.flow], x[lay.gas_volume], x[lay.temperature], open_, acc, oil)
     scales = (s_p,) + s
-    columns = []
-    for j in range(4):
-        tangents = tuple(jnp.full_like(a, scales[j]) if i == j else jnp.zeros_like(a) for i, a in enumerate(primals))
-        columns.append(jax.jvp(local, primals, tangents)[1])
-    J_leaf = [[columns[1 + j][i] for j in range(3)] for i in range(3)]  # entry (i, j): (4, ...)
-    J_leaf_hub = [columns[0][i] for i in range(3)]
+    J_leaf = [[rows[i][1 + j] * (scales[1 + j] / s[i]) for j in range(3)] for i in range(3)]
+    J_leaf_hub = [rows[i][0] * (s_p / s[i]) for i in range(3)]
     stroke, _ = K.stroke_and_ratio(x[3:7] - V.attachment_heights(x[0], x[1], x[2], params.vehicle), params.linkage)
     v_node = H.node_volumes(stroke, cyl, cg, lay.n_groups)
     dp_dq = -oil.bulk_modulus_Pa / H.group_take(v_node, cg) * open_ * s[0] / s_p
@@ -251,8 +244,7 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None)
         # grows. A W-method keeps its order for any approximation, so W takes the orifice at the largest
         # flow the step can reach, |Q| + dt |dQ/dt|, which errs on the damped side.
         reach = dt * jnp.abs(rates[lay.flow])
-        k_orifice = oil.density_kg_m3 / (2.0 * acc.discharge_coefficient**2 * (jnp.pi * acc.orifice_m**2 / 4.0) ** 2)
-        extra = open_ * 2.0 * k_orifice * reach / H.line_inertance(acc, oil)
+        extra = open_ * 2.0 * H.orifice_coefficient(acc, oil) * reach / H.line_inertance(acc, oil)
         J_leaf[0][0] = J_leaf[0][0] - extra
     return J_leaf, J_leaf_hub, J_hub_leaf, jnp.zeros_like(x[lay.pressure])
 

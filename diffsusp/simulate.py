@@ -114,35 +114,47 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     # Per-entry constants broadcast against the trailing batch axis of the state.
     scale_b = scale[:, None] if batched else scale
 
-    def frame_scaled(t, y, t_pulse):
+    def frame_scaled(t, y, t_pulse, road):
         x = ref_b + scale_b * y
-        fr = model.frame(t, x, params, wheel, opts, t_pulse)
+        fr = model.frame(t, x, params, wheel, opts, t_pulse, road)
         return fr.rates / scale_b, (x, fr)
 
-    def step(k, c: _Carry) -> _Carry:
+    # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
+    # (``road.evaluate`` at the stage times as the steppers compute them; the same values as a lookup per
+    # stage): the lookup's gathers were the largest single cost of a step. (4 stages, 4 corners[, B]) a step.
+    def road_ahead(ks):
+        times = I.stage_times(ks.astype(ref.dtype) * dt, dt, opts.method)
+        return R.evaluate(wheel, times.reshape(times.shape + (1,) * (1 + batched)), params.vehicle.wheelbase_m)
+
+    def step(k, c: _Carry, road) -> _Carry:
         t = k.astype(ref.dtype) * dt
         mid = t + 0.5 * dt  # the step's rectangular-pulse reading time (see model.frame)
+        stages = [(road[0][i], road[1][i]) for i in range(4)]
 
-        def f(tt, y):
-            return frame_scaled(tt, y, mid)[0]
+        def f(tt, y, road_i):
+            return frame_scaled(tt, y, mid, road_i)[0]
 
         if opts.method == "rosenbrock":
-            k1, (x, fr) = frame_scaled(t, c.y, mid)
+            k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
             jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt), opts)
             solve = I.arrow_solver(*hydraulics, *jac, dt)
-            y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve)
+            y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve, inputs=stages)
         elif opts.method == "rosenbrock-dense":
-            J, (k1, (x, fr)) = _jac_and_value(lambda tt, yy: frame_scaled(tt, yy, mid), t, c.y)
-            y_new = I.rosenbrock_step(f, t, c.y, dt, J=_held(J, opts), k1=k1)
+            J, (k1, (x, fr)) = _jac_and_value(lambda tt, yy: frame_scaled(tt, yy, mid, stages[0]), t, c.y)
+            y_new = I.rosenbrock_step(f, t, c.y, dt, J=_held(J, opts), k1=k1, inputs=stages)
         else:
-            k1, (x, fr) = frame_scaled(t, c.y, mid)
-            y_new = I.rk4_step(f, t, c.y, dt, k1=k1)
+            k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
+            y_new = I.rk4_step(f, t, c.y, dt, k1=k1, inputs=stages)
         running = M.update(
             c.running, t, fr, x[0], tyre_static, params.accumulator.volume_m3, params.impact.time_s, opts, sections
         )
-        size, worst = _largest_entry(y_new)
-        fresh = (c.bad_step < 0) & ~(size < BLOWUP)  # NaN compares False: caught too
+        fresh = (c.bad_step < 0) & (_count_blown(y_new) > 0)
         bad_step = jnp.where(fresh, k, c.bad_step)
+        # Which entry blew up is looked for only on a step where some run did (under vmap: on every step).
+        entry = c.bad_entry.dtype
+        worst = jax.lax.cond(
+            jnp.any(fresh), lambda: _largest_entry(y_new).astype(entry), lambda: jnp.zeros(jnp.shape(fresh), entry)
+        )
         bad_entry = jnp.where(fresh, worst, c.bad_entry)
         y_next = jnp.where((bad_step < 0), y_new, c.y)
         return _Carry(y_next, running, bad_step, bad_entry)
@@ -171,7 +183,13 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
             return sample_one(k.astype(ref.dtype) * dt, c.y, wheel, params)
 
     carry, trace = I.scan_steps(
-        step, carry0, opts.n_steps, opts.save_every, opts.checkpoint_every, sample=saved if opts.save_every else None
+        step,
+        carry0,
+        opts.n_steps,
+        opts.save_every,
+        opts.checkpoint_every,
+        sample=saved if opts.save_every else None,
+        prepare=road_ahead,
     )
     if batched:
         hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts), in_axes=(-1, 0 if jnp.ndim(static_bar) else None))(
@@ -215,11 +233,22 @@ def _held(jacobian, opts: Options):
     return jax.lax.stop_gradient(jacobian) if opts.sensitivity == "w-method" else jacobian
 
 
+def _count_blown(y):
+    """How many entries of y (state axis 0; (n,) or (n, B)) are NaN or beyond ``BLOWUP`` in size.
+
+    Counted by a product with a vector of ones rather than a reduction over axis 0: XLA's CPU backend emits
+    that reduction, fused with the step's last update, as a scalar loop per trajectory, which cost 11 % of
+    a ROS34PW2 step (``docs/performance.md``). The count of 0/1 entries is exact.
+    """
+    blown = ~(jnp.abs(y) < BLOWUP)  # NaN compares False: counted too
+    return jnp.ones(y.shape[0], y.dtype) @ blown.astype(y.dtype)
+
+
 def _largest_entry(y):
-    """(max_i |y_i|, argmax) over the state axis 0 with NaN as the largest (works for (n,) and (n, B))."""
+    """argmax_i |y_i| over the state axis 0 with NaN as the largest (works for (n,) and (n, B))."""
     a = jnp.abs(y)
     a = jnp.where(jnp.isnan(a), jnp.inf, a)
-    return jnp.max(a, axis=0), jnp.argmax(a, axis=0)
+    return jnp.argmax(a, axis=0)
 
 
 def _jac_and_value(frame_scaled, t, y):

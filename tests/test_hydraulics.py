@@ -117,3 +117,46 @@ def test_full_stop_holds(p):
     full = v0 * (1 - float(params.accumulator.min_gas_fraction))
     assert pressure.max() > 225.0
     assert oil.max() < full + 0.01 * v0
+
+
+def test_stops_softplus_difference_matches_two_softplus():
+    """The stops' one-logarithm form equals softplus(a) - softplus(b) (float64 logaddexp) to 1e-13 of the
+    larger term, and its derivatives are the sigmoids, also at exactly 0 (an empty accumulator at rest
+    sits there), to second order."""
+    a = np.concatenate([np.linspace(-60.0, 60.0, 1201), [0.0, -0.0, 1e-300, -1e-300]])
+    for b in [-50.0, -3.0, 0.0, 1.5, 40.0]:
+        want = np.logaddexp(a, 0.0) - np.logaddexp(b, 0.0)
+        got = np.asarray(H._softplus_difference(jnp.asarray(a), b))
+        np.testing.assert_array_less(np.abs(got - want), 1e-13 * np.maximum(np.logaddexp(a, 0.0), np.logaddexp(b, 0.0)))
+        sig_a, sig_b = 1.0 / (1.0 + np.exp(-a)), 1.0 / (1.0 + np.exp(-b))
+        da = jax.vmap(jax.grad(H._softplus_difference), in_axes=(0, None))(jnp.asarray(a), b)
+        db = jax.vmap(jax.grad(H._softplus_difference, 1), in_axes=(0, None))(jnp.asarray(a), b)
+        d2a = jax.vmap(jax.grad(jax.grad(H._softplus_difference)), in_axes=(0, None))(jnp.asarray(a), b)
+        np.testing.assert_allclose(np.asarray(da), sig_a, rtol=1e-14, atol=1e-300)
+        np.testing.assert_allclose(np.asarray(db), -sig_b, rtol=1e-14, atol=0)
+        np.testing.assert_allclose(np.asarray(d2a), sig_a * (1.0 - sig_a), rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.parametrize("open_", [1.0, 0.0, 0.4])
+def test_branch_jacobian_equals_forward_mode(p, open_):
+    """The written-out branch Jacobian equals jax.jacfwd of branch_rates, over flows of both signs and 0,
+    gas volumes inside and past both stops, and temperatures, for an open, a closed and a half-open valve."""
+    acc, oil = p.accumulator, p.oil
+    rng = np.random.default_rng(3)
+    n, v0 = 300, float(acc.volume_m3)
+    pn = rng.uniform(0.0, 400 * BAR, n)
+    q = rng.normal(0.0, 2e-3, n)
+    q[:5] = 0.0
+    vg = rng.uniform(-0.02, 1.03, n) * v0
+    vg[5:10], vg[10:15] = v0, acc.min_gas_fraction * v0
+    temp = rng.uniform(250.0, 400.0, n)
+
+    def both(*x):
+        exact = jax.jacfwd(lambda z: jnp.stack(H.branch_rates(*z, open_, acc, oil)))(jnp.stack(x))
+        rows = H.branch_jacobian(*x, open_, acc, oil)
+        return exact, jnp.stack([jnp.stack([jnp.broadcast_to(e, ()) for e in row]) for row in rows])
+
+    exact, written = (np.asarray(a) for a in jax.vmap(both)(pn, q, vg, temp))
+    # Entries relative to themselves, with a floor at 1e-12 of the largest of each column.
+    floor = 1e-12 * np.max(np.abs(exact), axis=(0, 1))
+    np.testing.assert_array_less(np.abs(written - exact), 1e-12 * np.abs(exact) + floor + 1e-300)

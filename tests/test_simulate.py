@@ -202,3 +202,11 @@ def test_divergence_is_reported_without_nan():
     stable = diffsusp.simulate(p, _road(jax.random.PRNGKey(0), seconds), diffsusp.Options(duration_s=seconds))
     assert int(stable.diverged_step) == -1
     diffsusp.check(stable, opts)
+    # In a native batch, each run freezes on its own: the same step and entry as alone, the stable one -1.
+    roads = jax.vmap(lambda k: _road(k, seconds))(jnp.stack([jax.random.PRNGKey(0)] * 2))
+    both = diffsusp.replace(p, accumulator__orifice_m=jnp.asarray([2e-3, 20e-3]))
+    batch = diffsusp.simulate(both, roads, opts)
+    assert list(np.asarray(batch.diverged_step)) == [int(res.diverged_step), -1]
+    assert list(np.asarray(batch.diverged_entry)) == [int(res.diverged_entry), -1]
+    size = np.abs((np.asarray(res.final_state) - np.asarray(batch.final_state[0])))
+    assert np.max(size) < 1e-9 * np.max(np.abs(np.asarray(res.final_state)))
