@@ -120,8 +120,8 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         return fr.rates / scale_b, (x, fr)
 
     # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
-    # (``road.evaluate`` at the stage times as the steppers compute them; the same values as a lookup per
-    # stage): the lookup's gathers were the largest single cost of a step. (4 stages, 4 corners[, B]) a step.
+    # (``road.evaluate`` at the stage times as the steppers compute them, so the same values as a lookup
+    # per stage, which cost 6 % more, ``docs/performance.md``): (4 stages, 4 corners[, B]) a step.
     def road_ahead(ks):
         times = I.stage_times(ks.astype(ref.dtype) * dt, dt, opts.method)
         return R.evaluate(wheel, times.reshape(times.shape + (1,) * (1 + batched)), params.vehicle.wheelbase_m)
