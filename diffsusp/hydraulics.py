@@ -66,8 +66,7 @@ def orifice_coefficient(acc, oil):
 
 def orifice_drop(Q, acc, oil):
     """Pressure drop over the throttle orifice for flow Q (m^3/s), Pa (seed Eq. 15 inverted)."""
-    area = jnp.pi * acc.orifice_m**2 / 4.0
-    return oil.density_kg_m3 * Q * jnp.abs(Q) / (2.0 * acc.discharge_coefficient**2 * area**2)
+    return orifice_coefficient(acc, oil) * Q * jnp.abs(Q)
 
 
 def gas_constant_mass(acc):
