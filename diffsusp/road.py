@@ -92,12 +92,26 @@ class WheelInput:
     interp: str = "hermite"
 
 
-def evaluate(wheel: WheelInput, t, wheelbase_m):
+def segment_table(wheel: WheelInput):
+    """The samples each grid segment's interpolant reads, side by side: (..., n_tracks, N - 1, 4) with
+    (h_k, h_k+1, m_k, m_k+1) for "hermite" (m = dh * step), (..., n_tracks, N - 1, 2) with (h_k, h_k+1) for
+    "linear". Built once per simulation for :func:`evaluate`, it turns a lookup's four gathers into one
+    gather of a contiguous row (2.2x faster on CPU, the same values, ``docs/performance.md``)."""
+    h = wheel.h
+    if wheel.interp == "linear":
+        return jnp.stack([h[..., :-1], h[..., 1:]], axis=-1)
+    m = wheel.dh * jnp.reshape(wheel.step, jnp.shape(wheel.step) + (1, 1))
+    return jnp.stack([h[..., :-1], h[..., 1:], m[..., :-1], m[..., 1:]], axis=-1)
+
+
+def evaluate(wheel: WheelInput, t, wheelbase_m, table=None):
     """(y, ydot), each (4,), in m and m/s at time t (s) for corners FL, FR, RL, RR; wheelbase_m in m.
 
     Zero outside the grid range.  Cheap (a gather and a cubic), jit/vmap/grad-compatible. A batch of
     wheel inputs (h, dh: (B, n_tracks, N); step, origin, speed: (B,)) gives (4, B) arrays: the batched
-    simulation keeps the batch on the last axis.
+    simulation keeps the batch on the last axis. t may carry leading axes of its own (shape (..., 1) for
+    a single input, (..., 1, 1) for a batch): the result then has them too. ``table``: the input's
+    :func:`segment_table`, if already built (default: built here).
     """
     batch = wheel.h.shape[:-2]
     if len(batch) > 1:
@@ -116,19 +130,19 @@ def evaluate(wheel: WheelInput, t, wheelbase_m):
     k = k0.astype(jnp.int32)
     tau = u - k0
     rows = np.array(wheel.tracks)
+    table = segment_table(wheel) if table is None else table
     if batch:
-        # One flat gather per table: entry (corner i, trajectory b) reads h[b, rows[i], k[i, b]].
+        # One flat gather of whole rows: entry (corner i, trajectory b) reads table[b, rows[i], k[i, b]].
         n_tracks = wheel.h.shape[-2]
         flat = (np.arange(batch[0]) * n_tracks)[None, :] + rows[:, None]
-        idx = flat * n + k
-        take = lambda table, j: table.reshape(-1)[idx + j]  # noqa: E731
+        seg = table.reshape(-1, table.shape[-1])[flat * (n - 1) + k]
     else:
-        take = lambda table, j: table[rows, k + j]  # noqa: E731
-    h0, h1 = take(wheel.h, 0), take(wheel.h, 1)
+        seg = table[rows, k]
     if wheel.interp == "linear":
+        h0, h1 = seg[..., 0], seg[..., 1]
         y, dydu = h0 + tau * (h1 - h0), h1 - h0
     else:
-        m0, m1 = take(wheel.dh, 0) * wheel.step, take(wheel.dh, 1) * wheel.step
+        h0, h1, m0, m1 = seg[..., 0], seg[..., 1], seg[..., 2], seg[..., 3]
         t2, t3 = tau * tau, tau * tau * tau
         y = (2 * t3 - 3 * t2 + 1) * h0 + (t3 - 2 * t2 + tau) * m0 + (3 * t2 - 2 * t3) * h1 + (t3 - t2) * m1
         dydu = 6 * (t2 - tau) * (h0 - h1) + (3 * t2 - 4 * tau + 1) * m0 + (3 * t2 - 2 * tau) * m1

@@ -122,9 +122,12 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
     # (``road.evaluate`` at the stage times as the steppers compute them, so the same values as a lookup
     # per stage, which cost 6 % more, ``docs/performance.md``): (4 stages, 4 corners[, B]) a step.
+    segments = R.segment_table(wheel)  # once, outside the loop
+
     def road_ahead(ks):
         times = I.stage_times(ks.astype(ref.dtype) * dt, dt, opts.method)
-        return R.evaluate(wheel, times.reshape(times.shape + (1,) * (1 + batched)), params.vehicle.wheelbase_m)
+        t = times.reshape(times.shape + (1,) * (1 + batched))
+        return R.evaluate(wheel, t, params.vehicle.wheelbase_m, segments)
 
     def step(k, c: _Carry, road) -> _Carry:
         t = k.astype(ref.dtype) * dt
