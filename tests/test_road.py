@@ -1,4 +1,6 @@
 """Tests of diffsusp.road (section 2 of the model specification: ISO 8608 roads and wheel inputs)."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -169,6 +171,31 @@ def test_hermite_evaluate_against_direct_sum_and_derivatives():
     assert np.all(np.isfinite(gw.h)) and np.isfinite(gw.speed) and np.isfinite(gwb) and float(gw.speed) != 0.0
     ys = jax.vmap(lambda tt: road.evaluate(wheel, tt, wb)[0])(jnp.linspace(0.0, 5.0, 11))
     assert ys.shape == (11, 4)
+
+
+def test_batched_lookup_by_segment_rows_reads_each_input_alone():
+    """A batch of inputs (one gathered row of the segment table per lookup) gives what each input gives alone,
+    with the table built inside or passed in, on knots, between them, before the start and at the grid's end."""
+    make = jax.vmap(lambda k, v: road.iso8608_road(k, "C", length_m=30.0, speed_mps=v, ds_m=0.05))
+    wheels = make(KEYS[10:13], jnp.array([5.0, 10.0, 12.5]))
+    lin = dataclasses.replace(wheels, interp="linear")
+    times = np.array([-0.1, 0.0, 0.005, 0.09, 0.36, 1.0, 2.3456, 2.39, 6.0])  # 0.09 s at 10 km/h: a knot
+    for batch in (wheels, lin):
+        table = road.segment_table(batch)
+        assert table.shape == batch.h.shape[:2] + (batch.h.shape[-1] - 1, 2 if batch.interp == "linear" else 4)
+        both = jax.jit(lambda w, t, tab: road.evaluate(w, t, 3.0, tab))
+        inside = jax.jit(lambda w, t: road.evaluate(w, t, 3.0))
+        for t in times:
+            y, yd = both(batch, t, table)
+            y_in, yd_in = inside(batch, t)
+            assert y.shape == (4, 3)
+            np.testing.assert_array_equal(y, y_in)
+            np.testing.assert_array_equal(yd, yd_in)
+            for b in range(3):
+                one = jax.tree.map(lambda a: a[b], batch)
+                y1, yd1 = road.evaluate(one, t, 3.0)
+                np.testing.assert_allclose(y[:, b], y1, rtol=1e-14, atol=1e-18)
+                np.testing.assert_allclose(yd[:, b], yd1, rtol=1e-14, atol=1e-18)
 
 
 def test_traced_roughness_and_speed():
