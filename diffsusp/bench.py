@@ -448,8 +448,8 @@ class Run:
         params = jax.device_put(params, rep)
         label = (f"{tag} {method:<10} {n_devices} device(s) batch {batch:5d} {D:g} s"
                  + (f" {np.dtype(dtype).name}" if dtype is not None else ""))
-        timing, (bands, diverged), _ = time_program(fn, (keys, params), self.s.repeats, self.log, label,
-                                                    self.s.compile_repeats)
+        timing, (bands, diverged), compiled = time_program(fn, (keys, params), self.s.repeats, self.log, label,
+                                                           self.s.compile_repeats)
         bands = np.asarray(bands, dtype=float)
         row = {"method": method, "devices": n_devices, "batch": batch, "duration_s": D,
                "dtype": "float64" if dtype is None else str(np.dtype(dtype)), **timing,
@@ -459,7 +459,7 @@ class Run:
                "diverged": int(np.sum(np.asarray(diverged) >= 0)),
                "band_error_bar": band_error(bands, self.reference_by_duration.get(D)),
                "band_FL_first_road_bar": float(bands[0, 0]),
-               "_bands": bands}
+               "_bands": bands, "_call": (compiled, (keys, params))}
         self._forward[key] = row
         return row
 
@@ -636,15 +636,22 @@ def _compile_gradient(duration_s, batch, mode, checkpoint, sensitivity, seed):
     return compiled, args, info, J
 
 
+def _rotated_calls(calls, repeats):
+    """Wall times of ``repeats`` rounds in which each (compiled, args) of ``calls`` is called once, in turn:
+    a spell in which this shared machine runs slower falls on all of them alike, not on one."""
+    walls = [[] for _ in calls]
+    for _ in range(repeats):
+        for (fn, args), w in zip(calls, walls):
+            t = time.perf_counter()
+            _block(fn(*args))
+            w.append(time.perf_counter() - t)
+    return walls
+
+
 def _interleaved_calls(fn_a, fn_b, args, repeats):
     """Median wall times of fn_a and fn_b called alternately (a, b, a, b, ...) and the median of the
     ratios a / b of each adjacent pair: a drift of the machine's speed over the run cancels in the ratio."""
-    a, b = [], []
-    for _ in range(repeats):
-        for fn, walls in ((fn_a, a), (fn_b, b)):
-            t = time.perf_counter()
-            _block(fn(*args))
-            walls.append(time.perf_counter() - t)
+    a, b = _rotated_calls([(fn_a, args), (fn_b, args)], repeats)
     return statistics.median(a), a, statistics.median(b), b, statistics.median(x / y for x, y in zip(a, b))
 
 
@@ -774,15 +781,29 @@ def _best_gradient(rows):
     return min(ok, key=lambda r: r["grad_over_forward"]) if ok else {}
 
 
+def _rotated_fit(run: Run, rows, x_key):
+    """Exponent of wall time in ``x_key`` from the rows' programs called in rotation (``_rotated_calls``,
+    ``repeats`` rounds, the median per row; stored in each row as ``rotated_wall_s``)."""
+    walls = _rotated_calls([r["_call"] for r in rows], run.s.repeats)
+    for r, w in zip(rows, walls):
+        r["rotated_walls_s"], r["rotated_wall_s"] = w, statistics.median(w)
+    return fit_exponent([r[x_key] for r in rows], [r["rotated_wall_s"] for r in rows])
+
+
 def section_scaling(run: Run):
+    """Cost against duration and batch. Each row is compiled and timed on its own (the forward table's way);
+    the exponents come from the rows' programs then called in rotation, so that a slow spell of the machine
+    during one row does not bend the fit."""
     s = run.s
     nd = max(run.device_counts())
-    rows = []
-    for D in s.scaling_durations_s:
-        rows.append(_public(run.forward_row("rosenbrock", nd, s.scaling_batch, duration_s=D, tag="scaling")))
-    doc = {"duration_rows": rows, "devices": nd, "batch": s.scaling_batch}
+    rows = [run.forward_row("rosenbrock", nd, s.scaling_batch, duration_s=D, tag="scaling")
+            for D in s.scaling_durations_s]
+    doc = {"devices": nd, "batch": s.scaling_batch}
     if len(rows) >= 2:
-        doc["duration_exponent"] = fit_exponent([r["duration_s"] for r in rows], [r["wall_s"] for r in rows])
+        run.log(f"      scaling: the {len(rows)} durations called in rotation, {s.repeats} rounds ...")
+        doc["duration_exponent"] = _rotated_fit(run, rows, "duration_s")
+    doc["duration_rows"] = [_public(r) for r in rows]
+
     def batch_rows(n_dev):
         return [r for k, r in run._forward.items()
                 if k[0] == "rosenbrock" and k[1] == n_dev and k[3] == s.duration_s and k[4] == "None"]
@@ -792,9 +813,11 @@ def section_scaling(run: Run):
     big = [r for r in brows if r["batch"] >= 64]
     use = big if len(big) >= 2 else brows
     if len(use) >= 2:
-        doc["batch_exponent"] = fit_exponent([r["batch"] for r in use], [r["wall_s"] for r in use])
+        run.log(f"      scaling: batches {[r['batch'] for r in use]} called in rotation, {s.repeats} rounds ...")
+        doc["batch_exponent"] = _rotated_fit(run, use, "batch")
         doc["batch_fit_range"] = [min(r["batch"] for r in use), max(r["batch"] for r in use)]
         doc["batch_fit_devices"] = use[0]["devices"]
+        doc["batch_rows"] = [_public(r) for r in use]
     run.log(f"        -> exponent in duration {doc.get('duration_exponent', float('nan')):.3f}, in batch "
             f"{doc.get('batch_exponent', float('nan')):.3f} (batches {doc.get('batch_fit_range')})")
     run.section("scaling", doc)
@@ -1121,7 +1144,15 @@ def report(results) -> str:
     sc = sec.get("scaling", {})
     if sc.get("duration_rows"):
         L.append(f"\n[scaling] rosenbrock, batch {sc['batch']}, {sc['devices']} device(s)")
-        L.append("  " + "; ".join(f"{r['duration_s']:g} s: {r['wall_s']:.3f} s wall" for r in sc["duration_rows"]))
+        def walls(r):
+            rot = r.get("rotated_wall_s")
+            return f"{r['wall_s']:.3f} s wall" + (f" ({rot:.3f} s in rotation)" if rot is not None else "")
+
+        L.append("  " + "; ".join(f"{r['duration_s']:g} s: {walls(r)}" for r in sc["duration_rows"]))
+        if sc.get("batch_rows"):
+            L.append("  " + "; ".join(f"batch {r['batch']}: {walls(r)}" for r in sc["batch_rows"]))
+        L.append("  (the exponents are fitted to the times in rotation: each program called once a round, "
+                 "so that a slow spell of the machine falls on all of them)")
         L.append(f"  exponent in duration {_fmt(sc.get('duration_exponent'), '.3f')}; in batch "
                  f"{_fmt(sc.get('batch_exponent'), '.3f')} over batches {sc.get('batch_fit_range')} on "
                  f"{sc.get('batch_fit_devices', '-')} device(s)")

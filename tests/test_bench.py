@@ -194,3 +194,21 @@ def test_forward_program_on_two_devices_equals_one():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.startswith("ok")
+
+
+def test_scaling_section_fits_the_times_of_programs_called_in_rotation(tmp_path):
+    """The scaling section on tiny runs: every duration and batch row carries its times in rotation (one per
+    round), and the exponents are the fits to their medians."""
+    s = bench.Settings(duration_s=0.2, batches=(2, 4), repeats=2, compile_repeats=1, devices=1,
+                       scaling_batch=2, scaling_durations_s=(0.1, 0.2), sections=("forward", "scaling"))
+    lines = []
+    bench.run(s, str(tmp_path), log=lines.append)
+    sc = json.loads((tmp_path / "benchmark.json").read_text())["sections"]["scaling"]
+    for key, x in (("duration_rows", "duration_s"), ("batch_rows", "batch")):
+        rows = sc[key]
+        assert len(rows) == 2 and all(len(r["rotated_walls_s"]) == 2 for r in rows)
+        medians = [float(np.median(r["rotated_walls_s"])) for r in rows]
+        assert [r["rotated_wall_s"] for r in rows] == pytest.approx(medians)
+        want = bench.fit_exponent([r[x] for r in rows], medians)
+        assert sc["duration_exponent" if x == "duration_s" else "batch_exponent"] == pytest.approx(want)
+    assert "in rotation" in "\n".join(lines)
