@@ -1151,8 +1151,9 @@ def report(results) -> str:
         L.append("  " + "; ".join(f"{r['duration_s']:g} s: {walls(r)}" for r in sc["duration_rows"]))
         if sc.get("batch_rows"):
             L.append("  " + "; ".join(f"batch {r['batch']}: {walls(r)}" for r in sc["batch_rows"]))
-        L.append("  (the exponents are fitted to the times in rotation: each program called once a round, "
-                 "so that a slow spell of the machine falls on all of them)")
+        if any(r.get("rotated_wall_s") is not None for r in sc["duration_rows"] + sc.get("batch_rows", [])):
+            L.append("  (the exponents are fitted to the times in rotation: each program called once a round, "
+                     "so that a slow spell of the machine falls on all of them)")
         L.append(f"  exponent in duration {_fmt(sc.get('duration_exponent'), '.3f')}; in batch "
                  f"{_fmt(sc.get('batch_exponent'), '.3f')} over batches {sc.get('batch_fit_range')} on "
                  f"{sc.get('batch_fit_devices', '-')} device(s)")

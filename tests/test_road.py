@@ -173,29 +173,52 @@ def test_hermite_evaluate_against_direct_sum_and_derivatives():
     assert ys.shape == (11, 4)
 
 
-def test_batched_lookup_by_segment_rows_reads_each_input_alone():
-    """A batch of inputs (one gathered row of the segment table per lookup) gives what each input gives alone,
-    with the table built inside or passed in, on knots, between them, before the start and at the grid's end."""
+def _lookup_numpy(wheel, t, wheelbase_m):
+    """road.evaluate's reading written in NumPy from h and dh (no segment table): (4, B) y and ydot."""
+    h, dh = np.asarray(wheel.h), np.asarray(wheel.dh)
+    step, origin, speed = (np.asarray(a)[None, :] for a in (wheel.step, wheel.origin, wheel.speed))
+    lag = np.array([float(d) for d in wheel.delayed])[:, None]
+    u = (speed * t - lag * wheelbase_m - origin) / step
+    n = h.shape[-1]
+    k = np.clip(np.floor(u + 1e-7), 0, n - 2).astype(int)
+    tau = u - k
+    b = np.arange(h.shape[0])[None, :]
+    rows = np.array(wheel.tracks)[:, None]
+    h0, h1 = h[b, rows, k], h[b, rows, k + 1]
+    if wheel.interp == "linear":
+        y, dydu = h0 + tau * (h1 - h0), h1 - h0
+    else:
+        m0, m1 = dh[b, rows, k] * step, dh[b, rows, k + 1] * step
+        y = (2 * tau**3 - 3 * tau**2 + 1) * h0 + (tau**3 - 2 * tau**2 + tau) * m0 + (3 * tau**2 - 2 * tau**3) * h1 \
+            + (tau**3 - tau**2) * m1
+        dydu = (6 * tau**2 - 6 * tau) * h0 + (3 * tau**2 - 4 * tau + 1) * m0 + (6 * tau - 6 * tau**2) * h1 \
+            + (3 * tau**2 - 2 * tau) * m1
+    inside = (u >= 0) & (u <= n - 1)
+    return np.where(inside, y, 0.0), np.where(inside, speed * dydu / step, 0.0)
+
+
+def test_batched_lookup_by_segment_rows_matches_numpy_and_each_input_alone():
+    """A batch of inputs (one gathered row of the segment table per lookup) reads what a NumPy lookup of h and
+    dh reads, and what each input reads alone; on knots, between them, before the start and past the end."""
     make = jax.vmap(lambda k, v: road.iso8608_road(k, "C", length_m=30.0, speed_mps=v, ds_m=0.05))
     wheels = make(KEYS[10:13], jnp.array([5.0, 10.0, 12.5]))
     lin = dataclasses.replace(wheels, interp="linear")
-    times = np.array([-0.1, 0.0, 0.005, 0.09, 0.36, 1.0, 2.3456, 2.39, 6.0])  # 0.09 s at 10 km/h: a knot
+    times = np.array([-0.1, 0.0, 0.005, 0.09, 0.36, 1.0, 2.3456, 2.39, 6.0, 10.0])  # 0.09 s at 10 m/s: a knot
     for batch in (wheels, lin):
         table = road.segment_table(batch)
         assert table.shape == batch.h.shape[:2] + (batch.h.shape[-1] - 1, 2 if batch.interp == "linear" else 4)
-        both = jax.jit(lambda w, t, tab: road.evaluate(w, t, 3.0, tab))
-        inside = jax.jit(lambda w, t: road.evaluate(w, t, 3.0))
+        lookup = jax.jit(lambda w, t, tab: road.evaluate(w, t, 3.0, tab))
         for t in times:
-            y, yd = both(batch, t, table)
-            y_in, yd_in = inside(batch, t)
+            y, yd = lookup(batch, t, table)
             assert y.shape == (4, 3)
-            np.testing.assert_array_equal(y, y_in)
-            np.testing.assert_array_equal(yd, yd_in)
+            y_np, yd_np = _lookup_numpy(batch, t, 3.0)
+            np.testing.assert_allclose(y, y_np, rtol=1e-12, atol=1e-16)
+            np.testing.assert_allclose(yd, yd_np, rtol=1e-12, atol=1e-14)
             for b in range(3):
-                one = jax.tree.map(lambda a: a[b], batch)
-                y1, yd1 = road.evaluate(one, t, 3.0)
+                y1, yd1 = road.evaluate(jax.tree.map(lambda a: a[b], batch), t, 3.0)
                 np.testing.assert_allclose(y[:, b], y1, rtol=1e-14, atol=1e-18)
                 np.testing.assert_allclose(yd[:, b], yd1, rtol=1e-14, atol=1e-18)
+    assert np.count_nonzero(lookup(wheels, 10.0, road.segment_table(wheels))[0]) == 0  # past every grid's end
 
 
 def test_traced_roughness_and_speed():
