@@ -19,6 +19,7 @@ absolute pressure, ``p_abs = p + P_ATM``.
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .units import P_ATM
 
@@ -89,13 +90,38 @@ def _softplus_difference(a, b):
     exponentials (also at 0, where max and abs have none). The log1p is the dearest operation of the
     right-hand side on CPU (about 6 ns an element, ``docs/performance.md``).
     """
-    return _softplus_difference_and_sigmoids(a, b)[0]
+    return _softplus_difference_and_sigmoids(a, b, with_sigmoids=False)[0]
 
 
-def _softplus_difference_and_sigmoids(a, b):
-    ea, eb = jnp.exp(-jnp.abs(a)), jnp.exp(-jnp.abs(b))
-    value = jnp.maximum(a, 0.0) - jnp.maximum(b, 0.0) + jnp.log1p((ea - eb) / (1.0 + eb))
-    return value, _sigmoid(a), _sigmoid(b)
+def _softplus_difference_and_sigmoids(a, b, with_sigmoids=True):
+    def smooth(a, b):
+        ea, eb = jnp.exp(-jnp.abs(a)), jnp.exp(-jnp.abs(b))
+        value = jnp.maximum(a, 0.0) - jnp.maximum(b, 0.0) + jnp.log1p((ea - eb) / (1.0 + eb))
+        return (value, _sigmoid(a), _sigmoid(b)) if with_sigmoids else (value,)
+
+    def corners(a, b):
+        value = jnp.maximum(a, 0.0) - jnp.maximum(b, 0.0)
+        one, zero = jnp.ones_like(a), jnp.zeros_like(a)
+        return (value, jnp.where(a >= 0, one, zero), jnp.where(b >= 0, one, zero)) if with_sigmoids else (value,)
+
+    return _unless_far(a, b, smooth, corners)
+
+
+def _unless_far(a, b, smooth, corners):
+    """``smooth(a, b)``, or ``corners(a, b)`` when every entry of a and b is so far from 0 that exp(-|x|)
+    is 0 in their dtype (|x| > 750 in float64, 109 in float32): there the softplus and the sigmoids are
+    exactly their corners max(x, 0) and the step, so the two branches give the same numbers.
+
+    The stops' arguments are mostly thousands of smoothing widths from their corners in a run (an oil
+    fraction of a few tenths against widths of 1e-4), and the exponentials and the logarithm of the
+    smooth branch cost about 13 % of a ROS34PW2 step (``docs/performance.md``). The test is one count for
+    the whole (batch of) arguments, a product with a vector of ones (a reduction is a slow scalar loop in
+    XLA's CPU backend); under vmap ``lax.cond`` becomes a select and both branches run.
+    """
+    far = float(-np.log(np.finfo(jnp.result_type(a)).smallest_subnormal) + 5.0)
+    near = (jnp.abs(a) < far) | (jnp.abs(b) < far)
+    count = jnp.reshape(near, (-1,)).astype(jnp.result_type(a)) @ jnp.ones(near.size, jnp.result_type(a))
+    return jax.lax.cond(count > 0, smooth, corners, a, b)
 
 
 @jax.custom_jvp

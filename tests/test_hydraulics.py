@@ -137,6 +137,43 @@ def test_stops_softplus_difference_matches_two_softplus():
         np.testing.assert_allclose(np.asarray(d2a), sig_a * (1.0 - sig_a), rtol=1e-12, atol=1e-300)
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_stops_far_from_their_corners_skip_the_exponentials_exactly(dtype):
+    """A whole array of stop arguments beyond the underflow of exp(-|x|) takes the branch without
+    exponentials (max(a, 0) - max(b, 0), step-function derivatives); it gives what float64 logaddexp
+    gives, and the far entries of an array that also holds a near one (the smooth branch) read the same.
+    Whole arrays 5-600 widths out still take the smooth branch (a threshold below 600 fails here)."""
+    rng = np.random.default_rng(5)
+    far = np.concatenate([-np.geomspace(800.0, 1e5, 50), np.geomspace(800.0, 1e5, 50)]).astype(dtype)
+    a, b = rng.permutation(far), rng.permutation(far)
+    fn = jax.jit(H._softplus_difference)
+    got = np.asarray(fn(jnp.asarray(a), jnp.asarray(b)))
+    want = np.logaddexp(a.astype(np.float64), 0.0) - np.logaddexp(b.astype(np.float64), 0.0)
+    tol = 1e-15 if dtype == np.float64 else 1e-6
+    np.testing.assert_allclose(got, want, rtol=tol, atol=0)
+    with_near = np.asarray(fn(jnp.asarray(np.append(a, dtype(0.5))), jnp.asarray(np.append(b, dtype(-2.0)))))
+    np.testing.assert_array_equal(with_near[:-1], got)
+    # Derivatives (forward mode on the whole array, unbatched: the same branch): the steps.
+    da = jax.jvp(lambda x: fn(x, jnp.asarray(b)), (jnp.asarray(a),), (jnp.ones_like(jnp.asarray(a)),))[1]
+    db = jax.jvp(lambda x: fn(jnp.asarray(a), x), (jnp.asarray(b),), (jnp.ones_like(jnp.asarray(b)),))[1]
+    np.testing.assert_array_equal(np.asarray(da), (a > 0).astype(dtype))
+    np.testing.assert_array_equal(np.asarray(db), -(b > 0).astype(dtype))
+    grad = jax.grad(lambda x: jnp.sum(fn(x, jnp.asarray(b))))(jnp.asarray(a))
+    np.testing.assert_array_equal(np.asarray(grad), (a > 0).astype(dtype))
+    # Arrays all at one distance d from the corners, unbatched (one branch for the whole array): up to
+    # where exp(-d) underflows, the smooth values and their sigmoid derivatives (a threshold set too low
+    # would give 0 for sigmoid(-d) = 1e-261 at d = 600).
+    if dtype == np.float64:
+        for d in [5.0, 30.0, 100.0, 300.0, 600.0]:
+            xa = np.tile([d, -d], 8)
+            xb = -xa
+            got = np.asarray(fn(jnp.asarray(xa), jnp.asarray(xb)))
+            want = np.logaddexp(xa, 0.0) - np.logaddexp(xb, 0.0)
+            np.testing.assert_array_less(np.abs(got - want), 1e-13 * d)
+            da = jax.jvp(lambda x: fn(x, jnp.asarray(xb)), (jnp.asarray(xa),), (jnp.ones(xa.size),))[1]
+            np.testing.assert_allclose(np.asarray(da), 1.0 / (1.0 + np.exp(-xa)), rtol=1e-14, atol=1e-300)
+
+
 @pytest.mark.parametrize("open_", [1.0, 0.0, 0.4])
 def test_branch_jacobian_equals_forward_mode(p, open_):
     """The written-out branch Jacobian equals jax.jacfwd of branch_rates, over flows of both signs and 0,
