@@ -88,40 +88,41 @@ def _softplus_difference(a, b):
     ``log1p(e_a) - log1p(e_b) = log1p((e_a - e_b) / (1 + e_b))``, as accurate as the difference of the two
     (to an ulp of the larger log1p). The derivatives are the sigmoids of a and -b, from the same
     exponentials (also at 0, where max and abs have none). The log1p is the dearest operation of the
-    right-hand side on CPU (about 6 ns an element, ``docs/performance.md``).
+    right-hand side on CPU (about 6 ns an element, ``docs/performance.md``); it and the exponentials are
+    skipped where no argument is near its corner (:func:`_near_corner`).
     """
     return _softplus_difference_and_sigmoids(a, b, with_sigmoids=False)[0]
 
 
 def _softplus_difference_and_sigmoids(a, b, with_sigmoids=True):
-    def smooth(a, b):
-        ea, eb = jnp.exp(-jnp.abs(a)), jnp.exp(-jnp.abs(b))
-        value = jnp.maximum(a, 0.0) - jnp.maximum(b, 0.0) + jnp.log1p((ea - eb) / (1.0 + eb))
-        return (value, _sigmoid(a), _sigmoid(b)) if with_sigmoids else (value,)
-
-    def corners(a, b):
+    def branch(a, b, smooth):
         value = jnp.maximum(a, 0.0) - jnp.maximum(b, 0.0)
+        if smooth:
+            ea, eb = jnp.exp(-jnp.abs(a)), jnp.exp(-jnp.abs(b))
+            value = value + jnp.log1p((ea - eb) / (1.0 + eb))
+        if not with_sigmoids:
+            return (value,)
+        if smooth:
+            return value, _sigmoid(a), _sigmoid(b)
         one, zero = jnp.ones_like(a), jnp.zeros_like(a)
-        return (value, jnp.where(a >= 0, one, zero), jnp.where(b >= 0, one, zero)) if with_sigmoids else (value,)
+        return value, jnp.where(a >= 0, one, zero), jnp.where(b >= 0, one, zero)
 
-    return _unless_far(a, b, smooth, corners)
+    return jax.lax.cond(_near_corner(a, b), lambda a, b: branch(a, b, True), lambda a, b: branch(a, b, False), a, b)
 
 
-def _unless_far(a, b, smooth, corners):
-    """``smooth(a, b)``, or ``corners(a, b)`` when every entry of a and b is so far from 0 that exp(-|x|)
-    is 0 in their dtype (|x| > 750 in float64, 109 in float32): there the softplus and the sigmoids are
-    exactly their corners max(x, 0) and the step, so the two branches give the same numbers.
+def _near_corner(a, b):
+    """Whether some entry of a or b is near enough to 0 that exp(-|x|) is not 0 in their dtype (|x| < 750
+    in float64, 109 in float32: -log of the smallest subnormal, plus 5).
 
-    The stops' arguments are mostly thousands of smoothing widths from their corners in a run (an oil
-    fraction of a few tenths against widths of 1e-4), and the exponentials and the logarithm of the
-    smooth branch cost about 13 % of a ROS34PW2 step (``docs/performance.md``). The test is one count for
-    the whole (batch of) arguments, a product with a vector of ones (a reduction is a slow scalar loop in
-    XLA's CPU backend); under vmap ``lax.cond`` becomes a select and both branches run.
+    Beyond that the softplus and the sigmoid are exactly their corners max(x, 0) and the step, so the
+    branch without exponentials gives the same numbers. The stops' arguments are mostly thousands of
+    smoothing widths from their corners in a run (an oil fraction of a few tenths against widths of 1e-4),
+    and the exponentials and the logarithm cost 9-15 % of a ROS34PW2 step (``docs/performance.md``). One
+    answer for the whole (batch of) arguments, for ``lax.cond``; under vmap the cond becomes a select and
+    both branches run.
     """
     far = float(-np.log(np.finfo(jnp.result_type(a)).smallest_subnormal) + 5.0)
-    near = (jnp.abs(a) < far) | (jnp.abs(b) < far)
-    count = jnp.reshape(near, (-1,)).astype(jnp.result_type(a)) @ jnp.ones(near.size, jnp.result_type(a))
-    return jax.lax.cond(count > 0, smooth, corners, a, b)
+    return jnp.any((jnp.abs(a) < far) | (jnp.abs(b) < far))
 
 
 @jax.custom_jvp

@@ -142,7 +142,7 @@ def test_stops_far_from_their_corners_skip_the_exponentials_exactly(dtype):
     """A whole array of stop arguments beyond the underflow of exp(-|x|) takes the branch without
     exponentials (max(a, 0) - max(b, 0), step-function derivatives); it gives what float64 logaddexp
     gives, and the far entries of an array that also holds a near one (the smooth branch) read the same.
-    Whole arrays 5-600 widths out still take the smooth branch (a threshold below 600 fails here)."""
+    Whole arrays 5-600 widths out (float32: 5-80) still take the smooth branch (a threshold below that fails)."""
     rng = np.random.default_rng(5)
     far = np.concatenate([-np.geomspace(800.0, 1e5, 50), np.geomspace(800.0, 1e5, 50)]).astype(dtype)
     a, b = rng.permutation(far), rng.permutation(far)
@@ -163,15 +163,17 @@ def test_stops_far_from_their_corners_skip_the_exponentials_exactly(dtype):
     # Arrays all at one distance d from the corners, unbatched (one branch for the whole array): up to
     # where exp(-d) underflows, the smooth values and their sigmoid derivatives (a threshold set too low
     # would give 0 for sigmoid(-d) = 1e-261 at d = 600).
-    if dtype == np.float64:
-        for d in [5.0, 30.0, 100.0, 300.0, 600.0]:
-            xa = np.tile([d, -d], 8)
-            xb = -xa
-            got = np.asarray(fn(jnp.asarray(xa), jnp.asarray(xb)))
-            want = np.logaddexp(xa, 0.0) - np.logaddexp(xb, 0.0)
-            np.testing.assert_array_less(np.abs(got - want), 1e-13 * d)
-            da = jax.jvp(lambda x: fn(x, jnp.asarray(xb)), (jnp.asarray(xa),), (jnp.ones(xa.size),))[1]
-            np.testing.assert_allclose(np.asarray(da), 1.0 / (1.0 + np.exp(-xa)), rtol=1e-14, atol=1e-300)
+    # float32: up to 80 (sigmoid(-80) = 1.8e-35, a normal float32).
+    distances, rtol = ([5.0, 30.0, 100.0, 300.0, 600.0], 1e-13) if dtype == np.float64 else ([5.0, 30.0, 80.0], 1e-6)
+    for d in distances:
+        xa = np.tile([d, -d], 8).astype(dtype)
+        xb = -xa
+        got = np.asarray(fn(jnp.asarray(xa), jnp.asarray(xb)))
+        want = np.logaddexp(xa.astype(np.float64), 0.0) - np.logaddexp(xb.astype(np.float64), 0.0)
+        np.testing.assert_array_less(np.abs(got - want), rtol * d)
+        da = jax.jvp(lambda x: fn(x, jnp.asarray(xb)), (jnp.asarray(xa),), (jnp.ones_like(jnp.asarray(xa)),))[1]
+        sig = 1.0 / (1.0 + np.exp(-xa.astype(np.float64)))
+        np.testing.assert_allclose(np.asarray(da), sig, rtol=10 * rtol * (dtype == np.float32) + 1e-14, atol=1e-300)
 
 
 @pytest.mark.parametrize("open_", [1.0, 0.0, 0.4])
