@@ -15,8 +15,10 @@ lowering, then XLA compilation). Sections (``docs/performance.md`` says what eac
    :mod:`diffsusp.reference_numpy`) through ``scipy.integrate.solve_ivp`` (LSODA, rtol = atol = 1e-6 on the
    scaled state), one trajectory at a time.
 4. ``diffrax``: the same JAX right-hand side (``model.scaled_rhs``) through ``diffrax.diffeqsolve``, Tsit5
-   with a PID controller at rtol = atol = 1e-6 (restarting at the impact's edges) and Tsit5 at a constant
-   1 ms step, vmapped over the batch, saving the corner pressures every 1 ms.
+   with a PID controller over a sweep of tolerances (rtol = atol = 1e-4 ... 1e-8, the issue's 1e-6 among
+   them) and Tsit5 at a constant 1 ms step, both stepping over the impact's edges (:func:`jump_times`),
+   vmapped over the batch, saving the corner pressures every 1 ms; diffsusp's speed is compared with
+   diffrax's at diffsusp's accuracy (:func:`diffrax_at_equal_accuracy`).
 5. ``gradient``: value and gradient of the mean smooth pressure band over a batch w.r.t. accumulator
    volume and precharge (:data:`GRADIENT_MODES`): reverse mode (``jax.value_and_grad``) checkpointed
    (default) and not (``checkpoint_every=-1``), forward mode (both parameters as tangents of one pass) with
@@ -83,6 +85,7 @@ class Settings:
     methods: tuple = METHODS
     reference_roads: int = 4
     diffrax_batch: int = 256
+    diffrax_rtols: tuple = (1e-4, 1e-5, 1e-6, 1e-7, 1e-8)  # the PID sweep, run loose to tight
     gradient_batch: int = 64
     scaling_batch: int = 64
     scaling_durations_s: tuple = (5.0, 10.0, 20.0, 40.0)
@@ -163,9 +166,32 @@ def knot_times(duration_s, n_grid, step_m, wheelbase_m):
     return t[np.concatenate([[True], np.diff(t) > 1e-9])] if t.size else t
 
 
+EDGE_MARGIN_S = 1.0e-9  # the solvers step over the impact's edges between edge - margin and edge + margin
+
+
 def jump_times(params):
+    """Restart times of the adaptive solvers: each edge of the impact pulse, EDGE_MARGIN_S before and after.
+
+    The rectangular pulse (``rise_s`` = 0) ramps over 1e-12 s (``vehicle.impact_force`` floors the rise
+    there), some 560 ulps at 10 s, so a restart at the float just after the edge (diffrax's ``jump_ts``)
+    would still read the pulse almost off in its first stage. Restarting 1 ns past each edge puts every
+    stage on one side; the 2 ns step across the edge carries an impulse error of force x 1 ns."""
     t0, dur = float(params.impact.time_s), float(params.impact.duration_s)
-    return np.array([t0, t0 + dur])
+    edges = np.array([t0, t0 + dur])
+    return np.sort(np.concatenate([edges - EDGE_MARGIN_S, edges + EDGE_MARGIN_S]))
+
+
+def constant_step_times(duration_s, params):
+    """The 1 ms grid 0, dt, ..., duration with each impact edge replaced by edge -/+ EDGE_MARGIN_S.
+
+    A constant-step Runge-Kutta method reads the pulse at its stage times; with an edge on a step boundary
+    the first (or last) stage of the adjacent step reads the other side of the edge, a first-order error
+    (diffsusp's fixed-step methods read a rectangular pulse at the step's midpoint instead, model.frame)."""
+    n = int(round(duration_s / DT_S))
+    grid = DT_S * np.arange(n + 1)
+    jumps = jump_times(params)
+    keep = np.all(np.abs(grid[:, None] - jumps[None, :]) > EDGE_MARGIN_S * 1.5, axis=1)
+    return np.sort(np.concatenate([grid[keep], jumps[(jumps > 0) & (jumps < duration_s)]]))
 
 
 # ------------------------------------------------------------------------------------------------- helpers
@@ -181,14 +207,15 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
-def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1):
+def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1, compiled=None):
     """Compile ``jitted`` for ``args`` (timed: trace + lower, then compile; ``compile_repeats`` times from
     cleared caches, the median reported), one warm-up call, then the median of ``repeats`` timed calls.
-    Returns (timing dict, last output, compiled)."""
+    With ``compiled`` (an executable of ``jitted`` for arguments of these shapes) nothing is compiled and
+    the compile times read 0. Returns (timing dict, last output, compiled)."""
     import jax
 
     traces, compiles = [], []
-    for _ in range(max(1, compile_repeats)):
+    for _ in range(0 if compiled is not None else max(1, compile_repeats)):
         if compile_repeats > 1:
             jax.clear_caches()  # every compilation from scratch: no trace of an earlier one is reused
         t0 = time.perf_counter()
@@ -198,6 +225,9 @@ def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1):
         t2 = time.perf_counter()
         traces.append(t1 - t0)
         compiles.append(t2 - t1)
+    if not traces:
+        traces, compiles = [0.0], [0.0]
+    t2 = time.perf_counter()
     out = _block(compiled(*args))
     t3 = time.perf_counter()
     walls = []
@@ -317,6 +347,7 @@ def diffrax_program(duration_s, adaptive, step_onto_knots=False):
     jumps = jump_times(params0)
     shape = jax.eval_shape(lambda k: make_road(k, duration_s), jax.random.PRNGKey(0))
     knots = knot_times(duration_s, shape.h.shape[-1], ROAD_DS_M, float(params0.vehicle.wheelbase_m))
+    grid = constant_step_times(duration_s, params0)
 
     def one(key, params, tol):
         wheel = make_road(key, duration_s)
@@ -328,7 +359,7 @@ def diffrax_program(duration_s, adaptive, step_onto_knots=False):
             ctrl = diffrax.ClipStepSizeController(diffrax.PIDController(rtol=tol, atol=tol), **clip)
             dt0, max_steps = 1e-5, 50 * n_steps
         else:
-            ctrl, dt0, max_steps = diffrax.ConstantStepSize(), DT_S, n_steps + 1
+            ctrl, dt0, max_steps = diffrax.StepTo(jnp.asarray(grid)), None, len(grid)
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(lambda t, y, args: f(t, y)), diffrax.Tsit5(), 0.0, duration_s, dt0, jnp.zeros(lay.size),
             saveat=diffrax.SaveAt(ts=ts, fn=lambda t, y, args: to_si(y)[lay.pressure][cg] / BAR),
@@ -526,7 +557,7 @@ def section_reference(run: Run):
         if D == s.duration_s:
             run.reference = bands
         row = {"duration_s": D, "roads": n, "solver": "diffrax Tsit5, PID rtol = atol = 1e-10 (scaled state), "
-               "steps onto the road knots, restarts at the impact edges", "compile_total_s": compile_s, "wall_s": wall,
+               "steps onto the road knots, restarts 1 ns past the impact edges", "compile_total_s": compile_s, "wall_s": wall,
                "steps_per_road": np.asarray(steps).tolist(), "bands_bar": bands.tolist(),
                "uncertainty_bar": float(np.max(np.abs(bands - loose)))}
         rows.append(row)
@@ -590,6 +621,10 @@ def section_scipy(run: Run):
 
 
 def section_diffrax(run: Run):
+    """diffrax's Tsit5 on the same right-hand side: the PID controller over a sweep of tolerances (loose to
+    tight, stopping at the first as accurate as the most accurate diffsusp method, since tighter ones are
+    only slower) and the constant 1 ms step; diffsusp's methods at the same batch on one device beside
+    them. :func:`diffrax_at_equal_accuracy` reads diffrax's speed at each diffsusp method's accuracy."""
     import jax
     import jax.numpy as jnp
 
@@ -601,21 +636,72 @@ def section_diffrax(run: Run):
     s = run.s
     D, b = s.duration_s, s.diffrax_batch
     keys, params = road_keys(b, s.seed), scenario_params(D)
+    ds_rows = [_public(run.forward_row(m, 1, b)) for m in s.methods]
+    goal = min((r["band_error_bar"] for r in ds_rows if r["band_error_bar"] is not None), default=None)
     rows = []
-    for name, adaptive in (("Tsit5 PID rtol 1e-6 (jump_ts)", True), ("Tsit5 constant step 1 ms", False)):
-        fn = diffrax_program(D, adaptive)
-        jitted = jax.jit(lambda k, p, fn=fn: fn(k, p, jnp.asarray(1e-6)))
-        timing, (bands, steps), _ = time_program(jitted, (keys, params), s.repeats, run.log, f"diffrax {name}, batch {b}")
-        bands = np.asarray(bands, float)
-        rows.append({"method": "diffrax " + name, "devices": 1, "batch": b, "duration_s": D, **timing,
+
+    def add_row(name, rtol, timing, bands, steps):
+        rows.append({"method": "diffrax " + name, "rtol": rtol, "devices": 1, "batch": b, "duration_s": D, **timing,
                      "trajectories_per_s": b / timing["wall_s"], "sim_s_per_wall_s": b * D / timing["wall_s"],
                      "ms_per_trajectory": 1e3 * timing["wall_s"] / b, "mean_steps": float(np.mean(steps)),
-                     "band_error_bar": band_error(bands, run.reference)})
+                     "band_error_bar": band_error(np.asarray(bands, float), run.reference)})
         r = rows[-1]
         run.log(f"        -> {r['sim_s_per_wall_s']:.1f} simulated s per wall s, {r['mean_steps']:.0f} steps, band error "
                 f"{_err(r['band_error_bar'])}")
-    ds = _public(run.forward_row("rosenbrock", 1, b))
-    run.section("diffrax", {"rows": rows, "diffsusp_same_batch": ds})
+        return r
+
+    adaptive = diffrax_program(D, True)
+    compiled, first = None, None
+    for rtol in sorted(s.diffrax_rtols, reverse=True):
+        name = f"Tsit5 PID rtol {rtol:.0e} (jump_ts)"
+        args = (keys, params, jnp.asarray(rtol))
+        timing, (bands, steps), compiled = time_program(adaptive, args, s.repeats, run.log, f"diffrax {name}, batch {b}",
+                                                        compiled=compiled)
+        if first is None:
+            first = timing
+        else:  # one program for every tolerance (rtol is an argument): its compilation is the first row's
+            timing.update({k: first[k] for k in ("trace_lower_s", "compile_s", "compile_totals_s", "compile_total_s")})
+        r = add_row(name, rtol, timing, bands, steps)
+        if goal is not None and r["band_error_bar"] is not None and r["band_error_bar"] <= goal:
+            break
+    fixed = diffrax_program(D, False)
+    jitted = jax.jit(lambda k, p: fixed(k, p, jnp.asarray(0.0)))
+    name = "Tsit5 constant step 1 ms (edges)"
+    timing, (bands, steps), _ = time_program(jitted, (keys, params), s.repeats, run.log, f"diffrax {name}, batch {b}")
+    add_row(name, None, timing, bands, steps)
+    run.section("diffrax", {"rows": rows, "diffsusp_same_batch": ds_rows})
+
+
+def diffrax_at_equal_accuracy(error_bar, rows):
+    """diffrax's best speed (simulated s per wall s) at a band error of ``error_bar``, and how it was read.
+
+    Candidates: every row at least as accurate (error <= error_bar), at its own speed; and the PID sweep
+    read at exactly that error, interpolating log speed linearly in log error between the two adjacent
+    tolerances whose errors bracket it. Returns the fastest candidate as {"sim_s_per_wall_s", "how",
+    "bound"}; ``bound`` says what a ratio of diffsusp's speed to it is: "" a measurement at equal
+    accuracy; "lower" when no diffrax row is as accurate (compared with the most accurate, which is
+    faster than diffrax at that error would be); "upper" when every row is at least as accurate (diffrax
+    with a looser tolerance might be faster still). None without rows that have errors."""
+    rows = [r for r in rows if r.get("band_error_bar") is not None and r.get("sim_s_per_wall_s")]
+    if not rows or error_bar is None:
+        return None
+    cands = [(r["sim_s_per_wall_s"], r["method"]) for r in rows if r["band_error_bar"] <= error_bar]
+    sweep = sorted((r for r in rows if r.get("rtol")), key=lambda r: -r["rtol"])
+    for lo, hi in zip(sweep, sweep[1:]):  # lo: looser tolerance, hi: the next tighter one
+        e_lo, e_hi = lo["band_error_bar"], hi["band_error_bar"]
+        if e_hi <= error_bar < e_lo and e_hi > 0:
+            w = math.log(e_lo / error_bar) / math.log(e_lo / e_hi)
+            speed = math.exp((1 - w) * math.log(lo["sim_s_per_wall_s"]) + w * math.log(hi["sim_s_per_wall_s"]))
+            cands.append((speed, f"{lo['method']} .. rtol {hi['rtol']:.0e}, interpolated at {error_bar:.2e} bar"))
+    if cands:
+        speed, how = max(cands)
+        every = all(r["band_error_bar"] <= error_bar for r in rows)
+        return {"sim_s_per_wall_s": speed, "how": how + ("; every diffrax row as accurate: the ratio is an upper "
+                                                         "bound" if every else ""), "bound": "upper" if every else ""}
+    best = min(rows, key=lambda r: r["band_error_bar"])  # none as accurate: the most accurate, faster than needed
+    return {"sim_s_per_wall_s": best["sim_s_per_wall_s"], "bound": "lower",
+            "how": f"no diffrax row as accurate: vs the most accurate, {best['method']} "
+                   f"({best['band_error_bar']:.2e} bar; the ratio is a lower bound)"}
 
 
 def _compile_gradient(duration_s, batch, mode, checkpoint, sensitivity, seed):
@@ -965,31 +1051,28 @@ def evaluate_targets(results, settings: Settings):
             out.append({"target": name, "required": required, "measured": float(value), "unit": unit,
                         "status": _status(ok(value)), "note": note})
 
+    methods = sorted(settings.methods, key=lambda m: m != "rosenbrock")  # the default method first
+    for method in methods:
+        top = _best_forward(results, method)
+        note = "" if top is None else f"{method}, batch {top['batch']}, {top['devices']} device(s)"
+        if top is not None and top["batch"] != 1024:
+            note += " (the target is stated for batch 1024)"
+        add(f"forward throughput (batch {top['batch'] if top else 1024}, {method})", ">= 3000 simulated s per wall s",
+            None if top is None else top["sim_s_per_wall_s"], "sim s / wall s", lambda v: v >= 3000, note)
     best = _best_forward(results)
-    note = "" if best is None else f"rosenbrock, batch {best['batch']}, {best['devices']} device(s)"
-    if best is not None and best["batch"] != 1024:
-        note += " (the target is stated for batch 1024)"
-    add(f"forward throughput (batch {best['batch'] if best else 1024})", ">= 3000 simulated s per wall s",
-        None if best is None else best["sim_s_per_wall_s"],
-        "sim s / wall s", lambda v: v >= 3000, note)
 
     dfx = sec.get("diffrax", {})
-    ratio, note = None, ""
-    if dfx.get("rows") and dfx.get("diffsusp_same_batch"):
-        ds = dfx["diffsusp_same_batch"]
-        err_ds = ds.get("band_error_bar")
-        floor = max(2.0 * err_ds, 0.01) if err_ds is not None else None
-        ok_rows = [r for r in dfx["rows"] if floor is not None and r["band_error_bar"] is not None
-                   and r["band_error_bar"] <= floor]
-        if ok_rows:
-            ref = max(ok_rows, key=lambda r: r["sim_s_per_wall_s"])
-            note = f"vs {ref['method']} (error <= max(2 x diffsusp's, 0.01 bar))"
-        else:
-            ref = min(dfx["rows"], key=lambda r: (r["band_error_bar"] is None, r["band_error_bar"] or 0.0))
-            note = f"no diffrax configuration as accurate: vs the most accurate, {ref['method']}"
-        ratio = ds["sim_s_per_wall_s"] / ref["sim_s_per_wall_s"]
-        note += f"; batch {ds['batch']}, 1 device"
-    add("forward vs diffrax (best at equal accuracy)", ">= 5x", ratio, "x", lambda v: v >= 5, note)
+    same = dfx.get("diffsusp_same_batch") or []
+    same = [same] if isinstance(same, dict) else same
+    for method in methods:
+        ds = next((r for r in same if r["method"] == method), None)
+        eq = None if ds is None else diffrax_at_equal_accuracy(ds.get("band_error_bar"), dfx.get("rows") or [])
+        ratio, note = None, ""
+        if eq is not None:
+            ratio = ds["sim_s_per_wall_s"] / eq["sim_s_per_wall_s"]
+            note = (f"diffsusp {ds['band_error_bar']:.2e} bar vs {eq['how']}; "
+                    f"batch {ds['batch']}, 1 device")
+        add(f"forward vs diffrax at equal accuracy ({method})", ">= 5x", ratio, "x", lambda v: v >= 5, note)
 
     sp = sec.get("scipy", {}).get("rows")
     ratio, note = None, ""
@@ -1112,7 +1195,17 @@ def report(results) -> str:
         L.append(hdr)
         for r in dfx["rows"]:
             L.append(line(r["method"][:44], r))
-        L.append(line("diffsusp rosenbrock (same batch, 1 device)", dfx["diffsusp_same_batch"]))
+        same = dfx.get("diffsusp_same_batch") or []
+        for r in [same] if isinstance(same, dict) else same:
+            L.append(line(f"diffsusp {r['method']} (same batch, 1 device)", r))
+        L.append("  (jump_ts: the adaptive solver restarts 1 ns before and after each impact edge; constant step: steps "
+                 "to 1 ns before and from 1 ns after each edge)")
+        for r in [same] if isinstance(same, dict) else same:
+            eq = diffrax_at_equal_accuracy(r.get("band_error_bar"), dfx["rows"])
+            if eq is not None:
+                L.append(f"  at diffsusp {r['method']}'s accuracy ({r['band_error_bar']:.2e} bar) diffrax reaches "
+                         f"{eq['sim_s_per_wall_s']:.1f} simulated s per wall s ({eq['how']}): diffsusp "
+                         f"{r['sim_s_per_wall_s'] / eq['sim_s_per_wall_s']:.2f}x")
     elif dfx.get("skipped"):
         L.append(f"\n[diffrax] not run: {dfx['skipped']}")
     gr = sec.get("gradient", {})
@@ -1177,9 +1270,9 @@ def report(results) -> str:
             L.append(f"    {p['primitive']:<22} {p['where']}")
 
     L.append("\n[targets]")
-    L.append(f"  {'target':<44} {'required':<31} {'measured':>10} {'unit':<14} {'status':<7} note")
+    L.append(f"  {'target':<50} {'required':<31} {'measured':>10} {'unit':<14} {'status':<7} note")
     for t in results.get("targets", []):
-        L.append(f"  {t['target']:<44} {t['required']:<31} {_fmt(t['measured'], '10.4g')} {t['unit']:<14} "
+        L.append(f"  {t['target']:<50} {t['required']:<31} {_fmt(t['measured'], '10.4g')} {t['unit']:<14} "
                  f"{t['status']:<7} {t['note']}")
     return "\n".join(L)
 

@@ -50,12 +50,15 @@ def _fake_results(**values):
     v.update(values)
     fw = {"method": "rosenbrock", "devices": 2, "batch": 1024, "duration_s": 20.0, "wall_s": 1024 * 20.0 / v["sim"],
           "sim_s_per_wall_s": v["sim"], "compile_total_s": v["compile_fwd"], "band_error_bar": 1e-4}
-    ds = {"method": "rosenbrock", "devices": 1, "batch": 256, "sim_s_per_wall_s": 5000.0,
-          "band_error_bar": 1e-4}
+    fw_rk4 = dict(fw, method="rk4")
+    ds = [{"method": m, "devices": 1, "batch": 256, "sim_s_per_wall_s": 5000.0, "band_error_bar": 1e-4}
+          for m in ("rosenbrock", "rk4")]
     return {"settings": {}, "sections": {
-        "forward": {"rows": [fw]},
-        "diffrax": {"rows": [{"method": "diffrax Tsit5 PID", "sim_s_per_wall_s": v["diffrax_sim"], "band_error_bar": 1e-4},
-                             {"method": "diffrax Tsit5 constant", "sim_s_per_wall_s": 1e6, "band_error_bar": 1.0}],
+        "forward": {"rows": [fw, fw_rk4]},
+        "diffrax": {"rows": [{"method": "diffrax Tsit5 PID", "rtol": 1e-6, "sim_s_per_wall_s": v["diffrax_sim"],
+                              "band_error_bar": 1e-4},
+                             {"method": "diffrax Tsit5 constant", "rtol": None, "sim_s_per_wall_s": 1e6,
+                              "band_error_bar": 1.0}],
                     "diffsusp_same_batch": ds},
         "scipy": {"rows": [{"wall_per_trajectory_s": v["scipy_s"], "duration_s": 20.0}]},
         "gradient": {"rows": [{"label": "reverse, checkpointed", "mode": "reverse", "sensitivity": "exact",
@@ -76,15 +79,18 @@ def _fake_results(**values):
 
 def test_every_target_passes_when_met_and_misses_when_not():
     targets = bench.evaluate_targets(_fake_results(), bench.Settings())
-    assert len(targets) == 11
-    assert [t["status"] for t in targets] == ["PASS"] * 11, targets
+    assert len(targets) == 13
+    assert [t["status"] for t in targets] == ["PASS"] * 13, targets
+    assert [t["target"] for t in targets[:4]] == [
+        "forward throughput (batch 1024, rosenbrock)", "forward throughput (batch 1024, rk4)",
+        "forward vs diffrax at equal accuracy (rosenbrock)", "forward vs diffrax at equal accuracy (rk4)"]
     # diffrax: the inaccurate constant-step row (1e6 sim s/s) does not count; 10 x the accurate one
-    assert targets[1]["measured"] == pytest.approx(10.0)
+    assert targets[2]["measured"] == pytest.approx(10.0) and targets[3]["measured"] == pytest.approx(10.0)
     per_traj = 20.0 / 5000.0
-    assert targets[2]["measured"] == pytest.approx(60.0 / per_traj)
+    assert targets[4]["measured"] == pytest.approx(60.0 / per_traj)
     bad = _fake_results(sim=2999.0, diffrax_sim=5000.0, scipy_s=1.0, grad_ratio=3.5, mem_exp=0.7, rss=2.5e9,
                         compile_fwd=6.0, compile_grad=16.0, roads_s=1.5, d_exp=1.2, b_exp=0.8)
-    assert [t["status"] for t in bench.evaluate_targets(bad, bench.Settings())] == ["MISS"] * 11
+    assert [t["status"] for t in bench.evaluate_targets(bad, bench.Settings())] == ["MISS"] * 13
     # a gradient row whose derivatives are off the exact ones does not count: the exact reverse row is judged
     off = {t["target"]: t for t in bench.evaluate_targets(_fake_results(grad_diff=0.01), bench.Settings())}
     assert off["gradient time / forward time"]["measured"] == 9.0
@@ -114,7 +120,7 @@ def test_missing_sections_are_not_run_and_the_table_says_so():
     text = bench.report(results)
     for t in results["targets"]:
         assert t["target"] in text
-    assert text.count("NOT RUN") == 11
+    assert text.count("NOT RUN") == 13
 
 
 def test_float64_detector_points_at_the_promoting_line():
@@ -154,7 +160,7 @@ def test_roads_and_scipy_sections_end_to_end(tmp_path):
     assert roads["roads"] == 4 and roads["wall_s"] > 0
     status = {t["target"]: t["status"] for t in doc["targets"]}
     assert status["road generation (4 roads)"] in ("PASS", "MISS")
-    assert sum(v == "NOT RUN" for v in status.values()) == 10
+    assert sum(v == "NOT RUN" for v in status.values()) == 12
     text = "\n".join(lines)
     assert "[targets]" in text and "[roads]" in text and "[scipy]" in text
     assert results["machine"]["device_count"] >= 1
@@ -212,3 +218,59 @@ def test_scaling_section_fits_the_times_of_programs_called_in_rotation(tmp_path)
         want = bench.fit_exponent([r[x] for r in rows], medians)
         assert sc["duration_exponent" if x == "duration_s" else "batch_exponent"] == pytest.approx(want)
     assert "in rotation" in "\n".join(lines)
+
+
+def _sweep_row(rtol, err, speed):
+    return {"method": f"diffrax Tsit5 PID rtol {rtol:.0e}", "rtol": rtol, "band_error_bar": err,
+            "sim_s_per_wall_s": speed}
+
+
+def test_diffrax_at_equal_accuracy_reads_the_sweep_at_the_error_asked():
+    """On a power law (speed = c err^0.2, the cost of a 5th-order method) the log-log interpolation between
+    the bracketing tolerances is exact; a row at least as accurate and faster wins; outside the sweep the
+    answer is the nearest row, marked as a bound."""
+    speed = lambda e: 1000.0 * e ** 0.2  # noqa: E731
+    rows = [_sweep_row(r, e, speed(e)) for r, e in ((1e-4, 1e-2), (1e-5, 1e-3), (1e-6, 1e-4), (1e-7, 1e-5))]
+    eq = bench.diffrax_at_equal_accuracy(3e-4, rows)
+    assert eq["sim_s_per_wall_s"] == pytest.approx(speed(3e-4), rel=1e-12) and eq["bound"] == ""
+    assert "interpolated" in eq["how"] and "1e-05" in eq["how"] and "1e-06" in eq["how"]
+    eq = bench.diffrax_at_equal_accuracy(1e-4, rows)  # exactly a row's error: that row
+    assert eq["sim_s_per_wall_s"] == pytest.approx(speed(1e-4), rel=1e-12)
+    fast = {"method": "diffrax constant", "rtol": None, "band_error_bar": 1e-9, "sim_s_per_wall_s": 2 * speed(3e-4)}
+    assert bench.diffrax_at_equal_accuracy(3e-4, rows + [fast])["how"] == "diffrax constant"
+    low = bench.diffrax_at_equal_accuracy(1e-6, rows)  # more accurate than every row: vs the most accurate
+    assert low["bound"] == "lower" and low["sim_s_per_wall_s"] == pytest.approx(speed(1e-5))
+    up = bench.diffrax_at_equal_accuracy(0.1, rows)  # less accurate than every row: the fastest of them
+    assert up["bound"] == "upper" and up["sim_s_per_wall_s"] == pytest.approx(speed(1e-2))
+    assert bench.diffrax_at_equal_accuracy(None, rows) is None
+    assert bench.diffrax_at_equal_accuracy(1e-3, [dict(rows[0], band_error_bar=None)]) is None
+
+
+def test_the_solvers_step_over_the_impact_edges():
+    """Restart and grid times: each edge of the pulse replaced by edge -/+ 1 ns, the 1 ms grid elsewhere."""
+    p = bench.scenario_params(2.0)
+    t0, dur = float(p.impact.time_s), float(p.impact.duration_s)
+    m = bench.EDGE_MARGIN_S
+    np.testing.assert_allclose(bench.jump_times(p), [t0 - m, t0 + m, t0 + dur - m, t0 + dur + m], rtol=0, atol=1e-15)
+    grid = bench.constant_step_times(2.0, p)
+    assert grid[0] == 0.0 and grid[-1] == pytest.approx(2.0) and len(grid) == 2001 + 2
+    steps = np.diff(grid)
+    assert np.sum(np.abs(steps - 1e-3) > 1e-12) == 6  # 2 edges x (short step before, 2 ns across, short after)
+    for e in (t0, t0 + dur):
+        assert np.min(np.abs(grid - e)) == pytest.approx(m, rel=1e-6)
+
+
+def test_constant_step_diffrax_is_accurate_only_when_it_steps_over_the_edges(monkeypatch):
+    """Tsit5 at a constant 1 ms step against the rtol 1e-10 reference (2 s, one road): within 1e-6 bar of
+    the band when it steps over the pulse edges; with the edges on step boundaries its stages read the
+    pulse on the wrong side there and the band is off by far more (first order in dt)."""
+    keys, params = bench.road_keys(1), bench.scenario_params(2.0)
+    ref, _ = bench.diffrax_program(2.0, True, step_onto_knots=True)(keys, params, jnp.asarray(1e-10))
+    good, steps = bench.diffrax_program(2.0, False)(keys, params, jnp.asarray(0.0))
+    assert int(steps[0]) == 2002
+    monkeypatch.setattr(bench, "constant_step_times", lambda D, p: bench.DT_S * np.arange(int(round(D / bench.DT_S)) + 1))
+    plain, steps = bench.diffrax_program(2.0, False)(keys, params, jnp.asarray(0.0))
+    assert int(steps[0]) == 2000
+    err_good, err_plain = (float(np.max(np.abs(np.asarray(b) - np.asarray(ref)))) for b in (good, plain))
+    print(f"band error: over the edges {err_good:.2e} bar, edges on the grid {err_plain:.2e} bar")
+    assert err_good < 1e-6 and err_plain > 100 * err_good
