@@ -215,7 +215,8 @@ def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1, c
     import jax
 
     traces, compiles = [], []
-    for _ in range(0 if compiled is not None else max(1, compile_repeats)):
+    reused = compiled is not None
+    for _ in range(0 if reused else max(1, compile_repeats)):
         if compile_repeats > 1:
             jax.clear_caches()  # every compilation from scratch: no trace of an earlier one is reused
         t0 = time.perf_counter()
@@ -243,9 +244,9 @@ def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1, c
     timing["first_call_s"] = timing["compile_total_s"] + timing["warmup_s"]
     if log:
         of = f" (median of {len(totals)}: {', '.join(f'{x:.1f}' for x in totals)} s)" if len(totals) > 1 else ""
-        log(f"      {label}: compile {timing['compile_total_s']:.1f} s (trace {timing['trace_lower_s']:.1f} + "
-            f"XLA {timing['compile_s']:.1f}){of}, warm-up {timing['warmup_s']:.2f} s, median of {repeats}: "
-            f"{timing['wall_s']:.3f} s")
+        built = ("compiled before" if reused else f"compile {timing['compile_total_s']:.1f} s (trace "
+                 f"{timing['trace_lower_s']:.1f} + XLA {timing['compile_s']:.1f}){of}")
+        log(f"      {label}: {built}, warm-up {timing['warmup_s']:.2f} s, median of {repeats}: {timing['wall_s']:.3f} s")
     return timing, out, compiled
 
 
