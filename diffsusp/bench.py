@@ -637,18 +637,17 @@ def section_diffrax(run: Run):
     s = run.s
     D, b = s.duration_s, s.diffrax_batch
     keys, params = road_keys(b, s.seed), scenario_params(D)
-    ds_rows = [_public(run.forward_row(m, 1, b)) for m in s.methods]
-    goal = min((r["band_error_bar"] for r in ds_rows if r["band_error_bar"] is not None), default=None)
+    ds_full = [run.forward_row(m, 1, b) for m in s.methods]
+    goal = min((r["band_error_bar"] for r in ds_full if r["band_error_bar"] is not None), default=None)
     rows = []
 
-    def add_row(name, rtol, timing, bands, steps):
+    def add_row(name, rtol, timing, bands, steps, call):
         rows.append({"method": "diffrax " + name, "rtol": rtol, "devices": 1, "batch": b, "duration_s": D, **timing,
-                     "trajectories_per_s": b / timing["wall_s"], "sim_s_per_wall_s": b * D / timing["wall_s"],
-                     "ms_per_trajectory": 1e3 * timing["wall_s"] / b, "mean_steps": float(np.mean(steps)),
-                     "band_error_bar": band_error(np.asarray(bands, float), run.reference)})
+                     "mean_steps": float(np.mean(steps)), "max_steps": int(np.max(steps)),
+                     "band_error_bar": band_error(np.asarray(bands, float), run.reference), "_call": call})
         r = rows[-1]
-        run.log(f"        -> {r['sim_s_per_wall_s']:.1f} simulated s per wall s, {r['mean_steps']:.0f} steps, band error "
-                f"{_err(r['band_error_bar'])}")
+        run.log(f"        -> {b * D / timing['wall_s']:.1f} simulated s per wall s (one call), {r['mean_steps']:.0f} "
+                f"steps (at most {r['max_steps']}), band error {_err(r['band_error_bar'])}")
         return r
 
     adaptive = diffrax_program(D, True)
@@ -656,21 +655,32 @@ def section_diffrax(run: Run):
     for rtol in sorted(s.diffrax_rtols, reverse=True):
         name = f"Tsit5 PID rtol {rtol:.0e} (jump_ts)"
         args = (keys, params, jnp.asarray(rtol))
-        timing, (bands, steps), compiled = time_program(adaptive, args, s.repeats, run.log, f"diffrax {name}, batch {b}",
+        timing, (bands, steps), compiled = time_program(adaptive, args, 1, run.log, f"diffrax {name}, batch {b}",
                                                         compiled=compiled)
         if first is None:
             first = timing
         else:  # one program for every tolerance (rtol is an argument): its compilation is the first row's
             timing.update({k: first[k] for k in ("trace_lower_s", "compile_s", "compile_totals_s", "compile_total_s")})
-        r = add_row(name, rtol, timing, bands, steps)
+        r = add_row(name, rtol, timing, bands, steps, (compiled, args))
         if goal is not None and r["band_error_bar"] is not None and r["band_error_bar"] <= goal:
             break
     fixed = diffrax_program(D, False)
     jitted = jax.jit(lambda k, p: fixed(k, p, jnp.asarray(0.0)))
     name = "Tsit5 constant step 1 ms (edges)"
-    timing, (bands, steps), _ = time_program(jitted, (keys, params), s.repeats, run.log, f"diffrax {name}, batch {b}")
-    add_row(name, None, timing, bands, steps)
-    run.section("diffrax", {"rows": rows, "diffsusp_same_batch": ds_rows})
+    timing, (bands, steps), compiled = time_program(jitted, (keys, params), 1, run.log, f"diffrax {name}, batch {b}")
+    add_row(name, None, timing, bands, steps, (compiled, (keys, params)))
+    # The speeds compared are timed in rotation (each program once a round, diffsusp's among them): this
+    # machine's speed drifts by up to 1.7x within minutes, which a row timed on its own would carry.
+    ds_rows = [dict(r) for r in ds_full]
+    run.log(f"      {s.repeats} rounds of the {len(rows)} diffrax and {len(ds_rows)} diffsusp programs in rotation")
+    walls = _rotated_calls([r["_call"] for r in rows + ds_rows], s.repeats)
+    for r, w in zip(rows + ds_rows, walls):
+        r.update({"alone_wall_s": r["wall_s"], "wall_s": statistics.median(w), "walls_s": w, "timed": "in rotation"})
+        r.update({"trajectories_per_s": b / r["wall_s"], "sim_s_per_wall_s": b * D / r["wall_s"],
+                  "ms_per_trajectory": 1e3 * r["wall_s"] / b})
+    for r in rows + ds_rows:
+        run.log(f"        {r['method'] if r in rows else 'diffsusp ' + r['method']}: {r['sim_s_per_wall_s']:.1f} simulated s per wall s in rotation")
+    run.section("diffrax", {"rows": [_public(r) for r in rows], "diffsusp_same_batch": [_public(r) for r in ds_rows]})
 
 
 def diffrax_at_equal_accuracy(error_bar, rows):
@@ -1192,7 +1202,8 @@ def report(results) -> str:
         L.append(f"\n[scipy] not run: {sp['skipped']}")
     dfx = sec.get("diffrax", {})
     if dfx.get("rows"):
-        L.append(f"\n[diffrax] the same JAX right-hand side, vmapped, saving the corner pressures every 1 ms")
+        L.append(f"\n[diffrax] the same JAX right-hand side, vmapped, saving the corner pressures every 1 ms; every "
+                 f"program of this table timed in rotation (one call each a round)")
         L.append(hdr)
         for r in dfx["rows"]:
             L.append(line(r["method"][:44], r))
