@@ -678,8 +678,8 @@ def section_diffrax(run: Run):
         r.update({"alone_wall_s": r["wall_s"], "wall_s": statistics.median(w), "walls_s": w, "timed": "in rotation"})
         r.update({"trajectories_per_s": b / r["wall_s"], "sim_s_per_wall_s": b * D / r["wall_s"],
                   "ms_per_trajectory": 1e3 * r["wall_s"] / b})
-    for r in rows + ds_rows:
-        run.log(f"        {r['method'] if r in rows else 'diffsusp ' + r['method']}: {r['sim_s_per_wall_s']:.1f} simulated s per wall s in rotation")
+    for name, r in [(r["method"], r) for r in rows] + [("diffsusp " + r["method"], r) for r in ds_rows]:
+        run.log(f"        {name}: {r['sim_s_per_wall_s']:.1f} simulated s per wall s in rotation")
     run.section("diffrax", {"rows": [_public(r) for r in rows], "diffsusp_same_batch": [_public(r) for r in ds_rows]})
 
 
