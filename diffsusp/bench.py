@@ -176,9 +176,14 @@ def jump_times(params):
     there), some 560 ulps at 10 s, so a restart at the float just after the edge (diffrax's ``jump_ts``)
     would still read the pulse almost off in its first stage. Restarting 1 ns past each edge puts every
     stage on one side; the 2 ns step across the edge carries an impulse error of force x 1 ns."""
-    t0, dur = float(params.impact.time_s), float(params.impact.duration_s)
-    edges = np.array([t0, t0 + dur])
+    edges = impact_edges(params)
     return np.sort(np.concatenate([edges - EDGE_MARGIN_S, edges + EDGE_MARGIN_S]))
+
+
+def impact_edges(params):
+    """The two instants at which the impact pulse switches on and off, s."""
+    t0, dur = float(params.impact.time_s), float(params.impact.duration_s)
+    return np.array([t0, t0 + dur])
 
 
 def constant_step_times(duration_s, params):
@@ -189,9 +194,9 @@ def constant_step_times(duration_s, params):
     (diffsusp's fixed-step methods read a rectangular pulse at the step's midpoint instead, model.frame)."""
     n = int(round(duration_s / DT_S))
     grid = DT_S * np.arange(n + 1)
+    on_edge = np.any(np.abs(grid[:, None] - impact_edges(params)[None, :]) <= EDGE_MARGIN_S, axis=1)
     jumps = jump_times(params)
-    keep = np.all(np.abs(grid[:, None] - jumps[None, :]) > EDGE_MARGIN_S * 1.5, axis=1)
-    return np.sort(np.concatenate([grid[keep], jumps[(jumps > 0) & (jumps < duration_s)]]))
+    return np.sort(np.concatenate([grid[~on_edge], jumps[(jumps > 0) & (jumps < duration_s)]]))
 
 
 # ------------------------------------------------------------------------------------------------- helpers
@@ -209,8 +214,8 @@ def _block(tree):
 
 def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1, compiled=None):
     """Compile ``jitted`` for ``args`` (timed: trace + lower, then compile; ``compile_repeats`` times from
-    cleared caches, the median reported), one warm-up call, then the median of ``repeats`` timed calls.
-    With ``compiled`` (an executable of ``jitted`` for arguments of these shapes) nothing is compiled and
+    cleared caches, the median reported), one warm-up call, then the median of ``repeats`` timed calls
+    (``repeats`` = 0: the warm-up call only, ``wall_s`` None). With ``compiled`` (an executable of ``jitted`` for arguments of these shapes) nothing is compiled and
     the compile times read 0. Returns (timing dict, last output, compiled)."""
     import jax
 
@@ -239,14 +244,15 @@ def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1, c
     totals = [a + b for a, b in zip(traces, compiles)]
     pick = totals.index(statistics.median_low(totals))
     timing = {"trace_lower_s": traces[pick], "compile_s": compiles[pick], "compile_totals_s": totals,
-              "warmup_s": t3 - t2, "wall_s": statistics.median(walls), "walls_s": walls}
+              "warmup_s": t3 - t2, "wall_s": statistics.median(walls) if walls else None, "walls_s": walls}
     timing["compile_total_s"] = timing["trace_lower_s"] + timing["compile_s"]
     timing["first_call_s"] = timing["compile_total_s"] + timing["warmup_s"]
     if log:
         of = f" (median of {len(totals)}: {', '.join(f'{x:.1f}' for x in totals)} s)" if len(totals) > 1 else ""
         built = ("compiled before" if reused else f"compile {timing['compile_total_s']:.1f} s (trace "
                  f"{timing['trace_lower_s']:.1f} + XLA {timing['compile_s']:.1f}){of}")
-        log(f"      {label}: {built}, warm-up {timing['warmup_s']:.2f} s, median of {repeats}: {timing['wall_s']:.3f} s")
+        timed = f", median of {repeats}: {timing['wall_s']:.3f} s" if walls else ""
+        log(f"      {label}: {built}, warm-up {timing['warmup_s']:.2f} s{timed}")
     return timing, out, compiled
 
 
@@ -558,7 +564,7 @@ def section_reference(run: Run):
         if D == s.duration_s:
             run.reference = bands
         row = {"duration_s": D, "roads": n, "solver": "diffrax Tsit5, PID rtol = atol = 1e-10 (scaled state), "
-               "steps onto the road knots, restarts 1 ns past the impact edges", "compile_total_s": compile_s, "wall_s": wall,
+               f"steps onto the road knots, restarts {EDGE_MARGIN_S * 1e9:g} ns past the impact edges", "compile_total_s": compile_s, "wall_s": wall,
                "steps_per_road": np.asarray(steps).tolist(), "bands_bar": bands.tolist(),
                "uncertainty_bar": float(np.max(np.abs(bands - loose)))}
         rows.append(row)
@@ -646,8 +652,8 @@ def section_diffrax(run: Run):
                      "mean_steps": float(np.mean(steps)), "max_steps": int(np.max(steps)),
                      "band_error_bar": band_error(np.asarray(bands, float), run.reference), "_call": call})
         r = rows[-1]
-        run.log(f"        -> {b * D / timing['wall_s']:.1f} simulated s per wall s (one call), {r['mean_steps']:.0f} "
-                f"steps (at most {r['max_steps']}), band error {_err(r['band_error_bar'])}")
+        run.log(f"        -> {r['mean_steps']:.0f} steps (at most {r['max_steps']}), band error "
+                f"{_err(r['band_error_bar'])}")
         return r
 
     adaptive = diffrax_program(D, True)
@@ -655,7 +661,7 @@ def section_diffrax(run: Run):
     for rtol in sorted(s.diffrax_rtols, reverse=True):
         name = f"Tsit5 PID rtol {rtol:.0e} (jump_ts)"
         args = (keys, params, jnp.asarray(rtol))
-        timing, (bands, steps), compiled = time_program(adaptive, args, 1, run.log, f"diffrax {name}, batch {b}",
+        timing, (bands, steps), compiled = time_program(adaptive, args, 0, run.log, f"diffrax {name}, batch {b}",
                                                         compiled=compiled)
         if first is None:
             first = timing
@@ -667,15 +673,16 @@ def section_diffrax(run: Run):
     fixed = diffrax_program(D, False)
     jitted = jax.jit(lambda k, p: fixed(k, p, jnp.asarray(0.0)))
     name = "Tsit5 constant step 1 ms (edges)"
-    timing, (bands, steps), compiled = time_program(jitted, (keys, params), 1, run.log, f"diffrax {name}, batch {b}")
+    timing, (bands, steps), compiled = time_program(jitted, (keys, params), 0, run.log, f"diffrax {name}, batch {b}")
     add_row(name, None, timing, bands, steps, (compiled, (keys, params)))
-    # The speeds compared are timed in rotation (each program once a round, diffsusp's among them): this
-    # machine's speed drifts by up to 1.7x within minutes, which a row timed on its own would carry.
+    # The speeds compared are timed only in rotation (each program once a round, diffsusp's among them,
+    # after the warm-up calls above): this machine's speed drifts by up to 1.7x within minutes, which a
+    # row timed on its own would carry.
     ds_rows = [dict(r) for r in ds_full]
     run.log(f"      {s.repeats} rounds of the {len(rows)} diffrax and {len(ds_rows)} diffsusp programs in rotation")
     walls = _rotated_calls([r["_call"] for r in rows + ds_rows], s.repeats)
     for r, w in zip(rows + ds_rows, walls):
-        r.update({"alone_wall_s": r["wall_s"], "wall_s": statistics.median(w), "walls_s": w, "timed": "in rotation"})
+        r.update({"wall_s": statistics.median(w), "walls_s": w, "timed": "in rotation"})
         r.update({"trajectories_per_s": b / r["wall_s"], "sim_s_per_wall_s": b * D / r["wall_s"],
                   "ms_per_trajectory": 1e3 * r["wall_s"] / b})
     for name, r in [(r["method"], r) for r in rows] + [("diffsusp " + r["method"], r) for r in ds_rows]:
@@ -1074,7 +1081,6 @@ def evaluate_targets(results, settings: Settings):
 
     dfx = sec.get("diffrax", {})
     same = dfx.get("diffsusp_same_batch") or []
-    same = [same] if isinstance(same, dict) else same
     for method in methods:
         ds = next((r for r in same if r["method"] == method), None)
         eq = None if ds is None else diffrax_at_equal_accuracy(ds.get("band_error_bar"), dfx.get("rows") or [])
@@ -1208,11 +1214,12 @@ def report(results) -> str:
         for r in dfx["rows"]:
             L.append(line(r["method"][:44], r))
         same = dfx.get("diffsusp_same_batch") or []
-        for r in [same] if isinstance(same, dict) else same:
+        for r in same:
             L.append(line(f"diffsusp {r['method']} (same batch, 1 device)", r))
-        L.append("  (jump_ts: the adaptive solver restarts 1 ns before and after each impact edge; constant step: steps "
-                 "to 1 ns before and from 1 ns after each edge)")
-        for r in [same] if isinstance(same, dict) else same:
+        ns = f"{EDGE_MARGIN_S * 1e9:g} ns"
+        L.append(f"  (jump_ts: the adaptive solver restarts {ns} before and after each impact edge; constant step: "
+                 f"steps to {ns} before and from {ns} after each edge)")
+        for r in same:
             eq = diffrax_at_equal_accuracy(r.get("band_error_bar"), dfx["rows"])
             if eq is not None:
                 L.append(f"  at diffsusp {r['method']}'s accuracy ({r['band_error_bar']:.2e} bar) diffrax reaches "

@@ -104,8 +104,7 @@ def _softplus_difference_and_sigmoids(a, b, with_sigmoids=True):
             return (value,)
         if smooth:
             return value, _sigmoid(a), _sigmoid(b)
-        one, zero = jnp.ones_like(a), jnp.zeros_like(a)
-        return value, jnp.where(a >= 0, one, zero), jnp.where(b >= 0, one, zero)
+        return value, (a >= 0).astype(value.dtype), (b >= 0).astype(value.dtype)
 
     return jax.lax.cond(_near_corner(a, b), lambda a, b: branch(a, b, True), lambda a, b: branch(a, b, False), a, b)
 
