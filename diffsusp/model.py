@@ -133,7 +133,7 @@ class Frame(NamedTuple):
     platform_accel: jax.Array  # Z'', m/s^2
 
 
-def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None) -> Frame:
+def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, valve=None) -> Frame:
     """Evaluate the model at time t and SI state x.
 
     ``t_pulse``: time at which a rectangular impact pulse is read (default t). A fixed-step integrator passes
@@ -141,6 +141,8 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None) -
     (reading it at each stage would make the error first order in dt); smooth pulses are read at t.
     ``road``: the wheel inputs ``road.evaluate(wheel, t, wheelbase)`` if already sampled (the simulation
     samples them ahead for a whole chunk of steps); default: looked up here.
+    ``valve``: the valves' opening ``hydraulics.valve_open(t, accumulator)`` if already computed (the
+    simulation computes it a step ahead and carries it); default: computed here.
     """
     lay = layout(opts)
     veh, cyl, acc, oil = params.vehicle, params.cylinder, params.accumulator, params.oil
@@ -166,7 +168,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None) -
     F_ext = V.impact_force(t if t_pulse is None else jnp.where(imp.rise_s > 0, t, t_pulse), imp)
     Zdd, thxdd, thydd, zdd = V.accelerations(G, F_tyre, F_ext, veh, imp)
 
-    open_ = H.valve_open(t, acc)
+    open_ = H.valve_open(t, acc) if valve is None else valve
     dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil)
     net_out = H.group_sum(area * stroke_rate + open_ * Q, cg, lay.n_groups)
     dp = -oil.bulk_modulus_Pa / H.node_volumes(stroke, cyl, cg, lay.n_groups) * net_out
@@ -212,7 +214,7 @@ def hydraulic_structure(opts: Options):
     return hubs, leaves, tuple(opts.corner_group)
 
 
-def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None):
+def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None, valve=None):
     """Jacobian pieces of the stiff hydraulic sub-system in scaled units, for ``integrate.arrow_solver``.
 
     The stiff modes live here: the orifice's flow-dependent resistance, the diaphragm stops, a short
@@ -220,13 +222,14 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None)
     p_node, dp_node/dt on Q). The linearly implicit method treats this part implicitly; the mechanical part
     (platform, wheels, cylinder strokes) explicitly. Returns (J_leaf, J_leaf_hub, J_hub_leaf, J_hub): nested
     lists of the entries J_leaf[i][j], J_leaf_hub[i], J_hub_leaf[i] (each (4,) per corner) and J_hub (G,),
-    each with the batch axes of x (if any) trailing.
+    each with the batch axes of x (if any) trailing. ``valve``: the valves' opening at t, if already
+    computed (as for :func:`frame`).
     """
     lay = layout(opts)
     acc, oil, cyl = params.accumulator, params.oil, params.cylinder
     cg = opts.corner_group
     p = H.group_take(x[lay.pressure], cg)
-    open_ = H.valve_open(t, acc)
+    open_ = H.valve_open(t, acc) if valve is None else valve
     s_p, s = 1e5, (1e-3, 1e-3, 1.0)  # the scales of p and (Q, V_g, T) in state_scale
     # Every branch is elementwise in its corner (and in any batch axes): entry [i][j] of the four 3 x 4
     # blocks is one (4, ...) array, in scaled units d(rate_i / s_i) / d(input_j / s_j).

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import hydraulics as H
 from . import integrate as I
 from . import metrics as M
 from . import model
@@ -52,6 +53,10 @@ class _Carry(NamedTuple):
     running: M.Running
     bad_step: jax.Array
     bad_entry: jax.Array
+    # The valves' opening at the stage times of the step about to be taken, computed by the step before.
+    # Computed inside the step from its time (or read from inputs computed ahead for the chunk), it was
+    # recomputed (or re-read) in every kernel that uses it: 12-18 % of a step (docs/performance.md).
+    valves: jax.Array
 
 
 def _sample(t, y, x, fr, wheel, params):
@@ -114,9 +119,10 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     # Per-entry constants broadcast against the trailing batch axis of the state.
     scale_b = scale[:, None] if batched else scale
 
-    def frame_scaled(t, y, t_pulse, road):
+    def frame_scaled(t, y, t_pulse, inputs):
         x = ref_b + scale_b * y
-        fr = model.frame(t, x, params, wheel, opts, t_pulse, road)
+        road, valve = inputs
+        fr = model.frame(t, x, params, wheel, opts, t_pulse, road, valve)
         return fr.rates / scale_b, (x, fr)
 
     # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
@@ -129,17 +135,22 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         t = times.reshape(times.shape + (1,) * (1 + batched))
         return R.evaluate(wheel, t, params.vehicle.wheelbase_m, segments)
 
+    def valves_at(k):
+        """The valves' opening at the stage times of step k: (4 stages[, 1 or B])."""
+        times = I.stage_times(k.astype(ref.dtype) * dt, dt, opts.method)
+        return H.valve_open(times.reshape(times.shape + (1,) * batched), params.accumulator)
+
     def step(k, c: _Carry, road) -> _Carry:
         t = k.astype(ref.dtype) * dt
         mid = t + 0.5 * dt  # the step's rectangular-pulse reading time (see model.frame)
-        stages = [(road[0][i], road[1][i]) for i in range(4)]
+        stages = [((road[0][i], road[1][i]), c.valves[i]) for i in range(4)]
 
-        def f(tt, y, road_i):
-            return frame_scaled(tt, y, mid, road_i)[0]
+        def f(tt, y, inputs_i):
+            return frame_scaled(tt, y, mid, inputs_i)[0]
 
         if opts.method == "rosenbrock":
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
-            jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt), opts)
+            jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1]), opts)
             solve = I.arrow_solver(*hydraulics, *jac, dt)
             y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve, inputs=stages)
         elif opts.method == "rosenbrock-dense":
@@ -160,13 +171,13 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         )
         bad_entry = jnp.where(fresh, worst, c.bad_entry)
         y_next = jnp.where((bad_step < 0), y_new, c.y)
-        return _Carry(y_next, running, bad_step, bad_entry)
+        return _Carry(y_next, running, bad_step, bad_entry, valves_at(k + 1))
 
     def start(w, p):
         x0 = model.static_state(p, opts)
         fr0 = model.frame(jnp.asarray(0.0), x0, p, w, opts)
         running = M.start(model.static_pressure(p) / BAR, 0.0, fr0.travel / MM, opts)
-        return _Carry(jnp.zeros(lay.size, ref.dtype), running, jnp.asarray(-1), jnp.asarray(-1))
+        return _Carry(jnp.zeros(lay.size, ref.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
 
     def sample_one(t, y, w, p):
         x = model.static_state(p, opts) + scale * y
@@ -185,6 +196,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         def saved(c: _Carry, k):
             return sample_one(k.astype(ref.dtype) * dt, c.y, wheel, params)
 
+    carry0 = carry0._replace(valves=valves_at(jnp.asarray(0)))
     carry, trace = I.scan_steps(
         step,
         carry0,

@@ -274,3 +274,37 @@ def test_constant_step_diffrax_is_accurate_only_when_it_steps_over_the_edges(mon
     err_good, err_plain = (float(np.max(np.abs(np.asarray(b) - np.asarray(ref)))) for b in (good, plain))
     print(f"band error: over the edges {err_good:.2e} bar, edges on the grid {err_plain:.2e} bar")
     assert err_good < 1e-6 and err_plain > 100 * err_good
+
+
+def _study(name):
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parent.parent / "studies" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_profile_step_counts_the_kernels_of_every_step_only():
+    """studies/profile_step.py's aggregation: per-step kernels in ns per trajectory-step, containers (the
+    executor, loops, conditionals, Python frames) and kernels that do not run every step left out."""
+    prof = _study("profile_step")
+    n_steps, n_traj = 4, 2
+    events = [{"ph": "X", "name": "divide_add_fusion.2", "dur": 3.0} for _ in range(4)]
+    events += [{"ph": "X", "name": "divide_add_fusion", "dur": 1.0} for _ in range(4)]
+    events += [{"ph": "X", "name": "multiply_fusion", "dur": 0.75} for _ in range(8)]
+    events += [{"ph": "X", "name": "while.3", "dur": 100.0} for _ in range(4)]
+    events += [{"ph": "X", "name": "cond.1.clone", "dur": 50.0} for _ in range(4)]
+    events += [{"ph": "X", "name": "ThunkExecutor::Execute", "dur": 90.0} for _ in range(4)]
+    events += [{"ph": "X", "name": "$profiler.py:307 trace", "dur": 900.0}]
+    events += [{"ph": "X", "name": "fft.4", "dur": 40.0}]  # once a call (the road), not every step
+    events += [{"ph": "i", "name": "divide_add_fusion.2"}, {"ph": "X", "name": "no_duration"}]
+    rows = prof.kernel_times(events, n_steps, n_traj)
+    assert list(rows) == ["divide_add_fusion.2", "multiply_fusion", "divide_add_fusion"]
+    assert rows["divide_add_fusion.2"] == pytest.approx((3.0 * 4 * 1e3 / 8, 1.0))
+    assert rows["multiply_fusion"] == pytest.approx((0.75 * 8 * 1e3 / 8, 2.0))
+    kinds = prof.kernel_kinds(rows)
+    assert list(kinds) == ["divide_add_fusion", "multiply_fusion"]
+    assert kinds["divide_add_fusion"] == pytest.approx((3.0 + 1.0) * 4 * 1e3 / 8)

@@ -68,6 +68,43 @@ def test_native_batch_equals_vmap(method):
         diffsusp.simulate(diffsusp.replace(p, accumulator__volume_m3=jnp.ones(2) * 1e-3), wheels, opts)
 
 
+def test_valve_window_is_read_at_each_stage_time():
+    """The valves' opening, carried from each step to the next, is the one of each stage's own time:
+    isolation windows opening and closing between a step's first and middle stages give the bare RK4
+    stepper's steps on ``model.scaled_rhs`` (which computes the opening from t at every stage) to 1e-9 scaled
+    units, single and as a native batch of per-trajectory windows; the window one step later differs."""
+    from diffsusp import integrate, model
+
+    seconds, dt = 0.3, 1e-3
+    opts = diffsusp.Options(duration_s=seconds, dt_s=dt, save_every=0, method="rk4")
+    wheel = _road(jax.random.PRNGKey(5), seconds, "C")
+    base = diffsusp.default_params()
+
+    def bare(p):
+        f, _ = model.scaled_rhs(p, wheel, opts)
+        y = jax.lax.fori_loop(0, opts.n_steps, lambda k, y: integrate.rk4_step(f, k * dt, y, dt), jnp.zeros(29))
+        return np.asarray(model.static_state(p, opts) + model.state_scale(model.layout(opts)) * y)
+
+    def scaled(x):
+        return x / np.asarray(model.state_scale(model.layout(opts)))
+
+    windows = [(0.1002, 0.2004), (0.0503, 0.1507)]
+    finals = []
+    for lo, hi in windows:
+        p = diffsusp.replace(base, accumulator__isolated_from_s=jnp.asarray(lo), accumulator__isolated_until_s=jnp.asarray(hi))
+        got = np.asarray(diffsusp.simulate(p, wheel, opts).final_state)
+        assert np.max(np.abs(scaled(got - bare(p)))) < 1e-9
+        later = diffsusp.replace(p, accumulator__isolated_from_s=jnp.asarray(lo + dt), accumulator__isolated_until_s=jnp.asarray(hi + dt))
+        assert np.max(np.abs(scaled(got - bare(later)))) > 1e-6  # the test sees a window off by one step
+        finals.append(got)
+    lo, hi = (jnp.asarray(w) for w in zip(*windows))
+    pb = diffsusp.replace(base, accumulator__isolated_from_s=lo, accumulator__isolated_until_s=hi)
+    wheels = jax.tree.map(lambda a: jnp.stack([a, a]), wheel)
+    batch = np.asarray(diffsusp.simulate(pb, wheels, opts).final_state)
+    for i in range(2):
+        assert np.max(np.abs(scaled(batch[i] - finals[i]))) < 1e-9
+
+
 def test_batch_in_blocks_equals_one_block():
     """A batch run as equal blocks (5 roads in blocks of at most 2: sizes 2, 2, 1 + 1 padded) gives the
     one-block results to 1e-13, with per-trajectory parameters, and its gradient through the blocks equals
