@@ -212,11 +212,19 @@ def _block(tree):
     return jax.block_until_ready(tree)
 
 
+def speeds(batch, duration_s, wall_s):
+    """Trajectories per second, simulated seconds per wall second and ms per trajectory of a batch of
+    ``batch`` trajectories of ``duration_s`` simulated in ``wall_s``."""
+    return {"trajectories_per_s": batch / wall_s, "sim_s_per_wall_s": batch * duration_s / wall_s,
+            "ms_per_trajectory": 1e3 * wall_s / batch}
+
+
 def time_program(jitted, args, repeats, log=None, label="", compile_repeats=1, compiled=None):
     """Compile ``jitted`` for ``args`` (timed: trace + lower, then compile; ``compile_repeats`` times from
     cleared caches, the median reported), one warm-up call, then the median of ``repeats`` timed calls
-    (``repeats`` = 0: the warm-up call only, ``wall_s`` None). With ``compiled`` (an executable of ``jitted`` for arguments of these shapes) nothing is compiled and
-    the compile times read 0. Returns (timing dict, last output, compiled)."""
+    (``repeats`` = 0: the warm-up call only, ``wall_s`` None). With ``compiled`` (an executable of
+    ``jitted`` for arguments of these shapes) nothing is compiled and the compile times read 0. Returns
+    (timing dict, last output, compiled)."""
     import jax
 
     traces, compiles = [], []
@@ -491,9 +499,7 @@ class Run:
         bands = np.asarray(bands, dtype=float)
         row = {"method": method, "devices": n_devices, "batch": batch, "duration_s": D,
                "dtype": "float64" if dtype is None else str(np.dtype(dtype)), **timing,
-               "trajectories_per_s": batch / timing["wall_s"],
-               "sim_s_per_wall_s": batch * D / timing["wall_s"],
-               "ms_per_trajectory": 1e3 * timing["wall_s"] / batch,
+               **speeds(batch, D, timing["wall_s"]),
                "diverged": int(np.sum(np.asarray(diverged) >= 0)),
                "band_error_bar": band_error(bands, self.reference_by_duration.get(D)),
                "band_FL_first_road_bar": float(bands[0, 0]),
@@ -682,9 +688,8 @@ def section_diffrax(run: Run):
     run.log(f"      {s.repeats} rounds of the {len(rows)} diffrax and {len(ds_rows)} diffsusp programs in rotation")
     walls = _rotated_calls([r["_call"] for r in rows + ds_rows], s.repeats)
     for r, w in zip(rows + ds_rows, walls):
-        r.update({"wall_s": statistics.median(w), "walls_s": w, "timed": "in rotation"})
-        r.update({"trajectories_per_s": b / r["wall_s"], "sim_s_per_wall_s": b * D / r["wall_s"],
-                  "ms_per_trajectory": 1e3 * r["wall_s"] / b})
+        wall = statistics.median(w)
+        r.update({"wall_s": wall, "walls_s": w, "timed": "in rotation", **speeds(b, D, wall)})
     for name, r in [(r["method"], r) for r in rows] + [("diffsusp " + r["method"], r) for r in ds_rows]:
         run.log(f"        {name}: {r['sim_s_per_wall_s']:.1f} simulated s per wall s in rotation")
     run.section("diffrax", {"rows": [_public(r) for r in rows], "diffsusp_same_batch": [_public(r) for r in ds_rows]})

@@ -130,15 +130,18 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     # per stage, which cost 6 % more, ``docs/performance.md``): (4 stages, 4 corners[, B]) a step.
     segments = R.segment_table(wheel)  # once, outside the loop
 
-    def road_ahead(ks):
+    def stage_times(ks):
+        """The stage times of steps ks, shape ks.shape + (4,) + (1,) if batched (against the batch axis)."""
         times = I.stage_times(ks.astype(ref.dtype) * dt, dt, opts.method)
-        t = times.reshape(times.shape + (1,) * (1 + batched))
-        return R.evaluate(wheel, t, params.vehicle.wheelbase_m, segments)
+        return times.reshape(times.shape + (1,) * batched)
+
+    def road_ahead(ks):
+        corners_axis = -1 - batched  # (..., 4 stages, 1 corner[, 1 batch])
+        return R.evaluate(wheel, jnp.expand_dims(stage_times(ks), corners_axis), params.vehicle.wheelbase_m, segments)
 
     def valves_at(k):
         """The valves' opening at the stage times of step k: (4 stages[, 1 or B])."""
-        times = I.stage_times(k.astype(ref.dtype) * dt, dt, opts.method)
-        return H.valve_open(times.reshape(times.shape + (1,) * batched), params.accumulator)
+        return H.valve_open(stage_times(k), params.accumulator)
 
     def step(k, c: _Carry, road) -> _Carry:
         t = k.astype(ref.dtype) * dt

@@ -3,8 +3,8 @@ goes: the work in the kernels, not their dispatch").
 
 Two tables for one method (the default vehicle on class B roads, float64, ``bench.forward_program``):
 
-1. Wall time of a step against the number of trajectories in the native batch (one block; median of
-   ``--repeats`` calls after compilation). The time at 1-8 trajectories is mostly the fixed cost of a step
+1. Wall time of a step against the number of trajectories in the native batch (median of ``--repeats``
+   calls after compilation; a batch above ``Options.batch_block``, 128, runs as blocks one after another). The time at 1-8 trajectories is mostly the fixed cost of a step
    (dispatching its XLA kernels); the slope between the two largest batches is the marginal cost of a
    trajectory, the work inside the kernels.
 2. A ``jax.profiler`` trace of one call at ``--batch``: the XLA kernels that run on every step, their
@@ -55,6 +55,12 @@ def kernel_kinds(rows):
     return dict(sorted(kinds.items(), key=lambda kv: -kv[1]))
 
 
+def _n_steps(duration_s, method):
+    from diffsusp import bench
+
+    return bench.scenario_options(duration_s, method).n_steps
+
+
 def _program(duration_s, method, batch):
     import jax
 
@@ -71,7 +77,7 @@ def step_cost(duration_s, method, batches, repeats):
     """[(batch, us per step, ns per trajectory-step)] of the forward program, one device, one block each."""
     import jax
 
-    n_steps = round(duration_s / 1e-3)
+    n_steps = _n_steps(duration_s, method)
     rows = []
     for b in batches:
         compiled, args = _program(duration_s, method, b)
@@ -97,7 +103,7 @@ def traced(duration_s, method, batch):
         (path,) = glob.glob(d + "/**/*.trace.json.gz", recursive=True)
         with gzip.open(path) as f:
             events = json.load(f)["traceEvents"]
-    return kernel_times(events, round(duration_s / 1e-3), batch)
+    return kernel_times(events, _n_steps(duration_s, method), batch)
 
 
 def main(argv=None):
@@ -116,7 +122,10 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    print(f"{args.method}, default vehicle, class B, {args.duration:g} s at dt 1 ms, 1 CPU device, float64")
+    from diffsusp import bench
+
+    print(f"{args.method}, default vehicle, class {bench.ROAD_CLASS}, {args.duration:g} s at dt {bench.DT_S * 1e3:g} ms, "
+          "1 CPU device, float64")
     print("[1] wall time of a step against the native batch")
     cost = step_cost(args.duration, args.method, args.batches, args.repeats)
     if len(cost) >= 2:

@@ -82,7 +82,8 @@ def test_valve_window_is_read_at_each_stage_time():
 
     def bare(p):
         f, _ = model.scaled_rhs(p, wheel, opts)
-        y = jax.lax.fori_loop(0, opts.n_steps, lambda k, y: integrate.rk4_step(f, k * dt, y, dt), jnp.zeros(29))
+        y0 = jnp.zeros(model.layout(opts).size)
+        y = jax.lax.fori_loop(0, opts.n_steps, lambda k, y: integrate.rk4_step(f, k * dt, y, dt), y0)
         return np.asarray(model.static_state(p, opts) + model.state_scale(model.layout(opts)) * y)
 
     def scaled(x):
