@@ -47,6 +47,11 @@ ROS_A = _ALPHA @ _GINV
 ROS_C = np.diag(np.full(4, 1.0 / _GAMMA)) - _GINV
 ROS_M = _B @ _GINV
 ROS_NODES = _ALPHA.sum(axis=1)
+# Stiffly accurate: b is the last row of alpha + Gamma, so m = (a_41, a_42, a_43, 1) and the new state is the
+# last stage's state plus u_4 (one addition in place of four products and sums; the same in exact arithmetic,
+# the two tables differ in the last bits from their two products with Gamma^-1).
+assert np.allclose(_B, _ALPHA[3] + _GAMMA_TABLE[3], rtol=0.0, atol=1e-15)
+assert np.allclose(ROS_M, np.append(ROS_A[3, :3], 1.0), rtol=0.0, atol=1e-14)
 
 # Stability limits on |lambda| dt for the dt check (model spec section 6).
 # rk4: the explicit method's stability boundary. rosenbrock is A-stable with the exact Jacobian; its limit
@@ -201,17 +206,14 @@ def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None, inputs=None):
     us = []
     for i in range(4):
         yi = y
-        rhs_extra = jnp.zeros_like(y)
         for j in range(i):
             # Python floats (weakly typed) so that a float32 state stays float32.
             yi = yi + float(ROS_A[i, j]) * us[j]
-            rhs_extra = rhs_extra + (float(ROS_C[i, j]) / dt) * us[j]
+            fi_extra = (float(ROS_C[i, j]) / dt) * us[j]
+            rhs_extra = fi_extra if j == 0 else rhs_extra + fi_extra
         fi = k1 if (i == 0 and k1 is not None) else g(i, t + float(ROS_NODES[i]) * dt if i else t, yi)
-        us.append(solve(fi + rhs_extra))
-    out = y
-    for i in range(4):
-        out = out + float(ROS_M[i]) * us[i]
-    return out
+        us.append(solve(fi + rhs_extra if i else fi))
+    return yi + us[3]  # stiffly accurate: y + sum_i m_i u_i with m = (a_41, a_42, a_43, 1)
 
 
 STEPPERS = {"rk4": rk4_step, "rosenbrock": rosenbrock_step, "rosenbrock-dense": rosenbrock_step}

@@ -38,6 +38,36 @@ def test_order_of_convergence(name, step, order):
     assert np.all(observed > order - 0.3), (name, observed)
 
 
+def test_rosenbrock_step_is_the_textbook_ros34pw2_step():
+    """One step equals ROS34PW2 in its (alpha, Gamma, b) form, solved stage by stage in NumPy.
+
+    The stepper uses the transformed stages and the stiff accuracy of the method (the new state is the last
+    stage's plus u_4); this reference uses neither: (I - h gamma J) k_i = h f(y + sum_j alpha_ij k_j)
+    + h J sum_j gamma_ij k_j, y_1 = y + sum_i b_i k_i, for a Jacobian approximation J (a W-method)."""
+    gamma = 4.3586652150845900e-01
+    alpha = np.array([[0, 0, 0, 0], [8.7173304301691801e-01, 0, 0, 0],
+                      [8.4457060015369423e-01, -1.1299064236484185e-01, 0, 0], [0, 0, 1.0, 0]])
+    G = np.array([[0, 0, 0, 0], [-8.7173304301691801e-01, 0, 0, 0],
+                  [-9.0338057013044082e-01, 5.4180672388095326e-02, 0, 0],
+                  [2.4212380706095346e-01, -1.2232505839045147e00, 5.4526025533510214e-01, 0]])
+    b = np.array([2.4212380706095346e-01, -1.2232505839045147e00, 1.5452602553351020e00, 4.3586652150845900e-01])
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(3, 3))
+    J = rng.normal(size=(3, 3))  # not the Jacobian of f: the W-method's order holds for any
+    f_np = lambda y: A @ y + np.sin(y) + 0.5  # noqa: E731
+    y0, h = rng.normal(size=3), 0.05
+    ks = []
+    for i in range(4):
+        yi = y0 + sum(alpha[i, j] * ks[j] for j in range(i))
+        rhs = h * f_np(yi) + h * J @ sum((G[i, j] * ks[j] for j in range(i)), np.zeros(3))
+        ks.append(np.linalg.solve(np.eye(3) - h * gamma * J, rhs))
+    expected = y0 + sum(b[i] * ks[i] for i in range(4))
+    f = lambda t, y: jnp.asarray(A) @ y + jnp.sin(y) + 0.5  # noqa: E731
+    got = I.rosenbrock_step(f, 0.0, jnp.asarray(y0), h, J=jnp.asarray(J))
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-13, atol=1e-13)
+    assert np.max(np.abs(expected - y0)) > 1e-2  # a step that moves
+
+
 def test_arrow_solver_equals_a_dense_solve():
     """The Schur-complement solve of the hub-and-leaf W equals numpy's solve of the assembled matrix."""
     rng = np.random.default_rng(0)
