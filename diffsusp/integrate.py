@@ -47,10 +47,9 @@ ROS_A = _ALPHA @ _GINV
 ROS_C = np.diag(np.full(4, 1.0 / _GAMMA)) - _GINV
 ROS_M = _B @ _GINV
 ROS_NODES = _ALPHA.sum(axis=1)
-# Stiffly accurate: b is the last row of alpha + Gamma, so m = (a_41, a_42, a_43, 1) and the new state is the
-# last stage's state plus u_4 (one addition in place of four products and sums; the same in exact arithmetic,
-# the two tables differ in the last bits from their two products with Gamma^-1).
-assert np.allclose(_B, _ALPHA[3] + _GAMMA_TABLE[3], rtol=0.0, atol=1e-15)
+# Stiffly accurate (b is the last row of alpha + Gamma), so m = (a_41, a_42, a_43, 1): the new state is the
+# last stage's state plus u_4, one addition in place of four products and sums (the same in exact arithmetic;
+# the two tables differ in their last bits, from their two products with Gamma^-1).
 assert np.allclose(ROS_M, np.append(ROS_A[3, :3], 1.0), rtol=0.0, atol=1e-14)
 
 # Stability limits on |lambda| dt for the dt check (model spec section 6).
@@ -205,15 +204,15 @@ def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None, inputs=None):
         solve = dense_solver(jax.jacfwd(f, argnums=1)(t, y) if J is None else J, dt)
     us = []
     for i in range(4):
-        yi = y
+        yi, extra = y, None  # the stage's state and its sum_j (c_ij / h) u_j (none at the first stage)
         for j in range(i):
             # Python floats (weakly typed) so that a float32 state stays float32.
             yi = yi + float(ROS_A[i, j]) * us[j]
-            fi_extra = (float(ROS_C[i, j]) / dt) * us[j]
-            rhs_extra = fi_extra if j == 0 else rhs_extra + fi_extra
+            term = (float(ROS_C[i, j]) / dt) * us[j]
+            extra = term if extra is None else extra + term
         fi = k1 if (i == 0 and k1 is not None) else g(i, t + float(ROS_NODES[i]) * dt if i else t, yi)
-        us.append(solve(fi + rhs_extra if i else fi))
-    return yi + us[3]  # stiffly accurate: y + sum_i m_i u_i with m = (a_41, a_42, a_43, 1)
+        us.append(solve(fi if extra is None else fi + extra))
+    return yi + us[3]  # yi is the last stage's state: y + sum_i m_i u_i, m = (a_41, a_42, a_43, 1)
 
 
 STEPPERS = {"rk4": rk4_step, "rosenbrock": rosenbrock_step, "rosenbrock-dense": rosenbrock_step}

@@ -119,10 +119,13 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     # Per-entry constants broadcast against the trailing batch axis of the state.
     scale_b = scale[:, None] if batched else scale
 
+    def frame_at(t, x, t_pulse, inputs):
+        road, valve = inputs
+        return model.frame(t, x, params, wheel, opts, t_pulse, road, valve)
+
     def frame_scaled(t, y, t_pulse, inputs):
         x = ref_b + scale_b * y
-        road, valve = inputs
-        fr = model.frame(t, x, params, wheel, opts, t_pulse, road, valve)
+        fr = frame_at(t, x, t_pulse, inputs)
         return fr.rates / scale_b, (x, fr)
 
     # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
@@ -162,12 +165,11 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         elif ref.dtype == jnp.float64:
             # RK4 is affine invariant: its stages are taken in physical units, so that the state is scaled
             # once a step rather than at every stage (the same step to rounding; 5 % fewer operations).
-            # In float32 the physical entries would lose the digits of their small excursions from rest.
-            _, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
-
-            def rates(tt, xx, inputs_i):
-                return model.frame(tt, xx, params, wheel, opts, mid, *inputs_i).rates
-
+            # In float32 the physical entries would lose the digits of their small excursions from rest
+            # (a band 20x further from float64's, tests/test_simulate.py::test_float32_rk4_stays_near_float64).
+            x = ref_b + scale_b * c.y
+            fr = frame_at(t, x, mid, stages[0])
+            rates = lambda tt, xx, inputs_i: frame_at(tt, xx, mid, inputs_i).rates  # noqa: E731
             y_new = (I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages) - ref_b) / scale_b
         else:
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])

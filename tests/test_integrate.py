@@ -44,13 +44,8 @@ def test_rosenbrock_step_is_the_textbook_ros34pw2_step():
     The stepper uses the transformed stages and the stiff accuracy of the method (the new state is the last
     stage's plus u_4); this reference uses neither: (I - h gamma J) k_i = h f(y + sum_j alpha_ij k_j)
     + h J sum_j gamma_ij k_j, y_1 = y + sum_i b_i k_i, for a Jacobian approximation J (a W-method)."""
-    gamma = 4.3586652150845900e-01
-    alpha = np.array([[0, 0, 0, 0], [8.7173304301691801e-01, 0, 0, 0],
-                      [8.4457060015369423e-01, -1.1299064236484185e-01, 0, 0], [0, 0, 1.0, 0]])
-    G = np.array([[0, 0, 0, 0], [-8.7173304301691801e-01, 0, 0, 0],
-                  [-9.0338057013044082e-01, 5.4180672388095326e-02, 0, 0],
-                  [2.4212380706095346e-01, -1.2232505839045147e00, 5.4526025533510214e-01, 0]])
-    b = np.array([2.4212380706095346e-01, -1.2232505839045147e00, 1.5452602553351020e00, 4.3586652150845900e-01])
+    gamma, alpha, b = I._GAMMA, I._ALPHA, I._B
+    G = I._GAMMA_TABLE - np.diag(np.diag(I._GAMMA_TABLE))  # the gamma_ii are on the left-hand side
     rng = np.random.default_rng(3)
     A = rng.normal(size=(3, 3))
     J = rng.normal(size=(3, 3))  # not the Jacobian of f: the W-method's order holds for any

@@ -106,6 +106,24 @@ def test_valve_window_is_read_at_each_stage_time():
         assert np.max(np.abs(scaled(batch[i] - finals[i]))) < 1e-9
 
 
+def test_float32_rk4_stays_near_float64():
+    """float32 params and road through RK4: the pressure band within 2e-4 bar of float64's (6 s, class B;
+    measured 6.2e-5). RK4 takes its stages in physical units in float64 only: in float32 those entries lose
+    the digits of their excursions from rest, which gave 1.2e-3 bar here."""
+    from diffsusp import bench
+
+    seconds = 6.0
+    opts = bench.scenario_options(seconds, "rk4")
+    p, wheel = bench.scenario_params(seconds), bench.make_road(jax.random.PRNGKey(0), seconds)
+    band64 = diffsusp.simulate(p, wheel, opts).metrics["pressure_band_bar"]
+    as32 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)  # noqa: E731
+    r32 = diffsusp.simulate(as32(p), as32(wheel), opts)
+    assert r32.final_state.dtype == jnp.float32
+    diff = float(jnp.max(jnp.abs(r32.metrics["pressure_band_bar"] - band64)))
+    print(f"float32 band - float64 band: {diff:.2e} bar")
+    assert 0 < diff < 2e-4
+
+
 def test_batch_in_blocks_equals_one_block():
     """A batch run as equal blocks (5 roads in blocks of at most 2: sizes 2, 2, 1 + 1 padded) gives the
     one-block results to 1e-13, with per-trajectory parameters, and its gradient through the blocks equals
