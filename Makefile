@@ -3,6 +3,8 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= results
+# The fast suite runs on this many worker processes (pytest-xdist), a test file per worker at a time.
+TEST_WORKERS ?= 2
 
 .PHONY: run test test-all venv clean
 
@@ -21,10 +23,10 @@ run: venv
 	MPLBACKEND=Agg $(BIN)/diffsusp paper --out $(OUT)/paper
 
 test: venv
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-all: venv
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m ''
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m '' -n $(TEST_WORKERS) --dist loadfile
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

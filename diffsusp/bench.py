@@ -1302,12 +1302,23 @@ def report(results) -> str:
 
 
 # ----------------------------------------------------------------------------------------------- entry
+def compile_from_scratch():
+    """Turn JAX's persistent compilation cache off in this process: with a user's ``JAX_COMPILATION_CACHE_DIR``
+    a compile time would read the load of a cached executable. JAX decides whether to use the cache once a
+    process, at its first compilation, so this is called before anything is compiled (the benchmark's run and
+    its worker processes start with it)."""
+    import jax
+
+    jax.config.update("jax_enable_compilation_cache", False)
+
+
 def run(settings: Settings, out_dir="results/benchmark", log=print):
     """Run the selected sections in order, saving benchmark.json after each; returns the results dict."""
     import jax
 
     import diffsusp
 
+    compile_from_scratch()
     r = Run(settings, out_dir, log)
     r.results["machine"] = {"cpu_count": os.cpu_count(), "device_count": len(jax.devices()),
                             "platform": jax.devices()[0].platform, "jax": jax.__version__,
@@ -1441,6 +1452,7 @@ def main(argv=None) -> int:
     """``python -m diffsusp.bench`` / ``studies/benchmark.py``: same options as ``diffsusp bench``."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["--worker"]:
+        compile_from_scratch()
         print(_RESULT_TAG + json.dumps(_gradient_worker(json.loads(argv[1])), default=_json_default), flush=True)
         return 0
     p = argparse.ArgumentParser(prog="diffsusp bench", description=__doc__,

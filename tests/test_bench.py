@@ -184,6 +184,28 @@ def test_quick_benchmark_runs_end_to_end_on_two_devices(tmp_path):
     assert diffsusp.__version__ == doc["machine"]["diffsusp"]
 
 
+def test_benchmark_compiles_without_the_persistent_cache(tmp_path):
+    """With a user's persistent compilation cache on (JAX_COMPILATION_CACHE_DIR), a process that starts with
+    bench.compile_from_scratch() writes nothing to it (the benchmark's compile times are compilations), and
+    the same process without that call does (subprocesses: JAX decides once a process)."""
+    code = (
+        "import os, sys, jax, jax.numpy as jnp; from diffsusp import bench\n"
+        "if sys.argv[2] == 'off': bench.compile_from_scratch()\n"
+        "jax.jit(lambda v: jnp.sin(v) * 2.0)(jnp.ones(3)).block_until_ready()\n"
+        "print(len(os.listdir(sys.argv[1])))\n"
+    )
+    written = {}
+    for case in ("off", "on"):
+        folder = tmp_path / case
+        folder.mkdir()
+        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(folder), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+        proc = subprocess.run([sys.executable, "-c", code, str(folder), case], capture_output=True, text=True, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        written[case] = int(proc.stdout.split()[-1])
+    assert written["off"] == 0 and written["on"] > 0, written
+
+
 def test_forward_program_on_two_devices_equals_one():
     """The sharded forward program (a native batch per device under shard_map) on two fake CPU devices gives
     the bands of one device to 1e-12 (a subprocess: the device count is fixed when JAX starts)."""

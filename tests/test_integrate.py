@@ -96,22 +96,15 @@ def _gradient(opts, seconds):
     return jax.jit(jax.grad(obj, argnums=(0, 1))), (p.accumulator.volume_m3, p.accumulator.precharge_Pa)
 
 
-def test_checkpointed_gradient_equals_the_plain_one():
-    seconds = 2.0
-    grads = []
-    for ck in (0, -1):
-        opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=0.5, method="rk4", checkpoint_every=ck)
-        g, x = _gradient(opts, seconds)
-        grads.append(np.array(g(*x)))
-    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-10)
-
-
-def test_checkpointing_bounds_gradient_memory():
-    """For 20 000 steps the compiled gradient's temporary memory with checkpointing (chunks of ~sqrt(N)
-    steps) is at most 1/10 of the unchecked one (measured: 1.3 MB against 173 MB with rosenbrock)."""
-    temps = []
+def test_checkpointed_gradient_equals_the_plain_one_in_a_tenth_of_the_memory():
+    """The compiled gradient of a 20 s run (20 000 steps) checkpointed (chunks of ~sqrt(N) steps) equals the
+    unchecked one to 1e-10, with at most 1/10 of its temporary memory (measured: 0.86 MB against 100 MB)."""
+    grads, temps = [], []
     for ck in (0, -1):
         opts = diffsusp.Options(duration_s=20.0, save_every=0, method="rk4", checkpoint_every=ck)
         g, x = _gradient(opts, 20.0)
-        temps.append(g.lower(*x).compile().memory_analysis().temp_size_in_bytes)
+        compiled = g.lower(*x).compile()
+        temps.append(compiled.memory_analysis().temp_size_in_bytes)
+        grads.append(np.array(compiled(*x)))
+    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-10)
     assert temps[0] <= temps[1] / 10, temps

@@ -144,7 +144,8 @@ def test_batch_in_blocks_equals_one_block():
         pp = diffsusp.replace(p, accumulator__volume_m3=p.accumulator.volume_m3 * v0)
         return jnp.mean(diffsusp.simulate(pp, wheels, o).smooth["pressure_band_bar"])
 
-    g_ref, g_got = jax.grad(loss)(1.0, opts), jax.grad(loss)(1.0, blocked)
+    grad = jax.jit(jax.grad(loss), static_argnums=1)  # one program (eagerly, the scan's pieces: twice the time)
+    g_ref, g_got = grad(1.0, opts), grad(1.0, blocked)
     np.testing.assert_allclose(g_got, g_ref, rtol=1e-12)
     for bad in (-1, 1.5):
         with pytest.raises(ValueError, match="batch_block"):
@@ -213,7 +214,8 @@ def test_w_method_sensitivities_converge_to_the_exact_ones():
             p = diffsusp.replace(p0, accumulator__volume_m3=volume, accumulator__precharge_Pa=precharge)
             return diffsusp.simulate(p, wheel, opts).final_state
 
-        return jax.jvp(f, (jnp.asarray(0.75e-3), jnp.asarray(30e5)), (jnp.asarray(1e-3), jnp.asarray(1e5)))
+        jvp = jax.jit(lambda x, dx: jax.jvp(f, x, dx))
+        return jvp((jnp.asarray(0.75e-3), jnp.asarray(30e5)), (jnp.asarray(1e-3), jnp.asarray(1e5)))
 
     diff = []
     for dt in (1e-3, 5e-4):
@@ -230,15 +232,16 @@ def test_w_method_sensitivities_converge_to_the_exact_ones():
 def test_gradients_finite_when_isolated_or_empty():
     """With the accumulator isolated (valve closed) or empty (precharge 250 bar above the 213 bar working
     pressure) the gradient w.r.t. its volume, precharge and orifice is finite; both cases in one vmap."""
-    seconds = 3.0
-    opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=1.0)
-    base = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(2.0))
+    seconds = 1.5
+    opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=0.5)
+    base = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(1.0))
     names = ["accumulator__connected", "accumulator__volume_m3", "accumulator__precharge_Pa", "accumulator__orifice_m"]
     f = _objective(names, opts, _road(jax.random.PRNGKey(4), seconds, "C"), base)
     connected = jnp.array([0.0, 1.0])
     precharge = jnp.array([30 * BAR, 250 * BAR])
     v0, d0 = base.accumulator.volume_m3, base.accumulator.orifice_m
-    value, grads = jax.vmap(lambda c, p0: jax.value_and_grad(f, argnums=(1, 2, 3))(c, v0, p0, d0))(connected, precharge)
+    both = jax.jit(jax.vmap(lambda c, p0: jax.value_and_grad(f, argnums=(1, 2, 3))(c, v0, p0, d0)))
+    value, grads = both(connected, precharge)
     assert np.all(np.isfinite(np.asarray(value)))
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
 
