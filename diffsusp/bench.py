@@ -1305,8 +1305,8 @@ def report(results) -> str:
 def compile_from_scratch():
     """Turn JAX's persistent compilation cache off in this process: with a user's ``JAX_COMPILATION_CACHE_DIR``
     a compile time would read the load of a cached executable. JAX decides whether to use the cache once a
-    process, at its first compilation, so this is called before anything is compiled (the benchmark's run and
-    its worker processes start with it)."""
+    process, at its first compilation, so this must come first: ``run`` and the gradient workers start with it
+    (a process that compiled before calling ``run``, as the tests do, keeps its earlier choice)."""
     import jax
 
     jax.config.update("jax_enable_compilation_cache", False)

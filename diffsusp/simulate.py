@@ -123,8 +123,12 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         road, valve = inputs
         return model.frame(t, x, params, wheel, opts, t_pulse, road, valve)
 
+    def physical(y):
+        """The SI state of the scaled deviation y (``model.scaled_rhs``'s map)."""
+        return ref_b + scale_b * y
+
     def frame_scaled(t, y, t_pulse, inputs):
-        x = ref_b + scale_b * y
+        x = physical(y)
         fr = frame_at(t, x, t_pulse, inputs)
         return fr.rates / scale_b, (x, fr)
 
@@ -167,7 +171,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
             # once a step rather than at every stage (the same step to rounding; 5 % fewer operations).
             # In float32 the physical entries would lose the digits of their small excursions from rest
             # (a band 20x further from float64's, tests/test_simulate.py::test_float32_rk4_stays_near_float64).
-            x = ref_b + scale_b * c.y
+            x = physical(c.y)
             fr = frame_at(t, x, mid, stages[0])
             rates = lambda tt, xx, inputs_i: frame_at(tt, xx, mid, inputs_i).rates  # noqa: E731
             y_new = (I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages) - ref_b) / scale_b
@@ -226,10 +230,10 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
             carry.running, static_bar
         )
         trace = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), trace) if trace else {}
-        final = (ref_b + scale_b * carry.y).T
+        final = physical(carry.y).T
         return Result(hard, smooth, trace, final, carry.bad_step, carry.bad_entry)
     hard, smooth = M.finish(carry.running, static_bar, opts)
-    return Result(hard, smooth, trace or {}, ref + scale * carry.y, carry.bad_step, carry.bad_entry)
+    return Result(hard, smooth, trace or {}, physical(carry.y), carry.bad_step, carry.bad_entry)
 
 
 def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int) -> Result:
