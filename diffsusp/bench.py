@@ -386,15 +386,22 @@ def diffrax_program(duration_s, adaptive, step_onto_knots=False):
 
 
 def road_program(duration_s, n_devices):
+    """jit(shard_map(vmap(road.iso8608_tracks))) over n_devices: each device generates its share of the roads.
+
+    shard_map, not a sharded jit: XLA's partitioner does not split an FFT along its batch axis, and under a
+    sharded jit every device gathered all the spectra and transformed every road (2 devices took 0.82 s
+    where 1 took 0.57)."""
     import jax
 
     from . import road
 
-    def one(key):
-        return road.iso8608_tracks(key, ROAD_CLASS, length_m=road_length_m(duration_s), ds_m=ROAD_DS_M)
+    def local(keys):
+        return jax.vmap(lambda k: road.iso8608_tracks(k, ROAD_CLASS, length_m=road_length_m(duration_s),
+                                                      ds_m=ROAD_DS_M))(keys)
 
     batch, _ = _mesh(n_devices)
-    return jax.jit(jax.vmap(one), in_shardings=(batch,), out_shardings=(batch, batch)), batch
+    fn = jax.shard_map(local, mesh=batch.mesh, in_specs=(batch.spec,), out_specs=(batch.spec, batch.spec))
+    return jax.jit(fn, in_shardings=(batch,), out_shardings=(batch, batch)), batch
 
 
 def objective(duration_s, checkpoint, sensitivity="exact"):

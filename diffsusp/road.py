@@ -13,7 +13,7 @@ M = next_pow2(max(N, 4 / (n1 ds))) points, so dn = 1/(M ds) <= n1/4 resolves the
 Bin k covers [(k - 1/2) dn, (k + 1/2) dn] and gets the power P_k = integral of Gd over the bin
 intersected with the band (exact, so E[h^2] = sum P_k = sigma^2 exactly, not just as dn -> 0)::
 
-    h_j = sum_k sqrt(P_k) (a_k cos(2 pi k j / M) + b_k sin(2 pi k j / M)),   a_k, b_k ~ N(0, 1)
+    h_j = sum_k sqrt(P_k) (a_k cos(2 pi k j / M) - b_k sin(2 pi k j / M)),   a_k, b_k ~ N(0, 1)
 
 drawn from a ``jax.random`` key and summed by one irfft (DC and Nyquist bins are real, weight M, the
 others M/2: this is where a factor 2 is easily lost).  The slope dh/ds is the exact spectral derivative
@@ -205,13 +205,16 @@ def _bin_powers(m, ds_m, n1, n2, surface, track_m):
     return np.diff(_surface_cumulative(edges, n1, n2)), _surface_coherence(edges, n1, n2, track_m)
 
 
-def _normal(key, shape):
-    """``jax.random.normal(key, shape)``, drawn key by key (``lax.map``) when vmapped over keys: the same
-    numbers, and XLA's CPU compilation of threefry batched over keys takes about 1 s, of a loop 0.2 s."""
+def _normal(key, shape, keep=None):
+    """``jax.random.normal(key, shape)[..., :keep]``, drawn key by key (``lax.map``) when vmapped over keys:
+    the same numbers, and XLA's CPU compilation of threefry batched over keys takes about 1 s, of a loop 0.2 s.
+    The slice sits inside the drawn function, where XLA fuses it into the generator: with JAX's default
+    partitionable threefry each number depends on its own index only, so the numbers past ``keep`` are never
+    made (the values are those of the full draw whatever the setting)."""
 
     @jax.custom_batching.custom_vmap
     def draw(k):
-        return jax.random.normal(k, shape)
+        return jax.random.normal(k, shape)[..., :keep]
 
     @draw.def_vmap
     def _batched(axis_size, in_batched, keys):
@@ -228,9 +231,14 @@ def _spectra(key, gd, m, ds_m, n1, n2, surface, track_m):
     imag = np.ones(m // 2 + 1)
     imag[[0, -1]] = 0.0  # DC and Nyquist coefficients of a real signal are real
     common, differ = weight * np.sqrt(p * (1 + rho) / 2), weight * np.sqrt(p * (1 - rho) / 2)
-    z = _normal(key, (2, 2, m // 2 + 1))
-    u, v = z[:, 0] + 1j * imag * z[:, 1]
-    return jnp.sqrt(gd) * jnp.stack([common * u + differ * v, common * u - differ * v])
+    # Bins past the band's top edge have no power: their numbers are drawn (so the others are the numbers of
+    # the full draw) but never made, and their coefficients are exact zeros (1024 roads: 0.49 -> 0.23 s).
+    keep = int(np.flatnonzero(p).max()) + 1
+    z = _normal(key, (2, 2, m // 2 + 1), keep)
+    u, v = z[:, 0] + 1j * imag[:keep] * z[:, 1]
+    c, d = common[:keep], differ[:keep]
+    x = jnp.sqrt(gd) * jnp.stack([c * u + d * v, c * u - d * v])
+    return jnp.pad(x, ((0, 0), (0, m // 2 + 1 - keep)))
 
 
 def iso8608_tracks(key, road_class="B", *, length_m, ds_m=0.05, n_min_per_m=0.011, n_max_per_m=2.83,

@@ -92,6 +92,30 @@ def test_vmapped_draws_are_the_single_key_draws():
     assert jax.grad(energy)(64e-6) == pytest.approx(float(energy(64e-6)) / 64e-6, rel=1e-10)
 
 
+def test_unmade_band_top_numbers_change_no_road():
+    """The generator makes only the normals of bins with power; the road is the one summed from the full
+    draw (every bin's a_k, b_k from jax.random.normal(key, (2, 2, M/2 + 1)), the module docstring's sum
+    written out as cosines and sines), to rounding, for a road whose band ends far below the Nyquist
+    wavenumber."""
+    kw = dict(length_m=60.0, ds_m=0.05, fade_m=0.0)
+    n, m = road._grid(60.0, 0.05, N1, N2)
+    key = KEYS[5]
+    z = np.asarray(jax.random.normal(key, (2, 2, m // 2 + 1)))  # the draw of every bin
+    nk = np.arange(m // 2 + 1) / (m * 0.05)
+    lo, hi = np.clip(nk - 0.5 / (m * 0.05), N1, N2), np.clip(nk + 0.5 / (m * 0.05), N1, N2)
+    amp = np.sqrt(road.ISO_CLASSES["B"] * road.N0_PER_M**2 * (1 / lo - 1 / hi))
+    assert np.count_nonzero(amp) < m // 4  # most bins have no power
+    j = np.arange(n)
+    phase = 2 * np.pi * np.outer(np.arange(m // 2 + 1), j) / m
+    # The two tracks are independent: track 0 reads (u + v) / sqrt 2, track 1 (u - v) / sqrt 2 of the two
+    # complex normals u = z[0, 0] + i z[0, 1], v = z[1, 0] + i z[1, 1] (the surface's rho = 0 case).
+    a = np.stack([z[0, 0] + z[1, 0], z[0, 0] - z[1, 0]]) / np.sqrt(2)
+    b = np.stack([z[0, 1] + z[1, 1], z[0, 1] - z[1, 1]]) / np.sqrt(2)
+    want = (amp * a) @ np.cos(phase) - (amp * b) @ np.sin(phase)
+    h = np.asarray(jax.jit(lambda k: road.iso8608_tracks(k, "B", **kw)[0])(key))
+    np.testing.assert_allclose(h, want, rtol=0, atol=1e-12 * np.abs(want).max())
+
+
 def test_surface_variance_and_physical_coherence():
     h = _batch("B", surface=True, track_m=2.4)
     ratio = np.mean(h**2) / (np.pi / 2 * road.band_variance(64e-6))
