@@ -29,7 +29,7 @@ lowering, then XLA compilation). Sections (``docs/performance.md`` says what eac
    scaling section).
 6. ``scaling``: wall time against duration (fixed batch) and against batch (forward rows), log-log
    exponents.
-7. ``roads``: road generation alone, ``vmap`` of ``road.iso8608_tracks`` over keys.
+7. ``roads``: road generation alone, ``vmap`` of ``road.iso8608_tracks`` over keys, each device its share.
 8. ``float32``: params and road arrays cast to float32 (x64 stays on): speed, band error, and where the
    computation is promoted to float64 (from the jaxpr).
 

@@ -232,7 +232,8 @@ def _spectra(key, gd, m, ds_m, n1, n2, surface, track_m):
     imag[[0, -1]] = 0.0  # DC and Nyquist coefficients of a real signal are real
     common, differ = weight * np.sqrt(p * (1 + rho) / 2), weight * np.sqrt(p * (1 - rho) / 2)
     # Bins past the band's top edge have no power: their numbers are drawn (so the others are the numbers of
-    # the full draw) but never made, and their coefficients are exact zeros (1024 roads: 0.49 -> 0.23 s).
+    # the full draw) but never made, and their coefficients are exact zeros (the normals of 1024 roads of the
+    # benchmark: 0.49 -> 0.23 s, docs/performance.md).
     keep = int(np.flatnonzero(p).max()) + 1
     z = _normal(key, (2, 2, m // 2 + 1), keep)
     u, v = z[:, 0] + 1j * imag[:keep] * z[:, 1]

@@ -92,7 +92,7 @@ def test_vmapped_draws_are_the_single_key_draws():
     assert jax.grad(energy)(64e-6) == pytest.approx(float(energy(64e-6)) / 64e-6, rel=1e-10)
 
 
-def test_unmade_band_top_numbers_change_no_road():
+def test_road_from_the_bins_with_power_is_the_full_draw_sum():
     """The generator makes only the normals of bins with power; the road is the one summed from the full
     draw (every bin's a_k, b_k from jax.random.normal(key, (2, 2, M/2 + 1)), the module docstring's sum
     written out as cosines and sines), to rounding, for a road whose band ends far below the Nyquist
