@@ -214,7 +214,7 @@ def hydraulic_structure(opts: Options):
     return hubs, leaves, tuple(opts.corner_group)
 
 
-def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None, valve=None):
+def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None, valve=None, scaled=True):
     """Jacobian pieces of the stiff hydraulic sub-system in scaled units, for ``integrate.arrow_solver``.
 
     The stiff modes live here: the orifice's flow-dependent resistance, the diaphragm stops, a short
@@ -223,14 +223,15 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
     (platform, wheels, cylinder strokes) explicitly. Returns (J_leaf, J_leaf_hub, J_hub_leaf, J_hub): nested
     lists of the entries J_leaf[i][j], J_leaf_hub[i], J_hub_leaf[i] (each (4,) per corner) and J_hub (G,),
     each with the batch axes of x (if any) trailing. ``valve``: the valves' opening at t, if already
-    computed (as for :func:`frame`).
+    computed (as for :func:`frame`). ``scaled=False``: the same pieces in SI units, d rate_i / d state_j (the
+    scaled ones are these times s_j / s_i, a diagonal similarity, so a W-method takes the same step in either).
     """
     lay = layout(opts)
     acc, oil, cyl = params.accumulator, params.oil, params.cylinder
     cg = opts.corner_group
     p = H.group_take(x[lay.pressure], cg)
     open_ = H.valve_open(t, acc) if valve is None else valve
-    s_p, s = 1e5, (1e-3, 1e-3, 1.0)  # the scales of p and (Q, V_g, T) in state_scale
+    s_p, s = (1e5, (1e-3, 1e-3, 1.0)) if scaled else (1.0, (1.0, 1.0, 1.0))  # p and (Q, V_g, T) in state_scale
     # Every branch is elementwise in its corner (and in any batch axes): entry [i][j] of the four 3 x 4
     # blocks is one (4, ...) array, in scaled units d(rate_i / s_i) / d(input_j / s_j).
     rows = H.branch_jacobian(p, x[lay.flow], x[lay.gas_volume], x[lay.temperature], open_, acc, oil)

@@ -158,7 +158,17 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         def f(tt, y, inputs_i):
             return frame_scaled(tt, y, mid, inputs_i)[0]
 
-        if opts.method == "rosenbrock":
+        if opts.method == "rosenbrock" and ref.dtype == jnp.float64:
+            # ROS34PW2 in physical units, as RK4 below: a W-method is invariant under the state's diagonal
+            # scaling when its W-matrix is transformed with it (the Jacobian pieces in SI units), so the
+            # state is scaled once a step rather than at every stage. A float32 state keeps the scaled stages.
+            x = physical(c.y)
+            fr = frame_at(t, x, mid, stages[0])
+            jac = model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], scaled=False)
+            solve = I.arrow_solver(*hydraulics, *_held(jac, opts), dt)
+            rates = lambda tt, xx, inputs_i: frame_at(tt, xx, mid, inputs_i).rates  # noqa: E731
+            y_new = (I.rosenbrock_step(rates, t, x, dt, k1=fr.rates, solve=solve, inputs=stages) - ref_b) / scale_b
+        elif opts.method == "rosenbrock":
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
             jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1]), opts)
             solve = I.arrow_solver(*hydraulics, *jac, dt)
