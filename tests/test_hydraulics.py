@@ -199,3 +199,34 @@ def test_branch_jacobian_equals_forward_mode(p, open_):
     # Entries relative to themselves, with a floor at 1e-12 of the largest of each column.
     floor = 1e-12 * np.max(np.abs(exact), axis=(0, 1))
     np.testing.assert_array_less(np.abs(written - exact), 1e-12 * np.abs(exact) + floor + 1e-300)
+
+
+def test_hydraulic_jacobian_pieces_are_the_rates_derivatives_in_si_and_scaled_units(p):
+    """The W-matrix's pieces (``model.hydraulic_jacobian``) against ``jax.jacfwd`` of the full right-hand side
+    (``model.frame``) at a state off rest, in SI units (``scaled=False``, what ROS34PW2's float64 stages use)
+    and scaled by ``model.state_scale`` (d(rate_i / s_i) / d(x_j / s_j)), what the float32 stages use."""
+    from diffsusp import model
+    from diffsusp.params import Options
+
+    opts = Options()
+    lay = model.layout(opts)
+    x0 = model.static_state(p, opts)
+    x = x0.at[lay.pressure].add(2.0 * BAR).at[lay.flow].set(jnp.array([1e-4, -5e-5, 2e-4, -1e-4]))
+    x = x.at[lay.gas_volume].multiply(0.99).at[lay.temperature].add(3.0)
+    t = jnp.asarray(0.3)
+    J = np.asarray(jax.jacfwd(lambda xx: model.frame(t, xx, p, R.flat_road(), opts).rates)(x))
+    s = np.asarray(model.state_scale(lay))
+    idx = np.arange(lay.size)
+    leaf = np.stack([idx[lay.flow], idx[lay.gas_volume], idx[lay.temperature]])  # (3, 4): entry i of corner c
+    hub = idx[lay.pressure][np.asarray(opts.corner_group)]  # the node of corner c
+    si = model.hydraulic_jacobian(t, x, p, opts, scaled=False)
+    scaled = model.hydraulic_jacobian(t, x, p, opts)
+    for i in range(3):
+        np.testing.assert_allclose(si[1][i], J[leaf[i], hub], rtol=1e-12)
+        np.testing.assert_allclose(scaled[1][i], J[leaf[i], hub] * s[hub] / s[leaf[i]], rtol=1e-12)
+        for j in range(3):
+            np.testing.assert_allclose(si[0][i][j], J[leaf[i], leaf[j]], rtol=1e-12, atol=1e-300)
+            np.testing.assert_allclose(scaled[0][i][j], J[leaf[i], leaf[j]] * s[leaf[j]] / s[leaf[i]], rtol=1e-12,
+                                       atol=1e-300)
+    np.testing.assert_allclose(si[2][0], J[hub, leaf[0]], rtol=1e-12)
+    np.testing.assert_allclose(scaled[2][0], J[hub, leaf[0]] * s[leaf[0]] / s[hub], rtol=1e-12)
