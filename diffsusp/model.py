@@ -215,7 +215,7 @@ def hydraulic_structure(opts: Options):
 
 
 def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None, valve=None, scaled=True):
-    """Jacobian pieces of the stiff hydraulic sub-system in scaled units, for ``integrate.arrow_solver``.
+    """Jacobian pieces of the stiff hydraulic sub-system, scaled (default) or SI, for ``integrate.arrow_solver``.
 
     The stiff modes live here: the orifice's flow-dependent resistance, the diaphragm stops, a short
     thermal time constant, and their coupling with the node pressure through the line (dQ/dt depends on
@@ -233,7 +233,7 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
     open_ = H.valve_open(t, acc) if valve is None else valve
     s_p, s = (1e5, (1e-3, 1e-3, 1.0)) if scaled else (1.0, (1.0, 1.0, 1.0))  # p and (Q, V_g, T) in state_scale
     # Every branch is elementwise in its corner (and in any batch axes): entry [i][j] of the four 3 x 4
-    # blocks is one (4, ...) array, in scaled units d(rate_i / s_i) / d(input_j / s_j).
+    # blocks is one (4, ...) array, d(rate_i / s_i) / d(input_j / s_j) (s = 1: SI units).
     rows = H.branch_jacobian(p, x[lay.flow], x[lay.gas_volume], x[lay.temperature], open_, acc, oil)
     scales = (s_p,) + s
     J_leaf = [[rows[i][1 + j] * (scales[1 + j] / s[i]) for j in range(3)] for i in range(3)]

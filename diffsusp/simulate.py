@@ -158,6 +158,9 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         def f(tt, y, inputs_i):
             return frame_scaled(tt, y, mid, inputs_i)[0]
 
+        def rates(tt, x, inputs_i):  # the SI rates, for the stages taken in physical units
+            return frame_at(tt, x, mid, inputs_i).rates
+
         if opts.method == "rosenbrock" and ref.dtype == jnp.float64:
             # ROS34PW2 in physical units, as RK4 below: a W-method is invariant under the state's diagonal
             # scaling when its W-matrix is transformed with it (the Jacobian pieces in SI units), so the
@@ -166,7 +169,6 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
             fr = frame_at(t, x, mid, stages[0])
             jac = model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], scaled=False)
             solve = I.arrow_solver(*hydraulics, *_held(jac, opts), dt)
-            rates = lambda tt, xx, inputs_i: frame_at(tt, xx, mid, inputs_i).rates  # noqa: E731
             y_new = (I.rosenbrock_step(rates, t, x, dt, k1=fr.rates, solve=solve, inputs=stages) - ref_b) / scale_b
         elif opts.method == "rosenbrock":
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
@@ -183,7 +185,6 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
             # (a band 20x further from float64's, tests/test_simulate.py::test_float32_rk4_stays_near_float64).
             x = physical(c.y)
             fr = frame_at(t, x, mid, stages[0])
-            rates = lambda tt, xx, inputs_i: frame_at(tt, xx, mid, inputs_i).rates  # noqa: E731
             y_new = (I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages) - ref_b) / scale_b
         else:
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
