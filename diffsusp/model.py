@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import hydraulics as H
 from . import kinematics as K
@@ -78,17 +79,15 @@ def layout(opts: Options) -> Layout:
     return Layout(len(opts.groups))
 
 
+def _scale_entries(lay: Layout) -> np.ndarray:
+    """The scale of every state entry (the module table), as a NumPy array: known when the program is traced."""
+    return np.concatenate([np.full(7, 1e-3), np.full(7, 1e-2), np.full(lay.n_groups, 1e5), np.full(4, 1e-3),
+                           np.full(4, 1e-3), np.full(4, 1.0)])
+
+
 def state_scale(lay: Layout, dtype=float):
-    return jnp.concatenate(
-        [
-            jnp.full(7, 1e-3, dtype),
-            jnp.full(7, 1e-2, dtype),
-            jnp.full(lay.n_groups, 1e5, dtype),
-            jnp.full(4, 1e-3, dtype),
-            jnp.full(4, 1e-3, dtype),
-            jnp.full(4, 1.0, dtype),
-        ]
-    )
+    """The scale s of every state entry (the module table): the integrator's y is (x - x_static) / s."""
+    return jnp.asarray(_scale_entries(lay), dtype)
 
 
 def dtype_of(params: Params):
@@ -231,7 +230,9 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
     cg = opts.corner_group
     p = H.group_take(x[lay.pressure], cg)
     open_ = H.valve_open(t, acc) if valve is None else valve
-    s_p, s = (1e5, (1e-3, 1e-3, 1.0)) if scaled else (1.0, (1.0, 1.0, 1.0))  # p and (Q, V_g, T) in state_scale
+    entry = _scale_entries(lay) if scaled else np.ones(lay.size)  # the scales of p and (Q, V_g, T), or SI
+    s_p = float(entry[lay.pressure][0])
+    s = tuple(float(entry[sl][0]) for sl in (lay.flow, lay.gas_volume, lay.temperature))
     # Every branch is elementwise in its corner (and in any batch axes): entry [i][j] of the four 3 x 4
     # blocks is one (4, ...) array, d(rate_i / s_i) / d(input_j / s_j) (s = 1: SI units).
     rows = H.branch_jacobian(p, x[lay.flow], x[lay.gas_volume], x[lay.temperature], open_, acc, oil)

@@ -161,15 +161,21 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         def rates(tt, x, inputs_i):  # the SI rates, for the stages taken in physical units
             return frame_at(tt, x, mid, inputs_i).rates
 
-        if opts.method == "rosenbrock" and ref.dtype == jnp.float64:
-            # ROS34PW2 in physical units, as RK4 below: a W-method is invariant under the state's diagonal
-            # scaling when its W-matrix is transformed with it (the Jacobian pieces in SI units), so the
-            # state is scaled once a step rather than at every stage. A float32 state keeps the scaled stages.
+        if ref.dtype == jnp.float64 and opts.method != "rosenbrock-dense":
+            # RK4 is affine invariant, and so is a W-method whose W-matrix is transformed with the state (the
+            # Jacobian pieces in SI units): the stages are taken in physical units, so that the state is scaled
+            # once a step rather than at every stage (the same step to rounding; docs/performance.md). In
+            # float32 the physical entries would lose the digits of their small excursions from rest (a band
+            # 20x further from float64's, tests/test_simulate.py::test_float32_stays_near_float64).
             x = physical(c.y)
             fr = frame_at(t, x, mid, stages[0])
-            jac = model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], scaled=False)
-            solve = I.arrow_solver(*hydraulics, *_held(jac, opts), dt)
-            y_new = (I.rosenbrock_step(rates, t, x, dt, k1=fr.rates, solve=solve, inputs=stages) - ref_b) / scale_b
+            if opts.method == "rosenbrock":
+                jac = model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], scaled=False)
+                solve = I.arrow_solver(*hydraulics, *_held(jac, opts), dt)
+                x_new = I.rosenbrock_step(rates, t, x, dt, k1=fr.rates, solve=solve, inputs=stages)
+            else:
+                x_new = I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages)
+            y_new = (x_new - ref_b) / scale_b
         elif opts.method == "rosenbrock":
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
             jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1]), opts)
@@ -178,14 +184,6 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         elif opts.method == "rosenbrock-dense":
             J, (k1, (x, fr)) = _jac_and_value(lambda tt, yy: frame_scaled(tt, yy, mid, stages[0]), t, c.y)
             y_new = I.rosenbrock_step(f, t, c.y, dt, J=_held(J, opts), k1=k1, inputs=stages)
-        elif ref.dtype == jnp.float64:
-            # RK4 is affine invariant: its stages are taken in physical units, so that the state is scaled
-            # once a step rather than at every stage (the same step to rounding; 5 % fewer operations).
-            # In float32 the physical entries would lose the digits of their small excursions from rest
-            # (a band 20x further from float64's, tests/test_simulate.py::test_float32_rk4_stays_near_float64).
-            x = physical(c.y)
-            fr = frame_at(t, x, mid, stages[0])
-            y_new = (I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages) - ref_b) / scale_b
         else:
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
             y_new = I.rk4_step(f, t, c.y, dt, k1=k1, inputs=stages)

@@ -106,14 +106,15 @@ def test_valve_window_is_read_at_each_stage_time():
         assert np.max(np.abs(scaled(batch[i] - finals[i]))) < 1e-9
 
 
-def test_float32_rk4_stays_near_float64():
-    """float32 params and road through RK4: the pressure band within 2e-4 bar of float64's (6 s, class B;
-    measured 6.2e-5). RK4 takes its stages in physical units in float64 only: in float32 those entries lose
-    the digits of their excursions from rest, which gave 1.2e-3 bar here."""
+@pytest.mark.parametrize("method", ["rk4", "rosenbrock"])
+def test_float32_stays_near_float64(method):
+    """float32 params and road: the pressure band within 2e-4 bar of float64's (6 s, class B; measured 6.2e-5
+    for RK4 and 7.4e-5 for ROS34PW2). Both take their stages in physical units in float64 only: in float32
+    those entries lose the digits of their excursions from rest, which gave 1.1e-3 and 1.5e-3 bar here."""
     from diffsusp import bench
 
     seconds = 6.0
-    opts = bench.scenario_options(seconds, "rk4")
+    opts = bench.scenario_options(seconds, method)
     p, wheel = bench.scenario_params(seconds), bench.make_road(jax.random.PRNGKey(0), seconds)
     band64 = diffsusp.simulate(p, wheel, opts).metrics["pressure_band_bar"]
     as32 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)  # noqa: E731
