@@ -124,6 +124,16 @@ def _near_corner(a, b):
     return jnp.any((jnp.abs(a) < far) | (jnp.abs(b) < far))
 
 
+def _stop_slopes(a, b):
+    """``sigmoid(a) + sigmoid(b)``: the stops' slopes in the Jacobian, without the exponentials where no
+    argument is near its corner (:func:`_near_corner`; there the sigmoids are exactly the steps)."""
+
+    def steps(a, b):
+        return (a >= 0).astype(a.dtype) + (b >= 0).astype(b.dtype)
+
+    return jax.lax.cond(_near_corner(a, b), lambda a, b: _sigmoid(a) + _sigmoid(b), steps, a, b)
+
+
 @jax.custom_jvp
 def _sigmoid(a):
     """``1 / (1 + e^-a)`` from ``exp(-|a|)`` (the exponential the stops' softplus takes too)."""
@@ -191,8 +201,8 @@ def branch_rates(p_node, Q, gas_volume, temperature, open_, acc, oil):
 def branch_jacobian(p_node, Q, gas_volume, temperature, open_, acc, oil):
     """Derivatives of :func:`branch_rates` (dQ/dt, dV_g/dt, dT/dt) with respect to (p_node, Q, V_g, T), SI.
 
-    Returns rows[i][j]: d rate_i / d input_j, each an array like the inputs (0.0 where a derivative
-    vanishes identically). Written out rather than by forward mode, which carried zero tangents through the
+    Returns rows[i][j]: d rate_i / d input_j, each an array like the inputs, or None where a derivative
+    vanishes identically (dV_g/dt depends on Q alone; nothing in the branch on p_node but dQ/dt). Written out rather than by forward mode, which carried zero tangents through the
     whole branch once per input (14 % of a ROS34PW2 step); equal to ``jax.jacfwd(branch_rates)`` to
     rounding (``tests/test_hydraulics.py``).
     """
@@ -201,7 +211,7 @@ def branch_jacobian(p_node, Q, gas_volume, temperature, open_, acc, oil):
     m_rs = gas_constant_mass(acc)
     over, under = _stop_arguments(acc.volume_m3 - gas_volume, acc)
     # d p_acc / d V_g: the gas law's -m R_s T / V_g^2, and the stops through d V_oil = -d V_g.
-    dpacc_dvg = -m_rs * temperature / gas_volume**2 - acc.stop_stiffness_Pa * (_sigmoid(over) + _sigmoid(under)) / (
+    dpacc_dvg = -m_rs * temperature / gas_volume**2 - acc.stop_stiffness_Pa * _stop_slopes(over, under) / (
         acc.volume_m3
     )
     drive = open_ / inertance
@@ -214,8 +224,8 @@ def branch_jacobian(p_node, Q, gas_volume, temperature, open_, acc, oil):
         -drive * dpacc_dvg,
         -drive * m_rs / gas_volume,
     ]
-    d_vg = [zero, -open_ + zero, zero, zero]
-    d_t = [zero, heat * open_, heat * dvg / gas_volume, -1.0 / acc.thermal_time_constant_s - (acc.gamma - 1.0) * dvg / gas_volume]
+    d_vg = [None, -open_ + zero, None, None]
+    d_t = [None, heat * open_, heat * dvg / gas_volume, -1.0 / acc.thermal_time_constant_s - (acc.gamma - 1.0) * dvg / gas_volume]
     return [d_q, d_vg, d_t]
 
 

@@ -17,7 +17,9 @@ Stages in the transformed form of Hairer & Wanner (IV.7): with ``u_i = sum_j Gam
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -74,11 +76,32 @@ def _staged(f, inputs):
     return lambda i, t, y: f(t, y, inputs[i])
 
 
-def stage_times(t, dt, method):
+def stage_times(t, dt, method, nodes=None):
     """The times of the stages of a step of ``method`` from t, shape ``t.shape + (4,)``, as the steppers
     compute them (``t + node * dt`` with ``node * dt`` a Python float), so that inputs sampled ahead at
-    these times are the ones a stage would read itself."""
-    return jnp.stack([t + float(node) * dt if node else t for node in NODES[method]], axis=-1)
+    these times are the ones a stage would read itself. ``nodes``: other fractions of the step in place of
+    the method's (e.g. :func:`distinct_nodes`'), shape ``t.shape + (len(nodes),)``."""
+    nodes = NODES[method] if nodes is None else nodes
+    return jnp.stack([t + float(node) * dt if node else t for node in nodes], axis=-1)
+
+
+def distinct_nodes(method):
+    """The fewest times of a step at which inputs are sampled for all its stages: ``(nodes, sources)``.
+
+    ``nodes``: the distinct fractions of the step at which the stages read their inputs, less 1.0, which is
+    the next step's 0.0 (RK4: (0, 0.5) for its four stages; ROS34PW2: three of four). ``sources[i] = (j,
+    ahead)``: stage i of step k reads node j of step ``k + ahead``. The inputs at the end of a step are then
+    the ones read at the start of the next (``(k + 1) dt`` against ``k dt + dt``: the same time to rounding).
+    """
+    nodes = []
+    sources = []
+    for node in NODES[method]:
+        ahead = int(node == 1.0 and 0.0 in NODES[method])
+        node = 0.0 if ahead else node
+        if node not in nodes:
+            nodes.append(node)
+        sources.append((nodes.index(node), ahead))
+    return tuple(nodes), tuple(sources)
 
 
 def rk4_step(f, t, y, dt, k1=None, inputs=None):
@@ -102,14 +125,34 @@ def dense_solver(J, dt):
     return lambda v: jax.scipy.linalg.lu_solve(lu, v)
 
 
+# Entries of the W-matrix's pieces may be None: structurally zero (the accumulator branch's gas volume depends
+# on its flow alone, the node on the flow alone). XLA does not fold a product with an array of zeros (it would
+# change NaN and infinity), so these skip the terms; the sums are the same numbers bit for bit.
+def _prod(a, b):
+    return None if a is None or b is None else a * b
+
+
+def _total(*terms):
+    terms = [x for x in terms if x is not None]
+    return functools.reduce(operator.add, terms) if terms else None
+
+
+def _diff(a, b):
+    return a if b is None else (-b if a is None else a - b)
+
+
 def _inverse3(m):
     """Inverse of 3 x 3 blocks given as a nested list of entries (nl, *batch), by the adjugate, as the same
-    nested list: elementwise, cheap under vmap and batched on any backend."""
+    nested list: elementwise, cheap under vmap and batched on any backend. Entries may be None (zero)."""
     (a, b, c), (d, e, f), (g, h, i) = m
-    co = [[e * i - f * h, c * h - b * i, b * f - c * e], [f * g - d * i, a * i - c * g, c * d - a * f],
-          [d * h - e * g, b * g - a * h, a * e - b * d]]  # fmt: skip
-    inv_det = 1.0 / (a * co[0][0] + b * co[1][0] + c * co[2][0])
-    return [[entry * inv_det for entry in row] for row in co]
+
+    def minor(p, q, r, s):
+        return _diff(_prod(p, q), _prod(r, s))
+
+    co = [[minor(e, i, f, h), minor(c, h, b, i), minor(b, f, c, e)], [minor(f, g, d, i), minor(a, i, c, g), minor(c, d, a, f)],
+          [minor(d, h, e, g), minor(b, g, a, h), minor(a, e, b, d)]]  # fmt: skip
+    inv_det = 1.0 / _total(_prod(a, co[0][0]), _prod(b, co[1][0]), _prod(c, co[2][0]))
+    return [[_prod(entry, inv_det) for entry in row] for row in co]
 
 
 def _take(v, idx):
@@ -152,7 +195,8 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
     ``J_leaf`` (nl, 3, 3) within a leaf, ``J_leaf_hub`` (nl, 3) the leaf's dependence on its hub,
     ``J_hub_leaf`` (nl, 3) the hub's dependence on the leaf, ``J_hub`` (nh,) the hub's own diagonal (each
     with any batch axes trailing, as the vectors v the solver is applied to; the first three may also be
-    given as nested lists of their (nl, ...) entries, ``J_leaf[i][j]``, which avoids materialising stacks).
+    given as nested lists of their (nl, ...) entries, ``J_leaf[i][j]``, which avoids materialising stacks;
+    an entry None is a structural zero, whose terms are skipped).
     With
     c = 1/(dt gamma) and B_i = c I - J_leaf_i, the Schur complement on the hubs is scalar:
     ``x_hub = (v_hub + sum_i J_hub_leaf_i . B_i^-1 v_i) / (c - J_hub - sum_i J_hub_leaf_i . B_i^-1 J_leaf_hub_i)``,
@@ -168,22 +212,26 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
         J_leaf = [[J_leaf[:, i, j] for j in range(3)] for i in range(3)]
         J_leaf_hub = [J_leaf_hub[:, j] for j in range(3)]
         J_hub_leaf = [J_hub_leaf[:, j] for j in range(3)]
-    B = _inverse3([[(c if i == j else 0.0) - J_leaf[i][j] for j in range(3)] for i in range(3)])
+    B = _inverse3([[_diff(c if i == j else None, J_leaf[i][j]) for j in range(3)] for i in range(3)])
     a, h = list(J_leaf_hub), list(J_hub_leaf)
-    w = [B[i][0] * a[0] + B[i][1] * a[1] + B[i][2] * a[2] for i in range(3)]
-    denom = c - J_hub - _segment_sum(h[0] * w[0] + h[1] * w[1] + h[2] * w[2], leaf_hub, n_hub)
+
+    def dot3(row, v):
+        return _total(*(_prod(row[j], v[j]) for j in range(3)))
+
+    w = [dot3(B[i], a) for i in range(3)]
+    denom = c - J_hub - _segment_sum(dot3(h, w), leaf_hub, n_hub)
     hub_of_leaf = [int(k) for k in leaf_hub]
     covered = set(hub_index.tolist()) | set(leaf_index.ravel().tolist())
 
     def solve(v):
         n = v.shape[0]
         vl = [_take(v, leaf_index[:, k]) for k in range(3)]
-        u = [B[i][0] * vl[0] + B[i][1] * vl[1] + B[i][2] * vl[2] for i in range(3)]
-        x_hub = (_take(v, hub_index) + _segment_sum(h[0] * u[0] + h[1] * u[1] + h[2] * u[2], leaf_hub, n_hub)) / denom
+        u = [dot3(B[i], vl) for i in range(3)]
+        x_hub = (_take(v, hub_index) + _segment_sum(dot3(h, u), leaf_hub, n_hub)) / denom
         x_at_leaf = jnp.stack([x_hub[k] for k in hub_of_leaf])
         rest = np.array([i for i in range(n) if i not in covered], dtype=int)
         pieces = [(rest, _take(v, rest) / c), (hub_index, x_hub)]
-        pieces += [(leaf_index[:, k], u[k] + w[k] * x_at_leaf) for k in range(3)]
+        pieces += [(leaf_index[:, k], _total(u[k], _prod(w[k], x_at_leaf))) for k in range(3)]
         return _assemble(n, pieces)
 
     return solve

@@ -220,7 +220,8 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
     thermal time constant, and their coupling with the node pressure through the line (dQ/dt depends on
     p_node, dp_node/dt on Q). The linearly implicit method treats this part implicitly; the mechanical part
     (platform, wheels, cylinder strokes) explicitly. Returns (J_leaf, J_leaf_hub, J_hub_leaf, J_hub): nested
-    lists of the entries J_leaf[i][j], J_leaf_hub[i], J_hub_leaf[i] (each (4,) per corner) and J_hub (G,),
+    lists of the entries J_leaf[i][j], J_leaf_hub[i], J_hub_leaf[i] (each (4,) per corner, or None where
+    structurally zero) and J_hub (G,),
     each with the batch axes of x (if any) trailing. ``valve``: the valves' opening at t, if already
     computed (as for :func:`frame`). ``scaled=False``: the same pieces in SI units, d rate_i / d state_j (the
     scaled ones are these times s_j / s_i, a diagonal similarity, so a W-method takes the same step in either).
@@ -237,12 +238,15 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
     # blocks is one (4, ...) array, d(rate_i / s_i) / d(input_j / s_j) (s = 1: SI units).
     rows = H.branch_jacobian(p, x[lay.flow], x[lay.gas_volume], x[lay.temperature], open_, acc, oil)
     scales = (s_p,) + s
-    J_leaf = [[rows[i][1 + j] * (scales[1 + j] / s[i]) for j in range(3)] for i in range(3)]
-    J_leaf_hub = [rows[i][0] * (s_p / s[i]) for i in range(3)]
+    def scaled_entry(d, ratio):  # None: a structural zero (``integrate.arrow_solver`` skips its terms)
+        return None if d is None else d * ratio
+
+    J_leaf = [[scaled_entry(rows[i][1 + j], scales[1 + j] / s[i]) for j in range(3)] for i in range(3)]
+    J_leaf_hub = [scaled_entry(rows[i][0], s_p / s[i]) for i in range(3)]
     stroke, _ = K.stroke_and_ratio(x[3:7] - V.attachment_heights(x[0], x[1], x[2], params.vehicle), params.linkage)
     v_node = H.node_volumes(stroke, cyl, cg, lay.n_groups)
     dp_dq = -oil.bulk_modulus_Pa / H.group_take(v_node, cg) * open_ * s[0] / s_p
-    J_hub_leaf = [dp_dq, jnp.zeros_like(dp_dq), jnp.zeros_like(dp_dq)]
+    J_hub_leaf = [dp_dq, None, None]  # the node's pressure rate depends on its branches' flows alone
     if rates is not None:
         # The orifice's resistance 2 k |Q| vanishes at Q = 0 and grows with the flow: a Jacobian taken where
         # the flow reverses sees no stiffness, and the step then overshoots into a period-2 oscillation that

@@ -93,15 +93,20 @@ class WheelInput:
 
 
 def segment_table(wheel: WheelInput):
-    """The samples each grid segment's interpolant reads, side by side: (..., n_tracks, N - 1, 4) with
-    (h_k, h_k+1, m_k, m_k+1) for "hermite" (m = dh * step), (..., n_tracks, N - 1, 2) with (h_k, h_k+1) for
-    "linear". Built once per simulation for :func:`evaluate`, it turns a lookup's four gathers into one
-    gather of a contiguous row (2.2x faster on CPU, the same values, ``docs/performance.md``)."""
+    """Each grid segment's interpolant as the coefficients of a polynomial in its local coordinate tau in
+    [0, 1], side by side: (..., n_tracks, N - 1, 4) with (c_0, c_1, c_2, c_3) of
+    ``h(tau) = c_0 + tau (c_1 + tau (c_2 + tau c_3))`` for "hermite" (the cubic of h_k, h_k+1 and the slopes
+    m = dh * step at both ends), (..., n_tracks, N - 1, 2) with (h_k, h_k+1 - h_k) for "linear". Built once
+    per simulation for :func:`evaluate`: a lookup gathers one contiguous row (2.2x faster on CPU than four
+    gathers) and evaluates the cubic and its slope by Horner's rule (12 operations, against 35 from the
+    Hermite basis functions; the same values to rounding, ``docs/performance.md``)."""
     h = wheel.h
     if wheel.interp == "linear":
-        return jnp.stack([h[..., :-1], h[..., 1:]], axis=-1)
+        return jnp.stack([h[..., :-1], h[..., 1:] - h[..., :-1]], axis=-1)
     m = wheel.dh * jnp.reshape(wheel.step, jnp.shape(wheel.step) + (1, 1))
-    return jnp.stack([h[..., :-1], h[..., 1:], m[..., :-1], m[..., 1:]], axis=-1)
+    h0, h1, m0, m1 = h[..., :-1], h[..., 1:], m[..., :-1], m[..., 1:]
+    rise = h1 - h0
+    return jnp.stack([h0, m0, 3.0 * rise - 2.0 * m0 - m1, m0 + m1 - 2.0 * rise], axis=-1)
 
 
 def evaluate(wheel: WheelInput, t, wheelbase_m, table=None):
@@ -139,13 +144,11 @@ def evaluate(wheel: WheelInput, t, wheelbase_m, table=None):
     else:
         seg = table[rows, k]
     if wheel.interp == "linear":
-        h0, h1 = seg[..., 0], seg[..., 1]
-        y, dydu = h0 + tau * (h1 - h0), h1 - h0
+        y, dydu = seg[..., 0] + tau * seg[..., 1], seg[..., 1]
     else:
-        h0, h1, m0, m1 = seg[..., 0], seg[..., 1], seg[..., 2], seg[..., 3]
-        t2, t3 = tau * tau, tau * tau * tau
-        y = (2 * t3 - 3 * t2 + 1) * h0 + (t3 - 2 * t2 + tau) * m0 + (3 * t2 - 2 * t3) * h1 + (t3 - t2) * m1
-        dydu = 6 * (t2 - tau) * (h0 - h1) + (3 * t2 - 4 * tau + 1) * m0 + (3 * t2 - 2 * tau) * m1
+        c0, c1, c2, c3 = seg[..., 0], seg[..., 1], seg[..., 2], seg[..., 3]
+        y = c0 + tau * (c1 + tau * (c2 + tau * c3))
+        dydu = c1 + tau * (2.0 * c2 + tau * (3.0 * c3))
     ydot = wheel.speed * dydu / wheel.step
     return jnp.where(inside, y, 0.0), jnp.where(inside, ydot, 0.0)
 

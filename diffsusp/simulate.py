@@ -137,14 +137,24 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     # per stage, which cost 6 % more, ``docs/performance.md``): (4 stages, 4 corners[, B]) a step.
     segments = R.segment_table(wheel)  # once, outside the loop
 
-    def stage_times(ks):
+    def stage_times(ks, nodes=None):
         """The stage times of steps ks, shape ks.shape + (4,) + (1,) if batched (against the batch axis)."""
-        times = I.stage_times(ks.astype(ref.dtype) * dt, dt, opts.method)
+        times = I.stage_times(ks.astype(ref.dtype) * dt, dt, opts.method, nodes)
         return times.reshape(times.shape + (1,) * batched)
 
+    nodes, sources = I.distinct_nodes(opts.method)
+
     def road_ahead(ks):
-        corners_axis = -1 - batched  # (..., 4 stages, 1 corner[, 1 batch])
-        return R.evaluate(wheel, jnp.expand_dims(stage_times(ks), corners_axis), params.vehicle.wheelbase_m, segments)
+        """The road at the stages of steps ks: looked up at the step's distinct times only (two of RK4's four,
+        three of ROS34PW2's), the last stage's from the next step's first (``integrate.distinct_nodes``)."""
+        corners_axis = -1 - batched  # (..., nodes, 1 corner[, 1 batch])
+        ks_ahead = jnp.concatenate([ks, ks[-1:] + 1]) if any(ahead for _, ahead in sources) else ks
+        times = jnp.expand_dims(stage_times(ks_ahead, nodes), corners_axis)
+        n = ks.shape[0]
+        return tuple(
+            jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)
+            for a in R.evaluate(wheel, times, params.vehicle.wheelbase_m, segments)
+        )
 
     def valves_at(k):
         """The valves' opening at the stage times of step k: (4 stages[, 1 or B])."""

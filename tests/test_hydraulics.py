@@ -193,9 +193,14 @@ def test_branch_jacobian_equals_forward_mode(p, open_):
     def both(*x):
         exact = jax.jacfwd(lambda z: jnp.stack(H.branch_rates(*z, open_, acc, oil)))(jnp.stack(x))
         rows = H.branch_jacobian(*x, open_, acc, oil)
-        return exact, jnp.stack([jnp.stack([jnp.broadcast_to(e, ()) for e in row]) for row in rows])
+        structural = [[e is None for e in row] for row in rows]  # None: zero by the branch's structure
+        return exact, jnp.stack([jnp.stack([jnp.zeros(()) if e is None else jnp.broadcast_to(e, ()) for e in row])
+                                 for row in rows]), structural
 
-    exact, written = (np.asarray(a) for a in jax.vmap(both)(pn, q, vg, temp))
+    zeros = np.array(both(pn[0], q[0], vg[0], temp[0])[2])
+    assert zeros.sum() == 4  # dV_g/dt on p, V_g and T; dT/dt on p; and none else
+    exact, written = (np.asarray(a) for a in jax.vmap(lambda *x: both(*x)[:2])(pn, q, vg, temp))
+    assert np.all(exact[:, zeros] == 0.0)
     # Entries relative to themselves, with a floor at 1e-12 of the largest of each column.
     floor = 1e-12 * np.max(np.abs(exact), axis=(0, 1))
     np.testing.assert_array_less(np.abs(written - exact), 1e-12 * np.abs(exact) + floor + 1e-300)
@@ -221,12 +226,16 @@ def test_hydraulic_jacobian_pieces_are_the_rates_derivatives_in_si_and_scaled_un
     hub = idx[lay.pressure][np.asarray(opts.corner_group)]  # the node of corner c
     si = model.hydraulic_jacobian(t, x, p, opts, scaled=False)
     scaled = model.hydraulic_jacobian(t, x, p, opts)
+
+    def check(si_entry, scaled_entry, exact, ratio):
+        if si_entry is None:  # a structural zero, skipped by the solver: zero in the full Jacobian too
+            assert scaled_entry is None and np.all(exact == 0.0)
+            return
+        np.testing.assert_allclose(si_entry, exact, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(scaled_entry, exact * ratio, rtol=1e-12, atol=1e-300)
+
     for i in range(3):
-        np.testing.assert_allclose(si[1][i], J[leaf[i], hub], rtol=1e-12)
-        np.testing.assert_allclose(scaled[1][i], J[leaf[i], hub] * s[hub] / s[leaf[i]], rtol=1e-12)
+        check(si[1][i], scaled[1][i], J[leaf[i], hub], s[hub] / s[leaf[i]])
+        check(si[2][i], scaled[2][i], J[hub, leaf[i]], s[leaf[i]] / s[hub])
         for j in range(3):
-            np.testing.assert_allclose(si[0][i][j], J[leaf[i], leaf[j]], rtol=1e-12, atol=1e-300)
-            np.testing.assert_allclose(scaled[0][i][j], J[leaf[i], leaf[j]] * s[leaf[j]] / s[leaf[i]], rtol=1e-12,
-                                       atol=1e-300)
-    np.testing.assert_allclose(si[2][0], J[hub, leaf[0]], rtol=1e-12)
-    np.testing.assert_allclose(scaled[2][0], J[hub, leaf[0]] * s[leaf[0]] / s[hub], rtol=1e-12)
+            check(si[0][i][j], scaled[0][i][j], J[leaf[i], leaf[j]], s[leaf[j]] / s[leaf[i]])

@@ -82,6 +82,17 @@ def test_arrow_solver_equals_a_dense_solve():
     v = rng.normal(size=n)
     solve = I.arrow_solver(hubs, leaves, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf, J_hub, dt)
     np.testing.assert_allclose(np.asarray(solve(jnp.asarray(v))), np.linalg.solve(W, v), rtol=1e-10, atol=1e-14)
+    # Structural zeros given as None (the accumulator branch's pattern) are zeros of the matrix.
+    W_sparse = W.copy()
+    pattern = [[None if (i, j) in ((1, 1), (1, 2), (2, 0)) else J_leaf[:, i, j] for j in range(3)] for i in range(3)]
+    for b, idx in enumerate(leaves):
+        for i, j in ((1, 1), (1, 2), (2, 0)):
+            W_sparse[idx[i], idx[j]] = 1.0 / (dt * I._GAMMA) if i == j else 0.0
+        for j in (1, 2):
+            W_sparse[idx[j], hubs[leaf_hub[b]]] = W_sparse[hubs[leaf_hub[b]], idx[j]] = 0.0
+    solve = I.arrow_solver(hubs, leaves, leaf_hub, pattern, [J_leaf_hub[:, 0], None, None], [J_hub_leaf[:, 0], None, None],
+                           J_hub, dt)
+    np.testing.assert_allclose(np.asarray(solve(jnp.asarray(v))), np.linalg.solve(W_sparse, v), rtol=1e-10, atol=1e-14)
 
 
 def _gradient(opts, seconds):
