@@ -202,8 +202,8 @@ def branch_jacobian(p_node, Q, gas_volume, temperature, open_, acc, oil):
     """Derivatives of :func:`branch_rates` (dQ/dt, dV_g/dt, dT/dt) with respect to (p_node, Q, V_g, T), SI.
 
     Returns rows[i][j]: d rate_i / d input_j, each an array like the inputs, or None where a derivative
-    vanishes identically (dV_g/dt depends on Q alone; nothing in the branch on p_node but dQ/dt). Written out rather than by forward mode, which carried zero tangents through the
-    whole branch once per input (14 % of a ROS34PW2 step); equal to ``jax.jacfwd(branch_rates)`` to
+    vanishes identically (dV_g/dt depends on Q alone; nothing in the branch on p_node but dQ/dt). Written
+    out rather than by forward mode, which carried zero tangents through the whole branch once per input (14 % of a ROS34PW2 step); equal to ``jax.jacfwd(branch_rates)`` to
     rounding (``tests/test_hydraulics.py``).
     """
     inertance = line_inertance(acc, oil)
@@ -225,7 +225,8 @@ def branch_jacobian(p_node, Q, gas_volume, temperature, open_, acc, oil):
         -drive * m_rs / gas_volume,
     ]
     d_vg = [None, -open_ + zero, None, None]
-    d_t = [None, heat * open_, heat * dvg / gas_volume, -1.0 / acc.thermal_time_constant_s - (acc.gamma - 1.0) * dvg / gas_volume]
+    d_t = [None, heat * open_, heat * dvg / gas_volume,
+           -1.0 / acc.thermal_time_constant_s - (acc.gamma - 1.0) * dvg / gas_volume]
     return [d_q, d_vg, d_t]
 
 

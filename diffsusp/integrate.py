@@ -149,7 +149,8 @@ def _inverse3(m):
     def minor(p, q, r, s):
         return _diff(_prod(p, q), _prod(r, s))
 
-    co = [[minor(e, i, f, h), minor(c, h, b, i), minor(b, f, c, e)], [minor(f, g, d, i), minor(a, i, c, g), minor(c, d, a, f)],
+    co = [[minor(e, i, f, h), minor(c, h, b, i), minor(b, f, c, e)],
+          [minor(f, g, d, i), minor(a, i, c, g), minor(c, d, a, f)],
           [minor(d, h, e, g), minor(b, g, a, h), minor(a, e, b, d)]]  # fmt: skip
     inv_det = 1.0 / _total(_prod(a, co[0][0]), _prod(b, co[1][0]), _prod(c, co[2][0]))
     return [[_prod(entry, inv_det) for entry in row] for row in co]

@@ -134,7 +134,8 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
 
     # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
     # (``road.evaluate`` at the stage times as the steppers compute them, so the same values as a lookup
-    # per stage, which cost 6 % more, ``docs/performance.md``): (4 stages, 4 corners[, B]) a step.
+    # per stage, which cost 6 % more, ``docs/performance.md``; the last stage's from the next step's first,
+    # the same time to rounding): (4 stages, 4 corners[, B]) a step.
     segments = R.segment_table(wheel)  # once, outside the loop
 
     def stage_times(ks, nodes=None):

@@ -88,12 +88,14 @@ def step_loops(comps, n_state, batch):
                 bodies.append(re.search(r"body=%?([\w.\-]+)", line).group(1))
     inner = [b for b in bodies if not any(" while(" in x for x in comps[b])]
     step = max(inner, key=lambda b: len(comps[b]))
-    chunk = next(b for b in bodies if b not in inner and any(f"body=%{step}" in x or f"body={step}" in x for x in comps[b]))
+    runs_step = re.compile(rf"body=%?{re.escape(step)}\b")
+    chunk = next(b for b in bodies if b not in inner and any(runs_step.search(x) for x in comps[b]))
     return step, chunk
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--method", default="rosenbrock", choices=("rosenbrock", "rk4"), help="integration method")
     ap.add_argument("--batch", type=int, default=128, help="trajectories in the native block (default 128)")
     ap.add_argument("--duration", type=float, default=2.0, help="simulated seconds (sets the chunk; default 2)")

@@ -90,8 +90,8 @@ def test_arrow_solver_equals_a_dense_solve():
             W_sparse[idx[i], idx[j]] = 1.0 / (dt * I._GAMMA) if i == j else 0.0
         for j in (1, 2):
             W_sparse[idx[j], hubs[leaf_hub[b]]] = W_sparse[hubs[leaf_hub[b]], idx[j]] = 0.0
-    solve = I.arrow_solver(hubs, leaves, leaf_hub, pattern, [J_leaf_hub[:, 0], None, None], [J_hub_leaf[:, 0], None, None],
-                           J_hub, dt)
+    solve = I.arrow_solver(hubs, leaves, leaf_hub, pattern, [J_leaf_hub[:, 0], None, None],
+                           [J_hub_leaf[:, 0], None, None], J_hub, dt)
     np.testing.assert_allclose(np.asarray(solve(jnp.asarray(v))), np.linalg.solve(W_sparse, v), rtol=1e-10, atol=1e-14)
 
 
