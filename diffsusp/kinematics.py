@@ -16,7 +16,11 @@ the static position and b an optional mounting offset (default 0):
 All functions are pure jnp and accept arrays of any shape (one entry per corner).
 """
 
+import functools
+
+import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 
 def arm_rotation(u, link):
@@ -45,6 +49,7 @@ def stroke(u, link):
     return cylinder_length(c, link) - cylinder_length(jnp.zeros_like(c), link)
 
 
+@jax.custom_jvp
 def stroke_and_ratio(u, link):
     """Stroke x(u) (m) and lever ratio L1/L2 (-), so that dx/du = -L1/L2 and G = F L1/L2 (Eq. 2).
 
@@ -53,8 +58,14 @@ def stroke_and_ratio(u, link):
     ``s = sin(a + c - j) = sin(a - j) - u / L_BD`` and ``k = cos(a + c - j) = sqrt(1 - s^2)`` (the arcsin
     branch, L2 > 0), the cylinder angle ``a + c - b = (a + c - j) + (j - b)`` has
     ``sin = s cos(j - b) + k sin(j - b)`` and ``cos = k cos(j - b) - s sin(j - b)``. Two square roots and no
-    arcsin, sin or cos of the state; equal to the direct formulas to rounding (tested).
+    arcsin, sin or cos of the state; equal to the direct formulas to rounding (tested). Its derivative in u
+    is written out (dx/du = -ratio, and the ratio's slope), computed once for any number of tangents.
     """
+    return _stroke_and_ratio(u, link)[0]
+
+
+def _stroke_and_ratio(u, link):
+    """(x, ratio) of :func:`stroke_and_ratio`, and the slope of the ratio d(L1/L2)/du (1/m)."""
     s = jnp.sin(link.a_rad - link.j_rad) - u / link.L_BD_m
     k = jnp.sqrt(1.0 - s * s)
     d = link.j_rad - link.b_rad
@@ -66,7 +77,36 @@ def stroke_and_ratio(u, link):
     ac0 = jnp.sqrt(link.L_AB_m**2 + link.L_BC_m**2 - two_ab * jnp.cos(link.a_rad - link.b_rad))
     # x = AC - AC0 written without the cancellation: (AC^2 - AC0^2) / (AC + AC0).
     x = two_ab * (jnp.cos(link.a_rad - link.b_rad) - cos_ang) / (ac + ac0)
-    return x, 0.5 * two_ab * sin_ang / (ac * link.L_BD_m * k)
+    ratio = 0.5 * two_ab * sin_ang / (ac * link.L_BD_m * k)
+    # ratio = q sin with q = AB BC / (AC L_BD k). With ds/du = -1/L_BD: dk/du = s / (L_BD k),
+    # d sin/du = -cos / (L_BD k) and dAC/du = -ratio, so d ratio/du = -q cos / (L_BD k) + ratio (ratio / AC -
+    # s / (L_BD k^2)).
+    lk = link.L_BD_m * k
+    slope = -0.5 * two_ab * cos_ang / (ac * lk * lk) + ratio * (ratio / ac - s / (k * lk))
+    return (x, ratio), slope
+
+
+def _is_zero(t):
+    return isinstance(t, SymbolicZero)
+
+
+@functools.partial(stroke_and_ratio.defjvp, symbolic_zeros=True)
+def _stroke_and_ratio_jvp(primals, tangents):
+    """dx = -ratio du and d ratio = slope du: the slope computed once for all tangents (forward-mode sizing
+    gradients carry two), where autodiff carried each tangent through every root and division. Tangents of
+    the linkage's parameters, if any, by autodiff of the formulas."""
+    u, link = primals
+    du, dlink = tangents
+    (x, ratio), slope = _stroke_and_ratio(u, link)
+    if _is_zero(du):
+        dx, dratio = jnp.zeros_like(x), jnp.zeros_like(ratio)
+    else:
+        dx, dratio = -ratio * du, slope * du
+    if not all(_is_zero(t) for t in jax.tree.leaves(dlink, is_leaf=_is_zero)):
+        dlink = jax.tree.map(lambda t: jnp.zeros(t.shape, t.dtype) if _is_zero(t) else t, dlink, is_leaf=_is_zero)
+        _, (dx_link, dratio_link) = jax.jvp(lambda lk: _stroke_and_ratio(u, lk)[0], (link,), (dlink,))
+        dx, dratio = dx + dx_link, dratio + dratio_link
+    return (x, ratio), (dx, dratio)
 
 
 def static_cylinder_force(wheel_load_N, link):

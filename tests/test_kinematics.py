@@ -69,3 +69,42 @@ def test_stroke_and_ratio_equal_the_direct_formulas(link, b_deg):
     x, ratio = K.stroke_and_ratio(us, link)
     np.testing.assert_allclose(x, x_direct, rtol=1e-11, atol=1e-15)
     np.testing.assert_allclose(ratio, L1 / L2, rtol=1e-13)
+
+
+def _direct(u, link):
+    """x(u) and L1/L2 by Eqs. 1-5 through arcsin, cos and sin (no custom derivative)."""
+    c = K.arm_rotation(u, link)
+    L1, L2 = K.lever_arms(c, link)
+    return K.cylinder_length(c, link) - K.cylinder_length(jnp.zeros_like(c), link), L1 / L2
+
+
+@pytest.mark.parametrize("b_deg", [0.0, 7.0])
+def test_stroke_and_ratio_derivatives_equal_those_of_the_direct_formulas(link, b_deg):
+    """The custom derivative of stroke_and_ratio (dx = -ratio du, d ratio = slope du) equals autodiff of
+    Eqs. 1-5: in u, forward mode with two tangents, reverse mode, and in the linkage's parameters; and a
+    central difference of the ratio."""
+    import dataclasses
+
+    link = dataclasses.replace(link, b_rad=b_deg * U.DEG)
+    us = jnp.linspace(-0.15, 0.15, 61)
+    ones = jnp.ones_like(us)
+    got = jax.jvp(lambda u: K.stroke_and_ratio(u, link), (us,), (ones,))[1]
+    want = jax.jvp(lambda u: _direct(u, link), (us,), (ones,))[1]
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-14)
+    h = 1e-6
+    fd = (K.stroke_and_ratio(us + h, link)[1] - K.stroke_and_ratio(us - h, link)[1]) / (2 * h)
+    np.testing.assert_allclose(got[1], fd, rtol=1e-6)
+    # Two tangents at once (as jax.jacfwd of a sizing objective carries), and reverse mode.
+    basis = jnp.stack([ones, 2.0 * ones])
+    two = jax.vmap(lambda t: jax.jvp(lambda u: K.stroke_and_ratio(u, link), (us,), (t,))[1])(basis)
+    np.testing.assert_allclose(two[1][1], 2.0 * want[1], rtol=1e-9)
+    grad = jax.grad(lambda u: jnp.sum(K.stroke_and_ratio(u, link)[1] + K.stroke_and_ratio(u, link)[0]))(us)
+    np.testing.assert_allclose(grad, want[0] + want[1], rtol=1e-9, atol=1e-14)
+    # The linkage's parameters (all of them at once, in a random direction).
+    rng = np.random.default_rng(1)
+    dlink = jax.tree.map(lambda a: jnp.asarray(rng.normal() * 1e-2), link)
+    got = jax.jvp(lambda lk: K.stroke_and_ratio(us, lk), (link,), (dlink,))[1]
+    want = jax.jvp(lambda lk: _direct(us, lk), (link,), (dlink,))[1]
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-14)
