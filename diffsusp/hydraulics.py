@@ -203,7 +203,8 @@ def branch_jacobian(p_node, Q, gas_volume, temperature, open_, acc, oil):
 
     Returns rows[i][j]: d rate_i / d input_j, each an array like the inputs, or None where a derivative
     vanishes identically (dV_g/dt depends on Q alone; nothing in the branch on p_node but dQ/dt). Written
-    out rather than by forward mode, which carried zero tangents through the whole branch once per input (14 % of a ROS34PW2 step); equal to ``jax.jacfwd(branch_rates)`` to
+    out rather than by forward mode, which carried zero tangents through the whole branch once per input
+    (14 % of a ROS34PW2 step); equal to ``jax.jacfwd(branch_rates)`` to
     rounding (``tests/test_hydraulics.py``).
     """
     inertance = line_inertance(acc, oil)
