@@ -79,17 +79,25 @@ def count(comps, name, batch, cap=None, into=None):
 
 def step_loops(comps, n_state, batch):
     """(step body, chunk body): the loop carrying the (n_state, batch) state without a loop inside, and the
-    loop whose body runs it."""
+    loop whose body runs it (directly, or through the call that XLA makes of a loop it compiles as one kernel,
+    ``diffsusp.SMALL_LOOP_BYTES``)."""
     carries = f"[{n_state},{batch}]"
     bodies = []
     for lines in comps.values():
         for line in lines:
             if " while(" in line and carries in line.split(" while(")[0]:
                 bodies.append(re.search(r"body=%?([\w.\-]+)", line).group(1))
-    inner = [b for b in bodies if not any(" while(" in x for x in comps[b])]
+
+    def reaches(name, found):
+        """Whether computation ``name`` or one it calls has a line for which ``found`` is true."""
+        lines = comps[name]
+        called = [m.group(1) for x in lines if " call(" in x for m in [re.search(r"to_apply=%?([\w.\-]+)", x)] if m]
+        return any(found(x) for x in lines) or any(reaches(c, found) for c in called)
+
+    inner = [b for b in bodies if not reaches(b, lambda x: " while(" in x)]
     step = max(inner, key=lambda b: len(comps[b]))
     runs_step = re.compile(rf"body=%?{re.escape(step)}\b")
-    chunk = next(b for b in bodies if b not in inner and any(runs_step.search(x) for x in comps[b]))
+    chunk = next(b for b in bodies if b not in inner and reaches(b, runs_step.search))
     return step, chunk
 
 

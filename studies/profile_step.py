@@ -13,6 +13,11 @@ Two tables for one method (the default vehicle on class B roads, float64, ``benc
    than table 1; compare kernels with each other, not with the wall time.
 
     python studies/profile_step.py [--method rk4] [--batch 128] [--batches 1 8 32 128] [--duration 1]
+        [--separate-kernels]
+
+diffsusp has XLA compile the step loop as one kernel (``diffsusp.SMALL_LOOP_BYTES``); the profiler then sees
+one call a chunk and table 2 lists no kernel of the step. ``--separate-kernels`` compiles the step as XLA does
+by default, as separate kernels dispatched one by one, for table 2 and for table 1 of that program.
 
 Writes ``--out``/profile_step.json (default results/profile_step). Time nothing else on the machine meanwhile.
 """
@@ -22,6 +27,7 @@ import collections
 import glob
 import gzip
 import json
+import os
 import pathlib
 import statistics
 import tempfile
@@ -115,10 +121,15 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5, help="timed calls per batch after compilation (default 5)")
     ap.add_argument("--top", type=int, default=20, help="kernels listed (default 20)")
     ap.add_argument("--out", default="results/profile_step", help="output folder")
+    ap.add_argument("--separate-kernels", action="store_true",
+                    help="compile the step as separate kernels (XLA's default; see above)")
     args = ap.parse_args(argv)
     if args.duration <= 0 or args.repeats < 1 or args.batch < 1 or min(args.batches) < 1:
         ap.error("--duration must be > 0 s, --repeats, --batch and --batches >= 1")
 
+    if args.separate_kernels:  # before JAX starts; diffsusp then leaves XLA_FLAGS as they are
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   " --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0").strip()
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -136,6 +147,8 @@ def main(argv=None):
     total = sum(ns for ns, _ in rows.values())
     per_step = sum(n for _, n in rows.values())
     print(f"  {per_step:.0f} kernels a step, {total:.0f} ns per trajectory-step in all")
+    if not rows:
+        print("  (the step loop runs as one kernel: --separate-kernels lists its kernels)")
     for name, (ns, n) in list(rows.items())[: args.top]:
         print(f"  {ns:8.1f} ns  {n:4.1f} a step  {name}")
     print("  by kind:")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import diffsusp
+from diffsusp import model
 from diffsusp import road as R
 from diffsusp.units import BAR
 
@@ -18,11 +19,26 @@ def _road(key, seconds, road_class="B"):
     return R.iso8608_road(key, road_class, length_m=R.road_length_m(seconds, SPEED), speed_mps=SPEED)
 
 
+# One group (all four cylinders joined) leaves the platform no roll or pitch stiffness, the sides joined
+# ((FL, RL), (FR, RR)) none in pitch: with the centre of mass above the pivots those modes are unstable.
+_TIPPING = {((0, 1, 2, 3),): 2, ((0, 2), (1, 3)): 1}  # grouping: its unstable modes
+
+
 @pytest.mark.parametrize("groups", [diffsusp.THREE_POINT, diffsusp.FOUR_POINT, ((0, 1, 2, 3),), ((0, 2), (1, 3))])
 def test_rest_on_flat_road(groups):
-    """No road, no impact: the static state is an exact equilibrium (drift < 1e-6 m over 20 s)."""
+    """No road, no impact: the static state is an exact equilibrium: its rates vanish to rounding, and it
+    drifts less than 1e-6 m over 20 s on the 3- and 4-point supports. The groupings without roll or pitch
+    stiffness are unstable there (eigenvalues of the linearised model at 1.1-1.25 1/s, growth e^25 over 20 s,
+    so that a rounding seed of 1e-16 reaches 1e-6 and their 20 s drift depends on how the rounding falls);
+    they are held to 2 s (growth under 12)."""
     p = diffsusp.replace(diffsusp.default_params(), impact__force_N=jnp.asarray(0.0))
-    opts = diffsusp.Options(groups=groups, duration_s=20.0, save_every=100)
+    seconds = 2.0 if groups in _TIPPING else 20.0
+    opts = diffsusp.Options(groups=groups, duration_s=seconds, save_every=100)
+    x0 = model.static_state(p, opts)
+    rates = model.frame(jnp.asarray(0.0), x0, p, R.flat_road(), opts).rates
+    assert np.max(np.abs(rates / model.state_scale(model.layout(opts), x0.dtype))) < 1e-9
+    growing = np.linalg.eigvals(np.asarray(diffsusp.linearise(p, opts))).real > 1e-6
+    assert growing.sum() == _TIPPING.get(groups, 0)
     res = diffsusp.simulate(p, R.flat_road(), opts)
     assert np.max(np.abs(res.trace["height_mm"])) * 1e-3 < 1e-6
     assert np.max(np.abs(res.trace["wheel_mm"])) * 1e-3 < 1e-6
@@ -270,3 +286,35 @@ def test_divergence_is_reported_without_nan():
     assert list(np.asarray(batch.diverged_entry)) == [int(res.diverged_entry), -1]
     size = np.abs((np.asarray(res.final_state) - np.asarray(batch.final_state[0])))
     assert np.max(size) < 1e-9 * np.max(np.abs(np.asarray(res.final_state)))
+
+
+_LOOP_PROBE = """
+import jax, jax.numpy as jnp, diffsusp, os
+from diffsusp import model, road as R
+opts = diffsusp.Options(duration_s=0.05, save_every=0, metrics_from_s=0.0)
+roads = jax.tree.map(lambda a: jnp.broadcast_to(a, (128,) + a.shape), R.flat_road())  # one block of 128
+run = jax.jit(lambda p: diffsusp.simulate(p, roads, opts).final_state)
+text = run.lower(diffsusp.default_params()).compile().as_text()
+state = f"f64[{model.layout(opts).size},128]"
+calls = [line for line in text.splitlines() if "xla_cpu_small_call" in line]
+print(os.environ.get("XLA_FLAGS", ""), "|", any(state in line.split(" call(")[0] for line in calls))
+"""
+
+
+@pytest.mark.parametrize("user_flags", ["", "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"])
+def test_step_loop_compiled_as_one_kernel_unless_the_user_sets_the_option(user_flags):
+    """Importing diffsusp asks XLA:CPU to compile the step loop of a 128-trajectory block as one kernel (a call
+    XLA marks ``xla_cpu_small_call``, which returns the (n, 128) state; docs/performance.md, "The step loop as
+    one kernel"), and leaves XLA_FLAGS alone
+    where the user already sets ``xla_backend_extra_options`` (here: the loops kept as separate kernels)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=user_flags, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", _LOOP_PROBE], env=env, capture_output=True, text=True, check=True)
+    flags, hoisted = out.stdout.strip().rsplit("|", 1)
+    if user_flags:
+        assert flags.strip() == user_flags and hoisted.strip() == "False"
+    else:
+        assert flags.strip() == diffsusp.XLA_CPU_OPTION and hoisted.strip() == "True"
