@@ -18,7 +18,8 @@ roads are not dropped from the statistics; stats.json counts them (n_fallback).
 
 ``--benchmark 8,32,128`` measures roads per second at each batch size and stops; the progress bar prints
 the rate and the time left during a run. On an idle 2-core CPU the full study, 27 000 roads of 20 s, ran in
-7.6 minutes (59.1 roads/s, chunks of 512 over two CPU devices; docs/montecarlo.md). Unless XLA_FLAGS
+7.6 minutes (59.1 roads/s, chunks of 512 over two CPU devices, before the step loop was one kernel, about 2.4x
+faster since; docs/montecarlo.md). Unless XLA_FLAGS
 already fixes it, this script asks XLA for one CPU device per core before JAX starts.
 
     python studies/monte_carlo_roads.py [--roads 1000] [--out results/monte_carlo_roads] [--resume]
