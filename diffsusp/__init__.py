@@ -5,10 +5,11 @@ Importing diffsusp switches JAX to float64 (``jax_enable_x64``): the model is sp
 
 It also asks XLA's CPU backend to compile a while loop that moves up to 10 MB an iteration as one kernel
 (``XLA_FLAGS=--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=10000000``; XLA's default is
-1 KB), so that a simulation step of a block of 128 trajectories runs as one function rather than about 320
-kernels dispatched one by one (1.2-1.6x faster, docs/performance.md). This takes effect only if diffsusp is
-imported before JAX starts its CPU backend (before the first computation), and is left out where
-``XLA_FLAGS`` already sets ``xla_backend_extra_options``.
+1 KB), so that a simulation step of a block of 128 trajectories runs as one function rather than 320-360
+kernels dispatched one by one (1.1-1.3x faster at batch 1024, up to 1.75x at batch 64; docs/performance.md,
+"The step loop as one kernel"). This takes effect only if diffsusp is imported before JAX starts its CPU
+backend (before the first computation), and is left out where ``XLA_FLAGS`` already sets
+``xla_backend_extra_options``.
 """
 
 import os as _os
@@ -18,13 +19,14 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 # Bytes an iteration below which XLA:CPU compiles a loop as one kernel: above the step loop of a 128-trajectory
-# block (3-10 MB by XLA's estimate) and below the checkpointed chunk around it (10-30 MB), whose road lookup
-# runs faster as separate kernels (docs/performance.md, "The step loop as one kernel").
+# block (4-6 MB by XLA's estimate, 20 s run) and below the checkpointed chunk around it (10-30 MB), whose road
+# lookup runs faster as separate kernels (docs/performance.md, "The step loop as one kernel").
 SMALL_LOOP_BYTES = 10_000_000
 XLA_CPU_OPTION = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}"
 
 
 def _ask_xla_for_small_loops():
+    """Add :data:`XLA_CPU_OPTION` to ``XLA_FLAGS`` unless the user sets backend options or JAX has started."""
     flags = _os.environ.get("XLA_FLAGS", "")
     if "xla_backend_extra_options" in flags:
         return
