@@ -124,16 +124,6 @@ def _near_corner(a, b):
     return jnp.any((jnp.abs(a) < far) | (jnp.abs(b) < far))
 
 
-def _stop_slopes(a, b):
-    """``sigmoid(a) + sigmoid(b)``: the stops' slopes in the Jacobian, without the exponentials where no
-    argument is near its corner (:func:`_near_corner`; there the sigmoids are exactly the steps)."""
-
-    def steps(a, b):
-        return (a >= 0).astype(a.dtype) + (b >= 0).astype(b.dtype)
-
-    return jax.lax.cond(_near_corner(a, b), lambda a, b: _sigmoid(a) + _sigmoid(b), steps, a, b)
-
-
 @jax.custom_jvp
 def _sigmoid(a):
     """``1 / (1 + e^-a)`` from ``exp(-|a|)`` (the exponential the stops' softplus takes too)."""
@@ -212,7 +202,10 @@ def branch_jacobian(p_node, Q, gas_volume, temperature, open_, acc, oil):
     m_rs = gas_constant_mass(acc)
     over, under = _stop_arguments(acc.volume_m3 - gas_volume, acc)
     # d p_acc / d V_g: the gas law's -m R_s T / V_g^2, and the stops through d V_oil = -d V_g.
-    dpacc_dvg = -m_rs * temperature / gas_volume**2 - acc.stop_stiffness_Pa * _stop_slopes(over, under) / (
+    # The stops' slopes are the softplus's sigmoids (the steps where no argument is near its corner; XLA drops
+    # the unused softplus value).
+    _, sigmoid_over, sigmoid_under = _softplus_difference_and_sigmoids(over, under)
+    dpacc_dvg = -m_rs * temperature / gas_volume**2 - acc.stop_stiffness_Pa * (sigmoid_over + sigmoid_under) / (
         acc.volume_m3
     )
     drive = open_ / inertance

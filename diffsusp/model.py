@@ -238,6 +238,7 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
     # blocks is one (4, ...) array, d(rate_i / s_i) / d(input_j / s_j) (s = 1: SI units).
     rows = H.branch_jacobian(p, x[lay.flow], x[lay.gas_volume], x[lay.temperature], open_, acc, oil)
     scales = (s_p,) + s
+
     def scaled_entry(d, ratio):  # None: a structural zero (``integrate.arrow_solver`` skips its terms)
         return None if d is None else d * ratio
 

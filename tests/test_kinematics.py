@@ -98,7 +98,8 @@ def test_stroke_and_ratio_derivatives_equal_those_of_the_direct_formulas(link, b
     # Two tangents at once (as jax.jacfwd of a sizing objective carries), and reverse mode.
     basis = jnp.stack([ones, 2.0 * ones])
     two = jax.vmap(lambda t: jax.jvp(lambda u: K.stroke_and_ratio(u, link), (us,), (t,))[1])(basis)
-    np.testing.assert_allclose(two[1][1], 2.0 * want[1], rtol=1e-9)
+    for g, w in zip(two, want):  # (x, ratio), each (2 tangents, 61)
+        np.testing.assert_allclose(g, np.stack([w, 2.0 * w]), rtol=1e-9, atol=1e-14)
     grad = jax.grad(lambda u: jnp.sum(K.stroke_and_ratio(u, link)[1] + K.stroke_and_ratio(u, link)[0]))(us)
     np.testing.assert_allclose(grad, want[0] + want[1], rtol=1e-9, atol=1e-14)
     # The linkage's parameters (all of them at once, in a random direction).

@@ -305,8 +305,8 @@ print(os.environ.get("XLA_FLAGS", ""), "|", any(state in line.split(" call(")[0]
 def test_step_loop_compiled_as_one_kernel_unless_the_user_sets_the_option(user_flags):
     """Importing diffsusp asks XLA:CPU to compile the step loop of a 128-trajectory block as one kernel (a call
     XLA marks ``xla_cpu_small_call``, which returns the (n, 128) state; docs/performance.md, "The step loop as
-    one kernel"), and leaves XLA_FLAGS alone
-    where the user already sets ``xla_backend_extra_options`` (here: the loops kept as separate kernels)."""
+    one kernel"), and leaves XLA_FLAGS alone where the user already sets ``xla_backend_extra_options`` (here:
+    the loops kept as separate kernels)."""
     import os
     import subprocess
     import sys
