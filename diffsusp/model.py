@@ -120,6 +120,23 @@ def static_state(params: Params, opts: Options):
     )
 
 
+def _rows(pieces):
+    """``jnp.concatenate(pieces)`` along axis 0, written block by block into zeros (``dynamic_update_slice``).
+
+    The same array. Under ``jax.jacfwd`` (a vmap of the tangents) the concatenation moves to axis 1 of
+    (tangents, n, batch) arrays, which XLA's CPU backend fuses as a choice among the pieces for every element;
+    with the rates so assembled, the forward-mode gradient (two tangents, batch 64 x 20 s) took 2.6 s, and
+    1.8-1.9 s with them written in place (``docs/performance.md``, "The tangents' rates written in place").
+    The update slices copy each piece into place, along axis 0 or axis 1 alike.
+    """
+    out = jnp.zeros((sum(p.shape[0] for p in pieces),) + pieces[0].shape[1:], jnp.result_type(*pieces))
+    start = 0
+    for piece in pieces:
+        out = jax.lax.dynamic_update_slice_in_dim(out, piece.astype(out.dtype), start, axis=0)
+        start += piece.shape[0]
+    return out
+
+
 class Frame(NamedTuple):
     """Everything the right-hand side computes at one instant (SI), for outputs and metrics."""
 
@@ -172,9 +189,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     net_out = H.group_sum(area * stroke_rate + open_ * Q, cg, lay.n_groups)
     dp = -oil.bulk_modulus_Pa / H.node_volumes(stroke, cyl, cg, lay.n_groups) * net_out
 
-    rates = jnp.concatenate(
-        [jnp.stack([Zd, thxd, thyd]), zd, jnp.stack([Zdd, thxdd, thydd]), zdd, dp, dQ, dvg, dT]
-    )
+    rates = _rows([jnp.stack([Zd, thxd, thyd]), zd, jnp.stack([Zdd, thxdd, thydd]), zdd, dp, dQ, dvg, dT])
     return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd)
 
 

@@ -169,6 +169,29 @@ def test_batch_in_blocks_equals_one_block():
             diffsusp.Options(batch_block=bad)
 
 
+def test_rates_written_in_place_equal_their_concatenation():
+    """``model._rows`` (the rates' pieces written into zeros) is ``jnp.concatenate`` bit for bit: its value,
+    its two-tangent forward-mode Jacobian (where the pieces move to axis 1) and its reverse-mode gradient."""
+    rng = np.random.default_rng(3)
+    shapes = [(3, 5), (4, 5), (1, 5), (7, 5)]
+    pieces = [jnp.asarray(rng.normal(size=s)) for s in shapes]
+    weights = jnp.asarray(rng.normal(size=(15, 5)))
+
+    def of(assemble):
+        return lambda a, b: assemble([jnp.sin(a * p) + b * p**2 for p in pieces])
+
+    for assemble in (model._rows, jnp.concatenate):
+        assert of(assemble)(0.3, 0.7).shape == (15, 5)
+    np.testing.assert_array_equal(of(model._rows)(0.3, 0.7), of(jnp.concatenate)(0.3, 0.7))
+    jac = [jax.jit(jax.jacfwd(of(f), argnums=(0, 1)))(0.3, 0.7) for f in (model._rows, jnp.concatenate)]
+    for got, want in zip(*jac):
+        assert float(jnp.max(jnp.abs(want))) > 0.1
+        np.testing.assert_array_equal(got, want)
+    grads = [jax.grad(lambda a, b, f=f: jnp.sum(weights * of(f)(a, b)), argnums=(0, 1))(0.3, 0.7)
+             for f in (model._rows, jnp.concatenate)]
+    np.testing.assert_array_equal(grads[0], grads[1])
+
+
 def test_vmap_over_a_parameter():
     """vmap over a numeric parameter (volume) equals the loop; connected on/off is vmappable too."""
     opts = diffsusp.Options(duration_s=2.0, save_every=0, metrics_from_s=0.5, method="rk4")
