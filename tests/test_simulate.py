@@ -169,19 +169,19 @@ def test_batch_in_blocks_equals_one_block():
             diffsusp.Options(batch_block=bad)
 
 
-def test_rates_written_in_place_equal_their_concatenation():
-    """``model._rows`` (the rates' pieces written into zeros) is ``jnp.concatenate`` bit for bit: its value,
-    its two-tangent forward-mode Jacobian (where the pieces move to axis 1) and its reverse-mode gradient."""
+@pytest.mark.parametrize("batch", [(5,), ()])
+def test_rates_written_in_place_equal_their_concatenation(batch):
+    """``model._rows`` (the rates, whose tangents of a native batch are written into zeros) is
+    ``jnp.concatenate`` bit for bit: its value, its two-tangent forward-mode Jacobian (where the pieces move to
+    axis 1) and its reverse-mode gradient, for pieces with a batch axis (written in place) and without."""
     rng = np.random.default_rng(3)
-    shapes = [(3, 5), (4, 5), (1, 5), (7, 5)]
-    pieces = [jnp.asarray(rng.normal(size=s)) for s in shapes]
-    weights = jnp.asarray(rng.normal(size=(15, 5)))
+    pieces = [jnp.asarray(rng.normal(size=(n,) + batch)) for n in (3, 4, 1, 7)]
+    weights = jnp.asarray(rng.normal(size=(15,) + batch))
 
     def of(assemble):
         return lambda a, b: assemble([jnp.sin(a * p) + b * p**2 for p in pieces])
 
-    for assemble in (model._rows, jnp.concatenate):
-        assert of(assemble)(0.3, 0.7).shape == (15, 5)
+    assert of(model._rows)(0.3, 0.7).shape == (15,) + batch
     np.testing.assert_array_equal(of(model._rows)(0.3, 0.7), of(jnp.concatenate)(0.3, 0.7))
     jac = [jax.jit(jax.jacfwd(of(f), argnums=(0, 1)))(0.3, 0.7) for f in (model._rows, jnp.concatenate)]
     for got, want in zip(*jac):
