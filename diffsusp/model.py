@@ -122,17 +122,16 @@ def static_state(params: Params, opts: Options):
 
 @jax.custom_jvp
 def _rows(pieces):
-    """``jnp.concatenate(pieces)`` (along axis 0), whose tangents are written block by block into zeros
-    (``dynamic_update_slice``) rather than concatenated.
+    """``jnp.concatenate(pieces)`` (along axis 0), whose tangents of a native batch (pieces (n_i, B)) are
+    written block by block into zeros (``dynamic_update_slice``) rather than concatenated.
 
     The same values and derivatives. Under ``jax.jacfwd`` (a vmap of the tangents) a concatenation of the
     tangents moves to axis 1 of (tangents, n, batch) arrays, which XLA's CPU backend fuses as a choice among
     the pieces for every element: with the rates so assembled, the forward-mode gradient (two tangents,
     batch 64 x 20 s) took 2.6 s, and 1.8-1.9 s with their tangents written in place (``docs/performance.md``,
-    "The tangents' rates written in place"). Only the tangents of a native batch (pieces (n_i, B)) are: the
-    values stay a concatenation, and so do the tangents of one trajectory, which a vmap over trajectories
-    (diffrax's, the dense Rosenbrock's) sees, because there the update slices become scatters, which ran
-    slower (diffrax's Tsit5 at batch 256 x 20 s: 15.9 s against 12.0 s).
+    "The tangents' rates written in place"). The values, and the tangents of one trajectory (what a vmap over
+    trajectories, diffrax's or the dense Rosenbrock's, sees), stay a concatenation: under that vmap the
+    update slices become scatters, which ran slower (diffrax's Tsit5 at batch 256 x 20 s: 15.9 s against 12.0 s).
     """
     return jnp.concatenate(pieces)
 
@@ -140,14 +139,14 @@ def _rows(pieces):
 @_rows.defjvp
 def _rows_jvp(primals, tangents):
     (pieces,), (dpieces,) = primals, tangents
-    if dpieces[0].ndim < 2:
-        return _rows(pieces), jnp.concatenate(dpieces)
-    out = jnp.zeros((sum(p.shape[0] for p in dpieces),) + dpieces[0].shape[1:], jnp.result_type(*dpieces))
-    start = 0
+    value = jnp.concatenate(pieces)
+    if value.ndim < 2:
+        return value, jnp.concatenate(dpieces)
+    out, start = jnp.zeros_like(value), 0
     for piece in dpieces:
         out = jax.lax.dynamic_update_slice_in_dim(out, piece.astype(out.dtype), start, axis=0)
         start += piece.shape[0]
-    return _rows(pieces), out
+    return value, out
 
 
 class Frame(NamedTuple):
