@@ -127,9 +127,12 @@ def main(argv=None):
     if args.duration <= 0 or args.repeats < 1 or args.batch < 1 or min(args.batches) < 1:
         ap.error("--duration must be > 0 s, --repeats, --batch and --batches >= 1")
 
-    if args.separate_kernels:  # before JAX starts; diffsusp then leaves XLA_FLAGS as they are
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                                   " --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0").strip()
+    if args.separate_kernels:  # before JAX starts: diffsusp's backend options, the loop threshold at 0
+        import diffsusp
+
+        loop = "xla_cpu_small_while_loop_byte_threshold="
+        flags = os.environ.get("XLA_FLAGS", "")
+        os.environ["XLA_FLAGS"] = flags.replace(f"{loop}{diffsusp.SMALL_LOOP_BYTES}", f"{loop}0")
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -339,5 +339,51 @@ def test_step_loop_compiled_as_one_kernel_unless_the_user_sets_the_option(user_f
     flags, hoisted = out.stdout.strip().rsplit("|", 1)
     if user_flags:
         assert flags.strip() == user_flags and hoisted.strip() == "False"
-    else:
-        assert flags.strip() == diffsusp.XLA_CPU_OPTION and hoisted.strip() == "True"
+    else:  # on the CPU, with LLVM's unrolling threshold
+        assert flags.strip() == diffsusp.xla_cpu_option() and hoisted.strip() == "True"
+        assert f"-unroll-threshold={diffsusp.UNROLL_THRESHOLD}" in flags
+
+
+_UNROLL_PROBE = """
+import jax, jax.numpy as jnp, numpy as np, os, sys, diffsusp
+from diffsusp import road as R
+keys = jax.random.split(jax.random.PRNGKey(3), int(sys.argv[1]))
+roads = jax.vmap(lambda k: R.iso8608_road(k, "B", length_m=40.0, speed_mps=10.0))(keys)
+for method in ("rosenbrock", "rk4"):
+    opts = diffsusp.Options(duration_s=1.0, method=method, save_every=0, metrics_from_s=0.0)
+    res = diffsusp.simulate(diffsusp.default_params(), roads, opts)
+    print(os.environ["XLA_FLAGS"], "|", method, "|", " ".join(repr(float(v)) for v in np.ravel(res.final_state)))
+"""
+
+
+@pytest.mark.parametrize("batch", [32, 128])
+def test_llvm_unroll_threshold_leaves_the_numbers(batch):
+    """LLVM's unrolling threshold that importing diffsusp sets on the CPU (docs/performance.md, "LLVM's loop
+    unrolling") changes the compiled code of a native block, not what it computes: the final states of a
+    1 s batch, ROS34PW2 and RK4, equal those compiled with LLVM's default threshold (a user's own backend
+    options, here diffsusp's without the threshold) to 1e-12 of the largest entry."""
+    import os
+    import subprocess
+    import sys
+
+    def run(flags):
+        env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+        out = subprocess.run([sys.executable, "-c", _UNROLL_PROBE, str(batch)], env=env, capture_output=True,
+                             text=True, check=True).stdout.strip().splitlines()
+        return {m.strip(): (f.strip(), np.array(v.split(), float)) for f, m, v in (line.split("|") for line in out)}
+
+    ours, llvm_default = run(""), run(diffsusp.xla_cpu_option(unroll_threshold=None))
+    for method in ("rosenbrock", "rk4"):
+        assert "-unroll-threshold" in ours[method][0] and "-unroll-threshold" not in llvm_default[method][0]
+        a, b = ours[method][1], llvm_default[method][1]
+        assert a.size == 29 * batch and np.all(np.isfinite(a))
+        assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b))
+
+
+def test_unroll_threshold_only_where_jax_computes_on_the_cpu(monkeypatch):
+    """An accelerator's compiler uses LLVM too, so the threshold is left out where JAX_PLATFORMS names another
+    platform first; with cpu first it is set."""
+    for platforms, on_cpu in (("cuda", False), ("cuda,cpu", False), ("cpu", True), ("CPU,cuda", True)):
+        monkeypatch.setenv("JAX_PLATFORMS", platforms)
+        assert diffsusp._computes_on_cpu() is on_cpu
+    assert "-unroll-threshold" not in diffsusp.xla_cpu_option(unroll_threshold=None)
