@@ -52,7 +52,7 @@ def _computes_on_cpu():
         spec = importlib.util.find_spec("jax_plugins")
     except (ImportError, ValueError):
         return True
-    return spec is None or not any(True for _ in pkgutil.iter_modules(spec.submodule_search_locations or []))
+    return spec is None or next(pkgutil.iter_modules(spec.submodule_search_locations or []), None) is None
 
 
 def xla_cpu_option(small_loop_bytes=SMALL_LOOP_BYTES, unroll_threshold=UNROLL_THRESHOLD):
