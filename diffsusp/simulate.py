@@ -31,6 +31,10 @@ from . import vehicle as V
 from .params import Options, Params
 from .units import BAR, LITRE, MM
 
+# The model at one stage of a step, jitted so that the stages of a step, alike in shapes, are traced once
+# (XLA inlines the calls: the compiled program is the same).
+_stage_frame = jax.jit(model.frame, static_argnums=(4,))
+
 # A scaled deviation beyond this is no physical state: 10 m, 10 000 bar, 100 m/s, 10 m^3 of oil.
 BLOWUP = 1.0e4
 
@@ -121,7 +125,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
 
     def frame_at(t, x, t_pulse, inputs):
         road, valve = inputs
-        return model.frame(t, x, params, wheel, opts, t_pulse, road, valve)
+        return _stage_frame(t, x, params, wheel, opts, t_pulse, road, valve)
 
     def physical(y):
         """The SI state of the scaled deviation y (``model.scaled_rhs``'s map)."""
@@ -212,8 +216,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         y_next = jnp.where((bad_step < 0), y_new, c.y)
         return _Carry(y_next, running, bad_step, bad_entry, valves_at(k + 1))
 
-    def start(w, p):
-        x0 = model.static_state(p, opts)
+    def start(w, p, x0):
         fr0 = model.frame(jnp.asarray(0.0), x0, p, w, opts)
         running = M.start(model.static_pressure(p) / BAR, 0.0, fr0.travel / MM, opts)
         return _Carry(jnp.zeros(lay.size, ref.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
@@ -223,14 +226,14 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         return _sample(t, y, x, model.frame(t, x, p, w, opts), w, p)
 
     if batched:
-        carry0 = jax.vmap(start, in_axes=(0, p_axes), out_axes=-1)(wheel, params)  # trailing batch axis
+        carry0 = jax.vmap(start, in_axes=(0, p_axes, -1), out_axes=-1)(wheel, params, ref_b)  # trailing batch axis
 
         def saved(c: _Carry, k):
             t = k.astype(ref.dtype) * dt
             return jax.vmap(lambda y, w, p: sample_one(t, y, w, p), in_axes=(-1, 0, p_axes))(c.y, wheel, params)
 
     else:
-        carry0 = start(wheel, params)
+        carry0 = start(wheel, params, ref_b)
 
         def saved(c: _Carry, k):
             return sample_one(k.astype(ref.dtype) * dt, c.y, wheel, params)
