@@ -221,8 +221,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         running = M.start(model.static_pressure(p) / BAR, 0.0, fr0.travel / MM, opts)
         return _Carry(jnp.zeros(lay.size, ref.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
 
-    def sample_one(t, y, w, p, x_ref):
-        x = x_ref + scale * y
+    def sample_one(t, y, x, w, p):
         return _sample(t, y, x, model.frame(t, x, p, w, opts), w, p)
 
     if batched:
@@ -230,14 +229,14 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
 
         def saved(c: _Carry, k):
             t = k.astype(ref.dtype) * dt
-            return jax.vmap(lambda y, w, p, r: sample_one(t, y, w, p, r), in_axes=(-1, 0, p_axes, -1))(
-                c.y, wheel, params, ref_b)
+            return jax.vmap(functools.partial(sample_one, t), in_axes=(-1, -1, 0, p_axes))(
+                c.y, physical(c.y), wheel, params)
 
     else:
         carry0 = start(wheel, params, ref_b)
 
         def saved(c: _Carry, k):
-            return sample_one(k.astype(ref.dtype) * dt, c.y, wheel, params, ref_b)
+            return sample_one(k.astype(ref.dtype) * dt, c.y, physical(c.y), wheel, params)
 
     carry0 = carry0._replace(valves=valves_at(jnp.asarray(0)))
     carry, trace = I.scan_steps(

@@ -337,6 +337,40 @@ print(os.environ.get("XLA_FLAGS", ""), "|", any(state in line.split(" call(")[0]
 """
 
 
+def _frame_calls(jaxpr, found):
+    """The jaxpr objects of every jitted ``frame`` call in ``jaxpr`` and its sub-jaxprs, appended to found."""
+    from jax._src import core
+
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("jit", "pjit") and eqn.params.get("name") == "frame":
+            found.append(eqn.params["jaxpr"])
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (list, tuple)) else [v]:
+                if isinstance(sub, core.ClosedJaxpr):
+                    _frame_calls(sub.jaxpr, found)
+                elif isinstance(sub, core.Jaxpr):
+                    _frame_calls(sub, found)
+    return found
+
+
+@pytest.mark.parametrize("method", ["rk4", "rosenbrock"])
+def test_the_stages_of_a_step_share_one_trace_of_the_model(method):
+    """The four stages of a step call the model through one jitted function, so that the program holds one
+    trace of it, in the forward pass and in its forward-mode derivative (docs/performance.md, "The stages'
+    model frame traced once")."""
+    p = diffsusp.default_params()
+    wheels = jax.vmap(lambda k: _road(k, 0.5))(jax.random.split(jax.random.PRNGKey(0), 4))
+    opts = diffsusp.Options(duration_s=0.5, method=method)
+
+    def band(volume_m3):
+        q = diffsusp.replace(p, accumulator__volume_m3=volume_m3)
+        return jnp.mean(diffsusp.simulate(q, wheels, opts).smooth["pressure_band_bar"])
+
+    for program in (jax.make_jaxpr(band), jax.make_jaxpr(jax.jacfwd(band))):
+        calls = _frame_calls(program(jnp.asarray(1e-3)).jaxpr, [])
+        assert len(calls) == 4 and all(c is calls[0] for c in calls)
+
+
 @pytest.mark.parametrize("user_flags", ["", "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"])
 def test_step_loop_compiled_as_one_kernel_unless_the_user_sets_the_option(user_flags):
     """Importing diffsusp asks XLA:CPU to compile the step loop of a 128-trajectory block as one kernel (a call
