@@ -131,6 +131,9 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return EXIT_OK
+    from .runtime import configure
+
+    configure()
     from .errors import ConfigError
 
     try:

@@ -1,4 +1,7 @@
-"""The one error type that the CLI turns into a one-line message and exit code 2."""
+"""The one error type that the CLI turns into a one-line message and exit code 2, and the exit codes."""
+
+# Exit codes of every command: ok, bad input (one "error: ..." line, nothing written), a run diverged.
+EXIT_OK, EXIT_INPUT, EXIT_DIVERGED = 0, 2, 3
 
 
 class ConfigError(ValueError):

@@ -135,6 +135,8 @@ def replace(params: Params, **changes) -> Params:
     )
 
 
+# Cylinder labels in cylinder order (1 FL, 2 FR, 3 RL, 4 RR): the one place they are written.
+CORNERS: Tuple[str, ...] = ("FL", "FR", "RL", "RR")
 METHODS = ("rosenbrock", "rosenbrock-dense", "rk4")
 SENSITIVITIES = ("exact", "w-method")
 THREE_POINT: Tuple[Tuple[int, ...], ...] = ((0, 1), (2,), (3,))

@@ -79,6 +79,20 @@ def _sample(t, y, x, fr, wheel, params):
     }
 
 
+def _warn_if_float32():
+    """One warning (at trace time) where JAX computes in float32 because x64 is off: no silent float32."""
+    if not jax.config.jax_enable_x64:
+        import warnings
+
+        warnings.warn("diffsusp: jax_enable_x64 is off, so this simulation computes in float32 (the model is "
+                      "specified in float64): call diffsusp.configure() before the first computation",
+                      Float32Warning, stacklevel=3)
+
+
+class Float32Warning(UserWarning):
+    """A simulation traced with x64 off (float32)."""
+
+
 @functools.partial(jax.jit, static_argnames=("opts",))
 def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     """Simulate the vehicle on ``wheel`` inputs for ``opts.duration_s`` from rest.
@@ -97,6 +111,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     elementwise over the trailing batch axis, which XLA's CPU backend vectorises (a vmapped step puts the
     batch first and the 4 corners last). ``rosenbrock-dense`` (a dense Jacobian per trajectory) is vmapped.
     """
+    _warn_if_float32()
     batched = wheel.h.ndim == 3
     # In a batch, a params leaf is shared (a scalar) or per trajectory (shape (B,)).
     p_axes = jax.tree.map(lambda a: 0 if jnp.ndim(a) else None, params)

@@ -326,6 +326,7 @@ def _in_fresh_process(probe, xla_flags, *args):
 
 _LOOP_PROBE = """
 import jax, jax.numpy as jnp, diffsusp, os
+diffsusp.configure()
 from diffsusp import model, road as R
 opts = diffsusp.Options(duration_s=0.05, save_every=0, metrics_from_s=0.0)
 roads = jax.tree.map(lambda a: jnp.broadcast_to(a, (128,) + a.shape), R.flat_road())  # one block of 128
@@ -381,11 +382,12 @@ def test_step_loop_compiled_as_one_kernel_unless_the_user_sets_the_option(user_f
     if user_flags:
         assert flags.strip() == user_flags and hoisted.strip() == "False"
     else:  # on the CPU: with LLVM's unrolling threshold
-        assert flags.strip() == diffsusp.xla_cpu_option() and hoisted.strip() == "True"
+        assert flags.strip() == diffsusp.runtime.xla_cpu_option() and hoisted.strip() == "True"
 
 
 _UNROLL_PROBE = """
 import jax, numpy as np, os, sys, diffsusp
+diffsusp.configure()
 from diffsusp import road as R
 for batch in map(int, sys.argv[1:]):
     keys = jax.random.split(jax.random.PRNGKey(3), batch)
@@ -409,7 +411,7 @@ def test_llvm_unroll_threshold_leaves_the_numbers():
         rows = (line.split("|") for line in _in_fresh_process(_UNROLL_PROBE, flags, *batches))
         return {case.strip(): (f.strip(), np.array(v.split(), float)) for f, case, v in rows}
 
-    ours, llvm_default = run(""), run(diffsusp.xla_cpu_option(unroll_threshold=None))
+    ours, llvm_default = run(""), run(diffsusp.runtime.xla_cpu_option(unroll_threshold=None))
     n = model.layout(diffsusp.Options()).size
     assert sorted(ours) == sorted(llvm_default) == sorted(f"{m} {b}" for m in ("rosenbrock", "rk4") for b in batches)
     for case, (flags, a) in ours.items():
@@ -424,11 +426,11 @@ def test_unroll_threshold_only_where_jax_computes_on_the_cpu(monkeypatch):
     platform first, or, unset, where an accelerator plugin is installed; with cpu first it is set."""
     for platforms, on_cpu in (("cuda", False), ("cuda,cpu", False), ("cpu", True), ("CPU,cuda", True)):
         monkeypatch.setenv("JAX_PLATFORMS", platforms)
-        assert diffsusp._computes_on_cpu() is on_cpu
+        assert diffsusp.runtime.computes_on_cpu() is on_cpu
     # Unset: an installed plugin (an entry point of JAX's group) means an accelerator may be used.
     import importlib.metadata
 
     monkeypatch.delenv("JAX_PLATFORMS")
     monkeypatch.setattr(importlib.metadata, "entry_points", lambda group: ["a plugin"] if group == "jax_plugins" else [])
-    assert diffsusp._computes_on_cpu() is False
-    assert "-unroll-threshold" not in diffsusp.xla_cpu_option(unroll_threshold=None)
+    assert diffsusp.runtime.computes_on_cpu() is False
+    assert "-unroll-threshold" not in diffsusp.runtime.xla_cpu_option(unroll_threshold=None)

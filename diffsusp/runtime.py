@@ -1,0 +1,100 @@
+"""The process settings diffsusp runs best with, applied only when asked (:func:`configure`).
+
+Importing diffsusp changes nothing in the process: a library user's JAX program keeps its own precision and
+XLA options. The command line calls :func:`configure` at start; a library user opts in with
+``diffsusp.configure()`` before the first computation. It does three things:
+
+- ``jax_enable_x64``: the model is specified in double precision (model spec section 6). Without it JAX
+  computes in float32, and :func:`diffsusp.simulate` says so in one warning.
+- XLA:CPU's small-loop threshold (``xla_cpu_small_while_loop_byte_threshold``, :data:`SMALL_LOOP_BYTES`):
+  a while loop that moves up to this many bytes an iteration is compiled as one kernel, so that a step of a
+  block of trajectories runs as one function rather than hundreds of dispatched kernels.
+- LLVM's loop-unrolling threshold (:data:`UNROLL_THRESHOLD`), only where JAX computes on the CPU: at LLVM's
+  default the fused loops of a small block are unrolled whole, which compiles and runs slower.
+
+The XLA options take effect only before JAX starts its backends (the first computation) and are left out
+where ``XLA_FLAGS`` already sets ``xla_backend_extra_options``. Measured effects: docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from typing import Optional
+
+# Above the step loop of a 128-trajectory block and below the checkpointed chunk around it, whose road lookup
+# runs faster as separate kernels.
+SMALL_LOOP_BYTES = 10_000_000
+UNROLL_THRESHOLD = 150
+_DEVICE_FLAG = "--xla_force_host_platform_device_count"
+
+
+def computes_on_cpu() -> bool:
+    """Whether JAX will compute on the CPU: ``JAX_PLATFORMS`` names cpu first, or, unset, no accelerator
+    plugin (JAX's ``jax_plugins`` modules and entry points) is installed."""
+    platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
+    if platforms:
+        return platforms.split(",")[0].strip() == "cpu"
+    import importlib.metadata
+    import importlib.util
+    import pkgutil
+
+    try:
+        if importlib.metadata.entry_points(group="jax_plugins"):
+            return False
+        spec = importlib.util.find_spec("jax_plugins")
+    except (ImportError, ValueError):
+        return True
+    return spec is None or next(pkgutil.iter_modules(spec.submodule_search_locations or []), None) is None
+
+
+def xla_cpu_option(small_loop_bytes: int = SMALL_LOOP_BYTES, unroll_threshold: Optional[int] = UNROLL_THRESHOLD):
+    """The ``XLA_FLAGS`` entry of the backend options diffsusp sets (``unroll_threshold`` None: LLVM's own)."""
+    options = [f"xla_cpu_small_while_loop_byte_threshold={small_loop_bytes}"]
+    if unroll_threshold is not None:
+        options.append(f"-unroll-threshold={unroll_threshold}")
+    return "--xla_backend_extra_options=" + ",".join(options)
+
+
+def default_xla_cpu_option() -> str:
+    """:func:`xla_cpu_option` with LLVM's threshold only where JAX computes on the CPU."""
+    return xla_cpu_option(unroll_threshold=UNROLL_THRESHOLD if computes_on_cpu() else None)
+
+
+def backends_started() -> bool:
+    """Whether JAX has started its backends (XLA_FLAGS are read then, and never again)."""
+    try:
+        from jax._src import xla_bridge  # no public query exists; a missing one reads as "not started"
+
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):
+        return False
+
+
+def with_devices(flags: str, n: int) -> str:
+    """``flags`` (an XLA_FLAGS string) asking for ``n`` host-platform (CPU) devices instead of any earlier count."""
+    rest = re.sub(rf"{_DEVICE_FLAG}=\S+", "", flags).split()
+    return " ".join(rest + [f"{_DEVICE_FLAG}={n}"])
+
+
+def configure(x64: bool = True, xla_options: bool = True, cpu_devices: Optional[int] = None) -> None:
+    """Apply diffsusp's process settings (the command line calls this at start).
+
+    x64: turn on ``jax_enable_x64``. xla_options: add :func:`default_xla_cpu_option` to ``XLA_FLAGS`` unless
+    the user sets backend options there. cpu_devices: ask XLA for this many CPU devices (one per core lets
+    the batch runner shard a batch over every core). The XLA settings need JAX's backends not yet started;
+    after that they are left as they are.
+    """
+    import jax
+
+    if x64:
+        jax.config.update("jax_enable_x64", True)
+    if backends_started():
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if xla_options and "xla_backend_extra_options" not in flags:
+        flags = f"{flags} {default_xla_cpu_option()}".strip()
+    if cpu_devices is not None and cpu_devices > 1:
+        flags = with_devices(flags, int(cpu_devices))
+    if flags != os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = flags
