@@ -56,6 +56,7 @@ from typing import Callable, NamedTuple, Optional, Sequence
 import numpy as np
 
 from .errors import ConfigError
+from .files import toml_value
 
 CORNERS = ("FL", "FR", "RL", "RR")
 TRACE_KEY = "calibrate.trace"
@@ -101,7 +102,7 @@ def free_parameters(keys: Sequence[str], cfg: dict, bounds: Optional[dict] = Non
         if key == ROUGHNESS_KEY:
             target, start = None, 1.0
         else:
-            k = C._BY_NAME.get(key)
+            k = C.key(key)
             if k is None or k.kind != "float" or not k.target or k.target[0] != "params":
                 raise ConfigError("calibrate.free", key, "a float config key of the model (e.g. "
                                   "vehicle.tyre_stiffness_N_per_m, accumulator.orifice_mm, oil.bulk_modulus_Pa) "
@@ -402,7 +403,7 @@ def split_config(path, overrides: Sequence[str] = ()):
 
     section, rest = {}, []
     if path is not None:
-        doc = C._read_toml(path)
+        doc = C.read_toml(path)
         base = os.path.dirname(os.path.abspath(path))
         table = doc.pop("calibrate", {})
         if not isinstance(table, dict):
@@ -417,7 +418,7 @@ def split_config(path, overrides: Sequence[str] = ()):
             for key, value in tab.items():
                 if name == "road" and key == "profile_csv" and isinstance(value, str) and value:
                     value = os.path.normpath(os.path.join(base, os.path.expanduser(value)))
-                text = C._toml_value(value) if _tomlable(value) else repr(value)  # a table: the loader says no
+                text = toml_value(value) if _tomlable(value) else repr(value)  # a table: the loader says no
                 rest.append(f"{name}.{key}={text}")
     for text in overrides:
         name = text.split("=", 1)[0].strip() if isinstance(text, str) else ""
@@ -567,7 +568,7 @@ def register(subparsers, common):
 
 
 def _cmd_calibrate(args) -> int:
-    from . import cli
+    from . import cli, files
 
     cfg, section = split_config(args.config, args.set)
     if args.trace:
@@ -580,12 +581,12 @@ def _cmd_calibrate(args) -> int:
         section["steps"] = args.steps
     if not section["trace_csv"]:
         raise ConfigError(TRACE_KEY, None, "a measured trace: --trace FILE.csv or calibrate.trace_csv in the config")
-    cli._check_out(args.out)
-    cli._stage(f"[1/3] reading {section['trace_csv']}")
+    cli.check_out(args.out)
+    cli.stage(f"[1/3] reading {section['trace_csv']}")
     trace = read_trace(section["trace_csv"])
     check_trace_in_run(trace, cfg)
     free_parameters(section["free"], cfg, section["bounds"])  # bad keys are reported before compiling
-    cli._stage(f"[2/3] fitting {', '.join(section['free'])} (at most {section['steps']} {section['method']} "
+    cli.stage(f"[2/3] fitting {', '.join(section['free'])} (at most {section['steps']} {section['method']} "
                "iterations, forward-mode gradients)")
     os.makedirs(args.out, exist_ok=True)
     progress = os.path.join(args.out, "calibration.json")
@@ -593,22 +594,22 @@ def _cmd_calibrate(args) -> int:
     def on_step(history):  # a long fit keeps its iterations if it is interrupted
         partial = {"status": "running", "free": section["free"], "history": history,
                    "trace_csv": section["trace_csv"], "config": cfg}
-        cli._atomic_write(progress, lambda f: f.write(json.dumps(partial, indent=2)), "w")
+        files.atomic_write(progress, lambda f: f.write(json.dumps(partial, indent=2)), "w")
 
     report = calibrate_trace(cfg, trace, section["free"], section["corner"], section["steps"], section["method"],
-                             section["learning_rate"], section["bounds"], log=cli._stage, on_step=on_step)
-    cli._stage(f"[3/3] writing {args.out}{os.sep}")
+                             section["learning_rate"], section["bounds"], log=cli.stage, on_step=on_step)
+    cli.stage(f"[3/3] writing {args.out}{os.sep}")
     doc = {"status": "done", **{k: v for k, v in report.items() if k != "series"}}
     doc.update({"trace_csv": section["trace_csv"], "config": cfg})
-    cli._atomic_write(progress, lambda f: f.write(json.dumps(doc, indent=2)), "w")
-    cli._atomic_write(os.path.join(args.out, "fit_trace.csv"), lambda f: write_series(f, report["series"]), "w")
+    files.atomic_write(progress, lambda f: f.write(json.dumps(doc, indent=2)), "w")
+    files.atomic_write(os.path.join(args.out, "fit_trace.csv"), lambda f: write_series(f, report["series"]), "w")
     title = f"calibration to {os.path.basename(section['trace_csv'])}: cylinder {report['corner']}"
-    cli._atomic_write(os.path.join(args.out, "calibration.png"), lambda f: plot_fit(report, f, title), "wb")
+    files.atomic_write(os.path.join(args.out, "calibration.png"), lambda f: plot_fit(report, f, title), "wb")
     for p in report["parameters"]:
-        cli._stage(f"      {p['key']}: {p['start']:.6g} -> {p['fitted']:.6g}  (bounds {p['lower_bound']:g}.."
+        cli.stage(f"      {p['key']}: {p['start']:.6g} -> {p['fitted']:.6g}  (bounds {p['lower_bound']:g}.."
                    f"{p['upper_bound']:g}{', AT A BOUND' if p['at_bound'] else ''})")
-    cli._stage(f"      pressure misfit RMS {report['residuals_start']['pressure_rms_bar']:.3f} -> "
+    cli.stage(f"      pressure misfit RMS {report['residuals_start']['pressure_rms_bar']:.3f} -> "
                f"{report['residuals_fitted']['pressure_rms_bar']:.3f} bar")
     for name in ("calibration.json", "fit_trace.csv", "calibration.png"):
-        cli._stage(f"      {os.path.join(args.out, name)}")
+        cli.stage(f"      {os.path.join(args.out, name)}")
     return 0

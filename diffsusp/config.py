@@ -23,19 +23,20 @@ file's folder when they come from the file, against the working directory when t
 
 from __future__ import annotations
 
-import dataclasses
-import difflib
 import math
 import os
 import sys
 import tomllib
-from typing import Any, Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 from . import params as P
+from . import schema as S
 from . import units as U
 from .errors import ConfigError
+from .files import toml_value
+from .params import CORNERS
+from .schema import Key, Section
 
-CORNERS = ("FL", "FR", "RL", "RR")
 GROUP_PRESETS = {"3-point": [[1, 2], [3], [4]], "4-point": [[1], [2], [3], [4]]}
 ROAD_KINDS = ("iso8608", "flat", "profile")
 ROAD_CLASSES = tuple("ABCDEFGH")
@@ -47,32 +48,6 @@ DT_TOLERANCE = 1e-9  # relative: duration / dt may differ from an integer by thi
 
 
 # --------------------------------------------------------------------------------------------------- schema
-@dataclasses.dataclass(frozen=True)
-class Key:
-    """One configuration key.
-
-    kind: "float" (int or float, never bool, finite), "int", "bool", "str", "path" (a file name, "" unset),
-        "groups" (list of lists of corners 1..4, or "3-point" / "4-point").
-    allowed: the rule in words, as printed in messages, ``--help`` and the README; ``ok`` tests it.
-    target: where the value goes: ("params", section, field, factor to SI) or ("options", field); None for
-        the road section, which builds the wheel input.
-    """
-
-    section: str
-    key: str
-    kind: str
-    default: Any
-    unit: str
-    allowed: str
-    description: str
-    ok: Optional[Callable[[Any], bool]] = None
-    target: Optional[tuple] = None
-
-    @property
-    def name(self) -> str:
-        return f"{self.section}.{self.key}"
-
-
 def _si_default(section, field, factor=1.0):
     """Default of a Params field in engineering units, rounded to 12 digits (75.00000000000001 -> 75.0)."""
     value = getattr(getattr(P.Params(), section), field) / factor
@@ -145,16 +120,16 @@ SCHEMA: tuple[Key, ...] = (
     _p("accumulator", "thermal_time_constant_s", "s", _POS,
        "gas-to-wall heat exchange time constant tau (large: adiabatic, small: isothermal)"),
     # hydraulics
-    Key("hydraulics", "groups", "groups", GROUP_PRESETS["3-point"], "-",
+    Key("hydraulics", "groups", "any", GROUP_PRESETS["3-point"], "-",
         'a partition of the corners 1..4 (1 FL, 2 FR, 3 RL, 4 RR), or "3-point" / "4-point"',
         "cylinders linked into one pressure node; default 3-point: (FL+FR), (RL), (RR)", None,
-        ("options", "groups")),
+        ("options", "groups"), parse=lambda v, k: _check_groups(k, v)),
     # road
     Key("road", "kind", "str", "iso8608", "-", "one of " + ", ".join(ROAD_KINDS),
         "iso8608: random road of road.class; flat: no road input; profile: road.profile_csv",
         lambda v: v in ROAD_KINDS),
     Key("road", "class", "str", "B", "-", "one of A, B, C, D, E, F, G, H (ISO 8608)",
-        "ISO 8608 roughness class (class mean Gd(0.1 /m))", lambda v: v.upper() in ROAD_CLASSES),
+        "ISO 8608 roughness class (class mean Gd(0.1 /m))", parse=lambda v, k: _check_class(k, v)),
     Key("road", "speed_kmh", "float", 10.0, "km/h", "> 0", "vehicle speed", _POS[0]),
     Key("road", "seed", "int", 0, "-", "an integer in [0, 2^32)", "random seed of the ISO 8608 road",
         lambda v: 0 <= v < 2**32),
@@ -189,8 +164,6 @@ SCHEMA: tuple[Key, ...] = (
         lambda v: v in SENSITIVITIES, ("options", "sensitivity")),
 )
 
-SECTIONS: tuple[str, ...] = tuple(dict.fromkeys(k.section for k in SCHEMA))
-_BY_NAME = {k.name: k for k in SCHEMA}
 SECTION_TITLES = {
     "vehicle": "platform, unsprung masses and tyres (seed Eqs. 21-25)",
     "linkage": "balance-arm geometry (seed Fig. 3, Eqs. 1-6)",
@@ -202,22 +175,26 @@ SECTION_TITLES = {
     "impact": "external load pressing down on the platform centre",
     "solver": "fixed-step integration",
 }
+# The core sections, read by every command, in the order of the printed config.
+CORE: tuple[Section, ...] = tuple(Section(name, title, tuple(k for k in SCHEMA if k.section == name))
+                                  for name, title in SECTION_TITLES.items())
+SECTIONS: tuple[str, ...] = tuple(s.name for s in CORE)
+_BY_NAME = {k.name: k for k in SCHEMA}
+
+
+def key(name: str) -> Optional[Key]:
+    """The core key ``section.key``, or None."""
+    return _BY_NAME.get(name)
 
 
 def defaults() -> dict:
     """The default config, by section: the default vehicle in engineering units."""
-    out = {s: {} for s in SECTIONS}
-    for k in SCHEMA:
-        out[k.section][k.key] = _copy(k.default)
-    return out
-
-
-def _copy(v):
-    return [list(g) for g in v] if isinstance(v, list) else v
+    return {s.name: S.defaults(s) for s in CORE}
 
 
 # ------------------------------------------------------------------------------------------------ loading
-def _read_toml(path) -> dict:
+def read_toml(path) -> dict:
+    """The TOML document of a config file; ConfigError naming --config if it cannot be read or parsed."""
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
@@ -251,92 +228,75 @@ def parse_override(text: str):
     return parts[0], parts[1], value
 
 
-def _unknown(name: str, choices: Sequence[str], what: str, value):
-    close = difflib.get_close_matches(name.split(".")[-1], list(choices), n=1)
-    hint = f"did you mean {close[0]}? " if close else ""
-    raise ConfigError(name, value, f"unknown {what}; {hint}known: {', '.join(choices)}")
+def _section_of(name: str, accepted: dict, value) -> Section:
+    """The accepted section called ``name``; a one-line error for another command's section or a typo."""
+    if name in accepted:
+        return accepted[name]
+    other = S.REGISTRY.get(name)
+    if other is not None and other.command:
+        raise ConfigError(f"[{name}]", value, f"a section of `diffsusp {other.command}`, which this command does "
+                                              f"not read; this one reads: {', '.join(accepted)}")
+    S.unknown(name, list(accepted), "section", f"[{name}]")
 
 
-def _place(raw: dict, section: str, key: str, value, source: str, base_dir: str):
-    if section not in SECTIONS:
-        _unknown(section, SECTIONS, "section", f"[{section}]")
-    keys = [k.key for k in SCHEMA if k.section == section]
-    if key not in keys:
-        _unknown(f"{section}.{key}", keys, f"key of [{section}]", value)
-    if _BY_NAME[f"{section}.{key}"].kind == "path" and isinstance(value, str) and value:
+def _place(raw: dict, accepted: dict, section: str, key: str, value, base_dir: str):
+    sec = _section_of(section, accepted, value)
+    if key not in sec.names:
+        S.unknown(f"{section}.{key}", sec.names, f"key of [{section}]", value)
+    if sec.key(key).kind == "path" and isinstance(value, str) and value:
         value = os.path.normpath(os.path.join(base_dir, os.path.expanduser(value)))
-    raw[section][key] = (value, source)
+    raw[section][key] = value
 
 
-def load_config(path=None, overrides: Sequence[str] = ()) -> dict:
+def load_config(path=None, overrides: Sequence[str] = (), sections: Sequence[Section] = ()) -> dict:
     """Resolved config (engineering units) from an optional TOML file and ``section.key=value`` overrides.
 
-    Returns ``{section: {key: value}}`` with every key of :data:`SCHEMA`; raises ConfigError on the first
-    problem found. The checks that need the model (time step, precharge) run in :func:`build`.
+    The one loader of every section: the core sections (:data:`CORE`) always, and the ``sections`` of the
+    command at hand (a study's ``[design]``, ``[montecarlo]``, ``[calibrate]``). Precedence: defaults < file <
+    overrides. Returns ``{section: {key: value}}`` with every key; raises ConfigError on the first problem
+    found. The checks that need the model (time step, precharge) run in :func:`build`.
     """
-    raw = {s: {} for s in SECTIONS}
+    accepted = {s.name: s for s in CORE + tuple(sections)}
+    raw = {name: {} for name in accepted}
     if path is not None:
-        doc = _read_toml(path)
+        doc = read_toml(path)
         base = os.path.dirname(os.path.abspath(path))
         for section, table in doc.items():
-            if section not in SECTIONS:
-                _unknown(section, SECTIONS, "section", f"[{section}]")
             if not isinstance(table, dict):
-                raise ConfigError(section, table, f"a table: write it as [{section}] followed by its keys")
-            for key, value in table.items():
-                _place(raw, section, key, value, str(path), base)
+                if section in accepted or section in S.REGISTRY:
+                    raise ConfigError(section, table, f"a table: write it as [{section}] followed by its keys")
+                raise ConfigError(section, table, "a key inside a section: write it under its [section] "
+                                                  f"(sections: {', '.join(accepted)})")
+            for k, value in table.items():
+                _place(raw, accepted, section, k, value, base)
     for text in overrides:
-        section, key, value = parse_override(text)
-        _place(raw, section, key, value, "--set", os.getcwd())
+        section, k, value = parse_override(text)
+        _place(raw, accepted, section, k, value, os.getcwd())
 
     cfg = defaults()
     for k in SCHEMA:
         if k.key in raw[k.section]:
-            cfg[k.section][k.key] = _check_value(k, raw[k.section][k.key][0])
+            cfg[k.section][k.key] = S.check_value(k, raw[k.section][k.key])
     _check_relations(cfg)
+    for sec in sections:
+        values = S.defaults(sec, cfg)
+        for k in sec.keys:
+            if k.key in raw[sec.name]:
+                values[k.key] = S.check_value(k, raw[sec.name][k.key])
+        cfg[sec.name] = sec.check(values, cfg) if sec.check else values
     return cfg
 
 
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _check_value(k: Key, v):
-    """Type and range of one value; returns it normalised (floats as float, road class upper case)."""
-    unit = "" if k.unit == "-" else f" ({k.unit})"
-    if k.kind == "float":
-        if not _is_number(v):
-            raise ConfigError(k.name, v, f"a number {k.allowed}{unit}, not {_type_name(v)}")
-        v = float(v)
-        if not math.isfinite(v):
-            raise ConfigError(k.name, v, f"a finite number {k.allowed}{unit}")
-    elif k.kind == "int":
-        if not (isinstance(v, int) and not isinstance(v, bool)):
-            raise ConfigError(k.name, v, f"{k.allowed}, not {_type_name(v)}")
-    elif k.kind == "bool":
-        if not isinstance(v, bool):
-            raise ConfigError(k.name, v, f"true or false, not {_type_name(v)}")
-        return v
-    elif k.kind in ("str", "path"):
-        if not isinstance(v, str):
-            raise ConfigError(k.name, v, f"a string: {k.allowed}; not {_type_name(v)}")
-        if k.name == "road.class":
-            v = v.strip().upper() if v.strip().upper() in ROAD_CLASSES else v
-    elif k.kind == "groups":
-        return _check_groups(k, v)
-    if k.ok is not None and not k.ok(v):
-        raise ConfigError(k.name, v, k.allowed if k.kind in ("str", "int") else f"a number {k.allowed}{unit}")
-    return v
-
-
-def _type_name(v) -> str:
-    return {bool: "a boolean", str: "a string", int: "an integer", float: "a float", list: "an array",
-            dict: "a table"}.get(type(v), type(v).__name__)
+def _check_class(k: Key, v: str) -> str:
+    c = v.strip().upper()
+    if c not in ROAD_CLASSES:
+        raise ConfigError(k.name, v, k.allowed)
+    return c
 
 
 def _check_groups(k: Key, v):
     if isinstance(v, str) and v in GROUP_PRESETS:
-        return _copy(GROUP_PRESETS[v])
+        return S.copy(GROUP_PRESETS[v])
     if not (isinstance(v, list) and v and all(isinstance(g, list) for g in v)):
         raise ConfigError(k.name, v, k.allowed + ", e.g. [[1, 2], [3], [4]]")
     flat = [c for g in v for c in g]
@@ -548,63 +508,19 @@ def build(cfg: dict, warn: Callable[[str], None] = _warn):
 
 
 # ------------------------------------------------------------------------------------------------ printing
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        text = repr(v)
-        if "e" not in text and math.isfinite(v) and abs(v) >= 1e6:  # 1200000000.0 -> 1.2e9
-            mantissa, exponent = f"{v:.15e}".split("e")
-            mantissa = mantissa.rstrip("0")
-            text = f"{mantissa}{'0' if mantissa.endswith('.') else ''}e{int(exponent)}"
-        return text
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(v)
-
-
-def to_toml(cfg: Optional[dict] = None) -> str:
+def to_toml(cfg: Optional[dict] = None, sections: Sequence[Section] = ()) -> str:
     """A resolved config as TOML, one commented line per key (unit, allowed values, meaning)."""
     cfg = defaults() if cfg is None else cfg
-    lines = ["# diffsusp configuration (engineering units; every key is optional, a missing key takes the",
-             "# default vehicle's value). Run it with: diffsusp simulate --config FILE"]
-    for section in SECTIONS:
-        lines += ["", f"# {SECTION_TITLES[section]}", f"[{section}]"]
-        keys = [k for k in SCHEMA if k.section == section]
-        body = [(f"{k.key} = {_toml_value(cfg[section][k.key])}", k) for k in keys]
-        width = max(len(b) for b, _ in body)
-        for text, k in body:
-            unit = "" if k.unit == "-" else f"[{k.unit}] "
-            lines.append(f"{text:<{width}}  # {unit}{k.description}; {k.allowed}")
-    return "\n".join(lines) + "\n"
+    header = ["# diffsusp configuration (engineering units; every key is optional, a missing key takes the",
+              "# default vehicle's value). Run it with: diffsusp simulate --config FILE"]
+    return S.to_toml(CORE + tuple(sections), cfg, header)
 
 
-def _md_default(v) -> str:
-    return "(none)" if v == "" else f"`{_toml_value(v)}`"
-
-
-def schema_markdown() -> str:
-    """The schema as a Markdown table (for the README)."""
-    rows = ["| section | key | type | default | unit | allowed | description |",
-            "|---|---|---|---|---|---|---|"]
-    for k in SCHEMA:
-        rows.append(f"| `[{k.section}]` | `{k.key}` | {k.kind} | {_md_default(k.default)} | {k.unit} | "
-                    f"{k.allowed.replace('|', '/')} | {k.description.replace('|', '/')} |")
-    return "\n".join(rows) + "\n"
+def schema_markdown(sections: Sequence[Section] = ()) -> str:
+    """The keys of the core sections and of ``sections`` as Markdown tables (docs/config.md)."""
+    return S.markdown(CORE + tuple(sections))
 
 
 def help_text() -> str:
-    """Compact list of the keys for ``--help``."""
-    lines = []
-    for section in SECTIONS:
-        lines.append(f"  [{section}]")
-        for k in (k for k in SCHEMA if k.section == section):
-            default = "none" if k.default == "" else _toml_value(k.default)
-            lines.append(f"    {k.key:<24} {default:<18} {k.description}")
-    return "\n".join(lines)
-
-
+    """Compact list of the core keys for ``--help``."""
+    return S.help_text(CORE)

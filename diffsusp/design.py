@@ -1418,7 +1418,7 @@ def command(args) -> int:
     w.writerow(head)
     w.writerows(hrows)
     _write(os.path.join(args.out, "history.csv"), buf.getvalue())
-    from .cli import to_json
+    from .files import to_json
 
     scan_z = timing.pop("scan_z", None)
     doc = answer_doc(problem, out, timing, rows, degen)

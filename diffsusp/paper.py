@@ -736,7 +736,7 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
     """Run the study for a resolved config, write everything under ``out`` and return summary.json's
     content and the figures. Chunks are kept in ``out/.paper-partial`` until the end, so an interrupted
     run resumes from them."""
-    from . import cli
+    from . import cli, files
     from . import config as C
 
     t_start = time.perf_counter()
@@ -781,8 +781,8 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
 
     log(f"[{n_stage}/{n_stage}] writing {out}{os.sep}")
     sweeps_path, traces_path = os.path.join(out, "sweeps.csv"), os.path.join(out, "traces.csv")
-    cli._atomic_write(sweeps_path, lambda f: write_csv(f, sweep_columns(), rows), "w")
-    cli._atomic_write(traces_path, lambda f: write_csv(f, ["stage", "design", "road"] + _TRACE_COLUMNS, trows,
+    files.atomic_write(sweeps_path, lambda f: write_csv(f, sweep_columns(), rows), "w")
+    files.atomic_write(traces_path, lambda f: write_csv(f, ["stage", "design", "road"] + _TRACE_COLUMNS, trows,
                                                        digits=TRACE_DIGITS), "w")
     sweeps, traces = read_csv(sweeps_path), read_csv(traces_path)  # figures and summary from what was written
     summary = summarise(sweeps, cfg, study, static)
@@ -811,9 +811,9 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
     drawn = {}
     for name, make in figures.items():
         fig = drawn[name] = make()
-        cli._atomic_write(os.path.join(out, name), lambda f: fig.savefig(f, format="png", dpi=study.dpi), "wb")
+        files.atomic_write(os.path.join(out, name), lambda f: fig.savefig(f, format="png", dpi=study.dpi), "wb")
     summary["run"]["wall_time_s"] = time.perf_counter() - t_start
-    cli._atomic_write(os.path.join(out, "summary.json"), lambda f: f.write(cli.to_json(summary)), "w")
+    files.atomic_write(os.path.join(out, "summary.json"), lambda f: f.write(files.to_json(summary)), "w")
     shutil.rmtree(os.path.join(out, ".paper-partial"), ignore_errors=True)
     log(off_on_table(summary, c))
     o = summary["ours"]
@@ -880,7 +880,7 @@ def register(subparsers, common):
 
 
 def _cmd_paper(args) -> int:
-    from . import cli
+    from . import cli, files
     from . import config as C
 
     seeds = args.seeds if args.seeds is not None else (QUICK_SEEDS if args.quick else 16)
@@ -891,11 +891,11 @@ def _cmd_paper(args) -> int:
     corner = args.cylinder.strip().upper()
     if corner not in CORNERS:
         raise ConfigError("--cylinder", args.cylinder, "one of " + ", ".join(CORNERS))
-    cli._check_out(args.out)
+    cli.check_out(args.out)
     cfg = C.load_config(args.config, args.set)
     duration = QUICK_DURATION_S if args.quick else None
     if duration is not None and cfg["impact"]["time_s"] + 1.0 > duration:
         duration = cfg["impact"]["time_s"] + 2.0
     run_study(cfg, Study(seeds=seeds, batch=args.batch, corner=corner, duration_s=duration), args.out,
-              log=cli._stage)
+              log=cli.stage)
     return 0

@@ -63,11 +63,13 @@ def test_toml_output_round_trips(tmp_path):
 
 
 def test_schema_markdown_lists_every_key():
+    """One table a section, one row a key, in schema order."""
     md = C.schema_markdown()
-    assert md.startswith("| section | key | type | default | unit | allowed | description |")
-    for k in C.SCHEMA:
-        assert f"`{k.key}`" in md
-    assert md.count("\n") == len(C.SCHEMA) + 2
+    tables = md.split("## ")[1:]
+    assert [t.split("`")[1] for t in tables] == [f"[{s}]" for s in C.SECTIONS]
+    for section, table in zip(C.CORE, tables):
+        rows = [line for line in table.splitlines() if line.startswith("| `")]
+        assert [r.split("`")[1] for r in rows] == [k.key for k in section.keys]
 
 
 def test_overrides_and_precedence(tmp_path):

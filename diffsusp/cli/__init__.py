@@ -1,0 +1,110 @@
+"""The command line: ``diffsusp COMMAND``, a module a command (argparse, progress and printing only).
+
+Each command module has ``register(subparsers, common)``, where ``common(p)`` adds ``--config``/``--set``, and
+sets ``func`` (args -> exit code; raises ConfigError for bad input). :func:`main` parses, applies the process
+settings (:func:`diffsusp.configure`: float64 and the XLA:CPU options) before JAX starts, runs the command and
+turns errors into one ``error: ...`` line and an exit code: 0 ok, 2 bad input (config, override, road profile,
+output folder; nothing written), 3 a simulation diverged. Everything is loaded and validated before the output
+folder is created, and each run writes its files all or none (:class:`diffsusp.files.Outputs`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from ..errors import EXIT_INPUT, EXIT_OK, ConfigError
+
+COMMANDS = ("simulate", "config", "paper", "optimize", "montecarlo", "calibrate")
+
+DESCRIPTION = """\
+diffsusp: differentiable simulator of the hydraulic suspension of heavy transport vehicles
+(rigid platform on four balance-arm suspensions, hydraulic cylinders in linked groups, diaphragm gas
+accumulators behind lines and orifices, ISO 8608 road).
+
+Units: config keys and outputs are in engineering units named in each key (bar, L, mm, km/h, deg, s);
+the model works in SI. Pressures are gauge. Corners: 1 FL, 2 FR, 3 RL, 4 RR.
+The config keys of every section: docs/config.md, or `diffsusp config`."""
+
+EXIT_CODES = """\
+exit codes:
+  0  ok
+  2  bad input: unknown/mistyped/out-of-range config key, bad --set, unreadable config or road profile,
+     time step beyond the stability limit (one line "error: section.key = value: what is allowed")
+  3  the simulation diverged (one line "error: ..." saying when, which state and what to change)"""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (exit 2), like every other input error."""
+
+    def error(self, message):
+        self.exit(EXIT_INPUT, f"error: {message} (see '{self.prog} --help')\n")
+
+
+def common(p):
+    """The options every command that reads a config shares: --config and --set."""
+    p.add_argument("--config", "-c", metavar="FILE",
+                   help="TOML config file (engineering units; every key optional). Default: the default "
+                        "vehicle (ISO 8608 class B at 10 km/h, 20 s, 1e4 N impact at 10 s)")
+    p.add_argument("--set", "-s", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                   help='override one key, as a TOML value (a bare word is a string): '
+                        '--set accumulator.volume_L=1.0 --set road.class=C. Repeatable; wins over --config')
+
+
+def parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
+    top = Parser(prog="diffsusp", description=DESCRIPTION, epilog=EXIT_CODES,
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    top.add_argument("--version", action="version", version=f"diffsusp {__version__}")
+    sub = top.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    for name in COMMANDS:
+        importlib.import_module(f"{__name__}.{name}").register(sub, common)
+    return top
+
+
+def main(argv=None) -> int:
+    """Entry point of ``diffsusp``; returns the exit code (0 ok, 2 bad input, 3 diverged)."""
+    p = parser()
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as e:  # --help, --version, usage errors
+        return int(e.code or 0) if not isinstance(e.code, str) else EXIT_INPUT
+    if args.command is None:
+        p.print_help()
+        return EXIT_OK
+    from ..runtime import configure
+
+    configure()
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        return fail(str(e), EXIT_INPUT)
+    except OSError as e:
+        where = f" {e.filename}" if e.filename else ""
+        return fail(f"cannot access{where}: {e.strerror or e}", EXIT_INPUT)
+
+
+def fail(message: str, code: int) -> int:
+    """Print one ``error: ...`` line on stderr and return the exit code."""
+    print("error: " + " ".join(str(message).split()), file=sys.stderr)
+    return code
+
+
+def stage(text: str):
+    """A progress line on stdout, flushed."""
+    print(text, flush=True)
+
+
+def check_out(out: str):
+    """Refuse an --out that cannot become a folder, before anything runs."""
+    path = os.path.abspath(out)
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ConfigError("--out", out, "a folder (this path is an existing file)")
+    parent = path
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError("--out", out, f"a folder that can be created or written ({parent} is not writable)")

@@ -1,0 +1,3 @@
+"""``diffsusp calibrate``."""
+
+from ..calibration import register  # noqa: F401

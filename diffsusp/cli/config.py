@@ -1,0 +1,41 @@
+"""``diffsusp config``: the resolved configuration as TOML, or every section's keys as Markdown."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..errors import EXIT_OK
+from . import EXIT_CODES
+
+
+def register(sub, common):
+    p = sub.add_parser("config", help="print the resolved configuration as TOML (units in comments)",
+                       description="Print the fully resolved configuration (the default vehicle, or "
+                       "--config/--set applied to it) as TOML with units, to start a config file from: "
+                       "diffsusp config > my.toml", epilog=EXIT_CODES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    common(p)
+    p.add_argument("--markdown", action="store_true",
+                   help="print every section's keys (the core and the studies') as Markdown tables "
+                        "(docs/config.md) instead")
+    p.set_defaults(func=run)
+
+
+def all_sections() -> tuple:
+    """The study sections, in command order, after importing their modules (which declare them)."""
+    from .. import schema
+    from .. import calibration, design, montecarlo  # noqa: F401  (each declares its section)
+
+    return tuple(s for s in schema.REGISTRY.values() if s.command is not None)
+
+
+def run(args) -> int:
+    from .. import config
+
+    cfg = config.load_config(args.config, args.set)  # a bad --set is an error here too
+    if args.markdown:
+        sys.stdout.write(config.schema_markdown(all_sections()))
+        return EXIT_OK
+    sys.stdout.write(config.to_toml(cfg))
+    return EXIT_OK

@@ -1,0 +1,3 @@
+"""``diffsusp montecarlo``."""
+
+from ..montecarlo import register  # noqa: F401

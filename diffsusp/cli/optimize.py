@@ -1,0 +1,3 @@
+"""``diffsusp optimize``."""
+
+from ..design import register  # noqa: F401

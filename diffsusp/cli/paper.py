@@ -1,0 +1,3 @@
+"""``diffsusp paper``."""
+
+from ..paper import register  # noqa: F401

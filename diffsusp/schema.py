@@ -1,0 +1,210 @@
+"""Config sections: the one way a section of the config file is declared, checked and printed.
+
+Every section (``[vehicle]`` .. ``[solver]`` in :mod:`diffsusp.config`, ``[design]``, ``[montecarlo]``,
+``[calibrate]`` in their study modules) is a :class:`Section` of :class:`Key` entries, owned by the module
+whose concept it configures. :func:`diffsusp.config.load` reads a TOML file and ``--set`` overrides for all
+of them; every error is a :class:`~diffsusp.errors.ConfigError` naming ``section.key``, the value and what is
+allowed. ``docs/config.md`` is generated from the sections (:func:`markdown`).
+
+Kinds of key (``Key.kind``) and what :func:`check_value` accepts:
+
+- ``float``: an int or float (never a bool), finite; ``int``; ``bool``; ``str``;
+- ``path``: a string naming a file ("" unset), resolved against the config file's folder when it comes from
+  the file;
+- ``names``: a list of distinct strings among ``Key.choices``;
+- ``bounds``: ``[lower, upper]`` with ``0 < lower < upper``;
+- ``any``: anything TOML gives; ``Key.parse(value, key)`` checks and normalises it (groups, tables, lists).
+
+``Key.ok`` tests a scalar's range (its rule in words is ``Key.allowed``); ``Key.target`` says where the value
+goes in the model (``("params", section, field, factor to SI)`` or ``("options", field)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from typing import Any, Callable, Optional, Sequence
+
+from .errors import ConfigError
+from .files import toml_value
+
+KINDS = ("float", "int", "bool", "str", "path", "names", "bounds", "any")
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    """One configuration key; ``default`` None with ``default_from`` names the key it defaults to."""
+
+    section: str
+    key: str
+    kind: str
+    default: Any
+    unit: str
+    allowed: str
+    description: str
+    ok: Optional[Callable[[Any], bool]] = None
+    target: Optional[tuple] = None
+    choices: tuple = ()
+    parse: Optional[Callable[[Any, "Key"], Any]] = None
+    default_from: str = ""  # "road.seed": the default is that key's resolved value
+
+    @property
+    def name(self) -> str:
+        return f"{self.section}.{self.key}"
+
+    def __post_init__(self):
+        assert self.kind in KINDS, self.kind
+
+
+@dataclasses.dataclass(frozen=True)
+class Section:
+    """A config section: its keys, a title for the printed config, the command that reads it (None: all of
+    them), and ``check(values, cfg)``, the rules between keys (it returns the values, normalised)."""
+
+    name: str
+    title: str
+    keys: tuple
+    command: Optional[str] = None
+    check: Optional[Callable[[dict, dict], dict]] = None
+
+    def __post_init__(self):
+        assert all(k.section == self.name for k in self.keys), self.name
+        REGISTRY[self.name] = self
+
+    def key(self, key: str) -> Key:
+        return next(k for k in self.keys if k.key == key)
+
+    @property
+    def names(self) -> list:
+        return [k.key for k in self.keys]
+
+
+# Every section declared so far, by name: the loader's hint for a section another command reads.
+REGISTRY: dict = {}
+
+
+def copy(v):
+    """A deep copy of a config value (lists and tables)."""
+    if isinstance(v, list):
+        return [copy(x) for x in v]
+    if isinstance(v, dict):
+        return {k: copy(x) for k, x in v.items()}
+    return v
+
+
+def defaults(section: Section, cfg: Optional[dict] = None) -> dict:
+    """The section's default values; ``default_from`` keys take their source's value in ``cfg``."""
+    out = {}
+    for k in section.keys:
+        if k.default_from and cfg is not None:
+            src_section, src_key = k.default_from.split(".")
+            out[k.key] = copy(cfg[src_section][src_key])
+        else:
+            out[k.key] = copy(k.default)
+    return out
+
+
+def is_number(v) -> bool:
+    """An int or float, not a bool (TOML's true is no number)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def type_name(v) -> str:
+    return {bool: "a boolean", str: "a string", int: "an integer", float: "a float", list: "an array",
+            dict: "a table"}.get(type(v), type(v).__name__)
+
+
+def unknown(name: str, choices: Sequence[str], what: str, value):
+    """Raise the error of an unknown name, with the closest known one as a hint."""
+    close = difflib.get_close_matches(name.split(".")[-1], list(choices), n=1)
+    hint = f"did you mean {close[0]}? " if close else ""
+    raise ConfigError(name, value, f"unknown {what}; {hint}known: {', '.join(choices)}")
+
+
+def check_value(k: Key, v):
+    """Type and range of one value; returns it normalised (floats as float, lists copied)."""
+    unit = "" if k.unit == "-" else f" ({k.unit})"
+    if k.kind == "float":
+        if not is_number(v):
+            raise ConfigError(k.name, v, f"a number {k.allowed}{unit}, not {type_name(v)}")
+        v = float(v)
+        if not math.isfinite(v):
+            raise ConfigError(k.name, v, f"a finite number {k.allowed}{unit}")
+    elif k.kind == "int":
+        if not (isinstance(v, int) and not isinstance(v, bool)):
+            raise ConfigError(k.name, v, f"{k.allowed}, not {type_name(v)}")
+    elif k.kind == "bool":
+        if not isinstance(v, bool):
+            raise ConfigError(k.name, v, f"true or false, not {type_name(v)}")
+        return v
+    elif k.kind in ("str", "path"):
+        if not isinstance(v, str):
+            raise ConfigError(k.name, v, f"a string: {k.allowed}; not {type_name(v)}")
+    elif k.kind == "names":
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise ConfigError(k.name, v, k.allowed)
+        bad = [x for x in v if x not in k.choices]
+        if bad or len(set(v)) != len(v):
+            what = f"unknown {bad[0]!r}" if bad else "a name twice"
+            raise ConfigError(k.name, v, f"{k.allowed} ({what})")
+        return list(v)
+    elif k.kind == "bounds":
+        if not (isinstance(v, list) and len(v) == 2 and all(is_number(x) and math.isfinite(x) for x in v)
+                and 0 < v[0] < v[1]):
+            raise ConfigError(k.name, v, f"{k.allowed}{unit}")
+        return [float(v[0]), float(v[1])]
+    if k.parse is not None:
+        return k.parse(v, k)
+    if k.ok is not None and not k.ok(v):
+        raise ConfigError(k.name, v, k.allowed if k.kind in ("str", "int") else f"a number {k.allowed}{unit}")
+    return v
+
+
+# ------------------------------------------------------------------------------------------------ printing
+def to_toml(sections: Sequence[Section], cfg: dict, header: Sequence[str] = ()) -> str:
+    """The given sections of a resolved config as TOML, one commented line per key (unit, allowed, meaning)."""
+    lines = list(header)
+    for section in sections:
+        lines += ["", f"# {section.title}", f"[{section.name}]"]
+        body = [(f"{k.key} = {toml_value(cfg[section.name][k.key])}", k) for k in section.keys]
+        width = max(len(b) for b, _ in body)
+        for text, k in body:
+            unit = "" if k.unit == "-" else f"[{k.unit}] "
+            lines.append(f"{text:<{width}}  # {unit}{k.description}; {k.allowed}")
+    return "\n".join(lines) + "\n"
+
+
+def _md_default(k: Key) -> str:
+    if k.default_from:
+        return f"`{k.default_from}`"
+    return "(none)" if k.default == "" else f"`{toml_value(k.default)}`"
+
+
+def _md(text: str) -> str:
+    return text.replace("|", "/")
+
+
+def markdown(sections: Sequence[Section]) -> str:
+    """The keys of the given sections as Markdown tables, one per section (docs/config.md)."""
+    out = []
+    for s in sections:
+        read_by = "every command" if s.command is None else f"`diffsusp {s.command}`"
+        out += [f"## `[{s.name}]`: {s.title}", "", f"Read by {read_by}.", "",
+                "| key | type | default | unit | allowed | description |", "|---|---|---|---|---|---|"]
+        for k in s.keys:
+            out.append(f"| `{k.key}` | {k.kind} | {_md_default(k)} | {k.unit} | {_md(k.allowed)} | "
+                       f"{_md(k.description)} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def help_text(sections: Sequence[Section], cfg: Optional[dict] = None) -> str:
+    """Compact list of the keys for ``--help``."""
+    lines = []
+    for s in sections:
+        lines.append(f"  [{s.name}]")
+        for k in s.keys:
+            default = (k.default_from if k.default_from else "none" if k.default == "" else toml_value(k.default))
+            lines.append(f"    {k.key:<24} {default:<18} {k.description}")
+    return "\n".join(lines)
