@@ -365,8 +365,8 @@ def _warn(message: str):
 _LINEARISE = None
 
 
-def _linearised(params, groups):
-    """Eigenvalues (1/s) of the linearised model at rest; jitted once per grouping (and cached)."""
+def jacobian_at_rest(params, groups):
+    """The Jacobian of the model linearised at rest (``model.linearise``), jitted once and kept."""
     global _LINEARISE
     import jax
     import numpy as np
@@ -375,7 +375,14 @@ def _linearised(params, groups):
 
     if _LINEARISE is None:
         _LINEARISE = jax.jit(model.linearise, static_argnums=1)
-    J = np.asarray(_LINEARISE(params, P.Options(groups=groups)))
+    return np.asarray(_LINEARISE(params, P.Options(groups=groups)))
+
+
+def _linearised(params, groups):
+    """Eigenvalues (1/s) of the linearised model at rest."""
+    import numpy as np
+
+    J = jacobian_at_rest(params, groups)
     if not np.all(np.isfinite(J)):
         raise ConfigError("vehicle", "non-finite Jacobian", "parameters whose model is finite at rest")
     return np.linalg.eigvals(J)

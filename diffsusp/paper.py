@@ -710,12 +710,9 @@ def modes(params, opts, connected: bool, min_hz: float = 0.05, max_hz: float = 1
     and the platform motion with the largest share at the suspension points (heave, roll, pitch; "wheel
     hop" where the wheels move more than twice as much), accumulators isolated or connected."""
     from . import config as C
-    from . import model
 
-    if C._LINEARISE is None:  # the config loader's jitted linearisation, compiled by its step check
-        C._LINEARISE = jax.jit(model.linearise, static_argnums=1)
     p = P.replace(params, accumulator__connected=jnp.asarray(1.0 if connected else 0.0))
-    J = np.asarray(C._LINEARISE(p, P.Options(groups=opts.groups)))
+    J = C.jacobian_at_rest(p, opts.groups)  # the step check's compiled linearisation
     lam, vec = np.linalg.eig(J)
     veh = params.vehicle
     half = np.array([1.0, float(veh.track_m) / 2, float(veh.wheelbase_m) / 2])  # mrad -> mm at the corners
