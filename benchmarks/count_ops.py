@@ -2,7 +2,7 @@
 (docs/performance.md, "The road at a step's distinct times, and the W-matrix's structural zeros").
 
 Every function of the model's modules is wrapped in a ``jax.named_scope`` of its name, the forward program of
-the benchmark (``bench.forward_program``, the default vehicle on class B roads, float64, one CPU device, one
+the benchmark (``programs.forward_program``, the default vehicle on class B roads, float64, one CPU device, one
 native block of ``--batch`` trajectories) is compiled, and the elementwise operations of its optimised HLO are
 counted:
 
@@ -15,7 +15,7 @@ fusion computes only the elements its output needs: a slice of a (29, B) sum com
 the batch. A count, not a timing: deterministic for a program, so two trees compare without the host's noise.
 The two branches of a conditional are both counted (the stops' smooth branch rarely runs).
 
-    python studies/count_ops.py [--method rk4] [--batch 128] [--top 25]
+    python benchmarks/count_ops.py [--method rk4] [--batch 128] [--top 25]
 """
 
 import argparse
@@ -25,6 +25,16 @@ import inspect
 import math
 import os
 import re
+import sys
+
+if __package__ in (None, ""):  # run as a script: the repository root holds the benchmarks package
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+
+import diffsusp  # noqa: E402
+from benchmarks import programs  # noqa: E402
+from diffsusp import hydraulics, integrate, kinematics, metrics, model, road, vehicle  # noqa: E402
 
 ELEMENTWISE = set(
     "add subtract multiply divide maximum minimum abs negate exponential log log-plus-one sqrt rsqrt select compare "
@@ -80,7 +90,7 @@ def count(comps, name, batch, cap=None, into=None):
 def step_loops(comps, n_state, batch):
     """(step body, chunk body): the loop carrying the (n_state, batch) state without a loop inside, and the
     loop whose body runs it (directly, or through the call that XLA makes of a loop it compiles as one kernel,
-    ``diffsusp.SMALL_LOOP_BYTES``)."""
+    ``diffsusp.runtime.SMALL_LOOP_BYTES``)."""
     carries = f"[{n_state},{batch}]"
     bodies = []
     for lines in comps.values():
@@ -109,12 +119,7 @@ def main():
     ap.add_argument("--duration", type=float, default=2.0, help="simulated seconds (sets the chunk; default 2)")
     ap.add_argument("--top", type=int, default=25, help="functions listed (default 25)")
     args = ap.parse_args()
-    os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    from diffsusp import bench, hydraulics, integrate, kinematics, metrics, model, road, vehicle
-
+    diffsusp.configure()
     known = set()
     for module in (model, hydraulics, kinematics, vehicle, road, integrate, metrics):
         for name, f in list(vars(module).items()):
@@ -126,11 +131,11 @@ def main():
                         return _f(*a, **k)
 
                 setattr(module, name, functools.wraps(f)(scoped))
-    fn, _, _ = bench.forward_program(args.duration, args.method, 1)
-    keys, params = bench.road_keys(args.batch, 0), bench.scenario_params(args.duration)
-    comps = computations(fn.lower(keys, params).compile().as_text())
-    n_state = model.layout(bench.scenario_options(args.duration, args.method)).size
-    n_steps = bench.scenario_options(args.duration, args.method).n_steps
+    prog = programs.forward_program(args.duration, args.method, 1)
+    keys, params = programs.road_keys(args.batch, 0), programs.scenario_params(args.duration)
+    comps = computations(prog.fn.lower(*prog.place((keys,), (params,))).compile().as_text())
+    opts = programs.scenario_options(args.duration, args.method)
+    n_state, n_steps = model.layout(opts).size, opts.n_steps
     chunk_steps = integrate.chunk_length(n_steps, 1)
     step, chunk = step_loops(comps, n_state, args.batch)
     in_step = count(comps, step, args.batch)

@@ -1,23 +1,24 @@
 """Where a step of the forward program goes, on one CPU device (docs/performance.md, "Where the step's time
 goes: the work in the kernels, not their dispatch").
 
-Two tables for one method (the default vehicle on class B roads, float64, ``bench.forward_program``):
+Two tables for one method (the default vehicle on class B roads, float64, ``programs.forward_program``):
 
 1. Wall time of a step against the number of trajectories in the native batch (median of ``--repeats``
-   calls after compilation; a batch above ``Options.batch_block``, 128, runs as blocks one after another). The time at 1-8 trajectories is mostly the fixed cost of a step
-   (dispatching its XLA kernels); the slope between the two largest batches is the marginal cost of a
-   trajectory, the work inside the kernels.
+   calls after compilation; a batch above ``Options.batch_block``, 128, runs as blocks one after another).
+   The time at 1-8 trajectories is mostly the fixed cost of a step (dispatching its XLA kernels); the slope
+   between the two largest batches is the marginal cost of a trajectory, the work inside the kernels.
 2. A ``jax.profiler`` trace of one call at ``--batch``: the XLA kernels that run on every step, their
    number and their time per trajectory-step, the largest ones and the kernel kinds (the name XLA gives a
    fusion: its root operations). The profiler adds a fixed cost to every kernel, so the sum reads higher
    than table 1; compare kernels with each other, not with the wall time.
 
-    python studies/profile_step.py [--method rk4] [--batch 128] [--batches 1 8 32 128] [--duration 1]
+    python benchmarks/profile_step.py [--method rk4] [--batch 128] [--batches 1 8 32 128] [--duration 1]
         [--separate-kernels]
 
-diffsusp has XLA compile the step loop as one kernel (``diffsusp.SMALL_LOOP_BYTES``); the profiler then sees
-one call a chunk and table 2 lists no kernel of the step. ``--separate-kernels`` compiles the step as XLA does
-by default, as separate kernels dispatched one by one, for table 2 and for table 1 of that program.
+``diffsusp.configure()`` has XLA compile the step loop as one kernel (``diffsusp.runtime.SMALL_LOOP_BYTES``);
+the profiler then sees one call a chunk and table 2 lists no kernel of the step. ``--separate-kernels``
+compiles the step as XLA does by default, as separate kernels dispatched one by one, for table 2 and for
+table 1 of that program.
 
 Writes ``--out``/profile_step.json (default results/profile_step). Time nothing else on the machine meanwhile.
 """
@@ -30,8 +31,18 @@ import json
 import os
 import pathlib
 import statistics
+import sys
 import tempfile
 import time
+
+if __package__ in (None, ""):  # run as a script: the repository root holds the benchmarks package
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+
+import diffsusp  # noqa: E402
+from benchmarks import programs  # noqa: E402
+from diffsusp import runtime  # noqa: E402
 
 # Names of the trace events that contain kernels rather than being one (the executor, loops and conditionals,
 # Python frames).
@@ -62,27 +73,19 @@ def kernel_kinds(rows):
 
 
 def _n_steps(duration_s, method):
-    from diffsusp import bench
-
-    return bench.scenario_options(duration_s, method).n_steps
+    return programs.scenario_options(duration_s, method).n_steps
 
 
 def _program(duration_s, method, batch):
-    import jax
-
-    from diffsusp import bench
-
-    fn, _, _ = bench.forward_program(duration_s, method, 1)
-    args = (bench.road_keys(batch), bench.scenario_params(duration_s))
-    compiled = fn.lower(*args).compile()
+    prog = programs.forward_program(duration_s, method, 1)
+    args = prog.place((programs.road_keys(batch),), (programs.scenario_params(duration_s),))
+    compiled = prog.fn.lower(*args).compile()
     jax.block_until_ready(compiled(*args))
     return compiled, args
 
 
 def step_cost(duration_s, method, batches, repeats):
     """[(batch, us per step, ns per trajectory-step)] of the forward program, one device, one block each."""
-    import jax
-
     n_steps = _n_steps(duration_s, method)
     rows = []
     for b in batches:
@@ -100,8 +103,6 @@ def step_cost(duration_s, method, batches, repeats):
 
 def traced(duration_s, method, batch):
     """:func:`kernel_times` of one profiled call of the forward program at this batch."""
-    import jax
-
     compiled, args = _program(duration_s, method, batch)
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
@@ -127,19 +128,14 @@ def main(argv=None):
     if args.duration <= 0 or args.repeats < 1 or args.batch < 1 or min(args.batches) < 1:
         ap.error("--duration must be > 0 s, --repeats, --batch and --batches >= 1")
 
+    diffsusp.configure()
     if args.separate_kernels:  # before JAX starts: diffsusp's backend options, the loop threshold at 0
-        import diffsusp
-
         loop = "xla_cpu_small_while_loop_byte_threshold="
         flags = os.environ.get("XLA_FLAGS", "")
-        os.environ["XLA_FLAGS"] = flags.replace(f"{loop}{diffsusp.SMALL_LOOP_BYTES}", f"{loop}0")
-    import jax
+        os.environ["XLA_FLAGS"] = flags.replace(f"{loop}{runtime.SMALL_LOOP_BYTES}", f"{loop}0")
 
-    jax.config.update("jax_enable_x64", True)
-    from diffsusp import bench
-
-    print(f"{args.method}, default vehicle, class {bench.ROAD_CLASS}, {args.duration:g} s at dt {bench.DT_S * 1e3:g} ms, "
-          "1 CPU device, float64")
+    print(f"{args.method}, default vehicle, class {programs.ROAD_CLASS}, {args.duration:g} s at dt "
+          f"{programs.DT_S * 1e3:g} ms, 1 CPU device, float64")
     print("[1] wall time of a step against the native batch")
     cost = step_cost(args.duration, args.method, args.batches, args.repeats)
     if len(cost) >= 2:

@@ -1,6 +1,6 @@
 """Calibration: fit model parameters to measurements by gradient descent (optax) through the simulation.
 
-An engineer who has run a field test like the seed's (section 5: pressure of one cylinder, and platform
+An engineer who has run a field test like the paper's (section 5: pressure of one cylinder, and platform
 height, against time at 10 km/h) fits the parameters the drawings do not give: tyre stiffness, effective
 bulk modulus, orifice diameter, damping. Each free parameter theta_k is bounded, lo_k <= theta_k <= hi_k
 (engineering units, lo_k > 0), and optimised through an unconstrained u_k in log space::
@@ -19,35 +19,24 @@ p_sim, z_sim the simulated outputs linearly interpolated at the measured times t
 saved at least as often as the trace is sampled. L-BFGS (``optax.lbfgs`` with a backtracking line search on
 loss values) minimises L by default, Adam on request (:func:`optimizer`); the best iterate is kept.
 The road must be the one the vehicle drove on (a measured profile, ``road.kind = "profile"``, or the
-ISO 8608 seed in a synthetic test): with an unknown random road only statistics can be fitted (the study
-``studies/calibrate.py`` fits the seed's reported bands that way).
+ISO 8608 road of a known random seed in a synthetic test): with an unknown random road only statistics can be
+fitted (the study ``studies/calibrate.py`` fits the paper's reported bands that way).
 
-Gradients: forward mode (``jax.jacfwd``) over the k free parameters. Its cost is about k tangent passes
-carried alongside one run and it needs no reverse sweep through the checkpointed scan; for the few
-parameters of a calibration it is the cheaper mode (measured on the 2-core CPU, 4 parameters, 4 runs of 20
-s with ROS34PW2: 8 s forward mode against 12 s reverse mode per gradient).
+Gradients: forward mode (``jax.jacfwd``) over the k free parameters, about k tangent passes carried
+alongside one run and no reverse sweep through the checkpointed scan, which makes it the cheaper mode for
+the few parameters of a calibration.
 
-Configuration: a ``[calibrate]`` section in the config file (parsed here; the other sections go to
-:func:`diffsusp.config.load_config`), every key optional:
-
-==================  ===========================================================================
-key                 meaning
-==================  ===========================================================================
-``trace_csv``       the measured trace (relative to the config file's folder); ``--trace`` wins
-``free``            list of ``"section.key"`` config keys to fit (float keys of the model, or
-                    ``road.roughness_scale``, the factor on the road's Gd(n0)); ``--free`` wins
-``corner``          the measured cylinder: FL, FR, RL or RR (default FL)
-``steps``           iterations at most (default 30)
-``method``          ``lbfgs`` (default) or ``adam``
-``learning_rate``   Adam's step in u (default 0.1)
-``bounds``          table ``"section.key" = [lo, hi]`` overriding :data:`DEFAULT_BOUNDS`
-==================  ===========================================================================
+Configuration: the ``[calibrate]`` section (:data:`SECTION`, read by ``diffsusp calibrate``; every key
+optional, listed in docs/config.md). Outputs (:data:`OUTPUTS`): ``calibration.json`` (rewritten after every
+iteration with ``"status": "running"`` by :func:`write_progress`, so an interrupted fit keeps its
+iterations), then :func:`write_outputs` writes the final ``calibration.json``, ``fit_trace.csv`` and
+``calibration.png`` all or none. Computation, file content and figure live here; the command line is
+:mod:`diffsusp.cli.calibrate`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import time
@@ -55,10 +44,11 @@ from typing import Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from . import files, schema
 from .errors import ConfigError
-from .files import toml_value
+from .params import CORNERS
+from .schema import Key
 
-CORNERS = ("FL", "FR", "RL", "RR")
 TRACE_KEY = "calibrate.trace"
 TRACE_COLUMNS = ("t_s", "pressure_bar", "height_mm")
 MIN_TRACE_POINTS = 10
@@ -73,8 +63,57 @@ DEFAULT_BOUNDS = {
     "oil.bulk_modulus_Pa": (3.0e8, 1.8e9),  # mineral oil 1.4-1.8 GPa, less with hoses and entrained air
     ROUGHNESS_KEY: (0.125, 8.0),  # ISO 8608 class A lower bound .. class C upper bound, over class B mean
 }
-DEFAULTS = {"corner": "FL", "steps": 30, "method": "lbfgs", "learning_rate": 0.1}
-_SECTION_KEYS = ("trace_csv", "free", "corner", "steps", "method", "learning_rate", "bounds")
+METHODS = ("lbfgs", "adam")
+MAX_STEPS = 10000
+OUTPUTS = ("calibration.json", "fit_trace.csv", "calibration.png")
+SERIES_COLUMNS = ("t_s", "measured_pressure_bar", "start_pressure_bar", "fitted_pressure_bar",
+                  "measured_height_mm", "start_height_mm", "fitted_height_mm")
+
+
+# ------------------------------------------------------------------------------------ config section
+def _parse_free(v, k: Key) -> list:
+    if not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
+        raise ConfigError(k.name, v, k.allowed)
+    return list(v)
+
+
+def _parse_corner(v: str, k: Key) -> str:
+    c = v.strip().upper()
+    if c not in CORNERS:
+        raise ConfigError(k.name, v, k.allowed)
+    return c
+
+
+def _parse_bounds(v, k: Key) -> dict:
+    """``{"section.key": [lo, hi]}`` -> ``{"section.key": (lo, hi)}``; an entry's error names
+    ``calibrate.bounds.section.key``."""
+    if not isinstance(v, dict):
+        raise ConfigError(k.name, v, k.allowed)
+    out = {}
+    for name, b in v.items():
+        entry = Key(k.section, f"{k.key}.{name}", "bounds", None, "-", "[lo, hi], two numbers with 0 < lo < hi", "")
+        out[name] = tuple(schema.check_value(entry, b))
+    return out
+
+
+SECTION = schema.Section("calibrate", "fitting parameters to a measured trace", (
+    Key("calibrate", "trace_csv", "path", "", "-", "a CSV file t_s,pressure_bar[,height_mm]",
+        "the measured trace (relative to the config file's folder)"),
+    Key("calibrate", "free", "any", [], "-", 'a list of config keys, e.g. ["vehicle.tyre_stiffness_N_per_m"]',
+        f"keys to fit: float keys of the model, or {ROUGHNESS_KEY} (a factor on the road's Gd(n0))",
+        parse=_parse_free),
+    Key("calibrate", "corner", "str", "FL", "-", "one of " + ", ".join(CORNERS), "the measured cylinder",
+        parse=_parse_corner),
+    Key("calibrate", "steps", "int", 30, "-", f"an integer in [0, {MAX_STEPS}]", "iterations at most",
+        lambda v: 0 <= v <= MAX_STEPS),
+    Key("calibrate", "method", "str", "lbfgs", "-", "one of " + ", ".join(METHODS),
+        "lbfgs: quasi-Newton, line search on loss values; adam: for noisy objectives",
+        lambda v: v in METHODS),
+    Key("calibrate", "learning_rate", "float", 0.1, "-", "in (0, 10]", "adam only: step in the log-sigmoid "
+        "coordinates", lambda v: 0 < v <= 10),
+    Key("calibrate", "bounds", "any", {}, "-", 'a table "section.key" = [lo, hi]',
+        "bounds of free keys (their units), instead of the plausible defaults", parse=_parse_bounds),
+), command="calibrate")
 
 
 # ------------------------------------------------------------------------------------ free parameters
@@ -156,9 +195,6 @@ def apply(free: Sequence[Free], theta, params, wheel):
 
 
 # ----------------------------------------------------------------------------------------- optimiser
-METHODS = ("lbfgs", "adam")
-
-
 class Fit(NamedTuple):
     theta: np.ndarray  # best values found (engineering units)
     loss: float  # at theta
@@ -395,81 +431,31 @@ def trace_report(result: Fit, free, trace, corner, opts) -> dict:
     }
 
 
-# ------------------------------------------------------------------------------------ config section
-def split_config(path, overrides: Sequence[str] = ()):
-    """(cfg, section): the resolved config without ``[calibrate]``, and the ``[calibrate]`` settings from
-    the file and from ``--set calibrate.key=value`` overrides (paths resolved against the file's folder)."""
-    from . import config as C
-
-    section, rest = {}, []
-    if path is not None:
-        doc = C.read_toml(path)
-        base = os.path.dirname(os.path.abspath(path))
-        table = doc.pop("calibrate", {})
-        if not isinstance(table, dict):
-            raise ConfigError("calibrate", table, "a table: write it as [calibrate] followed by its keys")
-        for key, value in table.items():
-            section[key] = value
-        if isinstance(section.get("trace_csv"), str) and section["trace_csv"]:
-            section["trace_csv"] = os.path.normpath(os.path.join(base, os.path.expanduser(section["trace_csv"])))
-        for name, tab in doc.items():  # the rest goes to the config loader as overrides, file order first
-            if not isinstance(tab, dict):
-                raise ConfigError(name, tab, f"a table: write it as [{name}] followed by its keys")
-            for key, value in tab.items():
-                if name == "road" and key == "profile_csv" and isinstance(value, str) and value:
-                    value = os.path.normpath(os.path.join(base, os.path.expanduser(value)))
-                text = toml_value(value) if _tomlable(value) else repr(value)  # a table: the loader says no
-                rest.append(f"{name}.{key}={text}")
-    for text in overrides:
-        name = text.split("=", 1)[0].strip() if isinstance(text, str) else ""
-        if name.startswith("calibrate."):
-            _, key, value = C.parse_override(text)
-            section[key] = value
-        else:
-            rest.append(text)
-    cfg = C.load_config(None, rest)
-    return cfg, _check_section(section)
-
-
-def _tomlable(v) -> bool:
-    if isinstance(v, list):
-        return all(_tomlable(x) for x in v)
-    return isinstance(v, (bool, int, float, str))
-
-
-def _check_section(section: dict) -> dict:
-    out = dict(DEFAULTS, trace_csv=None, free=[], bounds={})
-    for key, value in section.items():
-        name = f"calibrate.{key}"
-        if key not in _SECTION_KEYS:
-            raise ConfigError(name, value, "unknown key of [calibrate]; known: " + ", ".join(_SECTION_KEYS))
-        if key == "trace_csv" and not (isinstance(value, str) and value):
-            raise ConfigError(name, value, "a CSV file t_s,pressure_bar[,height_mm]")
-        if key == "free" and not (isinstance(value, list) and all(isinstance(v, str) for v in value)):
-            raise ConfigError(name, value, 'a list of config keys, e.g. ["vehicle.tyre_stiffness_N_per_m"]')
-        if key == "corner" and not (isinstance(value, str) and value.strip().upper() in CORNERS):
-            raise ConfigError(name, value, "one of " + ", ".join(CORNERS))
-        if key == "steps" and not (isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= 10000):
-            raise ConfigError(name, value, "an integer in [0, 10000]")
-        if key == "method" and value not in METHODS:
-            raise ConfigError(name, value, "one of " + ", ".join(METHODS))
-        if key == "learning_rate" and not (isinstance(value, (int, float)) and not isinstance(value, bool)
-                                           and 0 < value <= 10 and math.isfinite(value)):
-            raise ConfigError(name, value, "a number in (0, 10]")
-        if key == "bounds":
-            if not isinstance(value, dict):
-                raise ConfigError(name, value, 'a table "section.key" = [lo, hi]')
-            for k, b in value.items():
-                if not (isinstance(b, list) and len(b) == 2 and all(isinstance(x, (int, float)) and
-                                                                   not isinstance(x, bool) for x in b)):
-                    raise ConfigError(f"{name}.{k}", b, "[lo, hi], two numbers")
-            value = {k: (float(b[0]), float(b[1])) for k, b in value.items()}
-        out[key] = value.strip().upper() if key == "corner" else value
-    return out
-
-
 # ---------------------------------------------------------------------------------------------- outputs
-def plot_fit(report: dict, path_or_file, title: str):
+def write_progress(out: str, history: list, free_keys: Sequence[str], trace_csv: str, cfg: dict) -> str:
+    """``calibration.json`` with the iterations so far (``"status": "running"``): an interrupted fit keeps them."""
+    doc = {"status": "running", "free": list(free_keys), "history": history, "trace_csv": trace_csv, "config": cfg}
+    path = os.path.join(out, OUTPUTS[0])
+    files.atomic_write(path, lambda f: f.write(files.to_json(doc)))
+    return path
+
+
+def write_outputs(out: str, report: dict, trace_csv: str, cfg: dict) -> list:
+    """The final :data:`OUTPUTS` of :func:`calibrate_trace`'s report, all or none (the final
+    ``calibration.json`` replaces :func:`write_progress`'s); returns their paths."""
+    doc = {"status": "done", **{k: v for k, v in report.items() if k != "series"}, "trace_csv": trace_csv,
+           "config": cfg}
+    series = report["series"]
+    names = [k for k in SERIES_COLUMNS if k in series]
+    title = f"calibration to {os.path.basename(trace_csv)}: cylinder {report['corner']}"
+    with files.Outputs(out) as o:
+        paths = [o.json(OUTPUTS[0], doc),
+                 o.csv(OUTPUTS[1], names, zip(*(np.asarray(series[k], dtype=float) for k in names))),
+                 o.figure(OUTPUTS[2], fit_figure(report, title), dpi=120)]
+    return paths
+
+
+def fit_figure(report: dict, title: str):
     """Measured, start and fitted pressure (and height) against time, and the loss over the iterations."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -509,107 +495,4 @@ def plot_fit(report: dict, path_or_file, title: str):
     for ax in axes:
         ax.grid(True, alpha=0.35)
     fig.suptitle(title, fontsize=11)
-    fig.savefig(path_or_file, format="png", dpi=120)
     return fig
-
-
-def write_series(f, series: dict):
-    names = [k for k in ("t_s", "measured_pressure_bar", "start_pressure_bar", "fitted_pressure_bar",
-                         "measured_height_mm", "start_height_mm", "fitted_height_mm") if k in series]
-    f.write(",".join(names) + "\n")
-    for row in zip(*(np.asarray(series[k], dtype=float) for k in names)):
-        f.write(",".join(repr(float(x)) for x in row) + "\n")
-
-
-# -------------------------------------------------------------------------------------------------- CLI
-_EPILOG = """\
-[calibrate] section of the config file (all optional; the command-line options win):
-  trace_csv = "field.csv"        measured trace: header t_s,pressure_bar or t_s,pressure_bar,height_mm
-  free = ["vehicle.tyre_stiffness_N_per_m", "accumulator.orifice_mm"]
-  corner = "FL"                  the measured cylinder (FL, FR, RL, RR)
-  steps = 30                     iterations at most
-  method = "lbfgs"               lbfgs (quasi-Newton, line search on loss values) or adam
-  learning_rate = 0.1            adam only: step in the log-sigmoid coordinates
-  [calibrate.bounds]             plausible bounds [lo, hi] in the keys' units, e.g.
-  "accumulator.orifice_mm" = [1.5, 10.0]
-
-default bounds (physically plausible ranges, in the keys' units):
-""" + "\n".join(f"  {k:<34} [{lo:g}, {hi:g}]" for k, (lo, hi) in DEFAULT_BOUNDS.items()) + """
-  any other float key                [start / 3, start x 3]
-The road in the config must be the road of the trace
-(road.kind = "profile" with the measured profile, or the ISO 8608 seed of a synthetic trace).
-
-outputs (in --out DIR, default results/calibrate/):
-  calibration.json   start and fitted values, bounds, misfit before and after, loss history (written
-                     after every iteration with "status": "running", so an interrupted fit keeps them)
-  fit_trace.csv      measured, start and fitted series at the measured times (bar, mm)
-  calibration.png    measured vs fitted against time, loss against iteration
-
-example:
-  diffsusp calibrate --config truck.toml --trace field.csv --free vehicle.tyre_stiffness_N_per_m oil.bulk_modulus_Pa"""
-
-
-def register(subparsers, common):
-    import argparse
-
-    p = subparsers.add_parser(
-        "calibrate", help="fit model parameters to a measured pressure (and height) trace by gradient descent",
-        description="Fit free parameters of the configured vehicle to a measured trace of one cylinder's\n"
-        "pressure (and the platform height) by L-BFGS (or Adam) on the gradient through the simulation\n"
-        "(forward mode), within bounds.",
-        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
-    p.add_argument("--trace", metavar="FILE.csv", help="measured trace (wins over calibrate.trace_csv)")
-    p.add_argument("--free", nargs="+", metavar="SECTION.KEY", help="config keys to fit (win over calibrate.free)")
-    p.add_argument("--steps", type=int, metavar="N", help="iterations at most (wins over calibrate.steps)")
-    p.add_argument("--out", "-o", metavar="DIR", default=os.path.join("results", "calibrate"),
-                   help="output folder (default: results/calibrate/)")
-    p.set_defaults(func=_cmd_calibrate)
-
-
-def _cmd_calibrate(args) -> int:
-    from . import cli, files
-
-    cfg, section = split_config(args.config, args.set)
-    if args.trace:
-        section["trace_csv"] = args.trace
-    if args.free:
-        section["free"] = list(args.free)
-    if args.steps is not None:
-        if not 0 <= args.steps <= 10000:
-            raise ConfigError("--steps", args.steps, "an integer in [0, 10000]")
-        section["steps"] = args.steps
-    if not section["trace_csv"]:
-        raise ConfigError(TRACE_KEY, None, "a measured trace: --trace FILE.csv or calibrate.trace_csv in the config")
-    cli.check_out(args.out)
-    cli.stage(f"[1/3] reading {section['trace_csv']}")
-    trace = read_trace(section["trace_csv"])
-    check_trace_in_run(trace, cfg)
-    free_parameters(section["free"], cfg, section["bounds"])  # bad keys are reported before compiling
-    cli.stage(f"[2/3] fitting {', '.join(section['free'])} (at most {section['steps']} {section['method']} "
-               "iterations, forward-mode gradients)")
-    os.makedirs(args.out, exist_ok=True)
-    progress = os.path.join(args.out, "calibration.json")
-
-    def on_step(history):  # a long fit keeps its iterations if it is interrupted
-        partial = {"status": "running", "free": section["free"], "history": history,
-                   "trace_csv": section["trace_csv"], "config": cfg}
-        files.atomic_write(progress, lambda f: f.write(json.dumps(partial, indent=2)), "w")
-
-    report = calibrate_trace(cfg, trace, section["free"], section["corner"], section["steps"], section["method"],
-                             section["learning_rate"], section["bounds"], log=cli.stage, on_step=on_step)
-    cli.stage(f"[3/3] writing {args.out}{os.sep}")
-    doc = {"status": "done", **{k: v for k, v in report.items() if k != "series"}}
-    doc.update({"trace_csv": section["trace_csv"], "config": cfg})
-    files.atomic_write(progress, lambda f: f.write(json.dumps(doc, indent=2)), "w")
-    files.atomic_write(os.path.join(args.out, "fit_trace.csv"), lambda f: write_series(f, report["series"]), "w")
-    title = f"calibration to {os.path.basename(section['trace_csv'])}: cylinder {report['corner']}"
-    files.atomic_write(os.path.join(args.out, "calibration.png"), lambda f: plot_fit(report, f, title), "wb")
-    for p in report["parameters"]:
-        cli.stage(f"      {p['key']}: {p['start']:.6g} -> {p['fitted']:.6g}  (bounds {p['lower_bound']:g}.."
-                   f"{p['upper_bound']:g}{', AT A BOUND' if p['at_bound'] else ''})")
-    cli.stage(f"      pressure misfit RMS {report['residuals_start']['pressure_rms_bar']:.3f} -> "
-               f"{report['residuals_fitted']['pressure_rms_bar']:.3f} bar")
-    for name in ("calibration.json", "fit_trace.csv", "calibration.png"):
-        cli.stage(f"      {os.path.join(args.out, name)}")
-    return 0

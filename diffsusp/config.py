@@ -523,9 +523,22 @@ def to_toml(cfg: Optional[dict] = None, sections: Sequence[Section] = ()) -> str
     return S.to_toml(CORE + tuple(sections), cfg, header)
 
 
+MARKDOWN_HEADER = """# Configuration keys
+
+Every key of every section of a diffsusp config file (TOML), with its type, default, unit and allowed
+values. Every key is optional: a missing key takes the default vehicle's value. Precedence: defaults <
+`--config FILE` < `--set section.key=value`. The core sections are read by every command; a study's
+section only by its command. Pressures are gauge; corners 1 FL, 2 FR, 3 RL, 4 RR.
+
+This file is generated from the schema (`diffsusp config --markdown > docs/config.md`); a test keeps the two
+the same.
+
+"""
+
+
 def schema_markdown(sections: Sequence[Section] = ()) -> str:
     """The keys of the core sections and of ``sections`` as Markdown tables (docs/config.md)."""
-    return S.markdown(CORE + tuple(sections))
+    return MARKDOWN_HEADER + S.markdown(CORE + tuple(sections))
 
 
 def help_text() -> str:

@@ -30,7 +30,7 @@ from . import hydraulics as H
 from . import kinematics as K
 from . import road as R
 from . import vehicle as V
-from .params import Options, Params, replace
+from .params import CORNERS, Options, Params, replace
 
 N_MECH = 14
 
@@ -62,7 +62,7 @@ class Layout(NamedTuple):
 
     def names(self):
         """A name with its SI unit for every state entry (for messages and diagnostics)."""
-        c = V.CORNERS
+        c = CORNERS
         return (
             ["Z [m]", "theta_x [rad]", "theta_y [rad]"]
             + [f"z_{k} [m]" for k in c]
@@ -126,12 +126,11 @@ def _rows(pieces):
     written block by block into zeros (``dynamic_update_slice``) rather than concatenated.
 
     The same values and derivatives. Under ``jax.jacfwd`` (a vmap of the tangents) a concatenation of the
-    tangents moves to axis 1 of (tangents, n, batch) arrays, which XLA's CPU backend fuses as a choice among
-    the pieces for every element: with the rates so assembled, the forward-mode gradient (two tangents,
-    batch 64 x 20 s) took 2.6 s, and 1.8-1.9 s with their tangents written in place (``docs/performance.md``,
-    "The tangents' rates written in place"). The values, and the tangents of one trajectory (what a vmap over
-    trajectories, diffrax's or the dense Rosenbrock's, sees), stay a concatenation: under that vmap the
-    update slices become scatters, which ran slower (diffrax's Tsit5 at batch 256 x 20 s: 15.9 s against 12.0 s).
+    tangents moves to axis 1 of (tangents, n, batch) arrays, which XLA's CPU backend fuses as a per-element
+    choice among the pieces, so the forward-mode gradient runs faster with the tangents written in place
+    (``docs/performance.md``). The values, and the tangents of one trajectory (what a vmap over trajectories,
+    diffrax's or the dense Rosenbrock's, sees), stay a concatenation: under that vmap the update slices
+    become scatters, which run slower.
     """
     return jnp.concatenate(pieces)
 

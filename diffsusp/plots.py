@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-CORNERS = ("FL", "FR", "RL", "RR")
+from .params import CORNERS
+
 _STYLE = {  # front solid, rear dashed; left and right in different colours, FR dotted over FL when linked
     "FL": dict(color="#1f77b4", linestyle="-", linewidth=1.6),
     "FR": dict(color="#ff7f0e", linestyle=(0, (4, 2)), linewidth=1.3),

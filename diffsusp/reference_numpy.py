@@ -4,7 +4,7 @@ Written from the model specification and ``docs/model.md``, not by calling diffs
 it serves twice:
 
 - as the right-hand side a user without diffsusp would hand to ``scipy.integrate.solve_ivp`` (the
-  benchmark's baseline, :mod:`diffsusp.bench`), one trajectory at a time;
+  benchmark's baseline, ``benchmarks/benchmark.py``), one trajectory at a time;
 - as an independent check of the JAX right-hand side ``diffsusp.model.frame`` (``tests/test_reference_numpy.py``:
   equal rates to 1e-10 relative at random states and on a road).
 

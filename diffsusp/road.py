@@ -97,9 +97,9 @@ def segment_table(wheel: WheelInput):
     [0, 1], side by side: (..., n_tracks, N - 1, 4) with (c_0, c_1, c_2, c_3) of
     ``h(tau) = c_0 + tau (c_1 + tau (c_2 + tau c_3))`` for "hermite" (the cubic of h_k, h_k+1 and the slopes
     m = dh * step at both ends), (..., n_tracks, N - 1, 2) with (h_k, h_k+1 - h_k) for "linear". Built once
-    per simulation for :func:`evaluate`: a lookup gathers one contiguous row (2.2x faster on CPU than four
-    gathers) and evaluates the cubic and its slope by Horner's rule (12 operations, against 35 from the
-    Hermite basis functions; the same values to rounding, ``docs/performance.md``)."""
+    per simulation for :func:`evaluate`: a lookup gathers one contiguous row rather than four, and evaluates
+    the cubic and its slope by Horner's rule (12 operations, against 35 from the Hermite basis functions; the
+    same values to rounding)."""
     h = wheel.h
     if wheel.interp == "linear":
         return jnp.stack([h[..., :-1], h[..., 1:] - h[..., :-1]], axis=-1)
@@ -235,8 +235,7 @@ def _spectra(key, gd, m, ds_m, n1, n2, surface, track_m):
     imag[[0, -1]] = 0.0  # DC and Nyquist coefficients of a real signal are real
     common, differ = weight * np.sqrt(p * (1 + rho) / 2), weight * np.sqrt(p * (1 - rho) / 2)
     # Bins past the band's top edge have no power: their numbers are drawn (so the others are the numbers of
-    # the full draw) but never made, and their coefficients are exact zeros (the normals of 1024 roads of the
-    # benchmark: 0.49 -> 0.23 s, docs/performance.md).
+    # the full draw) but never made, and their coefficients are exact zeros, which saves half the normals.
     keep = int(np.flatnonzero(p).max()) + 1
     z = _normal(key, (2, 2, m // 2 + 1), keep)
     u, v = z[:, 0] + 1j * imag[:keep] * z[:, 1]

@@ -26,7 +26,6 @@ def _signs(signs, like, per_corner=False):
     batch axes: like is a per-trajectory scalar (shape = batch) or, with per_corner, a (4, *batch) array."""
     batch_ndim = jnp.ndim(like) - (1 if per_corner else 0)
     return jnp.asarray(signs, dtype=jnp.result_type(like)).reshape((4,) + (1,) * batch_ndim)
-CORNERS = ("FL", "FR", "RL", "RR")
 
 
 def attachment_heights(Z, theta_x, theta_y, veh):

@@ -1,11 +1,11 @@
-"""Fit what the seed does not give to what it reports: can a plausible vehicle show all three at once?
+"""Fit what the paper does not give to what it reports: can a plausible vehicle show all three at once?
 
-The seed reports, for one cylinder at 10 km/h with the 1e4 N impact at 10 s (section 5, Figs. 16-17):
+The paper reports, for one cylinder at 10 km/h with the 1e4 N impact at 10 s (section 5, Figs. 16-17):
 a pressure band of 20 bar with the accumulator off (207-227 bar), 7 bar with it on, and an impact pressure
 reduced by up to 12 bar. It does not give the road's roughness (only "class B"), the tyre stiffness, the
 orifice diameter or the effective bulk modulus. This study fits those four by gradient descent through the
 model (diffsusp.calibration: bounded log-sigmoid coordinates, forward-mode gradients, optax) to the three
-reported numbers, with the accumulator of the seed (0.75 L at 30 bar):
+reported numbers, with the accumulator of the paper (0.75 L at 30 bar):
 
     loss = sum_k ((m_k - target_k) / target_k)^2,   m = (band off, band on, impact off - impact on)
 
@@ -16,7 +16,8 @@ over roads is fitted, and Adam (robust to the remaining roughness) is used rathe
 the end the fitted vehicle is run on ``--check-roads`` other roads (hard metrics) to show how far the fit
 holds beyond the roads it saw.
 
-Physically plausible bounds (``--bounds plausible``, the default), per suspension:
+Physically plausible bounds (``--bounds plausible``, the default: ``diffsusp.calibration.DEFAULT_BOUNDS``),
+per suspension:
 
 ==============================  ==================  ===========================================================
 parameter                       bounds              why
@@ -32,7 +33,8 @@ oil.bulk_modulus_Pa             3e8 .. 1.8e9 Pa     mineral oil 1.4-1.8 GPa; hos
 model can show the three numbers at all). Outputs in ``--out`` (default results/calibrate_seed/):
 ``calibrate_seed.json`` (bounds, start, fitted values, the three metrics and their residuals, the check on
 other roads, the iteration history; rewritten after every iteration, so an interrupted run keeps its work
-and ``--resume`` continues from its last iterate, with a fresh Adam state) and ``calibrate_seed.png``.
+and ``--resume`` continues from its last iterate, with a fresh Adam state) and ``calibrate_seed.png``, the
+final pair written together. The check's runs are one batch of :func:`diffsusp.paper.run_chunk`.
 
     python studies/calibrate.py [--out DIR] [--roads 4] [--steps 30] [--corner FL] [--bounds plausible]
                                 [--start KEY=VALUE ...] [--resume]
@@ -54,29 +56,25 @@ import numpy as np
 import diffsusp
 from diffsusp import calibration as K
 from diffsusp import config as C
-from diffsusp import paper
+from diffsusp import files, paper
+from diffsusp.params import CORNERS
 
-TARGETS = {  # the seed's reported numbers (bar)
+TARGETS = {  # the paper's reported numbers (bar)
     "band_off_bar": 20.0,  # 207..227 bar, accumulator off (field)
     "band_on_bar": 7.0,  # "fluctuates within 7 bar", accumulator on (field)
     "impact_reduction_bar": 12.0,  # "the maximum reduction is 12 bar"
 }
 FREE = ("road.roughness_scale", "vehicle.tyre_stiffness_N_per_m", "accumulator.orifice_mm", "oil.bulk_modulus_Pa")
-PLAUSIBLE = {
-    "road.roughness_scale": (0.125, 8.0),
-    "vehicle.tyre_stiffness_N_per_m": (1.0e6, 1.2e7),
-    "accumulator.orifice_mm": (1.5, 10.0),
-    "oil.bulk_modulus_Pa": (3.0e8, 1.8e9),
-}
+PLAUSIBLE = {k: K.DEFAULT_BOUNDS[k] for k in FREE}
 WIDE = {k: (lo / 10, hi * 10) for k, (lo, hi) in PLAUSIBLE.items()}
 WIDE["accumulator.orifice_mm"] = (0.5, 12.0)  # beyond the line bore the orifice is no throttle at all
 
 
-def seed_objective(params, wheels, opts, free, corner):
+def paper_objective(params, wheels, opts, free, corner):
     """u -> (loss, aux) of the three reported numbers; ``wheels`` stacked roads (leading axis)."""
     from diffsusp.params import replace
 
-    i = paper.CORNERS.index(corner)
+    i = CORNERS.index(corner)
 
     def objective(u):
         theta = K.to_theta(free, u)
@@ -116,7 +114,7 @@ def check_on_roads(cfg, free, theta, corner, roads, first_seed, log):
         params, jnp.full(2 * n, v0 * 1e-3), jnp.full(2 * n, p0 * 1e5), jnp.repeat(jnp.array([0.0, 1.0]), n),
         wheels, jnp.tile(jnp.arange(n, dtype=jnp.int32), 2), opts))
     log(f"      {2 * n} check runs in {time.perf_counter() - t0:.1f} s")
-    i = paper.CORNERS.index(corner)
+    i = CORNERS.index(corner)
     band, impact = np.asarray(metrics["pressure_band_bar"])[:, i], np.asarray(metrics["impact_pressure_bar"])[:, i]
     return {"road_seeds": seeds, "band_off_bar": band[:n].tolist(), "band_on_bar": band[n:].tolist(),
             "impact_reduction_bar": (impact[:n] - impact[n:]).tolist(),
@@ -125,7 +123,7 @@ def check_on_roads(cfg, free, theta, corner, roads, first_seed, log):
             "diverged_runs": int(np.sum(np.asarray(diverged) >= 0))}
 
 
-def plot(doc, path):
+def figure(doc):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -141,7 +139,7 @@ def plot(doc, path):
         ax[0, 0].plot(it, [h["metrics"][k] for h in hist], "o-", markersize=3, color=colours[k], label=names[k])
         ax[0, 0].axhline(t, color=colours[k], linestyle="--", linewidth=1.0)
     ax[0, 0].set_ylabel(f"cylinder {doc['corner']}, mean over {doc['roads']} roads [bar]")
-    ax[0, 0].set_title("metrics (dashed: the seed's numbers)", loc="left", fontsize=10)
+    ax[0, 0].set_title("metrics (dashed: the paper's numbers)", loc="left", fontsize=10)
     ax[0, 0].legend(fontsize=8)
     ax[0, 1].semilogy(it, [h["loss"] for h in hist], "o-", markersize=3, color="k")
     ax[0, 1].set_ylabel("loss: sum of squared relative residuals [-]")
@@ -172,9 +170,9 @@ def plot(doc, path):
     before = doc.get("iterations_before", 0)
     for a in (ax[0, 0], ax[0, 1], ax[1, 0]):
         a.set_xlabel("Adam iteration" + (f" (after {before} earlier ones, --resume)" if before else ""))
-    fig.suptitle(f"fit to the seed's reported numbers, {doc['bounds']} bounds; loss {doc['loss_fitted']:.3g}",
+    fig.suptitle(f"fit to the paper's reported numbers, {doc['bounds']} bounds; loss {doc['loss_fitted']:.3g}",
                  fontsize=11)
-    fig.savefig(path, dpi=120)
+    return fig
 
 
 def main(argv=None):
@@ -184,7 +182,7 @@ def main(argv=None):
     ap.add_argument("--check-roads", type=int, default=16, help="other roads for the check, default 16")
     ap.add_argument("--steps", type=int, default=30, help="Adam iterations, default 30")
     ap.add_argument("--learning-rate", type=float, default=0.15, help="Adam step in u, default 0.15")
-    ap.add_argument("--corner", default="FL", choices=paper.CORNERS, help="the cylinder, default FL")
+    ap.add_argument("--corner", default="FL", choices=CORNERS, help="the cylinder, default FL")
     ap.add_argument("--bounds", default="plausible", choices=("plausible", "wide"))
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config override of the base vehicle (diffsusp config keys)")
@@ -193,6 +191,7 @@ def main(argv=None):
                          "vehicle.tyre_stiffness_N_per_m=1e7): the loss has more than one basin")
     ap.add_argument("--resume", action="store_true", help="start from the last iterate in --out")
     args = ap.parse_args(argv)
+    diffsusp.configure()  # float64 and the XLA:CPU options, before the first computation
 
     t_start = time.perf_counter()
     log = lambda s: print(s, flush=True)  # noqa: E731
@@ -233,7 +232,7 @@ def main(argv=None):
            "iterations_before": resumed["iterations_before"] if resumed else 0, "resumed_from": resumed,
            "accumulator": {"volume_L": cfg["accumulator"]["volume_L"],
                            "precharge_bar": cfg["accumulator"]["precharge_bar"]}}
-    objective = seed_objective(params, wheels, opts, free, args.corner)
+    objective = paper_objective(params, wheels, opts, free, args.corner)
 
     def on_step(history):  # rewrite the file after every iteration: an interrupted run keeps its work
         doc["history"] = history
@@ -260,24 +259,22 @@ def main(argv=None):
     doc["check"] = check_on_roads(cfg, free, result.theta, args.corner, args.check_roads,
                                   cfg["road"]["seed"] + 1000, log)
     doc["wall_time_s"] = time.perf_counter() - t_start
-    _write(path, doc)
     log(f"[4/4] writing {args.out}{os.sep}")
-    plot(doc, os.path.join(args.out, "calibrate_seed.png"))
-    log(f"      {'':<34}{'seed':>8}{'fit':>8}{'check':>8}  (bar, cylinder {args.corner})")
+    with files.Outputs(args.out) as out:
+        out.json(os.path.basename(path), doc)
+        figure_path = out.figure("calibrate_seed.png", figure(doc), dpi=120)
+    log(f"      {'':<34}{'paper':>8}{'fit':>8}{'check':>8}  (bar, cylinder {args.corner})")
     for k, t in TARGETS.items():
         log(f"      {k:<34}{t:8.2f}{best_m[k]:8.2f}{doc['check']['mean'][k]:8.2f}")
     for p in doc["parameters"]:
         log(f"      {p['key']:<34} {p['start']:.4g} -> {p['fitted']:.4g}  [{p['lower_bound']:g}, "
             f"{p['upper_bound']:g}]{'  AT A BOUND' if p['at_bound'] else ''}")
-    log(f"      {path}\n      {os.path.join(args.out, 'calibrate_seed.png')}\ndone in {doc['wall_time_s']:.0f} s")
+    log(f"      {path}\n      {figure_path}\ndone in {doc['wall_time_s']:.0f} s")
     return 0
 
 
 def _write(path, doc):
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(tmp, path)
+    files.atomic_write(path, lambda f: f.write(files.to_json(doc)))
 
 
 if __name__ == "__main__":

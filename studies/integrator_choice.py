@@ -28,6 +28,7 @@ def main(argv=None):
     ap.add_argument("--out", default="results/integrator_choice", help="output folder")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
+    diffsusp.configure()  # float64 and the XLA:CPU options, before the first computation
     params = diffsusp.default_params()
     wheel = road.iso8608_road(jax.random.PRNGKey(0), "B", length_m=road.road_length_m(20.0, SPEED), speed_mps=SPEED)
     rows = []

@@ -1,7 +1,7 @@
 """Monte-Carlo road study: accumulator off / 0.75 L at 30 bar / sized design x 5, 10, 15 km/h x ISO 8608
 classes A, B, C, on the same random roads for every case (docs/montecarlo.md).
 
-Each of the 27 cases runs the default vehicle for 20 s with the seed's 1e4 N impact at 10 s, on ``--roads``
+Each of the 27 cases runs the default vehicle for 20 s with the paper's 1e4 N impact at 10 s, on ``--roads``
 roads (default 1000, the study's target). It is an ordinary ``diffsusp montecarlo`` run: chunks of vmapped
 roads sharded over all devices, each chunk saved atomically, so ``--resume`` continues a killed or
 ``--max-chunks``-limited run and loses nothing; the statistics, figures and per-road tables land in --out.
@@ -33,9 +33,13 @@ import os
 import sys
 import time
 
-if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):  # before JAX starts
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
+import diffsusp
+
+# float64, the XLA:CPU options and a CPU device per core, before JAX starts (an explicit count in XLA_FLAGS wins)
+if "--xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+    diffsusp.configure()
+else:
+    diffsusp.configure(cpu_devices=os.cpu_count() or 1)
 
 from diffsusp import montecarlo as MC  # noqa: E402
 from diffsusp.errors import ConfigError  # noqa: E402

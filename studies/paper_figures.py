@@ -1,8 +1,9 @@
-"""The seed's study (Figs. 11, 12, 16, 17): volume and precharge sweeps, accumulator off and on.
+"""The paper's study (Figs. 11, 12, 16, 17): volume and precharge sweeps, accumulator off and on.
 
-A thin front end of ``diffsusp paper`` (the logic is in ``diffsusp/paper.py``): the same options, the same
-outputs (``sweeps.csv``, ``traces.csv``, ``summary.json`` and the figures under ``--out``, default
-results/paper/), the same exit codes. ``docs/validation.md`` compares its numbers with the seed's.
+A thin front end of ``diffsusp paper`` (the study is ``diffsusp/paper.py``, its figures
+``diffsusp/paper_plots.py``, its options ``diffsusp/cli/paper.py``): the same options, the same outputs
+(``sweeps.csv``, ``traces.csv``, ``summary.json`` and the figures under ``--out``, default results/paper/), the
+same exit codes. ``docs/validation.md`` compares its numbers with the paper's.
 
     python studies/paper_figures.py [--out DIR] [--seeds N] [--quick] [--config FILE] [--set KEY=VALUE ...]
     python studies/paper_figures.py --help

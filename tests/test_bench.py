@@ -1,9 +1,11 @@
-"""The benchmark's machinery (diffsusp.bench): fits, targets and their PASS/MISS, the float64 detector, the
-window of the band, bad input, and two cheap sections end to end. The whole benchmark (--quick) runs in a
-slow test."""
+"""The benchmark's machinery (benchmarks/): fits, the targets file and PASS/MISS, the window of the band, bad
+input, and two cheap sections end to end. The whole benchmark (--quick) runs in a slow test; the tests that
+read jaxprs or compiler settings are in tests/compiler/test_benchmark_programs.py."""
 
 import json
 import os
+import pathlib
+import re
 import subprocess
 import sys
 
@@ -13,34 +15,36 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import bench, cli
+from benchmarks import benchmark, profile_step, programs, report, timing
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
 def test_fit_exponent_recovers_power_laws():
     x = np.array([5.0, 10.0, 20.0, 40.0])
-    assert bench.fit_exponent(x, 3.0 * x) == pytest.approx(1.0, abs=1e-12)
-    assert bench.fit_exponent(x, 7.0 * np.sqrt(x)) == pytest.approx(0.5, abs=1e-12)
-    assert bench.fit_exponent(x, 1.0 + 0 * x) == pytest.approx(0.0, abs=1e-12)
+    assert timing.fit_exponent(x, 3.0 * x) == pytest.approx(1.0, abs=1e-12)
+    assert timing.fit_exponent(x, 7.0 * np.sqrt(x)) == pytest.approx(0.5, abs=1e-12)
+    assert timing.fit_exponent(x, 1.0 + 0 * x) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_band_window_is_simulates_metric_window():
     """t_k = k dt for k < n_steps with t_k >= 5 s (20 s runs): the samples simulate's band sees."""
-    t = bench.window_times(20.0)
+    t = programs.window_times(20.0)
     assert t[0] == pytest.approx(5.0) and t[-1] == pytest.approx(19.999) and len(t) == 15000
-    opts = bench.scenario_options(20.0)
+    opts = programs.scenario_options(20.0)
     assert opts.metrics_from_s == 5.0 and opts.save_every == 0 and opts.n_steps == 20000
-    assert float(bench.scenario_params(20.0).impact.time_s) == 10.0
-    assert bench.window_times(2.0)[0] == pytest.approx(0.5)  # short runs: a quarter of the run
+    assert float(programs.scenario_params(20.0).impact.time_s) == 10.0
+    assert programs.window_times(2.0)[0] == pytest.approx(0.5)  # short runs: a quarter of the run
 
 
 def test_knot_times_are_front_and_rear_crossings():
-    t = bench.knot_times(2.0, 200, 0.05, 5.0)
+    t = programs.knot_times(2.0, 200, 0.05, 5.0)
     assert np.all(np.diff(t) > 1e-9) and t[0] > 0 and t[-1] < 2.0
-    assert t[0] == pytest.approx(0.05 / bench.SPEED_MPS)
+    assert t[0] == pytest.approx(0.05 / programs.SPEED_MPS)
     # the rear knots (s + 5 m) fall on front knots (5 m = 100 grid steps): only the front ones are left
-    assert len(t) == int(np.floor(2.0 * bench.SPEED_MPS / 0.05))
-    t = bench.knot_times(2.0, 200, 0.05, 5.01)  # rear wheels between front knots: s_k + 5.01 m < 5.56 m, k <= 10
-    assert len(t) == int(np.floor(2.0 * bench.SPEED_MPS / 0.05)) + 11
+    assert len(t) == int(np.floor(2.0 * programs.SPEED_MPS / 0.05))
+    t = programs.knot_times(2.0, 200, 0.05, 5.01)  # rear wheels between front knots: s_k + 5.01 m < 5.56 m, k <= 10
+    assert len(t) == int(np.floor(2.0 * programs.SPEED_MPS / 0.05)) + 11
 
 
 def _fake_results(**values):
@@ -78,7 +82,7 @@ def _fake_results(**values):
 
 
 def test_every_target_passes_when_met_and_misses_when_not():
-    targets = bench.evaluate_targets(_fake_results(), bench.Settings())
+    targets = report.evaluate_targets(_fake_results(), benchmark.Settings())
     assert len(targets) == 13
     assert [t["status"] for t in targets] == ["PASS"] * 13, targets
     assert [t["target"] for t in targets[:4]] == [
@@ -90,22 +94,37 @@ def test_every_target_passes_when_met_and_misses_when_not():
     assert targets[4]["measured"] == pytest.approx(60.0 / per_traj)
     bad = _fake_results(sim=2999.0, diffrax_sim=5000.0, scipy_s=1.0, grad_ratio=3.5, mem_exp=0.7, rss=2.5e9,
                         compile_fwd=6.0, compile_grad=16.0, roads_s=1.5, d_exp=1.2, b_exp=0.8)
-    assert [t["status"] for t in bench.evaluate_targets(bad, bench.Settings())] == ["MISS"] * 13
+    assert [t["status"] for t in report.evaluate_targets(bad, benchmark.Settings())] == ["MISS"] * 13
     # a gradient row whose derivatives are off the exact ones does not count: the exact reverse row is judged
-    off = {t["target"]: t for t in bench.evaluate_targets(_fake_results(grad_diff=0.01), bench.Settings())}
+    off = {t["target"]: t for t in report.evaluate_targets(_fake_results(grad_diff=0.01), benchmark.Settings())}
     assert off["gradient time / forward time"]["measured"] == 9.0
     assert off["gradient time / forward time"]["status"] == "MISS"
     assert off["gradient memory vs steps (exponent)"]["measured"] == 0.5
 
 
+def test_every_target_states_its_bounds_in_its_requirement(tmp_path):
+    """targets.toml: the numbers in each target's requirement in words are its bounds, and a target without
+    a bound is refused."""
+    doc = report.load_targets()
+    assert len(doc["target"]) == 11 and 0 < doc["gradient_agreement"] < 1
+    for t in doc["target"]:
+        stated = [float(x) for x in re.findall(r"\d+(?:\.\d+)?", t["required"])]
+        assert stated == [t[b] for b in ("min", "max", "below") if b in t], t
+    bad = tmp_path / "targets.toml"
+    bad.write_text('gradient_agreement = 1e-3\n[[target]]\nmeasure = "compile_forward"\nname = "x"\n'
+                   'required = "fast"\nunit = "s"\n')
+    with pytest.raises(ValueError, match="one of min, max, below"):
+        report.load_targets(bad)
+
+
 def test_gradient_modes_agree_on_a_short_run():
     """The benchmark's forward-mode gradient equals its reverse-mode one (exact derivatives, to 1e-9), and
     holding W moves the derivatives by a small, non-zero amount (0.2 s run, 2 roads)."""
-    args = (jnp.asarray(0.75e-3), jnp.asarray(30e5), bench.road_keys(2))
+    args = (jnp.asarray(0.75e-3), jnp.asarray(30e5), programs.road_keys(2))
     out = {}
     for mode, sensitivity in (("reverse", "exact"), ("forward", "exact"), ("forward", "w-method")):
-        J, _ = bench.objective(0.2, True, sensitivity)
-        out[mode, sensitivity] = jax.jit(bench.value_and_gradient(J, mode))(*args)
+        J, _ = programs.objective(0.2, True, sensitivity)
+        out[mode, sensitivity] = jax.jit(programs.value_and_gradient(J, mode))(*args)
     (v_r, g_r), (v_f, g_f), (v_w, g_w) = out.values()
     assert float(v_f) == pytest.approx(float(v_r), rel=1e-12) and float(v_w) == pytest.approx(float(v_r), rel=1e-10)
     for a, b, w in zip(g_r, g_f, g_w):
@@ -115,33 +134,18 @@ def test_gradient_modes_agree_on_a_short_run():
 
 def test_missing_sections_are_not_run_and_the_table_says_so():
     results = {"settings": {"duration_s": 20.0, "repeats": 5}, "sections": {}}
-    results["targets"] = bench.evaluate_targets(results, bench.Settings())
+    results["targets"] = report.evaluate_targets(results, benchmark.Settings())
     assert {t["status"] for t in results["targets"]} == {"NOT RUN"}
-    text = bench.report(results)
+    text = report.report(results)
     for t in results["targets"]:
         assert t["target"] in text
     assert text.count("NOT RUN") == 13
 
 
-def test_float64_detector_points_at_the_promoting_line():
-    def f(x):
-        return x * jnp.ones(3, dtype=jnp.float64)  # a float64 constant promotes the float32 argument
-
-    found = bench.float_promotions(f, (jnp.ones(3, dtype=jnp.float32),))
-    assert any("test_bench.py" in where for where, _ in found), found
-    assert bench.float_promotions(lambda x: 2.0 * x, (jnp.ones(3, dtype=jnp.float32),)) == []
-
-
-def test_env_with_devices_replaces_the_flag_and_keeps_the_others():
-    env = bench.env_with_devices(4, {"XLA_FLAGS": "--xla_foo=1 --xla_force_host_platform_device_count=2"})
-    assert env["XLA_FLAGS"].split() == ["--xla_foo=1", "--xla_force_host_platform_device_count=4"]
-    assert bench.has_device_flag(4, env) and not bench.has_device_flag(2, env)
-
-
 @pytest.mark.parametrize("args", [["--repeats", "0"], ["--devices", "0"], ["--sections", "forwards"],
                                   ["--batches", "0"]])
 def test_bad_options_exit_2_with_one_line(args, capsys):
-    assert cli.main(["bench", *args]) == 2
+    assert benchmark.main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --")
 
@@ -149,8 +153,8 @@ def test_bad_options_exit_2_with_one_line(args, capsys):
 def test_roads_and_scipy_sections_end_to_end(tmp_path):
     """Two cheap sections on a 0.3 s run: JSON written, the table lists every target, these two measured."""
     lines = []
-    s = bench.Settings(duration_s=0.3, repeats=1, road_batch=4, devices=1, sections=("roads", "scipy"))
-    results = bench.run(s, str(tmp_path), log=lines.append)
+    s = benchmark.Settings(duration_s=0.3, repeats=1, road_batch=4, devices=1, sections=("roads", "scipy"))
+    results = benchmark.run(s, str(tmp_path), log=lines.append)
     doc = json.loads((tmp_path / "benchmark.json").read_text())
     assert set(doc["sections"]) == {"roads", "scipy"}
     sp = doc["sections"]["scipy"]["rows"][0]
@@ -168,14 +172,15 @@ def test_roads_and_scipy_sections_end_to_end(tmp_path):
 
 @pytest.mark.slow
 def test_quick_benchmark_runs_end_to_end_on_two_devices(tmp_path):
-    """``diffsusp bench --quick --devices 2``: restarts itself with two CPU devices, runs every section and
-    prints every target with PASS or MISS (several minutes)."""
+    """``python benchmarks/benchmark.py --quick --devices 2``: starts JAX with two CPU devices, runs every
+    section and prints every target with PASS or MISS."""
     out = tmp_path / "bench"
-    proc = subprocess.run([sys.executable, "-m", "diffsusp.cli", "bench", "--quick", "--devices", "2", "--out", str(out)],
+    script = str(ROOT / "benchmarks" / "benchmark.py")
+    proc = subprocess.run([sys.executable, script, "--quick", "--devices", "2", "--out", str(out)],
                           capture_output=True, text=True, env=dict(os.environ, MPLBACKEND="Agg"))
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads((out / "benchmark.json").read_text())
-    assert set(doc["sections"]) == set(bench.SECTIONS)
+    assert set(doc["sections"]) == set(benchmark.SECTIONS)
     assert doc["machine"]["device_count"] == 2
     assert {r["devices"] for r in doc["sections"]["forward"]["rows"]} == {1, 2}
     assert all(t["status"] in ("PASS", "MISS") for t in doc["targets"]), doc["targets"]
@@ -184,42 +189,20 @@ def test_quick_benchmark_runs_end_to_end_on_two_devices(tmp_path):
     assert diffsusp.__version__ == doc["machine"]["diffsusp"]
 
 
-def test_benchmark_compiles_without_the_persistent_cache(tmp_path):
-    """With a user's persistent compilation cache on (JAX_COMPILATION_CACHE_DIR), a process that starts with
-    bench.compile_from_scratch() writes nothing to it (the benchmark's compile times are compilations), and
-    the same process without that call does (subprocesses: JAX decides once a process)."""
-    code = (
-        "import os, sys, jax, jax.numpy as jnp; from diffsusp import bench\n"
-        "if sys.argv[2] == 'off': bench.compile_from_scratch()\n"
-        "jax.jit(lambda v: jnp.sin(v) * 2.0)(jnp.ones(3)).block_until_ready()\n"
-        "print(len(os.listdir(sys.argv[1])))\n"
-    )
-    written = {}
-    for case in ("off", "on"):
-        folder = tmp_path / case
-        folder.mkdir()
-        env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(folder), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                   JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
-        proc = subprocess.run([sys.executable, "-c", code, str(folder), case], capture_output=True, text=True, env=env)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        written[case] = int(proc.stdout.split()[-1])
-    assert written["off"] == 0 and written["on"] > 0, written
-
-
 def test_forward_program_on_two_devices_equals_one():
-    """The sharded forward program (a native batch per device under shard_map) on two fake CPU devices gives
-    the bands of one device to 1e-12 (a subprocess: the device count is fixed when JAX starts)."""
+    """The sharded forward program (the batch runner's: a native batch per device under shard_map) on two fake
+    CPU devices gives the bands of one device to 1e-12 (a subprocess: the device count is fixed when JAX starts)."""
     code = (
-        "import numpy as np, jax; from diffsusp import bench as B\n"
+        "import numpy as np, jax, diffsusp; diffsusp.configure(cpu_devices=2)\n"
+        "from benchmarks import programs as B\n"
         "keys = B.road_keys(4); p = B.scenario_params(1.0); out = []\n"
         "for n in (1, 2):\n"
-        "    fn, bsh, rep = B.forward_program(1.0, 'rk4', n)\n"
-        "    bands, div = fn(jax.device_put(keys, bsh), jax.device_put(p, rep))\n"
-        "    out.append(np.asarray(bands)); assert (np.asarray(div) < 0).all()\n"
+        "    prog = B.forward_program(1.0, 'rk4', n); assert prog.n_devices == n\n"
+        "    res = prog.fn(*prog.place((keys,), (p,)))\n"
+        "    out.append(np.asarray(res['pressure_band_bar'])); assert (np.asarray(res['diverged_step']) < 0).all()\n"
         "np.testing.assert_allclose(out[1], out[0], rtol=1e-12); print('ok', out[0][:, 0])\n"
     )
-    env = bench.env_with_devices(2, dict(os.environ))
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.startswith("ok")
 
@@ -227,17 +210,17 @@ def test_forward_program_on_two_devices_equals_one():
 def test_scaling_section_fits_the_times_of_programs_called_in_rotation(tmp_path):
     """The scaling section on tiny runs: every duration and batch row carries its times in rotation (one per
     round), and the exponents are the fits to their medians."""
-    s = bench.Settings(duration_s=0.2, batches=(2, 4), repeats=2, compile_repeats=1, devices=1,
-                       scaling_batch=2, scaling_durations_s=(0.1, 0.2), sections=("forward", "scaling"))
+    s = benchmark.Settings(duration_s=0.2, batches=(2, 4), repeats=2, compile_repeats=1, devices=1,
+                           scaling_batch=2, scaling_durations_s=(0.1, 0.2), sections=("forward", "scaling"))
     lines = []
-    bench.run(s, str(tmp_path), log=lines.append)
+    benchmark.run(s, str(tmp_path), log=lines.append)
     sc = json.loads((tmp_path / "benchmark.json").read_text())["sections"]["scaling"]
     for key, x in (("duration_rows", "duration_s"), ("batch_rows", "batch")):
         rows = sc[key]
         assert len(rows) == 2 and all(len(r["rotated_walls_s"]) == 2 for r in rows)
         medians = [float(np.median(r["rotated_walls_s"])) for r in rows]
         assert [r["rotated_wall_s"] for r in rows] == pytest.approx(medians)
-        want = bench.fit_exponent([r[x] for r in rows], medians)
+        want = timing.fit_exponent([r[x] for r in rows], medians)
         assert sc["duration_exponent" if x == "duration_s" else "batch_exponent"] == pytest.approx(want)
     assert "in rotation" in "\n".join(lines)
 
@@ -253,28 +236,28 @@ def test_diffrax_at_equal_accuracy_reads_the_sweep_at_the_error_asked():
     answer is the nearest row, marked as a bound."""
     speed = lambda e: 1000.0 * e ** 0.2  # noqa: E731
     rows = [_sweep_row(r, e, speed(e)) for r, e in ((1e-4, 1e-2), (1e-5, 1e-3), (1e-6, 1e-4), (1e-7, 1e-5))]
-    eq = bench.diffrax_at_equal_accuracy(3e-4, rows)
+    eq = report.diffrax_at_equal_accuracy(3e-4, rows)
     assert eq["sim_s_per_wall_s"] == pytest.approx(speed(3e-4), rel=1e-12) and eq["bound"] == ""
     assert "interpolated" in eq["how"] and "1e-05" in eq["how"] and "1e-06" in eq["how"]
-    eq = bench.diffrax_at_equal_accuracy(1e-4, rows)  # exactly a row's error: that row
+    eq = report.diffrax_at_equal_accuracy(1e-4, rows)  # exactly a row's error: that row
     assert eq["sim_s_per_wall_s"] == pytest.approx(speed(1e-4), rel=1e-12)
     fast = {"method": "diffrax constant", "rtol": None, "band_error_bar": 1e-9, "sim_s_per_wall_s": 2 * speed(3e-4)}
-    assert bench.diffrax_at_equal_accuracy(3e-4, rows + [fast])["how"] == "diffrax constant"
-    low = bench.diffrax_at_equal_accuracy(1e-6, rows)  # more accurate than every row: vs the most accurate
+    assert report.diffrax_at_equal_accuracy(3e-4, rows + [fast])["how"] == "diffrax constant"
+    low = report.diffrax_at_equal_accuracy(1e-6, rows)  # more accurate than every row: vs the most accurate
     assert low["bound"] == "lower" and low["sim_s_per_wall_s"] == pytest.approx(speed(1e-5))
-    up = bench.diffrax_at_equal_accuracy(0.1, rows)  # less accurate than every row: the fastest of them
+    up = report.diffrax_at_equal_accuracy(0.1, rows)  # less accurate than every row: the fastest of them
     assert up["bound"] == "upper" and up["sim_s_per_wall_s"] == pytest.approx(speed(1e-2))
-    assert bench.diffrax_at_equal_accuracy(None, rows) is None
-    assert bench.diffrax_at_equal_accuracy(1e-3, [dict(rows[0], band_error_bar=None)]) is None
+    assert report.diffrax_at_equal_accuracy(None, rows) is None
+    assert report.diffrax_at_equal_accuracy(1e-3, [dict(rows[0], band_error_bar=None)]) is None
 
 
 def test_the_solvers_step_over_the_impact_edges():
     """Restart and grid times: each edge of the pulse replaced by edge -/+ 1 ns, the 1 ms grid elsewhere."""
-    p = bench.scenario_params(2.0)
+    p = programs.scenario_params(2.0)
     t0, dur = float(p.impact.time_s), float(p.impact.duration_s)
-    m = bench.EDGE_MARGIN_S
-    np.testing.assert_allclose(bench.jump_times(p), [t0 - m, t0 + m, t0 + dur - m, t0 + dur + m], rtol=0, atol=1e-15)
-    grid = bench.constant_step_times(2.0, p)
+    m = programs.EDGE_MARGIN_S
+    np.testing.assert_allclose(programs.jump_times(p), [t0 - m, t0 + m, t0 + dur - m, t0 + dur + m], rtol=0, atol=1e-15)
+    grid = programs.constant_step_times(2.0, p)
     assert grid[0] == 0.0 and grid[-1] == pytest.approx(2.0) and len(grid) == 2001 + 2
     steps = np.diff(grid)
     assert np.sum(np.abs(steps - 1e-3) > 1e-12) == 6  # 2 edges x (short step before, 2 ns across, short after)
@@ -286,33 +269,21 @@ def test_constant_step_diffrax_is_accurate_only_when_it_steps_over_the_edges(mon
     """Tsit5 at a constant 1 ms step against the rtol 1e-10 reference (2 s, one road): within 1e-6 bar of
     the band when it steps over the pulse edges; with the edges on step boundaries its stages read the
     pulse on the wrong side there and the band is off by far more (first order in dt)."""
-    keys, params = bench.road_keys(1), bench.scenario_params(2.0)
-    ref, _ = bench.diffrax_program(2.0, True, step_onto_knots=True)(keys, params, jnp.asarray(1e-10))
-    good, steps = bench.diffrax_program(2.0, False)(keys, params, jnp.asarray(0.0))
+    keys, params = programs.road_keys(1), programs.scenario_params(2.0)
+    ref, _ = programs.diffrax_program(2.0, True, step_onto_knots=True)(keys, params, jnp.asarray(1e-10))
+    good, steps = programs.diffrax_program(2.0, False)(keys, params, jnp.asarray(0.0))
     assert int(steps[0]) == 2002
-    monkeypatch.setattr(bench, "constant_step_times", lambda D, p: bench.DT_S * np.arange(int(round(D / bench.DT_S)) + 1))
-    plain, steps = bench.diffrax_program(2.0, False)(keys, params, jnp.asarray(0.0))
+    monkeypatch.setattr(programs, "constant_step_times", lambda D, p: programs.DT_S * np.arange(int(round(D / programs.DT_S)) + 1))
+    plain, steps = programs.diffrax_program(2.0, False)(keys, params, jnp.asarray(0.0))
     assert int(steps[0]) == 2000
     err_good, err_plain = (float(np.max(np.abs(np.asarray(b) - np.asarray(ref)))) for b in (good, plain))
     print(f"band error: over the edges {err_good:.2e} bar, edges on the grid {err_plain:.2e} bar")
     assert err_good < 1e-6 and err_plain > 100 * err_good
 
 
-def _study(name):
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).resolve().parent.parent / "studies" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_profile_step_counts_the_kernels_of_every_step_only():
-    """studies/profile_step.py's aggregation: per-step kernels in ns per trajectory-step, containers (the
+    """benchmarks/profile_step.py's aggregation: per-step kernels in ns per trajectory-step, containers (the
     executor, loops, conditionals, Python frames) and kernels that do not run every step left out."""
-    prof = _study("profile_step")
     n_steps, n_traj = 4, 2
     events = [{"ph": "X", "name": "divide_add_fusion.2", "dur": 3.0} for _ in range(4)]
     events += [{"ph": "X", "name": "divide_add_fusion", "dur": 1.0} for _ in range(4)]
@@ -323,10 +294,10 @@ def test_profile_step_counts_the_kernels_of_every_step_only():
     events += [{"ph": "X", "name": "$profiler.py:307 trace", "dur": 900.0}]
     events += [{"ph": "X", "name": "fft.4", "dur": 40.0}]  # once a call (the road), not every step
     events += [{"ph": "i", "name": "divide_add_fusion.2"}, {"ph": "X", "name": "no_duration"}]
-    rows = prof.kernel_times(events, n_steps, n_traj)
+    rows = profile_step.kernel_times(events, n_steps, n_traj)
     assert list(rows) == ["divide_add_fusion.2", "multiply_fusion", "divide_add_fusion"]
     assert rows["divide_add_fusion.2"] == pytest.approx((3.0 * 4 * 1e3 / 8, 1.0))
     assert rows["multiply_fusion"] == pytest.approx((0.75 * 8 * 1e3 / 8, 2.0))
-    kinds = prof.kernel_kinds(rows)
+    kinds = profile_step.kernel_kinds(rows)
     assert list(kinds) == ["divide_add_fusion", "multiply_fusion"]
     assert kinds["divide_add_fusion"] == pytest.approx((3.0 + 1.0) * 4 * 1e3 / 8)

@@ -1,5 +1,6 @@
 """Calibration (diffsusp.calibration): recovering known parameters from a noisy trace the model produced,
-the bounded parametrisation, and bad traces / [calibrate] settings as one-line errors naming the key."""
+the bounded parametrisation, bad traces / [calibrate] settings as one-line errors naming the key, and the
+outputs (progress after every iteration, the final files all or none)."""
 
 import json
 
@@ -90,21 +91,56 @@ def test_bad_calibrate_section(section, key, tmp_path):
     path = tmp_path / "c.toml"
     path.write_text(section)
     with pytest.raises(ConfigError) as e:
-        K.split_config(str(path))
-    assert e.value.key == key
+        C.load_config(str(path), sections=(K.SECTION,))
+    assert e.value.key == key and "\n" not in str(e.value)
 
 
-def test_config_file_split(tmp_path):
-    """[calibrate] is read here, the rest by the config loader (relative paths against the file's folder);
-    --set calibrate.key=value reaches the section, other --set win over the file."""
+def test_config_file_section(tmp_path):
+    """[calibrate] is read by the one loader with the core sections (relative paths against the file's
+    folder); --set calibrate.key=value reaches the section, other --set win over the file."""
     (tmp_path / "sub").mkdir()
     path = tmp_path / "sub" / "c.toml"
     path.write_text('[calibrate]\ntrace_csv = "field.csv"\nfree = ["oil.bulk_modulus_Pa"]\n'
                     '[accumulator]\nvolume_L = 1.5\n[road]\nclass = "C"\n')
-    cfg, section = K.split_config(str(path), ["calibrate.steps=7", "road.class=D"])
+    cfg = C.load_config(str(path), ["calibrate.steps=7", "road.class=D", "calibrate.corner=rl"], sections=(K.SECTION,))
+    section = cfg["calibrate"]
     assert section["trace_csv"] == str(tmp_path / "sub" / "field.csv")
-    assert section["free"] == ["oil.bulk_modulus_Pa"] and section["steps"] == 7 and section["corner"] == "FL"
+    assert section["free"] == ["oil.bulk_modulus_Pa"] and section["steps"] == 7 and section["corner"] == "RL"
+    assert section["method"] == "lbfgs" and section["bounds"] == {}
     assert cfg["accumulator"]["volume_L"] == 1.5 and cfg["road"]["class"] == "D"
+
+
+def _report(t, fitted):
+    """A report as calibrate_trace returns it, for the output writers."""
+    p = 213 + np.sin(t)
+    res = {"pressure_rms_bar": 0.5, "diverged_at_s": None}
+    return {"parameters": [{"key": "oil.bulk_modulus_Pa", "start": 1.2e9, "fitted": fitted, "lower_bound": 3e8,
+                            "upper_bound": 1.8e9, "at_bound": False}],
+            "loss_start": 1.0, "loss_fitted": 0.1, "residuals_start": res, "residuals_fitted": res, "corner": "FL",
+            "history": [{"iteration": 0, "loss": 1.0}, {"iteration": 1, "loss": float("inf")}],
+            "series": {"t_s": t, "measured_pressure_bar": p, "start_pressure_bar": p + 1, "fitted_pressure_bar": p}}
+
+
+def test_outputs_progress_then_all_or_none(tmp_path):
+    """calibration.json with "running" after each iteration (inf as null); a failing final write leaves it as
+    it was and no other file; a good one writes the three files, the series exactly."""
+    t, out, cfg = np.linspace(0.0, 1.1, 12), tmp_path / "o", C.load_config(None, [])
+    history = _report(t, 1e9)["history"]
+    K.write_progress(str(out), history, ["oil.bulk_modulus_Pa"], "field.csv", cfg)
+    doc = json.loads((out / "calibration.json").read_text())
+    assert doc["status"] == "running" and doc["history"][1]["loss"] is None and doc["config"] == cfg
+    with pytest.raises(TypeError):  # the figure fails after the JSON and the CSV are staged
+        K.write_outputs(str(out), _report(t, None), "field.csv", cfg)
+    assert sorted(p.name for p in out.iterdir()) == ["calibration.json"]
+    assert json.loads((out / "calibration.json").read_text())["status"] == "running"
+    report = _report(t, 1e9)
+    paths = K.write_outputs(str(out), report, "field.csv", cfg)
+    assert paths == [str(out / name) for name in K.OUTPUTS] and sorted(p.name for p in out.iterdir()) == sorted(K.OUTPUTS)
+    doc = json.loads((out / "calibration.json").read_text())
+    assert doc["status"] == "done" and "series" not in doc and doc["trace_csv"] == "field.csv"
+    lines = (out / "fit_trace.csv").read_text().splitlines()
+    assert lines[0] == "t_s,measured_pressure_bar,start_pressure_bar,fitted_pressure_bar"
+    assert lines[3] == ",".join(repr(float(report["series"][k][2])) for k in lines[0].split(","))
 
 
 def test_cli_without_trace_exits_2(tmp_path, capsys):

@@ -102,8 +102,11 @@ def _assert_input_error(rc, out, err, key, out_dir):
     assert not out_dir.exists()
 
 
-def test_at_least_25_malformed_inputs():
-    assert len(BAD) >= 25
+def test_malformed_inputs_cover_every_config_section():
+    """Every section of the config schema has at least one malformed case here that names one of its keys,
+    so that a section added to the schema without a bad-input case fails this test."""
+    named = {key.split(".")[0] for _, _, key in BAD.values() if "." in key}
+    assert set(C.SECTIONS) <= named, sorted(set(C.SECTIONS) - named)
 
 
 @pytest.mark.parametrize("case", list(BAD))
@@ -123,7 +126,7 @@ def _run(args, cwd):
 
 def _entry_point():
     script = pathlib.Path(sys.executable).with_name("diffsusp")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "diffsusp.cli"]
+    return [str(script)] if script.exists() else [sys.executable, "-m", "diffsusp"]
 
 
 @pytest.mark.parametrize("case, runner", [
@@ -134,7 +137,7 @@ def _entry_point():
 ])
 def test_bad_input_exits_2_as_a_process(case, runner, workdir):
     text, extra, key = BAD[case]
-    exe = [sys.executable, "-m", "diffsusp.cli"] if runner == "module" else _entry_point()
+    exe = [sys.executable, "-m", "diffsusp"] if runner == "module" else _entry_point()
     proc = _run(exe + _args(workdir, text, extra), workdir)
     _assert_input_error(proc.returncode, proc.stdout, proc.stderr, key, workdir / "out")
 
@@ -152,7 +155,7 @@ def test_help(capsys):
 
 
 def test_help_as_a_process(tmp_path):
-    proc = _run([sys.executable, "-m", "diffsusp.cli", "--help"], tmp_path)
+    proc = _run([sys.executable, "-m", "diffsusp", "--help"], tmp_path)
     assert proc.returncode == 0 and "usage: diffsusp" in proc.stdout
 
 
@@ -177,7 +180,11 @@ def test_config_command_prints_the_resolved_defaults(capsys):
     assert cli.main(["config", "--set", "accumulator.volume_L=2"]) == 0
     assert tomllib.loads(capsys.readouterr().out)["accumulator"]["volume_L"] == 2.0
     assert cli.main(["config", "--markdown"]) == 0
-    assert capsys.readouterr().out == C.schema_markdown()
+    from diffsusp.cli.config import all_sections
+
+    assert capsys.readouterr().out == C.schema_markdown(all_sections())
+    assert cli.main(["config", "--markdown", "--set", "accumulator.volum_L=2"]) == 2  # a bad --set is an error
+    assert "accumulator.volum_L" in capsys.readouterr().err
 
 
 def test_divergence_exits_3(workdir, capsys, monkeypatch):

@@ -65,7 +65,7 @@ def test_toml_output_round_trips(tmp_path):
 def test_schema_markdown_lists_every_key():
     """One table a section, one row a key, in schema order."""
     md = C.schema_markdown()
-    tables = md.split("## ")[1:]
+    tables = md.split("\n## ")[1:]
     assert [t.split("`")[1] for t in tables] == [f"[{s}]" for s in C.SECTIONS]
     for section, table in zip(C.CORE, tables):
         rows = [line for line in table.splitlines() if line.startswith("| `")]
@@ -195,3 +195,17 @@ def test_missing_and_bad_files(tmp_path):
         C.load_config(_write(tmp_path, "[vehicle\n"))
     with pytest.raises(ConfigError, match=r"^--config = .*readable TOML file"):
         C.load_config(tmp_path)  # a folder
+
+
+def test_docs_config_md_is_the_schema():
+    """docs/config.md is what ``diffsusp config --markdown`` prints: every section's keys, in sync with the schema
+    (regenerate it with ``diffsusp config --markdown > docs/config.md``)."""
+    from pathlib import Path
+
+    from diffsusp.cli.config import all_sections
+
+    doc = Path(__file__).resolve().parents[1] / "docs" / "config.md"
+    expected = C.schema_markdown(all_sections())
+    assert doc.read_text(encoding="utf-8") == expected
+    for section in ("vehicle", "solver", "design", "montecarlo", "calibrate"):
+        assert f"## `[{section}]`" in expected

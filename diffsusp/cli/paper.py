@@ -1,3 +1,120 @@
-"""``diffsusp paper``."""
+"""``diffsusp paper``: the paper's accumulator study (volume and precharge sweeps, off/on), its options, progress
+and the printed off/on table; the study itself is :func:`diffsusp.paper.run_study`."""
 
-from ..paper import register  # noqa: F401
+from __future__ import annotations
+
+import argparse
+import os
+
+from ..errors import EXIT_OK, ConfigError
+from ..params import CORNERS
+from . import check_out, stage
+
+QUICK_SEEDS, QUICK_DURATION_S = 2, 12.0
+
+EPILOG = """\
+stages (each one compiled program, batched over designs x roads, in chunks of --batch runs):
+  volume      V0 = 0.25 0.5 0.75 1.0 1.5 2.0 L at the config's precharge (the paper's Fig. 11: 30 bar)
+  precharge   p0 = 10 20 30 50 80 120 160 bar at the config's volume (the paper's Fig. 12: 0.75 L)
+  offon       accumulators isolated vs the config's design, on the same roads and a flat road
+  degeneracy  V0 as above at the precharge keeping V0 x p0_abs (equal gas springs)
+roads: ISO 8608 seeds road.seed .. road.seed + N - 1 (road 0 is the road of `diffsusp simulate`).
+An interrupted run continues from its finished chunks (kept in DIR/.paper-partial/ until the end).
+
+outputs (in --out DIR, default results/paper/; all of them or, if the run fails, none):
+  sweeps.csv     one row per design and road: pressure band, impact, min, peak pressure per corner (bar),
+                 empty time (s), suspension travel (mm), height change (mm), Wk RMS acceleration (m/s^2)
+  traces.csv     the time series of road 0 (and the flat road) plotted in the time figures, 10 ms
+  summary.json   statistics over roads per design, best design per sweep, criteria (impact <= 20 bar,
+                 height change < 50 mm), off/on, the paper's numbers next to ours
+  fig11_volume_sweep.png, fig12_precharge_sweep.png, sweep_summary.png, fig16_pressure_off_on.png,
+  fig17_height_off_on.png, impact_flat_road.png, degeneracy.png
+
+examples:
+  diffsusp paper
+  diffsusp paper --quick --out results/paper-quick
+  diffsusp paper --quick --set solver.duration_s=20 --out results/paper-quick-20s
+  diffsusp paper --seeds 4 --set vehicle.tyre_stiffness_N_per_m=3e7 --out results/paper-stiff-tyre"""
+
+
+def register(sub, common):
+    p = sub.add_parser(
+        "paper", help="reproduce the paper's study: volume and precharge sweeps, accumulator off/on",
+        description="Reproduce the paper's accumulator study (Figs. 11, 12, 16, 17) as batched runs over designs\n"
+        "and ISO 8608 roads, with the paper's criteria (impact pressure <= 20 bar, height change < 50 mm).\n"
+        "The sweeps centre on the config's accumulator (default 0.75 L at 30 bar). The comparison with\n"
+        "the paper's numbers is in docs/validation.md.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    common(p)
+    p.add_argument("--out", "-o", metavar="DIR", default=os.path.join("results", "paper"),
+                   help="output folder (default: results/paper/); files of the same names are replaced")
+    p.add_argument("--seeds", type=int, default=None, metavar="N",
+                   help=f"number of random roads per design (default 16; --quick: {QUICK_SEEDS})")
+    p.add_argument("--quick", action="store_true",
+                   help=f"a short check: {QUICK_SEEDS} roads and {QUICK_DURATION_S:g} s runs (impact still at the "
+                        "config's time: impact.time_s + 2 s runs if it comes after 11 s); an explicit --seeds or "
+                        "--set solver.duration_s wins over --quick")
+    p.add_argument("--batch", type=int, default=16, metavar="B",
+                   help="trajectories per compiled call (default 16); memory grows with it")
+    p.add_argument("--cylinder", default="FL", metavar="CORNER", help="the cylinder of the time figures and the "
+                   "summary (FL, FR, RL, RR; default FL, linked with FR in the 3-point default)")
+    p.set_defaults(func=run)
+
+
+def quick_duration_s(cfg: dict, overrides) -> float | None:
+    """--quick's run length for a loaded config: None (the config's) where ``--set solver.duration_s`` is
+    given, else 12 s, or the impact time + 2 s where the impact ends too close to 12 s."""
+    from ..config import parse_override
+
+    if any(parse_override(text)[:2] == ("solver", "duration_s") for text in overrides):
+        return None
+    if cfg["impact"]["time_s"] + 1.0 > QUICK_DURATION_S:
+        return cfg["impact"]["time_s"] + 2.0
+    return QUICK_DURATION_S
+
+
+def run(args) -> int:
+    from .. import config, paper
+
+    seeds = args.seeds if args.seeds is not None else (QUICK_SEEDS if args.quick else paper.Study.seeds)
+    if seeds < 1:
+        raise ConfigError("--seeds", seeds, "an integer >= 1")
+    if args.batch < 1:
+        raise ConfigError("--batch", args.batch, "an integer >= 1")
+    corner = args.cylinder.strip().upper()
+    if corner not in CORNERS:
+        raise ConfigError("--cylinder", args.cylinder, "one of " + ", ".join(CORNERS))
+    check_out(args.out)
+    cfg = config.load_config(args.config, args.set)
+    duration = quick_duration_s(cfg, args.set) if args.quick else None
+    study = paper.Study(seeds=seeds, batch=args.batch, corner=corner, duration_s=duration)
+    result = paper.run_study(cfg, study, args.out, log=stage)
+    summary = result.summary
+    stage(off_on_table(summary, corner))
+    ours = summary["ours"]
+    stage(f"      best volume (min mean band {corner}): {ours[f'volume_L_min_mean_band_{corner}']:g} L; best "
+          f"precharge: {ours[f'precharge_bar_min_mean_band_{corner}']:g} bar")
+    for path in result.files:
+        stage(f"      {path}")
+    stage(f"done in {summary['run']['wall_time_s']:.1f} s")
+    return EXIT_OK
+
+
+def off_on_table(summary: dict, corner: str) -> str:
+    """The printed table: accumulator off and on, medians over the roads (and the flat road)."""
+    off, on = summary["stages"]["offon"]
+    foff, fon = summary["offon_flat_road"]
+    lines = [f"      {'median over roads':<34}{'off':>10}{'on':>10}{'on - off':>10}"]
+
+    def row(label, a, b):
+        lines.append(f"      {label:<34}{a:10.2f}{b:10.2f}{b - a:10.2f}")
+
+    for c in CORNERS:
+        row(f"pressure band {c} [bar]", off["pressure_band_bar"][c]["median"], on["pressure_band_bar"][c]["median"])
+    for c in CORNERS:
+        row(f"impact pressure {c} [bar]", off["impact_pressure_bar"][c]["median"],
+            on["impact_pressure_bar"][c]["median"])
+    row(f"impact pressure {corner}, flat road [bar]", foff["impact_pressure_bar"][corner]["median"],
+        fon["impact_pressure_bar"][corner]["median"])
+    row("height change [mm]", off["height_change_mm"]["median"], on["height_change_mm"]["median"])
+    return "\n".join(lines)
