@@ -287,6 +287,22 @@ def load_config(path=None, overrides: Sequence[str] = (), sections: Sequence[Sec
     return cfg
 
 
+def with_values(cfg: dict, values: dict) -> dict:
+    """A copy of a resolved config with ``{"section.key": value}`` applied (core keys; paths against the working
+    directory) and checked as :func:`load_config` checks them, the rules between keys included."""
+    accepted = {s.name: s for s in CORE}
+    raw = {name: {} for name in accepted}
+    for name, value in values.items():
+        section, _, k = name.partition(".")
+        _place(raw, accepted, section, k, value, os.getcwd())
+    out = S.copy(cfg)
+    for section, table in raw.items():
+        for k, value in table.items():
+            out[section][k] = S.check_value(accepted[section].key(k), value)
+    _check_relations(out)
+    return out
+
+
 def _check_class(k: Key, v: str) -> str:
     c = v.strip().upper()
     if c not in ROAD_CLASSES:

@@ -1,15 +1,18 @@
 """Monte-Carlo road studies: many random ISO 8608 roads per case, batched, sharded, resumable, with statistics.
 
 A study is a grid of *cases*, design x road class x speed, each run on the same ``n_roads`` random roads
-(``diffsusp montecarlo``, section ``[montecarlo]`` of the config file). Every simulation is the ordinary
-:func:`diffsusp.simulate.simulate` of the configured vehicle; this module only organises many of them.
+(``diffsusp montecarlo``, :mod:`diffsusp.cli.montecarlo`). Its config section ``[montecarlo]`` is
+:data:`SECTION`, read with the other sections by :func:`diffsusp.config.load_config`; :func:`load` turns the
+resolved config into a :class:`Study`. Every simulation is the ordinary :func:`diffsusp.simulate.simulate` of
+the configured vehicle; this module only organises many of them. The figures are in
+:mod:`diffsusp.montecarlo_plots`.
 
 Roads and seeds
     Road ``r`` (0-based) of every case is drawn from the key ``fold_in(PRNGKey(seed), r)``: the key depends
     on the base seed and the road's index only, never on the chunk, the batch or the device that computes it,
     so the same seeds give the same numbers whatever the chunk size or device count. All cases share the
     roads (common random numbers): road ``r`` of class C is road ``r`` of class B scaled by
-    ``sqrt(Gd_C / Gd_B) = 2`` (the class enters only as the amplitude ``Gd(n0)``, seed Sec. 2 / ISO 8608),
+    ``sqrt(Gd_C / Gd_B) = 2`` (the class enters only as the amplitude ``Gd(n0)``, the paper's Sec. 2 / ISO 8608),
     and every speed and design drives over the same profile. Each case's statistics are those of independent
     roads; differences between cases are paired, so they are far less noisy than the per-case intervals
     suggest. Roads are generated for the longest distance any case travels (the FFT grid is set by the
@@ -17,15 +20,15 @@ Roads and seeds
 
 Work units
     The (case, road) pairs are numbered road-major, ``item = road * n_cases + case``, and cut into chunks of
-    ``chunk_size`` items (the last one shorter). One chunk is one jitted call: ``simulate`` on its items as one
-    native batch (per-item roads and design parameters) inside
-    ``jax.shard_map`` over a one-axis :class:`jax.sharding.Mesh` of all devices (``jax.devices()``), items
-    split along the batch axis (the chunk is padded to a multiple of the device count; padding is computed
-    and dropped). It runs unchanged on one CPU, on several GPUs, and on several hosts.
+    ``chunk_size`` items (the last one shorter). One chunk is one call of :func:`diffsusp.batch.run` on
+    :class:`RoadProgram`: each device draws its share of the roads from their keys and runs ``simulate`` on
+    them as one native batch (per-item roads and design parameters), the items split over a one-axis mesh
+    of all devices (``jax.devices()``; the chunk is padded to a multiple of the device count, the padding
+    computed and dropped). It runs unchanged on one CPU, on several GPUs, and on several hosts.
 
 Chunk files and ``--resume``
-    Each finished chunk is written to ``DIR/chunks/chunk_<start>-<stop>.npz`` under a temporary name, then
-    renamed (``os.replace`` is atomic), so a killed run leaves only whole chunks. Each file holds its item
+    Each finished chunk is written atomically to ``DIR/chunks/chunk_<start>-<stop>.npz``
+    (:class:`diffsusp.store.ChunkStore`), so a killed run leaves only whole chunks. Each file holds its item
     range, the SHA-256 of the study specification (config, designs, cases, seed, kept metrics, road length:
     everything that sets a road's numbers, not chunk size nor road count), the SHA-256 of the model's
     source code, and the SHA-256 of its own arrays. ``--resume`` reuses a chunk only when all of these
@@ -50,7 +53,8 @@ names), ``roads.npz`` (the same as arrays (case, road[, corner])), ``stats.json`
 resolved config; identical for a resumed and an uninterrupted run), ``run.json`` (devices, wall times,
 throughput of this session), figures ``hist_<metric>.png`` (histograms per case), ``exceedance.png``,
 ``speed.png`` (metrics against speed with 95% bands), ``speed_exceedance.png`` (probabilities against speed
-with Wilson bands), and ``plan.json`` (the specification the chunks are checked against).
+with Wilson bands), all written together when every chunk is done, or none; and ``plan.json`` (the
+specification the chunks are checked against).
 
 Several hosts
     Start one process per host, each with the same command line and the same DIR on a shared file system,
@@ -73,9 +77,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import functools
-import glob
-import hashlib
 import json
 import math
 import os
@@ -83,23 +84,24 @@ import re
 import statistics as _stats
 import sys
 import time
-import tomllib
 from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from . import batch as B
 from . import config as C
+from . import files, schema
 from . import units as U
 from .errors import ConfigError
+from .params import CORNERS
+from .store import ChunkStore, chunk_format, code_hash, is_writer, ranges
+from .store import digest as _digest
 
-SECTION = "montecarlo"
-CORNERS = ("FL", "FR", "RL", "RR")
 CONFIDENCE = 0.95
 Z95 = _stats.NormalDist().inv_cdf(0.5 + CONFIDENCE / 2)  # 1.959963984540054
 PERCENTILES = (5, 50, 95, 99)
-CHUNK_FORMAT = "diffsusp-montecarlo-chunk/1"
+CHUNK_FORMAT = chunk_format("montecarlo")  # "diffsusp-montecarlo-chunk/1": existing studies resume
 STATS_FORMAT = "diffsusp-montecarlo-stats/1"
-AXIS = "roads"
 
 # name -> (per corner, worst-cylinder reduction, label) of the hard metrics of diffsusp.metrics.finish
 METRICS = {
@@ -115,10 +117,6 @@ METRICS = {
     "empty_time_s": (True, "max", "time with an empty accumulator"),
 }
 _UNITS = (("_bar", "bar"), ("_mm", "mm"), ("_mps2", "m/s^2"), ("_s", "s"))
-
-# Physics sources whose change changes a road's numbers: chunks record their hash (stale-chunk check).
-_MODEL_MODULES = ("params", "units", "road", "kinematics", "hydraulics", "vehicle", "model", "integrate",
-                  "simulate", "metrics")
 
 
 def metric_unit(name: str) -> str:
@@ -155,149 +153,59 @@ class Criterion:
 
 
 _CRITERION = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=|>|<)\s*([-+]?[0-9.]+(?:[eE][-+]?[0-9]+)?)\s*$")
-
-# key -> (default or None for "from the config", allowed in words, description)
-KEYS = {
-    "n_roads": (100, "an integer >= 1", "random roads per case"),
-    "chunk_size": (64, "an integer >= 1", "simulations per chunk (one sharded call; one chunk file)"),
-    "seed": (None, "an integer in [0, 2^32)", "base seed: road r of every case uses fold_in(PRNGKey(seed), r); "
-             "default road.seed"),
-    "classes": (None, "a non-empty list of ISO 8608 classes A..H, each once", "road classes; default [road.class]"),
-    "speeds_kmh": (None, "a non-empty list of distinct speeds > 0 (km/h)", "speeds; default [road.speed_kmh]"),
-    "designs": ([{"name": "as configured"}],
-                'a non-empty list of tables {name = "...", "section.key" = value, ...} with distinct names and '
-                "keys of the vehicle, linkage, cylinder, oil, accumulator or impact sections",
-                "designs: config overrides applied on top of the configured vehicle"),
-    "metrics": (["peak_pressure_bar", "impact_pressure_bar", "pressure_band_bar", "height_change_mm"],
-                "a non-empty list of metric names: " + ", ".join(METRICS), "metrics kept per road"),
-    "criteria": (["impact_pressure_bar > 20", "height_change_mm > 50"],
-                 'a list of "metric > value" or "metric < value" strings (value in the metric\'s unit)',
-                 "exceedance criteria (seed: impact pressure <= 20 bar, height change < 50 mm)"),
-    "metrics_from_s": (5.0, ">= 0 and < solver.duration_s (s)",
-                       "start of the window of the pressure band, height change and other windowed metrics"),
-    "precision_probability": (0.01, "a number in (0, 0.5]",
-                              "wanted half-width of the 95% interval of each exceedance probability"),
-    "precision_mean_rel": (0.01, "a number in (0, 1)",
-                           "wanted half-width of the 95% interval of each mean, relative to the mean"),
-    "fallback_method": ("", "one of " + ", ".join(C.METHODS) + ', or "" (none)',
-                        "integrator that recomputes the roads on which solver.method diverged (e.g. rosenbrock "
-                        "behind rk4); without one, diverged roads are excluded from the statistics"),
-    "figures": (True, "true or false", "write the PNG figures"),
-}
-
 _DESIGN_SECTIONS = ("vehicle", "linkage", "cylinder", "oil", "accumulator", "impact")
+_DESIGNS_ALLOWED = ('a non-empty list of tables {name = "...", "section.key" = value, ...} with distinct names and '
+                    "keys of the vehicle, linkage, cylinder, oil, accumulator or impact sections")
+_CRITERIA_ALLOWED = 'a list of "metric > value" or "metric < value" strings (value in the metric\'s unit)'
 
 
-def _type_name(v) -> str:
-    return {bool: "a boolean", str: "a string", int: "an integer", float: "a float", list: "an array",
-            dict: "a table"}.get(type(v), type(v).__name__)
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _key(name: str) -> str:
-    return f"{SECTION}.{name}"
-
-
-def parse_section(raw: dict, cfg: dict) -> dict:
-    """Validated ``[montecarlo]`` section (every key filled in) from its raw table and the resolved config.
-
-    Raises ConfigError naming ``montecarlo.<key>``, the value and what is allowed.
-    """
-    if not isinstance(raw, dict):
-        raise ConfigError(SECTION, raw, f"a table: write it as [{SECTION}] followed by its keys")
-    for k in raw:
-        if k not in KEYS:
-            close = difflib.get_close_matches(k, list(KEYS), n=1)
-            hint = f"did you mean {close[0]}? " if close else ""
-            raise ConfigError(_key(k), raw[k], f"unknown key of [{SECTION}]; {hint}known: {', '.join(KEYS)}")
-    road, duration = cfg["road"], cfg["solver"]["duration_s"]
-    defaults = {k: v[0] for k, v in KEYS.items()}
-    defaults.update(seed=road["seed"], classes=[road["class"]], speeds_kmh=[road["speed_kmh"]])
-    mc = {k: raw.get(k, defaults[k]) for k in KEYS}
-    allowed = {k: v[1] for k, v in KEYS.items()}
-
-    for k in ("n_roads", "chunk_size"):
-        if not (_is_int(mc[k]) and mc[k] >= 1):
-            raise ConfigError(_key(k), mc[k], allowed[k])
-    if not (_is_int(mc["seed"]) and 0 <= mc["seed"] < 2**32):
-        raise ConfigError(_key("seed"), mc["seed"], allowed["seed"])
-
-    classes = mc["classes"]
-    if isinstance(classes, str):
-        classes = [classes]
+def _parse_classes(v, k):
+    classes = [v] if isinstance(v, str) else v
     if not (isinstance(classes, list) and classes and all(isinstance(c, str) for c in classes)):
-        raise ConfigError(_key("classes"), mc["classes"], allowed["classes"])
+        raise ConfigError(k.name, v, k.allowed)
     classes = [c.strip().upper() for c in classes]
-    bad = [c for c in classes if c not in C.ROAD_CLASSES]
-    if bad or len(set(classes)) != len(classes):
-        raise ConfigError(_key("classes"), mc["classes"], allowed["classes"])
-    mc["classes"] = classes
+    if any(c not in C.ROAD_CLASSES for c in classes) or len(set(classes)) != len(classes):
+        raise ConfigError(k.name, v, k.allowed)
+    return classes
 
-    speeds = mc["speeds_kmh"]
-    if _is_number(speeds):
-        speeds = [speeds]
-    if not (isinstance(speeds, list) and speeds and all(_is_number(v) and v > 0 for v in speeds)
-            and len(set(float(v) for v in speeds)) == len(speeds)):
-        raise ConfigError(_key("speeds_kmh"), mc["speeds_kmh"], allowed["speeds_kmh"])
-    mc["speeds_kmh"] = [float(v) for v in speeds]
 
-    metrics = mc["metrics"]
-    if not (isinstance(metrics, list) and metrics and all(isinstance(m, str) for m in metrics)):
-        raise ConfigError(_key("metrics"), metrics, allowed["metrics"])
-    for m in metrics:
+def _parse_speeds(v, k):
+    speeds = [v] if schema.is_number(v) else v
+    if not (isinstance(speeds, list) and speeds
+            and all(schema.is_number(x) and math.isfinite(x) and x > 0 for x in speeds)
+            and len(set(float(x) for x in speeds)) == len(speeds)):
+        raise ConfigError(k.name, v, k.allowed)
+    return [float(x) for x in speeds]
+
+
+def _parse_metrics(v, k):
+    if not (isinstance(v, list) and v and all(isinstance(m, str) for m in v)):
+        raise ConfigError(k.name, v, k.allowed)
+    for m in v:
         if m not in METRICS:
             close = difflib.get_close_matches(m, list(METRICS), n=1)
-            raise ConfigError(_key("metrics"), m, (f"did you mean {close[0]}? " if close else "")
-                              + allowed["metrics"])
-    if len(set(metrics)) != len(metrics):
-        raise ConfigError(_key("metrics"), metrics, "each metric once")
+            raise ConfigError(k.name, m, (f"did you mean {close[0]}? " if close else "") + k.allowed)
+    if len(set(v)) != len(v):
+        raise ConfigError(k.name, v, "each metric once")
+    return list(v)
 
-    crit = mc["criteria"]
-    if not (isinstance(crit, list) and all(isinstance(c, str) for c in crit)):
-        raise ConfigError(_key("criteria"), crit, allowed["criteria"])
+
+def _parse_criteria(v, k):
+    """The criteria as their normalised texts ("impact_pressure_bar > 20"); errors name ``criteria[i]``."""
+    if not (isinstance(v, list) and all(isinstance(c, str) for c in v)):
+        raise ConfigError(k.name, v, k.allowed)
     parsed = []
-    for i, text in enumerate(crit):
+    for i, text in enumerate(v):
         m = _CRITERION.match(text)
         if not m:
-            raise ConfigError(f"{_key('criteria')}[{i}]", text,
-                              allowed["criteria"] + ', e.g. "impact_pressure_bar > 20"')
+            raise ConfigError(f"{k.name}[{i}]", text, k.allowed + ', e.g. "impact_pressure_bar > 20"')
         if m.group(1) not in METRICS:
-            raise ConfigError(f"{_key('criteria')}[{i}]", text, "a metric among: " + ", ".join(METRICS))
+            raise ConfigError(f"{k.name}[{i}]", text, "a metric among: " + ", ".join(METRICS))
         c = Criterion(m.group(1), m.group(2), float(m.group(3)))
         if c.text in (p.text for p in parsed):
-            raise ConfigError(f"{_key('criteria')}[{i}]", text, "each criterion once")
+            raise ConfigError(f"{k.name}[{i}]", text, "each criterion once")
         parsed.append(c)
-    # a criterion's metric is kept even if montecarlo.metrics does not list it
-    mc["metrics"] = list(metrics) + [c.metric for c in parsed if c.metric not in metrics]
-    mc["criteria"] = [c.text for c in parsed]
-
-    t0 = mc["metrics_from_s"]
-    if not (_is_number(t0) and 0 <= t0 < duration):
-        raise ConfigError(_key("metrics_from_s"), t0, f">= 0 and < solver.duration_s = {duration:g} (s)")
-    mc["metrics_from_s"] = float(t0)
-    hp = mc["precision_probability"]
-    if not (_is_number(hp) and 0 < hp <= 0.5):
-        raise ConfigError(_key("precision_probability"), hp, allowed["precision_probability"])
-    hm = mc["precision_mean_rel"]
-    if not (_is_number(hm) and 0 < hm < 1):
-        raise ConfigError(_key("precision_mean_rel"), hm, allowed["precision_mean_rel"])
-    mc["precision_probability"], mc["precision_mean_rel"] = float(hp), float(hm)
-    if not isinstance(mc["figures"], bool):
-        raise ConfigError(_key("figures"), mc["figures"], allowed["figures"])
-    fb = mc["fallback_method"]
-    if not (isinstance(fb, str) and (fb == "" or fb in C.METHODS)):
-        raise ConfigError(_key("fallback_method"), fb, allowed["fallback_method"])
-    if fb == cfg["solver"]["method"]:
-        raise ConfigError(_key("fallback_method"), fb, f"a method other than solver.method = {fb!r}, or \"\"")
-    mc["designs"] = _parse_designs(mc["designs"])
-    return mc
+    return [c.text for c in parsed]
 
 
 def _flatten(table: dict, where: str) -> dict:
@@ -316,13 +224,12 @@ def _flatten(table: dict, where: str) -> dict:
     return out
 
 
-def _parse_designs(designs) -> list:
+def _parse_designs(designs, where: str) -> list:
     """[{"name": str, "set": {"section.key": value}}], names distinct, keys of the numeric sections."""
-    where = _key("designs")
     if isinstance(designs, dict):
         designs = [designs]
     if not (isinstance(designs, list) and designs and all(isinstance(d, dict) for d in designs)):
-        raise ConfigError(where, designs, KEYS["designs"][1])
+        raise ConfigError(where, designs, _DESIGNS_ALLOWED)
     out, names = [], set()
     for i, d in enumerate(designs):
         at = f"{where}[{i}]"
@@ -346,75 +253,61 @@ def _parse_designs(designs) -> list:
     return out
 
 
-# ----------------------------------------------------------------------------------------- loading a study
-def _toml_literal(v) -> str:
-    """A TOML literal for a value read from TOML (for config.load_config's override syntax)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a TOML basic string
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_literal(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{json.dumps(k)} = {_toml_literal(x)}" for k, x in v.items()) + "}"
-    if hasattr(v, "isoformat"):
-        return v.isoformat()
-    raise ConfigError("--config", v, "TOML values of the supported types")
+def _check(mc: dict, cfg: dict) -> dict:
+    """The rules between the keys and with the core config; the designs parsed (their default included)."""
+    # classes and speeds default to the core road's single value
+    for k in ("classes", "speeds_kmh"):
+        if not isinstance(mc[k], list):
+            mc[k] = [mc[k]]
+    # a criterion's metric is kept even if montecarlo.metrics does not list it
+    mc["metrics"] = mc["metrics"] + [c.metric for c in map(parse_criterion, mc["criteria"])
+                                     if c.metric not in mc["metrics"]]
+    duration = cfg["solver"]["duration_s"]
+    if not mc["metrics_from_s"] < duration:
+        raise ConfigError("montecarlo.metrics_from_s", mc["metrics_from_s"],
+                          f">= 0 and < solver.duration_s = {duration:g} (s)")
+    fb = mc["fallback_method"]
+    if fb == cfg["solver"]["method"]:
+        raise ConfigError("montecarlo.fallback_method", fb, f"a method other than solver.method = {fb!r}, or \"\"")
+    mc["designs"] = _parse_designs(mc["designs"], "montecarlo.designs")
+    return mc
 
 
-def _read_toml(path) -> dict:
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except OSError as e:
-        raise ConfigError("--config", str(path), f"a readable TOML file ({e.strerror or type(e).__name__})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError("--config", str(path), "valid TOML: " + " ".join(str(e).split())) from None
-    except UnicodeDecodeError as e:
-        raise ConfigError("--config", str(path), f"a UTF-8 text file ({e.reason})") from None
+def _mc(key, kind, default, unit, allowed, description, ok=None, parse=None, default_from=""):
+    return schema.Key("montecarlo", key, kind, default, unit, allowed, description, ok, parse=parse,
+                      default_from=default_from)
 
 
-_PATH_KEYS = {k.name for k in C.SCHEMA if k.kind == "path"}
-
-
-def split_config(path=None, overrides: Sequence[str] = ()):
-    """(overrides for config.load_config, raw [montecarlo] table) from a TOML file and ``--set`` strings.
-
-    The vehicle sections go through the package's own loader, as ``section.key=value`` overrides in the
-    order file then ``--set`` (so the precedence is defaults < file < --set, as everywhere); relative paths
-    of the file resolve against its folder.
-    """
-    base, raw = [], {}
-    if path is not None:
-        doc = _read_toml(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        for section, table in doc.items():
-            if section == SECTION:
-                if not isinstance(table, dict):
-                    raise ConfigError(SECTION, table, f"a table: write it as [{SECTION}] followed by its keys")
-                raw.update(table)
-                continue
-            if not isinstance(table, dict):
-                raise ConfigError(section, table, f"a table: write it as [{section}] followed by its keys")
-            for key, value in table.items():
-                if f"{section}.{key}" in _PATH_KEYS and isinstance(value, str) and value:
-                    value = os.path.normpath(os.path.join(folder, os.path.expanduser(value)))
-                base.append(f"{section}.{key}={_toml_literal(value)}")
-    for text in overrides:
-        section, key, value = C.parse_override(text)
-        if section == SECTION:
-            raw[key] = value
-        else:
-            base.append(text)
-    return base, raw
+SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x road class x speed, many random "
+                         "ISO 8608 roads each", (
+    _mc("n_roads", "int", 100, "-", "an integer >= 1", "random roads per case", lambda v: v >= 1),
+    _mc("chunk_size", "int", 64, "-", "an integer >= 1", "simulations per chunk (one sharded call; one chunk file)",
+        lambda v: v >= 1),
+    _mc("seed", "int", None, "-", "an integer in [0, 2^32)",
+        "base random seed: road r of every case uses fold_in(PRNGKey(seed), r)", lambda v: 0 <= v < 2**32,
+        default_from="road.seed"),
+    _mc("classes", "any", None, "-", "a non-empty list of ISO 8608 classes A..H, each once",
+        "road classes; default [road.class]", parse=_parse_classes, default_from="road.class"),
+    _mc("speeds_kmh", "any", None, "km/h", "a non-empty list of distinct speeds > 0 (km/h)",
+        "speeds; default [road.speed_kmh]", parse=_parse_speeds, default_from="road.speed_kmh"),
+    _mc("designs", "any", [{"name": "as configured"}], "-", _DESIGNS_ALLOWED,
+        "designs: config overrides applied on top of the configured vehicle"),
+    _mc("metrics", "any", ["peak_pressure_bar", "impact_pressure_bar", "pressure_band_bar", "height_change_mm"], "-",
+        "a non-empty list of metric names: " + ", ".join(METRICS), "metrics kept per road", parse=_parse_metrics),
+    _mc("criteria", "any", ["impact_pressure_bar > 20", "height_change_mm > 50"], "-", _CRITERIA_ALLOWED,
+        "exceedance criteria (the paper's: impact pressure <= 20 bar, height change < 50 mm)",
+        parse=_parse_criteria),
+    _mc("metrics_from_s", "float", 5.0, "s", ">= 0 and < solver.duration_s",
+        "start of the window of the pressure band, height change and other windowed metrics", lambda v: v >= 0),
+    _mc("precision_probability", "float", 0.01, "-", "in (0, 0.5]",
+        "wanted half-width of the 95% interval of each exceedance probability", lambda v: 0 < v <= 0.5),
+    _mc("precision_mean_rel", "float", 0.01, "-", "in (0, 1)",
+        "wanted half-width of the 95% interval of each mean, relative to the mean", lambda v: 0 < v < 1),
+    _mc("fallback_method", "str", "", "-", "one of " + ", ".join(C.METHODS) + ', or "" (none)',
+        "integrator that recomputes the roads on which solver.method diverged (e.g. rosenbrock behind rk4); "
+        "without one, diverged roads are excluded from the statistics", lambda v: v == "" or v in C.METHODS),
+    _mc("figures", "bool", True, "-", "true or false", "write the PNG figures"),
+), command="montecarlo", check=_check)
 
 
 def _warn(message: str):
@@ -472,40 +365,29 @@ class Study:
 
     def chunks(self) -> list:
         """[(start, stop)] item ranges of the chunks."""
-        cs = self.mc["chunk_size"]
-        return [(a, min(a + cs, self.n_items)) for a in range(0, self.n_items, cs)]
+        return ranges(self.n_items, self.mc["chunk_size"])
 
 
 def parse_criterion(text: str) -> Criterion:
     m = _CRITERION.match(text)
     if not m or m.group(1) not in METRICS:
-        raise ConfigError(_key("criteria"), text, KEYS["criteria"][1])
+        raise ConfigError("montecarlo.criteria", text, _CRITERIA_ALLOWED)
     return Criterion(m.group(1), m.group(2), float(m.group(3)))
 
 
-@functools.lru_cache(maxsize=1)
-def code_hash() -> str:
-    """SHA-256 of the sources of the model modules (a chunk computed by other model code is stale).
-
-    Read once per process, close to when those modules were imported: it describes the code that runs.
-    """
-    h = hashlib.sha256()
-    folder = os.path.dirname(os.path.abspath(__file__))
-    for name in _MODEL_MODULES:
-        with open(os.path.join(folder, f"{name}.py"), "rb") as f:
-            h.update(name.encode() + b"\0" + f.read() + b"\0")
-    return h.hexdigest()
-
-
-def _digest(doc) -> str:
-    return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+def _design_config(cfg: dict, design: dict, where: str) -> dict:
+    """The config of one design: its values on top of the study's config, checked as the loader checks them."""
+    try:
+        return C.with_values(cfg, design["set"])
+    except ConfigError as e:
+        raise ConfigError(f"{where}.{e.key}" if e.key.count(".") == 1 else where, e.value, e.allowed) from None
 
 
 def load(path=None, overrides: Sequence[str] = (), warn=_warn) -> Study:
     """The study of a TOML file and ``section.key=value`` overrides (``montecarlo.*`` ones included).
 
-    Validates everything before anything runs (ConfigError naming the key): the vehicle sections with the
-    package's config loader, ``[montecarlo]`` here, every design's overrides (errors name
+    Validates everything before anything runs (ConfigError naming the key): every section with the
+    package's config loader (``[montecarlo]`` is :data:`SECTION`), every design's overrides (errors name
     ``montecarlo.designs[i].section.key``), and the time step of every design against the stability limit.
     """
     import jax
@@ -513,9 +395,8 @@ def load(path=None, overrides: Sequence[str] = (), warn=_warn) -> Study:
     from . import model
     from . import road as R
 
-    base, raw = split_config(path, overrides)
-    cfg = C.load_config(None, base)
-    mc = parse_section(raw, cfg)
+    cfg = C.load_config(path, overrides, sections=(SECTION,))
+    mc = cfg.pop(SECTION.name)
     if cfg["road"]["kind"] != "iso8608":
         raise ConfigError("road.kind", cfg["road"]["kind"],
                           '"iso8608": a Monte-Carlo study draws random ISO 8608 roads')
@@ -524,11 +405,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=_warn) -> Study:
     fallback = dataclasses.replace(opts, method=mc["fallback_method"]) if mc["fallback_method"] else None
     params, resolved = [], []
     for i, d in enumerate(mc["designs"]):
-        where = f"{_key('designs')}[{i}]"
-        try:
-            dcfg = C.load_config(None, base + [f"{k}={_toml_literal(v)}" for k, v in d["set"].items()])
-        except ConfigError as e:
-            raise ConfigError(f"{where}.{e.key}" if e.key.count(".") == 1 else where, e.value, e.allowed) from None
+        dcfg = _design_config(cfg, d, f"montecarlo.designs[{i}]")
         p = C.to_params(dcfg)
         for o in (opts, fallback) if fallback else (opts,):
             try:
@@ -575,90 +452,47 @@ def load(path=None, overrides: Sequence[str] = (), warn=_warn) -> Study:
     )
 
 
-# -------------------------------------------------------------------------------------- sharded computation
-@functools.lru_cache(maxsize=16)
-def _program(opts, road_length_m: float, ds_m: float, n_min: float, n_max: float, metrics: tuple,
-             devices: tuple):
-    """(jitted sharded function, mesh, batch sharding, replicated sharding) for one study structure.
+# ------------------------------------------------------------------------------------- batched computation
+@dataclasses.dataclass(frozen=True)
+class RoadProgram:
+    """One device's share of a chunk (the local program of :func:`diffsusp.batch.run`): its roads drawn from
+    their keys, its designs taken from the stacked ones, and ``simulate`` on them as one native batch.
 
-    Cached, so that every chunk (and every study with the same structure) reuses one compilation.
+    Its fields are the study's static road settings and kept metrics; equal instances are equal programs,
+    so every chunk (and every study with the same structure) reuses one compilation.
     """
-    import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-    from . import road as R
-    from .simulate import simulate
+    road_length_m: float
+    ds_m: float
+    n_min_per_m: float
+    n_max_per_m: float
+    metrics: tuple
 
-    mesh = Mesh(np.array(devices, dtype=object), (AXIS,))
+    def road(self, road_idx, case, key, gd, speed):
+        import jax
 
-    def road(road_idx, case, key, gd, speed):
-        return R.iso8608_road(jax.random.fold_in(key, road_idx), length_m=road_length_m, speed_mps=speed[case],
-                              ds_m=ds_m, n_min_per_m=n_min, n_max_per_m=n_max, gd_n0_m3=gd[case])
+        from . import road as R
 
-    def local(road_idx, case, key, gd, speed, design_of_case, params):  # this device's share of the chunk
-        wheels = jax.vmap(road, in_axes=(0, 0, None, None, None))(road_idx, case, key, gd, speed)
-        p = jax.tree.map(lambda a: a[design_of_case[case]], params)  # per-item design: (items,) leaves
+        return R.iso8608_road(jax.random.fold_in(key, road_idx), length_m=self.road_length_m,
+                              speed_mps=speed[case], ds_m=self.ds_m, n_min_per_m=self.n_min_per_m,
+                              n_max_per_m=self.n_max_per_m, gd_n0_m3=gd[case])
+
+    def __call__(self, opts, road_idx, case, key, gd, speed, design_of_case, params) -> dict:
+        import jax
+
+        from .simulate import simulate
+
+        wheels = jax.vmap(self.road, in_axes=(0, 0, None, None, None))(road_idx, case, key, gd, speed)
+        p = B.take(params, design_of_case[case])  # per-item design: (items,) leaves
         res = simulate(p, wheels, opts)  # one native batch (trajectories on the trailing axis of the state)
-        out = {m: res.metrics[m] for m in metrics}
+        out = {m: res.metrics[m] for m in self.metrics}
         out["diverged_step"] = res.diverged_step
         return out
 
-    batch, rep = P(AXIS), P()
-    # check_vma off: the model's scans start from constants (zeros) that the type check would call replicated
-    # while their updates vary along the roads axis; every item is independent, so nothing is communicated.
-    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(batch, batch, rep, rep, rep, rep, rep), out_specs=batch,
-                               check_vma=False))
-    return fn, mesh, NamedSharding(mesh, batch), NamedSharding(mesh, rep)
 
-
-def _global(x, sharding):
-    """A global jax.Array from a host array that every process holds whole (works on one or many hosts)."""
-    import jax
-
-    x = np.asarray(x)
-    return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
-
-
-def _to_host(tree):
-    import jax
-
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        tree = multihost_utils.process_allgather(tree, tiled=True)
-    return jax.tree.map(np.asarray, tree)
-
-
-def padded_batch(chunk_size: int, n_devices: int) -> int:
-    """Items per call: the chunk size rounded up to a multiple of the device count."""
-    return -(-chunk_size // n_devices) * n_devices
-
-
-def fallback_batch(n: int, n_devices: int) -> int:
-    """Items per fallback call: a power of two per device, so that few distinct shapes are compiled."""
-    per_device = -(-n // n_devices)
-    return n_devices * (1 << (per_device - 1).bit_length())
-
-
-def _call(study: Study, opts, items: np.ndarray, batch: int) -> dict:
-    """One sharded call of the program for ``opts`` on ``items`` padded to ``batch`` (the padding is dropped)."""
-    import jax
-
-    devices = tuple(jax.devices())
-    if batch < len(items) or batch % len(devices):
-        raise ValueError(f"batch {batch} must hold {len(items)} items and be a multiple of {len(devices)} devices")
-    road_cfg = study.cfg["road"]
-    fn, mesh, b_shard, r_shard = _program(opts, study.road_length_m, C.ROAD_DS_M, road_cfg["n_min_per_m"],
-                                          road_cfg["n_max_per_m"], study.metrics, devices)
-    full = np.concatenate([items, np.full(batch - len(items), items[-1], dtype=np.int64)])
-    road_idx = (full // study.n_cases).astype(np.int32)
-    case = (full % study.n_cases).astype(np.int32)
-    key = np.asarray(jax.random.PRNGKey(study.mc["seed"]))  # raw uint32 key data, the same on every host
-    tables = (key, study.gd_of_case, study.speed_of_case, study.design_of_case)
-    args = ([_global(road_idx, b_shard), _global(case, b_shard)] + [_global(t, r_shard) for t in tables]
-            + [jax.tree.map(lambda a: _global(a, r_shard), study.params)])
-    out = _to_host(fn(*args))
-    return {k: np.array(v[: len(items)]) for k, v in out.items()}
+def road_program(study: Study) -> RoadProgram:
+    road = study.cfg["road"]
+    return RoadProgram(study.road_length_m, C.ROAD_DS_M, road["n_min_per_m"], road["n_max_per_m"], study.metrics)
 
 
 def compute_items(study: Study, items, batch: Optional[int] = None) -> dict:
@@ -671,107 +505,23 @@ def compute_items(study: Study, items, batch: Optional[int] = None) -> dict:
     import jax
 
     items = np.asarray(items, dtype=np.int64)
-    n_dev = len(jax.devices())
-    batch = padded_batch(len(items), n_dev) if batch is None else batch
-    out = _call(study, study.opts, items, batch)
-    out["fallback"] = np.zeros(len(items), dtype=np.int8)
-    bad = np.flatnonzero(out["diverged_step"] >= 0)
-    if study.fallback_opts is not None and bad.size:
-        again = _call(study, study.fallback_opts, items[bad], fallback_batch(bad.size, n_dev))
-        for k, v in again.items():
-            out[k][bad] = v
-        out["fallback"][bad] = 1
-    return out
+    road_idx = (items // study.n_cases).astype(np.int32)
+    case = (items % study.n_cases).astype(np.int32)
+    key = np.asarray(jax.random.PRNGKey(study.mc["seed"]))  # raw uint32 key data, the same on every host
+    shared = (key, study.gd_of_case, study.speed_of_case, study.design_of_case, study.params)
+    return B.run(road_program(study), (road_idx, case), shared, study.opts, fallback_opts=study.fallback_opts,
+                 batch=batch)
 
 
 # ------------------------------------------------------------------------------------------- chunk files
-def _data_hash(arrays: dict) -> str:
-    h = hashlib.sha256()
-    for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode() + a.tobytes())
-    return h.hexdigest()
-
-
-def chunk_path(out_dir: str, start: int, stop: int) -> str:
-    return os.path.join(out_dir, "chunks", f"chunk_{start:09d}-{stop:09d}.npz")
-
-
-def _atomic(path: str, write, mode: str = "wb"):
-    """Write through ``write(file)`` under a temporary name in the same folder, then rename over ``path``."""
-    folder = os.path.dirname(path) or "."
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8", "newline": ""})) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
-def write_chunk(study: Study, out_dir: str, start: int, stop: int, arrays: dict) -> str:
-    """Write one finished chunk atomically; returns its path."""
-    arrays = {k: np.asarray(v) for k, v in arrays.items()}
-    arrays["item"] = np.arange(start, stop, dtype=np.int64)
-    meta = {"format": CHUNK_FORMAT, "spec_hash": study.spec_hash, "code_hash": study.code_hash, "start": start,
-            "stop": stop, "data_sha256": _data_hash(arrays)}
-    path = chunk_path(out_dir, start, stop)
-    _atomic(path, lambda f: np.savez(f, meta=np.array(json.dumps(meta)), **arrays))
-    return path
-
-
-_REMEDY = "delete it (its roads are recomputed) or choose another --out"
-
-
-def read_chunk(study: Study, path: str) -> tuple:
-    """((start, stop), arrays) of a chunk file after every check; ConfigError naming the file otherwise."""
-    import zipfile
-
-    key = "--resume"
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
-        raise ConfigError(key, path, f"a readable chunk file: it is corrupt or truncated ({type(e).__name__}: "
-                                     f"{' '.join(str(e).split())[:80]}); {_REMEDY}") from None
-    try:
-        meta = json.loads(str(arrays.pop("meta")[()]))
-        assert isinstance(meta, dict) and meta.get("format") == CHUNK_FORMAT
-    except Exception:
-        raise ConfigError(key, path, f"a chunk file of diffsusp montecarlo ({CHUNK_FORMAT}): it has no valid header; "
-                                     f"{_REMEDY}") from None
-    if _data_hash(arrays) != meta.get("data_sha256"):
-        raise ConfigError(key, path, "a chunk file whose arrays match their recorded SHA-256: they do not (the file "
-                                     f"is corrupt); {_REMEDY}")
-    if meta.get("spec_hash") != study.spec_hash:
-        raise ConfigError(key, path, "a chunk of this study: it belongs to another study (different config, "
-                                     "designs, cases, seed, metrics or road length; spec hash "
-                                     f"{str(meta.get('spec_hash'))[:12]} != {study.spec_hash[:12]}); {_REMEDY}")
-    if meta.get("code_hash") != study.code_hash:
-        raise ConfigError(key, path, "a chunk computed by this version of the model code: it was computed by another "
-                                     "(the sources of the model modules changed since); " + _REMEDY)
-    start, stop = int(meta["start"]), int(meta["stop"])
-    if (start, stop) not in set(study.chunks()):
-        raise ConfigError(key, path, f"a chunk of this plan: items {start}..{stop - 1} are not one of its chunks "
-                                     f"(montecarlo.chunk_size = {study.mc['chunk_size']} or montecarlo.n_roads = "
-                                     f"{study.n_roads} changed since it was written); restore them, or " + _REMEDY)
-    expected = set(study.metrics) | {"diverged_step", "fallback", "item"}
-    n = stop - start
-    if set(arrays) != expected or any(len(a) != n for a in arrays.values()) or not np.array_equal(
-            arrays["item"], np.arange(start, stop)):
-        raise ConfigError(key, path, "a chunk with the arrays of this study: its arrays differ; " + _REMEDY)
-    if os.path.basename(path) != os.path.basename(chunk_path("", start, stop)):
-        name = os.path.basename(chunk_path("", start, stop))
-        raise ConfigError(key, path, f"a chunk file named after its items ({name}); " + _REMEDY)
-    return (start, stop), arrays
-
-
-def existing_chunks(out_dir: str) -> list:
-    return sorted(glob.glob(os.path.join(out_dir, "chunks", "*.npz")))
+def chunk_store(study: Study, out_dir: str) -> ChunkStore:
+    """The study's chunk files in ``out_dir/chunks`` and its ``out_dir/plan.json``, checked against its spec."""
+    return ChunkStore(out_dir, SECTION.name, study.spec, study.n_items, study.mc["chunk_size"],
+                      names=list(study.metrics) + ["diverged_step", "fallback"],
+                      remedy="delete it (its roads are recomputed) or choose another --out",
+                      differs="different config, designs, cases, seed, metrics or road length",
+                      plan_hint=f"montecarlo.chunk_size = {study.mc['chunk_size']} or montecarlo.n_roads = "
+                                f"{study.n_roads}")
 
 
 # ------------------------------------------------------------------------------------------------ progress
@@ -836,26 +586,6 @@ class Outcome:
     run: dict
 
 
-def _is_writer() -> bool:
-    import jax
-
-    return jax.process_index() == 0
-
-
-def _reusable(study: Study, out_dir: str, resume: bool) -> dict:
-    """{(start, stop): arrays} of the chunk files in DIR, each checked (any bad file raises ConfigError)."""
-    files = existing_chunks(out_dir)
-    if files and not resume:
-        raise ConfigError("--out", out_dir, f"a folder without chunks of an earlier run ({len(files)} chunk file(s) "
-                                            f"in {os.path.join(out_dir, 'chunks')}): pass --resume to continue that "
-                                            "run, or choose another --out")
-    reused = {}
-    for path in files:
-        rng, arrays = read_chunk(study, path)
-        reused[rng] = arrays
-    return reused
-
-
 def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optional[int] = None, stream=None,
         log=None) -> Outcome:
     """Run (or continue) the study into ``out_dir``; writes the outputs when every chunk is done.
@@ -868,26 +598,13 @@ def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optiona
 
     log = (lambda text: print(text, flush=True)) if log is None else log
     t_start = time.perf_counter()
-    chunks = study.chunks()
-    reused = _reusable(study, out_dir, resume)
-    if jax.process_count() > 1:  # every process must agree on what is done: process 0's view wins
-        from jax.experimental import multihost_utils
-
-        mask = np.array([c in reused for c in chunks], dtype=np.int32)
-        mask = np.asarray(multihost_utils.broadcast_one_to_all(mask))
-        reused = {c: reused[c] for c, m in zip(chunks, mask) if m and c in reused}
-        if len(reused) != int(mask.sum()):
-            raise ConfigError("--out", out_dir, "the same chunk files on every host (a folder on a shared file system)")
-    todo = [c for c in chunks if c not in reused]
+    store = chunk_store(study, out_dir)
+    chunks = store.chunks
+    reused = store.done(resume)
+    todo = store.todo(reused)
     devices = jax.devices()
-    batch = padded_batch(study.mc["chunk_size"], len(devices))
-    if _is_writer():
-        os.makedirs(os.path.join(out_dir, "chunks"), exist_ok=True)
-        for tmp in glob.glob(os.path.join(out_dir, "chunks", ".*.tmp")):  # left by a run killed mid-write
-            os.remove(tmp)
-        _atomic(os.path.join(out_dir, "plan.json"), lambda f: f.write(_json(
-            {"spec_hash": study.spec_hash, "code_hash": study.code_hash, "spec": study.spec,
-             "montecarlo": study.mc})), "w")
+    batch = B.padded_batch(study.mc["chunk_size"], len(devices))
+    store.prepare(montecarlo=study.mc)
     log(f"montecarlo: {study.n_cases} case(s) x {study.n_roads} road(s) = {study.n_items} simulations of "
         f"{study.opts.duration_s:g} s ({study.opts.method}, dt {study.opts.dt_s:g} s); {len(chunks)} chunk(s) of "
         f"{study.mc['chunk_size']}, {len(reused)} already done; {len(devices)} device(s) "
@@ -900,8 +617,7 @@ def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optiona
         if max_chunks is not None and computed >= max_chunks:
             break
         arrays = compute_items(study, np.arange(start, stop), batch)
-        if _is_writer():
-            write_chunk(study, out_dir, start, stop, arrays)
+        store.write(start, stop, arrays)
         new[(start, stop)] = arrays
         computed += 1
         progress.update(stop - start, f"{len(reused) + computed}/{len(chunks)} chunks")
@@ -921,7 +637,7 @@ def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optiona
     results = assemble(study, done)
     stats = statistics(study, results)
     run_info["total_wall_s"] = time.perf_counter() - t_start
-    if _is_writer():
+    if is_writer():
         log(f"writing {out_dir}{os.sep}")
         write_outputs(study, results, stats, run_info, out_dir, log)
     return Outcome(True, results, stats, computed, len(reused), run_info)
@@ -1041,29 +757,11 @@ def statistics(study: Study, results: dict) -> dict:
         "precision_mean_rel": mc["precision_mean_rel"],
         "units": {m: metric_unit(m) for m in study.metrics},
         "cases": cases,
-        "config": {**study.cfg, SECTION: mc},
+        "config": {**study.cfg, SECTION.name: mc},
     }
 
 
 # ------------------------------------------------------------------------------------------------- outputs
-def _clean(v):
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, np.generic):
-        return _clean(v.item())
-    return v
-
-
-def _json(doc) -> str:
-    text = json.dumps(_clean(doc), indent=2, allow_nan=False)
-    return re.sub(r"\[\s*([-+0-9.eE,\s]*?|null)\s*\]",
-                  lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",")) + "]", text) + "\n"
-
-
 def road_columns(study: Study) -> list:
     """Column names of roads.csv (units in the names)."""
     cols = ["case", "design", "road_class", "speed_kmh", "road", "diverged", "fallback"]
@@ -1153,219 +851,25 @@ def summary_table(study: Study, stats: dict) -> str:
 
 
 def write_outputs(study: Study, results: dict, stats: dict, run_info: dict, out_dir: str, log=print):
-    """roads.csv, roads.npz, stats.json, run.json and the figures, each written atomically."""
-    files = [("roads.csv", lambda f: write_roads_csv(f, study, results), "w"),
-             ("roads.npz", lambda f: write_roads_npz(f, study, results), "wb"),
-             ("stats.json", lambda f: f.write(_json(stats)), "w")]
-    if study.mc["figures"]:
-        for m in study.metrics:
-            files.append((f"hist_{m}.png", functools.partial(_fig_write, plot_histograms, study, results, stats, m),
-                          "wb"))
-        for name, fn in (("exceedance.png", plot_exceedance), ("speed.png", plot_speed),
-                         ("speed_exceedance.png", plot_speed_exceedance)):
-            if fn is plot_speed_exceedance and not study.criteria:
-                continue
-            files.append((name, functools.partial(_fig_write, fn, study, results, stats), "wb"))
-    for name, write, mode in files:
-        _atomic(os.path.join(out_dir, name), write, mode)
-    _atomic(os.path.join(out_dir, "run.json"), lambda f: f.write(_json(run_info)), "w")
+    """roads.csv, roads.npz, stats.json, run.json and the figures, all or none (:class:`diffsusp.files.Outputs`)."""
+    from . import montecarlo_plots as plots
+
+    with files.Outputs(out_dir) as o:
+        o.write("roads.csv", lambda f: write_roads_csv(f, study, results))
+        o.write("roads.npz", lambda f: write_roads_npz(f, study, results), "wb")
+        o.json("stats.json", stats)
+        if study.mc["figures"]:
+            for m in study.metrics:
+                o.figure(f"hist_{m}.png", plots.plot_histograms(study, results, stats, m), dpi=plots.DPI)
+            for name, fn in (("exceedance.png", plots.plot_exceedance), ("speed.png", plots.plot_speed),
+                             ("speed_exceedance.png", plots.plot_speed_exceedance)):
+                if fn is plots.plot_speed_exceedance and not study.criteria:
+                    continue
+                o.figure(name, fn(study, results, stats), dpi=plots.DPI)
+        o.json("run.json", run_info)
     log(summary_table(study, stats))
-    for name, _, _ in files + [("run.json", None, None)]:
+    for name in o.names:
         log(f"  {os.path.join(out_dir, name)}")
-
-
-# ------------------------------------------------------------------------------------------------- figures
-_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f")
-_DASHES = ("-", (0, (5, 2)), (0, (1.5, 1.5)), (0, (6, 2, 1.5, 2)), (0, (3, 3)))
-
-
-def _fig_write(fn, study, results, stats, *rest):
-    f = rest[-1]
-    fig = fn(study, results, stats, *rest[:-1])
-    fig.savefig(f, format="png", dpi=110)
-
-
-def _figure(rows, cols, w=4.3, h=3.1, **kw):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(max(w * cols, 7.0), h * rows + 0.9), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = np.atleast_2d(np.asarray(fig.subplots(rows, cols, squeeze=False, **kw)))
-    return fig, axes
-
-
-def _axis_label(m: str) -> str:
-    unit = metric_unit(m)
-    return f"{METRICS[m][2]}, worst cylinder [{unit}]" if METRICS[m][0] else f"{METRICS[m][2]} [{unit}]"
-
-
-def _designs(study):
-    return [d["name"] for d in study.mc["designs"]]
-
-
-def _case_index(study):
-    return {(c.design, c.road_class, c.speed_kmh): i for i, c in enumerate(study.cases)}
-
-
-def _valid(results, i, m):
-    return worst(m, results[m][i])[results["diverged_step"][i] < 0]
-
-
-def _thresholds(study, m):
-    return [c for c in study.criteria if c.metric == m]
-
-
-def _subtitle(study) -> str:
-    o = study.opts
-    return (f"{study.n_roads} ISO 8608 roads per case (seed {study.mc['seed']}), {o.duration_s:g} s each, "
-            f"{o.method} dt {o.dt_s:g} s;\nwindowed metrics from t = {o.metrics_from_s:g} s")
-
-
-def _mark_diverged(ax, speeds, ys, entries, colour):
-    """Label points whose case lost roads to divergence: their statistics exclude them (biased low)."""
-    for v, y, e in zip(speeds, ys, entries):
-        if e["n_diverged"]:
-            ax.annotate(f"{e['n_diverged']} diverged,\nexcluded", (v, y), textcoords="offset points", xytext=(-6, 8),
-                        ha="right", fontsize=7, color=colour)
-
-
-def plot_histograms(study, results, stats, m):
-    """Histograms of one metric: a panel per design (rows) and class (columns), one outline per speed."""
-    designs, classes, speeds = _designs(study), study.mc["classes"], study.mc["speeds_kmh"]
-    idx = _case_index(study)
-    fig, axes = _figure(len(designs), len(classes), sharex="col")
-    fig.suptitle(f"{_axis_label(m)}: histograms per case\n{_subtitle(study)}", fontsize=10)
-    for j, cls in enumerate(classes):
-        col = np.concatenate([_valid(results, idx[(d, cls, v)], m) for d in designs for v in speeds])
-        lo, hi = (float(np.min(col)), float(np.max(col))) if col.size else (0.0, 1.0)
-        if hi <= lo:
-            lo, hi = lo - 0.5, hi + 0.5
-        bins = np.linspace(lo, hi, int(np.clip(np.sqrt(study.n_roads) * 1.5, 8, 60)) + 1)
-        for r, d in enumerate(designs):
-            ax = axes[r, j]
-            for s, v in enumerate(speeds):
-                x = _valid(results, idx[(d, cls, v)], m)
-                ax.hist(x, bins=bins, histtype="step", linewidth=1.4, color=_COLOURS[s % len(_COLOURS)],
-                        label=f"{v:g} km/h (mean {np.mean(x):.3g})" if x.size else f"{v:g} km/h")
-            for c in _thresholds(study, m):
-                if lo <= c.threshold <= hi:
-                    ax.axvline(c.threshold, color="k", linestyle=":", linewidth=1.0,
-                               label=f"criterion {c.op} {c.threshold:g}")
-            ax.set_title(f"{d}, class {cls}", fontsize=9, loc="left")
-            ax.set_ylabel("roads per bin")
-            ax.legend(fontsize=7, frameon=False)
-            if r == len(designs) - 1:
-                ax.set_xlabel(_axis_label(m))
-    return fig
-
-
-def plot_exceedance(study, results, stats):
-    """Empirical exceedance curves P(X > x) (P(X < x) for a metric whose criterion is '<'), log scale."""
-    designs, classes, speeds, metrics = _designs(study), study.mc["classes"], study.mc["speeds_kmh"], study.metrics
-    idx = _case_index(study)
-    fig, axes = _figure(len(metrics), len(classes), h=3.0)
-    fig.suptitle(f"exceedance curves, worst cylinder\n{_subtitle(study)}", fontsize=10)
-    for r, m in enumerate(metrics):
-        crit = _thresholds(study, m)
-        below = any(c.op in ("<", "<=") for c in crit) or (METRICS[m][1] == "min" and not crit)
-        for j, cls in enumerate(classes):
-            ax = axes[r, j]
-            for a, d in enumerate(designs):
-                for s, v in enumerate(speeds):
-                    x = np.sort(_valid(results, idx[(d, cls, v)], m))
-                    n = x.size
-                    if not n:
-                        continue
-                    if below:  # P(X < x) just above each sorted value: k / n
-                        prob = np.arange(1, n + 1) / n
-                    else:  # P(X > x) just below each sorted value: (n - k) / n for the k-th (0-based)
-                        prob = (n - np.arange(n)) / n
-                    ax.step(x, prob, where="post" if below else "pre", color=_COLOURS[a % len(_COLOURS)],
-                            linestyle=_DASHES[s % len(_DASHES)], linewidth=1.2,
-                            label=f"{d}, {v:g} km/h" if (r == 0 and j == 0) else None)
-            for c in _thresholds(study, m):
-                ax.axvline(c.threshold, color="k", linestyle=":", linewidth=1.0)
-            ax.set_yscale("log")
-            ax.set_ylim(0.5 / study.n_roads, 1.3)
-            ax.set_xlabel(_axis_label(m), fontsize=8)
-            ax.set_ylabel("P(X < x)" if below else "P(X > x)")
-            ax.set_title(f"class {cls}", fontsize=9, loc="left")
-            ax.grid(True, which="both", alpha=0.25)
-    fig.legend(loc="outside lower center", ncol=len(designs), fontsize=8, frameon=False)  # a column per design
-    return fig
-
-
-def plot_speed(study, results, stats, *_):
-    """Each metric against speed: mean with its 95% confidence band, and the 95th percentile."""
-    designs, classes, speeds, metrics = _designs(study), study.mc["classes"], study.mc["speeds_kmh"], study.metrics
-    idx = _case_index(study)
-    cases = stats["cases"]
-    fig, axes = _figure(len(metrics), len(classes), h=2.9, sharex=True)
-    fig.suptitle("metrics against speed, worst cylinder: mean (shaded: its 95% confidence interval)\n"
-                 f"and 95th percentile (dashed)\n{_subtitle(study)}", fontsize=10)
-    v = np.array(speeds)
-    for r, m in enumerate(metrics):
-        for j, cls in enumerate(classes):
-            ax = axes[r, j]
-            for a, d in enumerate(designs):
-                s = [cases[idx[(d, cls, sp)]]["metrics"][m] for sp in speeds]
-                if any(x.get("n", 0) < 2 for x in s):
-                    continue
-                mean = np.array([x["mean"] for x in s])
-                lo, hi = np.array([x["mean_ci95"][0] for x in s]), np.array([x["mean_ci95"][1] for x in s])
-                col = _COLOURS[a % len(_COLOURS)]
-                ax.fill_between(v, lo, hi, color=col, alpha=0.25, linewidth=0)
-                ax.plot(v, mean, "o-", color=col, linewidth=1.5, markersize=3.5,
-                        label=f"{d}: mean" if (r == 0 and j == 0) else None)
-                _mark_diverged(ax, v, mean, [cases[idx[(d, cls, sp)]] for sp in speeds], col)
-                ax.plot(v, [x["p95"] for x in s], "^--", color=col, linewidth=1.0, markersize=3,
-                        label=f"{d}: 95th percentile" if (r == 0 and j == 0) else None)
-            for c in _thresholds(study, m):
-                ax.axhline(c.threshold, color="k", linestyle=":", linewidth=1.0)
-            ax.set_title(f"class {cls}", fontsize=9, loc="left")
-            ax.set_ylabel(_axis_label(m), fontsize=8)
-            ax.grid(True, alpha=0.25)
-            if r == len(metrics) - 1:
-                ax.set_xlabel("speed [km/h]")
-            ax.set_xticks(v)
-    fig.legend(loc="outside lower center", ncol=len(designs), fontsize=8, frameon=False)  # a column per design
-    return fig
-
-
-def plot_speed_exceedance(study, results, stats, *_):
-    """Exceedance probability of each criterion against speed, with its 95% Wilson band."""
-    designs, classes, speeds = _designs(study), study.mc["classes"], study.mc["speeds_kmh"]
-    idx = _case_index(study)
-    cases = stats["cases"]
-    crit = study.criteria
-    fig, axes = _figure(len(crit), len(classes), h=2.9, sharex=True)
-    fig.suptitle(f"exceedance probability against speed (shaded: 95% Wilson interval)\n{_subtitle(study)}",
-                 fontsize=10)
-    v = np.array(speeds)
-    for r, c in enumerate(crit):
-        for j, cls in enumerate(classes):
-            ax = axes[r, j]
-            for a, d in enumerate(designs):
-                e = [cases[idx[(d, cls, sp)]]["criteria"][c.text] for sp in speeds]
-                if any(x["n"] == 0 for x in e):
-                    continue
-                col = _COLOURS[a % len(_COLOURS)]
-                ax.fill_between(v, [100 * x["ci95"][0] for x in e], [100 * x["ci95"][1] for x in e], color=col,
-                                alpha=0.25, linewidth=0)
-                ax.plot(v, [100 * x["probability"] for x in e], "o-", color=col, linewidth=1.5, markersize=3.5,
-                        label=d if (r == 0 and j == 0) else None)
-                _mark_diverged(ax, v, [100 * x["probability"] for x in e], [cases[idx[(d, cls, sp)]] for sp in speeds],
-                               col)
-            ax.set_ylim(-3, 103)
-            ax.set_title(f"class {cls}", fontsize=9, loc="left")
-            ax.set_ylabel(f"P({c.metric} {c.op} {c.threshold:g} {metric_unit(c.metric)}) [%]", fontsize=8)
-            ax.grid(True, alpha=0.25)
-            ax.set_xticks(v)
-            if r == len(crit) - 1:
-                ax.set_xlabel("speed [km/h]")
-    fig.legend(loc="outside lower center", ncol=min(len(designs), 4), fontsize=8, frameon=False)
-    return fig
 
 
 # ------------------------------------------------------------------------------------------------ throughput
@@ -1379,7 +883,7 @@ def throughput(study: Study, batch_sizes: Sequence[int], repeats: int = 1, log=p
     rows = []
     n_dev = len(jax.devices())
     for b in batch_sizes:
-        b_pad = padded_batch(b, n_dev)
+        b_pad = B.padded_batch(b, n_dev)
         items = np.arange(min(b, study.n_items))
         t = time.perf_counter()
         compute_items(study, items, b_pad)
@@ -1394,82 +898,3 @@ def throughput(study: Study, batch_sizes: Sequence[int], repeats: int = 1, log=p
         log(f"  batch {b_pad:5d}: first call (compile + run) {first:7.1f} s, then {wall:7.2f} s per call = "
             f"{b_pad / wall:7.2f} roads/s ({wall / b_pad * 1e3:.1f} ms wall, {cpu / b_pad * 1e3:.1f} ms CPU per road)")
     return rows
-
-
-# --------------------------------------------------------------------------------------------------- CLI
-_EPILOG = """\
-[montecarlo] keys (all optional):
-{keys}
-
-A design is a table of config overrides, e.g. in the config file:
-  [[montecarlo.designs]]
-  name = "accumulator off"
-  "accumulator.connected" = false
-  [[montecarlo.designs]]
-  name = "0.75 L / 30 bar"
-  "accumulator.volume_L" = 0.75
-
-or on the command line:
-  --set 'montecarlo.designs=[{{name="off", "accumulator.connected"=false}}, {{name="on"}}]'
-
-Road r of every case uses the key fold_in(PRNGKey(montecarlo.seed), r): the same numbers whatever the chunk
-size, the device count or the number of hosts. Each finished chunk is written to DIR/chunks/ atomically;
---resume continues a killed run (chunks are checked: a corrupt or foreign file stops the run, exit 2).
-
-outputs (in --out DIR): roads.csv, roads.npz (per road, per corner), stats.json (mean, std, percentiles
-5/50/95/99, exceedance probability with 95% Wilson interval and roads needed, per case), run.json,
-hist_<metric>.png, exceedance.png, speed.png, speed_exceedance.png
-
-several hosts: one process per host, same command with --distributed and a shared DIR (see docs/montecarlo.md)
-
-examples:
-  diffsusp montecarlo --set montecarlo.n_roads=200 --set 'montecarlo.speeds_kmh=[5, 10, 15]' --out runs/mc
-  diffsusp montecarlo --config study.toml --out runs/mc --resume"""
-
-
-def _keys_text() -> str:
-    return "\n".join(f"  {k:<22} {('(from the config)' if v[0] is None else _toml_literal(v[0]))[:40]:<42} {v[2]}"
-                     for k, v in KEYS.items())
-
-
-def register(subparsers, common):
-    """Add ``diffsusp montecarlo [--config FILE] [--out DIR] [--resume] [--max-chunks N] [--set ...]``."""
-    import argparse
-
-    p = subparsers.add_parser(
-        "montecarlo", help="Monte-Carlo road study: statistics over many random roads per design, class and speed",
-        description="Run the configured vehicle over many random ISO 8608 roads for every design x road class x "
-                    "speed of the [montecarlo] section, in chunks of vmapped simulations sharded over all devices, "
-                    "and write per-road metrics, statistics and figures.",
-        epilog=_EPILOG.format(keys=_keys_text()), formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
-    p.add_argument("--out", "-o", metavar="DIR", default="results/montecarlo",
-                   help="output folder (default: results/montecarlo); its chunks/ subfolder holds the finished chunks")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in DIR: reuse its checked chunk files, compute the rest")
-    p.add_argument("--max-chunks", type=int, metavar="N", default=None,
-                   help="compute at most N chunks in this session, then stop (continue later with --resume)")
-    p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() first (one process per host; see docs/montecarlo.md)")
-    p.set_defaults(func=_cmd_montecarlo)
-
-
-def _cmd_montecarlo(args) -> int:
-    if args.max_chunks is not None and args.max_chunks < 1:
-        raise ConfigError("--max-chunks", args.max_chunks, "an integer >= 1")
-    out = os.path.abspath(args.out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ConfigError("--out", args.out, "a folder (this path is an existing file)")
-    print(f"[1/2] loading {args.config or 'defaults'}" + (f" + {len(args.set)} override(s)" if args.set else ""),
-          flush=True)
-    if args.distributed:
-        import jax
-
-        jax.distributed.initialize()
-    study = load(args.config, args.set)
-    print(f"      {study.n_cases} case(s): {len(study.mc['designs'])} design(s) x classes "
-          f"{' '.join(study.mc['classes'])} x speeds {' '.join(f'{v:g}' for v in study.mc['speeds_kmh'])} km/h; "
-          f"{study.n_roads} roads per case", flush=True)
-    print("[2/2] simulating (the first chunk includes compilation) ...", flush=True)
-    run(study, args.out, resume=args.resume, max_chunks=args.max_chunks)
-    return 0

@@ -19,9 +19,9 @@ import textwrap
 import numpy as np
 import pytest
 
-import diffsusp  # noqa: F401  (float64)
-from diffsusp import cli
+from diffsusp import cli, files
 from diffsusp import montecarlo as MC
+from diffsusp import montecarlo_plots as plots
 from diffsusp.errors import ConfigError
 
 STUDY = """\
@@ -62,6 +62,7 @@ DEVICE_SCRIPT = textwrap.dedent("""\
     import jax
     import diffsusp
     from diffsusp import montecarlo as MC, road as R
+    diffsusp.configure()  # float64, as the command line and tests/conftest.py
     config_path, out = sys.argv[1], sys.argv[2]
     assert jax.device_count() == 4, jax.devices()
     for chunk in (4, 3):  # both padded to 4 items per call: one compilation
@@ -131,6 +132,10 @@ def _load(path, *extra):
 def _results(out):
     with np.load(out / "roads.npz") as z:
         return {k: z[k] for k in z.files}
+
+
+def _chunk_files(out):
+    return sorted(str(p) for p in (out / "chunks").glob("*.npz"))
 
 
 # ----------------------------------------------------------------------------------------------- config
@@ -289,11 +294,10 @@ def test_figures(tmp_path):
                "fallback": np.zeros((study.n_cases, study.n_roads), dtype=np.int8)}
     results["diverged_step"][-1, :3] = 1500  # three roads lost: the speed charts must say so
     stats = MC.statistics(study, results)
-    for name, fn, extra in (("hist.png", MC.plot_histograms, ("impact_pressure_bar",)),
-                            ("exceedance.png", MC.plot_exceedance, ()), ("speed.png", MC.plot_speed, ()),
-                            ("speed_exceedance.png", MC.plot_speed_exceedance, ())):
-        with open(tmp_path / name, "wb") as f:
-            MC._fig_write(fn, study, results, stats, *extra, f)
+    for name, fn, extra in (("hist.png", plots.plot_histograms, ("impact_pressure_bar",)),
+                            ("exceedance.png", plots.plot_exceedance, ()), ("speed.png", plots.plot_speed, ()),
+                            ("speed_exceedance.png", plots.plot_speed_exceedance, ())):
+        fn(study, results, stats, *extra).savefig(tmp_path / name, format="png", dpi=plots.DPI)
         assert (tmp_path / name).stat().st_size > 20_000, name
     assert stats["cases"][-1]["n_diverged"] == 3 and stats["cases"][-1]["metrics"]["impact_pressure_bar"]["n"] == 197
 
@@ -301,8 +305,8 @@ def test_figures(tmp_path):
 def test_statistics_of_the_chunks_equal_stats_json(workspace, base):
     _, path = workspace
     study = _load(path)
-    results = MC.assemble(study, dict(MC.read_chunk(study, p) for p in MC.existing_chunks(str(base))))
-    assert MC._json(MC.statistics(study, results)) == (base / "stats.json").read_text()
+    results = MC.assemble(study, MC.chunk_store(study, str(base)).done())
+    assert files.to_json(MC.statistics(study, results)) == (base / "stats.json").read_text()
 
 
 @pytest.mark.slow
@@ -329,12 +333,12 @@ def test_kill_and_resume_gives_the_same_stats(workspace, base):
     out = root / "resumed"
     args = ["montecarlo", "--config", path, "--out", str(out)]
     assert cli.main(args + ["--max-chunks", "2"]) == 0
-    assert len(MC.existing_chunks(str(out))) == 2 and not (out / "stats.json").exists()
+    assert len(_chunk_files(out)) == 2 and not (out / "stats.json").exists()
     # a temporary file left by a kill during a write is neither used nor in the way
     (out / "chunks" / ".chunk_000000008-000000012.npz.999.tmp").write_bytes(b"partial")
     assert cli.main(args) == 2  # chunks present: refused without --resume
     assert cli.main(args + ["--resume", "--max-chunks", "1"]) == 0
-    assert len(MC.existing_chunks(str(out))) == 3
+    assert len(_chunk_files(out)) == 3
     assert not list((out / "chunks").glob(".*.tmp"))
     assert cli.main(args + ["--resume"]) == 0
     assert (out / "stats.json").read_text() == (base / "stats.json").read_text()
@@ -360,14 +364,14 @@ def _resume_error(path, out):
 def test_corrupt_chunk_is_refused(workspace, base):
     root, path = workspace
     out = _fresh_copy(base, root, "corrupt")
-    victim = MC.existing_chunks(str(out))[1]
+    victim = _chunk_files(out)[1]
     with open(victim, "r+b") as f:  # truncated: not a readable archive
         f.truncate(os.path.getsize(victim) // 2)
     msg = _resume_error(path, out)
     assert victim in msg and "corrupt or truncated" in msg
 
     # a valid archive whose numbers were changed after the hash was recorded
-    shutil.copy(MC.existing_chunks(str(base))[1], victim)
+    shutil.copy(_chunk_files(base)[1], victim)
     with np.load(victim) as z:
         arrays = {k: z[k] for k in z.files}
     arrays["peak_pressure_bar"] = arrays["peak_pressure_bar"] + 1e-9
@@ -382,15 +386,15 @@ def test_foreign_and_misaligned_chunks_are_refused(workspace, base):
     # a chunk of another study (other seed): same name, same shapes, different specification
     other = _load(path, "montecarlo.seed=8", "montecarlo.figures=false")
     out = _fresh_copy(base, root, "foreign")
-    arrays = {k: v for k, v in np.load(MC.existing_chunks(str(base))[0]).items() if k not in ("meta", "item")}
-    MC.write_chunk(other, str(out), 0, 4, arrays)
+    arrays = {k: v for k, v in np.load(_chunk_files(base)[0]).items() if k not in ("meta", "item")}
+    MC.chunk_store(other, str(out)).write(0, 4, arrays)
     msg = _resume_error(path, out)
     assert "chunk_000000000-000000004.npz" in msg and "another study" in msg
 
     # a chunk of this study cut with another chunk size
     out = _fresh_copy(base, root, "misaligned")
     study = _load(path, "montecarlo.figures=false")
-    MC.write_chunk(study, str(out), 4, 6, {k: v[:2] for k, v in arrays.items()})
+    MC.chunk_store(study, str(out)).write(4, 6, {k: v[:2] for k, v in arrays.items()})
     msg = _resume_error(path, out)
     assert "chunk_000000004-000000006.npz" in msg and "montecarlo.chunk_size" in msg
 
