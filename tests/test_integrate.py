@@ -1,13 +1,12 @@
-"""Integrators (model spec section 6): orders, the W-method property, the arrow solver, checkpointing."""
+"""Integrators (model spec section 6): orders, the W-method property, the arrow solver (the checkpointed
+gradient's memory: tests/compiler/test_programs.py)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import diffsusp
 from diffsusp import integrate as I
-from diffsusp import road as R
 
 
 def _oscillator(t, y):
@@ -93,29 +92,3 @@ def test_arrow_solver_equals_a_dense_solve():
     solve = I.arrow_solver(hubs, leaves, leaf_hub, pattern, [J_leaf_hub[:, 0], None, None],
                            [J_hub_leaf[:, 0], None, None], J_hub, dt)
     np.testing.assert_allclose(np.asarray(solve(jnp.asarray(v))), np.linalg.solve(W_sparse, v), rtol=1e-10, atol=1e-14)
-
-
-def _gradient(opts, seconds):
-    p = diffsusp.default_params()
-    speed = 10 / 3.6
-    wheel = R.iso8608_road(jax.random.PRNGKey(0), "B", length_m=R.road_length_m(seconds, speed), speed_mps=speed)
-
-    def obj(v, p0):
-        pp = diffsusp.replace(p, accumulator__volume_m3=v, accumulator__precharge_Pa=p0)
-        return jnp.mean(diffsusp.simulate(pp, wheel, opts).smooth["pressure_band_bar"])
-
-    return jax.jit(jax.grad(obj, argnums=(0, 1))), (p.accumulator.volume_m3, p.accumulator.precharge_Pa)
-
-
-def test_checkpointed_gradient_equals_the_plain_one_in_a_tenth_of_the_memory():
-    """The compiled gradient of a 20 s run (20 000 steps) checkpointed (chunks of ~sqrt(N) steps) equals the
-    unchecked one to 1e-10, with at most 1/10 of its temporary memory (measured: 0.86 MB against 100 MB)."""
-    grads, temps = [], []
-    for ck in (0, -1):
-        opts = diffsusp.Options(duration_s=20.0, save_every=0, method="rk4", checkpoint_every=ck)
-        g, x = _gradient(opts, 20.0)
-        compiled = g.lower(*x).compile()
-        temps.append(compiled.memory_analysis().temp_size_in_bytes)
-        grads.append(np.array(compiled(*x)))
-    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-10)
-    assert temps[0] <= temps[1] / 10, temps

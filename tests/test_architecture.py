@@ -1,0 +1,153 @@
+"""The rules of docs/architecture.md ("Who imports whom"), read from the sources with ``ast`` (no module is
+imported for them): who may import the command line, what the physics core imports, what is installed,
+where the cylinder labels are written; and, in fresh processes, that importing diffsusp changes nothing
+until ``diffsusp.configure()`` is called, and that a float32 simulation says so once."""
+
+import ast
+import os
+import pathlib
+import subprocess
+import sys
+import tomllib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "diffsusp"
+CORE = frozenset(f"diffsusp.{m}" for m in (
+    "params", "units", "errors", "kinematics", "hydraulics", "vehicle", "road", "model", "integrate", "metrics",
+    "simulate", "reference_numpy", "runtime"))
+LABELS = ("FL", "FR", "RL", "RR")
+
+
+def _modules():
+    """Dotted name -> source path of every module under diffsusp/ (a package by its ``__init__.py``)."""
+    found = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return found
+
+
+def _is_dynamic_import(func):
+    return (isinstance(func, ast.Attribute) and func.attr == "import_module") or (
+        isinstance(func, ast.Name) and func.id in ("import_module", "__import__"))
+
+
+def _imports(name, modules):
+    """The dotted names module ``name`` imports anywhere in its source (top level or in a function), relative
+    imports resolved: ``from a import b`` gives ``a.b`` where that is a module of the tree, else ``a``;
+    ``importlib.import_module("a.b")`` with a literal name gives ``a.b``."""
+    path = modules[name]
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[:len(parts) - node.level + 1] + ([node.module] if node.module else []))
+            found.update(f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names)
+        elif (isinstance(node, ast.Call) and _is_dynamic_import(node.func) and node.args
+              and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            found.add(node.args[0].value)
+    return found
+
+
+def _within(name, package):
+    return name == package or name.startswith(package + ".")
+
+
+def test_only_the_command_line_imports_the_command_line():
+    """No module of diffsusp outside ``diffsusp/cli/`` and ``diffsusp/__main__.py`` imports ``diffsusp.cli``:
+    the studies are a library the command line calls, not the other way round."""
+    modules = _modules()
+    clients = [n for n in modules if not _within(n, "diffsusp.cli") and n != "diffsusp.__main__"]
+    assert len(clients) > 10
+    offenders = {n: sorted(i for i in _imports(n, modules) if _within(i, "diffsusp.cli")) for n in clients}
+    assert not {n: found for n, found in offenders.items() if found}
+
+
+def test_the_physics_core_imports_only_the_physics_core():
+    """The physics core (parameters, units, errors, the subsystems, the model, the integrators, the metrics,
+    simulate, the NumPy reference, the runtime settings) imports nothing else of diffsusp: it knows nothing
+    of config files, folders or studies."""
+    modules = _modules()
+    assert CORE <= set(modules), sorted(CORE - set(modules))
+    outside = {n: sorted(i for i in _imports(n, modules) if _within(i, "diffsusp") and i not in CORE) for n in sorted(CORE)}
+    assert not {n: found for n, found in outside.items() if found}
+
+
+def test_benchmarks_and_studies_are_neither_installed_nor_imported():
+    """``benchmarks/`` (and ``studies/``) sit beside the package: pyproject's packages name neither, and no
+    module of diffsusp imports them."""
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    names = packages if isinstance(packages, list) else packages["find"]["include"]  # a list, or find's patterns
+    assert names and all(_within(p.rstrip(".*"), "diffsusp") for p in names), names
+    modules = _modules()
+    imported = {n: sorted(i for i in _imports(n, modules) if i.split(".")[0] in ("benchmarks", "studies"))
+                for n in modules}
+    assert not {n: found for n, found in imported.items() if found}
+
+
+def _in_fresh_python(probe):
+    """The stdout lines of ``probe`` run by a fresh Python on the CPU, with no XLA_FLAGS or JAX_ENABLE_X64 of
+    this process (tests/conftest.py configured this one)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run([sys.executable, "-c", probe], env=env, cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip().splitlines()
+
+
+_IMPORT_PROBE = """
+import os, jax, diffsusp
+print(jax.config.jax_enable_x64, os.environ.get("XLA_FLAGS"))
+diffsusp.configure()
+print(jax.config.jax_enable_x64)
+print(os.environ.get("XLA_FLAGS"))
+print(diffsusp.runtime.default_xla_cpu_option())
+"""
+
+
+def test_importing_diffsusp_changes_nothing_until_configure():
+    """``import diffsusp`` leaves float64 off and XLA_FLAGS unset; ``diffsusp.configure()`` turns float64 on
+    and sets XLA_FLAGS to diffsusp's XLA:CPU options."""
+    before, x64, flags, ours = _in_fresh_python(_IMPORT_PROBE)[-4:]
+    assert before == "False None"
+    assert x64 == "True"
+    assert flags == ours and "xla_backend_extra_options" in ours
+
+
+_FLOAT32_PROBE = """
+import warnings, diffsusp
+from diffsusp import road as R
+from diffsusp.simulate import Float32Warning
+opts = diffsusp.Options(duration_s=0.01, save_every=0, metrics_from_s=0.0)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    diffsusp.simulate(diffsusp.default_params(), R.flat_road(), opts).final_state.block_until_ready()
+print(sum(issubclass(w.category, Float32Warning) for w in caught), [w.category.__name__ for w in caught])
+"""
+
+
+def test_a_float32_simulation_warns_once():
+    """With x64 off (diffsusp not configured) a short simulation emits exactly one ``Float32Warning``, with
+    every warning shown (no filter folding repeats)."""
+    count, categories = _in_fresh_python(_FLOAT32_PROBE)[-1].split(" ", 1)
+    assert count == "1", categories
+
+
+def _label_literals(path):
+    """The lines of ``path`` where the four cylinder labels are written as one literal (tuple, list or set)."""
+    return [node.lineno for node in ast.walk(ast.parse(path.read_text(), str(path)))
+            if isinstance(node, (ast.Tuple, ast.List, ast.Set))
+            and tuple(e.value if isinstance(e, ast.Constant) else None for e in node.elts) == LABELS]
+
+
+def test_the_cylinder_labels_are_written_once():
+    """``("FL", "FR", "RL", "RR")`` is written in ``diffsusp/params.py`` (``CORNERS``) and nowhere else in
+    diffsusp: every other module takes them from there."""
+    found = {p.relative_to(ROOT).as_posix(): lines for p in _modules().values() if (lines := _label_literals(p))}
+    assert found.keys() == {"diffsusp/params.py"} and len(found["diffsusp/params.py"]) == 1, found
