@@ -2,8 +2,8 @@
 method of diffsusp.design against the seed's choice (0.75 L, 30 bar) and against a grid search of the same
 objective (docs/design.md).
 
-Steps, each with progress lines; the grid keeps its finished chunks in DIR/grid_partial.npz, so an
-interrupted run resumes where it stopped:
+Steps, each with progress lines; the grid keeps its finished chunks in DIR/grid/chunks (a chunk store,
+checked against the problem and the model's sources), so an interrupted run resumes where it stopped:
 
 1. cost: one batch of the full-size problem (--full-roads roads x --full-duration s, default the issue's 64 x
    20 s) is timed, and the cost of the full 20 x 20 grid (25 600 trajectories) extrapolated from it;
@@ -19,23 +19,24 @@ interrupted run resumes where it stopped:
     python studies/size_accumulator.py [--roads 64] [--duration 20] [--points 20] [--out DIR]
 
 Writes DIR/study.json (every number), grid.csv, history_scan.csv and history_config.csv (the two gradient
-runs), path.png (scan start), path_seed_start.png and history.png.
+runs), path.png (scan start), path_seed_start.png and history.png, all or none.
 """
 
 import argparse
-import csv
-import json
-import math
-import os
 import pathlib
+import shutil
 import sys
 import time
 
 import jax
 import numpy as np
 
-import diffsusp  # noqa: F401  (float64)
+import diffsusp
+from diffsusp import config as C
 from diffsusp import design as D
+from diffsusp import design_plots as DP
+from diffsusp import files
+from diffsusp.design_optimiser import Evaluation
 
 SEED_DESIGN = {"accumulator.volume_L": 0.75, "accumulator.precharge_bar": 30.0}
 
@@ -47,8 +48,7 @@ def say(text):
 def problem_for(roads, duration, method, extra=()):
     sets = [f"design.n_roads={roads}", f"solver.duration_s={duration:g}", f"solver.method={method}",
             "design.map_points=0", "accumulator.volume_L=0.75", "accumulator.precharge_bar=30", *extra]
-    cfg, des = D.load(None, sets)
-    return D.make_problem(cfg, des)
+    return D.make_problem(C.load_config(None, sets, sections=(D.SECTION,)))
 
 
 def evaluate_designs(problem, designs, label):
@@ -60,7 +60,7 @@ def evaluate_designs(problem, designs, label):
         t0 = time.perf_counter()
         o, aux = fn(z)
         o = np.asarray(o, dtype=float)
-        e = D.Evaluation(z, float(o[0]), o[1:], np.zeros(len(z)), np.zeros((len(o) - 1, len(z))), aux)
+        e = Evaluation(z, float(o[0]), o[1:], np.zeros(len(z)), np.zeros((len(o) - 1, len(z))), aux)
         rows = D.constraint_table(problem, e, None, problem.design["tolerance"])
         out.append({"design": name, "values": values, "objective": e.f, "wall_s": time.perf_counter() - t0,
                     "feasible": all(r["satisfied"] for r in rows if r["enforced"]),
@@ -85,8 +85,8 @@ def main(argv=None):
                     help="run the gradient method from the start scan only (not also from the seed's design)")
     ap.add_argument("--out", default="results/size_accumulator", help="output folder")
     args = ap.parse_args(argv)
+    diffsusp.configure()
     out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     study = {"settings": vars(args), "seed_design": SEED_DESIGN}
 
@@ -112,21 +112,10 @@ def main(argv=None):
     P = args.points
     say(f"[2/4] grid: {P} x {P} designs x {prob.n_roads} roads x {args.duration:g} s = {P * P * prob.n_roads} "
         "simulations")
-    partial = out / "grid_partial.npz"
-    key = f"{args.roads}-{args.duration}-{P}-{args.method}"
-    stored = {}
-    if partial.exists():  # resume an interrupted grid of the same settings
-        data = np.load(partial, allow_pickle=False)
-        if str(data["key"]) == key:
-            stored = {int(i): data[f"c{i}"] for i in data["done"]}
-            say(f"      resuming: {len(stored)} chunks already done")
-    resumed = len(stored)
-
-    def store(i, rows):
-        if i < 0:
-            return dict(stored)
-        stored[i] = rows
-        np.savez(partial, key=key, done=np.array(sorted(stored)), **{f"c{j}": v for j, v in stored.items()})
+    store = D.map_store(prob, P, str(out / "grid"))
+    resumed = len(store.done())
+    if resumed:
+        say(f"      resuming: {resumed} chunks already done")
 
     shown = [0]
 
@@ -158,13 +147,9 @@ def main(argv=None):
                      "best_objective": f_grid, "feasible_points": int(ok.sum())}
     say(f"      best grid point: {grid_best['accumulator.volume_L']:.4g} L, {grid_best['accumulator.precharge_bar']:.4g} "
         f"bar, objective {f_grid:.4f} (of {int(ok.sum())} feasible points); {grid_s:.0f} s + compile {grid_compile:.0f} s")
-    with open(out / "grid.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["volume_L", "precharge_bar", "objective_bar"] + [f"g_{c}" for c in D.CONSTRAINTS] + ["feasible"])
-        for a in range(P):
-            for b in range(P):
-                w.writerow([f"{axes[0][a]:.6g}", f"{axes[1][b]:.6g}", f"{F[a, b]:.6g}"]
-                           + [f"{x:.6g}" for x in values[a, b, 1:]] + [int(ok[a, b])])
+    grid_head = ["volume_L", "precharge_bar", "objective_bar"] + [f"g_{c}" for c in D.CONSTRAINTS] + ["feasible"]
+    grid_rows = [[f"{axes[0][a]:.6g}", f"{axes[1][b]:.6g}", f"{F[a, b]:.6g}"] + [f"{x:.6g}" for x in values[a, b, 1:]]
+                 + [int(ok[a, b])] for a in range(P) for b in range(P)]
 
     # 3. gradient method on the same problem: from a start scan (the default), and from the seed's design
     grid_sims = P * P * prob.n_roads
@@ -176,7 +161,7 @@ def main(argv=None):
         p = problem_for(args.roads, args.duration, args.method, [f"design.iterations={evals}", f"design.start={start}"])
         say(f"[3/4] gradient method, {name}: at most {k} scan designs + {evals} evaluations = "
             f"{(k + evals) * prob.n_roads} simulations (1/10 of the grid's {grid_sims})")
-        res, timing = D.run(p, progress=D.progress_line(p), scan_progress=lambda rep: say(
+        res, timing = D.run(p, progress=D.progress_line(p, say), scan_progress=lambda rep: say(
             f"      scan: {len(rep['designs'])} designs, start at " + ", ".join(
                 f"{key.split('.')[1]} {v:.4g}" for key, v in rep["designs"][rep["chosen"]].items())
             + f" (objective {rep['objective'][rep['chosen']]:.4g}); {rep['wall_s']:.1f} s + compile {rep['compile_s']:.1f} s"))
@@ -215,11 +200,6 @@ def main(argv=None):
                 f"{timing['compile_s'] + timing['scan_compile_s']:.0f} s")
         else:
             say("      did not come within 0.5 % of the best grid point")
-        head, hrows = D.history_rows(p, res)
-        with open(out / f"history_{start}.csv", "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(head)
-            w.writerows(hrows)
     prob, res, timing = runs["scan start"]
     answer = prob.values(res.best.z)
 
@@ -240,23 +220,24 @@ def main(argv=None):
             f"{c[f'objective_{args.method}']:.4f}  ({100 * c['relative_difference']:+.3f} %)")
 
     study["total_wall_s"] = time.perf_counter() - t_start
-    for run in study.values():
-        if isinstance(run, dict) and isinstance(run.get("scan"), dict):
-            run["scan"] = {k: v for k, v in run["scan"].items() if k != "z"}
-    (out / "study.json").write_text(json.dumps(D._finite(study), indent=1))
     title = (f"{prob.n_roads} ISO 8608 class B roads at 10 km/h, {args.duration:g} s ({args.method}); "
              f"{P} x {P} grid\nobjective: {D.OBJECTIVES[prob.design['objective']][0]}")
     extra = [(grid_best["accumulator.volume_L"], grid_best["accumulator.precharge_bar"], "best grid point", "D"),
              (SEED_DESIGN["accumulator.volume_L"], SEED_DESIGN["accumulator.precharge_bar"], "seed (0.75 L, 30 bar)", "o")]
-    D.plot_map(str(out / "path.png"), prob, res, axes, values, extra_points=extra, title=title,
-               scan=timing["scan_z"])
-    D.plot_history(str(out / "history.png"), prob, res, title=title)
-    if "seed start" in runs:
-        p2, res2, _ = runs["seed start"]
-        D.plot_map(str(out / "path_seed_start.png"), p2, res2, axes, values, extra_points=extra,
-                   title=title.replace("\nobjective", ", started at the seed's design\nobjective"))
-    if partial.exists():
-        os.remove(partial)
+    with files.Outputs(str(out)) as o:
+        o.json("study.json", study)
+        o.csv("grid.csv", grid_head, grid_rows)
+        for p, r, _ in runs.values():
+            o.csv(f"history_{p.design['start']}.csv", *D.history_rows(p, r))
+        o.figure("path.png", DP.plot_map(prob, res, axes, values, extra_points=extra, title=title,
+                                         scan=timing["scan_z"]), DP.DPI)
+        o.figure("history.png", DP.plot_history(prob, res, title=title), DP.DPI)
+        if "seed start" in runs:
+            p2, res2, _ = runs["seed start"]
+            o.figure("path_seed_start.png", DP.plot_map(
+                p2, res2, axes, values, extra_points=extra,
+                title=title.replace("\nobjective", ", started at the seed's design\nobjective")), DP.DPI)
+    shutil.rmtree(store.folder)  # the grid is in grid.csv now; its chunks only served a resume
     say(f"done in {study['total_wall_s']:.0f} s; {out}/study.json, grid.csv, history_*.csv, path*.png, history.png")
     return 0
 

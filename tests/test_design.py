@@ -1,23 +1,29 @@
-"""Accumulator sizing (diffsusp.design): the optimiser on problems with known answers, the [design] config
-section, derivatives through the simulation against finite differences, reproducibility, bad input and
-infeasible settings (exit code 2, a message, no NaN).
+"""Accumulator sizing (diffsusp.design, its optimiser and figures): the optimiser on problems with known
+answers, the [design] config section, derivatives through the simulation against finite differences,
+reproducibility, the map's chunk store, bad input and infeasible settings (exit code 2, a message, no NaN).
 
 The simulation-based tests share one small problem (2 roads, 2 s, RK4) so that its evaluator compiles once.
 """
 
 import json
-import math
 import os
 
 import numpy as np
 import pytest
 
-import diffsusp  # noqa: F401  (float64)
-from diffsusp import cli
+from diffsusp import cli, schema
+from diffsusp import config as C
 from diffsusp import design as D
+from diffsusp import design_optimiser as O
+from diffsusp import design_plots as DP
 from diffsusp.errors import ConfigError
 
 BOX = (np.array([-5.0, -5.0]), np.array([5.0, 5.0]))
+
+
+def load(path=None, sets=()):
+    """The config of `diffsusp optimize`: the core sections and [design]."""
+    return C.load_config(path, sets, sections=(D.SECTION,))
 
 
 def analytic(fun, m=5):
@@ -34,7 +40,7 @@ def analytic(fun, m=5):
         o = vec(z)
         h = 1e-5
         j = np.stack([(vec(z + h * e) - vec(z - h * e)) / (2 * h) for e in np.eye(z.size)], axis=1)
-        return D.Evaluation(z.copy(), float(o[0]), o[1:], j[0], j[1:])
+        return O.Evaluation(z.copy(), float(o[0]), o[1:], j[0], j[1:])
 
     return evaluate
 
@@ -44,7 +50,7 @@ def test_lands_on_an_active_linear_constraint():
     """min (z1-2)^2 + (z2-1)^2 s.t. z1 + z2 <= 1: the answer is the projection (1, 0) onto the constraint,
     with multiplier 2 (gradient of f there: (-2, -2) = -2 x (1, 1)); reached to 1e-6, on the constraint."""
     ev = analytic(lambda z: (1.0 + (z[0] - 2) ** 2 + (z[1] - 1) ** 2, z[0] + z[1] - 1.0))
-    out = D.minimise(ev, np.array([-3.0, 2.5]), *BOX, iterations=60, tolerance=1e-7)
+    out = O.minimise(ev, np.array([-3.0, 2.5]), *BOX, iterations=60, tolerance=1e-7)
     assert out.status == "converged", out.message
     np.testing.assert_allclose(out.best.z, [1.0, 0.0], atol=1e-5)
     assert abs(out.best.g[0]) < 1e-4  # on the constraint, not near it
@@ -55,7 +61,7 @@ def test_lands_on_an_active_linear_constraint():
 def test_lands_on_bound_and_constraint_together():
     """min (z1-3)^2 + (z2+2)^2 in the box z1 <= 1 with z2 >= -1 as a constraint: answer (1, -1)."""
     ev = analytic(lambda z: ((z[0] - 3) ** 2 + (z[1] + 2) ** 2, -1.0 - z[1]))
-    out = D.minimise(ev, np.array([0.0, 0.0]), np.array([-4.0, -4.0]), np.array([1.0, 4.0]), iterations=60,
+    out = O.minimise(ev, np.array([0.0, 0.0]), np.array([-4.0, -4.0]), np.array([1.0, 4.0]), iterations=60,
                      tolerance=1e-7)
     assert out.status == "converged", out.message
     np.testing.assert_allclose(out.best.z, [1.0, -1.0], atol=1e-5)
@@ -64,7 +70,7 @@ def test_lands_on_bound_and_constraint_together():
 def test_interior_optimum_unconstrained():
     """A quadratic with its minimum inside the box and an inactive constraint: the minimum, multiplier 0."""
     ev = analytic(lambda z: (2.0 + (z[0] - 0.3) ** 2 + 3 * (z[1] + 0.2) ** 2 + z[0] * z[1], z[0] - 4.0))
-    out = D.minimise(ev, np.array([2.0, 2.0]), *BOX, iterations=60, tolerance=1e-7)
+    out = O.minimise(ev, np.array([2.0, 2.0]), *BOX, iterations=60, tolerance=1e-7)
     # grad = 0: 2 (z1 - 0.3) + z2 = 0, 6 (z2 + 0.2) + z1 = 0
     want = np.linalg.solve([[2.0, 1.0], [1.0, 6.0]], [0.6, -1.2])
     np.testing.assert_allclose(out.best.z, want, atol=1e-5)
@@ -75,7 +81,7 @@ def test_no_drift_along_a_flat_direction():
     """f depends on z1 + z2 only (like the band on V0 x p0): the iterates never move along z1 - z2, and a bound
     on z1 fixes the answer. Minimum of f: z1 + z2 = 2 with z1 <= 0.5, start z1 - z2 = -1."""
     ev = analytic(lambda z: (1.0 + (z[0] + z[1] - 2.0) ** 2, z[0] - 10.0))
-    out = D.minimise(ev, np.array([-0.5, 0.5]), np.array([-5.0, -5.0]), np.array([0.5, 5.0]), iterations=40)
+    out = O.minimise(ev, np.array([-0.5, 0.5]), np.array([-5.0, -5.0]), np.array([0.5, 5.0]), iterations=40)
     diffs = [r.z[0] - r.z[1] for r in out.history if r.z[0] < 0.5 - 1e-9]
     np.testing.assert_allclose(diffs, -1.0, atol=1e-12)
     assert out.best.z.sum() == pytest.approx(2.0, abs=1e-5)
@@ -98,7 +104,7 @@ def test_box_respected_at_every_evaluation(method, seed):
         seen.append(np.array(z))
         return ev0(z)
 
-    out = D.minimise(ev, rng.uniform(-1, 1, 3), lo, hi, iterations=30, method=method)
+    out = O.minimise(ev, rng.uniform(-1, 1, 3), lo, hi, iterations=30, method=method)
     zs = np.array(seen)
     assert np.all(zs >= lo) and np.all(zs <= hi)
     assert all(np.all(r.z >= lo) and np.all(r.z <= hi) for r in out.history)
@@ -108,7 +114,8 @@ def test_box_respected_at_every_evaluation(method, seed):
 def test_infeasible_box_ends_with_a_status_not_a_nan():
     """g = 1 - z1 <= 0 needs z1 >= 1, the box stops at 0: status infeasible, the message names the constraint."""
     ev = analytic(lambda z: (1.0 + z[0] ** 2 + z[1] ** 2, 1.0 - z[0]))
-    out = D.minimise(ev, np.array([-0.5, 0.3]), np.array([-1.0, -1.0]), np.array([0.0, 1.0]), iterations=30)
+    out = O.minimise(ev, np.array([-0.5, 0.3]), np.array([-1.0, -1.0]), np.array([0.0, 1.0]), iterations=30,
+                     names=D.CONSTRAINTS)
     assert out.status == "infeasible"
     assert "impact" in out.message  # the first constraint slot is the impact pressure
     assert np.all(np.isfinite(out.best.z)) and np.isfinite(out.best.f)
@@ -144,7 +151,7 @@ def test_cvar_closed_form():
 ])
 def test_bad_design_input_names_the_key(sets, key):
     with pytest.raises(ConfigError) as e:
-        D.load(None, sets)
+        load(None, sets)
     assert str(e.value).startswith(key)
 
 
@@ -155,14 +162,15 @@ def test_config_file_with_design_section(tmp_path):
     cfg_file = tmp_path / "d.toml"
     cfg_file.write_text('[accumulator]\nvolume_L = 1.5\n[road]\nprofile_csv = "road.csv"\n'
                         '[design]\nn_roads = 3\nobjective = "cvar"\n')
-    cfg, des = D.load(str(cfg_file), ["design.n_roads=5", "accumulator.precharge_bar=40"])
+    cfg = load(str(cfg_file), ["design.n_roads=5", "accumulator.precharge_bar=40"])
+    des = cfg["design"]
     assert cfg["accumulator"]["volume_L"] == 1.5 and cfg["accumulator"]["precharge_bar"] == 40
     assert cfg["road"]["profile_csv"] == os.path.join(str(tmp_path), "road.csv")
     assert des["n_roads"] == 5 and des["objective"] == "cvar"
     assert des["volume_bounds_L"] == [0.1, 4.0]  # default
     (tmp_path / "bad.toml").write_text("[desing]\nn_roads = 3\n")
     with pytest.raises(ConfigError, match="desing"):
-        D.load(str(tmp_path / "bad.toml"))
+        load(str(tmp_path / "bad.toml"))
 
 
 def csv_rows(path):
@@ -203,19 +211,20 @@ def test_figures_from_a_synthetic_map(tmp_path):
     """plot_map / plot_history draw contours, constraint boundaries and the path from given arrays (no run)."""
     free = (D.FREE[D.VOLUME], D.FREE[D.PRECHARGE])
     lower, upper = np.log([0.1, 5.0]), np.log([4.0, 200.0])
-    prob = D.Problem(None, free, None, None, {}, lower, upper, np.log([0.75, 30.0]), D.design_defaults(), {}, 213.0)
+    prob = D.Problem(None, free, None, None, {}, lower, upper, np.log([0.75, 30.0]), schema.defaults(D.SECTION), {},
+                     213.0)
     axes = np.exp([np.linspace(lower[i], upper[i], 5) for i in range(2)])
     X, Y = np.meshgrid(*axes, indexing="ij")
     vals = np.zeros((5, 5, 6))
     vals[..., 0] = 100 / (X * Y)
     vals[..., 4] = Y / 150 - 1  # a precharge-like boundary
     vals[..., [1, 2, 3, 5]] = -1
-    recs = [D.Record(i, prob.start + 0.3 * i, 10.0 - i, -np.ones(5), 0.0, i != 1, np.zeros(5), 0.01, 0.5, 0.3,
+    recs = [O.Record(i, prob.start + 0.3 * i, 10.0 - i, -np.ones(5), 0.0, i != 1, np.zeros(5), 0.01, 0.5, 0.3,
                      0.0, 0.0, "") for i in range(3)]
-    best = D.Evaluation(recs[-1].z, 8.0, -np.ones(5), np.zeros(2), np.zeros((5, 2)))
-    out = D.Outcome(best, recs, np.zeros(5), 0.01, "converged", "", 3)
-    D.plot_map(str(tmp_path / "p.png"), prob, out, axes, vals, extra_points=[(1.0, 50.0, "grid best", "D")])
-    D.plot_history(str(tmp_path / "h.png"), prob, out)
+    best = O.Evaluation(recs[-1].z, 8.0, -np.ones(5), np.zeros(2), np.zeros((5, 2)))
+    out = O.Outcome(best, recs, np.zeros(5), 0.01, "converged", "", 3)
+    DP.plot_map(prob, out, axes, vals, extra_points=[(1.0, 50.0, "grid best", "D")]).savefig(tmp_path / "p.png")
+    DP.plot_history(prob, out).savefig(tmp_path / "h.png")
     assert (tmp_path / "p.png").stat().st_size > 10_000 and (tmp_path / "h.png").stat().st_size > 10_000
 
 
@@ -226,8 +235,7 @@ TINY = ["solver.duration_s=2", "solver.method=rk4", "impact.time_s=1.0", "design
 
 @pytest.fixture(scope="module")
 def tiny():
-    cfg, des = D.load(None, TINY + ["design.iterations=6"])
-    prob = D.make_problem(cfg, des)
+    prob = D.make_problem(load(None, TINY + ["design.iterations=6"]))
     fn, _ = D.evaluator(prob, derivatives=True)
     return prob, D.evaluation_of(fn)
 
@@ -264,9 +272,31 @@ def test_same_seed_same_answer_and_box_kept(tiny):
     np.testing.assert_array_equal(a.best.z, b.best.z)
     zs = np.array([r.z for r in a.history])
     assert np.all(zs >= prob.lower - 1e-15) and np.all(zs <= prob.upper + 1e-15)
-    cfg, des = D.load(None, TINY + ["design.iterations=1", "road.seed=7"])
-    other, _ = D.run(D.make_problem(cfg, des))
+    other, _ = D.run(D.make_problem(load(None, TINY + ["design.iterations=1", "road.seed=7"])))
     assert other.history[0].f != a.history[0].f
+
+
+def test_map_resumes_from_its_chunk_store(tiny, tmp_path):
+    """A map kept in a chunk store: a second run reads the finished chunks back instead of computing them, a
+    removed chunk is recomputed to the same numbers, and another problem's store refuses the chunks."""
+    import dataclasses
+
+    prob, _ = tiny
+    points = 6  # 36 designs: two chunks of 32 designs x 2 roads
+    folder = str(tmp_path / "map")
+    calls = []
+    store = D.map_store(prob, points, folder)
+    axes, full, _, _ = D.grid(prob, points, progress=lambda *a: calls.append(a), store=store)
+    assert len(store.chunks) == 2 and len(store.files()) == 2 and len(calls) == 2
+    assert np.isfinite(full).all()
+    os.remove(store.files()[1])
+    calls.clear()
+    _, again, _, _ = D.grid(prob, points, progress=lambda *a: calls.append(a), store=D.map_store(prob, points, folder))
+    assert len(calls) == 1  # only the removed chunk
+    np.testing.assert_array_equal(again, full)
+    other = dataclasses.replace(prob, design={**prob.design, "objective": "rms"})
+    with pytest.raises(ConfigError, match="another study"):
+        D.map_store(other, points, folder).done()
 
 
 def test_cli_run_writes_outputs(capsys, tmp_path):

@@ -1,3 +1,136 @@
-"""``diffsusp optimize``."""
+"""``diffsusp optimize``: size the accumulators by gradient descent over a batch of roads (diffsusp.design)."""
 
-from ..design import register  # noqa: F401
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from ..errors import EXIT_DIVERGED, EXIT_INPUT, EXIT_OK
+from ..files import toml_value
+from . import check_out, fail, stage
+
+EPILOG = """\
+[design] keys (TOML section, or --set design.key=value; every key optional):
+{keys}
+
+objectives (design.objective):
+{objectives}
+
+The start is the design in the config (default: the paper's 0.75 L at 30 bar). Method: augmented
+Lagrangian in log space with box projection (module diffsusp.design, docs/design.md). Each evaluation
+simulates every road once with forward-mode derivatives; the map evaluates map_points^2 designs forward.
+
+outputs (in --out DIR, default results/optimize/):
+  history.csv   one row per evaluation: design, objective, constraints g, multipliers, step, note
+  answer.json   the answer in engineering units, every constraint (value, limit, active), every metric
+                (mean and worst over the roads, per corner), the degeneracy note, timing, the config
+  path.png      iterates over the contour map of the objective with the constraint boundaries
+  history.png   objective, constraints and design against evaluation
+
+exit codes: 0 ok; 2 bad input or no feasible design in the bounds (one line saying which constraint);
+3 the simulation diverged at the start design
+
+examples:
+  diffsusp optimize --set design.n_roads=4 --set solver.duration_s=12 --out results/quick
+  diffsusp optimize --set design.free='["accumulator.volume_L"]' --set design.volume_cost_per_L=2"""
+
+
+def _epilog() -> str:
+    from .. import design
+
+    keys = "\n".join(f"  {k.key} = {toml_value(k.default)}" + ("" if k.unit == "-" else f"  [{k.unit}]")
+                     + f"\n      {k.description}; {k.allowed}" for k in design.SECTION.keys)
+    objs = "\n".join(f"  {k:<9} {v[0]} [{v[1]}]" for k, v in design.OBJECTIVES.items())
+    return EPILOG.format(keys=keys, objectives=objs)
+
+
+def register(sub, common):
+    p = sub.add_parser(
+        "optimize", help="size the accumulators (volume, precharge, ...) by gradient descent over a batch of roads",
+        description="Size the accumulators by an augmented-Lagrangian gradient method through the simulation, "
+                    "on a batch of random ISO 8608 roads, under the design constraints (impact, height, pressure "
+                    "ratio, precharge rule, never empty, catalogue bounds).",
+        epilog=_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    common(p)
+    p.add_argument("--out", "-o", metavar="DIR", default=os.path.join("results", "optimize"),
+                   help="output folder, created after validation (default: results/optimize/)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """Returns 0, 2 (bad input, infeasible) or 3 (diverged at the start)."""
+    from .. import config
+    from .. import design as D
+    from ..simulate import SimulationError
+
+    t_all = time.perf_counter()
+    stage(f"[1/4] loading {args.config or 'defaults'}" + (f" + {len(args.set)} override(s)" if args.set else ""))
+    check_out(args.out)
+    cfg = config.load_config(args.config, args.set, sections=(D.SECTION,))
+    design = cfg["design"]
+    problem = D.make_problem(cfg)
+    road = cfg["road"]
+    names = ", ".join(f"{f.name} in [{design[f.bounds_key][0]:g}, {design[f.bounds_key][1]:g}] {f.unit}"
+                      for f in problem.free)
+    stage(f"      {problem.n_roads} road(s) ISO 8608 class {road['class']} at {road['speed_kmh']:g} km/h, "
+          f"{cfg['solver']['duration_s']:g} s ({cfg['solver']['method']}); objective {design['objective']}; "
+          f"free: {names}; constraints: {', '.join(design['constraints'])}")
+    stage("[2/4] compiling the evaluator (objective, constraints and forward-mode derivatives) ...")
+    _, compile_s = D.evaluator(problem, derivatives=True)
+    stage(f"      compiled in {compile_s:.1f} s; optimising ({design['method']}, at most {design['iterations']} "
+          f"evaluations of {problem.n_roads} simulations each)")
+
+    def scan_line(rep):
+        i = rep["chosen"]
+        chosen = ", ".join(f"{k.split('.')[1]} {v:.4g}" for k, v in rep["designs"][i].items())
+        state = ("feasible" if rep["max_violation"][i] <= design["tolerance"]
+                 else f"least violated, {rep['max_violation'][i]:.3g}")
+        stage(f"      start scan: the config's design and {len(rep['designs']) - 1} cell centres x {problem.n_roads} "
+              f"roads (forward) in {rep['wall_s']:.1f} s + compile {rep['compile_s']:.1f} s; start at {chosen} "
+              f"(objective {rep['objective'][i]:.4g}, {state})")
+
+    try:
+        out, timing = D.run(problem, progress=D.progress_line(problem, stage), scan_progress=scan_line)
+    except SimulationError as e:
+        return fail(str(e), EXIT_DIVERGED)
+    stage(f"      {out.message}")
+    rows = D.constraint_table(problem, out.best, out.lam, design["tolerance"])
+    degen = D.degeneracy(problem, out.best, rows, out.lam)
+    if out.status == "infeasible":
+        blocked = [r["name"].replace(" bounds", "") for r in rows[len(D.CONSTRAINTS):] if r["active"]]
+        hint = (f"; the search ended against the bounds of {', '.join(blocked)}: widen design."
+                f"{'/'.join(D.FREE[b].bounds_key for b in blocked)}") if blocked else ""
+        code = fail(f"{out.message}{hint}, or relax the constraint (design.constraints, its limit)", EXIT_INPUT)
+        print(D.format_constraints(rows), file=sys.stderr)
+        return code
+
+    answer = problem.values(out.best.z)
+    unit = D.OBJECTIVES[design["objective"]][1]
+    stage("      answer: " + ", ".join(f"{k} = {v:.4g} {D.FREE[k].unit}" for k, v in answer.items())
+          + f"; objective {out.best.f:.4g} {unit} (start {out.history[0].f:.4g} {unit})")
+    stage(D.format_constraints(rows))
+    if degen:
+        stage("      " + degen["text"])
+
+    axes = values = None
+    map_s = map_compile = 0.0
+    if design["map_points"] and len(problem.free) >= 2:
+        P = design["map_points"]
+        stage(f"[3/4] objective map: {P} x {P} designs x {problem.n_roads} roads (forward only) ...")
+
+        def grid_progress(done, total, wall):
+            stage(f"      {done}/{total} designs  [{wall:.1f} s]")
+
+        axes, values, map_s, map_compile = D.grid(problem, P, progress=grid_progress)
+    else:
+        stage("[3/4] objective map skipped (design.map_points = 0 or a single free variable)")
+    timing.update({"map_s": map_s, "map_compile_s": map_compile, "map_points": design["map_points"],
+                   "total_s": time.perf_counter() - t_all})
+
+    stage(f"[4/4] writing {args.out}{os.sep}")
+    for path in D.write_outputs(args.out, problem, out, timing, rows, degen, axes, values):
+        stage(f"      {path}")
+    stage(f"done in {time.perf_counter() - t_all:.1f} s")
+    return EXIT_OK
