@@ -27,7 +27,11 @@ def all_sections() -> tuple:
     from .. import schema
     from .. import calibration, design, montecarlo  # noqa: F401  (each declares its section)
 
-    return tuple(s for s in schema.REGISTRY.values() if s.command is not None)
+    from . import COMMANDS
+
+    # In command order, whatever order their modules were imported in.
+    found = [s for s in schema.REGISTRY.values() if s.command is not None]
+    return tuple(sorted(found, key=lambda s: COMMANDS.index(s.command)))
 
 
 def run(args) -> int:
