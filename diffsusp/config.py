@@ -33,8 +33,6 @@ from . import params as P
 from . import schema as S
 from . import units as U
 from .errors import ConfigError
-from .files import toml_value
-from .params import CORNERS
 from .schema import Key, Section
 
 GROUP_PRESETS = {"3-point": [[1, 2], [3], [4]], "4-point": [[1], [2], [3], [4]]}
@@ -374,7 +372,8 @@ def _check_geometry(link: dict):
 
 
 # ------------------------------------------------------------------------------------------------ building
-def _warn(message: str):
+def warn(message: str):
+    """The default warning of every check: one ``warning: ...`` line on stderr."""
     print(f"warning: {_one_line(message)}", file=sys.stderr)
 
 
@@ -404,7 +403,7 @@ def _linearised(params, groups):
     return np.linalg.eigvals(J)
 
 
-def step_check(params, opts, warn: Callable[[str], None] = _warn) -> float:
+def step_check(params, opts, warn: Callable[[str], None] = warn) -> float:
     """|lambda| dt of the fastest relevant mode over the method's limit (1 at the limit); raises beyond it.
 
     rk4: every mode (explicit stability, |lambda| dt < 2.78); rosenbrock and rosenbrock-dense: the oscillatory
@@ -476,7 +475,7 @@ def to_options(cfg: dict) -> P.Options:
                      save_every=save_every, sensitivity=sol["sensitivity"])
 
 
-def wheel_input(cfg: dict, warn: Callable[[str], None] = _warn):
+def wheel_input(cfg: dict, warn: Callable[[str], None] = warn):
     """Wheel input of the road section (ISO 8608 random road, flat road, or a CSV profile)."""
     import jax
     import numpy as np
@@ -499,7 +498,7 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = _warn):
                           n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
 
 
-def build(cfg: dict, warn: Callable[[str], None] = _warn):
+def build(cfg: dict, warn: Callable[[str], None] = warn):
     """(Params, Options, wheel input) in SI from a resolved config, after the checks that need the model.
 
     Raises ConfigError for a time step beyond the stability limit or a bad road profile; warns (one

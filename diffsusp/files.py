@@ -63,7 +63,8 @@ class Outputs:
 
     ``with Outputs(out) as o: o.text("summary.json", ...)``: each file goes to a staging folder
     ``out/.staging-<pid>``; when the block ends without an exception the files are renamed into ``out`` (one
-    ``os.replace`` each, after everything is written), otherwise the staging folder is removed. ``o.path(name)``
+    ``os.replace`` each, after everything is written), otherwise the staging folder is removed (and ``out`` too
+if the run made it and it is empty). ``o.path(name)``
     gives a staged path for writers that want a file name (``np.savez``, ``fig.savefig``).
     """
 
@@ -73,6 +74,7 @@ class Outputs:
         self.names: list = []
 
     def __enter__(self) -> "Outputs":
+        self.created = not os.path.exists(self.out)
         os.makedirs(self.staging, exist_ok=True)
         return self
 
@@ -110,6 +112,8 @@ class Outputs:
                         os.replace(staged, os.path.join(self.out, name))
         finally:
             shutil.rmtree(self.staging, ignore_errors=True)
+            if kind is not None and self.created and not os.listdir(self.out):
+                os.rmdir(self.out)  # a failed run leaves no folder it made either
         return False
 
 
@@ -133,13 +137,15 @@ def jsonable(v):
     return v
 
 
-_SHORT_ARRAY = re.compile(r"\[\s*([-+0-9.eE,\s]*?|null)\s*\]")
+_NUMBER = r"(?:[-+0-9.eE]+|null)"
+_SHORT_ARRAY = re.compile(rf"\[\s*({_NUMBER}(?:\s*,\s*{_NUMBER})*)?\s*\]")  # numbers and nulls only
 
 
 def to_json(doc) -> str:
     """Indented JSON of ``jsonable(doc)`` with short arrays of numbers on one line."""
     text = json.dumps(jsonable(doc), indent=2, allow_nan=False)
-    return _SHORT_ARRAY.sub(lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",")) + "]", text) + "\n"
+    return _SHORT_ARRAY.sub(lambda m: "[" + ", ".join(x.strip() for x in (m.group(1) or "").split(",") if x.strip())
+                            + "]", text) + "\n"
 
 
 # ------------------------------------------------------------------------------------------------------- CSV

@@ -199,7 +199,7 @@ def markdown(sections: Sequence[Section]) -> str:
     return "\n".join(out)
 
 
-def help_text(sections: Sequence[Section], cfg: Optional[dict] = None) -> str:
+def help_text(sections: Sequence[Section]) -> str:
     """Compact list of the keys for ``--help``."""
     lines = []
     for s in sections:

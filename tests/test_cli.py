@@ -11,7 +11,6 @@ import tomllib
 import jax.numpy as jnp
 import pytest
 
-import diffsusp  # noqa: F401  (float64)
 from diffsusp import cli
 from diffsusp import config as C
 

@@ -7,7 +7,6 @@ import jax
 import numpy as np
 import pytest
 
-import diffsusp  # noqa: F401  (float64)
 from diffsusp import config as C
 from diffsusp import params as P
 from diffsusp import road as R

@@ -1,7 +1,7 @@
 """The command line: ``diffsusp COMMAND``, a module a command (argparse, progress and printing only).
 
-Each command module has ``register(subparsers, common)``, where ``common(p)`` adds ``--config``/``--set``, and
-sets ``func`` (args -> exit code; raises ConfigError for bad input). :func:`main` parses, applies the process
+Each command module has ``register(subparsers)``, which adds its parser (:func:`add_command` for the shared
+options) and sets ``func`` (args -> exit code; raises ConfigError for bad input). :func:`main` parses, applies the process
 settings (:func:`diffsusp.configure`: float64 and the XLA:CPU options) before JAX starts, runs the command and
 turns errors into one ``error: ...`` line and an exit code: 0 ok, 2 bad input (config, override, road profile,
 output folder; nothing written), 3 a simulation diverged. Everything is loaded and validated before the output
@@ -53,6 +53,23 @@ def common(p):
                         '--set accumulator.volume_L=1.0 --set road.class=C. Repeatable; wins over --config')
 
 
+def add_command(sub, name: str, help: str, description: str, epilog: str, out: str,
+                out_note: str = "files of the same names are replaced") -> argparse.ArgumentParser:
+    """A command that reads a config and writes into a folder: --config, --set and --out (default ``out``)."""
+    p = sub.add_parser(name, help=help, description=description, epilog=epilog,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    common(p)
+    p.add_argument("--out", "-o", metavar="DIR", default=out,
+                   help=f"output folder, checked before anything runs (default: {out}); {out_note}")
+    return p
+
+
+def loading(args, step: str = "[1/3]"):
+    """The first progress line of a command: which config and how many overrides."""
+    extra = f" + {len(args.set)} override(s)" if args.set else ""
+    stage(f"{step} loading {args.config or 'defaults'}{extra}")
+
+
 def parser() -> argparse.ArgumentParser:
     from .. import __version__
 
@@ -61,7 +78,7 @@ def parser() -> argparse.ArgumentParser:
     top.add_argument("--version", action="version", version=f"diffsusp {__version__}")
     sub = top.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name in COMMANDS:
-        importlib.import_module(f"{__name__}.{name}").register(sub, common)
+        importlib.import_module(f"{__name__}.{name}").register(sub)
     return top
 
 

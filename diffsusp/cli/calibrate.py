@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 
 from ..errors import EXIT_OK, ConfigError
-from . import EXIT_CODES, check_out, stage
+from . import EXIT_CODES, add_command, check_out, stage
 
 
 def _epilog() -> str:
@@ -42,51 +41,47 @@ example:
 {EXIT_CODES}"""
 
 
-def register(sub, common):
-    p = sub.add_parser(
-        "calibrate", help="fit model parameters to a measured pressure (and height) trace by gradient descent",
+def register(sub):
+    p = add_command(
+        sub, "calibrate", help="fit model parameters to a measured pressure (and height) trace by gradient descent",
         description="Fit free parameters of the configured vehicle to a measured trace of one cylinder's\n"
         "pressure (and the platform height) by L-BFGS (or Adam) on the gradient through the simulation\n"
-        "(forward mode), within bounds.",
-        epilog=_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
+        "(forward mode), within bounds.", epilog=_epilog(), out=os.path.join("results", "calibrate"))
     p.add_argument("--trace", metavar="FILE.csv", help="measured trace (wins over calibrate.trace_csv)")
     p.add_argument("--free", nargs="+", metavar="SECTION.KEY", help="config keys to fit (win over calibrate.free)")
     p.add_argument("--steps", type=int, metavar="N", help="iterations at most (wins over calibrate.steps)")
-    p.add_argument("--out", "-o", metavar="DIR", default=os.path.join("results", "calibrate"),
-                   help="output folder (default: results/calibrate/)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from .. import calibration as K
+    from .. import calibration
     from .. import config
 
-    cfg = config.load_config(args.config, args.set, sections=(K.SECTION,))
-    settings = cfg.pop(K.SECTION.name)  # the rest is the model's config, as calibration.json records it
+    cfg = config.load_config(args.config, args.set, sections=(calibration.SECTION,))
+    settings = cfg.pop(calibration.SECTION.name)  # the rest is the model's config, as calibration.json records it
     if args.trace:
         settings["trace_csv"] = args.trace
     if args.free:
         settings["free"] = list(args.free)
     if args.steps is not None:
-        if not 0 <= args.steps <= K.MAX_STEPS:
-            raise ConfigError("--steps", args.steps, f"an integer in [0, {K.MAX_STEPS}]")
+        if not 0 <= args.steps <= calibration.MAX_STEPS:
+            raise ConfigError("--steps", args.steps, f"an integer in [0, {calibration.MAX_STEPS}]")
         settings["steps"] = args.steps
     trace_csv, free = settings["trace_csv"], settings["free"]
     if not trace_csv:
-        raise ConfigError(K.TRACE_KEY, None, "a measured trace: --trace FILE.csv or calibrate.trace_csv in the config")
+        raise ConfigError(calibration.TRACE_KEY, None, "a measured trace: --trace FILE.csv or calibrate.trace_csv in the config")
     check_out(args.out)
     stage(f"[1/3] reading {trace_csv}")
-    trace = K.read_trace(trace_csv)
-    K.check_trace_in_run(trace, cfg)
-    K.free_parameters(free, cfg, settings["bounds"])  # bad keys are reported before compiling
+    trace = calibration.read_trace(trace_csv)
+    calibration.check_trace_in_run(trace, cfg)
+    calibration.free_parameters(free, cfg, settings["bounds"])  # bad keys are reported before compiling
     stage(f"[2/3] fitting {', '.join(free)} (at most {settings['steps']} {settings['method']} iterations, "
           "forward-mode gradients)")
-    report = K.calibrate_trace(cfg, trace, free, settings["corner"], settings["steps"], settings["method"],
+    report = calibration.calibrate_trace(cfg, trace, free, settings["corner"], settings["steps"], settings["method"],
                                settings["learning_rate"], settings["bounds"], log=stage,
-                               on_step=lambda history: K.write_progress(args.out, history, free, trace_csv, cfg))
+                               on_step=lambda history: calibration.write_progress(args.out, history, free, trace_csv, cfg))
     stage(f"[3/3] writing {args.out}{os.sep}")
-    paths = K.write_outputs(args.out, report, trace_csv, cfg)
+    paths = calibration.write_outputs(args.out, report, trace_csv, cfg)
     for p in report["parameters"]:
         stage(f"      {p['key']}: {p['start']:.6g} -> {p['fitted']:.6g}  (bounds {p['lower_bound']:g}.."
               f"{p['upper_bound']:g}{', AT A BOUND' if p['at_bound'] else ''})")

@@ -6,10 +6,10 @@ import argparse
 import sys
 
 from ..errors import EXIT_OK
-from . import EXIT_CODES
+from . import EXIT_CODES, common
 
 
-def register(sub, common):
+def register(sub):
     p = sub.add_parser("config", help="print the resolved configuration as TOML (units in comments)",
                        description="Print the fully resolved configuration (the default vehicle, or "
                        "--config/--set applied to it) as TOML with units, to start a config file from: "

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
+import os
 
 from ..errors import EXIT_OK, ConfigError
-from . import EXIT_CODES, check_out, stage
+from . import EXIT_CODES, add_command, check_out, loading, stage
 
 _EPILOG = """\
 keys (all optional; with units and ranges: docs/config.md):
@@ -46,17 +46,15 @@ def _epilog() -> str:
     return _EPILOG.format(keys=schema.help_text((SECTION,)), exit_codes=EXIT_CODES)
 
 
-def register(sub, common):
+def register(sub):
     """Add ``diffsusp montecarlo [--config FILE] [--out DIR] [--resume] [--max-chunks N] [--set ...]``."""
-    p = sub.add_parser(
-        "montecarlo", help="Monte-Carlo road study: statistics over many random roads per design, class and speed",
+    p = add_command(
+        sub, "montecarlo", help="Monte-Carlo road study: statistics over many random roads per design, class and speed",
         description="Run the configured vehicle over many random ISO 8608 roads for every design x road class x "
                     "speed of the [montecarlo] section, in chunks of vmapped simulations sharded over all devices, "
                     "and write per-road metrics, statistics and figures.",
-        epilog=_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
-    p.add_argument("--out", "-o", metavar="DIR", default="results/montecarlo",
-                   help="output folder (default: results/montecarlo); its chunks/ subfolder holds the finished chunks")
+        epilog=_epilog(), out=os.path.join("results", "montecarlo"),
+        out_note="its chunks/ subfolder holds the finished chunks")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in DIR: reuse its checked chunk files, compute the rest")
     p.add_argument("--max-chunks", type=int, metavar="N", default=None,
@@ -70,7 +68,7 @@ def run(args) -> int:
     if args.max_chunks is not None and args.max_chunks < 1:
         raise ConfigError("--max-chunks", args.max_chunks, "an integer >= 1")
     check_out(args.out)
-    stage(f"[1/2] loading {args.config or 'defaults'}" + (f" + {len(args.set)} override(s)" if args.set else ""))
+    loading(args, "[1/2]")
     if args.distributed:
         import jax
 

@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
 
 from ..errors import EXIT_DIVERGED, EXIT_INPUT, EXIT_OK
-from ..files import toml_value
-from . import check_out, fail, stage
+from . import add_command, check_out, fail, loading, stage
 
 EPILOG = """\
-[design] keys (TOML section, or --set design.key=value; every key optional):
+[design] keys (TOML section, or --set design.key=value; every key optional; units and ranges:
+docs/config.md):
 {keys}
 
 objectives (design.objective):
@@ -38,24 +37,20 @@ examples:
 
 
 def _epilog() -> str:
-    from .. import design
+    from .. import design, schema
 
-    keys = "\n".join(f"  {k.key} = {toml_value(k.default)}" + ("" if k.unit == "-" else f"  [{k.unit}]")
-                     + f"\n      {k.description}; {k.allowed}" for k in design.SECTION.keys)
+    keys = schema.help_text((design.SECTION,))
     objs = "\n".join(f"  {k:<9} {v[0]} [{v[1]}]" for k, v in design.OBJECTIVES.items())
     return EPILOG.format(keys=keys, objectives=objs)
 
 
-def register(sub, common):
-    p = sub.add_parser(
-        "optimize", help="size the accumulators (volume, precharge, ...) by gradient descent over a batch of roads",
+def register(sub):
+    p = add_command(
+        sub, "optimize", help="size the accumulators (volume, precharge, ...) by gradient descent over a batch of roads",
         description="Size the accumulators by an augmented-Lagrangian gradient method through the simulation, "
                     "on a batch of random ISO 8608 roads, under the design constraints (impact, height, pressure "
                     "ratio, precharge rule, never empty, catalogue bounds).",
-        epilog=_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
-    p.add_argument("--out", "-o", metavar="DIR", default=os.path.join("results", "optimize"),
-                   help="output folder, created after validation (default: results/optimize/)")
+        epilog=_epilog(), out=os.path.join("results", "optimize"))
     p.set_defaults(func=run)
 
 
@@ -66,7 +61,7 @@ def run(args) -> int:
     from ..simulate import SimulationError
 
     t_all = time.perf_counter()
-    stage(f"[1/4] loading {args.config or 'defaults'}" + (f" + {len(args.set)} override(s)" if args.set else ""))
+    loading(args, "[1/4]")
     check_out(args.out)
     cfg = config.load_config(args.config, args.set, sections=(D.SECTION,))
     design = cfg["design"]

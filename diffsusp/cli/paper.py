@@ -3,12 +3,11 @@ and the printed off/on table; the study itself is :func:`diffsusp.paper.run_stud
 
 from __future__ import annotations
 
-import argparse
 import os
 
 from ..errors import EXIT_OK, ConfigError
 from ..params import CORNERS
-from . import check_out, stage
+from . import add_command, check_out, stage
 
 QUICK_SEEDS, QUICK_DURATION_S = 2, 12.0
 
@@ -37,17 +36,14 @@ examples:
   diffsusp paper --seeds 4 --set vehicle.tyre_stiffness_N_per_m=3e7 --out results/paper-stiff-tyre"""
 
 
-def register(sub, common):
-    p = sub.add_parser(
-        "paper", help="reproduce the paper's study: volume and precharge sweeps, accumulator off/on",
+def register(sub):
+    p = add_command(
+        sub, "paper", help="reproduce the paper's study: volume and precharge sweeps, accumulator off/on",
         description="Reproduce the paper's accumulator study (Figs. 11, 12, 16, 17) as batched runs over designs\n"
         "and ISO 8608 roads, with the paper's criteria (impact pressure <= 20 bar, height change < 50 mm).\n"
         "The sweeps centre on the config's accumulator (default 0.75 L at 30 bar). The comparison with\n"
         "the paper's numbers is in docs/validation.md.",
-        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
-    p.add_argument("--out", "-o", metavar="DIR", default=os.path.join("results", "paper"),
-                   help="output folder (default: results/paper/); files of the same names are replaced")
+        epilog=EPILOG, out=os.path.join("results", "paper"))
     p.add_argument("--seeds", type=int, default=None, metavar="N",
                    help=f"number of random roads per design (default 16; --quick: {QUICK_SEEDS})")
     p.add_argument("--quick", action="store_true",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
@@ -10,7 +9,7 @@ import numpy as np
 
 from ..errors import EXIT_DIVERGED, EXIT_OK
 from ..params import CORNERS
-from . import EXIT_CODES, check_out, fail, stage
+from . import EXIT_CODES, add_command, check_out, fail, loading, stage
 
 OUTPUTS = ("summary.json", "timeseries.csv", "simulate.png")
 
@@ -39,14 +38,10 @@ examples:
 {EXIT_CODES}"""
 
 
-def register(sub, common):
-    p = sub.add_parser("simulate", help="run one simulation and write summary.json, timeseries.csv and "
-                       "simulate.png", description="Run one simulation of the configured vehicle and road.",
-                       epilog=_epilog(), formatter_class=argparse.RawDescriptionHelpFormatter)
-    common(p)
-    p.add_argument("--out", "-o", metavar="DIR", default="results",
-                   help="output folder, created after validation (default: results/); existing files of the "
-                        "same names are replaced")
+def register(sub):
+    p = add_command(sub, "simulate", help="run one simulation and write summary.json, timeseries.csv and "
+                    "simulate.png", description="Run one simulation of the configured vehicle and road.",
+                    epilog=_epilog(), out="results")
     p.set_defaults(func=run)
 
 
@@ -65,9 +60,7 @@ def road_text(road: dict, short: bool = False) -> str:
 
 def run(args) -> int:
     t0 = time.perf_counter()
-    source = args.config or "defaults"
-    extra = f" + {len(args.set)} override(s)" if args.set else ""
-    stage(f"[1/3] loading {source}{extra}")
+    loading(args)
     check_out(args.out)
 
     import jax

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-import diffsusp  # noqa: F401  (enables float64)
+import diffsusp  # noqa: F401  (the package; tests/conftest.py configures float64)
 from diffsusp import integrate, model, road
 from diffsusp import params as P
 from diffsusp.params import Options
