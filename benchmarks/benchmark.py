@@ -73,15 +73,17 @@ import numpy as np  # noqa: E402
 import diffsusp  # noqa: E402
 from benchmarks import report  # noqa: E402
 from benchmarks.programs import (  # noqa: E402
-    BAR, EDGE_MARGIN_S, GRADIENT_MODES, diffrax_program, float_promotions, forward_program, make_road, objective,
+    EDGE_MARGIN_S, GRADIENT_MODES, diffrax_program, float_promotions, forward_program, make_road, objective,
     road_keys, road_length_m, road_program, scenario_options, scenario_params, value_and_gradient, window_times)
 from benchmarks.report import GB  # noqa: E402
 from benchmarks.timing import (  # noqa: E402
     available_memory_bytes, fit_exponent, interleaved_calls, memory_stats, peak_rss_bytes, rotated_calls, speeds,
     time_program)
 from diffsusp import reference_numpy  # noqa: E402
+from diffsusp.cli import check_out  # noqa: E402
 from diffsusp.errors import EXIT_INPUT, EXIT_OK, ConfigError  # noqa: E402
-from diffsusp.files import atomic_write, jsonable  # noqa: E402
+from diffsusp.files import to_json, write_text  # noqa: E402
+from diffsusp.units import BAR, LITRE  # noqa: E402
 from diffsusp.simulate import simulate  # noqa: E402
 
 SECTIONS = ("reference", "forward", "scipy", "diffrax", "gradient", "scaling", "roads", "float32")
@@ -145,8 +147,7 @@ class Run:
     def save(self):
         self.results["targets"] = report.evaluate_targets(self.results, self.s)
         path = os.path.join(self.out_dir, "benchmark.json")
-        text = json.dumps(jsonable(self.results), indent=1, default=_json_default, allow_nan=False) + "\n"
-        atomic_write(path, lambda f: f.write(text))
+        write_text(path, to_json(self.results))
         return path
 
     def section(self, name, doc):
@@ -383,7 +384,7 @@ def _gradient_worker(spec):
         (out["grad_wall_s"], out["grad_walls_s"], out["forward_wall_s"], out["forward_walls_s"],
          out["grad_over_forward"]) = interleaved_calls(compiled, fc, args, spec["repeats"])
         out["rss_peak_bytes"] = peak_rss_bytes()
-        out.update(value_bar=float(value), dJ_dvolume_bar_per_L=float(grads[0]) * 1e-3,
+        out.update(value_bar=float(value), dJ_dvolume_bar_per_L=float(grads[0]) * LITRE,
                    dJ_dprecharge_bar_per_bar=float(grads[1]) * BAR)
     del compiled
     memory = []
@@ -616,9 +617,7 @@ def validate(args):
     for sname in args.sections or ():
         if sname not in SECTIONS:
             raise ConfigError("--sections", sname, "any of " + ", ".join(SECTIONS))
-    out = os.path.abspath(args.out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ConfigError("--out", args.out, "a folder (this path is an existing file)")
+    check_out(args.out)
 
 
 def add_arguments(p):

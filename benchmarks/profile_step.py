@@ -29,7 +29,6 @@ import glob
 import gzip
 import json
 import os
-import pathlib
 import statistics
 import sys
 import tempfile
@@ -42,7 +41,7 @@ import jax  # noqa: E402
 
 import diffsusp  # noqa: E402
 from benchmarks import programs  # noqa: E402
-from diffsusp import runtime  # noqa: E402
+from diffsusp import files, runtime  # noqa: E402
 
 # Names of the trace events that contain kernels rather than being one (the executor, loops and conditionals,
 # Python frames).
@@ -154,12 +153,11 @@ def main(argv=None):
     kinds = kernel_kinds(rows)
     for kind, ns in list(kinds.items())[: args.top]:
         print(f"  {ns:8.1f} ns  {100 * ns / total:5.1f} %  {kind}")
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    path = os.path.join(args.out, "profile_step.json")
     result = {"method": args.method, "duration_s": args.duration, "step_cost": cost, "batch": args.batch,
               "kernels_ns_per_trajectory_step": rows, "kinds_ns_per_trajectory_step": kinds}
-    (out / "profile_step.json").write_text(json.dumps(result, indent=2))
-    print(f"wrote {out / 'profile_step.json'}")
+    files.write_text(path, files.to_json(result))
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -28,13 +28,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import diffsusp
 from diffsusp import batch, model, road
+from diffsusp.config import ROAD_DS_M  # the spacing of every ISO 8608 road diffsusp generates
 from diffsusp.simulate import simulate
+from diffsusp.units import BAR, KMH
 
-SPEED_MPS = 10.0 / 3.6
+SPEED_MPS = 10.0 * KMH
 ROAD_CLASS = "B"
-ROAD_DS_M = 0.05  # the road's sample spacing (diffsusp's default)
 DT_S = 1.0e-3
-BAR = 1.0e5
 
 
 def impact_time_s(duration_s):

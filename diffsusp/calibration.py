@@ -436,7 +436,7 @@ def write_progress(out: str, history: list, free_keys: Sequence[str], trace_csv:
     """``calibration.json`` with the iterations so far (``"status": "running"``): an interrupted fit keeps them."""
     doc = {"status": "running", "free": list(free_keys), "history": history, "trace_csv": trace_csv, "config": cfg}
     path = os.path.join(out, OUTPUTS[0])
-    files.atomic_write(path, lambda f: f.write(files.to_json(doc)))
+    files.write_text(path, files.to_json(doc))
     return path
 
 

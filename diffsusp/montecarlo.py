@@ -94,8 +94,7 @@ from . import files, schema
 from . import units as U
 from .errors import ConfigError
 from .params import CORNERS
-from .store import ChunkStore, chunk_format, code_hash, is_writer, ranges
-from .store import digest as _digest
+from .store import ChunkStore, chunk_format, code_hash, digest, is_writer
 
 CONFIDENCE = 0.95
 Z95 = _stats.NormalDist().inv_cdf(0.5 + CONFIDENCE / 2)  # 1.959963984540054
@@ -116,21 +115,12 @@ METRICS = {
     "dynamic_tyre_load": (True, "max", "dynamic tyre load coefficient"),
     "empty_time_s": (True, "max", "time with an empty accumulator"),
 }
-_UNITS = (("_bar", "bar"), ("_mm", "mm"), ("_mps2", "m/s^2"), ("_s", "s"))
-
-
-def metric_unit(name: str) -> str:
-    """Unit of a metric from its name's suffix ("-" for a dimensionless one)."""
-    for suffix, unit in _UNITS:
-        if name.endswith(suffix):
-            return unit
-    return "-"
 
 
 def _quantity(name: str) -> str:
-    unit = metric_unit(name)
-    suffix = next((s for s, u in _UNITS if u == unit), "")
-    return name[: -len(suffix)] if suffix and name.endswith(suffix) else name
+    """A metric's name without its unit suffix (:data:`diffsusp.files.UNIT_SUFFIXES`)."""
+    suffix = next((s for s, _ in files.UNIT_SUFFIXES if name.endswith(s)), "")
+    return name[: len(name) - len(suffix)]
 
 
 # --------------------------------------------------------------------------------------- [montecarlo] keys
@@ -196,12 +186,7 @@ def _parse_criteria(v, k):
         raise ConfigError(k.name, v, k.allowed)
     parsed = []
     for i, text in enumerate(v):
-        m = _CRITERION.match(text)
-        if not m:
-            raise ConfigError(f"{k.name}[{i}]", text, k.allowed + ', e.g. "impact_pressure_bar > 20"')
-        if m.group(1) not in METRICS:
-            raise ConfigError(f"{k.name}[{i}]", text, "a metric among: " + ", ".join(METRICS))
-        c = Criterion(m.group(1), m.group(2), float(m.group(3)))
+        c = parse_criterion(text, f"{k.name}[{i}]")
         if c.text in (p.text for p in parsed):
             raise ConfigError(f"{k.name}[{i}]", text, "each criterion once")
         parsed.append(c)
@@ -310,10 +295,6 @@ SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x r
 ), command="montecarlo", check=_check)
 
 
-def _warn(message: str):
-    print("warning: " + " ".join(str(message).split()), file=sys.stderr)
-
-
 @dataclasses.dataclass(frozen=True)
 class Case:
     design: str
@@ -339,9 +320,7 @@ class Study:
     opts: Any  # Options (static)
     fallback_opts: Any  # Options with montecarlo.fallback_method, or None
     road_length_m: float
-    spec: dict
-    spec_hash: str
-    code_hash: str
+    spec: dict  # everything that sets a road's numbers (the chunks' specification)
 
     @property
     def n_cases(self) -> int:
@@ -360,18 +339,30 @@ class Study:
         return tuple(self.mc["metrics"])
 
     @property
+    def arrays(self) -> tuple:
+        """The arrays of every chunk and of the results: the kept metrics, diverged_step and fallback."""
+        return self.metrics + ("diverged_step", "fallback")
+
+    @property
     def criteria(self) -> tuple:
         return tuple(parse_criterion(t) for t in self.mc["criteria"])
 
-    def chunks(self) -> list:
-        """[(start, stop)] item ranges of the chunks."""
-        return ranges(self.n_items, self.mc["chunk_size"])
+    @property
+    def spec_hash(self) -> str:
+        return digest(self.spec)
+
+    @property
+    def code_hash(self) -> str:
+        return code_hash()
 
 
-def parse_criterion(text: str) -> Criterion:
+def parse_criterion(text: str, key: str = "montecarlo.criteria") -> Criterion:
+    """The criterion of a text such as "impact_pressure_bar > 20"; ConfigError naming ``key`` otherwise."""
     m = _CRITERION.match(text)
-    if not m or m.group(1) not in METRICS:
-        raise ConfigError("montecarlo.criteria", text, _CRITERIA_ALLOWED)
+    if not m:
+        raise ConfigError(key, text, _CRITERIA_ALLOWED + ', e.g. "impact_pressure_bar > 20"')
+    if m.group(1) not in METRICS:
+        raise ConfigError(key, text, "a metric among: " + ", ".join(METRICS))
     return Criterion(m.group(1), m.group(2), float(m.group(3)))
 
 
@@ -383,7 +374,7 @@ def _design_config(cfg: dict, design: dict, where: str) -> dict:
         raise ConfigError(f"{where}.{e.key}" if e.key.count(".") == 1 else where, e.value, e.allowed) from None
 
 
-def load(path=None, overrides: Sequence[str] = (), warn=_warn) -> Study:
+def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
     """The study of a TOML file and ``section.key=value`` overrides (``montecarlo.*`` ones included).
 
     Validates everything before anything runs (ConfigError naming the key): every section with the
@@ -447,8 +438,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=_warn) -> Study:
         design_of_case=np.array([names.index(c.design) for c in cases], dtype=np.int32),
         gd_of_case=np.array([R.class_roughness(c.road_class) for c in cases]),
         speed_of_case=np.array([c.speed_kmh * U.KMH for c in cases]),
-        opts=opts, fallback_opts=fallback, road_length_m=length, spec=spec, spec_hash=_digest(spec),
-        code_hash=code_hash(),
+        opts=opts, fallback_opts=fallback, road_length_m=length, spec=spec,
     )
 
 
@@ -517,7 +507,7 @@ def compute_items(study: Study, items, batch: Optional[int] = None) -> dict:
 def chunk_store(study: Study, out_dir: str) -> ChunkStore:
     """The study's chunk files in ``out_dir/chunks`` and its ``out_dir/plan.json``, checked against its spec."""
     return ChunkStore(out_dir, SECTION.name, study.spec, study.n_items, study.mc["chunk_size"],
-                      names=list(study.metrics) + ["diverged_step", "fallback"],
+                      names=study.arrays,
                       remedy="delete it (its roads are recomputed) or choose another --out",
                       differs="different config, designs, cases, seed, metrics or road length",
                       plan_hint=f"montecarlo.chunk_size = {study.mc['chunk_size']} or montecarlo.n_roads = "
@@ -634,7 +624,7 @@ def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optiona
         log(f"stopped after {computed} chunk(s) this session ({len(done)}/{len(chunks)} done); continue with --resume")
         return Outcome(False, None, None, computed, len(reused), run_info)
 
-    results = assemble(study, done)
+    results = assemble(study, store.concatenate(done, study.arrays))
     stats = statistics(study, results)
     run_info["total_wall_s"] = time.perf_counter() - t_start
     if is_writer():
@@ -643,15 +633,14 @@ def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optiona
     return Outcome(True, results, stats, computed, len(reused), run_info)
 
 
-def assemble(study: Study, done: dict) -> dict:
-    """Chunk arrays -> {name: (n_cases, n_roads[, 4])} in case and road order."""
+def assemble(study: Study, items: dict) -> dict:
+    """The chunks' arrays joined in item order (:meth:`ChunkStore.concatenate`) -> {name: (n_cases, n_roads[, 4])}
+    in case and road order (items are road-major)."""
     out = {}
-    for name in list(study.metrics) + ["diverged_step", "fallback"]:
-        parts = [done[c][name] for c in study.chunks()]
-        flat = np.concatenate(parts)
-        assert len(flat) == study.n_items
-        rest = flat.shape[1:]
-        out[name] = np.ascontiguousarray(np.swapaxes(flat.reshape((study.n_roads, study.n_cases) + rest), 0, 1))
+    for name in study.arrays:
+        flat = items[name]
+        out[name] = np.ascontiguousarray(np.swapaxes(flat.reshape((study.n_roads, study.n_cases) + flat.shape[1:]),
+                                                     0, 1))
     return out
 
 
@@ -755,7 +744,7 @@ def statistics(study: Study, results: dict) -> dict:
         "interval_of_probability": "Wilson score",
         "precision_probability": mc["precision_probability"],
         "precision_mean_rel": mc["precision_mean_rel"],
-        "units": {m: metric_unit(m) for m in study.metrics},
+        "units": {m: files.unit_of(m) for m in study.metrics},
         "cases": cases,
         "config": {**study.cfg, SECTION.name: mc},
     }
@@ -775,12 +764,9 @@ def road_columns(study: Study) -> list:
     return cols
 
 
-def write_roads_csv(f, study: Study, results: dict):
-    """One row per case and road: the case, the road index, whether it diverged, worst and per-corner values."""
-    import csv
-
-    w = csv.writer(f, lineterminator="\n")
-    w.writerow(road_columns(study))
+def road_rows(study: Study, results: dict):
+    """The rows of roads.csv, one per case and road: the case, the road index, whether it diverged, worst and
+    per-corner values (every digit, and ``nan`` written as such)."""
     for i, case in enumerate(study.cases):
         for r in range(study.n_roads):
             row = [i, case.design, case.road_class, f"{case.speed_kmh:g}", r, int(results["diverged_step"][i, r] >= 0),
@@ -789,7 +775,7 @@ def write_roads_csv(f, study: Study, results: dict):
                 v = np.asarray(results[m][i, r], dtype=float)
                 vals = [worst(m, v)] + list(v) if METRICS[m][0] else [v]
                 row += [repr(float(x)) for x in vals]
-            w.writerow(row)
+            yield row
 
 
 def write_roads_npz(f, study: Study, results: dict):
@@ -800,7 +786,7 @@ def write_roads_npz(f, study: Study, results: dict):
              case_road_class=np.array([c.road_class for c in study.cases]),
              case_speed_kmh=np.array([c.speed_kmh for c in study.cases]),
              road=np.arange(study.n_roads), corners=np.array(CORNERS),
-             units=np.array(json.dumps({m: metric_unit(m) for m in study.metrics})))
+             units=np.array(json.dumps({m: files.unit_of(m) for m in study.metrics})))
 
 
 def summary_table(study: Study, stats: dict) -> str:
@@ -810,7 +796,7 @@ def summary_table(study: Study, stats: dict) -> str:
     lw = max(len(x) for x in labels + ["design | class | km/h"]) + 2
     lines = ["metrics, worst cylinder: mean +/- half-width of its 95% interval, and 95th percentile"]
     w = 32
-    lines.append(f"{'':<{lw}}{'':>6}" + "".join(f"{(METRICS[m][2][:w - 8] + ' [' + metric_unit(m) + ']'):>{w}}"
+    lines.append(f"{'':<{lw}}{'':>6}" + "".join(f"{(METRICS[m][2][:w - 8] + ' [' + files.unit_of(m) + ']'):>{w}}"
                                               for m in study.metrics))
     lines.append(f"{'design | class | km/h':<{lw}}{'n':>6}" + "".join(f"{'mean    +/-     p95':>{w}}"
                                                                       for _ in study.metrics))
@@ -855,7 +841,7 @@ def write_outputs(study: Study, results: dict, stats: dict, run_info: dict, out_
     from . import montecarlo_plots as plots
 
     with files.Outputs(out_dir) as o:
-        o.write("roads.csv", lambda f: write_roads_csv(f, study, results))
+        o.csv("roads.csv", road_columns(study), road_rows(study, results))
         o.write("roads.npz", lambda f: write_roads_npz(f, study, results), "wb")
         o.json("stats.json", stats)
         if study.mc["figures"]:

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .montecarlo import METRICS, metric_unit, worst
+from .files import unit_of
+from .montecarlo import METRICS, worst
 
 DPI = 110
 _COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f")
@@ -27,7 +28,7 @@ def _figure(rows, cols, w=4.3, h=3.1, **kw):
 
 
 def _axis_label(m: str) -> str:
-    unit = metric_unit(m)
+    unit = unit_of(m)
     return f"{METRICS[m][2]}, worst cylinder [{unit}]" if METRICS[m][0] else f"{METRICS[m][2]} [{unit}]"
 
 
@@ -190,7 +191,7 @@ def plot_speed_exceedance(study, results, stats, *_):
                                col)
             ax.set_ylim(-3, 103)
             ax.set_title(f"class {cls}", fontsize=9, loc="left")
-            ax.set_ylabel(f"P({c.metric} {c.op} {c.threshold:g} {metric_unit(c.metric)}) [%]", fontsize=8)
+            ax.set_ylabel(f"P({c.metric} {c.op} {c.threshold:g} {unit_of(c.metric)}) [%]", fontsize=8)
             ax.grid(True, alpha=0.25)
             ax.set_xticks(v)
             if r == len(crit) - 1:

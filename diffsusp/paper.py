@@ -211,18 +211,17 @@ def stage_store(stage: Stage, base, wheels, n_roads: int, opts, batch: int, work
                             differs="other designs, roads, parameters or options", plan_hint="--batch")
 
 
-def run_stage(stage: Stage, base, wheels, n_roads: int, opts, batch: int, work: Optional[str] = None,
+def run_stage(stage: Stage, base, wheels, n_roads: int, opts, batch: int, work: str,
               log: Callable[[str], None] = print):
     """Run every (design, road) of a stage; returns (jobs, metrics, traces, diverged) as numpy arrays
-    with a leading job axis. With ``work`` (a folder) every finished chunk is kept in the stage's
-    :func:`stage_store`, and chunks already there are loaded instead of run."""
+    with a leading job axis. Every finished chunk is kept in the stage's :func:`stage_store` in ``work``
+    (a folder), and chunks already there are loaded instead of run."""
     jobs = _jobs(stage, n_roads)
-    chunks = store.ranges(len(jobs), batch)
     calls = B.padded_batch(batch, len(jax.devices()))  # one compiled shape for every chunk
-    chunk_store = stage_store(stage, base, wheels, n_roads, opts, batch, work) if work else None
-    done = chunk_store.done() if chunk_store else {}
-    if chunk_store:
-        chunk_store.prepare(batch=batch)
+    chunk_store = stage_store(stage, base, wheels, n_roads, opts, batch, work)
+    chunks = chunk_store.chunks
+    done = chunk_store.done()
+    chunk_store.prepare(batch=batch)
     for c, (start, stop) in enumerate(chunks):
         if (start, stop) in done:
             log(f"      chunk {c + 1}/{len(chunks)}: loaded from an earlier run")
@@ -237,10 +236,9 @@ def run_stage(stage: Stage, base, wheels, n_roads: int, opts, batch: int, work: 
         flat.update({f"t:{k}": v for k, v in trace.items()})
         flat["diverged_step"] = diverged
         done[(start, stop)] = flat
-        if chunk_store:
-            chunk_store.write(start, stop, flat)
+        chunk_store.write(start, stop, flat)
         log(f"      chunk {c + 1}/{len(chunks)}: {stop - start} runs in {time.perf_counter() - t0:.1f} s")
-    cat = {k: np.concatenate([done[c][k] for c in chunks]) for k in done[chunks[0]] if k != "item"}
+    cat = chunk_store.concatenate(done)
     metrics = {k[2:]: v for k, v in cat.items() if k.startswith("m:")}
     traces = {k[2:]: v for k, v in cat.items() if k.startswith("t:")}
     return jobs, metrics, traces, cat["diverged_step"]
@@ -408,8 +406,7 @@ def summarise(sweeps: dict, cfg: dict, study: Study, static: dict) -> dict:
         **_best(per_stage["precharge"], c, "precharge_bar"),
         f"degenerate_designs_mean_band_{c}_bar": dict(zip([e["design"] for e in degenerate], deg_bands)),
     }
-    # "seed_reported": summary.json's name for the paper's numbers, which readers of the file look up
-    return {"stages": per_stage, "offon_flat_road": flat, "seed_reported": PAPER_REPORTED, "ours": ours,
+    return {"stages": per_stage, "offon_flat_road": flat, "paper_reported": PAPER_REPORTED, "ours": ours,
             "criteria": {"impact_pressure_max_bar": IMPACT_LIMIT_BAR, "height_change_max_mm": HEIGHT_LIMIT_MM}}
 
 
@@ -462,7 +459,8 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
     cfg = json.loads(json.dumps(cfg))  # a private copy
     if study.duration_s is not None:
         cfg["solver"]["duration_s"] = float(study.duration_s)
-    n_stage = 6
+    stage_list = stages(cfg, study)
+    n_stage = len(stage_list) + 2  # building, the stages, writing
     log(f"[1/{n_stage}] building the vehicle and {study.seeds} roads")
     params, opts, _ = C.build(cfg)
     opts = dataclasses.replace(opts, save_every=max(1, int(round(0.01 / opts.dt_s))))
@@ -470,7 +468,6 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
         opts = dataclasses.replace(opts, metrics_from_s=float(study.metrics_from_s))
     wheels, seeds = road_batch(cfg, study.seeds)
     n_roads = len(seeds) if seeds else 1
-    stage_list = stages(cfg, study)
     static = _static(params)
     work = os.path.join(out, WORK)
     log(f"      static {static['pressure_bar']:.1f} bar ({static['force_kN']:.1f} kN per cylinder); "
@@ -508,11 +505,10 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
             "config": cfg,
             "units": {"pressure": "bar (gauge)", "volume": "L", "height": "mm", "time": "s"},
             "corners": list(CORNERS),
-            "run": {"wall_time_s": time.perf_counter() - t_start, "stage_wall_time_s": timing},
         })
         drawn = paper_plots.draw(traces, sweeps, study.corner, cfg, stage_list)
         figures = [o.figure(name, fig, study.dpi) for name, fig in drawn.items()]
-        summary["run"]["wall_time_s"] = time.perf_counter() - t_start
+        summary["run"] = {"wall_time_s": time.perf_counter() - t_start, "stage_wall_time_s": timing}
         written.append(o.json("summary.json", summary))
     shutil.rmtree(work, ignore_errors=True)
     return StudyResult(summary, drawn, written + figures)

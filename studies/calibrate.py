@@ -54,10 +54,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffsusp
-from diffsusp import calibration as K
+from diffsusp import calibration
 from diffsusp import config as C
 from diffsusp import files, paper
 from diffsusp.params import CORNERS
+from diffsusp.units import BAR, LITRE
 
 TARGETS = {  # the paper's reported numbers (bar)
     "band_off_bar": 20.0,  # 207..227 bar, accumulator off (field)
@@ -65,23 +66,21 @@ TARGETS = {  # the paper's reported numbers (bar)
     "impact_reduction_bar": 12.0,  # "the maximum reduction is 12 bar"
 }
 FREE = ("road.roughness_scale", "vehicle.tyre_stiffness_N_per_m", "accumulator.orifice_mm", "oil.bulk_modulus_Pa")
-PLAUSIBLE = {k: K.DEFAULT_BOUNDS[k] for k in FREE}
+PLAUSIBLE = {k: calibration.DEFAULT_BOUNDS[k] for k in FREE}
 WIDE = {k: (lo / 10, hi * 10) for k, (lo, hi) in PLAUSIBLE.items()}
 WIDE["accumulator.orifice_mm"] = (0.5, 12.0)  # beyond the line bore the orifice is no throttle at all
 
 
 def paper_objective(params, wheels, opts, free, corner):
     """u -> (loss, aux) of the three reported numbers; ``wheels`` stacked roads (leading axis)."""
-    from diffsusp.params import replace
-
     i = CORNERS.index(corner)
 
     def objective(u):
-        theta = K.to_theta(free, u)
+        theta = calibration.to_theta(free, u)
 
         def one(wheel, connected):
-            p, w = K.apply(free, theta, params, wheel)
-            res = diffsusp.simulate(replace(p, accumulator__connected=connected), w, opts)
+            p, w = calibration.apply(free, theta, params, wheel)
+            res = diffsusp.simulate(diffsusp.replace(p, accumulator__connected=connected), w, opts)
             return res.smooth["pressure_band_bar"][i], res.smooth["impact_pressure_bar"][i], res.diverged_step
 
         band, impact, diverged = jax.vmap(jax.vmap(one, (0, None)), (None, 0))(wheels, jnp.array([0.0, 1.0]))
@@ -96,22 +95,16 @@ def paper_objective(params, wheels, opts, free, corner):
 
 def check_on_roads(cfg, free, theta, corner, roads, first_seed, log):
     """Hard metrics of the fitted vehicle (off and on) on ``roads`` other roads, one batched call."""
-    cfg = json.loads(json.dumps(cfg))
-    cfg["road"]["seed"] = first_seed
+    cfg = C.with_values(cfg, {"road.seed": first_seed})
     params, opts, _ = C.build(cfg, warn=lambda m: None)
     wheels, seeds = paper.road_batch(cfg, roads)
-    params, _ = K.apply([f for f in free if f.target is not None],
-                        [v for f, v in zip(free, theta) if f.target is not None], params, None)
-    scale = [v for f, v in zip(free, theta) if f.target is None]
-    if scale:
-        amp = float(scale[0]) ** 0.5
-        wheels = dataclasses.replace(wheels, h=wheels.h * amp, dh=wheels.dh * amp)
+    params, wheels = calibration.apply(free, theta, params, wheels)  # the roughness scales every stacked road
     opts = dataclasses.replace(opts, save_every=100)
     v0, p0 = cfg["accumulator"]["volume_L"], cfg["accumulator"]["precharge_bar"]
     n = len(seeds)
     t0 = time.perf_counter()
     metrics, _, diverged = jax.device_get(paper.run_chunk(
-        params, jnp.full(2 * n, v0 * 1e-3), jnp.full(2 * n, p0 * 1e5), jnp.repeat(jnp.array([0.0, 1.0]), n),
+        params, jnp.full(2 * n, v0 * LITRE), jnp.full(2 * n, p0 * BAR), jnp.repeat(jnp.array([0.0, 1.0]), n),
         wheels, jnp.tile(jnp.arange(n, dtype=jnp.int32), 2), opts))
     log(f"      {2 * n} check runs in {time.perf_counter() - t0:.1f} s")
     i = CORNERS.index(corner)
@@ -204,7 +197,7 @@ def main(argv=None):
     wheels, seeds = paper.road_batch(cfg, args.roads)
     wheels = jax.tree.map(lambda a: a[: len(seeds)], wheels)  # without the flat road
     bounds = PLAUSIBLE if args.bounds == "plausible" else WIDE
-    free = K.free_parameters(FREE, cfg, bounds)
+    free = calibration.free_parameters(FREE, cfg, bounds)
     start = [f.start for f in free]
     for text in args.start:
         key, _, value = text.partition("=")
@@ -236,13 +229,13 @@ def main(argv=None):
 
     def on_step(history):  # rewrite the file after every iteration: an interrupted run keeps its work
         doc["history"] = history
-        _write(path, doc)
+        files.write_text(path, files.to_json(doc))
 
     log(f"[2/4] fitting {len(free)} parameters, {args.steps} Adam iterations of {2 * args.roads} runs each "
         "(forward-mode gradients; the first iteration compiles)")
-    result = K.fit(objective, free, K.to_u(free, start), args.steps, method="adam", learning_rate=args.learning_rate,
-                   log=log, on_step=on_step,
-                   keep_aux=lambda aux: {"metrics": {k: float(v) for k, v in aux["metrics"].items()}})
+    result = calibration.fit(objective, free, calibration.to_u(free, start), args.steps, method="adam",
+                             learning_rate=args.learning_rate, log=log, on_step=on_step,
+                             keep_aux=lambda aux: {"metrics": {k: float(v) for k, v in aux["metrics"].items()}})
     best_m = {k: float(v) for k, v in result.aux_best["metrics"].items()}
     doc.update({
         "parameters": [{"key": f.key, "start": s0, "fitted": float(v), "lower_bound": f.lo, "upper_bound": f.hi,
@@ -254,7 +247,7 @@ def main(argv=None):
         "band_on_per_road_bar": np.asarray(result.aux_best["band"])[1].tolist(),
         "stopped": result.stopped, "fit_wall_time_s": result.wall_s,
     })
-    _write(path, doc)
+    files.write_text(path, files.to_json(doc))
     log(f"[3/4] checking the fitted vehicle on {args.check_roads} other roads")
     doc["check"] = check_on_roads(cfg, free, result.theta, args.corner, args.check_roads,
                                   cfg["road"]["seed"] + 1000, log)
@@ -271,10 +264,6 @@ def main(argv=None):
             f"{p['upper_bound']:g}]{'  AT A BOUND' if p['at_bound'] else ''}")
     log(f"      {path}\n      {figure_path}\ndone in {doc['wall_time_s']:.0f} s")
     return 0
-
-
-def _write(path, doc):
-    files.atomic_write(path, lambda f: f.write(files.to_json(doc)))
 
 
 if __name__ == "__main__":

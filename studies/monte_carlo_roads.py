@@ -17,9 +17,7 @@ orifice: those roads are recomputed with ROS34PW2 (``montecarlo.fallback_method`
 roads are not dropped from the statistics; stats.json counts them (n_fallback).
 
 ``--benchmark 8,32,128`` measures roads per second at each batch size and stops; the progress bar prints
-the rate and the time left during a run. On an idle 2-core CPU the full study, 27 000 roads of 20 s, ran in
-7.6 minutes (59.1 roads/s, chunks of 512 over two CPU devices, before the step loop was one kernel, about 2.4x
-faster since; docs/montecarlo.md). Unless XLA_FLAGS
+the rate and the time left during a run; docs/montecarlo.md gives the time of the full study. Unless XLA_FLAGS
 already fixes it, this script asks XLA for one CPU device per core before JAX starts.
 
     python studies/monte_carlo_roads.py [--roads 1000] [--out results/monte_carlo_roads] [--resume]
@@ -28,7 +26,6 @@ already fixes it, this script asks XLA for one CPU device per core before JAX st
 """
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -41,9 +38,11 @@ if "--xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
 else:
     diffsusp.configure(cpu_devices=os.cpu_count() or 1)
 
+from diffsusp import files  # noqa: E402
 from diffsusp import montecarlo as MC  # noqa: E402
 from diffsusp.errors import ConfigError  # noqa: E402
 
+ROADS = 1000  # roads per case of the full study
 SPEEDS_KMH = (5.0, 10.0, 15.0)
 CLASSES = ("A", "B", "C")
 # The answer of studies/size_accumulator.py (docs/design.md).
@@ -80,7 +79,7 @@ def overrides(args) -> list:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="results/monte_carlo_roads", help="output folder")
-    ap.add_argument("--roads", type=int, default=1000, help="roads per case (default 1000)")
+    ap.add_argument("--roads", type=int, default=ROADS, help=f"roads per case (default {ROADS})")
     ap.add_argument("--chunk-size", type=int, default=512,
                     help="simulations per chunk (default 512: 256 per device on a 2-core CPU)")
     ap.add_argument("--seed", type=int, default=0, help="base seed of the roads (default 0)")
@@ -120,19 +119,17 @@ def benchmark(study, sizes, out) -> int:
           f"{len(jax.devices())} {jax.devices()[0].platform} device(s), {os.cpu_count()} CPU core(s); "
           f"load average {os.getloadavg()[0]:.1f}", flush=True)
     rows = MC.throughput(study, sizes, repeats=1)
-    os.makedirs(out, exist_ok=True)
     doc = {"duration_s": study.opts.duration_s, "method": study.opts.method, "dt_s": study.opts.dt_s,
            "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
            "load_average_1min": os.getloadavg()[0], "measured_at": time.strftime("%Y-%m-%d %H:%M:%S"), "rows": rows}
     best = max(rows, key=lambda r: r["roads_per_s"])
-    total = 27 * 1000
+    total = study.n_cases * ROADS
     doc["full_study_estimate_s"] = total / best["roads_per_s"]
     print(f"the full study ({total} roads) at the best rate, {best['roads_per_s']:.2f} roads/s "
           f"(batch {best['batch']}): "
           f"{total / best['roads_per_s'] / 60:.0f} min; in 15 min: {int(900 * best['roads_per_s'])} roads, "
-          f"{int(900 * best['roads_per_s'] / 27)} per case")
-    with open(os.path.join(out, "benchmark.json"), "w", encoding="utf-8") as f:
-        json.dump(doc, f, indent=2)
+          f"{int(900 * best['roads_per_s'] / study.n_cases)} per case")
+    files.write_text(os.path.join(out, "benchmark.json"), files.to_json(doc))
     return 0
 
 

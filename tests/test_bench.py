@@ -150,6 +150,15 @@ def test_bad_options_exit_2_with_one_line(args, capsys):
     assert len(err) == 1 and err[0].startswith("error: --")
 
 
+def test_an_out_that_cannot_be_a_folder_exits_2_before_anything_runs(tmp_path, capsys):
+    """--out is checked as every command checks it (diffsusp.cli.check_out): a file, or a folder under one."""
+    (tmp_path / "file").write_text("")
+    for out in ("file", "file/sub"):
+        assert benchmark.main(["--quick", "--out", str(tmp_path / out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: --out")
+
+
 def test_roads_and_scipy_sections_end_to_end(tmp_path):
     """Two cheap sections on a 0.3 s run: JSON written, the table lists every target, these two measured."""
     lines = []

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import calibration as K
+from diffsusp import calibration
 from diffsusp import cli
 from diffsusp import config as C
 from diffsusp.errors import ConfigError
@@ -34,29 +34,30 @@ def test_malformed_trace_names_calibrate_trace(name, tmp_path):
     path = tmp_path / f"{name.replace(' ', '_')}.csv"
     path.write_text(BAD_TRACES[name])
     with pytest.raises(ConfigError) as e:
-        K.read_trace(path)
+        calibration.read_trace(path)
     assert e.value.key == "calibrate.trace" and "\n" not in str(e.value)
 
 
 def test_missing_trace_file_and_good_trace(tmp_path):
     with pytest.raises(ConfigError, match="calibrate.trace"):
-        K.read_trace(tmp_path / "nope.csv")
+        calibration.read_trace(tmp_path / "nope.csv")
     (tmp_path / "good.csv").write_text(GOOD)
-    t = K.read_trace(tmp_path / "good.csv")
+    t = calibration.read_trace(tmp_path / "good.csv")
     assert t["height_mm"] is None and len(t["t_s"]) == 20 and t["pressure_bar"][1] == pytest.approx(213 + np.sin(1),
                                                                                                     abs=1e-4)
 
 
 def test_bounded_parametrisation_round_trip():
     cfg = C.load_config(None, [])
-    free = K.free_parameters(["vehicle.tyre_stiffness_N_per_m", "accumulator.orifice_mm", K.ROUGHNESS_KEY], cfg)
+    keys = ["vehicle.tyre_stiffness_N_per_m", "accumulator.orifice_mm", calibration.ROUGHNESS_KEY]
+    free = calibration.free_parameters(keys, cfg)
     start = [f.start for f in free]
     assert start == [3.0e6, 4.0, 1.0]
-    np.testing.assert_allclose(np.asarray(K.to_theta(free, K.to_u(free, start))), start, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(calibration.to_theta(free, calibration.to_u(free, start))), start, rtol=1e-12)
     for u in (-50.0, 50.0):  # never outside the bounds, whatever the optimiser does
-        theta = np.asarray(K.to_theta(free, jnp.full(3, u)))
+        theta = np.asarray(calibration.to_theta(free, jnp.full(3, u)))
         assert all(f.lo <= v <= f.hi for f, v in zip(free, theta))
-    params, wheel = K.apply(free, jnp.array([4.0e6, 5.0, 4.0]), diffsusp.default_params(),
+    params, wheel = calibration.apply(free, jnp.array([4.0e6, 5.0, 4.0]), diffsusp.default_params(),
                             diffsusp.road.corner_history(np.ones((4, 3)), 0.1))
     assert float(params.vehicle.tyre_stiffness_N_per_m) == 4.0e6
     assert float(params.accumulator.orifice_m) == pytest.approx(5.0e-3)
@@ -73,7 +74,7 @@ def test_bounded_parametrisation_round_trip():
 ])
 def test_bad_free_parameters(keys, bounds, key):
     with pytest.raises(ConfigError) as e:
-        K.free_parameters(keys, C.load_config(None, []), bounds)
+        calibration.free_parameters(keys, C.load_config(None, []), bounds)
     assert e.value.key == key
 
 
@@ -91,7 +92,7 @@ def test_bad_calibrate_section(section, key, tmp_path):
     path = tmp_path / "c.toml"
     path.write_text(section)
     with pytest.raises(ConfigError) as e:
-        C.load_config(str(path), sections=(K.SECTION,))
+        C.load_config(str(path), sections=(calibration.SECTION,))
     assert e.value.key == key and "\n" not in str(e.value)
 
 
@@ -102,7 +103,8 @@ def test_config_file_section(tmp_path):
     path = tmp_path / "sub" / "c.toml"
     path.write_text('[calibrate]\ntrace_csv = "field.csv"\nfree = ["oil.bulk_modulus_Pa"]\n'
                     '[accumulator]\nvolume_L = 1.5\n[road]\nclass = "C"\n')
-    cfg = C.load_config(str(path), ["calibrate.steps=7", "road.class=D", "calibrate.corner=rl"], sections=(K.SECTION,))
+    cfg = C.load_config(str(path), ["calibrate.steps=7", "road.class=D", "calibrate.corner=rl"],
+                        sections=(calibration.SECTION,))
     section = cfg["calibrate"]
     assert section["trace_csv"] == str(tmp_path / "sub" / "field.csv")
     assert section["free"] == ["oil.bulk_modulus_Pa"] and section["steps"] == 7 and section["corner"] == "RL"
@@ -126,16 +128,17 @@ def test_outputs_progress_then_all_or_none(tmp_path):
     it was and no other file; a good one writes the three files, the series exactly."""
     t, out, cfg = np.linspace(0.0, 1.1, 12), tmp_path / "o", C.load_config(None, [])
     history = _report(t, 1e9)["history"]
-    K.write_progress(str(out), history, ["oil.bulk_modulus_Pa"], "field.csv", cfg)
+    calibration.write_progress(str(out), history, ["oil.bulk_modulus_Pa"], "field.csv", cfg)
     doc = json.loads((out / "calibration.json").read_text())
     assert doc["status"] == "running" and doc["history"][1]["loss"] is None and doc["config"] == cfg
     with pytest.raises(TypeError):  # the figure fails after the JSON and the CSV are staged
-        K.write_outputs(str(out), _report(t, None), "field.csv", cfg)
+        calibration.write_outputs(str(out), _report(t, None), "field.csv", cfg)
     assert sorted(p.name for p in out.iterdir()) == ["calibration.json"]
     assert json.loads((out / "calibration.json").read_text())["status"] == "running"
     report = _report(t, 1e9)
-    paths = K.write_outputs(str(out), report, "field.csv", cfg)
-    assert paths == [str(out / name) for name in K.OUTPUTS] and sorted(p.name for p in out.iterdir()) == sorted(K.OUTPUTS)
+    paths = calibration.write_outputs(str(out), report, "field.csv", cfg)
+    assert paths == [str(out / name) for name in calibration.OUTPUTS]
+    assert sorted(p.name for p in out.iterdir()) == sorted(calibration.OUTPUTS)
     doc = json.loads((out / "calibration.json").read_text())
     assert doc["status"] == "done" and "series" not in doc and doc["trace_csv"] == "field.csv"
     lines = (out / "fit_trace.csv").read_text().splitlines()

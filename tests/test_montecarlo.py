@@ -305,7 +305,8 @@ def test_figures(tmp_path):
 def test_statistics_of_the_chunks_equal_stats_json(workspace, base):
     _, path = workspace
     study = _load(path)
-    results = MC.assemble(study, MC.chunk_store(study, str(base)).done())
+    store = MC.chunk_store(study, str(base))
+    results = MC.assemble(study, store.concatenate(store.done(), study.arrays))
     assert files.to_json(MC.statistics(study, results)) == (base / "stats.json").read_text()
 
 

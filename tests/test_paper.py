@@ -126,8 +126,10 @@ def test_summary_is_computed_from_the_csv(study):
     keep = off["road"] != "flat"
     reduction = off[f"impact_pressure_{c}_bar"][keep] - on[f"impact_pressure_{c}_bar"][keep]
     assert summary["ours"][f"impact_reduction_{c}_bar"]["max"] == pytest.approx(np.max(reduction), rel=1e-12)
-    assert summary["ours"]["static_pressure_bar"] == pytest.approx(213.0, abs=0.05)  # the paper: 21.3 MPa
-    assert summary["ours"]["static_cylinder_force_kN"] == pytest.approx(382.5, abs=0.1)  # the paper: 382.52 "N"
+    reported = summary["paper_reported"]
+    assert reported == paper.PAPER_REPORTED
+    assert summary["ours"]["static_pressure_bar"] == pytest.approx(reported["static_pressure_bar"], abs=0.05)
+    assert summary["ours"]["static_cylinder_force_kN"] == pytest.approx(reported["static_cylinder_force_kN"], abs=0.1)
 
 
 def test_off_on_use_the_same_road(study):

@@ -124,14 +124,14 @@ def test_valve_window_is_read_at_each_stage_time():
 
 @pytest.mark.parametrize("method", ["rk4", "rosenbrock"])
 def test_float32_stays_near_float64(method):
-    """float32 params and road: the pressure band within 2e-4 bar of float64's (6 s, class B; measured 6.2e-5
-    for RK4 and 7.4e-5 for ROS34PW2). Both take their stages in physical units in float64 only: in float32
-    those entries lose the digits of their excursions from rest, which gave 1.1e-3 and 1.5e-3 bar here."""
-    from benchmarks import programs as bench
+    """float32 params and road: the pressure band within 2e-4 bar of float64's (6 s, class B). Both methods
+    take their stages in physical units in float64 only: in float32 those entries would lose the digits of
+    their excursions from rest."""
+    from benchmarks import programs
 
     seconds = 6.0
-    opts = bench.scenario_options(seconds, method)
-    p, wheel = bench.scenario_params(seconds), bench.make_road(jax.random.PRNGKey(0), seconds)
+    opts = programs.scenario_options(seconds, method)
+    p, wheel = programs.scenario_params(seconds), programs.make_road(jax.random.PRNGKey(0), seconds)
     band64 = diffsusp.simulate(p, wheel, opts).metrics["pressure_band_bar"]
     as32 = lambda tree: jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), tree)  # noqa: E731
     r32 = diffsusp.simulate(as32(p), as32(wheel), opts)
