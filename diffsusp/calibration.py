@@ -386,8 +386,7 @@ def calibrate_trace(cfg: dict, trace: dict, free_keys: Sequence[str], corner: st
     if corner not in CORNERS:
         raise ConfigError("calibrate.corner", corner, "one of " + ", ".join(CORNERS))
     check_trace_in_run(trace, cfg)
-    params, opts, wheel = C.build(cfg)
-    opts = dataclasses.replace(opts, save_every=save_interval_steps(trace["t_s"], opts.dt_s))
+    params, opts, wheel = C.build(cfg, save_every=save_interval_steps(trace["t_s"], cfg["solver"]["dt_s"]))
     free = free_parameters(free_keys, cfg, bounds)
     u0 = to_u(free, [f.start for f in free])
     log(f"      {len(trace['t_s'])} samples over {trace['t_s'][0]:g}..{trace['t_s'][-1]:g} s, cylinder {corner}"
@@ -457,14 +456,12 @@ def write_outputs(out: str, report: dict, trace_csv: str, cfg: dict) -> list:
 
 def fit_figure(report: dict, title: str):
     """Measured, start and fitted pressure (and height) against time, and the loss over the iterations."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from .plots import figure
 
     s = report["series"]
     has_z = "measured_height_mm" in s
-    fig = Figure(figsize=(11.5, 8.0 if has_z else 6.4), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(3 if has_z else 2, 1, height_ratios=(3, 2, 2) if has_z else (3, 2))
+    fig, axes = figure(11.5, 8.0 if has_z else 6.4, 3 if has_z else 2, 1,
+                       height_ratios=(3, 2, 2) if has_z else (3, 2))
     c = report["corner"]
     r0, r1 = report["residuals_start"], report["residuals_fitted"]
     a = axes[0]

@@ -23,6 +23,7 @@ file's folder when they come from the file, against the working directory when t
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import sys
@@ -475,8 +476,9 @@ def to_options(cfg: dict) -> P.Options:
                      save_every=save_every, sensitivity=sol["sensitivity"])
 
 
-def wheel_input(cfg: dict, warn: Callable[[str], None] = warn):
-    """Wheel input of the road section (ISO 8608 random road, flat road, or a CSV profile)."""
+def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):
+    """Wheel input of the road section (ISO 8608 random road, flat road, or a CSV profile); ``key``: the PRNG key
+    of the random road instead of ``road.seed``'s (a batch of roads: vmap over keys)."""
     import jax
     import numpy as np
 
@@ -493,13 +495,17 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = warn):
             warn(f"road.profile_csv ends at s = {end:g} m but the front axle travels {speed * duration:g} m in "
                   f"solver.duration_s = {duration:g} s: the road is flat beyond")
         return wheel
-    return R.iso8608_road(jax.random.PRNGKey(road["seed"]), road["class"],
+    key = jax.random.PRNGKey(road["seed"]) if key is None else key
+    return R.iso8608_road(key, road["class"],
                           length_m=R.road_length_m(duration, speed), speed_mps=speed, ds_m=ROAD_DS_M,
                           n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
 
 
-def build(cfg: dict, warn: Callable[[str], None] = warn):
+def build(cfg: dict, warn: Callable[[str], None] = warn, **options):
     """(Params, Options, wheel input) in SI from a resolved config, after the checks that need the model.
+
+    ``options``: fields of :class:`~diffsusp.params.Options` a study sets beyond the config (its metric window,
+    its decimation); the checks see the options the run will have.
 
     Raises ConfigError for a time step beyond the stability limit or a bad road profile; warns (one
     ``warning: ...`` line on stderr, or through ``warn``) for a step near the limit, a precharge that keeps the
@@ -509,7 +515,7 @@ def build(cfg: dict, warn: Callable[[str], None] = warn):
 
     from . import model
 
-    params, opts = to_params(cfg), to_options(cfg)
+    params, opts = to_params(cfg), dataclasses.replace(to_options(cfg), **options)
     static_bar = float(np.asarray(model.static_pressure(params))) / U.BAR
     if not (math.isfinite(static_bar) and static_bar > 0):
         raise ConfigError("vehicle.sprung_mass_kg", cfg["vehicle"]["sprung_mass_kg"],

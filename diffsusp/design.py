@@ -49,9 +49,7 @@ of :mod:`diffsusp.design_plots`, all or none).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import sys
 import time
 from typing import Any, Callable, NamedTuple, Optional
 
@@ -243,11 +241,7 @@ class Problem:
         return {s: self.cfg[s] for s in C.SECTIONS}
 
 
-def _print_warning(text: str):
-    print(f"warning: {text}", file=sys.stderr)
-
-
-def make_problem(cfg: dict, warn: Callable[[str], None] = _print_warning) -> Problem:
+def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
     """A :class:`Problem` from a config loaded with :data:`SECTION`; the checks that need the model, no run.
 
     Raises ConfigError for settings no design can satisfy (precharge rule or pressure ratio against the
@@ -255,7 +249,6 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = _print_warning) -> Pro
     """
     import jax
 
-    from . import road as R
     from .model import static_pressure
 
     design = cfg["design"]
@@ -274,7 +267,8 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = _print_warning) -> Pro
     enforce = design["constraints"]
     frac, ratio = design["precharge_fraction"], design["pressure_ratio_max"]
     if PRECHARGE in design["free"]:
-        (p_lo, p_hi), p_key, p_val = design["precharge_bounds_bar"], "design.precharge_bounds_bar", design["precharge_bounds_bar"]
+        p_key = "design.precharge_bounds_bar"
+        p_lo, p_hi = p_val = design["precharge_bounds_bar"]
     else:
         p_lo = p_hi = p_val = cfg["accumulator"]["precharge_bar"]
         p_key = "accumulator.precharge_bar"
@@ -292,19 +286,12 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = _print_warning) -> Pro
         warn("the impact constraint is enforced but no impact happens in the run (impact.force_N = 0 or "
              "impact.time_s beyond solver.duration_s): it is met trivially")
 
-    def build_warn(text):  # the core's metric window (5 s) is replaced by design.metrics_from_s below
-        if not (text.startswith("solver.duration_s") and "metric window" in text):
-            warn(text)
-
-    params, opts, wheel = C.build(cfg, build_warn)  # the checks that compile (time step) come last
-    opts = dataclasses.replace(opts, metrics_from_s=design["metrics_from_s"],
-                               save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
+    # The checks that compile (time step) come last.
+    params, opts, wheel = C.build(cfg, warn, metrics_from_s=design["metrics_from_s"],
+                                  save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
     if road["kind"] == "iso8608":
-        speed = road["speed_kmh"] * U.KMH
         keys = jax.random.split(jax.random.PRNGKey(road["seed"]), design["n_roads"])
-        wheels = jax.vmap(lambda k: R.iso8608_road(
-            k, road["class"], length_m=R.road_length_m(duration, speed), speed_mps=speed, ds_m=C.ROAD_DS_M,
-            n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"]))(keys)
+        wheels = jax.vmap(lambda k: C.wheel_input(cfg, warn, key=k))(keys)
     else:
         wheels = jax.tree.map(lambda a: a[None], wheel)
     consts = {
@@ -364,7 +351,6 @@ def _objective_per_road(spec: Spec, res):
 
 def _outputs(z, base, wheels, consts, spec: Spec):
     """(out vector [f, g_1..g_5], aux) of one design z (log engineering units) over the road batch."""
-    import jax
     import jax.numpy as jnp
 
     from . import params as P
@@ -405,15 +391,14 @@ def _outputs(z, base, wheels, consts, spec: Spec):
         "per_road": per_road,
         "g_road": g_road,
         "diverged": jnp.max(res.diverged_step),
-        "hard": {k: v for k, v in h.items()},
-        "smooth": {k: v for k, v in s.items()},
+        "hard": dict(h),
+        "smooth": dict(s),
         "value": {"impact_bar": impact, "height_mm": height, "ratio": ratio, "precharge_over_pmin": pre,
                   "empty_s": empty},
     }
     return jnp.concatenate([f[None], g]), aux
 
 
-@functools.lru_cache(maxsize=16)
 def _jitted(spec: Spec, derivatives: bool):
     import jax
 
@@ -440,8 +425,8 @@ def evaluator(problem: Problem, derivatives: bool = True):
     Compiled ahead of time once per spec and shapes, and kept, so that repeated problems (tests, the study)
     compile once.
     """
-    base, wheels, consts = problem.base, problem.wheels, {k: np.asarray(v) for k, v in problem.consts.items()}
-    key = (problem.spec, derivatives, problem.n_roads, tuple(np.shape(wheels.h)))
+    base, wheels, consts = problem.base, problem.wheels, problem.consts
+    key = (problem.spec, derivatives, tuple(np.shape(wheels.h)))
     if key not in _COMPILED:
         t0 = time.perf_counter()
         compiled = _jitted(problem.spec, derivatives).lower(np.zeros(len(problem.free)), base, wheels, consts).compile()
@@ -480,7 +465,7 @@ def _forward_program(problem: Problem, shared: tuple):
     local = Designs(problem.spec)
     prog = B.program(local, problem.spec.opts)
     size = B.padded_batch(chunk_designs(problem), prog.n_devices)
-    key = (local, size, problem.n_roads, tuple(np.shape(problem.wheels.h)))
+    key = (local, size, tuple(np.shape(problem.wheels.h)))
     if key not in _FORWARD:
         t0 = time.perf_counter()
         prog.fn.lower(*prog.place((np.zeros((size, len(problem.free))),), shared)).compile()
@@ -526,7 +511,7 @@ def choose_start(problem: Problem, progress=None) -> tuple[np.ndarray, dict]:
         i = 0
     report = {"designs": [problem.values(x) for x in z], "objective": f.tolist(), "max_violation": viol.tolist(),
               "chosen": i, "simulations": len(z) * problem.n_roads, "wall_s": seconds,
-              "compile_s": compile_s, "z": z}
+              "compile_s": compile_s}
     if progress:
         progress(report)
     return z[i], report
@@ -579,8 +564,7 @@ def run(problem: Problem, progress=None, scan_progress=None) -> tuple[Outcome, d
     return out, {"compile_s": compile_s, "evaluation_s": wall, "evaluations": out.evaluations,
                  "simulations": out.evaluations * problem.n_roads + scan_sims, "scan_simulations": scan_sims,
                  "scan_s": scan["wall_s"] if scan else 0.0, "scan_compile_s": scan["compile_s"] if scan else 0.0,
-                 "scan": None if scan is None else {k: v for k, v in scan.items() if k != "z"},
-                 "scan_z": None if scan is None else scan["z"], "diverged_evaluations": len(diverged)}
+                 "scan": scan, "diverged_evaluations": len(diverged)}
 
 
 def forward_batch(problem: Problem, zs, progress=None, store: Optional[ChunkStore] = None):
@@ -590,7 +574,7 @@ def forward_batch(problem: Problem, zs, progress=None, store: Optional[ChunkStor
     keeps the finished chunks, and those it already holds are read back, not computed (resume).
     Returns (out, seconds, compile seconds)."""
     zs = np.asarray(zs, dtype=float)
-    shared = (problem.base, problem.wheels, {k: np.asarray(v) for k, v in problem.consts.items()})
+    shared = (problem.base, problem.wheels, problem.consts)
     local, size, compile_s = _forward_program(problem, shared)
     chunks = ranges(len(zs), chunk_designs(problem))
     done = {}
@@ -652,8 +636,9 @@ CONSTRAINT_TEXT = {
 }
 
 
-def constraint_table(problem: Problem, e: Evaluation, lam=None, tolerance=1e-3) -> list[dict]:
-    """Every constraint at a design: limit, smooth (guaranteed) value, hard value, g, active, satisfied."""
+def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
+    """Every constraint at a design: limit, smooth (guaranteed) value, hard value, g, active (a multiplier, or
+    g within 10 x design.tolerance of 0), satisfied."""
     h = {k: np.asarray(v, dtype=float) for k, v in e.aux["hard"].items()}
     c, d = problem.consts, problem.design
     p0 = problem.values(e.z).get(PRECHARGE, problem.cfg["accumulator"]["precharge_bar"])
@@ -677,7 +662,7 @@ def constraint_table(problem: Problem, e: Evaluation, lam=None, tolerance=1e-3) 
         g = float(e.g[i])
         ok = hard[name] <= limit[name] if name != "empty" else hard[name] == 0.0
         lam_i = 0.0 if lam is None else float(lam[i])
-        active = enforced and (lam_i > 0 or abs(g) <= 10 * tolerance)
+        active = enforced and (lam_i > 0 or abs(g) <= 10 * d["tolerance"])
         rows.append({"name": name, "what": text, "unit": unit, "limit": limit[name], "relation": op,
                      "value": hard[name], "value_guaranteed": smooth[name], "g": g if enforced else None,
                      "multiplier": lam_i, "enforced": enforced, "active": bool(active), "satisfied": bool(ok)})
@@ -693,7 +678,7 @@ def constraint_table(problem: Problem, e: Evaluation, lam=None, tolerance=1e-3) 
     return rows
 
 
-def degeneracy(problem: Problem, e: Evaluation, rows: list, lam) -> Optional[dict]:
+def degeneracy(problem: Problem, e: Evaluation, rows: list) -> Optional[dict]:
     """What fixes the answer along the flat direction V0 (p0 + p_atm) = const (model spec section 4).
 
     In z = (log V0, log p0) the flat direction is u ~ (p0 / (p0 + p_atm), -1). Returns the objective's slope
@@ -738,16 +723,12 @@ def _summary_metrics(aux) -> dict:
         for k, v in aux[kind].items():
             v = np.asarray(v, dtype=float)
             worst = np.min(v, axis=0) if k.startswith("min_") else np.max(v, axis=0)
-            out.setdefault(kind, {})[k] = {"mean": _list(np.mean(v, axis=0)), "worst": _list(worst)}
+            out.setdefault(kind, {})[k] = {"mean": np.mean(v, axis=0), "worst": worst}
     return out
 
 
-def _list(v):
-    v = np.asarray(v, dtype=float)
-    return [float(x) for x in v.ravel()] if v.ndim else float(v)
-
-
 def answer_doc(problem: Problem, out: Outcome, timing: dict, rows, degen) -> dict:
+    """The content of answer.json; arrays stay numpy (:func:`diffsusp.files.to_json` writes them as lists)."""
     e = out.best
     d = problem.design
     name, unit = OBJECTIVES[d["objective"]]
@@ -757,10 +738,10 @@ def answer_doc(problem: Problem, out: Outcome, timing: dict, rows, degen) -> dic
         "design": {f.name: float(np.exp(z)) for f, z in zip(problem.free, e.z)},
         "start": problem.values(problem.start),
         "objective": {"kind": d["objective"], "what": name, "unit": unit, "value": e.f,
-                      "per_road": _list(e.aux["per_road"]), "volume_cost_per_L": d["volume_cost_per_L"]},
+                      "per_road": np.asarray(e.aux["per_road"], dtype=float), "volume_cost_per_L": d["volume_cost_per_L"]},
         "constraints": rows,
         "degeneracy": degen,
-        "multipliers": dict(zip(CONSTRAINTS, _list(out.lam))),
+        "multipliers": dict(zip(CONSTRAINTS, out.lam)),
         "penalty": out.mu,
         "metrics": _summary_metrics(e.aux),
         "static_pressure_bar": problem.static_bar,
@@ -778,7 +759,7 @@ def history_rows(problem: Problem, out: Outcome):
     """(header, rows) of the history CSV, one row per evaluation; units in the names."""
     unit = OBJECTIVES[problem.design["objective"]][1].replace("/", "_per_").replace("^", "")
     head = ["evaluation", "accepted", "simulations", "wall_s"] + [
-        f"{f.name.split('.')[1]}" for f in problem.free] + [
+        f.name.split('.')[1] for f in problem.free] + [
         f"objective_{unit}", "merit", "max_violation"] + [f"g_{c}" for c in CONSTRAINTS] + [
         f"lambda_{c}" for c in CONSTRAINTS] + ["penalty", "trust_radius_log", "step_log", "projected_gradient", "note"]
     rows = []
@@ -806,7 +787,7 @@ def format_constraints(rows) -> str:
 
 def progress_line(problem: Problem, log: Callable[[str], None] = print):
     """A ``progress`` callback of :func:`run` that logs one line per evaluation (design, objective, violation)."""
-    names = [f"{f.name.split('.')[1]}" for f in problem.free]
+    names = [f.name.split('.')[1] for f in problem.free]
 
     def show(r):
         design = "  ".join(f"{n} {math.exp(v):8.4g}" for n, v in zip(names, r.z))
@@ -833,12 +814,11 @@ def write_outputs(out_dir: str, problem: Problem, out: Outcome, timing: dict, ro
     and history.png into ``out_dir``, all or none (:class:`diffsusp.files.Outputs`); returns their paths."""
     from . import design_plots as P
 
-    timing = dict(timing)
-    scan_z = timing.pop("scan_z", None)
+    scan = timing.get("scan")
     doc = answer_doc(problem, out, timing, rows, degen)
     if axes is not None:
-        doc["map"] = {"axes": [_list(a) for a in axes], "objective": values[..., 0].tolist(),
-                      "g": {c: values[..., 1 + i].tolist() for i, c in enumerate(CONSTRAINTS)}}
+        doc["map"] = {"axes": axes, "objective": values[..., 0],
+                      "g": {c: values[..., 1 + i] for i, c in enumerate(CONSTRAINTS)}}
     title = figure_title(problem)
     written = []
     with files.Outputs(out_dir) as o:
@@ -846,8 +826,8 @@ def write_outputs(out_dir: str, problem: Problem, out: Outcome, timing: dict, ro
         written.append(o.json("answer.json", doc))
         if len(problem.free) >= 2:
             config_design = [(math.exp(problem.start[0]), math.exp(problem.start[1]), "config design", "o")] \
-                if scan_z is not None else []
+                if scan is not None else []
             written.append(o.figure("path.png", P.plot_map(problem, out, axes, values, extra_points=config_design,
-                                                           title=title, scan=scan_z), P.DPI))
+                                                           title=title, scan=scan and scan["designs"]), P.DPI))
         written.append(o.figure("history.png", P.plot_history(problem, out, title=title), P.DPI))
     return written

@@ -63,10 +63,8 @@ class Outcome(NamedTuple):
 
 
 def project(z, lower, upper):
-    """Box projection in log space (optax.projections.projection_box)."""
-    import optax
-
-    return np.asarray(optax.projections.projection_box(np.asarray(z, dtype=float), lower, upper))
+    """Box projection (the nearest point of the box)."""
+    return np.clip(np.asarray(z, dtype=float), lower, upper)
 
 
 def merit_and_grad(e: Evaluation, f_ref: float, lam, mu):
@@ -76,9 +74,9 @@ def merit_and_grad(e: Evaluation, f_ref: float, lam, mu):
     return phi, e.df / f_ref + w @ e.dg
 
 
-def _projected_gradient(z, grad, lower, upper):
-    """z - P(z - grad): zero for a variable held at a bound by a gradient pushing out of the box."""
-    return z - np.clip(z - grad, lower, upper)
+def _projected_gradient_norm(z, grad, lower, upper) -> float:
+    """|z - P(z - grad)|_inf: zero for a variable held at a bound by a gradient pushing out of the box."""
+    return float(np.max(np.abs(z - project(z - grad, lower, upper))))
 
 
 def _free_set(z, grad, lower, upper, eps=1e-12):
@@ -176,8 +174,7 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
     step_len = 0.0
 
     def lagrangian_pg(e, lam_):
-        grad = e.df / f_ref + lam_ @ e.dg
-        return float(np.max(np.abs(_projected_gradient(e.z, grad, lower, upper)))) if n else 0.0
+        return _projected_gradient_norm(e.z, e.df / f_ref + lam_ @ e.dg, lower, upper)
 
     def record(e, accepted, note_):
         phi, _ = merit_and_grad(e, f_ref, lam, mu)
@@ -202,7 +199,7 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
         # then an exact minimiser of Phi over the box). Since max(0, lam + mu g) are the weights of grad Phi,
         # the Lagrangian gradient with the new multipliers equals grad Phi with the old ones.
         for _ in range(40):
-            pg = float(np.max(np.abs(_projected_gradient(cur.z, grad, lower, upper)))) if n else 0.0
+            pg = _projected_gradient_norm(cur.z, grad, lower, upper)
             inner_done = pg <= omega if method == "bfgs" else (k % 3 == 0)
             if (fresh and inner_done) or pg <= 1e-12:
                 lam = np.maximum(0.0, lam + mu * cur.g)
@@ -224,7 +221,7 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
                 if B is None:
                     B = np.eye(n) * max(float(np.max(np.abs(grad))), 1e-12) / radius
                 trial = cur.z + box_newton_step(cur.z, grad, B, lower, upper, radius)
-            step_len = float(np.max(np.abs(trial - cur.z))) if n else 0.0
+            step_len = float(np.max(np.abs(trial - cur.z)))
             if step_len >= 1e-10:
                 break
         if done:

@@ -12,6 +12,7 @@ import numpy as np
 
 from .design import CONSTRAINT_TEXT, CONSTRAINTS, OBJECTIVES, Problem
 from .design_optimiser import Outcome
+from .plots import figure
 
 DPI = 130
 
@@ -22,16 +23,13 @@ _COLOURS = {"impact": "#d62728", "height": "#9467bd", "ratio": "#8c564b", "prech
 def plot_map(problem: Problem, out: Outcome, axes=None, values=None, extra_points=(), title="", scan=None):
     """Iterate path over the objective's contour map with the constraint boundaries (g = 0).
 
-    extra_points: (x, y, label, marker) in engineering units; scan: log-space designs of the start scan."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    extra_points: (x, y, label, marker) in engineering units; scan: the start scan's designs ({name: value},
+    engineering units, as in the report of :func:`diffsusp.design.choose_start`)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     from matplotlib.ticker import FixedLocator, FormatStrFormatter
 
-    fig = Figure(figsize=(8.8, 7.0), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.subplots()
+    fig, ax = figure(8.8, 7.0)
     fx, fy = problem.free[0], problem.free[1]
     name, unit = OBJECTIVES[problem.design["objective"]]
     handles = []
@@ -55,8 +53,8 @@ def plot_map(problem: Problem, out: Outcome, axes=None, values=None, extra_point
             if c in problem.design["constraints"] and np.nanmin(G) < 0 < np.nanmax(G):
                 ax.contour(X, Y, G, levels=[0.0], colors=_COLOURS[c], linewidths=2.2)
                 handles.append(Line2D([], [], color=_COLOURS[c], lw=2.2, label=f"{CONSTRAINT_TEXT[c][0]} limit"))
-    if scan is not None and len(scan):
-        sx = np.exp(np.asarray(scan))
+    if scan:
+        sx = np.array([[d[fx.name], d[fy.name]] for d in scan])
         ax.plot(sx[:, 0], sx[:, 1], "P", color="0.85", mec="k", ms=7, ls="", zorder=4, clip_on=False)
         handles.append(Line2D([], [], marker="P", color="0.85", mec="k", ls="", label="start scan (forward only)"))
     zs = np.array([r.z for r in out.history])
@@ -96,13 +94,9 @@ def plot_map(problem: Problem, out: Outcome, axes=None, values=None, extra_point
 
 def plot_history(problem: Problem, out: Outcome, title=""):
     """Objective and constraints (relative g, 0 = on the limit) against evaluation."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
     from matplotlib.ticker import FormatStrFormatter
 
-    fig = Figure(figsize=(9.5, 7.0), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax_f, ax_g, ax_x = fig.subplots(3, 1, sharex=True, height_ratios=(2, 2, 1.4))
+    fig, (ax_f, ax_g, ax_x) = figure(9.5, 7.0, 3, 1, sharex=True, height_ratios=(2, 2, 1.4))
     k = np.array([r.k for r in out.history])
     f = np.array([r.f for r in out.history])
     acc = np.array([r.accepted for r in out.history])

@@ -11,6 +11,7 @@ import numpy as np
 
 from .files import unit_of
 from .montecarlo import METRICS, worst
+from .plots import figure
 
 DPI = 110
 _COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f")
@@ -18,13 +19,8 @@ _DASHES = ("-", (0, (5, 2)), (0, (1.5, 1.5)), (0, (6, 2, 1.5, 2)), (0, (3, 3)))
 
 
 def _figure(rows, cols, w=4.3, h=3.1, **kw):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(max(w * cols, 7.0), h * rows + 0.9), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = np.atleast_2d(np.asarray(fig.subplots(rows, cols, squeeze=False, **kw)))
-    return fig, axes
+    """A grid of panels (rows x cols, always 2-D) sized per panel."""
+    return figure(max(w * cols, 7.0), h * rows + 0.9, rows, cols, squeeze=False, **kw)
 
 
 def _axis_label(m: str) -> str:

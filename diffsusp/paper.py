@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import os
 import shutil
 import time
@@ -456,16 +455,13 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
         raise ConfigError("--corner", study.corner, "one of " + ", ".join(CORNERS))
     if cfg["road"]["kind"] != "iso8608" and study.seeds != 1:
         log(f"      note: road.kind = {cfg['road']['kind']} is one road; the spread over roads is not defined")
-    cfg = json.loads(json.dumps(cfg))  # a private copy
     if study.duration_s is not None:
-        cfg["solver"]["duration_s"] = float(study.duration_s)
+        cfg = C.with_values(cfg, {"solver.duration_s": float(study.duration_s)})
     stage_list = stages(cfg, study)
     n_stage = len(stage_list) + 2  # building, the stages, writing
     log(f"[1/{n_stage}] building the vehicle and {study.seeds} roads")
-    params, opts, _ = C.build(cfg)
-    opts = dataclasses.replace(opts, save_every=max(1, int(round(0.01 / opts.dt_s))))
-    if study.metrics_from_s is not None:
-        opts = dataclasses.replace(opts, metrics_from_s=float(study.metrics_from_s))
+    window = {} if study.metrics_from_s is None else {"metrics_from_s": float(study.metrics_from_s)}
+    params, opts, _ = C.build(cfg, **window)
     wheels, seeds = road_batch(cfg, study.seeds)
     n_roads = len(seeds) if seeds else 1
     static = _static(params)

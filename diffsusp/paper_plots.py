@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .paper import HEIGHT_LIMIT_MM, IMPACT_LIMIT_BAR, PAPER_REPORTED, in_order, road_name, select
+from .plots import figure
 from .units import BAR, P_ATM
 
 FIGURES = ("fig11_volume_sweep.png", "fig12_precharge_sweep.png", "sweep_summary.png", "fig16_pressure_off_on.png",
@@ -33,12 +34,7 @@ def draw(traces: dict, sweeps: dict, corner: str, cfg: dict, stage_list) -> dict
 
 
 def _figure(w, h, rows=1, cols=1, **kw):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w, h), layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig, fig.subplots(rows, cols, squeeze=False, **kw)
+    return figure(w, h, rows, cols, squeeze=False, **kw)
 
 
 def _grid(ax):

@@ -10,6 +10,17 @@ import numpy as np
 
 from .params import CORNERS
 
+
+def figure(w: float, h: float, rows: int = 1, cols: int = 1, **subplots):
+    """(figure, axes) of ``w`` x ``h`` inches, constrained layout, drawn off-screen (Agg): no display and no
+    pyplot state, so figures can be made from any thread or process. ``subplots`` go to ``Figure.subplots``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(rows, cols, **subplots)
+
 _STYLE = {  # front solid, rear dashed; left and right in different colours, FR dotted over FL when linked
     "FL": dict(color="#1f77b4", linestyle="-", linewidth=1.6),
     "FR": dict(color="#ff7f0e", linestyle=(0, (4, 2)), linewidth=1.3),
@@ -35,17 +46,12 @@ def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact
     window_from_s: start of the metric window (s); the settling time before it is shaded.
     path: a file name or a binary file object (``fmt`` gives the format). Returns ``path``.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     t = np.asarray(trace["t_s"], dtype=float)
     p = np.asarray(trace["pressure_bar"], dtype=float)
     z = np.asarray(trace["height_mm"], dtype=float)
     t_end = float(t[-1]) if t.size else 0.0
 
-    fig = Figure(figsize=(11.5, 6.6), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax_p, ax_z = fig.subplots(2, 1, sharex=True, height_ratios=(3, 2))
+    fig, (ax_p, ax_z) = figure(11.5, 6.6, 2, 1, sharex=True, height_ratios=(3, 2))
     fig.suptitle(title, fontsize=12)
 
     static = _value(metrics, "static_pressure_bar", 0)

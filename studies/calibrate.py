@@ -43,7 +43,6 @@ final pair written together. The check's runs are one batch of :func:`diffsusp.p
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -96,10 +95,9 @@ def paper_objective(params, wheels, opts, free, corner):
 def check_on_roads(cfg, free, theta, corner, roads, first_seed, log):
     """Hard metrics of the fitted vehicle (off and on) on ``roads`` other roads, one batched call."""
     cfg = C.with_values(cfg, {"road.seed": first_seed})
-    params, opts, _ = C.build(cfg, warn=lambda m: None)
+    params, opts, _ = C.build(cfg, warn=lambda m: None, save_every=100)
     wheels, seeds = paper.road_batch(cfg, roads)
     params, wheels = calibration.apply(free, theta, params, wheels)  # the roughness scales every stacked road
-    opts = dataclasses.replace(opts, save_every=100)
     v0, p0 = cfg["accumulator"]["volume_L"], cfg["accumulator"]["precharge_bar"]
     n = len(seeds)
     t0 = time.perf_counter()
@@ -117,14 +115,11 @@ def check_on_roads(cfg, free, theta, corner, roads, first_seed, log):
 
 
 def figure(doc):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from diffsusp.plots import figure as new_figure
 
     hist = doc["history"]
     it = [h["iteration"] for h in hist]
-    fig = Figure(figsize=(12.0, 8.0), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.subplots(2, 2)
+    fig, ax = new_figure(12.0, 8.0, 2, 2)
     names = {"band_off_bar": "band, accumulator off", "band_on_bar": "band, accumulator on",
              "impact_reduction_bar": "impact reduction (off - on)"}
     colours = {"band_off_bar": "#d62728", "band_on_bar": "#1f77b4", "impact_reduction_bar": "#2ca02c"}
@@ -192,8 +187,7 @@ def main(argv=None):
     path = os.path.join(args.out, "calibrate_seed.json")
     log(f"[1/4] base vehicle and {args.roads} roads")
     cfg = C.load_config(None, args.set)
-    params, opts, _ = C.build(cfg)
-    opts = dataclasses.replace(opts, save_every=0)
+    params, opts, _ = C.build(cfg, save_every=0)
     wheels, seeds = paper.road_batch(cfg, args.roads)
     wheels = jax.tree.map(lambda a: a[: len(seeds)], wheels)  # without the flat road
     bounds = PLAUSIBLE if args.bounds == "plausible" else WIDE

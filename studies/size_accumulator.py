@@ -1,25 +1,25 @@
 """Size the default vehicle's accumulators (volume, precharge) on random class B roads at 10 km/h: the gradient
-method of diffsusp.design against the seed's choice (0.75 L, 30 bar) and against a grid search of the same
+method of diffsusp.design against the paper's choice (0.75 L, 30 bar) and against a grid search of the same
 objective (docs/design.md).
 
 Steps, each with progress lines; the grid keeps its finished chunks in DIR/grid/chunks (a chunk store,
 checked against the problem and the model's sources), so an interrupted run resumes where it stopped:
 
-1. cost: one batch of the full-size problem (--full-roads roads x --full-duration s, default the issue's 64 x
+1. cost: one batch of the full-size problem (--full-roads roads x --full-duration s, default 64 roads x
    20 s) is timed, and the cost of the full 20 x 20 grid (25 600 trajectories) extrapolated from it;
 2. grid: --points x --points designs, log-spaced over the catalogue box, on --roads roads of --duration s;
    the best grid point is the lowest objective among the points that meet every constraint;
 3. gradient: ``diffsusp.design.run`` on the same roads, with at most 1/10 of the grid's simulations, twice:
-   from the start scan (the default: the seed's design and 9 cell centres, forward, counted) and from the
-   seed's design itself; the first evaluation that meets every constraint with an objective within 0.5 % of
+   from the start scan (the default: the paper's design and 9 cell centres, forward, counted) and from the
+   paper's design itself; the first evaluation that meets every constraint with an objective within 0.5 % of
    the best grid point is reported (simulations, wall time);
-4. checks: the seed, the best grid point and the answer evaluated on the full-size road batch (hard metrics,
+4. checks: the paper's design, the best grid point and the answer evaluated on the full-size road batch (hard metrics,
    every constraint), and the answer with the default ROS34PW2 integrator against RK4 on 4 roads.
 
     python studies/size_accumulator.py [--roads 64] [--duration 20] [--points 20] [--out DIR]
 
 Writes DIR/study.json (every number), grid.csv, history_scan.csv and history_config.csv (the two gradient
-runs), path.png (scan start), path_seed_start.png and history.png, all or none.
+runs), path.png (scan start), path_paper_start.png and history.png, all or none.
 """
 
 import argparse
@@ -38,7 +38,7 @@ from diffsusp import design_plots as DP
 from diffsusp import files
 from diffsusp.design_optimiser import Evaluation
 
-SEED_DESIGN = {"accumulator.volume_L": 0.75, "accumulator.precharge_bar": 30.0}
+PAPER_DESIGN = {"accumulator.volume_L": 0.75, "accumulator.precharge_bar": 30.0}
 
 
 def say(text):
@@ -47,13 +47,13 @@ def say(text):
 
 def problem_for(roads, duration, method, extra=()):
     sets = [f"design.n_roads={roads}", f"solver.duration_s={duration:g}", f"solver.method={method}",
-            "design.map_points=0", "accumulator.volume_L=0.75", "accumulator.precharge_bar=30", *extra]
+            "design.map_points=0", *(f"{k}={v:g}" for k, v in PAPER_DESIGN.items()), *extra]
     return D.make_problem(C.load_config(None, sets, sections=(D.SECTION,)))
 
 
 def evaluate_designs(problem, designs, label):
     """Forward evaluation (objective, constraints, hard metrics) of a few designs on a problem's roads."""
-    fn, compile_s = D.evaluator(problem, derivatives=False)
+    fn, _ = D.evaluator(problem, derivatives=False)
     out = []
     for name, values in designs.items():
         z = np.log([values[f.name] for f in problem.free])
@@ -61,15 +61,15 @@ def evaluate_designs(problem, designs, label):
         o, aux = fn(z)
         o = np.asarray(o, dtype=float)
         e = Evaluation(z, float(o[0]), o[1:], np.zeros(len(z)), np.zeros((len(o) - 1, len(z))), aux)
-        rows = D.constraint_table(problem, e, None, problem.design["tolerance"])
+        rows = D.constraint_table(problem, e)
         out.append({"design": name, "values": values, "objective": e.f, "wall_s": time.perf_counter() - t0,
                     "feasible": all(r["satisfied"] for r in rows if r["enforced"]),
                     "constraints": {r["name"]: {"value": r["value"], "limit": r["limit"], "satisfied": r["satisfied"],
-                                                "g": None if r["g"] is None else r["g"]} for r in rows}})
+                                                "g": r["g"]} for r in rows}})
         say(f"      {label}: {name:<14} f {e.f:9.4f} {D.OBJECTIVES[problem.design['objective']][1]}  "
             + ("meets every constraint" if out[-1]["feasible"] else "violates: " + ", ".join(
                 r["name"] for r in rows if r["enforced"] and not r["satisfied"])))
-    return out, compile_s
+    return out
 
 
 def main(argv=None):
@@ -81,14 +81,14 @@ def main(argv=None):
     ap.add_argument("--full-roads", type=int, default=64, help="roads of the full-size problem (cost, checks)")
     ap.add_argument("--full-duration", type=float, default=20.0, help="duration of the full-size problem, s")
     ap.add_argument("--iterations", type=int, default=0, help="evaluations of each gradient run (0: 1/10 of the grid's simulations, scan included)")
-    ap.add_argument("--skip-seed-start", action="store_true",
-                    help="run the gradient method from the start scan only (not also from the seed's design)")
+    ap.add_argument("--skip-paper-start", action="store_true",
+                    help="run the gradient method from the start scan only (not also from the paper's design)")
     ap.add_argument("--out", default="results/size_accumulator", help="output folder")
     args = ap.parse_args(argv)
     diffsusp.configure()
     out = pathlib.Path(args.out)
     t_start = time.perf_counter()
-    study = {"settings": vars(args), "seed_design": SEED_DESIGN}
+    study = {"settings": vars(args), "paper_design": PAPER_DESIGN}
 
     # 1. cost of the full-size grid, measured on one batch of it
     say(f"[1/4] cost of one grid batch at full size ({args.full_roads} roads x {args.full_duration:g} s, {args.method})")
@@ -151,12 +151,12 @@ def main(argv=None):
     grid_rows = [[f"{axes[0][a]:.6g}", f"{axes[1][b]:.6g}", f"{F[a, b]:.6g}"] + [f"{x:.6g}" for x in values[a, b, 1:]]
                  + [int(ok[a, b])] for a in range(P) for b in range(P)]
 
-    # 3. gradient method on the same problem: from a start scan (the default), and from the seed's design
+    # 3. gradient method on the same problem: from a start scan (the default), and from the paper's design
     grid_sims = P * P * prob.n_roads
     runs = {}
-    starts = (("scan start", "scan"),) + (() if args.skip_seed_start else (("seed start", "config"),))
+    starts = (("scan start", "scan"),) + (() if args.skip_paper_start else (("paper start", "config"),))
     for name, start in starts:
-        k = prob.design["scan_points"] ** len(prob.free) + 1 if start == "scan" else 0
+        k = len(D.scan_designs(prob)) if start == "scan" else 0
         evals = args.iterations or max(1, (grid_sims // 10 - k * prob.n_roads) // prob.n_roads)  # 1/10 of the grid
         p = problem_for(args.roads, args.duration, args.method, [f"design.iterations={evals}", f"design.start={start}"])
         say(f"[3/4] gradient method, {name}: at most {k} scan designs + {evals} evaluations = "
@@ -171,8 +171,8 @@ def main(argv=None):
         within = [r for r in res.history if r.accepted and np.max(r.g[enforce]) <= tol and r.f <= 1.005 * f_grid]
         first = within[0] if within else None
         answer = p.values(res.best.z)
-        rows = D.constraint_table(p, res.best, res.lam, tol)
-        degen = D.degeneracy(p, res.best, rows, res.lam)
+        rows = D.constraint_table(p, res.best, res.lam)
+        degen = D.degeneracy(p, res.best, rows)
         feasible = res.status != "infeasible"
         study[f"gradient, {name}"] = {
             "status": res.status, "message": res.message, "evaluations": res.evaluations,
@@ -205,13 +205,13 @@ def main(argv=None):
 
     # 4. checks at full size and with the default integrator
     say(f"[4/4] checks: the three designs on {full.n_roads} roads x {args.full_duration:g} s ({args.method})")
-    designs = {"seed": SEED_DESIGN, "grid best": grid_best, "gradient": answer}
-    study["full_size"], _ = evaluate_designs(full, designs, f"{full.n_roads} roads")
+    designs = {"paper": PAPER_DESIGN, "grid best": grid_best, "gradient": answer}
+    study["full_size"] = evaluate_designs(full, designs, f"{full.n_roads} roads")
     small = problem_for(4, args.duration, "rosenbrock")
     small_rk4 = problem_for(4, args.duration, args.method)
     say(f"      integrator check on 4 roads x {args.duration:g} s: rosenbrock against {args.method}")
-    ros, _ = evaluate_designs(small, designs, "rosenbrock")
-    rk, _ = evaluate_designs(small_rk4, designs, args.method)
+    ros = evaluate_designs(small, designs, "rosenbrock")
+    rk = evaluate_designs(small_rk4, designs, args.method)
     study["integrator_check"] = [
         {"design": a["design"], "objective_rosenbrock": a["objective"], f"objective_{args.method}": b["objective"],
          "relative_difference": b["objective"] / a["objective"] - 1.0} for a, b in zip(ros, rk)]
@@ -220,23 +220,23 @@ def main(argv=None):
             f"{c[f'objective_{args.method}']:.4f}  ({100 * c['relative_difference']:+.3f} %)")
 
     study["total_wall_s"] = time.perf_counter() - t_start
-    title = (f"{prob.n_roads} ISO 8608 class B roads at 10 km/h, {args.duration:g} s ({args.method}); "
-             f"{P} x {P} grid\nobjective: {D.OBJECTIVES[prob.design['objective']][0]}")
+    title = D.figure_title(prob).replace("\n", f"; {P} x {P} grid\n", 1)
+    v0, p0 = PAPER_DESIGN["accumulator.volume_L"], PAPER_DESIGN["accumulator.precharge_bar"]
     extra = [(grid_best["accumulator.volume_L"], grid_best["accumulator.precharge_bar"], "best grid point", "D"),
-             (SEED_DESIGN["accumulator.volume_L"], SEED_DESIGN["accumulator.precharge_bar"], "seed (0.75 L, 30 bar)", "o")]
+             (v0, p0, f"paper ({v0:g} L, {p0:g} bar)", "o")]
     with files.Outputs(str(out)) as o:
         o.json("study.json", study)
         o.csv("grid.csv", grid_head, grid_rows)
         for p, r, _ in runs.values():
             o.csv(f"history_{p.design['start']}.csv", *D.history_rows(p, r))
         o.figure("path.png", DP.plot_map(prob, res, axes, values, extra_points=extra, title=title,
-                                         scan=timing["scan_z"]), DP.DPI)
+                                         scan=timing["scan"]["designs"]), DP.DPI)
         o.figure("history.png", DP.plot_history(prob, res, title=title), DP.DPI)
-        if "seed start" in runs:
-            p2, res2, _ = runs["seed start"]
-            o.figure("path_seed_start.png", DP.plot_map(
+        if "paper start" in runs:
+            p2, res2, _ = runs["paper start"]
+            o.figure("path_paper_start.png", DP.plot_map(
                 p2, res2, axes, values, extra_points=extra,
-                title=title.replace("\nobjective", ", started at the seed's design\nobjective")), DP.DPI)
+                title=title.replace("\nobjective", ", started at the paper's design\nobjective")), DP.DPI)
     shutil.rmtree(store.folder)  # the grid is in grid.csv now; its chunks only served a resume
     say(f"done in {study['total_wall_s']:.0f} s; {out}/study.json, grid.csv, history_*.csv, path*.png, history.png")
     return 0

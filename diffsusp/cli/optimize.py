@@ -17,8 +17,9 @@ docs/config.md):
 objectives (design.objective):
 {objectives}
 
-The start is the design in the config (default: the paper's 0.75 L at 30 bar). Method: augmented
-Lagrangian in log space with box projection (module diffsusp.design, docs/design.md). Each evaluation
+The start (design.start = "scan", the default) is the best of the config's design (default: the paper's
+0.75 L at 30 bar) and a coarse scan of the box; design.start = "config" starts from the config's design.
+Method: augmented Lagrangian in log space with box projection (docs/design.md). Each evaluation
 simulates every road once with forward-mode derivatives; the map evaluates map_points^2 designs forward.
 
 outputs (in --out DIR, default results/optimize/):
@@ -91,8 +92,8 @@ def run(args) -> int:
     except SimulationError as e:
         return fail(str(e), EXIT_DIVERGED)
     stage(f"      {out.message}")
-    rows = D.constraint_table(problem, out.best, out.lam, design["tolerance"])
-    degen = D.degeneracy(problem, out.best, rows, out.lam)
+    rows = D.constraint_table(problem, out.best, out.lam)
+    degen = D.degeneracy(problem, out.best, rows)
     if out.status == "infeasible":
         blocked = [r["name"].replace(" bounds", "") for r in rows[len(D.CONSTRAINTS):] if r["active"]]
         hint = (f"; the search ended against the bounds of {', '.join(blocked)}: widen design."
