@@ -33,7 +33,7 @@ from typing import Callable, Optional, Sequence
 from . import params as P
 from . import schema as S
 from . import units as U
-from .errors import ConfigError
+from .errors import NO_VALUE, ConfigError
 from .schema import Key, Section
 
 GROUP_PRESETS = {"3-point": [[1, 2], [3], [4]], "4-point": [[1], [2], [3], [4]]}
@@ -44,6 +44,7 @@ SENSITIVITIES = P.SENSITIVITIES
 ROAD_DS_M = 0.05  # spacing of the generated ISO 8608 road: its Nyquist wavenumber 10 /m bounds n_max
 WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
 DT_TOLERANCE = 1e-9  # relative: duration / dt may differ from an integer by this much
+UNSTABLE_RATE = 1e-3  # 1/s: a positive real part beyond this (e-fold in under 1000 s) is an unstable design
 
 
 # --------------------------------------------------------------------------------------------------- schema
@@ -153,6 +154,9 @@ SCHEMA: tuple[Key, ...] = (
         ("options", "duration_s")),
     Key("solver", "dt_s", "float", _OPT.dt_s, "s", "> 0, divides solver.duration_s, within the stability limit",
         "fixed integration step", _POS[0], ("options", "dt_s")),
+    Key("solver", "metrics_from_s", "float", _OPT.metrics_from_s, "s", ">= 0 and below solver.duration_s",
+        "start of the window of the pressure band, height change, Wk RMS, tyre load and travel (seed: after "
+        "5 s, once the start has settled)", _NONNEG[0], ("options", "metrics_from_s")),
     Key("solver", "method", "str", _OPT.method, "-", "one of " + ", ".join(METHODS),
         "rosenbrock: linearly implicit in the hydraulics (stiff orifices, stops), explicit in the mechanics; "
         "rosenbrock-dense: the same with the full Jacobian (slower reference); rk4: explicit",
@@ -196,13 +200,17 @@ def read_toml(path) -> dict:
     """The TOML document of a config file; ConfigError naming --config if it cannot be read or parsed."""
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            data = f.read()
+        # A byte-order mark, as some Windows editors write, is no content (CSV files accept it too).
+        return tomllib.loads(data.removeprefix(b"\xef\xbb\xbf").decode("utf-8"))
     except OSError as e:
         raise ConfigError("--config", str(path), f"a readable TOML file ({e.strerror or type(e).__name__})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError("--config", str(path), f"valid TOML: {_one_line(str(e))}") from None
     except UnicodeDecodeError as e:
         raise ConfigError("--config", str(path), f"a UTF-8 text file ({e.reason})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("--config", str(path), f"valid TOML: {_one_line(str(e))}") from None
+    except ValueError:  # Python's int() refuses more than 4300 digits
+        raise ConfigError("--config", str(path), "valid TOML with integers of at most 4300 digits") from None
 
 
 def _one_line(text: str) -> str:
@@ -224,6 +232,8 @@ def parse_override(text: str):
         value = doc["v"]
     except (tomllib.TOMLDecodeError, ValueError):
         value = raw  # a bare word (road.class=C, solver.method=rk4, a path): the type check judges it
+    if isinstance(value, float) and math.isinf(value) and "inf" not in raw.lower():
+        raise ConfigError(name, NO_VALUE, f"{raw} is beyond the float range (+-1.8e308); allowed: a finite number")
     return parts[0], parts[1], value
 
 
@@ -233,12 +243,19 @@ def _section_of(name: str, accepted: dict, value) -> Section:
         return accepted[name]
     other = S.REGISTRY.get(name)
     if other is not None and other.command:
-        raise ConfigError(f"[{name}]", value, f"a section of `diffsusp {other.command}`, which this command does "
-                                              f"not read; this one reads: {', '.join(accepted)}")
+        raise ConfigError(f"[{name}]", NO_VALUE, f"a section of `diffsusp {other.command}`, which this command "
+                                                 f"does not read; this one reads: {', '.join(accepted)}")
     S.unknown(name, list(accepted), "section", f"[{name}]")
 
 
+# Keys that moved to another section: the old name gets the new one in its error.
+MOVED = {"montecarlo.metrics_from_s": "solver.metrics_from_s", "design.metrics_from_s": "solver.metrics_from_s"}
+
+
 def _place(raw: dict, accepted: dict, section: str, key: str, value, base_dir: str):
+    if f"{section}.{key}" in MOVED:
+        raise ConfigError(f"{section}.{key}", value, f"a key now named {MOVED[f'{section}.{key}']} (one window "
+                                                     "for every command)")
     sec = _section_of(section, accepted, value)
     if key not in sec.names:
         S.unknown(f"{section}.{key}", sec.names, f"key of [{section}]", value)
@@ -264,8 +281,10 @@ def load_config(path=None, overrides: Sequence[str] = (), sections: Sequence[Sec
             if not isinstance(table, dict):
                 if section in accepted or section in S.REGISTRY:
                     raise ConfigError(section, table, f"a table: write it as [{section}] followed by its keys")
-                raise ConfigError(section, table, "a key inside a section: write it under its [section] "
-                                                  f"(sections: {', '.join(accepted)})")
+                owner = [name for name, sec in accepted.items() if section in sec.names]
+                where = f"[{owner[0]}]" if owner else f"its [section] (sections: {', '.join(accepted)})"
+                raise ConfigError(section, table, f"a key at the top level of the file, outside any section: write "
+                                                  f"it under {where}")
             for k, value in table.items():
                 _place(raw, accepted, section, k, value, base)
     for text in overrides:
@@ -350,6 +369,11 @@ def _check_relations(cfg: dict):
         raise ConfigError("solver.dt_s", dt, f"a step (s) that divides solver.duration_s = {dur:g} s "
                                              f"(within {DT_TOLERANCE:g} relative), e.g. {dur / math.ceil(n):.6g}")
 
+    if not sol["metrics_from_s"] < dur:
+        raise ConfigError("solver.metrics_from_s", sol["metrics_from_s"],
+                          f"a window start (s) below solver.duration_s = {dur:g} s, or the windowed metrics (pressure "
+                          f"band, height change) would be empty; e.g. --set solver.metrics_from_s={0.25 * dur:g}")
+
     _check_geometry(cfg["linkage"])
 
 
@@ -416,6 +440,7 @@ def step_check(params, opts, warn: Callable[[str], None] = warn) -> float:
     from .integrate import STABILITY_LIMIT
 
     lam = _linearised(params, opts.groups)
+    unstable_check(params, opts, lam)
     limit = STABILITY_LIMIT[opts.method]
     if opts.method == "rosenbrock":
         _amplification_check(params, opts, warn)
@@ -439,6 +464,30 @@ def step_check(params, opts, warn: Callable[[str], None] = warn) -> float:
              f"{WARN_FACTOR:g} of the {opts.method} limit {limit:g} ({detail}); consider dt_s <= "
              f"{limit / (WARN_FACTOR * rate):.2g} s")
     return ratio
+
+
+def unstable_check(params, opts, lam=None):
+    """Refuse a design that is unstable at rest (an eigenvalue of the linearised model with a positive real
+    part): it departs from rest by itself, so no time step can follow it and no metric means anything."""
+    import numpy as np
+
+    from . import model
+
+    lam = _linearised(params, opts.groups) if lam is None else lam
+    growth = float(np.max(lam.real))
+    if growth <= max(UNSTABLE_RATE, 1e-9 * float(np.max(np.abs(lam)))):
+        return
+    J = jacobian_at_rest(params, opts.groups)
+    values, vectors = np.linalg.eig(J)
+    mode = np.abs(vectors[:, int(np.argmax(values.real))])
+    names = model.layout(opts).names()
+    main = [names[i].split(" [")[0] for i in np.argsort(mode)[::-1][:3] if mode[i] > 0.3 * mode.max()]
+    kind = "a static divergence" if abs(lam[np.argmax(lam.real)].imag) < 1e-9 * growth else "a growing oscillation"
+    raise ConfigError("the design", NO_VALUE,
+                      f"unstable at rest: the linearised model has an eigenvalue with real part +{growth:.3g} 1/s "
+                      f"({kind}, mostly {', '.join(main)}), so any disturbance grows e-fold every {1 / growth:.3g} s "
+                      f"whatever the time step; change the vehicle (e.g. stiffer tyres, vehicle.tyre_stiffness_N_per_m,"
+                      f" or a lighter load) or the linkage geometry")
 
 
 def _amplification_check(params, opts, warn):
@@ -473,7 +522,7 @@ def to_options(cfg: dict) -> P.Options:
     groups = tuple(tuple(c - 1 for c in g) for g in cfg["hydraulics"]["groups"])
     save_every = max(1, int(round(0.01 / sol["dt_s"])))
     return P.Options(groups=groups, duration_s=sol["duration_s"], dt_s=sol["dt_s"], method=sol["method"],
-                     save_every=save_every, sensitivity=sol["sensitivity"])
+                     save_every=save_every, sensitivity=sol["sensitivity"], metrics_from_s=sol["metrics_from_s"])
 
 
 def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):
@@ -513,25 +562,28 @@ def build(cfg: dict, warn: Callable[[str], None] = warn, **options):
     """
     import numpy as np
 
-    from . import model
+    from . import budget, model
 
     params, opts = to_params(cfg), dataclasses.replace(to_options(cfg), **options)
+    # Memory first: a road or a series that cannot fit is refused before it is allocated.
+    budget.check(cfg, budget.size(cfg, trace=opts.save_every > 0), yes=True)
+    pending = []  # the warnings, printed only once every check has passed (no warning before an error)
     static_bar = float(np.asarray(model.static_pressure(params))) / U.BAR
     if not (math.isfinite(static_bar) and static_bar > 0):
         raise ConfigError("vehicle.sprung_mass_kg", cfg["vehicle"]["sprung_mass_kg"],
                           f"a load and geometry giving a positive static pressure (got {static_bar:g} bar)")
     acc = cfg["accumulator"]
     if acc["connected"] and acc["precharge_bar"] >= static_bar:
-        warn(f"accumulator.precharge_bar = {acc['precharge_bar']:g} bar is not below the static cylinder "
-             f"pressure {static_bar:.1f} bar: the accumulators stay empty (inactive) at rest")
-    wheel = wheel_input(cfg, warn)  # before the step check: a bad profile is reported without compiling
-    step_check(params, opts, warn)
+        pending.append(f"accumulator.precharge_bar = {acc['precharge_bar']:g} bar is not below the static cylinder "
+                       f"pressure {static_bar:.1f} bar: the accumulators stay empty (inactive) at rest")
+    wheel = wheel_input(cfg, pending.append)  # before the step check: a bad profile is reported without compiling
+    step_check(params, opts, pending.append)
     dur, imp = opts.duration_s, cfg["impact"]
-    if dur <= opts.metrics_from_s:
-        warn(f"solver.duration_s = {dur:g} s ends before the metric window (t >= {opts.metrics_from_s:g} s): "
-             "pressure band and height change are 0")
     if imp["force_N"] != 0 and imp["time_s"] >= dur:
-        warn(f"impact.time_s = {imp['time_s']:g} s is not within the run (solver.duration_s = {dur:g} s): no impact")
+        pending.append(f"impact.time_s = {imp['time_s']:g} s is not within the run (solver.duration_s = {dur:g} s): "
+                       "no impact")
+    for text in pending:
+        warn(text)
     return params, opts, wheel
 
 

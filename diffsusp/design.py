@@ -136,8 +136,6 @@ KEYS: tuple[schema.Key, ...] = (
          lambda v: v > 1),
     _key("precharge_fraction", "float", 0.9, "-", "in (0, 1]", "precharge <= this x the lowest working pressure",
          lambda v: 0 < v <= 1),
-    _key("metrics_from_s", "float", 5.0, "s", ">= 0 and below solver.duration_s",
-         "start of the window of pressure band, height change, Wk and rms", lambda v: v >= 0),
     _key("start", "str", "scan", "-", "one of scan, config",
          "scan: start from the best of the config's design and a scan_points^n grid of cell centres of the box "
          "(forward simulations, counted); config: start from the config's design", lambda v: v in ("scan", "config")),
@@ -181,10 +179,6 @@ def _check(values: dict, cfg: dict) -> dict:
                           f"an integer with scan_points^{len(free)} <= 256 ({len(free)} free variables)")
     if not cfg["accumulator"]["connected"]:
         raise ConfigError("accumulator.connected", False, "true: the accumulators must be connected to be sized")
-    duration = cfg["solver"]["duration_s"]
-    if not values["metrics_from_s"] < duration:
-        raise ConfigError("design.metrics_from_s", values["metrics_from_s"],
-                          f"a time (s) >= 0 and below solver.duration_s = {duration:g}")
     kind = cfg["road"]["kind"]
     if kind != "iso8608" and values["n_roads"] != 1:
         raise ConfigError("design.n_roads", values["n_roads"],
@@ -287,8 +281,7 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
              "impact.time_s beyond solver.duration_s): it is met trivially")
 
     # The checks that compile (time step) come last.
-    params, opts, wheel = C.build(cfg, warn, metrics_from_s=design["metrics_from_s"],
-                                  save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
+    params, opts, wheel = C.build(cfg, warn, save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
     if road["kind"] == "iso8608":
         keys = jax.random.split(jax.random.PRNGKey(road["seed"]), design["n_roads"])
         wheels = jax.vmap(lambda k: C.wheel_input(cfg, warn, key=k))(keys)

@@ -25,6 +25,8 @@ from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
+from .errors import toml_value  # noqa: F401  (the TOML spelling of a value, shared with the messages)
+
 # Suffix of a name -> its unit, longest suffix first where two end alike.
 UNIT_SUFFIXES = (("_bar", "bar"), ("_mm", "mm"), ("_mps2", "m/s^2"), ("_kN", "kN"), ("_mrad", "mrad"),
                  ("_L", "L"), ("_s", "s"))
@@ -105,16 +107,30 @@ if the run made it and it is empty). ``o.path(name)``
     def __exit__(self, kind, value, tb):
         try:
             if kind is None:
-                for name in self.names:
-                    staged = os.path.join(self.staging, name)
-                    if os.path.exists(staged):
-                        os.makedirs(os.path.dirname(os.path.join(self.out, name)) or ".", exist_ok=True)
-                        os.replace(staged, os.path.join(self.out, name))
+                staged = [n for n in self.names if os.path.exists(os.path.join(self.staging, n))]
+                blocked(self.out, staged)  # every target checked before the first rename: all files or none
+                for name in staged:
+                    target = os.path.join(self.out, name)
+                    os.makedirs(os.path.dirname(target) or ".", exist_ok=True)
+                    try:
+                        os.replace(os.path.join(self.staging, name), target)
+                    except OSError as e:  # named by the file the user asked for, not the staged one
+                        raise OSError(e.errno, e.strerror, target) from None
         finally:
             shutil.rmtree(self.staging, ignore_errors=True)
             if kind is not None and self.created and not os.listdir(self.out):
                 os.rmdir(self.out)  # a failed run leaves no folder it made either
         return False
+
+
+def blocked(out: str, names: Sequence[str]):
+    """Refuse output names that an existing folder in ``out`` holds (a file cannot replace a folder)."""
+    from .errors import ConfigError
+
+    for name in names:
+        target = os.path.join(out, name)
+        if os.path.isdir(target):
+            raise ConfigError("--out", out, f"a folder where {name} can be written ({target} is a folder)")
 
 
 # ------------------------------------------------------------------------------------------------------ JSON
@@ -169,27 +185,3 @@ def write_csv(f, columns: Sequence[str], rows: Iterable, digits: Optional[int] =
 
 
 # ------------------------------------------------------------------------------------------------------ TOML
-def toml_value(v) -> str:
-    """A TOML literal of a config value (bool, int, float, string, list, inline table)."""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        text = repr(v)
-        if "e" not in text and abs(v) >= 1e6:  # 1200000000.0 -> 1.2e9
-            mantissa, exponent = f"{v:.15e}".split("e")
-            mantissa = mantissa.rstrip("0")
-            text = f"{mantissa}{'0' if mantissa.endswith('.') else ''}e{int(exponent)}"
-        return text
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)  # a JSON string is a TOML basic string
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{json.dumps(k)} = {toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"no TOML literal for {type(v).__name__}")

@@ -13,13 +13,18 @@ the static position and b an optional mounting offset (default 0):
 - Eq. 2   ``F L1 = G L2``; virtual work gives the same: ``dx/du = -L1/L2`` with u the wheel's upward
           displacement relative to the frame, ``sin(a + c - j) = sin(a - j) - u / L_BD``.
 
-All functions are pure jnp and accept arrays of any shape (one entry per corner).
+The linkage exists while both lever arms are positive: :func:`travel_range` gives the wheel travel (and
+:func:`stroke_range` the cylinder stroke) at which L2 or L1 reaches 0.
+
+All functions are pure jnp and accept arrays of any shape (one entry per corner); :func:`travel_range` and
+:func:`stroke_range` also take plain floats or NumPy arrays and then compute in NumPy (for reports).
 """
 
 import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 
@@ -113,3 +118,44 @@ def static_cylinder_force(wheel_load_N, link):
     """Eq. 6 at the static position (c = 0): cylinder force F = G L2 / L1, N."""
     arm_cylinder, arm_load = lever_arms(jnp.zeros_like(jnp.asarray(wheel_load_N)), link)
     return wheel_load_N * arm_load / arm_cylinder
+
+
+def _namespace(link):
+    """NumPy for a linkage of floats or NumPy arrays (reports run no JAX), jnp for JAX arrays and tracers."""
+    return jnp if any(isinstance(v, jax.Array) for v in jax.tree.leaves(link)) else np
+
+
+def _limit_angles(link, xp):
+    """The arm angles ``phi = a + c - j`` (rad) at the compression and the extension limit of the linkage.
+
+    phi falls as the wheel rises (``sin phi = sin(a - j) - u / L_BD``) and stays in [-pi/2, pi/2] (the
+    arcsin branch, L2 = L_BD cos phi >= 0); L1 has the sign of ``sin(phi + j - b)``, whose zeros next to the
+    static phi0 = a - j lie at ``k pi - (j - b)`` and ``(k + 1) pi - (j - b)`` with k = floor((a - b) / pi).
+    """
+    d = link.j_rad - link.b_rad
+    k = xp.floor((link.a_rad - link.b_rad) / np.pi)
+    half = 0.5 * np.pi
+    return xp.maximum(-half, k * np.pi - d), xp.minimum(half, (k + 1.0) * np.pi - d)
+
+
+def travel_range(link):
+    """Wheel displacements (u_low, u_high), m (up relative to the frame, as in :func:`arm_rotation`), at which
+    the linkage stops existing: L2 -> 0 (``|sin(a + c - j)| = 1``) or L1 -> 0 (A, B and C collinear),
+    whichever comes first on each side. u_low < 0 (extension) < u_high (compression) for a linkage whose
+    lever arms are positive at rest; the stroke and lever ratio are singular at both ends.
+    """
+    xp = _namespace(link)
+    compressed, extended = _limit_angles(link, xp)
+    s0 = xp.sin(link.a_rad - link.j_rad)
+    return link.L_BD_m * (s0 - xp.sin(extended)), link.L_BD_m * (s0 - xp.sin(compressed))
+
+
+def stroke_range(link):
+    """Cylinder strokes (x_min, x_max), m (x > 0 extends, x = 0 at rest), at the ends of :func:`travel_range`:
+    Eq. 1 at the limit angles, so that a run's stroke can be compared with the strokes the linkage allows."""
+    xp = _namespace(link)
+    two_ab, sq = 2.0 * link.L_AB_m * link.L_BC_m, link.L_AB_m**2 + link.L_BC_m**2
+    ac0 = xp.sqrt(sq - two_ab * xp.cos(link.a_rad - link.b_rad))
+    x_compressed, x_extended = (xp.sqrt(sq - two_ab * xp.cos(phi + link.j_rad - link.b_rad)) - ac0
+                                for phi in _limit_angles(link, xp))
+    return xp.minimum(x_compressed, x_extended), xp.maximum(x_compressed, x_extended)

@@ -10,11 +10,16 @@ Like the seed's 1 ms sampling, every metric sees every step, never the decimated
 - ISO 2631-1 Wk-weighted RMS vertical acceleration of the platform over t >= 5 s, m/s^2 (one number);
 - dynamic tyre load coefficient: RMS of the tyre-force fluctuation / static tyre force, over t >= 5 s;
 - suspension travel: max - min of the cylinder stroke over t >= 5 s, mm;
-- empty time: time with the accumulator's oil below 1% of V0, s.
+- empty time: time with the accumulator's oil below 1% of V0, s;
+- range of validity (whole run, for :func:`diffsusp.report.validity`): the lowest and highest accumulator
+  oil volume ``min_accumulator_oil_L`` / ``max_accumulator_oil_L``, L; the lowest and highest cylinder
+  stroke ``min_stroke_mm`` / ``max_stroke_mm``, mm; the lift-off time ``lift_off_time_s``: time with the
+  tyre force below 1% of its static value, s.
 
 Smooth versions replace max/min by a mean-log-sum-exp ``tau log(mean exp(v / tau))`` (which lies between
-``max - tau log n`` and ``max`` and tends to max as tau -> 0; tau = ``Options.smooth_bar`` for pressures and
-``smooth_mm`` for heights and travel) and the empty indicator by a logistic of width 0.1% of V0.
+``max - tau log n`` and ``max`` and tends to max as tau -> 0; tau = ``Options.smooth_bar`` for pressures,
+``smooth_mm`` for heights, travel and stroke, :data:`SMOOTH_OIL_L` for oil volumes) and the empty and
+lift-off indicators by logistics of width 0.1% of V0 and of the static tyre force.
 """
 
 from __future__ import annotations
@@ -25,9 +30,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .units import BAR, MM
+from .params import Accumulator
+from .units import BAR, LITRE, MM
 
 EMPTY_FRACTION = 0.01
+LIFT_OFF_FRACTION = 0.01  # a tyre force below this fraction of its static value counts as lifted off
+INDICATOR_WIDTH = 1e-3  # width of the smooth indicators' logistics, as a fraction of V0 or of the static force
+# Temperature of the soft extremes of the oil volume: the indicators' width at the default V0, in litres.
+SMOOTH_OIL_L = INDICATOR_WIDTH * Accumulator().volume_m3 / LITRE
 IMPACT_WINDOW_S = 1.0
 
 
@@ -100,6 +110,18 @@ class SoftExtreme(NamedTuple):
             self.count + w,
         )
 
+    def add_one(self, v, tau):
+        """:meth:`add` with weight 1, with one exponential: of minus the distance between v / tau and the shift."""
+        d = v / tau - self.log_shift
+        e = jnp.exp(-jnp.abs(d))
+        return SoftExtreme(jnp.maximum(self.hard, v), jnp.maximum(self.log_shift, v / tau),
+                           jnp.where(d > 0, self.sum_exp * e + 1.0, self.sum_exp + e), self.count + 1.0)
+
+    @staticmethod
+    def none(shape):
+        """No samples yet and no shift: the first sample sets the shift (for values far from any guess)."""
+        return SoftExtreme(*(jnp.full(shape, v, dtype=float) for v in (-1e30, -1e30, 0.0, 0.0)))
+
     def value(self, tau):
         """(hard, smooth); 0 for an empty window (no samples) rather than -inf."""
         seen = self.count > 0
@@ -125,6 +147,14 @@ class Running(NamedTuple):
     window_count: jax.Array
     empty_steps: jax.Array  # (4,)
     empty_soft: jax.Array  # (4,)
+    # Whole run, (16,): oil L, -oil L, stroke mm, -stroke mm; one reduction, so the scan carries 4 more leaves.
+    whole: SoftExtreme
+    lift: jax.Array  # (2, 4): steps with the tyre lifted off, and the sum of their logistic
+
+
+def _whole_tau(opts):
+    """Temperatures of the whole-run reduction's 16 entries: oil volumes (L), then strokes (mm)."""
+    return np.repeat([SMOOTH_OIL_L, opts.smooth_mm], 8)
 
 
 def start(p_bar, z_mm, x_mm, opts) -> Running:
@@ -136,6 +166,7 @@ def start(p_bar, z_mm, x_mm, opts) -> Running:
         SoftExtreme.start(z_mm, tm), SoftExtreme.start(-z_mm, tm),
         SoftExtreme.start(x_mm, tm), SoftExtreme.start(-x_mm, tm),
         jnp.zeros((4, 2)), jnp.zeros(()), jnp.zeros(4), jnp.zeros(()), jnp.zeros(4), jnp.zeros(4),
+        SoftExtreme.none(16), jnp.zeros((2, 4)),
     )  # fmt: skip
 
 
@@ -152,6 +183,9 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
 
     wk_state, sig = wk_step(r.wk_state, fr.platform_accel, sections)
     oil = fr.accumulator_oil / v0_m3
+    oil_L = fr.accumulator_oil / LITRE
+    tyre = fr.tyre_force / tyre_static_N
+    tau_whole = _whole_tau(opts).reshape((16,) + (1,) * (x.ndim - 1))  # against any trailing batch axis
     return Running(
         r.p_max.add(p, win, tb), r.p_min.add(-p, win, tb), r.p_low.add(-p, one, tb), r.p_peak.add(p, one, tb),
         r.imp_max.add(p, imp, tb), r.pre_sum + pre * p, r.pre_count + pre,
@@ -159,7 +193,10 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
         wk_state, r.wk_sq + win * sig**2,
         r.tyre_sq + win * (fr.tyre_force / tyre_static_N - 1.0) ** 2, r.window_count + win,
         r.empty_steps + jnp.where(oil < EMPTY_FRACTION, 1.0, 0.0),
-        r.empty_soft + jax.nn.sigmoid((EMPTY_FRACTION - oil) / 1e-3),
+        r.empty_soft + jax.nn.sigmoid((EMPTY_FRACTION - oil) / INDICATOR_WIDTH),
+        r.whole.add_one(jnp.concatenate([oil_L, -oil_L, x, -x]), tau_whole),
+        r.lift + jnp.stack([jnp.where(tyre < LIFT_OFF_FRACTION, 1.0, 0.0),
+                            jax.nn.sigmoid((LIFT_OFF_FRACTION - tyre) / INDICATOR_WIDTH)]),
     )  # fmt: skip
 
 
@@ -172,6 +209,7 @@ def finish(r: Running, static_bar, opts):
     pre_mean = r.pre_sum / jnp.maximum(r.pre_count, 1.0)
     (zmax, zmax_s), (nzmin, nzmin_s) = r.z_max.value(tm), r.z_min.value(tm)
     (xmax, xmax_s), (nxmin, nxmin_s) = r.x_max.value(tm), r.x_min.value(tm)
+    whole, whole_s = (v.reshape(4, 4) for v in r.whole.value(_whole_tau(opts)))  # rows as in update
     n = jnp.maximum(r.window_count, 1.0)
     has_imp = r.imp_max.count > 0
     common = {
@@ -188,6 +226,11 @@ def finish(r: Running, static_bar, opts):
         height_change_mm=zmax + nzmin,
         suspension_travel_mm=xmax + nxmin,
         empty_time_s=r.empty_steps * opts.dt_s,
+        min_accumulator_oil_L=-whole[1],
+        max_accumulator_oil_L=whole[0],
+        min_stroke_mm=-whole[3],
+        max_stroke_mm=whole[2],
+        lift_off_time_s=r.lift[0] * opts.dt_s,
     )
     smooth = dict(
         common,
@@ -198,5 +241,10 @@ def finish(r: Running, static_bar, opts):
         height_change_mm=zmax_s + nzmin_s,
         suspension_travel_mm=xmax_s + nxmin_s,
         empty_time_s=r.empty_soft * opts.dt_s,
+        min_accumulator_oil_L=-whole_s[1],
+        max_accumulator_oil_L=whole_s[0],
+        min_stroke_mm=-whole_s[3],
+        max_stroke_mm=whole_s[2],
+        lift_off_time_s=r.lift[1] * opts.dt_s,
     )
     return hard, smooth

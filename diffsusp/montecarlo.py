@@ -89,14 +89,16 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from . import batch as B
+from . import budget
 from . import config as C
-from . import files, schema
+from . import files, report, schema
 from . import units as U
 from .errors import ConfigError
 from .params import CORNERS
 from .store import ChunkStore, chunk_format, code_hash, digest, is_writer
 
 CONFIDENCE = 0.95
+FALLBACK_FOR = {"rk4": "rosenbrock", "rosenbrock": "rosenbrock-dense"}  # the next more robust method
 Z95 = _stats.NormalDist().inv_cdf(0.5 + CONFIDENCE / 2)  # 1.959963984540054
 PERCENTILES = (5, 50, 95, 99)
 CHUNK_FORMAT = chunk_format("montecarlo")  # "diffsusp-montecarlo-chunk/1": existing studies resume
@@ -247,10 +249,6 @@ def _check(mc: dict, cfg: dict) -> dict:
     # a criterion's metric is kept even if montecarlo.metrics does not list it
     mc["metrics"] = mc["metrics"] + [c.metric for c in map(parse_criterion, mc["criteria"])
                                      if c.metric not in mc["metrics"]]
-    duration = cfg["solver"]["duration_s"]
-    if not mc["metrics_from_s"] < duration:
-        raise ConfigError("montecarlo.metrics_from_s", mc["metrics_from_s"],
-                          f">= 0 and < solver.duration_s = {duration:g} (s)")
     fb = mc["fallback_method"]
     if fb == cfg["solver"]["method"]:
         raise ConfigError("montecarlo.fallback_method", fb, f"a method other than solver.method = {fb!r}, or \"\"")
@@ -282,8 +280,6 @@ SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x r
     _mc("criteria", "any", ["impact_pressure_bar > 20", "height_change_mm > 50"], "-", _CRITERIA_ALLOWED,
         "exceedance criteria (the paper's: impact pressure <= 20 bar, height change < 50 mm)",
         parse=_parse_criteria),
-    _mc("metrics_from_s", "float", 5.0, "s", ">= 0 and < solver.duration_s",
-        "start of the window of the pressure band, height change and other windowed metrics", lambda v: v >= 0),
     _mc("precision_probability", "float", 0.01, "-", "in (0, 0.5]",
         "wanted half-width of the 95% interval of each exceedance probability", lambda v: 0 < v <= 0.5),
     _mc("precision_mean_rel", "float", 0.01, "-", "in (0, 1)",
@@ -339,9 +335,14 @@ class Study:
         return tuple(self.mc["metrics"])
 
     @property
+    def kept(self) -> tuple:
+        """The metrics every road keeps: the study's, and those of the range-of-validity checks."""
+        return self.metrics + tuple(m for m in report.VALIDITY_METRICS if m not in self.metrics)
+
+    @property
     def arrays(self) -> tuple:
         """The arrays of every chunk and of the results: the kept metrics, diverged_step and fallback."""
-        return self.metrics + ("diverged_step", "fallback")
+        return self.kept + ("diverged_step", "fallback")
 
     @property
     def criteria(self) -> tuple:
@@ -364,6 +365,14 @@ def parse_criterion(text: str, key: str = "montecarlo.criteria") -> Criterion:
     if m.group(1) not in METRICS:
         raise ConfigError(key, text, "a metric among: " + ", ".join(METRICS))
     return Criterion(m.group(1), m.group(2), float(m.group(3)))
+
+
+def size(cfg: dict, mc: dict):
+    """The study's size (:func:`diffsusp.budget.size`): every case's roads, a chunk in memory at once."""
+    n_cases = len(mc["designs"]) * len(mc["classes"]) * len(mc["speeds_kmh"])
+    return budget.size(cfg, runs=mc["n_roads"] * n_cases, batch=mc["chunk_size"], trace=False,
+                       speed_kmh=max(mc["speeds_kmh"]), speed_key="montecarlo.speeds_kmh",
+                       runs_key="montecarlo.n_roads", batch_key="montecarlo.chunk_size")
 
 
 def _design_config(cfg: dict, design: dict, where: str) -> dict:
@@ -392,30 +401,34 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
         raise ConfigError("road.kind", cfg["road"]["kind"],
                           '"iso8608": a Monte-Carlo study draws random ISO 8608 roads')
 
-    opts = dataclasses.replace(C.to_options(cfg), save_every=0, metrics_from_s=mc["metrics_from_s"])
+    budget.check({**cfg, SECTION.name: mc}, size(cfg, mc), yes=True)  # memory: before any road or compilation
+    opts = dataclasses.replace(C.to_options(cfg), save_every=0)
     fallback = dataclasses.replace(opts, method=mc["fallback_method"]) if mc["fallback_method"] else None
     params, resolved = [], []
+    pending = []  # warnings, printed once every design has passed its checks (no warning before an error)
     for i, d in enumerate(mc["designs"]):
         dcfg = _design_config(cfg, d, f"montecarlo.designs[{i}]")
         p = C.to_params(dcfg)
         for o in (opts, fallback) if fallback else (opts,):
             try:
-                C.step_check(p, o, warn)
+                C.step_check(p, o, pending.append)
             except ConfigError as e:
                 raise ConfigError(e.key, e.value, f"{e.allowed} (design {d['name']!r}, method {o.method})") from None
         static_bar = float(np.asarray(model.static_pressure(p))) / U.BAR
         acc = dcfg["accumulator"]
         if acc["connected"] and acc["precharge_bar"] >= static_bar:
-            warn(f"design {d['name']!r}: accumulator.precharge_bar = {acc['precharge_bar']:g} bar is not below the "
-                 f"static cylinder pressure {static_bar:.1f} bar: the accumulators stay empty at rest")
+            pending.append(f"design {d['name']!r}: accumulator.precharge_bar = {acc['precharge_bar']:g} bar is not "
+                           f"below the static cylinder pressure {static_bar:.1f} bar: the accumulators stay empty at rest")
         imp = dcfg["impact"]
         if "impact_pressure_bar" in mc["metrics"] and (imp["force_N"] == 0 or imp["time_s"] >= opts.duration_s):
-            warn(f"design {d['name']!r}: no impact within the run (impact.force_N = {imp['force_N']:g} N at "
-                 f"impact.time_s = {imp['time_s']:g} s, solver.duration_s = {opts.duration_s:g} s): "
-                 "impact_pressure_bar is 0")
+            pending.append(f"design {d['name']!r}: no impact within the run (impact.force_N = {imp['force_N']:g} N "
+                           f"at impact.time_s = {imp['time_s']:g} s, solver.duration_s = {opts.duration_s:g} s): "
+                           "impact_pressure_bar is 0")
         params.append(jax.tree.map(lambda a: np.asarray(a, dtype=float), p))
         resolved.append({k: dcfg[k.split(".")[0]][k.split(".")[1]] for k in d["set"]})
 
+    for text in pending:
+        warn(text)
     cases = tuple(Case(d["name"], c, v) for d in mc["designs"] for c in mc["classes"] for v in mc["speeds_kmh"])
     names = [d["name"] for d in mc["designs"]]
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *params)
@@ -427,7 +440,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
         "cases": [dataclasses.asdict(c) for c in cases],
         "seed": mc["seed"],
         "metrics": list(mc["metrics"]),
-        "metrics_from_s": mc["metrics_from_s"],
+        "metrics_from_s": cfg["solver"]["metrics_from_s"],
         "fallback_method": mc["fallback_method"],
         "road_length_m": length,
         "road_ds_m": C.ROAD_DS_M,
@@ -480,9 +493,32 @@ class RoadProgram:
         return out
 
 
+def diagnose_item(study: Study, item: int):
+    """Simulate one item alone and raise the SimulationError of :func:`diffsusp.simulate.check`: when, which
+    state, the cause and the advice that fits it (for a study in which every road diverged)."""
+    import jax
+
+    from .simulate import SimulationError, check, simulate
+
+    case, road_idx = item % study.n_cases, item // study.n_cases
+    key = np.asarray(jax.random.PRNGKey(study.mc["seed"]))
+    wheel = road_program(study).road(road_idx, case, key, study.gd_of_case, study.speed_of_case)
+    params = B.take(study.params, study.design_of_case[case])
+    result = simulate(params, wheel, study.opts)
+    c = study.cases[case]
+    try:
+        check(result, study.opts, params, wheel)
+    except SimulationError as e:
+        raise SimulationError(f"no road gave a result: all {study.n_items} simulations diverged with "
+                              f"{study.opts.method}" + (f" and {study.mc['fallback_method']}" if study.fallback_opts
+                                                        else "") + f"; road {road_idx} of {c.label}: {e}") from None
+    raise SimulationError(f"no road gave a result: all {study.n_items} simulations diverged with {study.opts.method}, "
+                          f"though road {road_idx} of {c.label} alone did not: report this")
+
+
 def road_program(study: Study) -> RoadProgram:
     road = study.cfg["road"]
-    return RoadProgram(study.road_length_m, C.ROAD_DS_M, road["n_min_per_m"], road["n_max_per_m"], study.metrics)
+    return RoadProgram(study.road_length_m, C.ROAD_DS_M, road["n_min_per_m"], road["n_max_per_m"], study.kept)
 
 
 def compute_items(study: Study, items, batch: Optional[int] = None) -> dict:
@@ -625,7 +661,11 @@ def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optiona
         return Outcome(False, None, None, computed, len(reused), run_info)
 
     results = assemble(study, store.concatenate(done, study.arrays))
+    if not np.any(results["diverged_step"] < 0):
+        diagnose_item(study, 0)  # raises: a study without a single result is no study (its chunks are kept)
     stats = statistics(study, results)
+    for text in stats["warnings"]:
+        C.warn(text)
     run_info["total_wall_s"] = time.perf_counter() - t_start
     if is_writer():
         log(f"writing {out_dir}{os.sep}")
@@ -645,6 +685,20 @@ def assemble(study: Study, items: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------- statistics
+def validity(study: Study, results: dict) -> list:
+    """The range-of-validity warnings of every case (:func:`diffsusp.report.validity` over its valid roads)."""
+    lines = []
+    for i, case in enumerate(study.cases):
+        ok = results["diverged_step"][i] < 0
+        if not ok.any():
+            continue
+        params = B.take(study.params, study.design_of_case[i])
+        found = report.validity({m: results[m][i][ok] for m in report.VALIDITY_METRICS if m in results}, params,
+                                study.cfg)
+        lines += [f"{case.label}: {text}" for text in found]
+    return lines
+
+
 def wilson_interval(k, n, z: float = Z95):
     """Wilson score interval (lo, hi) of a binomial proportion k / n at the normal quantile z (arrays ok)."""
     k, n = np.asarray(k, dtype=float), np.asarray(n, dtype=float)
@@ -746,6 +800,7 @@ def statistics(study: Study, results: dict) -> dict:
         "precision_mean_rel": mc["precision_mean_rel"],
         "units": {m: files.unit_of(m) for m in study.metrics},
         "cases": cases,
+        "warnings": validity(study, results),
         "config": {**study.cfg, SECTION.name: mc},
     }
 
@@ -830,7 +885,8 @@ def summary_table(study: Study, stats: dict) -> str:
             lines.append(f"note: {c['n_fallback']} road(s) of {c['design']}, class {c['road_class']}, "
                          f"{c['speed_kmh']:g} km/h diverged with {study.opts.method} and were recomputed with {fb}")
         if c["n_diverged"]:
-            hint = "" if fb else ' (set montecarlo.fallback_method = "rosenbrock" to recompute them)'
+            other = FALLBACK_FOR.get(study.opts.method)
+            hint = "" if fb or not other else f' (set montecarlo.fallback_method = "{other}" to recompute them)'
             lines.append(f"warning: {c['n_diverged']} road(s) diverged in {c['design']}, class {c['road_class']}, "
                          f"{c['speed_kmh']:g} km/h and are excluded from its statistics, which are biased low{hint}")
     return "\n".join(lines)

@@ -119,7 +119,7 @@ class Study:
     batch: int = 16
     corner: str = "FL"
     duration_s: Optional[float] = None
-    metrics_from_s: Optional[float] = None  # start of the band / height windows; None: 5 s (the paper's)
+    metrics_from_s: Optional[float] = None  # start of the band / height windows; None: solver.metrics_from_s
     dpi: int = 120  # of the PNG figures
 
 
@@ -455,13 +455,14 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
         raise ConfigError("--corner", study.corner, "one of " + ", ".join(CORNERS))
     if cfg["road"]["kind"] != "iso8608" and study.seeds != 1:
         log(f"      note: road.kind = {cfg['road']['kind']} is one road; the spread over roads is not defined")
-    if study.duration_s is not None:
-        cfg = C.with_values(cfg, {"solver.duration_s": float(study.duration_s)})
+    changes = {name: float(v) for name, v in (("solver.duration_s", study.duration_s),
+                                              ("solver.metrics_from_s", study.metrics_from_s)) if v is not None}
+    if changes:
+        cfg = C.with_values(cfg, changes)
     stage_list = stages(cfg, study)
     n_stage = len(stage_list) + 2  # building, the stages, writing
     log(f"[1/{n_stage}] building the vehicle and {study.seeds} roads")
-    window = {} if study.metrics_from_s is None else {"metrics_from_s": float(study.metrics_from_s)}
-    params, opts, _ = C.build(cfg, **window)
+    params, opts, _ = C.build(cfg)
     wheels, seeds = road_batch(cfg, study.seeds)
     n_roads = len(seeds) if seeds else 1
     static = _static(params)

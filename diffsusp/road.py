@@ -53,6 +53,7 @@ N0_PER_M = 0.1
 ISO_CLASSES: dict[str, float] = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
 _CSV_KEY = "road.profile_csv"
 _CSV_HEADER = "s_m,left_mm,right_mm"
+_MAX_PROFILE_SPAN_M = 1e9  # a million km: beyond, float64 positions lose the millimetre
 _MAX_PROFILE_POINTS = 200_001
 _ROAD_TRACKS, _ROAD_DELAYED = (0, 1, 0, 1), (False, False, True, True)
 
@@ -299,11 +300,17 @@ def profile_from_arrays(s_m, left_m, right_m, speed_mps, *, _key="road.profile")
                           "three 1-D arrays of equal length >= 2")
     if not (np.all(np.isfinite(s)) and np.all(np.isfinite(rows))):
         raise ConfigError(_key, "non-finite value", "finite numbers only")
-    if np.any(np.diff(s) <= 0):
-        i = int(np.argmax(np.diff(s) <= 0)) + 1
+    with np.errstate(over="ignore"):  # a span beyond the float range is refused below, not warned about
+        steps = np.diff(s)
+    if np.any(steps <= 0):
+        i = int(np.argmax(steps <= 0)) + 1
         raise ConfigError(_key, f"s_m[{i}] = {s[i]:g} after {s[i - 1]:g}", "strictly increasing s_m")
-    span = s[-1] - s[0]
-    n = min(int(math.ceil(span / np.min(np.diff(s)) - 1e-9)) + 1, _MAX_PROFILE_POINTS)
+    with np.errstate(over="ignore"):
+        span = s[-1] - s[0]
+    if not (math.isfinite(span) and span < _MAX_PROFILE_SPAN_M):
+        raise ConfigError(_key, f"s_m from {s[0]:g} to {s[-1]:g} m",
+                          f"a profile spanning under {_MAX_PROFILE_SPAN_M:g} m")
+    n = min(int(math.ceil(span / np.min(steps) - 1e-9)) + 1, _MAX_PROFILE_POINTS)
     step = span / (n - 1)
     grid = s[0] + step * np.arange(n)
     h = np.stack([np.interp(grid, s, r) for r in rows])

@@ -26,7 +26,7 @@ import difflib
 import math
 from typing import Any, Callable, Optional, Sequence
 
-from .errors import ConfigError
+from .errors import NO_VALUE, ConfigError
 from .files import toml_value
 
 KINDS = ("float", "int", "bool", "str", "path", "names", "bounds", "any")
@@ -117,7 +117,10 @@ def type_name(v) -> str:
 
 def unknown(name: str, choices: Sequence[str], what: str, value):
     """Raise the error of an unknown name, with the closest known one as a hint."""
-    close = difflib.get_close_matches(name.split(".")[-1], list(choices), n=1)
+    last = name.split(".")[-1]
+    if last.strip() in choices:
+        raise ConfigError(name, value, f'a name without leading or trailing spaces: write "{last.strip()}"')
+    close = difflib.get_close_matches(last, list(choices), n=1)
     hint = f"did you mean {close[0]}? " if close else ""
     raise ConfigError(name, value, f"unknown {what}; {hint}known: {', '.join(choices)}")
 
@@ -128,12 +131,20 @@ def check_value(k: Key, v):
     if k.kind == "float":
         if not is_number(v):
             raise ConfigError(k.name, v, f"a number {k.allowed}{unit}, not {type_name(v)}")
-        v = float(v)
+        try:
+            v = float(v)
+        except OverflowError:  # an integer of hundreds of digits
+            raise ConfigError(k.name, NO_VALUE, f"an integer of about {int(v.bit_length() * math.log10(2)) + 1} digits is beyond the float range "
+                                                f"(+-1.8e308); allowed: a number {k.allowed}{unit}") from None
         if not math.isfinite(v):
-            raise ConfigError(k.name, v, f"a finite number {k.allowed}{unit}")
+            why = " (a value beyond +-1.8e308 reads as inf)" if math.isinf(v) else ""
+            raise ConfigError(k.name, v, f"a finite number {k.allowed}{unit}{why}")
     elif k.kind == "int":
         if not (isinstance(v, int) and not isinstance(v, bool)):
             raise ConfigError(k.name, v, f"{k.allowed}, not {type_name(v)}")
+        if abs(v) >= 2**63:  # no count or seed is larger; beyond, arrays and floats cannot hold it
+            raise ConfigError(k.name, NO_VALUE, f"an integer of about {int(v.bit_length() * math.log10(2)) + 1} digits "
+                                                f"is beyond the 64-bit range; allowed: {k.allowed}")
     elif k.kind == "bool":
         if not isinstance(v, bool):
             raise ConfigError(k.name, v, f"true or false, not {type_name(v)}")

@@ -334,16 +334,66 @@ def _jac_and_value(frame_scaled, t, y):
     return J, aux
 
 
-def check(result: Result, opts: Options):
-    """Raise :class:`SimulationError` if the run diverged (outside jit; single, unbatched result)."""
+# Causes of a divergence that :func:`diagnose` tells apart, by what the last good state shows.
+GEOMETRY, PRESSURE, STEP = "the linkage's geometric limit", "a pressure limit", "the time step"
+NEAR_LIMIT = 0.05  # a wheel travel within this fraction of the linkage's range of an end is at the limit
+PRESSURE_LIMIT_BAR = 2000.0  # far beyond any cylinder's rating: the hydraulics have run away
+
+
+def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple[str, str]:
+    """(cause, advice) of a diverged single run, read from its last good state (``Result.final_state``).
+
+    The linkage's geometric limit: a wheel travel within ``NEAR_LIMIT`` of an end of the range in which the
+    balance arm exists (``kinematics.travel_range``), or a road input beyond it; a pressure limit: a node
+    pressure beyond ``PRESSURE_LIMIT_BAR`` or below absolute zero; otherwise the time step, which a smaller one
+    may cure (the step was checked against the linearised model at rest, not against the motion reached).
+    """
+    from . import kinematics as K
+    from .params import CORNERS
+    from .units import P_ATM
+
+    x = np.asarray(result.final_state, dtype=float)
+    lay = model.layout(opts)
+    veh, link = params.vehicle, params.linkage
+    u = x[3:7] - np.asarray(V.attachment_heights(x[0], x[1], x[2], veh))
+    lo, hi = (float(np.asarray(v)) for v in K.travel_range(link))
+    span = hi - lo
+    road_mm = 0.0
+    if wheel is not None and np.size(wheel.h):
+        road_mm = float(np.max(np.abs(np.asarray(wheel.h)))) / MM
+    near = [CORNERS[i] for i in range(4) if u[i] - lo < NEAR_LIMIT * span or hi - u[i] < NEAR_LIMIT * span]
+    limits = f"the balance arm allows wheel travel from {lo / MM:+.0f} to {hi / MM:+.0f} mm"
+    if near:
+        where = f"wheel travel {', '.join(f'{c} {u[CORNERS.index(c)] / MM:+.0f} mm' for c in near)}"
+        road = f" (the road spans +-{road_mm:.0f} mm)" if road_mm else ""
+        return GEOMETRY, (f"{where} and {limits}{road}: a smaller step does not help; use a smoother road "
+                          "(road.class) or a lower road.speed_kmh, or a linkage with more travel (linkage)")
+    p_bar = x[lay.pressure] / BAR
+    worst = float(p_bar[np.argmax(np.abs(p_bar))])
+    if worst > PRESSURE_LIMIT_BAR or worst < -P_ATM / BAR:
+        return PRESSURE, (f"a node pressure reached {worst:.0f} bar gauge (static {float(model.static_pressure(params)) / BAR:.0f} "
+                          "bar): the oil column is bottomed or torn; enlarge accumulator.orifice_mm or "
+                          "accumulator.volume_L, or lower the load or the road input")
+    advice = ("use solver.method = \"rosenbrock\"" if opts.method == "rk4"
+              else f"halve solver.dt_s (to {opts.dt_s / 2:g} s)")
+    return STEP, (f"the motion reached a stiffness the step {opts.dt_s:g} s cannot follow ({limits}, pressures "
+                  f"within range): {advice}")
+
+
+def check(result: Result, opts: Options, params: Params = None, wheel=None):
+    """Raise :class:`SimulationError` if the run diverged (outside jit; single, unbatched result); with
+    ``params`` the message gives the cause and the advice that fits it (:func:`diagnose`)."""
     step = int(np.asarray(result.diverged_step))
     if step < 0:
         return
     names = model.layout(opts).names()
     entry = names[int(np.asarray(result.diverged_entry))]
-    hint = (
-        "use solver method 'rosenbrock'" if opts.method == "rk4" else "halve solver.dt_s"
-    ) + ", or enlarge accumulator.orifice_mm / check the hard stops (accumulator.volume_L, precharge_bar)"
+    if params is None:
+        hint = ("use solver method 'rosenbrock'" if opts.method == "rk4" else "halve solver.dt_s") + \
+            ", or enlarge accumulator.orifice_mm / check the hard stops (accumulator.volume_L, precharge_bar)"
+    else:
+        cause, advice = diagnose(result, params, opts, wheel)
+        hint = f"cause: {cause}; {advice}"
     raise SimulationError(
         f"the simulation diverged at t = {step * opts.dt_s:.4f} s: {entry} blew up (dt_s = {opts.dt_s:g}, "
         f"method {opts.method}); {hint}"

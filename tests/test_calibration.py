@@ -163,7 +163,7 @@ def test_cli_without_trace_exits_2(tmp_path, capsys):
 
 # A 4 s run on a class C road (the lead-in fades the road in over its first 1.8 s), impact at 3 s. RK4: the
 # 4 mm orifice is not stiff and its bounds stay >= 3 mm, where RK4 is stable.
-SCENARIO = '[road]\nclass = "C"\nseed = 3\n[solver]\nduration_s = 4.0\nmethod = "rk4"\n[impact]\ntime_s = 3.0\n'
+SCENARIO = '[road]\nclass = "C"\nseed = 3\n[solver]\nduration_s = 4.0\nmetrics_from_s = 1.0\nmethod = "rk4"\n[impact]\ntime_s = 3.0\n'
 TRUE = {"vehicle.tyre_stiffness_N_per_m": 4.0e6, "accumulator.orifice_mm": 5.0}  # start: 3.0e6, 4 mm
 NOISE_BAR, NOISE_MM = 0.1, 0.02
 
@@ -173,7 +173,8 @@ def test_recovers_known_parameters_from_a_noisy_model_trace(tmp_path, capsys):
     started from the default vehicle finds both within 2 % (the orifice, 50 times less visible in the trace
     than the tyre, is known to about 1 % at this noise), and the misfit ends at the noise level."""
     cfg = C.load_config(None, [f"{k}={v}" for k, v in TRUE.items()] + [
-        "road.class=C", "road.seed=3", "solver.duration_s=4.0", "solver.method=rk4", "impact.time_s=3.0"])
+        "road.class=C", "road.seed=3", "solver.duration_s=4.0", "solver.metrics_from_s=1.0", "solver.method=rk4",
+        "impact.time_s=3.0"])
     params, opts, wheel = C.build(cfg, warn=lambda m: None)
     truth = diffsusp.simulate(params, wheel, opts)  # saved every 10 ms
     t = np.asarray(truth.trace["t_s"])

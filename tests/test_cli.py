@@ -189,22 +189,24 @@ def test_config_command_prints_the_resolved_defaults(capsys):
 def test_divergence_exits_3(workdir, capsys, monkeypatch):
     sim = sys.modules["diffsusp.simulate"]
 
-    def diverging(params, wheel, opts):
-        return sim.Result({}, {}, {}, jnp.zeros(1), jnp.asarray(1234), jnp.asarray(14))
+    def diverging(params, wheel, opts):  # the last good state: at rest, so the cause is the step
+        return sim.Result({}, {}, {}, sim.model.static_state(params, opts), jnp.asarray(1234), jnp.asarray(14))
 
     monkeypatch.setattr(sim, "simulate", diverging)
-    rc = cli.main(["simulate", "--out", str(workdir / "out"), "--set", "solver.duration_s=2",
+    rc = cli.main(["simulate", "--out", str(workdir / "out"), "--set", "solver.duration_s=2", "--set", "solver.metrics_from_s=1",
                    "--set", "impact.time_s=1"])
     err = capsys.readouterr().err
     assert rc == 3 and "Traceback" not in err
     lines = [line for line in err.splitlines() if line.startswith("error:")]
     assert len(lines) == 1 and "diverged at t = 1.2340 s" in lines[0] and "p_node1" in lines[0]
+    assert "cause: the time step" in lines[0] and "halve solver.dt_s (to 0.0005 s)" in lines[0]
     assert not (workdir / "out").exists()
 
 
 def test_simulate_end_to_end(workdir, capsys):
     out_dir = workdir / "run"
-    rc = cli.main(["simulate", "--out", str(out_dir), "--set", "solver.duration_s=2", "--set", "impact.time_s=1"])
+    rc = cli.main(["simulate", "--out", str(out_dir), "--set", "solver.duration_s=2", "--set", "impact.time_s=1",
+                   "--set", "solver.metrics_from_s=1"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     assert "Traceback" not in captured.err

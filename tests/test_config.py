@@ -49,7 +49,8 @@ def test_schema_defaults_in_engineering_units():
     assert d["road"] == {"kind": "iso8608", "class": "B", "speed_kmh": 10.0, "seed": 0, "n_min_per_m": 0.011,
                          "n_max_per_m": 2.83, "profile_csv": ""}
     assert d["impact"] == {"force_N": 1e4, "time_s": 10.0, "duration_s": 0.1}
-    assert d["solver"] == {"duration_s": 20.0, "dt_s": 1e-3, "method": "rosenbrock", "sensitivity": "exact"}
+    assert d["solver"] == {"duration_s": 20.0, "dt_s": 1e-3, "metrics_from_s": 5.0, "method": "rosenbrock",
+                           "sensitivity": "exact"}
     assert len({k.name for k in C.SCHEMA}) == len(C.SCHEMA)
 
 
@@ -90,9 +91,9 @@ def test_overrides_and_precedence(tmp_path):
 
 
 def test_dt_tolerance():
-    assert C.load_config(overrides=["solver.duration_s=0.3", "solver.dt_s=0.1"])["solver"]["dt_s"] == 0.1
+    assert C.load_config(overrides=["solver.duration_s=0.3", "solver.dt_s=0.1", "solver.metrics_from_s=0"])["solver"]["dt_s"] == 0.1
     with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.0015"):
-        C.load_config(overrides=["solver.dt_s=0.0015", "solver.duration_s=1.0001"])
+        C.load_config(overrides=["solver.dt_s=0.0015", "solver.duration_s=1.0001", "solver.metrics_from_s=0"])
 
 
 def test_profile_path_resolves_against_the_config_folder(tmp_path, monkeypatch):
@@ -107,7 +108,8 @@ def test_profile_path_resolves_against_the_config_folder(tmp_path, monkeypatch):
 def test_profile_and_flat_roads_build(tmp_path):
     csv = tmp_path / "p.csv"
     csv.write_text("s_m,left_mm,right_mm\n0,0,0\n10,5,-5\n20,0,0\n")
-    cfg = C.load_config(overrides=["road.kind=profile", f'road.profile_csv="{csv}"', "solver.duration_s=2"])
+    cfg = C.load_config(overrides=["road.kind=profile", f'road.profile_csv="{csv}"', "solver.duration_s=2",
+                                     "solver.metrics_from_s=0"])
     warnings = []
     wheel = C.wheel_input(cfg, warnings.append)
     assert isinstance(wheel, R.WheelInput) and wheel.interp == "linear" and not warnings
@@ -121,9 +123,9 @@ def test_profile_and_flat_roads_build(tmp_path):
 
 
 def test_iso_road_follows_the_seed():
-    cfg = C.load_config(overrides=["solver.duration_s=2"])
+    cfg = C.load_config(overrides=["solver.duration_s=2", "solver.metrics_from_s=0"])
     a, b = C.wheel_input(cfg), C.wheel_input(cfg)
-    c = C.wheel_input(C.load_config(overrides=["solver.duration_s=2", "road.seed=1"]))
+    c = C.wheel_input(C.load_config(overrides=["solver.duration_s=2", "solver.metrics_from_s=0", "road.seed=1"]))
     assert np.array_equal(np.asarray(a.h), np.asarray(b.h)) and not np.array_equal(np.asarray(a.h), np.asarray(c.h))
 
 

@@ -195,7 +195,7 @@ def _main(capsys, args):
     (["accumulator.volume_L=5"], "accumulator.volume_L"),
     (["accumulator.connected=false"], "accumulator.connected"),
     (["design.n_roads=2", "road.kind=flat"], "design.n_roads"),
-    (["design.metrics_from_s=30"], "design.metrics_from_s"),
+    (["solver.metrics_from_s=30"], "solver.metrics_from_s"),
 ])
 def test_cli_infeasible_or_bad_settings_exit_2_before_running(capsys, tmp_path, sets, key):
     args = ["optimize", "--out", str(tmp_path / "o")] + [x for s in sets for x in ("--set", s)]
@@ -229,7 +229,7 @@ def test_figures_from_a_synthetic_map(tmp_path):
 
 
 # ----------------------------------------------------------------------------- through the simulation
-TINY = ["solver.duration_s=2", "solver.method=rk4", "impact.time_s=1.0", "design.metrics_from_s=0.5",
+TINY = ["solver.duration_s=2", "solver.method=rk4", "impact.time_s=1.0", "solver.metrics_from_s=0.5",
         "design.n_roads=2", "design.map_points=0", "design.start=config"]
 
 

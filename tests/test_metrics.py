@@ -8,6 +8,7 @@ import pytest
 import diffsusp
 from diffsusp import metrics as M
 from diffsusp import road as R
+from diffsusp import vehicle as V
 
 SPEED = 10 / 3.6
 SECONDS = 3.0
@@ -42,6 +43,16 @@ def test_online_metrics_equal_offline_ones(setup):
     np.testing.assert_allclose(res.metrics["impact_pressure_bar"], expect, rtol=1e-10)
     stroke = np.asarray(res.trace["stroke_mm"])
     np.testing.assert_allclose(res.metrics["suspension_travel_mm"], np.ptp(stroke[win], axis=0), rtol=1e-12)
+    # The range-of-validity metrics cover the whole run.
+    np.testing.assert_allclose(res.metrics["min_stroke_mm"], stroke.min(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(res.metrics["max_stroke_mm"], stroke.max(axis=0), rtol=1e-12)
+    oil = np.asarray(res.trace["accumulator_oil_L"])
+    np.testing.assert_allclose(res.metrics["min_accumulator_oil_L"], oil.min(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(res.metrics["max_accumulator_oil_L"], oil.max(axis=0), rtol=1e-12)
+    veh = setup[0].vehicle
+    static_kN = (V.static_corner_load(veh) + veh.unsprung_mass_kg * 9.81) / 1e3
+    lifted = (np.asarray(res.trace["tyre_force_kN"]) < M.LIFT_OFF_FRACTION * float(static_kN)).sum(axis=0)
+    np.testing.assert_allclose(res.metrics["lift_off_time_s"], lifted * 1e-3, rtol=1e-12)
 
 
 def test_smooth_metrics_converge_to_hard_ones(setup):
@@ -52,13 +63,21 @@ def test_smooth_metrics_converge_to_hard_ones(setup):
         errors.append(
             [
                 float(np.max(np.abs(res.smooth[k] - res.metrics[k])))
-                for k in ("pressure_band_bar", "impact_pressure_bar", "height_change_mm")
+                for k in ("pressure_band_bar", "impact_pressure_bar", "height_change_mm", "min_stroke_mm",
+                          "max_stroke_mm")
             ]
         )
     errors = np.array(errors)
     assert np.all(errors[1] < errors[0]) and np.all(errors[2] < errors[1])
-    band = float(np.max(_run(setup).metrics["pressure_band_bar"]))
+    res = _run(setup)
+    band = float(np.max(res.metrics["pressure_band_bar"]))
     assert errors[2, 0] < 0.01 * band
+    # The soft extremes of the oil volume (temperature SMOOTH_OIL_L) lie within tau log n inside the hard ones.
+    bound = M.SMOOTH_OIL_L * np.log(round(SECONDS / 1e-3))
+    below_max = res.metrics["max_accumulator_oil_L"] - res.smooth["max_accumulator_oil_L"]
+    above_min = res.smooth["min_accumulator_oil_L"] - res.metrics["min_accumulator_oil_L"]
+    assert np.all((below_max >= 0) & (below_max <= bound)) and np.all((above_min >= 0) & (above_min <= bound))
+    assert np.all(res.smooth["lift_off_time_s"] >= 0) and np.all(res.smooth["lift_off_time_s"] < 1e-6)
 
 
 def test_wk_weighting_matches_iso_2631():

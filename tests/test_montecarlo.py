@@ -27,6 +27,7 @@ from diffsusp.errors import ConfigError
 STUDY = """\
 [solver]
 duration_s = 2.0
+metrics_from_s = 0.5
 method = "rk4"
 
 [impact]
@@ -38,7 +39,6 @@ chunk_size = 4
 seed = 7
 classes = ["A", "C"]
 speeds_kmh = [5.0, 15.0]
-metrics_from_s = 0.5
 metrics = ["peak_pressure_bar", "impact_pressure_bar", "height_change_mm"]
 criteria = ["impact_pressure_bar > 10", "min_pressure_bar < 205"]
 figures = false
@@ -152,7 +152,8 @@ BAD = {
     "unknown metric": ('montecarlo.metrics=["peak_pressure"]', "montecarlo.metrics"),
     "bad criterion": ('montecarlo.criteria=["impact_pressure_bar above 20"]', "montecarlo.criteria[0]"),
     "criterion metric": ('montecarlo.criteria=["impact_bar > 20"]', "montecarlo.criteria[0]"),
-    "window after end": ("montecarlo.metrics_from_s=25", "montecarlo.metrics_from_s"),
+    "window after end": ("solver.metrics_from_s=25", "solver.metrics_from_s"),
+    "window moved": ("montecarlo.metrics_from_s=1", "montecarlo.metrics_from_s"),
     "precision": ("montecarlo.precision_probability=0", "montecarlo.precision_probability"),
     "figures": ('montecarlo.figures="yes"', "montecarlo.figures"),
     "fallback method": ("montecarlo.fallback_method=euler", "montecarlo.fallback_method"),
@@ -282,7 +283,7 @@ def test_outputs_agree_with_the_per_road_csv(base):
 def test_figures(tmp_path):
     """The four kinds of figure, from synthetic per-road numbers (no simulation needed)."""
     study = MC.load(None, ["solver.method=rk4", "solver.duration_s=2.0", "impact.time_s=1.0",
-                           "montecarlo.metrics_from_s=0.5", "montecarlo.n_roads=200", 'montecarlo.classes=["C"]',
+                           "solver.metrics_from_s=0.5", "montecarlo.n_roads=200", 'montecarlo.classes=["C"]',
                            "montecarlo.speeds_kmh=[5, 15]",
                            'montecarlo.designs=[{name="off", "accumulator.connected"=false}, {name="on"}]',
                            'montecarlo.metrics=["impact_pressure_bar"]',
@@ -315,7 +316,7 @@ def test_fallback_method_recomputes_diverged_roads(tmp_path):
     """RK4 diverges with a 2 mm orifice on a class C road at 15 km/h: those roads get the ROS34PW2 numbers,
     the same as a study run with ROS34PW2 alone."""
     common = ["solver.duration_s=2.0", "impact.time_s=1.0", "accumulator.orifice_mm=2.0",
-              "montecarlo.metrics_from_s=0.5", "montecarlo.n_roads=4", "montecarlo.chunk_size=4",
+              "solver.metrics_from_s=0.5", "montecarlo.n_roads=4", "montecarlo.chunk_size=4",
               'montecarlo.classes=["C"]', "montecarlo.speeds_kmh=[15]", "montecarlo.figures=false"]
     plain = MC.run(MC.load(None, common + ["solver.method=rk4"]), str(tmp_path / "rk4"), log=lambda text: None)
     assert np.all(plain.results["diverged_step"] >= 0)

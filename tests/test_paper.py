@@ -61,7 +61,8 @@ def test_sweep_equals_individual_runs(study):
         ("offon", "off", 8, ["accumulator.connected=false"]),
     ]
     for stage, design, seed, sets in cases:
-        cfg = C.load_config(None, SETTINGS + [f"road.seed={seed}", f"solver.duration_s={DURATION_S}"] + sets)
+        cfg = C.load_config(None, SETTINGS + [f"road.seed={seed}", f"solver.duration_s={DURATION_S}",
+                                              f"solver.metrics_from_s={WINDOW_S}"] + sets)
         params, opts, wheel = C.build(cfg, warn=lambda m: None)
         opts = dataclasses.replace(opts, metrics_from_s=WINDOW_S)
         res = diffsusp.simulate(params, wheel, opts)

@@ -14,8 +14,12 @@ import argparse
 import importlib
 import os
 import sys
+import warnings
 
+from ..budget import LONG_RUN_S
 from ..errors import EXIT_INPUT, EXIT_OK, ConfigError
+
+LONG_RUN_H = LONG_RUN_S / 3600
 
 COMMANDS = ("simulate", "config", "paper", "optimize", "montecarlo", "calibrate")
 
@@ -32,8 +36,12 @@ EXIT_CODES = """\
 exit codes:
   0  ok
   2  bad input: unknown/mistyped/out-of-range config key, bad --set, unreadable config or road profile,
-     time step beyond the stability limit (one line "error: section.key = value: what is allowed")
-  3  the simulation diverged (one line "error: ..." saying when, which state and what to change)"""
+     time step beyond the stability limit, a design unstable at rest, a request too large for this
+     machine's memory or (without --yes) estimated over 1 h (one line "error: section.key = value: what
+     is allowed"); nothing is written
+  3  the simulation diverged (one line "error: ..." saying when, which state, the cause: the linkage's
+     geometric limit, a pressure limit or the time step, and what to change), or a Monte-Carlo study
+     in which no road gave a result"""
 
 
 class Parser(argparse.ArgumentParser):
@@ -61,7 +69,19 @@ def add_command(sub, name: str, help: str, description: str, epilog: str, out: s
     common(p)
     p.add_argument("--out", "-o", metavar="DIR", default=out,
                    help=f"output folder, checked before anything runs (default: {out}); {out_note}")
+    p.add_argument("--yes", "-y", action="store_true",
+                   help=f"run a request estimated to compute longer than {LONG_RUN_H:g} h (refused without it; one "
+                        "that cannot fit in memory is refused always)")
     return p
+
+
+def within_budget(args, cfg: dict, values=None, **size):
+    """Refuse, before anything is compiled, a request that cannot fit in memory or (without --yes) would
+    compute longer than ``budget.LONG_RUN_S``; ``size``: the arguments of :func:`diffsusp.budget.size`,
+    ``values``: those of command-line options it may name."""
+    from .. import budget
+
+    budget.check(cfg, budget.size(cfg, **size), yes=args.yes, values=values)
 
 
 def loading(args, step: str = "[1/3]"):
@@ -95,6 +115,7 @@ def main(argv=None) -> int:
     from ..runtime import configure
 
     configure()
+    shown, warnings.showwarning = warnings.showwarning, _one_line_warning
     try:
         return args.func(args)
     except ConfigError as e:
@@ -102,6 +123,23 @@ def main(argv=None) -> int:
     except OSError as e:
         where = f" {e.filename}" if e.filename else ""
         return fail(f"cannot access{where}: {e.strerror or e}", EXIT_INPUT)
+    except MemoryError:  # the budget's estimate is an upper bound for what it counts; this is the rest
+        return fail("out of memory: the request does not fit in this machine's memory; shorten "
+                    "solver.duration_s, raise solver.dt_s or use fewer roads", EXIT_INPUT)
+    except KeyboardInterrupt:
+        return fail("interrupted (finished chunks are kept: continue with --resume where the command has it)", 130)
+    except Exception as e:
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        return fail("out of memory in the compiled program: shorten solver.duration_s, raise solver.dt_s or use "
+                    "fewer roads per chunk", EXIT_INPUT)
+    finally:
+        warnings.showwarning = shown
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    """Python warnings (matplotlib's, JAX's) as one ``warning: ...`` line, like diffsusp's own."""
+    print(f"warning: {' '.join(str(message).split())}", file=sys.stderr)
 
 
 def fail(message: str, code: int) -> int:
@@ -115,13 +153,26 @@ def stage(text: str):
     print(text, flush=True)
 
 
-def check_out(out: str):
-    """Refuse an --out that cannot become a folder, before anything runs."""
+def check_out(out: str, names=()):
+    """Refuse an --out that cannot become a folder, or whose output ``names`` are held by folders, before
+    anything runs; the test writes a probe folder where the output folder would go and removes it."""
+    import tempfile
+
+    from ..files import blocked
+
+    if not out.strip():
+        raise ConfigError("--out", out, "a folder name (an empty string names no folder)")
     path = os.path.abspath(out)
     if os.path.exists(path) and not os.path.isdir(path):
         raise ConfigError("--out", out, "a folder (this path is an existing file)")
     parent = path
     while not os.path.exists(parent):
         parent = os.path.dirname(parent)
-    if not os.path.isdir(parent) or not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError("--out", out, f"a folder that can be created or written ({parent} is not writable)")
+    if not os.path.isdir(parent):
+        raise ConfigError("--out", out, f"a folder that can be created ({parent} is a file)")
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".diffsusp-probe-", dir=parent))
+    except OSError as e:
+        raise ConfigError("--out", out, f"a folder that can be created or written ({parent}: "
+                                        f"{e.strerror or type(e).__name__})") from None
+    blocked(path, names)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import os
 
-from ..errors import EXIT_OK, ConfigError
-from . import EXIT_CODES, add_command, check_out, stage
+from ..errors import EXIT_OK, NO_VALUE, ConfigError
+from . import EXIT_CODES, add_command, check_out, stage, within_budget
 
 
 def _epilog() -> str:
@@ -69,8 +69,10 @@ def run(args) -> int:
         settings["steps"] = args.steps
     trace_csv, free = settings["trace_csv"], settings["free"]
     if not trace_csv:
-        raise ConfigError(calibration.TRACE_KEY, None, "a measured trace: --trace FILE.csv or calibrate.trace_csv in the config")
+        raise ConfigError(calibration.TRACE_KEY, NO_VALUE, "a measured trace: --trace FILE.csv or calibrate.trace_csv in the config")
     check_out(args.out)
+    # every iteration simulates once with forward-mode derivatives, about (1 + free) runs' work
+    within_budget(args, cfg, runs=(settings["steps"] + 1) * (1 + len(free)), runs_key="calibrate.steps")
     stage(f"[1/3] reading {trace_csv}")
     trace = calibration.read_trace(trace_csv)
     calibration.check_trace_in_run(trace, cfg)

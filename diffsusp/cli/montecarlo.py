@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import os
 
-from ..errors import EXIT_OK, ConfigError
-from . import EXIT_CODES, add_command, check_out, loading, stage
+from ..errors import EXIT_DIVERGED, EXIT_OK, ConfigError
+from . import EXIT_CODES, add_command, check_out, fail, loading, stage
 
 _EPILOG = """\
 keys (all optional; with units and ranges: docs/config.md):
@@ -73,12 +73,17 @@ def run(args) -> int:
         import jax
 
         jax.distributed.initialize()
-    from .. import montecarlo
+    from .. import budget, montecarlo
+    from ..simulate import SimulationError
 
     study = montecarlo.load(args.config, args.set)
     mc = study.mc
+    budget.check({**study.cfg, "montecarlo": mc}, montecarlo.size(study.cfg, mc), yes=args.yes)
     stage(f"      {study.n_cases} case(s): {len(mc['designs'])} design(s) x classes {' '.join(mc['classes'])} x "
           f"speeds {' '.join(f'{v:g}' for v in mc['speeds_kmh'])} km/h; {study.n_roads} roads per case")
     stage("[2/2] simulating (the first chunk includes compilation) ...")
-    montecarlo.run(study, args.out, resume=args.resume, max_chunks=args.max_chunks, log=stage)
+    try:
+        montecarlo.run(study, args.out, resume=args.resume, max_chunks=args.max_chunks, log=stage)
+    except SimulationError as e:
+        return fail(str(e), EXIT_DIVERGED)
     return EXIT_OK

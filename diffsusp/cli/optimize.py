@@ -7,7 +7,7 @@ import sys
 import time
 
 from ..errors import EXIT_DIVERGED, EXIT_INPUT, EXIT_OK
-from . import add_command, check_out, fail, loading, stage
+from . import add_command, check_out, fail, loading, stage, within_budget
 
 EPILOG = """\
 [design] keys (TOML section, or --set design.key=value; every key optional; units and ranges:
@@ -66,6 +66,10 @@ def run(args) -> int:
     check_out(args.out)
     cfg = config.load_config(args.config, args.set, sections=(D.SECTION,))
     design = cfg["design"]
+    # the scan and the map forward only, every iteration with forward-mode derivatives (1 + free runs' work)
+    scan = design["scan_points"] ** len(design["free"]) + 1 if design["start"] == "scan" else 1
+    runs = design["n_roads"] * (scan + design["iterations"] * (1 + len(design["free"])) + design["map_points"] ** 2)
+    within_budget(args, cfg, runs=runs, batch=design["n_roads"], trace=False, runs_key="design.n_roads")
     problem = D.make_problem(cfg)
     road = cfg["road"]
     names = ", ".join(f"{f.name} in [{design[f.bounds_key][0]:g}, {design[f.bounds_key][1]:g}] {f.unit}"

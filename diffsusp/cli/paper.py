@@ -7,7 +7,7 @@ import os
 
 from ..errors import EXIT_OK, ConfigError
 from ..params import CORNERS
-from . import add_command, check_out, stage
+from . import add_command, check_out, stage, within_budget
 
 QUICK_SEEDS, QUICK_DURATION_S = 2, 12.0
 
@@ -84,6 +84,11 @@ def run(args) -> int:
     cfg = config.load_config(args.config, args.set)
     duration = quick_duration_s(cfg, args.set) if args.quick else None
     study = paper.Study(seeds=seeds, batch=args.batch, corner=corner, duration_s=duration)
+    sized = config.with_values(cfg, {"solver.duration_s": duration}) if duration else cfg
+    designs = sum(len(s.designs) for s in paper.stages(cfg, study))
+    # every design on every road; all the roads in memory at once (paper.road_batch)
+    within_budget(args, sized, values={"--seeds": seeds}, runs=designs * (seeds + 1), batch=seeds + 1, trace=False,
+                  runs_key="--seeds", batch_key="--seeds")
     result = paper.run_study(cfg, study, args.out, log=stage)
     summary = result.summary
     stage(off_on_table(summary, corner))

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import EXIT_DIVERGED, EXIT_OK
 from ..params import CORNERS
-from . import EXIT_CODES, add_command, check_out, fail, loading, stage
+from . import EXIT_CODES, add_command, check_out, fail, loading, stage, within_budget
 
 OUTPUTS = ("summary.json", "timeseries.csv", "simulate.png")
 
@@ -26,7 +26,9 @@ precedence: defaults < --config file < --set; every key with its unit and range:
 
 outputs (in --out DIR, default results/):
   summary.json    metrics per corner FL FR RL RR (static/band/impact/min/peak pressure in bar, height
-                  change in mm, ...), their smooth versions, the resolved config, units
+                  change in mm, ...), their smooth versions, the resolved config, units, and
+                  run.warnings: where the run left the model's range of validity (cavitation,
+                  an accumulator beyond its stops, tyre lift-off, the linkage near its limit)
   timeseries.csv  decimated (about every 10 ms) time series: t_s, p_FL_bar.., height_mm, roll_mrad,
                   pitch_mrad, road_FL_mm.., wheel, stroke, tyre force, accumulator oil
   simulate.png    cylinder pressures and platform height against time
@@ -61,7 +63,7 @@ def road_text(road: dict, short: bool = False) -> str:
 def run(args) -> int:
     t0 = time.perf_counter()
     loading(args)
-    check_out(args.out)
+    check_out(args.out, OUTPUTS)
 
     import jax
 
@@ -69,7 +71,14 @@ def run(args) -> int:
     from ..simulate import SimulationError, check, simulate
 
     cfg = config.load_config(args.config, args.set)
-    params, opts, wheel = config.build(cfg)
+    within_budget(args, cfg)
+    notes = []  # the warnings of the checks, printed and kept for summary.json
+
+    def note(text):
+        notes.append(text)
+        config.warn(text)
+
+    params, opts, wheel = config.build(cfg, note)
     road = cfg["road"]
     stage(f"      ok in {time.perf_counter() - t0:.1f} s: {opts.duration_s:g} s at dt {opts.dt_s:g} s "
           f"({opts.n_steps} steps, {opts.method}), {road_text(road)} at {road['speed_kmh']:g} km/h, "
@@ -80,7 +89,7 @@ def run(args) -> int:
     result = jax.block_until_ready(simulate(params, wheel, opts))
     wall = time.perf_counter() - t1
     try:
-        check(result, opts)
+        check(result, opts, params, wheel)
     except SimulationError as e:
         return fail(str(e), EXIT_DIVERGED)
     stage(f"      done in {wall:.1f} s wall time (compile + run)")
@@ -89,10 +98,12 @@ def run(args) -> int:
     smooth = {k: np.asarray(v, dtype=float) for k, v in result.smooth.items()}
     trace = {k: np.asarray(v, dtype=float) for k, v in result.trace.items()}
     print(summary_table(metrics, opts))
+    for text in report.validity(metrics, params, cfg):  # where the run left the model's range of validity
+        note(text)
 
     stage(f"[3/3] writing {args.out}{os.sep}")
     facts = {"wall_time_s": wall, "n_steps": opts.n_steps, "save_every": opts.save_every,
-             "metrics_from_s": opts.metrics_from_s, "version": _version()}
+             "metrics_from_s": opts.metrics_from_s, "version": _version(), "warnings": notes}
     with files.Outputs(args.out) as out:
         out.json("summary.json", report.summary(metrics, smooth, cfg, facts))
         out.write("timeseries.csv", lambda f: report.write_timeseries(f, trace))
@@ -117,11 +128,13 @@ def _plot(f, trace, metrics, cfg, opts):
     acc_text = (f"accumulators {acc['volume_L']:g} L at {acc['precharge_bar']:g} bar, orifice {acc['orifice_mm']:g} mm"
                 if acc["connected"] else "accumulators isolated")
     imp = cfg["impact"]
+    impact = imp["force_N"] != 0 and imp["time_s"] < opts.duration_s  # one after the end of the run is none
     title = (f"{road_text(road, short=True)} at {road['speed_kmh']:g} km/h, {acc_text}, groups "
-             f"{groups_text(cfg['hydraulics']['groups'])}"
-             f"\nimpact {imp['force_N']:g} N at {imp['time_s']:g} s for {imp['duration_s']:g} s")
+             f"{groups_text(cfg['hydraulics']['groups'])}\n"
+             + (f"impact {imp['force_N']:g} N at {imp['time_s']:g} s for {imp['duration_s']:g} s" if impact
+                else "no impact within the run"))
     plots.plot_simulation(trace, metrics, f, title=title,
-                          impact_time_s=imp["time_s"] if imp["force_N"] != 0 else None,
+                          impact_time_s=imp["time_s"] if impact else None,
                           impact_duration_s=imp["duration_s"], window_from_s=opts.metrics_from_s)
 
 
