@@ -16,7 +16,7 @@ before it and must not be used: test ``diverged_step >= 0`` (batched studies mus
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -380,7 +380,7 @@ def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple
                   f"within range): {advice}")
 
 
-def check(result: Result, opts: Options, params: Params = None, wheel=None):
+def check(result: Result, opts: Options, params: Optional[Params] = None, wheel=None):
     """Raise :class:`SimulationError` if the run diverged (outside jit; single, unbatched result); with
     ``params`` the message gives the cause and the advice that fits it (:func:`diagnose`)."""
     step = int(np.asarray(result.diverged_step))

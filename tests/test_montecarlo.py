@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from diffsusp import cli, files
+from diffsusp import estimators as E
 from diffsusp import montecarlo as MC
 from diffsusp import montecarlo_plots as plots
 from diffsusp.errors import ConfigError
@@ -216,43 +217,43 @@ def test_wilson_interval_covers_the_true_probability():
     for n in (100, 1000):
         for p in (0.01, 0.02, 0.05, 0.1, 0.3, 0.5):
             k = rng.binomial(n, p, size=draws)
-            lo, hi = MC.wilson_interval(k, n)
+            lo, hi = E.wilson_interval(k, n)
             assert np.all((0 <= lo) & (lo <= k / n) & (k / n <= hi) & (hi <= 1))
             coverage[n, p] = np.mean((lo <= p) & (p <= hi))
     assert min(coverage.values()) > 0.90, coverage
     assert 0.935 < np.mean(list(coverage.values())) < 0.965, coverage
     # sensitivity: the normal (Wald) interval undercovers for small n p, and this check would see it
     k = rng.binomial(100, 0.01, size=draws)
-    half = MC.Z95 * np.sqrt(k / 100 * (1 - k / 100) / 100)
+    half = E.Z95 * np.sqrt(k / 100 * (1 - k / 100) / 100)
     assert np.mean((k / 100 - half <= 0.01) & (0.01 <= k / 100 + half)) < 0.8
 
 
 def test_wilson_interval_closed_form():
     # k = 0: the upper bound is z^2 / (n + z^2)
-    lo, hi = MC.wilson_interval(0, 100)
-    assert lo == 0.0 and hi == pytest.approx(MC.Z95**2 / (100 + MC.Z95**2), rel=1e-12)
-    assert MC.Z95 == pytest.approx(1.959963984540054, rel=1e-12)
+    lo, hi = E.wilson_interval(0, 100)
+    assert lo == 0.0 and hi == pytest.approx(E.Z95**2 / (100 + E.Z95**2), rel=1e-12)
+    assert E.Z95 == pytest.approx(1.959963984540054, rel=1e-12)
 
 
 def test_roads_needed():
     # classic sample size for +/- 1 point at p = 0.5: z^2 / (4 h^2) = 9604 (Wilson needs a few fewer)
-    n = MC.roads_for_probability(0.5, 0.01)
-    assert abs(n - MC.Z95**2 / (4 * 0.01**2)) < 10
-    assert MC.wilson_halfwidth(0.5, n) <= 0.01 < MC.wilson_halfwidth(0.5, n - 1)
-    n = MC.roads_for_probability(0.05, 0.01)
-    assert MC.wilson_halfwidth(0.05, n) <= 0.01 < MC.wilson_halfwidth(0.05, n - 1)
-    assert abs(n - MC.Z95**2 * 0.05 * 0.95 / 0.01**2) / n < 0.02
-    assert MC.roads_for_mean(200.0, 10.0, 0.01) == int(np.ceil((MC.Z95 * 10.0 / 2.0) ** 2))
-    assert MC.roads_for_mean(0.0, 1.0, 0.01) is None
+    n = E.roads_for_probability(0.5, 0.01)
+    assert abs(n - E.Z95**2 / (4 * 0.01**2)) < 10
+    assert E.wilson_halfwidth(0.5, n) <= 0.01 < E.wilson_halfwidth(0.5, n - 1)
+    n = E.roads_for_probability(0.05, 0.01)
+    assert E.wilson_halfwidth(0.05, n) <= 0.01 < E.wilson_halfwidth(0.05, n - 1)
+    assert abs(n - E.Z95**2 * 0.05 * 0.95 / 0.01**2) / n < 0.02
+    assert E.roads_for_mean(200.0, 10.0, 0.01) == int(np.ceil((E.Z95 * 10.0 / 2.0) ** 2))
+    assert E.roads_for_mean(0.0, 1.0, 0.01) is None
 
 
 def test_describe_matches_numpy():
     x = np.random.default_rng(1).normal(210.0, 5.0, 500)
-    s = MC.describe(x, 0.01)
+    s = E.describe(x, 0.01)
     assert s["mean"] == pytest.approx(np.mean(x), rel=1e-14) and s["std"] == pytest.approx(np.std(x, ddof=1), rel=1e-14)
-    for q in MC.PERCENTILES:
+    for q in E.PERCENTILES:
         assert s[f"p{q}"] == pytest.approx(np.percentile(x, q), rel=1e-14)
-    assert s["mean_ci95"][1] - s["mean"] == pytest.approx(MC.Z95 * np.std(x, ddof=1) / np.sqrt(500), rel=1e-12)
+    assert s["mean_ci95"][1] - s["mean"] == pytest.approx(E.Z95 * np.std(x, ddof=1) / np.sqrt(500), rel=1e-12)
 
 
 # ------------------------------------------------------------------------------------- runs and chunks

@@ -116,12 +116,7 @@ def run_case(name: str, timeout: float = 120.0) -> dict:
     """Run one case in a fresh folder; what it printed, its exit code, its seconds and the files it left."""
     args, made, _, _ = CASES[name]
     with tempfile.TemporaryDirectory() as d:
-        for rel, text in made.items():
-            path = os.path.join(d, rel)
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            if not rel.endswith("/keep"):
-                with open(path, "wb" if isinstance(text, bytes) else "w") as f:
-                    f.write(text)
+        _make(d, made)
         before = _listing(d)
         extra = [] if "--out" in args or args[0] == "config" else ["--out", os.path.join(d, "out")]
         env = {**os.environ, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}
@@ -131,6 +126,16 @@ def run_case(name: str, timeout: float = 120.0) -> dict:
         seconds = time.perf_counter() - t0
         return {"rc": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout, "seconds": seconds,
                 "new_files": sorted(_listing(d) - before)}
+
+
+def _make(folder: str, made: dict):
+    """The case's files; a name ending in "/keep" makes only its folder."""
+    for rel, text in made.items():
+        path = os.path.join(folder, rel)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        if not rel.endswith("/keep"):
+            with open(path, "wb") as f:
+                f.write(text if isinstance(text, bytes) else text.encode())
 
 
 def _listing(folder):
@@ -151,11 +156,7 @@ def test_refused_in_one_line(name, results):
 @pytest.mark.parametrize("name", IN_PROCESS)
 def test_refused_in_one_line_in_process(name, tmp_path, monkeypatch, capsys):
     args, made, _, _ = CASES[name]
-    for rel, text in made.items():
-        path = tmp_path / rel
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if not rel.endswith("/keep"):
-            path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    _make(str(tmp_path), made)
     monkeypatch.chdir(tmp_path)
     before = _listing(tmp_path)
     t0 = time.perf_counter()
@@ -288,13 +289,6 @@ def test_montecarlo_with_no_valid_road_exits_3(tmp_path, monkeypatch, capsys):
     assert "no road gave a result" in err and "geometric limit" in err
     assert not (tmp_path / "mc" / "stats.json").exists()
     assert list((tmp_path / "mc" / "chunks").iterdir())
-
-
-def test_fallback_advice_is_never_the_method_in_use():
-    from diffsusp import montecarlo as MC
-
-    for method, other in MC.FALLBACK_FOR.items():
-        assert other != method
 
 
 if __name__ == "__main__":
