@@ -553,12 +553,13 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):
 def build(cfg: dict, warn: Callable[[str], None] = warn, **options):
     """(Params, Options, wheel input) in SI from a resolved config, after the checks that need the model.
 
-    ``options``: fields of :class:`~diffsusp.params.Options` a study sets beyond the config (its metric window,
-    its decimation); the checks see the options the run will have.
+    ``options``: fields of :class:`~diffsusp.params.Options` a study sets beyond the config (its decimation);
+    the checks see the options the run will have.
 
-    Raises ConfigError for a time step beyond the stability limit or a bad road profile; warns (one
-    ``warning: ...`` line on stderr, or through ``warn``) for a step near the limit, a precharge that keeps the
-    accumulators empty, a run too short for the metric windows or an impact after the end of the run.
+    Raises ConfigError for a run that cannot fit in memory (:mod:`diffsusp.budget`), a design unstable at rest,
+    a time step beyond the stability limit or a bad road profile; then warns (one ``warning: ...`` line on
+    stderr, or through ``warn``) for a step near the limit, a precharge that keeps the accumulators empty or an
+    impact after the end of the run.
     """
     import numpy as np
 

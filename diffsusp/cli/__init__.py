@@ -32,12 +32,12 @@ Units: config keys and outputs are in engineering units named in each key (bar, 
 the model works in SI. Pressures are gauge. Corners: 1 FL, 2 FR, 3 RL, 4 RR.
 The config keys of every section: docs/config.md, or `diffsusp config`."""
 
-EXIT_CODES = """\
+EXIT_CODES = f"""\
 exit codes:
   0  ok
   2  bad input: unknown/mistyped/out-of-range config key, bad --set, unreadable config or road profile,
      time step beyond the stability limit, a design unstable at rest, a request too large for this
-     machine's memory or (without --yes) estimated over 1 h (one line "error: section.key = value: what
+     machine's memory or (without --yes) estimated over {LONG_RUN_H:g} h (one line "error: section.key = value: what
      is allowed"); nothing is written
   3  the simulation diverged (one line "error: ..." saying when, which state, the cause: the linkage's
      geometric limit, a pressure limit or the time step, and what to change), or a Monte-Carlo study
