@@ -73,20 +73,20 @@ import numpy as np  # noqa: E402
 import diffsusp  # noqa: E402
 from benchmarks import report  # noqa: E402
 from benchmarks.programs import (  # noqa: E402
-    EDGE_MARGIN_S, GRADIENT_MODES, diffrax_program, float_promotions, forward_program, make_road, objective,
+    DT_S, EDGE_MARGIN_S, GRADIENT_MODES, RoadsSimulated, diffrax_program, float_promotions, forward_program, make_road, objective,
     road_keys, road_length_m, road_program, scenario_options, scenario_params, value_and_gradient, window_times)
 from benchmarks.report import GB  # noqa: E402
 from benchmarks.timing import (  # noqa: E402
     available_memory_bytes, fit_exponent, interleaved_calls, memory_stats, peak_rss_bytes, rotated_calls, speeds,
     time_program)
-from diffsusp import reference_numpy  # noqa: E402
+from diffsusp import batch, reference_numpy  # noqa: E402
 from diffsusp.cli import check_out  # noqa: E402
 from diffsusp.errors import EXIT_INPUT, EXIT_OK, ConfigError  # noqa: E402
 from diffsusp.files import to_json, write_text  # noqa: E402
 from diffsusp.units import BAR, LITRE  # noqa: E402
 from diffsusp.simulate import simulate  # noqa: E402
 
-SECTIONS = ("reference", "forward", "scipy", "diffrax", "gradient", "scaling", "roads", "float32")
+SECTIONS = ("reference", "forward", "scipy", "diffrax", "gradient", "scaling", "layouts", "roads", "float32")
 METHODS = ("rosenbrock", "rk4")
 _RESULT_TAG = "BENCH-RESULT "
 
@@ -107,6 +107,9 @@ class Settings:
     gradient_batch: int = 64
     scaling_batch: int = 64
     scaling_durations_s: tuple = (5.0, 10.0, 20.0, 40.0)
+    layout_lines: tuple = (2, 4, 6, 12)  # axle lines of the layouts section's vehicles
+    layout_batch: int = 1024
+    layout_duration_s: float = 2.0
     road_batch: int = 1024
     float32_batch: int = 256
     scipy_duration_s: float = 0.0  # 0: the full duration
@@ -117,7 +120,7 @@ class Settings:
 
 QUICK = Settings(duration_s=2.0, batches=(1, 8), repeats=2, compile_repeats=1, reference_roads=1, diffrax_batch=8,
                  gradient_batch=8, scaling_batch=8, scaling_durations_s=(1.0, 2.0), road_batch=64, float32_batch=8,
-                 quick=True)
+                 layout_lines=(2, 3), layout_batch=8, layout_duration_s=1.0, quick=True)
 
 
 def band_error(bands, reference):
@@ -505,6 +508,61 @@ def section_scaling(run: Run):
     run.section("scaling", doc)
 
 
+def layout_vehicle(n_lines, duration_s):
+    """The layouts section's vehicle: N lines 1.5 m apart, track 1.8 m, 17 t per suspension (the seed's load),
+    inertias of a uniform 3 m wide deck as long as the lines span plus 1.5 m, the 3-point support."""
+    mass = 2 * n_lines * 17e3
+    x = 1.5 * ((n_lines - 1) / 2 - np.arange(n_lines))
+    f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
+    params = diffsusp.replace(scenario_params(duration_s), vehicle__axle_x_m=f(x), vehicle__track_m=f(1.8),
+                              vehicle__sprung_mass_kg=f(mass), vehicle__roll_inertia_kgm2=f(mass * 3.0**2 / 12),
+                              vehicle__pitch_inertia_kgm2=f(mass * (1.5 * n_lines) ** 2 / 12))
+    return params, scenario_options(duration_s, groups=diffsusp.three_point(n_lines))
+
+
+def section_layouts(run: Run):
+    """Forward cost per trajectory against the number of cylinders (2, 4, 6, 12 axle lines at batch 1024),
+    the programs called in rotation; and, for the largest layout, its scaled block (``Options.block``)
+    against the four-cylinder block of 128 called alternately."""
+    s = run.s
+    nd = max(run.device_counts())
+    D, B = s.layout_duration_s, s.layout_batch
+    rows, calls = [], []
+    for n_lines in s.layout_lines:
+        params, opts = layout_vehicle(n_lines, D)
+        prog = batch.program(RoadsSimulated(D), opts, jax.devices()[:nd])
+        args = prog.place((road_keys(B, s.seed),), (params,))
+        timing, out, compiled = time_program(prog.fn, args, 1, run.log, f"layouts {n_lines:2d} lines batch {B} {D:g} s")
+        rows.append({"lines": n_lines, "cylinders": 2 * n_lines, "block": opts.block, "batch": B, "duration_s": D,
+                     "compile_total_s": timing["compile_total_s"],
+                     "diverged": int(np.sum(np.asarray(out["diverged_step"]) >= 0))})
+        calls.append((compiled, args))
+    run.log(f"      layouts: {len(calls)} programs called in rotation, {s.repeats} rounds ...")
+    for row, walls in zip(rows, rotated_calls(calls, s.repeats)):
+        row["wall_s"] = statistics.median(walls)
+        row["walls_s"] = walls
+        row["us_per_trajectory_step"] = 1e6 * row["wall_s"] / (B * D / DT_S)
+        run.log(f"        {row['lines']:2d} lines ({row['cylinders']:2d} cylinders, block {row['block']}): "
+                f"{row['us_per_trajectory_step']:.2f} us a trajectory-step")
+    doc = {"devices": nd, "rows": rows}
+    if len(rows) >= 2:
+        doc["cylinder_exponent"] = fit_exponent([r["cylinders"] for r in rows], [r["wall_s"] for r in rows])
+        run.log(f"        -> cost ~ cylinders^{doc['cylinder_exponent']:.2f}")
+    params, opts = layout_vehicle(s.layout_lines[-1], D)
+    # the unscaled block: batch_block trajectories whatever the state (Options.block divides by entries / 20)
+    fixed = dataclasses.replace(opts, batch_block=opts.batch_block * opts.n_cylinders * 5 // 20)
+    if fixed.block != opts.block:
+        progs = [batch.program(RoadsSimulated(D), o, jax.devices()[:nd]) for o in (opts, fixed)]
+        args = progs[0].place((road_keys(B, s.seed),), (params,))
+        fns = [time_program(p.fn, args, 0)[2] for p in progs]
+        scaled_s, _, fixed_s, _, ratio = interleaved_calls(fns[0], fns[1], args, s.repeats)
+        doc["block_comparison"] = {"lines": s.layout_lines[-1], "scaled_block": opts.block, "fixed_block": fixed.block,
+                                   "scaled_wall_s": scaled_s, "fixed_wall_s": fixed_s, "scaled_over_fixed": ratio}
+        run.log(f"        {s.layout_lines[-1]} lines: block {opts.block} over block {fixed.block}: {ratio:.3f} "
+                f"(median of {s.repeats} alternated pairs)")
+    run.section("layouts", doc)
+
+
 def section_roads(run: Run):
     s = run.s
     rows = []
@@ -554,6 +612,7 @@ def section_float32(run: Run):
 
 SECTION_FUNCS = {"reference": section_reference, "forward": section_forward, "scipy": section_scipy,
                  "diffrax": section_diffrax, "gradient": section_gradient, "scaling": section_scaling,
+                 "layouts": section_layouts,
                  "roads": section_roads, "float32": section_float32}
 
 

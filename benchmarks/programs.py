@@ -160,7 +160,8 @@ def diffrax_program(duration_s, adaptive, step_onto_knots=False):
     params0 = scenario_params(duration_s)
     jumps = jump_times(params0)
     shape = jax.eval_shape(lambda k: make_road(k, duration_s), jax.random.PRNGKey(0))
-    knots = knot_times(duration_s, shape.h.shape[-1], ROAD_DS_M, float(params0.vehicle.wheelbase_m))
+    axles = np.asarray(params0.vehicle.axle_x_m, dtype=float)
+    knots = knot_times(duration_s, shape.h.shape[-1], ROAD_DS_M, float(axles[0] - axles[-1]))
     grid = constant_step_times(duration_s, params0)
 
     def one(key, params, tol):

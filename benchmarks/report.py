@@ -368,6 +368,19 @@ def report(results) -> str:
         L.append(f"  exponent in duration {_fmt(sc.get('duration_exponent'), '.3f')}; in batch "
                  f"{_fmt(sc.get('batch_exponent'), '.3f')} over batches {sc.get('batch_fit_range')} on "
                  f"{sc.get('batch_fit_devices', '-')} device(s)")
+    lay = sec.get("layouts", {})
+    if lay.get("rows"):
+        r0 = lay["rows"][0]
+        L.append(f"\n[layouts] rosenbrock, 3-point, 17 t per suspension, batch {r0['batch']}, {r0['duration_s']:g} s, "
+                 f"{lay['devices']} device(s); programs called in rotation")
+        for r in lay["rows"]:
+            L.append(f"  {r['lines']:2d} lines, {r['cylinders']:2d} cylinders, block {r['block']:3d}: "
+                     f"{r['us_per_trajectory_step']:.2f} us a trajectory-step ({r['wall_s']:.2f} s wall)")
+        L.append(f"  cost ~ cylinders^{_fmt(lay.get('cylinder_exponent'), '.2f')}")
+        bc = lay.get("block_comparison")
+        if bc:
+            L.append(f"  {bc['lines']} lines: block {bc['scaled_block']} (scaled) / block {bc['fixed_block']} "
+                     f"(unscaled) = {bc['scaled_over_fixed']:.3f} in wall time, alternated pairs")
     rd = sec.get("roads", {}).get("rows", [])
     if rd:
         L.append("\n[roads] road generation alone (vmap of iso8608_tracks over keys)")

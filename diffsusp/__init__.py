@@ -8,6 +8,7 @@ double precision, model spec section 6) with the XLA:CPU options diffsusp is tun
 
 from . import hydraulics as hydraulics
 from . import kinematics as kinematics
+from . import model as model
 from . import road as road
 from . import units as units
 from . import vehicle as vehicle
@@ -18,6 +19,9 @@ from .params import FOUR_POINT as FOUR_POINT
 from .params import THREE_POINT as THREE_POINT
 from .params import Options as Options
 from .params import Params as Params
+from .params import cylinder_labels as cylinder_labels
+from .params import four_point as four_point
+from .params import three_point as three_point
 from .params import default_params as default_params
 from .params import replace as replace
 from .runtime import configure as configure

@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import time
 from typing import Callable, NamedTuple, Optional, Sequence
 
@@ -46,7 +47,7 @@ import numpy as np
 
 from . import files, schema
 from .errors import ConfigError
-from .params import CORNERS
+from .params import CORNERS, cylinder_labels
 from .schema import Key
 
 TRACE_KEY = "calibrate.trace"
@@ -78,8 +79,10 @@ def _parse_free(v, k: Key) -> list:
 
 
 def _parse_corner(v: str, k: Key) -> str:
+    """A cylinder label (FL, FR, RL, RR, or 1L, 1R, ... for more than two lines; checked against the layout in
+    :func:`calibrate_trace`)."""
     c = v.strip().upper()
-    if c not in CORNERS:
+    if c not in CORNERS and not re.fullmatch(r"[1-9][0-9]*[LR]", c):
         raise ConfigError(k.name, v, k.allowed)
     return c
 
@@ -102,7 +105,8 @@ SECTION = schema.Section("calibrate", "fitting parameters to a measured trace", 
     Key("calibrate", "free", "any", [], "-", 'a list of config keys, e.g. ["vehicle.tyre_stiffness_N_per_m"]',
         f"keys to fit: float keys of the model, or {ROUGHNESS_KEY} (a factor on the road's Gd(n0))",
         parse=_parse_free),
-    Key("calibrate", "corner", "str", "FL", "-", "one of " + ", ".join(CORNERS), "the measured cylinder",
+    Key("calibrate", "corner", "str", "FL", "-", "a cylinder label: " + ", ".join(CORNERS) + " for two axle lines, "
+        "1L, 1R, 2L, ... for more", "the measured cylinder",
         parse=_parse_corner),
     Key("calibrate", "steps", "int", 30, "-", f"an integer in [0, {MAX_STEPS}]", "iterations at most",
         lambda v: 0 <= v <= MAX_STEPS),
@@ -348,7 +352,7 @@ def trace_objective(params, wheel, opts, free: Sequence[Free], trace: dict, corn
 
     from .simulate import simulate
 
-    i = CORNERS.index(corner)
+    i = cylinder_labels(opts.n_lines).index(corner)
     t_meas = jnp.asarray(trace["t_s"])
     p_meas = jnp.asarray(trace["pressure_bar"])
     s_p = max(float(np.std(trace["pressure_bar"])), 1e-3)
@@ -383,8 +387,9 @@ def calibrate_trace(cfg: dict, trace: dict, free_keys: Sequence[str], corner: st
     report (start and fitted values, bounds, residuals, history) and the series for the figure."""
     from . import config as C
 
-    if corner not in CORNERS:
-        raise ConfigError("calibrate.corner", corner, "one of " + ", ".join(CORNERS))
+    labels = cylinder_labels(len(cfg["vehicle"]["axle_x_m"]))
+    if corner not in labels:
+        raise ConfigError("calibrate.corner", corner, "one of " + ", ".join(labels))
     check_trace_in_run(trace, cfg)
     params, opts, wheel = C.build(cfg, save_every=save_interval_steps(trace["t_s"], cfg["solver"]["dt_s"]))
     free = free_parameters(free_keys, cfg, bounds)

@@ -36,7 +36,7 @@ from . import units as U
 from .errors import NO_VALUE, ConfigError
 from .schema import Key, Section
 
-GROUP_PRESETS = {"3-point": [[1, 2], [3], [4]], "4-point": [[1], [2], [3], [4]]}
+GROUP_PRESETS = tuple(P.PRESETS)  # "3-point", "4-point": resolved for the number of axle lines
 ROAD_KINDS = ("iso8608", "flat", "profile")
 ROAD_CLASSES = tuple("ABCDEFGH")
 METHODS = P.METHODS
@@ -76,11 +76,20 @@ SCHEMA: tuple[Key, ...] = (
     _p("vehicle", "sprung_mass_kg", "kg", _POS, "sprung mass M (platform + payload)"),
     _p("vehicle", "roll_inertia_kgm2", "kg m^2", _POS, "roll inertia I_x of the sprung mass"),
     _p("vehicle", "pitch_inertia_kgm2", "kg m^2", _POS, "pitch inertia I_y of the sprung mass"),
-    _p("vehicle", "track_m", "m", _POS, "track: lateral distance between the suspension points"),
-    _p("vehicle", "wheelbase_m", "m", _POS, "wheelbase: longitudinal distance between the suspension points"),
-    _p("vehicle", "unsprung_mass_kg", "kg", _POS, "unsprung mass per corner (balance arm + wheels)"),
-    _p("vehicle", "tyre_stiffness_N_per_m", "N/m", _POS, "tyre vertical stiffness per corner"),
-    _p("vehicle", "tyre_damping_Ns_per_m", "N s/m", _NONNEG, "tyre vertical damping per corner"),
+    _p("vehicle", "track_m", "m", _POS, "track: lateral distance between the left and right suspension points"),
+    Key("vehicle", "axle_x_m", "any", [2.5, -2.5], "m", "a list of at least two finite numbers, strictly "
+        "decreasing (front first)", "x of each axle line from the vehicle's reference point (ISO 8855: + forward); "
+        "two suspensions per line", None, ("params", "vehicle", "axle_x_m", 1.0),
+        parse=lambda v, k: _check_axles(k, v)),
+    _p("vehicle", "cg_x_m", "m", (math.isfinite, "a finite number"), "x of the sprung mass's centre of gravity "
+       "(+ forward)"),
+    _p("vehicle", "cg_y_m", "m", (math.isfinite, "a finite number"), "y of the sprung mass's centre of gravity "
+       "(+ left)"),
+    Key("vehicle", "cg_z_m", "float", 0.0, "m", ">= 0 (0: not given)", "height of the centre of gravity above "
+        "the ground, for the stability angles of the support (not used by the dynamics)", _NONNEG[0]),
+    _p("vehicle", "unsprung_mass_kg", "kg", _POS, "unsprung mass per suspension (balance arm + wheels)"),
+    _p("vehicle", "tyre_stiffness_N_per_m", "N/m", _POS, "tyre vertical stiffness per suspension"),
+    _p("vehicle", "tyre_damping_Ns_per_m", "N s/m", _NONNEG, "tyre vertical damping per suspension"),
     _p("vehicle", "seal_damping_Ns_per_m", "N s/m", _NONNEG, "cylinder seal damping, referred to the wheel"),
     # linkage: balance arm geometry (seed Fig. 3, Eqs. 1-6)
     _p("linkage", "L_AB_m", "m", _POS, "frame pivot B to cylinder head A"),
@@ -105,10 +114,14 @@ SCHEMA: tuple[Key, ...] = (
     Key("accumulator", "connected", "bool", P.Accumulator().connected > 0.5, "-", "true or false",
         "2/2 valve: true connects the accumulators, false isolates them", None,
         ("params", "accumulator", "connected", 1.0)),
-    _p("accumulator", "volume_L", "L", _POS, "gas volume V0 of each accumulator (one per cylinder)",
-       "volume_m3", U.LITRE),
-    _p("accumulator", "precharge_bar", "bar", _POS, "gas precharge p0, gauge, at the wall temperature",
-       "precharge_Pa", U.BAR),
+    Key("accumulator", "volume_L", "any", _si_default("accumulator", "volume_m3", U.LITRE), "L",
+        "a number > 0, or a list of one per hydraulic group", "gas volume V0 of each accumulator (one per "
+        "cylinder); a list: the value of each group's accumulators", None,
+        ("params", "accumulator", "volume_m3", U.LITRE), parse=lambda v, k: _check_per_group(k, v)),
+    Key("accumulator", "precharge_bar", "any", _si_default("accumulator", "precharge_Pa", U.BAR), "bar",
+        "a number > 0, or a list of one per hydraulic group", "gas precharge p0, gauge, at the wall temperature; "
+        "a list: the value of each group's accumulators", None,
+        ("params", "accumulator", "precharge_Pa", U.BAR), parse=lambda v, k: _check_per_group(k, v)),
     _p("accumulator", "line_length_m", "m", _POS, "line length l_a from cylinder to accumulator"),
     _p("accumulator", "line_bore_mm", "mm", _POS, "line bore d_a (inertance, laminar resistance)",
        "line_bore_m", U.MM),
@@ -120,10 +133,18 @@ SCHEMA: tuple[Key, ...] = (
     _p("accumulator", "thermal_time_constant_s", "s", _POS,
        "gas-to-wall heat exchange time constant tau (large: adiabatic, small: isothermal)"),
     # hydraulics
-    Key("hydraulics", "groups", "any", GROUP_PRESETS["3-point"], "-",
-        'a partition of the corners 1..4 (1 FL, 2 FR, 3 RL, 4 RR), or "3-point" / "4-point"',
-        "cylinders linked into one pressure node; default 3-point: (FL+FR), (RL), (RR)", None,
-        ("options", "groups"), parse=lambda v, k: _check_groups(k, v)),
+    Key("hydraulics", "groups", "any", "3-point", "-",
+        'a partition of the cylinders 1..2N into at least three groups, or "3-point" / "4-point"',
+        "cylinders linked into one hydraulic group (cylinders numbered line by line from the front, left before "
+        "right: 1 FL, 2 FR, 3 RL, 4 RR for two lines); 3-point: both sides of the front half of the lines, the "
+        "left and the right of the rear half", None, ("options", "groups"), parse=lambda v, k: _check_groups(k, v)),
+    Key("hydraulics", "link_length_m", "float", 0.0, "m", ">= 0 (0: no links)", "length of the line joining each "
+        "cylinder to its group's manifold; 0: every group is one lumped pressure node", _NONNEG[0],
+        ("params", "link", "length_m", 1.0)),
+    _p("hydraulics", "link_bore_mm", "mm", _POS, "bore of the link lines (inertance, laminar resistance)", "bore_m",
+       U.MM, "link"),
+    _p("hydraulics", "manifold_volume_L", "L", _POS, "oil volume of each group's manifold (with links)",
+       "manifold_volume_m3", U.LITRE, "link"),
     # road
     Key("road", "kind", "str", "iso8608", "-", "one of " + ", ".join(ROAD_KINDS),
         "iso8608: random road of road.class; flat: no road input; profile: road.profile_csv",
@@ -140,10 +161,14 @@ SCHEMA: tuple[Key, ...] = (
         lambda v: 0 < v <= 0.5 / ROAD_DS_M),
     Key("road", "profile_csv", "path", "", "-", 'a CSV file "s_m,left_mm,right_mm", required for kind "profile"',
         "measured road profile (relative to the config file's folder)"),
-    # impact: external load on the platform centre
+    # impact: external load on the platform
     Key("impact", "force_N", "float", _si_default("impact", "force_N"), "N", "of any sign",
-        "downward force on the platform centre (rectangular pulse); 0: none", None,
+        "downward force on the platform (rectangular pulse); 0: none", None,
         ("params", "impact", "force_N", 1.0)),
+    _p("impact", "longitudinal_m", "m", (math.isfinite, "a finite number"), "x of the point of application "
+       "from the reference point (+ forward)"),
+    _p("impact", "lateral_m", "m", (math.isfinite, "a finite number"), "y of the point of application from the "
+       "reference point (+ left)"),
     Key("impact", "time_s", "float", _si_default("impact", "time_s"), "s", ">= 0",
         "start of the pulse (at or after the end of the run: no impact)", _NONNEG[0],
         ("params", "impact", "time_s", 1.0)),
@@ -173,9 +198,9 @@ SECTION_TITLES = {
     "cylinder": "suspension cylinder",
     "oil": "hydraulic oil",
     "accumulator": "diaphragm gas accumulator, one per cylinder, behind a line and an orifice",
-    "hydraulics": "hydraulic grouping of the cylinders",
+    "hydraulics": "hydraulic grouping of the cylinders, and the links within a group",
     "road": "road input",
-    "impact": "external load pressing down on the platform centre",
+    "impact": "external load pressing down on the platform",
     "solver": "fixed-step integration",
 }
 # The core sections, read by every command, in the order of the printed config.
@@ -253,6 +278,10 @@ MOVED = {"montecarlo.metrics_from_s": "solver.metrics_from_s", "design.metrics_f
 
 
 def _place(raw: dict, accepted: dict, section: str, key: str, value, base_dir: str):
+    if f"{section}.{key}" == "vehicle.wheelbase_m":
+        half = f"{value / 2:g}" if S.is_number(value) else "w/2"
+        raise ConfigError("vehicle.wheelbase_m", value, f"a key replaced by the axle lines' positions: write "
+                                                        f"vehicle.axle_x_m = [{half}, -{half}] (front first)")
     if f"{section}.{key}" in MOVED:
         raise ConfigError(f"{section}.{key}", value, f"a key now named {MOVED[f'{section}.{key}']} (one window "
                                                      "for every command)")
@@ -328,26 +357,72 @@ def _check_class(k: Key, v: str) -> str:
     return c
 
 
+def _check_axles(k: Key, v) -> list:
+    if not (isinstance(v, list) and len(v) >= 2 and all(S.is_number(x) and math.isfinite(x) for x in v)):
+        raise ConfigError(k.name, v, k.allowed + " (m), e.g. [2.5, -2.5]; one axle line has no pitch support"
+                          if isinstance(v, list) and len(v) == 1 else k.allowed + " (m), e.g. [2.5, -2.5]")
+    v = [float(x) for x in v]
+    bad = next((i for i in range(1, len(v)) if not v[i] < v[i - 1]), None)
+    if bad is not None:
+        what = "repeated" if v[bad] == v[bad - 1] else "not below the one before"
+        raise ConfigError(k.name, v, f"{k.allowed}: line {bad + 1} at {v[bad]:g} m is {what} ({v[bad - 1]:g} m)")
+    return v
+
+
+def _check_per_group(k: Key, v):
+    """A positive number, or a list of positive numbers (one per group; its length is checked with the groups)."""
+    values = v if isinstance(v, list) else [v]
+    if not values or not all(S.is_number(x) and math.isfinite(x) and x > 0 for x in values):
+        raise ConfigError(k.name, v, f"{k.allowed}, each finite and > 0 ({k.unit})")
+    return [float(x) for x in v] if isinstance(v, list) else float(v)
+
+
 def _check_groups(k: Key, v):
+    """A preset name, or a list of non-empty lists of cylinder numbers >= 1 (the partition of 1..2N is checked
+    with the axle lines, :func:`groups_of`)."""
     if isinstance(v, str) and v in GROUP_PRESETS:
-        return S.copy(GROUP_PRESETS[v])
+        return v
     if not (isinstance(v, list) and v and all(isinstance(g, list) for g in v)):
         raise ConfigError(k.name, v, k.allowed + ", e.g. [[1, 2], [3], [4]]")
     flat = [c for g in v for c in g]
-    bad = [c for c in flat if not (isinstance(c, int) and not isinstance(c, bool) and 1 <= c <= 4)]
+    bad = [c for c in flat if not (isinstance(c, int) and not isinstance(c, bool) and c >= 1)]
     if bad:
-        raise ConfigError(k.name, v, f"{k.allowed}: {bad[0]!r} is not a corner number 1..4")
+        raise ConfigError(k.name, v, f"{k.allowed}: {bad[0]!r} is not a cylinder number")
     if any(len(g) == 0 for g in v):
         raise ConfigError(k.name, v, f"{k.allowed}: a group is empty")
-    twice = sorted({c for c in flat if flat.count(c) > 1})
-    missing = [c for c in (1, 2, 3, 4) if c not in flat]
-    if twice or missing:
-        what = "; ".join(
-            ([f"corner {', '.join(map(str, twice))} in more than one place"] if twice else [])
-            + ([f"corner {', '.join(map(str, missing))} missing"] if missing else [])
-        )
-        raise ConfigError(k.name, v, f"{k.allowed}: {what}")
     return [list(g) for g in v]
+
+
+def groups_of(cfg: dict) -> list:
+    """The hydraulic groups of a resolved config as lists of 1-based cylinders, presets resolved for its axle
+    lines; ConfigError unless they partition 1..2N into at least three groups with centres not on one line."""
+    from . import layout
+
+    k, v = key("hydraulics.groups"), cfg["hydraulics"]["groups"]
+    axles = cfg["vehicle"]["axle_x_m"]
+    n = 2 * len(axles)
+    if isinstance(v, str):
+        groups = [[c + 1 for c in g] for g in P.PRESETS[v](len(axles))]
+    else:
+        groups = v
+        flat = [c for g in v for c in g]
+        twice = sorted({c for c in flat if flat.count(c) > 1})
+        missing = [c for c in range(1, n + 1) if c not in flat]
+        above = sorted(c for c in flat if c > n)
+        if twice or missing or above:
+            what = "; ".join(([f"cylinder {', '.join(map(str, above))} above 2N = {n}"] if above else [])
+                             + ([f"cylinder {', '.join(map(str, twice))} in more than one group"] if twice else [])
+                             + ([f"cylinder {', '.join(map(str, missing))} missing"] if missing else []))
+            raise ConfigError(k.name, v, f"a partition of the cylinders 1..{n} ({len(axles)} axle lines): {what}")
+    if len(groups) < 3:
+        raise ConfigError(k.name, v, f"at least three groups (got {len(groups)}): a platform on fewer hydraulic "
+                                     "groups has no static equilibrium in roll and pitch")
+    centres = layout.group_centres(axles, cfg["vehicle"]["track_m"], [[c - 1 for c in g] for g in groups])
+    if layout.collinear(centres):
+        raise ConfigError(k.name, v, "groups whose load centres are not all on one line (these are: "
+                                     + ", ".join(f"({x:g}, {y:g}) m" for x, y in centres)
+                                     + "), or the platform cannot be held in roll or pitch")
+    return groups
 
 
 def _check_relations(cfg: dict):
@@ -375,6 +450,13 @@ def _check_relations(cfg: dict):
                           f"band, height change) would be empty; e.g. --set solver.metrics_from_s={0.25 * dur:g}")
 
     _check_geometry(cfg["linkage"])
+    n_groups = len(groups_of(cfg))
+    for name in ("accumulator.volume_L", "accumulator.precharge_bar"):
+        section, k = name.split(".")
+        v = cfg[section][k]
+        if isinstance(v, list) and len(v) != n_groups:
+            raise ConfigError(name, v, f"one number, or a list of one per hydraulic group ({n_groups} groups, "
+                                       f"got {len(v)})")
 
 
 def _check_geometry(link: dict):
@@ -405,8 +487,9 @@ def warn(message: str):
 _LINEARISE = None
 
 
-def jacobian_at_rest(params, groups):
-    """The Jacobian of the model linearised at rest (``model.linearise``), jitted once and kept."""
+def jacobian_at_rest(params, opts):
+    """The Jacobian of the model linearised at rest (``model.linearise``) for the structure of ``opts``
+    (groups, links), jitted once and kept."""
     global _LINEARISE
     import jax
     import numpy as np
@@ -415,14 +498,14 @@ def jacobian_at_rest(params, groups):
 
     if _LINEARISE is None:
         _LINEARISE = jax.jit(model.linearise, static_argnums=1)
-    return np.asarray(_LINEARISE(params, P.Options(groups=groups)))
+    return np.asarray(_LINEARISE(params, P.Options(groups=opts.groups, links=opts.links)))
 
 
-def _linearised(params, groups):
+def _linearised(params, opts):
     """Eigenvalues (1/s) of the linearised model at rest."""
     import numpy as np
 
-    J = jacobian_at_rest(params, groups)
+    J = jacobian_at_rest(params, opts)
     if not np.all(np.isfinite(J)):
         raise ConfigError("vehicle", "non-finite Jacobian", "parameters whose model is finite at rest")
     return np.linalg.eigvals(J)
@@ -432,20 +515,33 @@ def step_check(params, opts, warn: Callable[[str], None] = warn) -> float:
     """|lambda| dt of the fastest relevant mode over the method's limit (1 at the limit); raises beyond it.
 
     rk4: every mode (explicit stability, |lambda| dt < 2.78); rosenbrock and rosenbrock-dense: the oscillatory
-    modes (|Im| > |Re|), which they damp instead of following when |lambda| dt > 1; rosenbrock also must not
-    amplify the linearised model in one step (its mechanical part is explicit).
+    modes (|Im| > |Re|), which they damp instead of following when |lambda| dt > 1, but the modes of the
+    links within a group (most of the eigenvector in the cylinders' own pressures, the link flows and the
+    manifolds: a short link's kilohertz ringing, which both integrate implicitly, stably at any step, and
+    which the metrics do not resolve); rosenbrock also must not amplify the linearised model in one step
+    (its mechanical part is explicit).
     """
     import numpy as np
 
+    from . import model
     from .integrate import STABILITY_LIMIT
 
-    lam = _linearised(params, opts.groups)
+    lam = _linearised(params, opts)
     unstable_check(params, opts, lam)
     limit = STABILITY_LIMIT[opts.method]
     if opts.method == "rosenbrock":
         _amplification_check(params, opts, warn)
     if opts.method.startswith("rosenbrock"):
-        lam, what = lam[np.abs(lam.imag) > np.abs(lam.real)], "oscillatory mode"
+        oscillatory = np.abs(lam.imag) > np.abs(lam.real)
+        what = "oscillatory mode"
+        if opts.links:
+            lam, vectors = np.linalg.eig(jacobian_at_rest(params, opts))
+            lay = model.layout(opts)
+            link = np.r_[lay.pressure, lay.cylinder_pressure, lay.link_flow]
+            share = np.sum(np.abs(vectors[link]) ** 2, axis=0) / np.sum(np.abs(vectors) ** 2, axis=0)
+            oscillatory = (np.abs(lam.imag) > np.abs(lam.real)) & (share < 0.5)
+            what = "oscillatory mode (but the links')"
+        lam = lam[oscillatory]
     else:
         what = "mode"
     if lam.size == 0:
@@ -473,11 +569,11 @@ def unstable_check(params, opts, lam=None):
 
     from . import model
 
-    lam = _linearised(params, opts.groups) if lam is None else lam
+    lam = _linearised(params, opts) if lam is None else lam
     growth = float(np.max(lam.real))
     if growth <= max(UNSTABLE_RATE, 1e-9 * float(np.max(np.abs(lam)))):
         return
-    J = jacobian_at_rest(params, opts.groups)
+    J = jacobian_at_rest(params, opts)
     values, vectors = np.linalg.eig(J)
     mode = np.abs(vectors[:, int(np.argmax(values.real))])
     names = model.layout(opts).names()
@@ -508,20 +604,26 @@ def to_params(cfg: dict):
     """``Params`` (SI, float64 leaves like ``default_params()``) from a resolved config."""
     import jax.numpy as jnp
 
+    import numpy as np
+
     changes = {}
     for k in SCHEMA:
         if k.target and k.target[0] == "params":
             _, section, field, factor = k.target
-            changes[f"{section}__{field}"] = jnp.asarray(float(cfg[k.section][k.key]) * factor, dtype=float)
+            value = cfg[k.section][k.key]
+            if k.name == "hydraulics.link_length_m" and value == 0:
+                continue  # no links: the library's default link stays (Options.links is off)
+            changes[f"{section}__{field}"] = jnp.asarray(np.asarray(value, dtype=float) * factor, dtype=float)
     return P.replace(P.default_params(), **changes)
 
 
 def to_options(cfg: dict) -> P.Options:
     """``Options`` from a resolved config; outputs are saved about every 10 ms of simulated time."""
     sol = cfg["solver"]
-    groups = tuple(tuple(c - 1 for c in g) for g in cfg["hydraulics"]["groups"])
+    groups = tuple(tuple(c - 1 for c in g) for g in groups_of(cfg))
     save_every = max(1, int(round(0.01 / sol["dt_s"])))
-    return P.Options(groups=groups, duration_s=sol["duration_s"], dt_s=sol["dt_s"], method=sol["method"],
+    return P.Options(groups=groups, links=cfg["hydraulics"]["link_length_m"] > 0, duration_s=sol["duration_s"],
+                     dt_s=sol["dt_s"], method=sol["method"],
                      save_every=save_every, sensitivity=sol["sensitivity"], metrics_from_s=sol["metrics_from_s"])
 
 
@@ -569,14 +671,24 @@ def build(cfg: dict, warn: Callable[[str], None] = warn, **options):
     # Memory first: a road or a series that cannot fit is refused before it is allocated.
     budget.check(cfg, budget.size(cfg, trace=opts.save_every > 0), yes=True)
     pending = []  # the warnings, printed only once every check has passed (no warning before an error)
-    static_bar = float(np.asarray(model.static_pressure(params))) / U.BAR
-    if not (math.isfinite(static_bar) and static_bar > 0):
+    group_bar = np.asarray(model.statics(params, opts).group_pressure, dtype=float) / U.BAR
+    if not np.all(np.isfinite(group_bar)):
         raise ConfigError("vehicle.sprung_mass_kg", cfg["vehicle"]["sprung_mass_kg"],
-                          f"a load and geometry giving a positive static pressure (got {static_bar:g} bar)")
+                          f"a load and geometry giving a finite static pressure (got {group_bar.tolist()} bar)")
+    if np.any(group_bar <= 0):
+        veh, g = cfg["vehicle"], int(np.argmin(group_bar))
+        raise ConfigError("vehicle.cg_x_m", veh["cg_x_m"],
+                          f"a centre of gravity (here x = {veh['cg_x_m']:g}, y = {veh['cg_y_m']:g} m) inside the "
+                          f"support of the hydraulic groups: group {g + 1} would carry {group_bar[g]:.1f} bar at "
+                          "rest (<= 0), so the payload is outside the support polygon of the groups' load centres; "
+                          "move vehicle.cg_x_m / cg_y_m or regroup (hydraulics.groups)")
     acc = cfg["accumulator"]
-    if acc["connected"] and acc["precharge_bar"] >= static_bar:
-        pending.append(f"accumulator.precharge_bar = {acc['precharge_bar']:g} bar is not below the static cylinder "
-                       f"pressure {static_bar:.1f} bar: the accumulators stay empty (inactive) at rest")
+    precharge = np.broadcast_to(np.asarray(acc["precharge_bar"], dtype=float), group_bar.shape)
+    if acc["connected"] and np.any(low := precharge >= group_bar):
+        which = "" if low.all() else " of " + ", ".join(f"group {g + 1}" for g in np.flatnonzero(low))
+        pending.append(f"accumulator.precharge_bar = {acc['precharge_bar']} bar is not below the static cylinder "
+                       f"pressure {', '.join(f'{v:.1f}' for v in np.unique(np.round(group_bar[low], 1)))} bar{which}: "
+                       "those accumulators stay empty (inactive) at rest")
     wheel = wheel_input(cfg, pending.append)  # before the step check: a bad profile is reported without compiling
     step_check(params, opts, pending.append)
     dur, imp = opts.duration_s, cfg["impact"]
@@ -602,7 +714,9 @@ MARKDOWN_HEADER = """# Configuration keys
 Every key of every section of a diffsusp config file (TOML), with its type, default, unit and allowed
 values. Every key is optional: a missing key takes the default vehicle's value. Precedence: defaults <
 `--config FILE` < `--set section.key=value`. The core sections are read by every command; a study's
-section only by its command. Pressures are gauge; corners 1 FL, 2 FR, 3 RL, 4 RR.
+section only by its command. Pressures are gauge. Axes ISO 8855 from the vehicle's reference point: x
+forward, y left, z up. Cylinders are numbered 1..2N line by line from the front, left before right (two
+lines: 1 FL, 2 FR, 3 RL, 4 RR; more: 1L, 1R, 2L, ...).
 
 This file is generated from the schema (`diffsusp config --markdown > docs/config.md`); a test keeps the two
 the same.

@@ -62,7 +62,7 @@ from . import schema
 from . import units as U
 from .design_optimiser import Evaluation, Outcome, minimise
 from .errors import ConfigError
-from .params import CORNERS
+from .params import cylinder_labels
 from .store import ChunkStore, ranges
 
 CONSTRAINTS = ("impact", "height", "ratio", "precharge", "empty")
@@ -91,6 +91,18 @@ class Free:
     bounds_key: str  # key of its bounds in [design]
     bounds: tuple  # default bounds, engineering units
     label: str  # axis label
+    group: Optional[int] = None  # 0-based hydraulic group of a per-group variable (design.per_group), else None
+
+    @property
+    def title(self) -> str:
+        """The variable's name in outputs: its config key, with ``[g]`` (1-based group) when per group."""
+        return self.name if self.group is None else f"{self.name}[{self.group + 1}]"
+
+    @property
+    def column(self) -> str:
+        """Its CSV column and progress name: the key without its section, ``_group<g>`` when per group."""
+        key = self.name.split(".")[1]
+        return key if self.group is None else f"{key}_group{self.group + 1}"
 
 
 FREE = {f.name: f for f in (
@@ -106,6 +118,7 @@ FREE = {f.name: f for f in (
          "line length"),
 )}
 VOLUME, PRECHARGE = "accumulator.volume_L", "accumulator.precharge_bar"
+PER_GROUP = (VOLUME, PRECHARGE)  # the free variables that may be one per hydraulic group
 
 
 # ------------------------------------------------------------------------------------------ [design] config
@@ -121,6 +134,9 @@ KEYS: tuple[schema.Key, ...] = (
     _key("n_roads", "int", 8, "-", "an integer in [1, 4096]",
          "roads in the batch: ISO 8608 roads of road.class at road.speed_kmh, keys split from road.seed",
          lambda v: 1 <= v <= 4096),
+    _key("per_group", "bool", False, "-", "true or false",
+         "true: a free accumulator.volume_L / precharge_bar is one variable per hydraulic group (their start "
+         "values a number or a list of one per group), with the precharge constraints per group"),
     _key("objective", "str", "band", "-", "one of " + ", ".join(OBJECTIVES),
          "what is minimised (see the list of objectives)", lambda v: v in OBJECTIVES),
     _key("cvar_fraction", "float", 0.1, "-", "in (0, 1]", "share of worst roads averaged by objective cvar",
@@ -172,11 +188,15 @@ def _check(values: dict, cfg: dict) -> dict:
         lo, hi = values[f.bounds_key]
         section, key = f.name.split(".")
         v = cfg[section][key]
-        if not lo <= v <= hi:
+        if isinstance(v, list) and not values["per_group"]:
+            raise ConfigError(f.name, v, "one number to free it as one variable, or design.per_group = true to free "
+                                         "one per hydraulic group")
+        if not all(lo <= x <= hi for x in (v if isinstance(v, list) else [v])):
             raise ConfigError(f.name, v, f"a start value within design.{f.bounds_key} = [{lo:g}, {hi:g}] ({f.unit})")
-    if values["start"] == "scan" and values["scan_points"] ** len(free) > 256:
+    n_free = free_count(values, cfg)
+    if values["start"] == "scan" and values["scan_points"] ** n_free > 256:
         raise ConfigError("design.scan_points", values["scan_points"],
-                          f"an integer with scan_points^{len(free)} <= 256 ({len(free)} free variables)")
+                          f"an integer with scan_points^{n_free} <= 256 ({n_free} free variables)")
     if not cfg["accumulator"]["connected"]:
         raise ConfigError("accumulator.connected", False, "true: the accumulators must be connected to be sized")
     kind = cfg["road"]["kind"]
@@ -191,6 +211,29 @@ def _check(values: dict, cfg: dict) -> dict:
     return values
 
 
+def free_count(design: dict, cfg: dict) -> int:
+    """The number of design variables: one per free key, one per group for a per-group one."""
+    groups = len(C.groups_of(cfg)) if design["per_group"] else 1
+    return sum(groups if n in PER_GROUP else 1 for n in design["free"])
+
+
+def _free_variables(design: dict, cfg: dict) -> tuple:
+    """The :class:`Free` variables of a problem, per group where ``design.per_group`` says so."""
+    n_groups = len(C.groups_of(cfg))
+    out = []
+    for n in design["free"]:
+        f = FREE[n]
+        per = design["per_group"] and n in PER_GROUP
+        out += [dataclasses.replace(f, group=g) for g in range(n_groups)] if per else [f]
+    return tuple(out)
+
+
+def _start_value(f: Free, cfg: dict) -> float:
+    section, key = f.name.split(".")
+    v = cfg[section][key]
+    return v[f.group or 0] if isinstance(v, list) else v
+
+
 SECTION = schema.Section("design", "accumulator sizing: design variables, objective, constraints and search",
                          KEYS, command="optimize", check=_check)
 
@@ -202,6 +245,7 @@ class Spec(NamedTuple):
     opts: Any  # diffsusp.params.Options
     fields: tuple  # Params fields of the free variables
     factors: tuple  # engineering -> SI
+    groups: tuple  # the group of each per-group variable, None for one shared by every group
     objective: str
     cvar_fraction: float
 
@@ -220,7 +264,7 @@ class Problem:
     start: np.ndarray  # log of the start values
     design: dict  # the [design] section
     cfg: dict  # the resolved config (core sections and [design])
-    static_bar: float
+    static_bar: np.ndarray  # static pressure of each hydraulic group, bar
 
     @property
     def n_roads(self) -> int:
@@ -228,7 +272,16 @@ class Problem:
 
     def values(self, z) -> dict:
         """{name: engineering value} of a log-space design."""
-        return {f.name: float(np.exp(v)) for f, v in zip(self.free, np.asarray(z, dtype=float))}
+        return {f.title: float(np.exp(v)) for f, v in zip(self.free, np.asarray(z, dtype=float))}
+
+    def precharge(self, z) -> np.ndarray:
+        """The precharge of each group (bar) at a log-space design: free, or the config's."""
+        n_groups = len(self.spec.opts.groups)
+        p0 = np.broadcast_to(np.asarray(self.cfg["accumulator"]["precharge_bar"], dtype=float), (n_groups,)).copy()
+        for f, v in zip(self.free, np.asarray(z, dtype=float)):
+            if f.name == PRECHARGE:
+                p0[slice(None) if f.group is None else f.group] = math.exp(v)
+        return p0
 
     def core_config(self) -> dict:
         """The core sections of the config (without [design])."""
@@ -243,20 +296,20 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
     """
     import jax
 
-    from .model import static_pressure
+    from . import model
 
     design = cfg["design"]
-    free = tuple(FREE[n] for n in design["free"])
+    free = _free_variables(design, cfg)
     lower, upper, start = [], [], []
     for f in free:
         lo, hi = design[f.bounds_key]
-        section, key = f.name.split(".")
         lower.append(math.log(lo))
         upper.append(math.log(hi))
-        start.append(math.log(cfg[section][key]))
+        start.append(math.log(_start_value(f, cfg)))
     duration = cfg["solver"]["duration_s"]
     road = cfg["road"]
-    static_bar = float(np.asarray(static_pressure(C.to_params(cfg)))) / U.BAR
+    group_bar = np.asarray(model.statics(C.to_params(cfg), C.to_options(cfg)).group_pressure, dtype=float) / U.BAR
+    low_bar, high_bar = float(np.min(group_bar)), float(np.max(group_bar))
 
     enforce = design["constraints"]
     frac, ratio = design["precharge_fraction"], design["pressure_ratio_max"]
@@ -266,16 +319,18 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
     else:
         p_lo = p_hi = p_val = cfg["accumulator"]["precharge_bar"]
         p_key = "accumulator.precharge_bar"
+    p_lo, p_hi = np.min(p_lo), np.max(p_hi)  # a list of one per group: its extremes
     # Every run starts at the static pressure, so the lowest working pressure is at most, and the peak at
-    # least, the static one: these two checks need no simulation.
-    if "precharge" in enforce and p_lo > frac * static_bar:
-        raise ConfigError(p_key, p_val, f"a lowest precharge <= {frac:g} x the static pressure {static_bar:.1f} bar = "
-                          f"{frac * static_bar:.1f} bar: the lowest working pressure never exceeds the static one, "
-                          "so no design in these bounds meets the precharge rule")
-    if "ratio" in enforce and static_bar / p_hi > ratio:
+    # least, the static one: these two checks need no simulation (per group: the least and most loaded).
+    if "precharge" in enforce and p_lo > frac * low_bar:
+        raise ConfigError(p_key, p_val, f"a lowest precharge <= {frac:g} x the static pressure {low_bar:.1f} bar = "
+                          f"{frac * low_bar:.1f} bar (the least loaded group): the lowest working pressure never "
+                          "exceeds the static one, so no design in these bounds meets the precharge rule")
+    if "ratio" in enforce and high_bar / p_hi > ratio:
         raise ConfigError(p_key, p_val, f"a highest precharge >= static pressure / pressure_ratio_max = "
-                          f"{static_bar:.1f} / {ratio:g} = {static_bar / ratio:.1f} bar: the peak pressure is at least "
-                          "the static one, so no design in these bounds meets the pressure-ratio limit")
+                          f"{high_bar:.1f} / {ratio:g} = {high_bar / ratio:.1f} bar (the most loaded group): the peak "
+                          "pressure is at least the static one, so no design in these bounds meets the pressure-ratio "
+                          "limit")
     if "impact" in enforce and (cfg["impact"]["force_N"] == 0 or cfg["impact"]["time_s"] >= duration):
         warn("the impact constraint is enforced but no impact happens in the run (impact.force_N = 0 or "
              "impact.time_s beyond solver.duration_s): it is met trivially")
@@ -294,10 +349,10 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
         "enforce": [1.0 if c in enforce else 0.0 for c in CONSTRAINTS],
     }
     consts = {k: np.asarray(v, dtype=float) for k, v in consts.items()}
-    spec = Spec(opts, tuple(f.field for f in free), tuple(f.factor for f in free), design["objective"],
-                float(design["cvar_fraction"]))
+    spec = Spec(opts, tuple(f.field for f in free), tuple(f.factor for f in free), tuple(f.group for f in free),
+                design["objective"], float(design["cvar_fraction"]))
     return Problem(spec, free, params, wheels, consts, np.array(lower), np.array(upper), np.array(start),
-                   design, cfg, static_bar)
+                   design, cfg, group_bar)
 
 
 # ----------------------------------------------------------------------------------------------- evaluation
@@ -350,25 +405,38 @@ def _outputs(z, base, wheels, consts, spec: Spec):
     from .simulate import simulate
 
     x = jnp.exp(z)
-    params = P.replace(base, **{f: x[i] * spec.factors[i] for i, f in enumerate(spec.fields)})
+    changes, per_group = {}, {}
+    for i, (field, factor, group) in enumerate(zip(spec.fields, spec.factors, spec.groups)):
+        if group is None:
+            changes[field] = x[i] * factor
+        else:
+            per_group.setdefault(field, {})[group] = x[i] * factor
+    changes.update({field: jnp.stack([v[g] for g in sorted(v)]) for field, v in per_group.items()})
+    params = P.replace(base, **changes)
     res = simulate(params, wheels, spec.opts)  # the road batch as one native batch
     opts = spec.opts
+    groups = [list(g) for g in opts.groups]
+    sizes = np.array([len(g) for g in groups], dtype=float)
     log_n = math.log(max(opts.n_steps, 2))
     tb, tm = opts.smooth_bar, opts.smooth_mm
     s, h = res.smooth, res.metrics
 
     per_road = _objective_per_road(spec, res)
     f = cvar(per_road, spec.cvar_fraction) if spec.objective == "cvar" else jnp.mean(per_road)
+    # The volume per cylinder (a per-group volume weighted by its group's cylinders).
     v0_L = params.accumulator.volume_m3 / U.LITRE
+    v0_L = jnp.sum(v0_L * sizes) / sizes.sum() if jnp.ndim(v0_L) else v0_L
     f = f + consts["volume_cost_per_L"] * v0_L
     p0_bar = params.accumulator.precharge_Pa / U.BAR
 
-    # Per road: the smooth value plus the margin that bounds the hard metric (module docstring).
+    # Per road: the smooth value plus the margin that bounds the hard metric (module docstring); the diaphragm
+    # rules per group (each group's peak and lowest pressure against its own precharge), the worst group.
     impact = jnp.max(s["impact_pressure_bar"], axis=-1) + tb * log_n
     height = s["height_change_mm"] + 2 * tm * log_n
-    ratio = (jnp.max(s["peak_pressure_bar"], axis=-1) + tb * log_n) / p0_bar
-    p_low = jnp.maximum(jnp.min(s["min_pressure_bar"], axis=-1) - tb * log_n, 1.0)
-    pre = p0_bar / p_low
+    peak = jnp.stack([jnp.max(s["peak_pressure_bar"][..., g], axis=-1) for g in groups], axis=-1)
+    low = jnp.stack([jnp.min(s["min_pressure_bar"][..., g], axis=-1) for g in groups], axis=-1)
+    ratio = jnp.max((peak + tb * log_n) / p0_bar, axis=-1)
+    pre = jnp.max(p0_bar / jnp.maximum(low - tb * log_n, 1.0), axis=-1)
     # A step with the oil below 1 % of V0 has a logistic indicator > 1/2, so a smooth empty time below half a
     # step means no empty step at all; log2 keeps the scale of a long emptiness moderate.
     empty = jnp.max(s["empty_time_s"], axis=-1)
@@ -634,13 +702,16 @@ def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
     g within 10 x design.tolerance of 0), satisfied."""
     h = {k: np.asarray(v, dtype=float) for k, v in e.aux["hard"].items()}
     c, d = problem.consts, problem.design
-    p0 = problem.values(e.z).get(PRECHARGE, problem.cfg["accumulator"]["precharge_bar"])
+    p0 = problem.precharge(e.z)
+    groups = [list(g) for g in problem.spec.opts.groups]
+    peak = np.array([np.max(h["peak_pressure_bar"][..., g]) for g in groups])
+    low = np.array([np.min(h["min_pressure_bar"][..., g]) for g in groups])
     val = {k: np.asarray(v, dtype=float) for k, v in e.aux["value"].items()}
     hard = {
         "impact": float(np.max(h["impact_pressure_bar"])),
         "height": float(np.max(h["height_change_mm"])),
-        "ratio": float(np.max(h["peak_pressure_bar"])) / p0,
-        "precharge": p0 / float(np.min(h["min_pressure_bar"])),
+        "ratio": float(np.max(peak / p0)),
+        "precharge": float(np.max(p0 / low)),
         "empty": float(np.max(h["empty_time_s"])),
     }
     smooth = {"impact": float(np.max(val["impact_bar"])), "height": float(np.max(val["height_mm"])),
@@ -664,7 +735,8 @@ def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
         lo, hi = d[f.bounds_key]
         x = float(np.exp(e.z[i]))
         at = "lower" if e.z[i] <= problem.lower[i] + 1e-9 else ("upper" if e.z[i] >= problem.upper[i] - 1e-9 else "")
-        rows.append({"name": f"{f.name} bounds", "what": f"{f.label} within [{lo:g}, {hi:g}] {f.unit}", "unit": f.unit,
+        what = f"{f.label}{'' if f.group is None else f' of group {f.group + 1}'} within [{lo:g}, {hi:g}] {f.unit}"
+        rows.append({"name": f"{f.title} bounds", "what": what, "unit": f.unit,
                      "limit": [lo, hi], "relation": "in", "value": x, "value_guaranteed": x, "g": None,
                      "multiplier": 0.0, "enforced": True, "active": bool(at), "bound": at,
                      "satisfied": bool(lo * (1 - 1e-12) <= x <= hi * (1 + 1e-12))})
@@ -679,8 +751,8 @@ def degeneracy(problem: Problem, e: Evaluation, rows: list) -> Optional[dict]:
     component along u (more than 5 % of its norm), i.e. what pins the answer on the hyperbola.
     """
     names = [f.name for f in problem.free]
-    if VOLUME not in names or PRECHARGE not in names:
-        return None
+    if VOLUME not in names or PRECHARGE not in names or any(f.group is not None for f in problem.free):
+        return None  # per group there is a flat direction in each group: not analysed
     iv, ip = names.index(VOLUME), names.index(PRECHARGE)
     p0 = float(np.exp(e.z[ip]))
     u = np.zeros(len(names))
@@ -728,7 +800,7 @@ def answer_doc(problem: Problem, out: Outcome, timing: dict, rows, degen) -> dic
     return {
         "status": out.status,
         "message": out.message,
-        "design": {f.name: float(np.exp(z)) for f, z in zip(problem.free, e.z)},
+        "design": {f.title: float(np.exp(z)) for f, z in zip(problem.free, e.z)},
         "start": problem.values(problem.start),
         "objective": {"kind": d["objective"], "what": name, "unit": unit, "value": e.f,
                       "per_road": np.asarray(e.aux["per_road"], dtype=float), "volume_cost_per_L": d["volume_cost_per_L"]},
@@ -737,22 +809,21 @@ def answer_doc(problem: Problem, out: Outcome, timing: dict, rows, degen) -> dic
         "multipliers": dict(zip(CONSTRAINTS, out.lam)),
         "penalty": out.mu,
         "metrics": _summary_metrics(e.aux),
-        "static_pressure_bar": problem.static_bar,
+        "static_pressure_bar": problem.static_bar,  # of each hydraulic group
         "roads": {"n": problem.n_roads, "class": problem.cfg["road"]["class"],
                   "speed_kmh": problem.cfg["road"]["speed_kmh"], "seed": problem.cfg["road"]["seed"],
                   "duration_s": problem.cfg["solver"]["duration_s"], "method": problem.cfg["solver"]["method"]},
         "run": timing,
         "design_config": d,
         "config": problem.core_config(),
-        "corners": list(CORNERS),
+        "cylinders": list(cylinder_labels(problem.spec.opts.n_lines)),
     }
 
 
 def history_rows(problem: Problem, out: Outcome):
     """(header, rows) of the history CSV, one row per evaluation; units in the names."""
     unit = OBJECTIVES[problem.design["objective"]][1].replace("/", "_per_").replace("^", "")
-    head = ["evaluation", "accepted", "simulations", "wall_s"] + [
-        f.name.split('.')[1] for f in problem.free] + [
+    head = ["evaluation", "accepted", "simulations", "wall_s"] + [f.column for f in problem.free] + [
         f"objective_{unit}", "merit", "max_violation"] + [f"g_{c}" for c in CONSTRAINTS] + [
         f"lambda_{c}" for c in CONSTRAINTS] + ["penalty", "trust_radius_log", "step_log", "projected_gradient", "note"]
     rows = []
@@ -780,7 +851,7 @@ def format_constraints(rows) -> str:
 
 def progress_line(problem: Problem, log: Callable[[str], None] = print):
     """A ``progress`` callback of :func:`run` that logs one line per evaluation (design, objective, violation)."""
-    names = [f.name.split('.')[1] for f in problem.free]
+    names = [f.column for f in problem.free]
 
     def show(r):
         design = "  ".join(f"{n} {math.exp(v):8.4g}" for n, v in zip(names, r.z))

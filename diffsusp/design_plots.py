@@ -54,7 +54,7 @@ def plot_map(problem: Problem, out: Outcome, axes=None, values=None, extra_point
                 ax.contour(X, Y, G, levels=[0.0], colors=_COLOURS[c], linewidths=2.2)
                 handles.append(Line2D([], [], color=_COLOURS[c], lw=2.2, label=f"{CONSTRAINT_TEXT[c][0]} limit"))
     if scan:
-        sx = np.array([[d[fx.name], d[fy.name]] for d in scan])
+        sx = np.array([[d[fx.title], d[fy.title]] for d in scan])
         ax.plot(sx[:, 0], sx[:, 1], "P", color="0.85", mec="k", ms=7, ls="", zorder=4, clip_on=False)
         handles.append(Line2D([], [], marker="P", color="0.85", mec="k", ls="", label="start scan (forward only)"))
     zs = np.array([r.z for r in out.history])

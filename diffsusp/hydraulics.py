@@ -30,7 +30,7 @@ def piston_area(cyl):
 
 
 def group_sum(values, corner_group, n_groups):
-    """Sum of per-corner values (axis 0: 4 corners, then any batch axes) over each group of the static
+    """Sum of per-cylinder values (axis 0: n cylinders, then any batch axes) over each group of the static
     ``corner_group`` tuple. Static slices and adds rather than ``segment_sum`` (a scatter, slow in a loop
     on CPU)."""
     groups = [[i for i, g in enumerate(corner_group) if g == k] for k in range(n_groups)]
@@ -38,25 +38,49 @@ def group_sum(values, corner_group, n_groups):
 
 
 def group_take(node_values, corner_group):
-    """Per-corner values (axis 0) of the node each corner belongs to (static ``corner_group``)."""
+    """Per-cylinder values (axis 0) of the node each cylinder belongs to (static ``corner_group``)."""
     return jnp.stack([node_values[g] for g in corner_group])
 
 
+def cylinder_volumes(x, cyl):
+    """Oil volume of each cylinder with its port, ``V_dead + A (x0 + x_i)``, m^3; x: stroke per cylinder, m."""
+    return cyl.dead_volume_m3 + piston_area(cyl) * (cyl.oil_column_m + x)
+
+
 def node_volumes(x, cyl, corner_group, n_groups):
-    """Oil volume of each group node, ``sum_i (V_dead + A (x0 + x_i))``, m^3. x: stroke per corner, m;
-    corner_group: the static group of each corner (``Options.corner_group``)."""
-    per_cylinder = cyl.dead_volume_m3 + piston_area(cyl) * (cyl.oil_column_m + x)
-    return group_sum(per_cylinder, tuple(int(g) for g in corner_group), n_groups)
+    """Oil volume of each group node, ``sum_i (V_dead + A (x0 + x_i))``, m^3. x: stroke per cylinder, m;
+    corner_group: the static group of each cylinder (``Options.corner_group``)."""
+    return group_sum(cylinder_volumes(x, cyl), tuple(int(g) for g in corner_group), n_groups)
 
 
-def line_inertance(acc, oil):
-    """Fluid inertance of the accumulator line ``I = rho l_a / A_a``, Pa s^2/m^3 (seed Eq. 17, corrected)."""
-    return oil.density_kg_m3 * acc.line_length_m / (jnp.pi * acc.line_bore_m**2 / 4.0)
+def _line(section):
+    """(length, bore) of an accumulator line (``Accumulator``) or of a cylinder's link (``Link``), m."""
+    if hasattr(section, "line_length_m"):
+        return section.line_length_m, section.line_bore_m
+    return section.length_m, section.bore_m
 
 
-def line_resistance(acc, oil):
-    """Laminar resistance of the line ``R = 128 mu l_a / (pi d_a^4)``, Pa s/m^3 (seed Eq. 18, corrected)."""
-    return 128.0 * oil.viscosity_Pa_s * acc.line_length_m / (jnp.pi * acc.line_bore_m**4)
+def line_inertance(line, oil):
+    """Fluid inertance ``I = rho l / A`` of the accumulator line (seed Eq. 17, corrected: A the line's bore
+    area) or of a cylinder's link, Pa s^2/m^3."""
+    length, bore = _line(line)
+    return oil.density_kg_m3 * length / (jnp.pi * bore**2 / 4.0)
+
+
+def line_resistance(line, oil):
+    """Laminar resistance ``R = 128 mu l / (pi d^4)`` of the accumulator line (seed Eq. 18, corrected) or
+    of a cylinder's link, Pa s/m^3."""
+    length, bore = _line(line)
+    return 128.0 * oil.viscosity_Pa_s * length / (jnp.pi * bore**4)
+
+
+def link_frequency_hz(link, oil, cylinder_volume_m3, n_in_group=1):
+    """Natural frequency of a cylinder's link with the piston held and the accumulator shut, Hz (MODEL.md
+    section 9): the link's inertance I between the cylinder's compliance C_c = V_c / K and the manifold's
+    C_m = V_m / K shared by the group's n links oscillating together, ``omega^2 = (1/C_c + n/C_m) / I``."""
+    K_eff = oil.bulk_modulus_Pa
+    stiffness = K_eff / cylinder_volume_m3 + n_in_group * K_eff / link.manifold_volume_m3
+    return jnp.sqrt(stiffness / line_inertance(link, oil)) / (2.0 * jnp.pi)
 
 
 def orifice_coefficient(acc, oil):

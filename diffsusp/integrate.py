@@ -188,7 +188,7 @@ def _assemble(n, pieces):
     return jnp.concatenate(runs)
 
 
-def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf, J_hub, dt):
+def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf, J_hub, dt, links=None):
     """``v -> W^-1 v`` for a W-method whose Jacobian approximation couples hubs and 3-entry leaves.
 
     The approximated Jacobian A is zero except on a set of hub entries (``hub_index``, (nh,)) and leaf
@@ -203,6 +203,13 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
     ``x_hub = (v_hub + sum_i J_hub_leaf_i . B_i^-1 v_i) / (c - J_hub - sum_i J_hub_leaf_i . B_i^-1 J_leaf_hub_i)``,
     then ``x_i = B_i^-1 (v_i + J_leaf_hub_i x_hub)``. Elsewhere W = c I. Everything is elementwise, with
     static slices in place of gathers and scatters.
+
+    ``links``: the chain of a linked group (MODEL.md section 9), ``(p_index, q_index, J_pq, J_qp, J_qq, J_qm,
+    J_mq)``: leaf i hangs from a node p_i of its own (``J_leaf_hub`` / ``J_hub_leaf`` then couple the leaf to
+    p_i; ``J_hub_leaf`` holds dp_i/d leaf, ``J_hub`` must be zero), p_i from a flow q_i (dp_i/dq_i = J_pq),
+    and q_i from hub ``leaf_hub[i]`` (dq_i/dp_i = J_qp, dq_i/dq_i = J_qq, dq_i/dhub = J_qm,
+    dhub/dq_i = J_mq); p_i has no diagonal. Eliminating leaf, p_i and q_i in turn leaves a scalar
+    equation per hub, as without links.
     """
     hub_index, leaf_index, leaf_hub = np.asarray(hub_index), np.asarray(leaf_index), np.asarray(leaf_hub)
     n_hub = hub_index.shape[0]
@@ -220,9 +227,11 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
         return _total(*(_prod(row[j], v[j]) for j in range(3)))
 
     w = [dot3(B[i], a) for i in range(3)]
-    denom = c - J_hub - _segment_sum(dot3(h, w), leaf_hub, n_hub)
     hub_of_leaf = [int(k) for k in leaf_hub]
     covered = set(hub_index.tolist()) | set(leaf_index.ravel().tolist())
+    if links is not None:
+        return _linked_solver(hub_index, leaf_index, leaf_hub, B, h, w, c, links, covered, dot3)
+    denom = c - J_hub - _segment_sum(dot3(h, w), leaf_hub, n_hub)
 
     def solve(v):
         n = v.shape[0]
@@ -233,6 +242,37 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
         rest = np.array([i for i in range(n) if i not in covered], dtype=int)
         pieces = [(rest, _take(v, rest) / c), (hub_index, x_hub)]
         pieces += [(leaf_index[:, k], _total(u[k], _prod(w[k], x_at_leaf))) for k in range(3)]
+        return _assemble(n, pieces)
+
+    return solve
+
+
+def _linked_solver(hub_index, leaf_index, leaf_hub, B, h, w, c, links, covered, dot3):
+    """:func:`arrow_solver`'s solve with a link chain hub - q_i - p_i - leaf_i (see there): per cylinder
+    ``x_leaf = u + w x_p`` (u = B^-1 v_leaf), ``x_p = (r_p + J_pq x_q) / d_p`` with ``d_p = c - h . w``,
+    ``r_p = v_p + h . u``; ``x_q = (r_q + J_qm x_hub) / d_q`` with ``d_q = c - J_qq - J_qp J_pq / d_p``,
+    ``r_q = v_q + J_qp r_p / d_p``; and per hub ``x_hub = (v_hub + sum J_mq r_q / d_q) / (c - sum J_mq J_qm / d_q)``."""
+    p_index, q_index, J_pq, J_qp, J_qq, J_qm, J_mq = links
+    p_index, q_index = np.asarray(p_index), np.asarray(q_index)
+    n_hub = np.asarray(hub_index).shape[0]
+    hub_of_leaf = [int(k) for k in leaf_hub]
+    covered = covered | set(p_index.tolist()) | set(q_index.tolist())
+    d_p = c - dot3(h, w)
+    d_q = c - J_qq - J_qp * J_pq / d_p
+    denom = c - _segment_sum(J_mq * J_qm / d_q, leaf_hub, n_hub)
+
+    def solve(v):
+        n = v.shape[0]
+        vl = [_take(v, leaf_index[:, k]) for k in range(3)]
+        u = [dot3(B[i], vl) for i in range(3)]
+        r_p = _take(v, p_index) + dot3(h, u)
+        r_q = _take(v, q_index) + J_qp * r_p / d_p
+        x_hub = (_take(v, hub_index) + _segment_sum(J_mq * r_q / d_q, leaf_hub, n_hub)) / denom
+        x_q = (r_q + J_qm * jnp.stack([x_hub[k] for k in hub_of_leaf])) / d_q
+        x_p = (r_p + J_pq * x_q) / d_p
+        rest = np.array([i for i in range(n) if i not in covered], dtype=int)
+        pieces = [(rest, _take(v, rest) / c), (hub_index, x_hub), (p_index, x_p), (q_index, x_q)]
+        pieces += [(leaf_index[:, k], _total(u[k], _prod(w[k], x_p))) for k in range(3)]
         return _assemble(n, pieces)
 
     return solve

@@ -116,7 +116,8 @@ def _stroke_and_ratio_jvp(primals, tangents):
 
 def static_cylinder_force(wheel_load_N, link):
     """Eq. 6 at the static position (c = 0): cylinder force F = G L2 / L1, N."""
-    arm_cylinder, arm_load = lever_arms(jnp.zeros_like(jnp.asarray(wheel_load_N)), link)
+    # The arms at c = 0 as one scalar whatever the loads' shape: a vectorised sin may differ by an ulp.
+    arm_cylinder, arm_load = lever_arms(jnp.zeros((), jnp.result_type(wheel_load_N)), link)
     return wheel_load_N * arm_load / arm_cylinder
 
 

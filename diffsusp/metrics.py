@@ -1,7 +1,7 @@
 """Metrics reduced online from every integration step (model spec section 7), hard and smooth.
 
 Like the seed's 1 ms sampling, every metric sees every step, never the decimated outputs. Per cylinder
-(FL, FR, RL, RR) unless stated:
+(all 2N, in cylinder order) unless stated:
 
 - pressure band: max - min of the node pressure over t >= ``metrics_from_s`` (5 s), bar;
 - impact pressure: max over [t_imp, t_imp + 1 s] minus the mean over [t_imp - 1 s, t_imp), bar;
@@ -143,30 +143,32 @@ class Running(NamedTuple):
     x_min: SoftExtreme
     wk_state: jax.Array  # (4 sections, 2) direct-form-II-transposed states
     wk_sq: jax.Array
-    tyre_sq: jax.Array  # (4,) sum of squared relative tyre-force fluctuation
+    tyre_sq: jax.Array  # (n,) sum of squared relative tyre-force fluctuation
     window_count: jax.Array
-    empty_steps: jax.Array  # (4,)
-    empty_soft: jax.Array  # (4,)
-    # Whole run, (16,): oil L, -oil L, stroke mm, -stroke mm; one reduction, so the scan carries 4 more leaves.
+    empty_steps: jax.Array  # (n,)
+    empty_soft: jax.Array  # (n,)
+    # Whole run, (4n,): oil L, -oil L, stroke mm, -stroke mm; one reduction, so the scan carries 4 more leaves.
     whole: SoftExtreme
-    lift: jax.Array  # (2, 4): steps with the tyre lifted off, and the sum of their logistic
+    lift: jax.Array  # (2, n): steps with the tyre lifted off, and the sum of their logistic
 
 
 def _whole_tau(opts):
-    """Temperatures of the whole-run reduction's 16 entries: oil volumes (L), then strokes (mm)."""
-    return np.repeat([SMOOTH_OIL_L, opts.smooth_mm], 8)
+    """Temperatures of the whole-run reduction's 4n entries: oil volumes (L), then strokes (mm)."""
+    return np.repeat([SMOOTH_OIL_L, opts.smooth_mm], 2 * opts.n_cylinders)
 
 
 def start(p_bar, z_mm, x_mm, opts) -> Running:
+    """The reductions before the first sample: p_bar the static pressure of each cylinder (n,), bar."""
     tb, tm = opts.smooth_bar, opts.smooth_mm
-    p = jnp.asarray(p_bar) * jnp.ones(4)
+    n = opts.n_cylinders
+    p = jnp.asarray(p_bar) * jnp.ones(n)
     return Running(
         SoftExtreme.start(p, tb), SoftExtreme.start(-p, tb), SoftExtreme.start(-p, tb), SoftExtreme.start(p, tb),
-        SoftExtreme.start(p, tb), jnp.zeros(4), jnp.zeros(()),
+        SoftExtreme.start(p, tb), jnp.zeros(n), jnp.zeros(()),
         SoftExtreme.start(z_mm, tm), SoftExtreme.start(-z_mm, tm),
         SoftExtreme.start(x_mm, tm), SoftExtreme.start(-x_mm, tm),
-        jnp.zeros((4, 2)), jnp.zeros(()), jnp.zeros(4), jnp.zeros(()), jnp.zeros(4), jnp.zeros(4),
-        SoftExtreme.none(16), jnp.zeros((2, 4)),
+        jnp.zeros((4, 2)), jnp.zeros(()), jnp.zeros(n), jnp.zeros(()), jnp.zeros(n), jnp.zeros(n),
+        SoftExtreme.none(4 * n), jnp.zeros((2, n)),
     )  # fmt: skip
 
 
@@ -185,7 +187,7 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
     oil = fr.accumulator_oil / v0_m3
     oil_L = fr.accumulator_oil / LITRE
     tyre = fr.tyre_force / tyre_static_N
-    tau_whole = _whole_tau(opts).reshape((16,) + (1,) * (x.ndim - 1))  # against any trailing batch axis
+    tau_whole = _whole_tau(opts).reshape((4 * opts.n_cylinders,) + (1,) * (x.ndim - 1))  # against any trailing batch axis
     return Running(
         r.p_max.add(p, win, tb), r.p_min.add(-p, win, tb), r.p_low.add(-p, one, tb), r.p_peak.add(p, one, tb),
         r.imp_max.add(p, imp, tb), r.pre_sum + pre * p, r.pre_count + pre,
@@ -209,11 +211,11 @@ def finish(r: Running, static_bar, opts):
     pre_mean = r.pre_sum / jnp.maximum(r.pre_count, 1.0)
     (zmax, zmax_s), (nzmin, nzmin_s) = r.z_max.value(tm), r.z_min.value(tm)
     (xmax, xmax_s), (nxmin, nxmin_s) = r.x_max.value(tm), r.x_min.value(tm)
-    whole, whole_s = (v.reshape(4, 4) for v in r.whole.value(_whole_tau(opts)))  # rows as in update
+    whole, whole_s = (v.reshape(4, -1) for v in r.whole.value(_whole_tau(opts)))  # rows as in update
     n = jnp.maximum(r.window_count, 1.0)
     has_imp = r.imp_max.count > 0
     common = {
-        "static_pressure_bar": jnp.asarray(static_bar) * jnp.ones(4),
+        "static_pressure_bar": jnp.asarray(static_bar) * jnp.ones(opts.n_cylinders),
         "wk_rms_accel_mps2": jnp.sqrt(r.wk_sq / n),
         "dynamic_tyre_load": jnp.sqrt(r.tyre_sq / n),
     }

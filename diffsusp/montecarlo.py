@@ -35,8 +35,8 @@ Chunk files and ``--resume``
     match; a corrupt, truncated, foreign (other study), stale (other model code) or misaligned (other
     chunk size) file stops the run with one line naming it: nothing is silently used or overwritten.
 
-Statistics (per case, per metric; a per-corner metric is reduced to its worst cylinder, the max over the four
-corners, the min for ``min_pressure_bar``)
+Statistics (per case, per metric; a per-cylinder metric is reduced to its worst cylinder, the max over all
+the cylinders, the min for ``min_pressure_bar``)
     mean, standard deviation (n - 1), the 95% interval of the mean ``mean +/- z s / sqrt(n)``, percentiles
     5/50/95/99 (linear interpolation), and for each criterion ``metric > threshold`` (or ``<``) the
     exceedance probability ``k / n`` with its Wilson score interval (Wilson 1927)::
@@ -94,7 +94,7 @@ from . import files, report, schema
 from . import units as U
 from .errors import ConfigError
 from .estimators import CONFIDENCE, Z95, describe, roads_for_probability, wilson_interval
-from .params import CORNERS
+from .params import cylinder_labels
 from .store import ChunkStore, chunk_format, code_hash, digest, is_writer
 
 FALLBACK_FOR = {"rk4": "rosenbrock", "rosenbrock": "rosenbrock-dense"}  # the next more robust method
@@ -411,11 +411,13 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
                 C.step_check(p, o, pending.append)
             except ConfigError as e:
                 raise ConfigError(e.key, e.value, f"{e.allowed} (design {d['name']!r}, method {o.method})") from None
-        static_bar = float(np.asarray(model.static_pressure(p))) / U.BAR
+        group_bar = np.asarray(model.statics(p, opts).group_pressure, dtype=float) / U.BAR
         acc = dcfg["accumulator"]
-        if acc["connected"] and acc["precharge_bar"] >= static_bar:
-            pending.append(f"design {d['name']!r}: accumulator.precharge_bar = {acc['precharge_bar']:g} bar is not "
-                           f"below the static cylinder pressure {static_bar:.1f} bar: the accumulators stay empty at rest")
+        precharge = np.broadcast_to(np.asarray(acc["precharge_bar"], dtype=float), group_bar.shape)
+        if acc["connected"] and np.any(precharge >= group_bar):
+            pending.append(f"design {d['name']!r}: accumulator.precharge_bar = {acc['precharge_bar']} bar is not "
+                           f"below the static cylinder pressure {np.round(group_bar, 1).tolist()} bar of every group: "
+                           "those accumulators stay empty at rest")
         imp = dcfg["impact"]
         if "impact_pressure_bar" in mc["metrics"] and (imp["force_N"] == 0 or imp["time_s"] >= opts.duration_s):
             pending.append(f"design {d['name']!r}: no impact within the run (impact.force_N = {imp['force_N']:g} N "
@@ -697,7 +699,7 @@ def validity(study: Study, results: dict) -> list:
 
 
 def worst(name: str, values) -> np.ndarray:
-    """Worst-cylinder value of a metric (max over the corners, min for min_pressure_bar); scalars as they are."""
+    """Worst-cylinder value of a metric (max over the cylinders, min for min_pressure_bar); scalars as they are."""
     per_corner, how, _ = METRICS[name]
     v = np.asarray(values, dtype=float)
     if not per_corner:
@@ -759,7 +761,7 @@ def road_columns(study: Study) -> list:
         q = _quantity(m)
         tail = m[len(q):]  # the unit suffix of the name: _bar, _mm, _mps2, _s, or none
         if METRICS[m][0]:
-            cols += [f"{q}_worst{tail}"] + [f"{q}_{c}{tail}" for c in CORNERS]
+            cols += [f"{q}_worst{tail}"] + [f"{q}_{c}{tail}" for c in cylinder_labels(study.opts.n_lines)]
         else:
             cols.append(f"{q}{tail}")
     return cols
@@ -786,7 +788,7 @@ def write_roads_npz(f, study: Study, results: dict):
              case_design=np.array([c.design for c in study.cases]),
              case_road_class=np.array([c.road_class for c in study.cases]),
              case_speed_kmh=np.array([c.speed_kmh for c in study.cases]),
-             road=np.arange(study.n_roads), corners=np.array(CORNERS),
+             road=np.arange(study.n_roads), cylinders=np.array(cylinder_labels(study.opts.n_lines)),
              units=np.array(json.dumps({m: files.unit_of(m) for m in study.metrics})))
 
 

@@ -54,7 +54,7 @@ from . import batch as B
 from . import files, store
 from . import params as P
 from .errors import ConfigError
-from .params import CORNERS
+from .params import cylinder_labels
 from .units import BAR, LITRE, P_ATM
 
 PAPER_VOLUMES_L = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0)  # the paper's Fig. 11 (at 30 bar); at least these
@@ -83,7 +83,16 @@ _METRICS_PER_CORNER = (  # (Result.metrics key, CSV column stem, unit)
     ("suspension_travel_mm", "suspension_travel", "mm"),
 )
 _METRICS_SCALAR = (("height_change_mm", "height_change_mm"), ("wk_rms_accel_mps2", "wk_rms_accel_mps2"))
-_TRACE_COLUMNS = ["t_s"] + [f"p_{c}_bar" for c in CORNERS] + ["height_mm", "road_left_mm", "road_right_mm"]
+
+
+def trace_columns(labels) -> list:
+    """Column names of traces.csv for cylinders ``labels``."""
+    return ["t_s"] + [f"p_{c}_bar" for c in labels] + ["height_mm", "road_left_mm", "road_right_mm"]
+
+
+def labels_in(table: dict) -> list:
+    """The cylinder labels of a sweeps table, from its pressure-band columns (in cylinder order)."""
+    return [k[len("pressure_band_"):-len("_bar")] for k in table if k.startswith("pressure_band_")]
 
 
 # ---------------------------------------------------------------------------------------------- the study
@@ -244,11 +253,11 @@ def run_stage(stage: Stage, base, wheels, n_roads: int, opts, batch: int, work: 
 
 
 # ---------------------------------------------------------------------------------------------- CSV files
-def sweep_columns() -> list:
-    """Column names of sweeps.csv (units in the names: bar, s, mm, m/s^2)."""
+def sweep_columns(labels) -> list:
+    """Column names of sweeps.csv for cylinders ``labels`` (units in the names: bar, s, mm, m/s^2)."""
     cols = ["stage", "design", "volume_L", "precharge_bar", "accumulator", "road", "road_seed"]
     for _, stem, unit in _METRICS_PER_CORNER:
-        cols += [f"{stem}_{c}_{unit}" for c in CORNERS]
+        cols += [f"{stem}_{c}_{unit}" for c in labels]
     cols += [name for _, name in _METRICS_SCALAR]
     return cols + ["diverged_at_s"]
 
@@ -271,7 +280,7 @@ def sweep_rows(stage: Stage, jobs, metrics, diverged, cfg, seeds, n_roads, opts)
                "precharge_bar": design.precharge_bar, "accumulator": "on" if design.connected else "off",
                "road": road_name(cfg, flat), "road_seed": "" if flat or not seeds else seeds[r]}
         for key, stem, unit in _METRICS_PER_CORNER:
-            for i, c in enumerate(CORNERS):
+            for i, c in enumerate(cylinder_labels(opts.n_lines)):
                 row[f"{stem}_{c}_{unit}"] = float(metrics[key][j][i])
         for key, name in _METRICS_SCALAR:
             row[name] = float(metrics[key][j])
@@ -299,7 +308,7 @@ def read_csv(path) -> dict:
     return out
 
 
-def trace_rows(stage: Stage, jobs, traces, n_roads) -> list:
+def trace_rows(stage: Stage, jobs, traces, n_roads, labels) -> list:
     """Rows of traces.csv for road 0 and the flat road of each design of a stage."""
     rows = []
     for j, (d, r) in enumerate(jobs):
@@ -310,7 +319,7 @@ def trace_rows(stage: Stage, jobs, traces, n_roads) -> list:
             row = {"stage": stage.name, "design": stage.designs[d].label, "road": "flat" if r == n_roads else "0",
                    "t_s": float(t_s[k]), "height_mm": float(z[k]), "road_left_mm": float(y[k, 0]),
                    "road_right_mm": float(y[k, 1])}
-            row.update({f"p_{c}_bar": float(p[k, i]) for i, c in enumerate(CORNERS)})
+            row.update({f"p_{c}_bar": float(p[k, i]) for i, c in enumerate(labels)})
             rows.append(row)
     return rows
 
@@ -344,16 +353,17 @@ def design_stats(sweeps: dict, stage: str, corner: str, road: str = "random") ->
     t = select(sweeps, stage=stage)
     keep = (t["road"] == "flat") if road == "flat" else (t["road"] != "flat")
     t = {k: v[keep] for k, v in t.items()}
+    labels = labels_in(t)
     out = []
     for label in in_order(list(t["design"])):
         d = select(t, design=label)
         entry = {"design": label, "volume_L": float(d["volume_L"][0]), "precharge_bar": float(d["precharge_bar"][0]),
                  "accumulator": str(d["accumulator"][0]), "roads": int(len(d["design"]))}
         for _, stem, unit in _METRICS_PER_CORNER:
-            entry[f"{stem}_{unit}"] = {c: _stats(d[f"{stem}_{c}_{unit}"]) for c in CORNERS}
+            entry[f"{stem}_{unit}"] = {c: _stats(d[f"{stem}_{c}_{unit}"]) for c in labels}
         for _, name in _METRICS_SCALAR:
             entry[name] = _stats(d[name])
-        worst_impact = np.max(np.stack([d[f"impact_pressure_{c}_bar"] for c in CORNERS]), axis=0)
+        worst_impact = np.max(np.stack([d[f"impact_pressure_{c}_bar"] for c in labels]), axis=0)
         entry["impact_ok_fraction"] = float(np.mean(worst_impact <= IMPACT_LIMIT_BAR))
         entry[f"impact_ok_fraction_{corner}"] = float(np.mean(d[f"impact_pressure_{corner}_bar"] <= IMPACT_LIMIT_BAR))
         entry["height_ok_fraction"] = float(np.mean(d["height_change_mm"] < HEIGHT_LIMIT_MM))
@@ -364,7 +374,7 @@ def design_stats(sweeps: dict, stage: str, corner: str, road: str = "random") ->
 
 def _best(entries, corner, key):
     band = [e["pressure_band_bar"][corner]["mean"] for e in entries]
-    worst = [max(e["pressure_band_bar"][c]["mean"] for c in CORNERS) for e in entries]
+    worst = [max(band["mean"] for band in e["pressure_band_bar"].values()) for e in entries]
     i, k = int(np.argmin(band)), int(np.argmin(worst))
     return {f"{key}_min_mean_band_{corner}": entries[i][key], f"{key}_min_mean_band_{corner}_band_bar": band[i],
             f"{key}_min_mean_band_worst_corner": entries[k][key],
@@ -381,8 +391,9 @@ def summarise(sweeps: dict, cfg: dict, study: Study, static: dict) -> dict:
     t = {k: v[t["road"] != "flat"] for k, v in t.items()}
     t_off, t_on = select(t, accumulator="off"), select(t, accumulator="on")
     assert np.array_equal(t_off["road_seed"], t_on["road_seed"], equal_nan=True)  # paired: the same roads, in order
-    reduction = {k: t_off[f"impact_pressure_{k}_bar"] - t_on[f"impact_pressure_{k}_bar"] for k in CORNERS}
-    band_ratio = {k: t_on[f"pressure_band_{k}_bar"] / t_off[f"pressure_band_{k}_bar"] for k in CORNERS}
+    labels = labels_in(t)
+    reduction = {k: t_off[f"impact_pressure_{k}_bar"] - t_on[f"impact_pressure_{k}_bar"] for k in labels}
+    band_ratio = {k: t_on[f"pressure_band_{k}_bar"] / t_off[f"pressure_band_{k}_bar"] for k in labels}
     degenerate = per_stage.get("degeneracy", [])
     deg_bands = [e["pressure_band_bar"][c]["mean"] for e in degenerate]
     ours = {
@@ -410,12 +421,14 @@ def summarise(sweeps: dict, cfg: dict, study: Study, static: dict) -> dict:
 
 
 # -------------------------------------------------------------------------------------------------- study
-def _static(params) -> dict:
+def _static(params, opts, cylinder: int) -> dict:
+    """The static pressure and cylinder force of the studied cylinder, and the pressure of every cylinder."""
     from . import hydraulics as H
     from . import model
 
-    p = float(model.static_pressure(params))
-    return {"pressure_bar": p / BAR, "force_kN": p * float(H.piston_area(params.cylinder)) / 1e3}
+    p = np.asarray(model.static_pressure(params, opts), dtype=float)
+    return {"pressure_bar": float(p[cylinder]) / BAR, "force_kN": float(p[cylinder] * H.piston_area(params.cylinder)) / 1e3,
+            "by_cylinder_bar": dict(zip(cylinder_labels(opts.n_lines), (p / BAR).tolist()))}
 
 
 def modes(params, opts, connected: bool, min_hz: float = 0.05, max_hz: float = 15.0) -> list:
@@ -426,10 +439,12 @@ def modes(params, opts, connected: bool, min_hz: float = 0.05, max_hz: float = 1
     from . import config as C
 
     p = P.replace(params, accumulator__connected=jnp.asarray(1.0 if connected else 0.0))
-    J = C.jacobian_at_rest(p, opts.groups)  # the step check's compiled linearisation
+    J = C.jacobian_at_rest(p, opts)  # the step check's compiled linearisation
     lam, vec = np.linalg.eig(J)
     veh = params.vehicle
-    half = np.array([1.0, float(veh.track_m) / 2, float(veh.wheelbase_m) / 2])  # mrad -> mm at the corners
+    n = opts.n_cylinders
+    # mrad -> mm at the outermost suspension points
+    half = np.array([1.0, float(veh.track_m) / 2, float(np.max(np.abs(np.asarray(veh.axle_x_m) - veh.cg_x_m)))])
     out = []
     for k in np.argsort(np.abs(lam)):
         lk = lam[k]
@@ -437,7 +452,7 @@ def modes(params, opts, connected: bool, min_hz: float = 0.05, max_hz: float = 1
         if lk.imag <= 0 or f_n > max_hz or f_n < min_hz:  # below min_hz: the neutral modes of linked groups
             continue
         platform = np.abs(vec[:3, k]) * half  # scaled state: mm, mrad
-        wheel = np.max(np.abs(vec[3:7, k]))
+        wheel = np.max(np.abs(vec[3:3 + n, k]))
         motion = "wheel hop" if wheel > 2 * np.max(platform) else ("heave", "roll", "pitch")[int(np.argmax(platform))]
         out.append({"natural_frequency_hz": float(f_n), "damping_ratio": float(-lk.real / abs(lk)), "motion": motion})
     return out
@@ -451,8 +466,9 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
     from . import paper_plots
 
     t_start = time.perf_counter()
-    if study.corner not in CORNERS:
-        raise ConfigError("--corner", study.corner, "one of " + ", ".join(CORNERS))
+    labels = cylinder_labels(len(cfg["vehicle"]["axle_x_m"]))
+    if study.corner not in labels:
+        raise ConfigError("--corner", study.corner, "one of " + ", ".join(labels))
     if cfg["road"]["kind"] != "iso8608" and study.seeds != 1:
         log(f"      note: road.kind = {cfg['road']['kind']} is one road; the spread over roads is not defined")
     changes = {name: float(v) for name, v in (("solver.duration_s", study.duration_s),
@@ -465,7 +481,7 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
     params, opts, _ = C.build(cfg)
     wheels, seeds = road_batch(cfg, study.seeds)
     n_roads = len(seeds) if seeds else 1
-    static = _static(params)
+    static = _static(params, opts, labels.index(study.corner))
     work = os.path.join(out, WORK)
     log(f"      static {static['pressure_bar']:.1f} bar ({static['force_kN']:.1f} kN per cylinder); "
         f"{opts.duration_s:g} s at dt {opts.dt_s:g} s ({opts.method}), batches of {study.batch}")
@@ -484,13 +500,14 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
                 "state frozen at the last good step")
         rows += sweep_rows(stage, jobs, metrics, diverged, cfg, seeds, n_roads, opts)
         if stage.name != "degeneracy":
-            trows += trace_rows(stage, jobs, traces, n_roads)
+            trows += trace_rows(stage, jobs, traces, n_roads, cylinder_labels(opts.n_lines))
         log(f"      done in {timing[stage.name]:.1f} s ({timing[stage.name] / n_jobs:.2f} s per run incl. compile)")
 
     log(f"[{n_stage}/{n_stage}] writing {out}{os.sep}")
     with files.Outputs(out) as o:
-        written = [o.csv("sweeps.csv", sweep_columns(), rows),
-                   o.csv("traces.csv", ["stage", "design", "road"] + _TRACE_COLUMNS, trows, digits=TRACE_DIGITS)]
+        labels = cylinder_labels(opts.n_lines)
+        written = [o.csv("sweeps.csv", sweep_columns(labels), rows),
+                   o.csv("traces.csv", ["stage", "design", "road"] + trace_columns(labels), trows, digits=TRACE_DIGITS)]
         # the figures and the summary from what was written
         sweeps, traces = read_csv(o.path("sweeps.csv")), read_csv(o.path("traces.csv"))
         summary = summarise(sweeps, cfg, study, static)
@@ -501,7 +518,7 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
                       "stages": {s.name: [d.label for d in s.designs] for s in stage_list}},
             "config": cfg,
             "units": {"pressure": "bar (gauge)", "volume": "L", "height": "mm", "time": "s"},
-            "corners": list(CORNERS),
+            "cylinders": list(labels),
         })
         drawn = paper_plots.draw(traces, sweeps, study.corner, cfg, stage_list)
         figures = [o.figure(name, fig, study.dpi) for name, fig in drawn.items()]

@@ -1,8 +1,16 @@
 """Parameter pytrees: the numbers of a vehicle (SI, differentiable) and the structure of a run (static).
 
 Split as in MuJoCo MJX: :class:`Params` holds only numeric leaves, so ``jax.vmap`` and ``jax.grad`` work over
-any of them (a scalar per field, broadcast to the four corners by the model); :class:`Options` holds what
-changes the compiled program (hydraulic grouping, step, number of steps, method) and is a static argument.
+any of them; :class:`Options` holds what changes the compiled program (the number of cylinders and their
+hydraulic grouping, links, step, number of steps, method) and is a static argument.
+
+Shapes: most fields are one number per vehicle, the same at every cylinder. Two kinds carry an axis of their
+own, always the LAST one: per-line fields (``vehicle.axle_x_m``, shape (..., N) for N axle lines) and
+per-group fields (``accumulator.volume_m3`` and ``precharge_Pa``: a scalar for every group, or (..., G) for
+G hydraulic groups). Batch axes (a vmap, or the B trajectories of a native batch) lead. So in a native batch
+of B a per-trajectory volume is (B,), a per-trajectory, per-group one (B, G), and one per group shared by
+the batch (G,), unless G = B: then (B,) reads as per trajectory, and a shared per-group value is given as
+(B, G).
 
 Field names carry SI units; the config file and the CLI speak engineering units (see :mod:`diffsusp.config`).
 The defaults are the default vehicle of the model spec, section 8.
@@ -16,6 +24,7 @@ from typing import Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import units as U
 
@@ -29,13 +38,18 @@ def _pytree(cls):
 
 @_pytree
 class Vehicle:
-    """Platform, unsprung masses and tyres (seed Eqs. 21-25). Per-corner values are equal at all corners."""
+    """Platform, unsprung masses and tyres (seed Eqs. 21-25, MODEL.md section 9). Per-suspension values are
+    equal at all suspensions. Positions in ISO 8855 axes (x forward, y left) from the vehicle's reference
+    point; the inertias are about the sprung mass's centre of gravity."""
 
     sprung_mass_kg: float = 68_000.0
     roll_inertia_kgm2: float = 6.4e4
     pitch_inertia_kgm2: float = 3.75e5
     track_m: float = 2.4
-    wheelbase_m: float = 5.0
+    # x of each axle line, front first (strictly decreasing); per line, so its axis is last (module docstring).
+    axle_x_m: np.ndarray = dataclasses.field(default_factory=lambda: np.array([2.5, -2.5]))
+    cg_x_m: float = 0.0
+    cg_y_m: float = 0.0
     unsprung_mass_kg: float = 600.0
     tyre_stiffness_N_per_m: float = 3.0e6
     tyre_damping_Ns_per_m: float = 2.0e3
@@ -75,6 +89,8 @@ class Oil:
 class Accumulator:
     """One diaphragm accumulator per cylinder, on that cylinder's node, behind a line and an orifice.
 
+    ``volume_m3`` and ``precharge_Pa`` are one value for every group or one per hydraulic group (last axis).
+
     ``connected`` is the 2/2 valve (1 connected, 0 isolated; numeric so that on/off can be vmapped). Between
     ``isolated_from_s`` and ``isolated_until_s`` the valve is closed whatever ``connected`` says (lifting mode).
     """
@@ -105,8 +121,17 @@ class Impact:
     time_s: float = 10.0
     duration_s: float = 0.1
     rise_s: float = 0.0  # 0: rectangular pulse; > 0: raised-cosine edges of this length (smooth in time)
-    lateral_m: float = 0.0  # point of application: + towards the right side (sx = +1)
-    longitudinal_m: float = 0.0  # + towards the rear (sy = +1)
+    lateral_m: float = 0.0  # point of application, y from the reference point: + left (ISO 8855)
+    longitudinal_m: float = 0.0  # x from the reference point: + forward
+
+
+@_pytree
+class Link:
+    """The line joining each cylinder to its group's manifold (used only with ``Options.links``)."""
+
+    length_m: float = 2.0
+    bore_m: float = 0.025
+    manifold_volume_m3: float = 1.0e-3
 
 
 @_pytree
@@ -117,6 +142,7 @@ class Params:
     oil: Oil = dataclasses.field(default_factory=Oil)
     accumulator: Accumulator = dataclasses.field(default_factory=Accumulator)
     impact: Impact = dataclasses.field(default_factory=Impact)
+    link: Link = dataclasses.field(default_factory=Link)
 
 
 def default_params() -> Params:
@@ -135,20 +161,50 @@ def replace(params: Params, **changes) -> Params:
     )
 
 
-# Cylinder labels in cylinder order (1 FL, 2 FR, 3 RL, 4 RR): the one place they are written.
+# Cylinder labels of the two-line vehicle in cylinder order (1 FL, 2 FR, 3 RL, 4 RR).
 CORNERS: Tuple[str, ...] = ("FL", "FR", "RL", "RR")
 METHODS = ("rosenbrock", "rosenbrock-dense", "rk4")
 SENSITIVITIES = ("exact", "w-method")
-THREE_POINT: Tuple[Tuple[int, ...], ...] = ((0, 1), (2,), (3,))
-FOUR_POINT: Tuple[Tuple[int, ...], ...] = ((0,), (1,), (2,), (3,))
+Groups = Tuple[Tuple[int, ...], ...]
+
+
+def cylinder_labels(n_lines: int) -> Tuple[str, ...]:
+    """Labels of the 2N cylinders in cylinder order (line by line from the front, left before right):
+    FL, FR, RL, RR for two lines, else 1L, 1R, 2L, ... (MODEL.md section 9): the one place they are made."""
+    if n_lines == 2:
+        return CORNERS
+    return tuple(f"{k + 1}{side}" for k in range(n_lines) for side in "LR")
+
+
+def three_point(n_lines: int) -> Groups:
+    """The 3-point support of N lines (m = N // 2): both sides of lines 1..m, the left of m+1..N, the right of
+    m+1..N, as 0-based cylinders (cylinder 2k is the left of line k+1)."""
+    m = n_lines // 2
+    front = tuple(i for k in range(m) for i in (2 * k, 2 * k + 1))
+    return (front, tuple(2 * k for k in range(m, n_lines)), tuple(2 * k + 1 for k in range(m, n_lines)))
+
+
+def four_point(n_lines: int) -> Groups:
+    """The 4-point support of N lines (m = N // 2): left and right of lines 1..m, left and right of m+1..N."""
+    m = n_lines // 2
+    return tuple(tuple(2 * k + side for k in lines) for lines in (range(m), range(m, n_lines)) for side in (0, 1))
+
+
+PRESETS = {"3-point": three_point, "4-point": four_point}
+THREE_POINT: Groups = three_point(2)
+FOUR_POINT: Groups = four_point(2)
 
 
 @dataclasses.dataclass(frozen=True)
 class Options:
     """Static structure of a run: changing any field recompiles.
 
-    groups: hydraulic groups as tuples of 0-based corners (0 FL, 1 FR, 2 RL, 3 RR); every corner in
-        exactly one group. Default: the 3-point support (FL+FR), (RL), (RR).
+    groups: hydraulic groups as tuples of 0-based cylinders (cylinder 2k the left of axle line k+1, 2k+1 its
+        right; for two lines 0 FL, 1 FR, 2 RL, 3 RR); every cylinder of the 2N in exactly one group, at least
+        three groups (a platform on fewer is not statically determined). The number of cylinders, so of
+        axle lines, is structure: it comes from the groups. Default: the 3-point support (FL+FR), (RL), (RR).
+    links: each cylinder joins its group's manifold through a line with inertance and resistance
+        (``Params.link``); False: every group is one lumped pressure node.
     method: "rosenbrock" (ROS34PW2, linearly implicit, exact Jacobian: stable with stiff orifices and stops)
         or "rk4" (classical explicit, cheaper, stable only for |lambda| dt < 2.78).
     save_every: decimation of the returned time series (every k-th step); 0 returns none.
@@ -156,8 +212,10 @@ class Options:
         recomputes inside it); 0 picks about sqrt(n_steps); -1 turns checkpointing off (memory O(n_steps)).
     metrics_from_s: start of the window of the pressure band and height change (seed: "after 5 s").
     smooth_bar / smooth_mm: temperatures of the soft max/min of the smooth metrics.
-    batch_block: trajectories per native block of a batched ``simulate``: a larger batch runs as a sequence
-        of equal blocks of at most this many (on CPU the cost per trajectory grows above about 128-256 per
+    batch_block: trajectories per native block of a batched ``simulate`` of the two-line vehicle (four
+        cylinders, no links): a larger batch runs as a sequence of equal blocks of at most :attr:`block`
+        trajectories, this number scaled down in proportion to the state's per-cylinder entries for more
+        cylinders or links, so that a block's working set stays the same (on CPU the cost per trajectory grows above about 128-256 four-cylinder trajectories per
         device, see docs/performance.md); 0 runs the whole batch as one block. Results do not depend on it.
     sensitivity: what derivatives (``jax.grad``, ``jax.jvp``) of the Rosenbrock methods differentiate.
         "exact": the W-matrix too, giving the exact derivative of the computed solution. "w-method": the
@@ -168,7 +226,8 @@ class Options:
         in forward mode, see docs/performance.md). The values are the same; no effect with "rk4".
     """
 
-    groups: Tuple[Tuple[int, ...], ...] = THREE_POINT
+    groups: Groups = THREE_POINT
+    links: bool = False
     duration_s: float = 20.0
     dt_s: float = 1.0e-3
     method: str = "rosenbrock"
@@ -185,9 +244,27 @@ class Options:
         return int(round(self.duration_s / self.dt_s))
 
     @property
+    def n_cylinders(self) -> int:
+        return sum(len(g) for g in self.groups)
+
+    @property
+    def n_lines(self) -> int:
+        return self.n_cylinders // 2
+
+    @property
+    def block(self) -> int:
+        """Trajectories per native block: ``batch_block`` for four cylinders without links, in proportion
+        fewer for more per-cylinder state entries (2 mechanical + 3 hydraulic, 5 with links; at least 8);
+        0: one block."""
+        if self.batch_block == 0:
+            return 0
+        entries = self.n_cylinders * (2 + (5 if self.links else 3))
+        return min(self.batch_block, max(8, round(self.batch_block * 20 / entries)))
+
+    @property
     def corner_group(self) -> Tuple[int, ...]:
-        """Group index of each corner."""
-        out = [None] * 4
+        """Group index of each cylinder."""
+        out = [None] * self.n_cylinders
         for g, members in enumerate(self.groups):
             for i in members:
                 out[i] = g
@@ -195,8 +272,10 @@ class Options:
 
     def __post_init__(self):
         flat = sorted(i for g in self.groups for i in g)
-        if flat != [0, 1, 2, 3] or any(len(g) == 0 for g in self.groups):
-            raise ValueError(f"groups must partition the corners 0..3, got {self.groups}")
+        n = len(flat)
+        if n < 4 or n % 2 or flat != list(range(n)) or any(len(g) == 0 for g in self.groups) or len(self.groups) < 3:
+            raise ValueError(f"groups must partition the cylinders 0..2N-1 (N >= 2 axle lines) into at least "
+                             f"three groups, got {self.groups}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.sensitivity not in SENSITIVITIES:

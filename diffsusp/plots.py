@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .params import CORNERS
+from .params import CORNERS, cylinder_labels
 
 
 def figure(w: float, h: float, rows: int = 1, cols: int = 1, **subplots):
@@ -36,12 +36,41 @@ def _value(metrics, key, i=None):
     return float(v[i]) if (i is not None and v.ndim) else float(v)
 
 
-def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact_time_s=None,
-                    impact_duration_s=0.0, window_from_s=5.0, fmt="png", dpi=130):
-    """Write a two-panel figure to ``path``: cylinder pressure per corner (bar) and platform height (mm).
+_GROUP_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
-    trace: decimated time series of :func:`diffsusp.simulate.simulate` (``t_s``, ``pressure_bar`` (n, 4),
-        ``height_mm`` (n,)); metrics: its hard metrics (pressure band, height change: shown in the legends);
+
+def _pressure_lines(ax, t, p, metrics, groups):
+    """The cylinders' pressure traces: the two-line vehicle's four in their own styles; a larger layout by
+    group, each group's worst cylinder (largest band) drawn bold and named, the others thin in its colour,
+    so that 24 traces stay readable."""
+    n = p.shape[1]
+    labels = cylinder_labels(n // 2)
+    if n == 4:
+        for i, c in enumerate(CORNERS):
+            band = _value(metrics, "pressure_band_bar", i)
+            ax.plot(t, p[:, i], label=c if band is None else f"{c}  (band {band:.1f} bar)", **_STYLE[c])
+        return
+    groups = groups or tuple((i,) for i in range(n))
+    bands = np.asarray(metrics.get("pressure_band_bar", np.zeros(n)), dtype=float)
+    for g, members in enumerate(groups):
+        colour = _GROUP_COLOURS[g % len(_GROUP_COLOURS)]
+        worst = max(members, key=lambda i: bands[i])
+        for i in members:
+            if i != worst:
+                ax.plot(t, p[:, i], color=colour, linewidth=0.6, alpha=0.45)
+        names = ", ".join(labels[i] for i in members) if len(members) <= 4 else \
+            f"{labels[members[0]]}..{labels[members[-1]]} ({len(members)})"
+        ax.plot(t, p[:, worst], color=colour, linewidth=1.6,
+                label=f"group {g + 1} [{names}]: worst {labels[worst]} (band {bands[worst]:.1f} bar)")
+
+
+def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact_time_s=None,
+                    impact_duration_s=0.0, window_from_s=5.0, groups=None, fmt="png", dpi=130):
+    """Write a two-panel figure to ``path``: cylinder pressure per cylinder (bar) and platform height (mm).
+
+    trace: decimated time series of :func:`diffsusp.simulate.simulate` (``t_s``, ``pressure_bar`` (k, n),
+        ``height_mm`` (k,)); metrics: its hard metrics (pressure band, height change: shown in the legends);
+    groups: the hydraulic groups (0-based cylinders), which colour a layout of more than two lines;
     impact_time_s / impact_duration_s: the external load pulse, marked on both panels if inside the run;
     window_from_s: start of the metric window (s); the settling time before it is shaded.
     path: a file name or a binary file object (``fmt`` gives the format). Returns ``path``.
@@ -54,15 +83,12 @@ def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact
     fig, (ax_p, ax_z) = figure(11.5, 6.6, 2, 1, sharex=True, height_ratios=(3, 2))
     fig.suptitle(title, fontsize=12)
 
-    static = _value(metrics, "static_pressure_bar", 0)
-    for i, c in enumerate(CORNERS):
-        band = _value(metrics, "pressure_band_bar", i)
-        label = c if band is None else f"{c}  (band {band:.1f} bar)"
-        ax_p.plot(t, p[:, i], label=label, **_STYLE[c])
-    if static is not None:
-        ax_p.axhline(static, color="0.35", linewidth=0.8, linestyle=":", label=f"static {static:.1f} bar")
+    _pressure_lines(ax_p, t, p, metrics, groups)
+    if "static_pressure_bar" in metrics:
+        for level in np.unique(np.round(np.asarray(metrics["static_pressure_bar"], dtype=float), 1)):
+            ax_p.axhline(level, color="0.35", linewidth=0.8, linestyle=":", label=f"static {level:.1f} bar")
     ax_p.set_ylabel("cylinder pressure [bar]")
-    ax_p.set_title("cylinder pressure (gauge), per corner", fontsize=10, loc="left")
+    ax_p.set_title("cylinder pressure (gauge), per cylinder", fontsize=10, loc="left")
 
     change = _value(metrics, "height_change_mm")
     label = "heave Z" if change is None else f"heave Z  (change {change:.1f} mm)"

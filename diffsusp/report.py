@@ -1,7 +1,7 @@
 """The files of one simulation: the content of summary.json and the columns of timeseries.csv.
 
-``summary.json`` holds the metrics (per-cylinder lists in cylinder order, :data:`diffsusp.params.CORNERS`, and
-scalars), their smooth versions, the resolved config, the unit of every metric and the run's facts;
+``summary.json`` holds the metrics (per-cylinder lists in cylinder order, labelled by ``"cylinders"``
+(:func:`diffsusp.params.cylinder_labels`), and scalars), their smooth versions, the resolved config, the unit of every metric and the run's facts;
 ``timeseries.csv`` the decimated trace, one column a quantity and cylinder, its unit in its name.
 :func:`validity` says, one line a check, where a run left the model's range of validity.
 """
@@ -14,7 +14,7 @@ import numpy as np
 from . import kinematics as K
 from .files import unit_of
 from .metrics import LIFT_OFF_FRACTION
-from .params import CORNERS
+from .params import cylinder_labels
 from .units import BAR, LITRE, MM, P_ATM
 
 _TRACE_ORDER = ("t_s", "pressure_bar", "height_mm", "roll_mrad", "pitch_mrad", "road_mm", "wheel_mm",
@@ -22,20 +22,27 @@ _TRACE_ORDER = ("t_s", "pressure_bar", "height_mm", "roll_mrad", "pitch_mrad", "
 _ALIAS = {"pressure": "p"}
 
 
+def labels_of(n_cylinders: int):
+    """The labels of n cylinders in cylinder order (FL.. for two lines, 1L.. otherwise)."""
+    return cylinder_labels(n_cylinders // 2)
+
+
 def summary(metrics: dict, smooth: dict, cfg: dict, run: dict) -> dict:
-    """The content of summary.json: metrics (per-corner lists FL FR RL RR, scalars), config, units."""
+    """The content of summary.json: metrics (per-cylinder lists in cylinder order, scalars), config, units,
+    the cylinders' labels."""
+    n = len(np.asarray(metrics["static_pressure_bar"]))
     return {
         "metrics": {**{k: np.asarray(v, dtype=float) for k, v in metrics.items()},
                     "smooth": {k: np.asarray(v, dtype=float) for k, v in smooth.items()}},
         "config": cfg,
         "units": {k: unit_of(k) for k in metrics},
-        "corners": list(CORNERS),
+        "cylinders": list(labels_of(n)),
         "run": run,
     }
 
 
 def timeseries_columns(trace: dict):
-    """(column names with units, 2-D array) of the decimated trace; per-corner quantities get _FL.. ."""
+    """(column names with units, 2-D array) of the decimated trace; per-cylinder quantities get _FL.. (_1L..)."""
     names, cols = [], []
     keys = [k for k in _TRACE_ORDER if k in trace] + sorted(k for k in trace if k not in _TRACE_ORDER)
     for k in keys:
@@ -43,10 +50,10 @@ def timeseries_columns(trace: dict):
         if v.ndim == 1:
             names.append(k)
             cols.append(v)
-        elif v.ndim == 2 and v.shape[1] == len(CORNERS):
+        elif v.ndim == 2:
             quantity, unit = k.rsplit("_", 1)
             quantity = _ALIAS.get(quantity, quantity)
-            names += [f"{quantity}_{c}_{unit}" for c in CORNERS]
+            names += [f"{quantity}_{c}_{unit}" for c in labels_of(v.shape[1])]
             cols += list(v.T)
     return names, np.stack(cols, axis=1)
 
@@ -66,30 +73,41 @@ STOP_OVERRUN = 0.01  # fraction of V0: the diaphragm stops are built to hold the
 LIFT_OFF_SHARE = 0.10  # share of the run a tyre may spend lifted off
 LINKAGE_MARGIN = 0.10  # share of the linkage's stroke range kept clear at each end
 CYLINDER_MARGIN = 0.10  # share of the oil column x0 kept clear at the cylinder's bottom
-# The hard metrics :func:`validity` reads (a study that keeps only some metrics keeps these too).
-VALIDITY_METRICS = ("min_pressure_bar", "min_accumulator_oil_L", "max_accumulator_oil_L", "lift_off_time_s",
-                    "min_stroke_mm", "max_stroke_mm")
 # The metrics the checks read (a Monte-Carlo study keeps them for every road).
 VALIDITY_METRICS = ("min_pressure_bar", "min_accumulator_oil_L", "max_accumulator_oil_L", "lift_off_time_s",
                     "min_stroke_mm", "max_stroke_mm")
 
 
 def _per_run(value, batched):
-    """A parameter as NumPy, shaped to broadcast against per-corner metrics ((4,) or (B, 4))."""
+    """A parameter as NumPy, shaped to broadcast against per-cylinder metrics ((n,) or (B, n))."""
     v = np.asarray(value, dtype=float)
     return v[..., None] if batched and v.ndim == 1 else v
+
+
+def _cylinder_volume(volume_m3, cfg, batched):
+    """Each cylinder's accumulator volume V0, m^3, from a value per run or per group (``accumulator.volume_L``
+    a list in cfg)."""
+    if not isinstance(cfg["accumulator"]["volume_L"], list):
+        return _per_run(volume_m3, batched)
+    from .config import groups_of
+
+    group = np.zeros(sum(len(g) for g in groups_of(cfg)), dtype=int)
+    for g, members in enumerate(groups_of(cfg)):
+        group[np.asarray(members) - 1] = g
+    return np.asarray(volume_m3, dtype=float)[..., group]
 
 
 def _where(hit, value, worst, runs):
     """("at FL, FR" or "on 3 of 100 roads", the worst hit's value, "FL" or "FL of road 7", its index)."""
     masked = np.where(hit, value, np.inf if worst == "min" else -np.inf)
     idx = np.unravel_index(np.argmin(masked) if worst == "min" else np.argmax(masked), masked.shape)
-    corner = CORNERS[idx[-1]]
+    labels = labels_of(hit.shape[-1])
+    corner = labels[idx[-1]]
     if hit.ndim == 2:
         one = runs[:-1] if runs.endswith("s") else runs
         where = f"on {int(hit.any(axis=-1).sum())} of {hit.shape[0]} {runs}"
         return where, float(value[idx]), f"{corner} of {one} {idx[0]}", idx
-    return "at " + ", ".join(CORNERS[i] for i in np.flatnonzero(hit)), float(value[idx]), corner, idx
+    return "at " + ", ".join(labels[i] for i in np.flatnonzero(hit)), float(value[idx]), corner, idx
 
 
 def validity(metrics: dict, params, cfg: dict, runs: str = "roads") -> list[str]:
@@ -97,7 +115,7 @@ def validity(metrics: dict, params, cfg: dict, runs: str = "roads") -> list[str]
     prints them, e.g. through ``config.warn``), each naming the cylinders, the value reached, the threshold
     and what to change. Empty for a run inside it.
 
-    metrics: hard metrics of :func:`diffsusp.simulate` (per-corner arrays (4,), or (B, 4) for a batch of B
+    metrics: hard metrics of :func:`diffsusp.simulate` (per-cylinder arrays (n,), or (B, n) for a batch of B
     runs, called ``runs``; only :data:`VALIDITY_METRICS` are read, a check whose metrics are missing is
     skipped); params: the run's :class:`~diffsusp.params.Params` (leaves scalars or (B,)); cfg: the resolved
     config (``accumulator.connected``, ``solver.duration_s``). Pure NumPy, no JAX computation. Checks:
@@ -124,7 +142,7 @@ def validity(metrics: dict, params, cfg: dict, runs: str = "roads") -> list[str]
                      "gentler road or slower, or let the accumulators feed the cylinders faster (a larger "
                      "accumulator.orifice_mm)")
 
-    v0 = _per_run(acc.volume_m3, batched) / LITRE
+    v0 = _cylinder_volume(acc.volume_m3, cfg, batched) / LITRE
     connected = bool(cfg["accumulator"]["connected"]) & (_per_run(acc.connected, batched) > 0)
     if "min_accumulator_oil_L" in m:
         oil = m["min_accumulator_oil_L"]
@@ -176,3 +194,37 @@ def validity(metrics: dict, params, cfg: dict, runs: str = "roads") -> list[str]
                          f"x = -x0; the model has no end stop in the cylinder and an oil column x0 + x <= 0 is not "
                          "physical: raise cylinder.oil_column_m or reduce the wheel travel")
     return lines
+
+
+def layout_summary(cfg: dict, params, opts) -> dict:
+    """summary.json's ``"layout"``: the axle lines and cylinders (ISO 8855 axes from the reference point), each
+    hydraulic group's cylinders, static load per suspension and pressure, its load centre, the support
+    polygon of those centres, and (given ``vehicle.cg_z_m``) the stability angles of its sides."""
+    from . import layout, model
+
+    veh = cfg["vehicle"]
+    labels = labels_of(opts.n_cylinders)
+    st = model.statics(params, opts)
+    load_kN = np.asarray(st.load, dtype=float) / 1e3
+    group_bar = np.asarray(st.group_pressure, dtype=float) / BAR
+    centres = layout.group_centres(veh["axle_x_m"], veh["track_m"], opts.groups)
+    x, y = layout.cylinder_positions(veh["axle_x_m"], veh["track_m"])
+    out = {
+        "axle_x_m": list(veh["axle_x_m"]), "track_m": veh["track_m"],
+        "cg_m": [veh["cg_x_m"], veh["cg_y_m"]] + ([veh["cg_z_m"]] if veh["cg_z_m"] > 0 else []),
+        "cylinders": {c: {"x_m": float(x[i]), "y_m": float(y[i]), "static_pressure_bar": float(np.asarray(st.pressure)[i]) / BAR}
+                      for i, c in enumerate(labels)},
+        "groups": [{"cylinders": [labels[i] for i in g], "static_load_per_suspension_kN": float(load_kN[g[0]]),
+                    "static_pressure_bar": float(group_bar[k]), "load_centre_m": centres[k].tolist()}
+                   for k, g in enumerate(opts.groups)],
+        "support_polygon_m": layout.support_polygon(centres).tolist(),
+    }
+    if veh["cg_z_m"] > 0:
+        s = layout.layout_stability(veh["axle_x_m"], veh["track_m"], opts.groups, (veh["cg_x_m"], veh["cg_y_m"]),
+                                    veh["cg_z_m"])
+        out["stability"] = {
+            "min_angle_deg": s.min_angle_deg, "direction": s.direction,
+            "sides": [{"groups": [int(a) + 1, int(b) + 1], "distance_m": float(d), "angle_deg": float(a_deg)}
+                      for (a, b), d, a_deg in zip(s.sides, s.distance_m, s.angle_deg)],
+        }
+    return out

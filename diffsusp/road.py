@@ -34,8 +34,9 @@ Lead-in: the road is flat (0) for s < 0 (s = distance travelled by the front axl
 [0, fade_m) by h *= 0.5 (1 - cos(pi s / fade_m)); dh includes the fade's derivative, so h and dh are 0 at s=0.
 
 Wheel inputs: ``WheelInput`` holds h and dh on a uniform grid; ``evaluate`` returns the elevation and its
-time derivative at the corners FL, FR, RL, RR at time t (front at s = v t, rear at s = v t - wheelbase,
-left corners on track 0, right on track 1), or explicit per-corner histories in time (speed 1).
+time derivative at every cylinder's wheel at time t: on a road, axle line i at s = v t - (x_1 - x_i) (its
+distance behind the first line, MODEL.md section 9), left wheels on track 0, right on track 1; or explicit
+per-cylinder histories in time (speed 1).
 """
 from __future__ import annotations
 
@@ -55,7 +56,6 @@ _CSV_KEY = "road.profile_csv"
 _CSV_HEADER = "s_m,left_mm,right_mm"
 _MAX_PROFILE_SPAN_M = 1e9  # a million km: beyond, float64 positions lose the millimetre
 _MAX_PROFILE_POINTS = 200_001
-_ROAD_TRACKS, _ROAD_DELAYED = (0, 1, 0, 1), (False, False, True, True)
 
 
 def class_roughness(road_class: str) -> float:
@@ -72,15 +72,16 @@ def band_variance(gd_n0_m3, n_min_per_m=0.011, n_max_per_m=2.83):
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["h", "dh", "step", "origin", "speed"],
-                   meta_fields=["tracks", "delayed", "interp"])
+                   meta_fields=["tracks", "interp"])
 @dataclasses.dataclass(frozen=True)
 class WheelInput:
-    """Elevation samples on a uniform grid plus how the four corners read them.
+    """Elevation samples on a uniform grid plus how the cylinders' wheels read them.
 
     h, dh: (n_tracks, N) elevation (m) and its derivative w.r.t. the grid coordinate (dimensionless for
     roads, m/s for time histories); step, origin: grid spacing and coordinate of sample 0 (m or s);
     speed: m/s, the front axle is at coordinate speed * t (1.0 for time histories).
-    tracks: track row of each corner FL, FR, RL, RR; delayed: corner lags by the wheelbase;
+    tracks: None for a road (two tracks, left row 0 and right row 1, every axle line reading them at its
+    distance behind the first), or the row of each cylinder of an explicit history (no delay);
     interp: "hermite" (cubic from h and dh, C1) or "linear" (in h; slope piecewise constant).
     """
     h: jax.Array
@@ -88,8 +89,7 @@ class WheelInput:
     step: jax.Array
     origin: jax.Array
     speed: jax.Array
-    tracks: tuple = _ROAD_TRACKS
-    delayed: tuple = _ROAD_DELAYED
+    tracks: tuple | None = None
     interp: str = "hermite"
 
 
@@ -110,11 +110,22 @@ def segment_table(wheel: WheelInput):
     return jnp.stack([h0, m0, 3.0 * rise - 2.0 * m0 - m1, m0 + m1 - 2.0 * rise], axis=-1)
 
 
-def evaluate(wheel: WheelInput, t, wheelbase_m, table=None):
-    """(y, ydot), each (4,), in m and m/s at time t (s) for corners FL, FR, RL, RR; wheelbase_m in m.
+def cylinder_rows(wheel: WheelInput, n_cylinders: int):
+    """The row of h each cylinder reads (static): left and right tracks of a road, or an explicit history's."""
+    if wheel.tracks is None:
+        return np.tile([0, 1], n_cylinders // 2)
+    if len(wheel.tracks) != n_cylinders:
+        raise ValueError(f"an explicit wheel-input history of {len(wheel.tracks)} rows for {n_cylinders} cylinders")
+    return np.asarray(wheel.tracks)
+
+
+def evaluate(wheel: WheelInput, t, lag_m, table=None):
+    """(y, ydot), each (n,), in m and m/s at time t (s) for the n cylinders' wheels; lag_m (n,) or (n, B):
+    the distance of each cylinder's axle line behind the first, m (``vehicle.line_lags``; an explicit
+    history ignores it but for its length).
 
     Zero outside the grid range.  Cheap (a gather and a cubic), jit/vmap/grad-compatible. A batch of
-    wheel inputs (h, dh: (B, n_tracks, N); step, origin, speed: (B,)) gives (4, B) arrays: the batched
+    wheel inputs (h, dh: (B, n_tracks, N); step, origin, speed: (B,)) gives (n, B) arrays: the batched
     simulation keeps the batch on the last axis. t may carry leading axes of its own (shape (..., 1) for
     a single input, (..., 1, 1) for a batch): the result then has them too. ``table``: the input's
     :func:`segment_table`, if already built (default: built here).
@@ -122,8 +133,15 @@ def evaluate(wheel: WheelInput, t, wheelbase_m, table=None):
     batch = wheel.h.shape[:-2]
     if len(batch) > 1:
         raise ValueError(f"wheel inputs with batch shape {batch}: at most one batch axis")
-    lag = jnp.asarray([float(d) for d in wheel.delayed], dtype=jnp.result_type(wheel.h)).reshape((4,) + (1,) * len(batch))
-    u = (wheel.speed * t - lag * wheelbase_m - wheel.origin) / wheel.step
+    lag = jnp.asarray(lag_m, dtype=jnp.result_type(wheel.h))
+    n_cyl = lag.shape[0]
+    rows = cylinder_rows(wheel, n_cyl)
+    if wheel.tracks is None:
+        lag = lag.reshape(lag.shape + (1,) * (1 + len(batch) - lag.ndim))
+        position = wheel.speed * t - lag - wheel.origin
+    else:
+        position = wheel.speed * t - wheel.origin
+    u = position / wheel.step
     n = wheel.h.shape[-1]
     inside = (u >= 0) & (u <= n - 1)
     # The segment is chosen a small fraction of a step ahead (floor(u + nudge)), so that knots are not where
@@ -135,10 +153,9 @@ def evaluate(wheel: WheelInput, t, wheelbase_m, table=None):
     k0 = jnp.clip(jnp.floor(u + nudge), 0, n - 2)
     k = k0.astype(jnp.int32)
     tau = u - k0
-    rows = np.array(wheel.tracks)
     table = segment_table(wheel) if table is None else table
     if batch:
-        # One flat gather of whole rows: entry (corner i, trajectory b) reads table[b, rows[i], k[i, b]].
+        # One flat gather of whole rows: entry (cylinder i, trajectory b) reads table[b, rows[i], k[i, b]].
         n_tracks = wheel.h.shape[-2]
         flat = (np.arange(batch[0]) * n_tracks)[None, :] + rows[:, None]
         seg = table.reshape(-1, table.shape[-1])[flat * (n - 1) + k]
@@ -278,14 +295,13 @@ def iso8608_road(key, road_class="B", *, length_m, speed_mps, ds_m=0.05, n_min_p
                            n_max_per_m=n_max_per_m, fade_m=fade_m, gd_n0_m3=gd_n0_m3, surface=surface,
                            track_m=track_m)
     return WheelInput(h, dh, jnp.asarray(float(ds_m)), jnp.asarray(0.0), jnp.asarray(speed_mps, dtype=h.dtype),
-                      _ROAD_TRACKS, _ROAD_DELAYED, "hermite")
+                      None, "hermite")
 
 
 def flat_road() -> WheelInput:
     """Flat road: all wheel inputs are zero at all times."""
     z = jnp.zeros((2, 2))
-    return WheelInput(z, z, jnp.asarray(1.0), jnp.asarray(0.0), jnp.asarray(0.0), _ROAD_TRACKS, _ROAD_DELAYED,
-                      "linear")
+    return WheelInput(z, z, jnp.asarray(1.0), jnp.asarray(0.0), jnp.asarray(0.0), None, "linear")
 
 
 def profile_from_arrays(s_m, left_m, right_m, speed_mps, *, _key="road.profile") -> WheelInput:
@@ -315,7 +331,7 @@ def profile_from_arrays(s_m, left_m, right_m, speed_mps, *, _key="road.profile")
     grid = s[0] + step * np.arange(n)
     h = np.stack([np.interp(grid, s, r) for r in rows])
     return WheelInput(jnp.asarray(h), jnp.asarray(np.gradient(h, step, axis=1)), jnp.asarray(step),
-                      jnp.asarray(s[0]), jnp.asarray(speed_mps, dtype=float), _ROAD_TRACKS, _ROAD_DELAYED, "linear")
+                      jnp.asarray(s[0]), jnp.asarray(speed_mps, dtype=float), None, "linear")
 
 
 def profile_from_csv(path, speed_mps) -> WheelInput:
@@ -350,14 +366,16 @@ def profile_from_csv(path, speed_mps) -> WheelInput:
 
 
 def corner_history(y_m, dt_s, ydot_mps=None) -> WheelInput:
-    """Explicit inputs y (4, N) in m at t = dt_s * k (s) for FL, FR, RL, RR; zero outside [0, (N-1) dt_s].
+    """Explicit inputs y (n, N) in m at t = dt_s * k (s) for the n cylinders' wheels in cylinder order (FL, FR,
+    RL, RR for two lines); zero outside [0, (N-1) dt_s].
 
     ydot_mps (4, N) in m/s gives a C1 Hermite input; without it ydot = np.gradient-style differences and
     the input is linear between samples (its slope the segment slope, consistent with y).
     """
     y = jnp.asarray(y_m, dtype=float)
-    if y.ndim != 2 or y.shape[0] != 4 or y.shape[1] < 2:
-        raise ConfigError("road.corner_history", f"shape {y.shape}", "an array of shape (4, N) with N >= 2")
+    if y.ndim != 2 or y.shape[0] < 4 or y.shape[0] % 2 or y.shape[1] < 2:
+        raise ConfigError("road.corner_history", f"shape {y.shape}",
+                          "an array of shape (2 x axle lines, N) with N >= 2")
     if isinstance(dt_s, (int, float)) and not dt_s > 0:
         raise ConfigError("road.corner_history.dt_s", dt_s, "a positive time step in s")
     if ydot_mps is None:
@@ -367,7 +385,7 @@ def corner_history(y_m, dt_s, ydot_mps=None) -> WheelInput:
         if dh.shape != y.shape:
             raise ConfigError("road.corner_history.ydot", f"shape {dh.shape}", f"the shape of y, {y.shape}")
     return WheelInput(y, dh, jnp.asarray(dt_s, dtype=y.dtype), jnp.asarray(0.0, dtype=y.dtype),
-                      jnp.asarray(1.0, dtype=y.dtype), (0, 1, 2, 3), (False,) * 4, interp)
+                      jnp.asarray(1.0, dtype=y.dtype), tuple(range(y.shape[0])), interp)
 
 
 def road_length_m(duration_s, speed_mps, margin_m=1.0) -> float:

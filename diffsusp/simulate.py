@@ -29,7 +29,7 @@ from . import model
 from . import road as R
 from . import vehicle as V
 from .params import Options, Params
-from .units import BAR, LITRE, MM
+from .units import BAR, GRAVITY, LITRE, MM
 
 # The model at one stage of a step, jitted so that the stages of a step, alike in shapes, are traced once
 # (XLA inlines the calls: the compiled program is the same).
@@ -63,15 +63,15 @@ class _Carry(NamedTuple):
     valves: jax.Array
 
 
-def _sample(t, y, x, fr, wheel, params):
-    yr, _ = R.evaluate(wheel, t, params.vehicle.wheelbase_m)
+def _sample(t, y, x, fr, wheel, st, opts):
+    yr, _ = R.evaluate(wheel, t, st.lag)
     return {
         "t_s": t,
         "pressure_bar": fr.corner_pressure / BAR,
         "height_mm": x[0] / MM,
-        "roll_mrad": x[1] * 1e3,
-        "pitch_mrad": x[2] * 1e3,
-        "wheel_mm": x[3:7] / MM,
+        "roll_mrad": x[1] * 1e3,  # ISO 8855: > 0 lifts the left side
+        "pitch_mrad": x[2] * 1e3,  # > 0 lifts the rear
+        "wheel_mm": x[model.layout(opts).wheels] / MM,
         "road_mm": yr / MM,
         "stroke_mm": fr.travel / MM,
         "tyre_force_kN": fr.tyre_force / 1e3,
@@ -101,7 +101,8 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         params: numeric parameters, SI (``diffsusp.params.default_params()`` for the default vehicle).
         wheel: road or wheel-input history (``diffsusp.road``); a batch of them (arrays with a leading axis
             of B, e.g. ``jax.vmap(iso8608_road)(keys)``) simulates B trajectories; each params leaf is then
-            shared (a scalar) or per trajectory (shape (B,)).
+            shared (a scalar; a per-line field (N,)) or per trajectory (shape (B,); per line (B, N); per group
+            (B, G)).
         opts: static structure (groups, step, method, decimation).
     Returns:
         :class:`Result` with metrics in bar, mm, s, m/s^2 and decimated traces; for a batch every leaf has
@@ -113,26 +114,25 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     """
     _warn_if_float32()
     batched = wheel.h.ndim == 3
-    # In a batch, a params leaf is shared (a scalar) or per trajectory (shape (B,)).
-    p_axes = jax.tree.map(lambda a: 0 if jnp.ndim(a) else None, params)
+    n_batch = wheel.h.shape[0] if batched else None
+    p_axes = batch_axes(params, opts, n_batch)
     if batched and opts.method == "rosenbrock-dense":
         return jax.vmap(simulate, in_axes=(p_axes, 0, None))(params, wheel, opts)
-    n_batch = wheel.h.shape[0] if batched else None
-    if any(jnp.shape(a) not in ((), (n_batch,)) for a in jax.tree.leaves(params)):
-        shapes = sorted({jnp.shape(a) for a in jax.tree.leaves(params)})
-        raise ValueError(f"params leaves of shapes {shapes}: scalars, or (B,) = ({n_batch},) for a batch of B roads")
-    if batched and 0 < opts.batch_block < n_batch:
+    if batched and 0 < opts.block < n_batch:
         return _in_blocks(params, p_axes, wheel, opts, n_batch)
     dt = opts.dt_s
     lay = model.layout(opts)
     if batched:
-        ref_b = jax.vmap(lambda p: model.static_state(p, opts), in_axes=(p_axes,), out_axes=-1, axis_size=n_batch)(params)
+        def per_trajectory(f):
+            return jax.vmap(lambda p: f(p, opts), in_axes=(p_axes,), out_axes=-1, axis_size=n_batch)(params)
+
+        ref_b, st = per_trajectory(model.static_state), per_trajectory(model.statics)
         ref = ref_b[:, 0]  # for the dtype only
     else:
         ref = ref_b = model.static_state(params, opts)
+        st = model.statics(params, opts)
     scale = model.state_scale(lay, ref.dtype)
-    static_bar = model.static_pressure(params) / BAR
-    tyre_static = V.static_corner_load(params.vehicle) + params.vehicle.unsprung_mass_kg * 9.81
+    tyre_static = st.load + params.vehicle.unsprung_mass_kg * GRAVITY
     sections = M.wk_sections(dt)
     hydraulics = model.hydraulic_structure(opts)
     # Per-entry constants broadcast against the trailing batch axis of the state.
@@ -140,7 +140,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
 
     def frame_at(t, x, t_pulse, inputs):
         road, valve = inputs
-        return _stage_frame(t, x, params, wheel, opts, t_pulse, road, valve)
+        return _stage_frame(t, x, params, wheel, opts, t_pulse, road, valve, st)
 
     def physical(y):
         """The SI state of the scaled deviation y (``model.scaled_rhs``'s map)."""
@@ -154,7 +154,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
     # (``road.evaluate`` at the stage times as the steppers compute them, so the same values as a lookup
     # per stage, which cost 6 % more, ``docs/performance.md``; the last stage's from the next step's first,
-    # the same time to rounding): (4 stages, 4 corners[, B]) a step.
+    # the same time to rounding): (4 stages, n cylinders[, B]) a step.
     segments = R.segment_table(wheel)  # once, outside the loop
 
     def stage_times(ks, nodes=None):
@@ -167,13 +167,13 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     def road_ahead(ks):
         """The road at the stages of steps ks: looked up at the step's distinct times only (two of RK4's four,
         three of ROS34PW2's), the last stage's from the next step's first (``integrate.distinct_nodes``)."""
-        corners_axis = -1 - batched  # (..., nodes, 1 corner[, 1 batch])
+        corners_axis = -1 - batched  # (..., nodes, 1 cylinder[, 1 batch])
         ks_ahead = jnp.concatenate([ks, ks[-1:] + 1]) if any(ahead for _, ahead in sources) else ks
         times = jnp.expand_dims(stage_times(ks_ahead, nodes), corners_axis)
         n = ks.shape[0]
         return tuple(
             jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)
-            for a in R.evaluate(wheel, times, params.vehicle.wheelbase_m, segments)
+            for a in R.evaluate(wheel, times, st.lag, segments)
         )
 
     def valves_at(k):
@@ -200,16 +200,16 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
             x = physical(c.y)
             fr = frame_at(t, x, mid, stages[0])
             if opts.method == "rosenbrock":
-                jac = model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], scaled=False)
-                solve = I.arrow_solver(*hydraulics, *_held(jac, opts), dt)
+                jac = model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], scaled=False, statics_=st)
+                solve = model.hydraulic_solver(hydraulics, _held(jac, opts), dt)
                 x_new = I.rosenbrock_step(rates, t, x, dt, k1=fr.rates, solve=solve, inputs=stages)
             else:
                 x_new = I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages)
             y_new = (x_new - ref_b) / scale_b
         elif opts.method == "rosenbrock":
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
-            jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1]), opts)
-            solve = I.arrow_solver(*hydraulics, *jac, dt)
+            jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], statics_=st), opts)
+            solve = model.hydraulic_solver(hydraulics, jac, dt)
             y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve, inputs=stages)
         elif opts.method == "rosenbrock-dense":
             J, (k1, (x, fr)) = _jac_and_value(lambda tt, yy: frame_scaled(tt, yy, mid, stages[0]), t, c.y)
@@ -218,7 +218,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
             y_new = I.rk4_step(f, t, c.y, dt, k1=k1, inputs=stages)
         running = M.update(
-            c.running, t, fr, x[0], tyre_static, params.accumulator.volume_m3, params.impact.time_s, opts, sections
+            c.running, t, fr, x[0], tyre_static, st.accumulator.volume_m3, params.impact.time_s, opts, sections
         )
         fresh = (c.bad_step < 0) & (_count_blown(y_new) > 0)
         bad_step = jnp.where(fresh, k, c.bad_step)
@@ -231,27 +231,28 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         y_next = jnp.where((bad_step < 0), y_new, c.y)
         return _Carry(y_next, running, bad_step, bad_entry, valves_at(k + 1))
 
-    def start(w, p, x0):
-        fr0 = model.frame(jnp.asarray(0.0), x0, p, w, opts)
-        running = M.start(model.static_pressure(p) / BAR, 0.0, fr0.travel / MM, opts)
+    def start(w, p, x0, s):
+        fr0 = model.frame(jnp.asarray(0.0), x0, p, w, opts, statics_=s)
+        running = M.start(s.pressure / BAR, 0.0, fr0.travel / MM, opts)
         return _Carry(jnp.zeros(lay.size, ref.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
 
-    def sample_one(t, y, x, w, p):
-        return _sample(t, y, x, model.frame(t, x, p, w, opts), w, p)
+    def sample_one(t, y, x, w, p, s):
+        return _sample(t, y, x, model.frame(t, x, p, w, opts, statics_=s), w, s, opts)
 
     if batched:
-        carry0 = jax.vmap(start, in_axes=(0, p_axes, -1), out_axes=-1)(wheel, params, ref_b)  # trailing batch axis
+        # trailing batch axis
+        carry0 = jax.vmap(start, in_axes=(0, p_axes, -1, -1), out_axes=-1)(wheel, params, ref_b, st)
 
         def saved(c: _Carry, k):
             t = k.astype(ref.dtype) * dt
-            return jax.vmap(functools.partial(sample_one, t), in_axes=(-1, -1, 0, p_axes))(
-                c.y, physical(c.y), wheel, params)
+            return jax.vmap(functools.partial(sample_one, t), in_axes=(-1, -1, 0, p_axes, -1))(
+                c.y, physical(c.y), wheel, params, st)
 
     else:
-        carry0 = start(wheel, params, ref_b)
+        carry0 = start(wheel, params, ref_b, st)
 
         def saved(c: _Carry, k):
-            return sample_one(k.astype(ref.dtype) * dt, c.y, physical(c.y), wheel, params)
+            return sample_one(k.astype(ref.dtype) * dt, c.y, physical(c.y), wheel, params, st)
 
     carry0 = carry0._replace(valves=valves_at(jnp.asarray(0)))
     carry, trace = I.scan_steps(
@@ -264,21 +265,46 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         prepare=road_ahead,
     )
     if batched:
-        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts), in_axes=(-1, 0 if jnp.ndim(static_bar) else None))(
-            carry.running, static_bar
-        )
+        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts), in_axes=(-1, -1))(carry.running, st.pressure / BAR)
         trace = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), trace) if trace else {}
         final = physical(carry.y).T
         return Result(hard, smooth, trace, final, carry.bad_step, carry.bad_entry)
-    hard, smooth = M.finish(carry.running, static_bar, opts)
+    hard, smooth = M.finish(carry.running, st.pressure / BAR, opts)
     return Result(hard, smooth, trace or {}, physical(carry.y), carry.bad_step, carry.bad_entry)
 
 
+# Params fields with an axis of their own, last (diffsusp.params): always (per line) or optionally (per group).
+_PER_LINE = ("axle_x_m",)
+_PER_GROUP = model.PER_GROUP
+
+
+def batch_axes(params: Params, opts: Options, n_batch=None):
+    """0 for the params leaves that carry the batch's axis (first), None for those shared by a batch of
+    ``n_batch`` trajectories (all None for a single run); refuses a leaf of any other shape."""
+    n, lines, groups = n_batch, opts.n_lines, len(opts.groups)
+
+    def axis(path, a):
+        name, shape = path[-1].name, tuple(jnp.shape(a))
+        if name in _PER_LINE:
+            allowed = {(lines,): None, (n, lines): 0}
+        elif name in _PER_GROUP:  # (G,) shared by a batch unless G = B: then (B,) is per trajectory
+            allowed = {(): None, (groups,): None, (n,): 0, (n, groups): 0}
+        else:
+            allowed = {(): None, (n,): 0}
+        allowed = {k: v for k, v in allowed.items() if None not in k}  # a single run: no batch shapes
+        if shape not in allowed:
+            raise ValueError(f"params field {name} of shape {shape}: {' or '.join(map(str, allowed))} for "
+                             f"{lines} axle lines, {groups} groups" + (f" and a batch of {n}" if n else ""))
+        return allowed[shape]
+
+    return jax.tree_util.tree_map_with_path(axis, params)
+
+
 def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int) -> Result:
-    """A batch of B trajectories as ceil(B / batch_block) equal native blocks, one after the other
+    """A batch of B trajectories as ceil(B / opts.block) equal native blocks, one after the other
     (``lax.map``), padded with copies of the last trajectory to a whole number of blocks; the padding is
     dropped from the results. ``p_axes``: 0 for the per-trajectory params leaves, None for shared ones."""
-    n_blocks = -(-n_batch // opts.batch_block)
+    n_blocks = -(-n_batch // opts.block)
     size = -(-n_batch // n_blocks)  # equal blocks, at most n_blocks - 1 padded trajectories
     pad = n_blocks * size - n_batch
 
@@ -349,29 +375,30 @@ def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple
     may cure (the step was checked against the linearised model at rest, not against the motion reached).
     """
     from . import kinematics as K
-    from .params import CORNERS
+    from .params import cylinder_labels
     from .units import P_ATM
 
     x = np.asarray(result.final_state, dtype=float)
     lay = model.layout(opts)
-    veh, link = params.vehicle, params.linkage
-    u = x[3:7] - np.asarray(V.attachment_heights(x[0], x[1], x[2], veh))
+    link = params.linkage
+    labels = cylinder_labels(opts.n_lines)
+    u = x[lay.wheels] - np.asarray(V.attachment_heights(x[0], x[1], x[2], model.statics(params, opts).arms))
     lo, hi = (float(np.asarray(v)) for v in K.travel_range(link))
     span = hi - lo
     road_mm = 0.0
     if wheel is not None and np.size(wheel.h):
         road_mm = float(np.max(np.abs(np.asarray(wheel.h)))) / MM
-    near = [CORNERS[i] for i in range(4) if u[i] - lo < NEAR_LIMIT * span or hi - u[i] < NEAR_LIMIT * span]
+    near = [labels[i] for i in range(len(u)) if u[i] - lo < NEAR_LIMIT * span or hi - u[i] < NEAR_LIMIT * span]
     limits = f"the balance arm allows wheel travel from {lo / MM:+.0f} to {hi / MM:+.0f} mm"
     if near:
-        where = f"wheel travel {', '.join(f'{c} {u[CORNERS.index(c)] / MM:+.0f} mm' for c in near)}"
+        where = f"wheel travel {', '.join(f'{c} {u[labels.index(c)] / MM:+.0f} mm' for c in near)}"
         road = f" (the road spans +-{road_mm:.0f} mm)" if road_mm else ""
         return GEOMETRY, (f"{where} and {limits}{road}: a smaller step does not help; use a smoother road "
                           "(road.class) or a lower road.speed_kmh, or a linkage with more travel (linkage)")
     p_bar = x[lay.pressure] / BAR
     worst = float(p_bar[np.argmax(np.abs(p_bar))])
     if worst > PRESSURE_LIMIT_BAR or worst < -P_ATM / BAR:
-        return PRESSURE, (f"a node pressure reached {worst:.0f} bar gauge (static {float(model.static_pressure(params)) / BAR:.0f} "
+        return PRESSURE, (f"a node pressure reached {worst:.0f} bar gauge (static {float(np.max(model.static_pressure(params, opts))) / BAR:.0f} "
                           "bar): the oil column is bottomed or torn; enlarge accumulator.orifice_mm or "
                           "accumulator.volume_L, or lower the load or the road input")
     advice = ("use solver.method = \"rosenbrock\"" if opts.method == "rk4"

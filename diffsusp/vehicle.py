@@ -1,38 +1,80 @@
-"""Vehicle: rigid platform on four suspensions, unsprung masses, tyres, external load (seed Eqs. 21-25).
+"""Vehicle: rigid platform on 2N suspensions, unsprung masses, tyres, external load (seed Eqs. 21-25,
+MODEL.md section 9).
 
-Platform heave Z, roll theta_x, pitch theta_y; corner i = 1..4 (FL, FR, RL, RR; arrays index 0..3) with
-lateral sign sx = (-1, +1, -1, +1) and longitudinal sign sy = (-1, -1, +1, +1). Attachment heights
-(seed Eq. 22): ``z_i0 = Z + sx_i (track/2) theta_x + sy_i (wheelbase/2) theta_y``.
+Platform heave Z, roll theta_x, pitch theta_y about the sprung mass's centre of gravity; cylinder i = 1..2N
+line by line from the front, left before right (arrays index 0..2N-1). ISO 8855 axes from the vehicle's
+reference point: suspension i at (x_i, y_i), x_i its line's ``axle_x_m``, y_i = +track/2 on the left and
+-track/2 on the right. With the lever arms ``a_i = y_i - y_cg`` and ``b_i = -(x_i - x_cg)``:
 
-- ``M Z'' = sum G_i - M g - F_ext``, ``I_x theta_x'' = (track/2) sum sx_i G_i - F_ext r_x``,
-  ``I_y theta_y'' = (wheelbase/2) sum sy_i G_i - F_ext r_y`` (seed Eq. 23, with gravity and an off-centre load).
+- attachment heights ``z_i0 = Z + a_i theta_x + b_i theta_y`` (theta_x > 0 lifts the left, theta_y > 0 the
+  rear);
+- ``M Z'' = sum G_i - M g - F_ext``, ``I_x theta_x'' = sum a_i G_i - F_ext a_F``,
+  ``I_y theta_y'' = sum b_i G_i - F_ext b_F`` (F_ext presses down at (``impact.longitudinal_m``,
+  ``impact.lateral_m``), lever arms a_F, b_F as for a suspension);
 - ``m_i z_i'' = F_tyre_i - G_i - m_i g`` (seed Eq. 24 read as a mass-spring-damper equation),
-  ``F_tyre_i = max(0, k_t (delta_st + y_i - z_i) + c_t (y_i' - z_i'))`` with the max made smooth
+  ``F_tyre_i = max(0, k_t (delta_st,i + y_i - z_i) + c_t (y_i' - z_i'))`` with the max made smooth
   (``0.5 (x + sqrt(x^2 + eps^2))``, eps = ``tyre_smoothing_N``) so that lift-off stays differentiable.
 Heights are measured from the static equilibrium: z_i = Z = 0 at rest on flat ground.
+
+Per-cylinder arrays have the cylinder on axis 0 and any batch axes trailing; a per-line parameter (batch
+axes leading, line last, see :mod:`diffsusp.params`) is moved to that layout by :func:`per_cylinder`.
 """
 
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
 
 from .units import GRAVITY
 
-# Python tuples, turned into arrays of the state's dtype where used (float32 runs stay float32).
-SX = (-1.0, 1.0, -1.0, 1.0)
-SY = (-1.0, -1.0, 1.0, 1.0)
+
+def per_cylinder(per_line):
+    """A per-line array (..., N) as the per-cylinder array (2N, ...) of its lines' two suspensions."""
+    return jnp.moveaxis(jnp.repeat(jnp.asarray(per_line), 2, axis=-1), -1, 0)
 
 
-def _signs(signs, like, per_corner=False):
-    """The four corner signs as an array of like's dtype, shaped (4, 1, ...) to broadcast against trailing
-    batch axes: like is a per-trajectory scalar (shape = batch) or, with per_corner, a (4, *batch) array."""
-    batch_ndim = jnp.ndim(like) - (1 if per_corner else 0)
-    return jnp.asarray(signs, dtype=jnp.result_type(like)).reshape((4,) + (1,) * batch_ndim)
+def _sides(like, n_cylinders):
+    """+1 on the left (even cylinders), -1 on the right, shaped (2N, 1, ...) against like's batch axes."""
+    sides = jnp.tile(jnp.asarray([1.0, -1.0], dtype=jnp.result_type(like)), n_cylinders // 2)
+    return sides.reshape((n_cylinders,) + (1,) * jnp.ndim(like))
 
 
-def attachment_heights(Z, theta_x, theta_y, veh):
-    """Seed Eq. 22: heights of the four suspension points on the platform, m (also for velocities).
+class Arms(NamedTuple):
+    """The lever arms about the centre of gravity, ``a_i = y_i - y_cg`` and ``b_i = -(x_i - x_cg)``, m, each
+    (2N, *batch), and the same arms split as ``a_i = side_i track/2 - y_cg`` and
+    ``b_i = -(mid - x_cg) - half xi_i`` (side +-1, xi_i in [-1, 1] the line's place between the first line
+    (+1) and the last (-1), mid and half the middle and half-length of that span). The moments are summed in
+    the split form: for the two-line vehicle it is the sum the model has always made (a sign times the
+    half-track, the half-wheelbase), so that its results stay the same to the last bit."""
 
-    Z, theta_x, theta_y: scalars, or arrays of a batch shape; the result is (4, *batch)."""
-    return Z + _signs(SX, Z) * (0.5 * veh.track_m) * theta_x + _signs(SY, Z) * (0.5 * veh.wheelbase_m) * theta_y
+    a: jax.Array
+    b: jax.Array
+    side: jax.Array
+    xi: jax.Array
+    half: jax.Array
+    mid: jax.Array
+
+
+def lever_arms(veh) -> Arms:
+    """:class:`Arms` of a vehicle's layout."""
+    x = per_cylinder(veh.axle_x_m)
+    side = _sides(veh.cg_y_m, x.shape[0])
+    mid, half = 0.5 * (x[0] + x[-1]), 0.5 * (x[0] - x[-1])
+    return Arms(side * (0.5 * veh.track_m) - veh.cg_y_m, -(x - veh.cg_x_m), side, (x - mid) / half, half, mid)
+
+
+def line_lags(veh):
+    """Distance of each cylinder's axle line behind the first, ``x_1 - x_i``, m, (2N, *batch): the delay in
+    distance with which it meets the road (MODEL.md section 9)."""
+    x = per_cylinder(veh.axle_x_m)
+    return x[0] - x
+
+
+def attachment_heights(Z, theta_x, theta_y, arms):
+    """Heights of the suspension points on the platform, m (also for velocities):
+    ``z_i0 = Z + a_i theta_x + b_i theta_y``. Z, theta_x, theta_y: scalars or arrays of a batch shape;
+    arms: :func:`lever_arms`; the result is (2N, *batch)."""
+    return Z + arms.a * theta_x + arms.b * theta_y
 
 
 def smooth_relu(x, eps):
@@ -40,14 +82,10 @@ def smooth_relu(x, eps):
     return 0.5 * (x + jnp.sqrt(x * x + eps * eps))
 
 
-def static_corner_load(veh):
-    """Load G on each suspension at rest: the platform's weight shared by four corners, N."""
-    return 0.25 * veh.sprung_mass_kg * GRAVITY
-
-
-def static_tyre_deflection(veh):
-    """delta_st (m) such that the smooth tyre force at rest equals G + m g exactly."""
-    F = static_corner_load(veh) + veh.unsprung_mass_kg * GRAVITY
+def static_tyre_deflection(load, veh):
+    """delta_st (m) such that the smooth tyre force at rest equals G + m g exactly, for the static
+    suspension load G (N) of each cylinder."""
+    F = load + veh.unsprung_mass_kg * GRAVITY
     eps = veh.tyre_smoothing_N
     # Inverse of smooth_relu: 0.5 (x + sqrt(x^2 + e^2)) = F  <=>  x = F - e^2 / (4 F).
     return (F - eps * eps / (4.0 * F)) / veh.tyre_stiffness_N_per_m
@@ -71,14 +109,37 @@ def impact_force(t, imp):
     return imp.force_N * on
 
 
-def accelerations(G, F_tyre, F_ext, veh, imp):
-    """Seed Eqs. 23-24: (Z'', theta_x'', theta_y'', z_i'') from suspension forces G and tyre forces.
-
-    G and F_tyre: (4,) per corner, or (4, *batch) for a batch with trailing axes."""
-    Zdd = (jnp.sum(G, axis=0) - F_ext) / veh.sprung_mass_kg - GRAVITY
-    thxdd = (0.5 * veh.track_m * jnp.sum(_signs(SX, G, True) * G, axis=0) - F_ext * imp.lateral_m) / veh.roll_inertia_kgm2
-    thydd = (
-        0.5 * veh.wheelbase_m * jnp.sum(_signs(SY, G, True) * G, axis=0) - F_ext * imp.longitudinal_m
-    ) / veh.pitch_inertia_kgm2
+def accelerations(G, F_tyre, F_ext, veh, imp, arms):
+    """Seed Eqs. 23-24 about the centre of gravity: (Z'', theta_x'', theta_y'', z_i'') from the suspension
+    forces G and tyre forces, (2N, *batch) each; arms: :func:`lever_arms`."""
+    total = jnp.sum(G, axis=0)
+    Zdd = (total - F_ext) / veh.sprung_mass_kg - GRAVITY
+    # sum a_i G_i and sum b_i G_i in the split form of Arms.
+    roll = 0.5 * veh.track_m * jnp.sum(arms.side * G, axis=0) - veh.cg_y_m * total
+    pitch = arms.half * jnp.sum(-arms.xi * G, axis=0) + (veh.cg_x_m - arms.mid) * total
+    load_a = imp.lateral_m - veh.cg_y_m
+    load_b = -(imp.longitudinal_m - veh.cg_x_m)
+    thxdd = (roll - F_ext * load_a) / veh.roll_inertia_kgm2
+    thydd = (pitch - F_ext * load_b) / veh.pitch_inertia_kgm2
     zdd = (F_tyre - G) / veh.unsprung_mass_kg - GRAVITY
     return Zdd, thxdd, thydd, zdd
+
+
+def static_group_loads(arms, groups, mass_kg):
+    """The force G_g on every suspension of each group at rest, N (MODEL.md section 9), (n_groups, *batch).
+
+    The G_g satisfy the three equilibrium equations of the level platform, ``sum_i G_i = M g``,
+    ``sum_i a_i G_i = 0``, ``sum_i b_i G_i = 0``, and among those minimise ``sum_g n_g G_g^2`` (the rigid
+    platform on equally compliant cylinders): with C the 3 x n_groups matrix of (n_g, sum a, sum b) per
+    group and W = diag(n_g), ``G = W^-1 C^T (C W^-1 C^T)^-1 (M g, 0, 0)``; for three groups that is the
+    unique solution ``C^-1 (M g, 0, 0)``. ``groups``: static tuples of cylinder indices.
+    """
+    a, b = arms.a, arms.b
+    count = jnp.asarray([float(len(g)) for g in groups], dtype=jnp.result_type(a))
+    count = count.reshape(count.shape + (1,) * (a.ndim - 1))
+    rows = [count] + [jnp.stack([sum(v[i] for i in g) for g in groups]) for v in (a, b)]
+    C = jnp.moveaxis(jnp.stack(rows), (0, 1), (-2, -1))  # (*batch, 3, n_groups)
+    w = jnp.moveaxis(1.0 / count, 0, -1)[..., None, :] * C  # C W^-1
+    rhs = jnp.zeros(C.shape[:-2] + (3,), C.dtype).at[..., 0].set(mass_kg * GRAVITY)
+    lam = jnp.linalg.solve(w @ jnp.swapaxes(C, -1, -2), rhs[..., None])
+    return jnp.moveaxis((jnp.swapaxes(w, -1, -2) @ lam)[..., 0], -1, 0)

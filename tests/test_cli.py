@@ -213,10 +213,10 @@ def test_simulate_end_to_end(workdir, capsys):
     for stage in ("[1/3] loading", "[2/3] compiling and running", "wall time", "[3/3] writing"):
         assert stage in captured.out
     assert "static pressure [bar]" in captured.out and "height change [mm]" in captured.out
-    assert sorted(p.name for p in out_dir.iterdir()) == ["simulate.png", "summary.json", "timeseries.csv"]
+    assert sorted(p.name for p in out_dir.iterdir()) == ["layout.png", "simulate.png", "summary.json", "timeseries.csv"]
 
     summary = json.loads((out_dir / "summary.json").read_text())
-    assert summary["corners"] == ["FL", "FR", "RL", "RR"]
+    assert summary["cylinders"] == ["FL", "FR", "RL", "RR"]
     m = summary["metrics"]
     for key in ("static_pressure_bar", "pressure_band_bar", "impact_pressure_bar", "min_pressure_bar"):
         assert len(m[key]) == 4 and all(isinstance(x, float) for x in m[key]), key

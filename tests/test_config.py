@@ -1,9 +1,9 @@
 """Tests of diffsusp.config: schema, defaults = the default vehicle, overrides, validation, build."""
 
-import math
 import tomllib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -31,9 +31,9 @@ def test_defaults_resolve_to_the_default_vehicle():
     got = dict((jax.tree_util.keystr(k), v) for k, v in _leaves(params))
     assert got.keys() == ref.keys()
     for name, value in ref.items():
-        a, b = float(got[name]), float(value)
-        assert got[name].dtype == value.dtype, name
-        assert a == b or (math.isinf(a) and a == b) or abs(a - b) <= 1e-12 * abs(b), name
+        a, b = np.asarray(got[name], dtype=float), np.asarray(value, dtype=float)
+        assert got[name].dtype == value.dtype and a.shape == b.shape, name
+        assert np.all((a == b) | (np.abs(a - b) <= 1e-12 * np.abs(b))), name
     default = P.Options()
     assert (opts.groups, opts.duration_s, opts.dt_s, opts.method, opts.save_every) == (
         default.groups, default.duration_s, default.dt_s, default.method, default.save_every)
@@ -45,10 +45,12 @@ def test_schema_defaults_in_engineering_units():
     assert d["cylinder"]["bore_mm"] == 151.2 and d["cylinder"]["dead_volume_L"] == 1.0
     assert d["linkage"]["a_deg"] == 75.0 and d["linkage"]["j_deg"] == 60.5
     assert d["accumulator"]["volume_L"] == 0.75 and d["accumulator"]["precharge_bar"] == 30.0
-    assert d["accumulator"]["connected"] is True and d["hydraulics"]["groups"] == [[1, 2], [3], [4]]
+    assert d["accumulator"]["connected"] is True and d["hydraulics"]["groups"] == "3-point"
+    assert C.groups_of(d) == [[1, 2], [3], [4]] and d["vehicle"]["axle_x_m"] == [2.5, -2.5]
     assert d["road"] == {"kind": "iso8608", "class": "B", "speed_kmh": 10.0, "seed": 0, "n_min_per_m": 0.011,
                          "n_max_per_m": 2.83, "profile_csv": ""}
-    assert d["impact"] == {"force_N": 1e4, "time_s": 10.0, "duration_s": 0.1}
+    assert d["impact"] == {"force_N": 1e4, "longitudinal_m": 0.0, "lateral_m": 0.0, "time_s": 10.0,
+                           "duration_s": 0.1}
     assert d["solver"] == {"duration_s": 20.0, "dt_s": 1e-3, "metrics_from_s": 5.0, "method": "rosenbrock",
                            "sensitivity": "exact"}
     assert len({k.name for k in C.SCHEMA}) == len(C.SCHEMA)
@@ -82,7 +84,7 @@ def test_overrides_and_precedence(tmp_path):
         assert C.load_config(overrides=[text])["road"]["class"] == "C"
     assert C.load_config(overrides=["accumulator.connected=false"])["accumulator"]["connected"] is False
     assert C.load_config(overrides=["hydraulics.groups=[[1],[2],[3,4]]"])["hydraulics"]["groups"] == [[1], [2], [3, 4]]
-    assert C.load_config(overrides=['hydraulics.groups="4-point"'])["hydraulics"]["groups"] == [[1], [2], [3], [4]]
+    assert C.groups_of(C.load_config(overrides=['hydraulics.groups="4-point"'])) == [[1], [2], [3], [4]]
     params = C.to_params(C.load_config(overrides=["accumulator.volume_L=1.0", "cylinder.bore_mm=160"]))
     assert float(params.accumulator.volume_m3) == pytest.approx(1e-3, rel=1e-15)
     assert float(params.cylinder.bore_m) == pytest.approx(0.16, rel=1e-15)
@@ -113,7 +115,7 @@ def test_profile_and_flat_roads_build(tmp_path):
     warnings = []
     wheel = C.wheel_input(cfg, warnings.append)
     assert isinstance(wheel, R.WheelInput) and wheel.interp == "linear" and not warnings
-    y, _ = R.evaluate(wheel, 10.0 / (10 / 3.6), 5.0)
+    y, _ = R.evaluate(wheel, 10.0 / (10 / 3.6), jnp.asarray([0.0, 0.0, 5.0, 5.0]))
     assert float(y[0]) == pytest.approx(5e-3) and float(y[1]) == pytest.approx(-5e-3)
     long = C.load_config(overrides=["road.kind=profile", f'road.profile_csv="{csv}"', "solver.duration_s=60"])
     C.wheel_input(long, warnings.append)

@@ -342,3 +342,29 @@ def test_cli_constraint_no_design_meets_exits_2(capsys, tmp_path):
     assert first.startswith("error: no design in the bounds met every constraint") and "impact" in first
     assert "nan" not in err.lower()
     assert not out.exists()
+
+
+def test_per_group_variables_and_constraints(tiny):
+    """design.per_group on the 4-point support: one volume and one precharge per group (8 variables); with
+    every group at the same values the objective and constraints equal those of the shared design, and
+    with one group's precharge raised by half the precharge rule worsens by that group alone while the
+    pressure ratio stays that of the other groups; the answer and history name the groups."""
+    prob, ev = tiny
+    shared = ev(np.log([0.6, 40.0]))
+    per = D.make_problem(load(None, TINY + ["design.per_group=true", "hydraulics.groups=\"4-point\"",
+                                            "accumulator.volume_L=[0.75, 0.75, 0.75, 0.75]"]))
+    assert [f.title for f in per.free][:2] == ["accumulator.volume_L[1]", "accumulator.volume_L[2]"]
+    assert len(per.free) == 8 and per.static_bar.shape == (4,)
+    fn, _ = D.evaluator(per, derivatives=False)
+    four = D.make_problem(load(None, TINY + ["hydraulics.groups=\"4-point\""]))
+    base, _ = D.evaluator(four, derivatives=False)
+    out_shared = np.asarray(base(np.log([0.6, 40.0]))[0])
+    out_per = np.asarray(fn(np.log([0.6] * 4 + [40.0] * 4))[0])
+    np.testing.assert_allclose(out_per, out_shared, rtol=1e-10)
+    out_one = np.asarray(fn(np.log([0.6] * 4 + [40.0, 40.0, 40.0, 60.0]))[0])
+    i_ratio, i_pre = 1 + D.CONSTRAINTS.index("ratio"), 1 + D.CONSTRAINTS.index("precharge")
+    assert out_one[i_pre] > out_per[i_pre] + 0.05  # group 4 p0 / p_min rose by half
+    assert out_one[i_ratio] == pytest.approx(out_per[i_ratio], abs=0.02)  # still the other groups' (~unchanged)
+    assert np.isfinite(shared.f)
+    head, _ = D.history_rows(per, D.Outcome(shared, [], np.zeros(5), 0.0, "", "", 0))
+    assert "volume_L_group4" in head and "precharge_bar_group1" in head

@@ -19,7 +19,7 @@ def test_static_point_matches_the_seed(link):
     """Seed: G = 17 t x 9.81 = 166.77 kN gives F = 382.5 kN and, with a 151.2 mm bore, 21.3 MPa."""
     F = K.static_cylinder_force(17 * U.TONNE * U.GRAVITY, link)
     assert float(F) / 1e3 == pytest.approx(382.5, abs=0.05)
-    p = diffsusp.static_pressure(diffsusp.default_params())
+    p = diffsusp.static_pressure(diffsusp.default_params())[0]
     assert float(p) / U.BAR == pytest.approx(213.0, abs=0.05)
     # Independent of the package: the triangle by hand.
     a, j = np.radians(75.0), np.radians(60.5)

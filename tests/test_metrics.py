@@ -8,7 +8,6 @@ import pytest
 import diffsusp
 from diffsusp import metrics as M
 from diffsusp import road as R
-from diffsusp import vehicle as V
 
 SPEED = 10 / 3.6
 SECONDS = 3.0
@@ -50,7 +49,7 @@ def test_online_metrics_equal_offline_ones(setup):
     np.testing.assert_allclose(res.metrics["min_accumulator_oil_L"], oil.min(axis=0), rtol=1e-12)
     np.testing.assert_allclose(res.metrics["max_accumulator_oil_L"], oil.max(axis=0), rtol=1e-12)
     veh = setup[0].vehicle
-    static_kN = (V.static_corner_load(veh) + veh.unsprung_mass_kg * 9.81) / 1e3
+    static_kN = (0.25 * veh.sprung_mass_kg * 9.81 + veh.unsprung_mass_kg * 9.81) / 1e3
     lifted = (np.asarray(res.trace["tyre_force_kN"]) < M.LIFT_OFF_FRACTION * float(static_kN)).sum(axis=0)
     np.testing.assert_allclose(res.metrics["lift_off_time_s"], lifted * 1e-3, rtol=1e-12)
 

@@ -22,6 +22,7 @@ import pytest
 from diffsusp import cli, files
 from diffsusp import estimators as E
 from diffsusp import montecarlo as MC
+from diffsusp.params import CORNERS
 from diffsusp import montecarlo_plots as plots
 from diffsusp.errors import ConfigError
 
@@ -267,7 +268,7 @@ def test_outputs_agree_with_the_per_road_csv(base):
     for i, case in enumerate(stats["cases"]):
         mine = [r for r in rows if int(r["case"]) == i]
         assert {r["design"] for r in mine} == {case["design"]} and len(mine) == N_ROADS
-        peak = np.array([max(float(r[f"peak_pressure_{c}_bar"]) for c in MC.CORNERS) for r in mine])
+        peak = np.array([max(float(r[f"peak_pressure_{c}_bar"]) for c in CORNERS) for r in mine])
         assert peak.tolist() == [float(r["peak_pressure_worst_bar"]) for r in mine]
         assert case["metrics"]["peak_pressure_bar"]["p50"] == pytest.approx(np.median(peak), rel=1e-14)
         low = np.array([float(r["min_pressure_worst_bar"]) for r in mine])

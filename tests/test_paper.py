@@ -68,7 +68,7 @@ def test_sweep_equals_individual_runs(study):
         res = diffsusp.simulate(params, wheel, opts)
         row = _row(sweeps, stage=stage, design=design, road_seed=float(seed))
         for key, stem, unit in paper._METRICS_PER_CORNER:
-            for i, c in enumerate(paper.CORNERS):
+            for i, c in enumerate(diffsusp.params.CORNERS):
                 np.testing.assert_allclose(row[f"{stem}_{c}_{unit}"], float(res.metrics[key][i]), rtol=1e-9,
                                            atol=1e-9, err_msg=f"{stage} {design} {key} {c}")
         np.testing.assert_allclose(row["height_change_mm"], float(res.metrics["height_change_mm"]), rtol=1e-9)
@@ -162,7 +162,7 @@ def test_flat_road_impact_within_the_step_response_bound(study):
     static_rise = 1.0e4 / 4 * (L2 / L1) / (math.pi / 4 * 0.1512**2) / BAR  # 3.19 bar
     for design in ("off", "0.75 L at 30 bar"):
         row = _row(sweeps, stage="offon", design=design, road="flat")
-        for c in paper.CORNERS:
+        for c in diffsusp.params.CORNERS:
             assert 0.5 * static_rise < row[f"impact_pressure_{c}_bar"] < 2.0 * static_rise
 
 
@@ -176,7 +176,7 @@ def test_equal_gas_springs_give_equal_bands(study):
         a = _row(t, volume_L=0.5, road_seed=seed)
         b = _row(t, volume_L=1.0, road_seed=seed)
         assert a["precharge_bar"] != b["precharge_bar"]
-        for c in paper.CORNERS:
+        for c in diffsusp.params.CORNERS:
             assert a[f"pressure_band_{c}_bar"] == pytest.approx(b[f"pressure_band_{c}_bar"], rel=1e-6)
 
 

@@ -146,12 +146,12 @@ def test_lead_in_fade_and_slopes():
 
     wheel = road.iso8608_road(key, "B", speed_mps=4.0, fade_m=5.0, **kw)
     for t in (-1.0, -1e-9, 0.0):
-        y, ydot = road.evaluate(wheel, t, 3.0)
+        y, ydot = road.evaluate(wheel, t, lags(3.0))
         assert np.all(np.asarray(y) == 0.0) and np.all(np.asarray(ydot) == 0.0)
     wb, v = 3.0, 4.0
     for t in np.linspace(0.1, 4.0, 17):
-        y, yd = road.evaluate(wheel, t, wb)
-        yf, ydf = road.evaluate(wheel, t - wb / v, wb)
+        y, yd = road.evaluate(wheel, t, lags(wb))
+        yf, ydf = road.evaluate(wheel, t - wb / v, lags(wb))
         np.testing.assert_allclose(y[2:], yf[:2], rtol=1e-9, atol=1e-13)
         np.testing.assert_allclose(yd[2:], ydf[:2], rtol=1e-9, atol=1e-12)
 
@@ -170,8 +170,8 @@ def test_hermite_evaluate_against_direct_sum_and_derivatives():
         phase = np.exp(2j * np.pi * np.outer(s, n_k))
         return (phase * x[0] * weights).real.sum(1), (phase * x[0] * weights * 2j * np.pi * n_k).real.sum(1)
 
-    ev = jax.jit(road.evaluate)
-    at = jax.jit(jax.vmap(road.evaluate, in_axes=(None, 0, None)))
+    ev = jax.jit(lambda w, t, wbase: road.evaluate(w, t, lags(wbase)))
+    at = jax.jit(jax.vmap(lambda w, t, wbase: road.evaluate(w, t, lags(wbase)), in_axes=(None, 0, None)))
     nodes = np.array([0, 1, 17, 400, 1199])
     y_ref, dy_ref = direct(nodes * ds)
     got, got_dot = at(wheel, nodes * ds / v, wb)
@@ -190,24 +190,29 @@ def test_hermite_evaluate_against_direct_sum_and_derivatives():
         g = jax.grad(lambda tt: ev(wheel, tt, wb)[0][2])(t)
         assert g == pytest.approx(float(ydot[2]), rel=1e-10, abs=1e-14)
     # grad w.r.t. h, speed and wheelbase exists and is finite; vmap over time works
-    loss = lambda w, wbase: jnp.sum(road.evaluate(w, 2.0, wbase)[0] ** 2)
+    loss = lambda w, wbase: jnp.sum(road.evaluate(w, 2.0, lags(wbase))[0] ** 2)
     gw, gwb = jax.grad(loss, argnums=(0, 1))(wheel, wb)
     assert np.all(np.isfinite(gw.h)) and np.isfinite(gw.speed) and np.isfinite(gwb) and float(gw.speed) != 0.0
-    ys = jax.vmap(lambda tt: road.evaluate(wheel, tt, wb)[0])(jnp.linspace(0.0, 5.0, 11))
+    ys = jax.vmap(lambda tt: road.evaluate(wheel, tt, lags(wb))[0])(jnp.linspace(0.0, 5.0, 11))
     assert ys.shape == (11, 4)
+
+
+def lags(wheelbase_m):
+    """The distances behind the first line of the two-line vehicle's cylinders FL, FR, RL, RR."""
+    return jnp.stack([0.0 * wheelbase_m, 0.0 * wheelbase_m, wheelbase_m, wheelbase_m])
 
 
 def _lookup_numpy(wheel, t, wheelbase_m):
     """road.evaluate's reading written in NumPy from h and dh (no segment table): (4, B) y and ydot."""
     h, dh = np.asarray(wheel.h), np.asarray(wheel.dh)
     step, origin, speed = (np.asarray(a)[None, :] for a in (wheel.step, wheel.origin, wheel.speed))
-    lag = np.array([float(d) for d in wheel.delayed])[:, None]
+    lag = np.array([0.0, 0.0, 1.0, 1.0])[:, None] if wheel.tracks is None else np.zeros((len(wheel.tracks), 1))
     u = (speed * t - lag * wheelbase_m - origin) / step
     n = h.shape[-1]
     k = np.clip(np.floor(u + 1e-7), 0, n - 2).astype(int)
     tau = u - k
     b = np.arange(h.shape[0])[None, :]
-    rows = np.array(wheel.tracks)[:, None]
+    rows = np.array((0, 1, 0, 1) if wheel.tracks is None else wheel.tracks)[:, None]
     h0, h1 = h[b, rows, k], h[b, rows, k + 1]
     if wheel.interp == "linear":
         y, dydu = h0 + tau * (h1 - h0), h1 - h0
@@ -231,7 +236,7 @@ def test_batched_lookup_by_segment_rows_matches_numpy_and_each_input_alone():
     for batch in (wheels, lin):
         table = road.segment_table(batch)
         assert table.shape == batch.h.shape[:2] + (batch.h.shape[-1] - 1, 2 if batch.interp == "linear" else 4)
-        lookup = jax.jit(lambda w, t, tab: road.evaluate(w, t, 3.0, tab))
+        lookup = jax.jit(lambda w, t, tab: road.evaluate(w, t, lags(3.0), tab))
         for t in times:
             y, yd = lookup(batch, t, table)
             assert y.shape == (4, 3)
@@ -239,7 +244,7 @@ def test_batched_lookup_by_segment_rows_matches_numpy_and_each_input_alone():
             np.testing.assert_allclose(y, y_np, rtol=1e-12, atol=1e-16)
             np.testing.assert_allclose(yd, yd_np, rtol=1e-12, atol=1e-14)
             for b in range(3):
-                y1, yd1 = road.evaluate(jax.tree.map(lambda a: a[b], batch), t, 3.0)
+                y1, yd1 = road.evaluate(jax.tree.map(lambda a: a[b], batch), t, lags(3.0))
                 np.testing.assert_allclose(y[:, b], y1, rtol=1e-14, atol=1e-18)
                 np.testing.assert_allclose(yd[:, b], yd1, rtol=1e-14, atol=1e-18)
     assert np.count_nonzero(lookup(wheels, 10.0, road.segment_table(wheels))[0]) == 0  # past every grid's end
@@ -255,7 +260,7 @@ def test_traced_roughness_and_speed():
     assert jax.grad(energy)(64e-6) == pytest.approx(float(energy(64e-6)) / 64e-6, rel=1e-10)
     batch = jax.jit(jax.vmap(lambda k, v: road.iso8608_road(k, "B", length_m=60.0, speed_mps=v)))
     wheels = batch(KEYS[:4], jnp.array([5.0, 10.0, 15.0, 20.0]))
-    assert wheels.h.shape == (4, 2, 1201) and wheels.tracks == (0, 1, 0, 1)
+    assert wheels.h.shape == (4, 2, 1201) and wheels.tracks is None
 
 
 def test_corner_history_and_flat_road():
@@ -264,22 +269,22 @@ def test_corner_history_and_flat_road():
     y = np.stack([np.sin(2 * np.pi * t), np.where(t >= 0.5, 0.02, 0.0), 0.01 * t, np.zeros_like(t)])
     ydot = np.stack([2 * np.pi * np.cos(2 * np.pi * t), np.zeros_like(t), np.full_like(t, 0.01), np.zeros_like(t)])
     wh = road.corner_history(y, dt, ydot)
-    assert wh.interp == "hermite" and wh.tracks == (0, 1, 2, 3) and wh.delayed == (False,) * 4
-    yy, yd = road.evaluate(wh, 0.3333, 99.0)  # the wheelbase plays no role for histories
+    assert wh.interp == "hermite" and wh.tracks == (0, 1, 2, 3)
+    yy, yd = road.evaluate(wh, 0.3333, lags(99.0))  # the wheelbase plays no role for histories
     assert yy[0] == pytest.approx(np.sin(2 * np.pi * 0.3333), abs=2e-7)
     assert yd[0] == pytest.approx(2 * np.pi * np.cos(2 * np.pi * 0.3333), rel=1e-4)
     assert yy[2] == pytest.approx(0.003333, rel=1e-9) and yd[2] == pytest.approx(0.01, rel=1e-9)
     lin = road.corner_history(y, dt)
     assert lin.interp == "linear"
-    yy, yd = road.evaluate(lin, 0.495, 0.0)  # the step is ramped over one sample
+    yy, yd = road.evaluate(lin, 0.495, lags(0.0))  # the step is ramped over one sample
     assert yy[1] == pytest.approx(0.01) and yd[1] == pytest.approx(2.0)
     for tt in (-0.01, 1.0001):
-        assert np.all(np.asarray(road.evaluate(lin, tt, 0.0)[0]) == 0.0)
+        assert np.all(np.asarray(road.evaluate(lin, tt, lags(0.0))[0]) == 0.0)
     with pytest.raises(ConfigError):
-        road.corner_history(y[:3], dt)
+        road.corner_history(y[:3], dt)  # an odd number of wheels
     flat = road.flat_road()
     for tt in (-1.0, 0.0, 3.0):
-        yy, yd = road.evaluate(flat, tt, 3.0)
+        yy, yd = road.evaluate(flat, tt, lags(3.0))
         assert np.all(np.asarray(yy) == 0.0) and np.all(np.asarray(yd) == 0.0)
     assert road.road_length_m(10.0, 15.0) == pytest.approx(151.0)
 
@@ -298,15 +303,15 @@ def test_csv_round_trip(tmp_path):
     assert wheel.interp == "linear" and float(wheel.step) <= 0.5
     s_rows, left, right = (np.array(c) for c in zip(*rows))
     for s in (0.0, 0.25, 0.5, 1.0, 1.9, 3.5, 2.7):
-        y, ydot = road.evaluate(wheel, s / v, wb)
+        y, ydot = road.evaluate(wheel, s / v, lags(wb))
         assert y[0] == pytest.approx(1e-3 * np.interp(s, s_rows, left), abs=1e-12)
         assert y[1] == pytest.approx(1e-3 * np.interp(s, s_rows, right), abs=1e-12)
         if s >= wb:
             assert y[3] == pytest.approx(1e-3 * np.interp(s - wb, s_rows, right), abs=1e-12)
-    y, ydot = road.evaluate(wheel, 1.0 / v, wb)  # inside the segment 0.5..1.5
+    y, ydot = road.evaluate(wheel, 1.0 / v, lags(wb))  # inside the segment 0.5..1.5
     assert ydot[0] == pytest.approx(v * 1e-3 * (20.0 - 10.0) / 1.0)
     for s in (-0.1, 3.6, 100.0):
-        y, ydot = road.evaluate(wheel, s / v, wb)
+        y, ydot = road.evaluate(wheel, s / v, lags(wb))
         assert y[0] == 0.0 and y[1] == 0.0 and ydot[0] == 0.0
     arr = road.profile_from_arrays(s_rows, 1e-3 * left, 1e-3 * right, v)
     np.testing.assert_allclose(arr.h, wheel.h)

@@ -10,6 +10,7 @@ import pytest
 import diffsusp
 from diffsusp import model
 from diffsusp import road as R
+from diffsusp.simulate import batch_axes
 from diffsusp.units import BAR
 
 SPEED = 10 / 3.6
@@ -19,32 +20,31 @@ def _road(key, seconds, road_class="B"):
     return R.iso8608_road(key, road_class, length_m=R.road_length_m(seconds, SPEED), speed_mps=SPEED)
 
 
-# One group (all four cylinders joined) leaves the platform no roll or pitch stiffness, the sides joined
-# ((FL, RL), (FR, RR)) none in pitch: with the centre of mass above the pivots those modes are unstable.
-_TIPPING = {((0, 1, 2, 3),): 2, ((0, 2), (1, 3)): 1}  # grouping: its unstable modes
+@pytest.mark.parametrize("groups", [((0, 1, 2, 3),), ((0, 2), (1, 3))])
+def test_fewer_than_three_groups_are_refused(groups):
+    """One group (all four cylinders joined) leaves the platform no roll or pitch stiffness, the sides joined
+    ((FL, RL), (FR, RR)) none in pitch: no static load split exists (MODEL.md section 9), so Options refuses."""
+    with pytest.raises(ValueError, match="at least three groups"):
+        diffsusp.Options(groups=groups)
 
 
-@pytest.mark.parametrize("groups", [diffsusp.THREE_POINT, diffsusp.FOUR_POINT, ((0, 1, 2, 3),), ((0, 2), (1, 3))])
+@pytest.mark.parametrize("groups", [diffsusp.THREE_POINT, diffsusp.FOUR_POINT])
 def test_rest_on_flat_road(groups):
     """No road, no impact: the static state is an exact equilibrium: its rates vanish to rounding, and it
-    drifts less than 1e-6 m over 20 s on the 3- and 4-point supports. The groupings without roll or pitch
-    stiffness are unstable there (eigenvalues of the linearised model at 1.1-1.25 1/s, growth e^25 over 20 s,
-    so that a rounding seed of 1e-16 reaches 1e-6 and their 20 s drift depends on how the rounding falls);
-    they are held to 2 s (growth under 12)."""
+    drifts less than 1e-6 m over 20 s on the 3- and 4-point supports."""
     p = diffsusp.replace(diffsusp.default_params(), impact__force_N=jnp.asarray(0.0))
-    seconds = 2.0 if groups in _TIPPING else 20.0
-    opts = diffsusp.Options(groups=groups, duration_s=seconds, save_every=100)
+    opts = diffsusp.Options(groups=groups, duration_s=20.0, save_every=100)
     x0 = model.static_state(p, opts)
     rates = model.frame(jnp.asarray(0.0), x0, p, R.flat_road(), opts).rates
     assert np.max(np.abs(rates / model.state_scale(model.layout(opts), x0.dtype))) < 1e-9
     growing = np.linalg.eigvals(np.asarray(diffsusp.linearise(p, opts))).real > 1e-6
-    assert growing.sum() == _TIPPING.get(groups, 0)
+    assert growing.sum() == 0
     res = diffsusp.simulate(p, R.flat_road(), opts)
     assert np.max(np.abs(res.trace["height_mm"])) * 1e-3 < 1e-6
     assert np.max(np.abs(res.trace["wheel_mm"])) * 1e-3 < 1e-6
     assert np.max(np.abs(res.final_state[:14])) < 1e-6
     assert np.allclose(res.metrics["static_pressure_bar"], 213.0, atol=0.05)
-    assert np.allclose(res.trace["pressure_bar"], float(diffsusp.static_pressure(p)) / BAR, atol=1e-6)
+    assert np.allclose(res.trace["pressure_bar"], np.asarray(diffsusp.static_pressure(p, opts)) / BAR, atol=1e-6)
 
 
 def test_vmap_over_keys_equals_single_runs():
@@ -72,7 +72,7 @@ def test_native_batch_equals_vmap(method):
                          accumulator__volume_m3=jnp.array([0.4e-3, 0.75e-3, 1.5e-3]),
                          accumulator__precharge_Pa=jnp.array([2e6, 3e6, 8e6]))
     wheels = jax.vmap(lambda k: _road(k, 3.0, "C"))(jax.random.split(jax.random.PRNGKey(3), 3))
-    axes = jax.tree.map(lambda a: 0 if jnp.ndim(a) else None, p)
+    axes = batch_axes(p, opts, 3)
     ref = jax.vmap(diffsusp.simulate, in_axes=(axes, 0, None))(p, wheels, opts)
     got = diffsusp.simulate(p, wheels, opts)
     for a, b in zip(jax.tree.leaves((ref.metrics, ref.smooth, ref.trace, ref.final_state, ref.diverged_step)),
@@ -80,7 +80,7 @@ def test_native_batch_equals_vmap(method):
         assert a.shape == b.shape
         np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * (1.0 + float(np.max(np.abs(a)))))
     assert len({float(b) for b in got.metrics["pressure_band_bar"][:, 0]}) == 3
-    with pytest.raises(ValueError, match="params leaves"):
+    with pytest.raises(ValueError, match="params field"):
         diffsusp.simulate(diffsusp.replace(p, accumulator__volume_m3=jnp.ones(2) * 1e-3), wheels, opts)
 
 

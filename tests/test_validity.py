@@ -106,7 +106,7 @@ def _profile(kind, t):
     if kind == "class B road":
         speed = 10 * U.KMH
         wheel = R.iso8608_road(jax.random.PRNGKey(3), "B", length_m=R.road_length_m(SECONDS, speed), speed_mps=speed)
-        y, _ = R.evaluate(wheel, jnp.asarray(t)[:, None], diffsusp.default_params().vehicle.wheelbase_m)
+        y, _ = R.evaluate(wheel, jnp.asarray(t)[:, None], diffsusp.model.statics(diffsusp.default_params(), diffsusp.Options()).lag)
         return np.asarray(y).T
     raise KeyError(kind)
 
@@ -115,7 +115,7 @@ def _cases():
     """name -> (params changes, wheel profile, the checks expected to fire: first words of the lines)."""
     p = diffsusp.default_params()
     acc = p.accumulator
-    static = float(diffsusp.static_pressure(p))
+    static = float(diffsusp.static_pressure(p)[0])
     # Empty at rest with the gas 2 % of V0 of stop stiffness above the node: the stop overrun is 2 % of V0.
     overrun = static + 2 * report.STOP_OVERRUN * float(acc.stop_stiffness_Pa)
     # Charged isothermally below the full stop: at rest the gas would be 90 % of V_min.

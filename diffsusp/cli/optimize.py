@@ -67,12 +67,13 @@ def run(args) -> int:
     cfg = config.load_config(args.config, args.set, sections=(D.SECTION,))
     design = cfg["design"]
     # the scan and the map forward only, every iteration with forward-mode derivatives (1 + free runs' work)
-    scan = design["scan_points"] ** len(design["free"]) + 1 if design["start"] == "scan" else 1
-    runs = design["n_roads"] * (scan + design["iterations"] * (1 + len(design["free"])) + design["map_points"] ** 2)
+    n_free = D.free_count(design, cfg)
+    scan = design["scan_points"] ** n_free + 1 if design["start"] == "scan" else 1
+    runs = design["n_roads"] * (scan + design["iterations"] * (1 + n_free) + design["map_points"] ** 2)
     within_budget(args, cfg, runs=runs, batch=design["n_roads"], trace=False, runs_key="design.n_roads")
     problem = D.make_problem(cfg)
     road = cfg["road"]
-    names = ", ".join(f"{f.name} in [{design[f.bounds_key][0]:g}, {design[f.bounds_key][1]:g}] {f.unit}"
+    names = ", ".join(f"{f.title} in [{design[f.bounds_key][0]:g}, {design[f.bounds_key][1]:g}] {f.unit}"
                       for f in problem.free)
     stage(f"      {problem.n_roads} road(s) ISO 8608 class {road['class']} at {road['speed_kmh']:g} km/h, "
           f"{cfg['solver']['duration_s']:g} s ({cfg['solver']['method']}); objective {design['objective']}; "
@@ -99,7 +100,7 @@ def run(args) -> int:
     rows = D.constraint_table(problem, out.best, out.lam)
     degen = D.degeneracy(problem, out.best, rows)
     if out.status == "infeasible":
-        blocked = [r["name"].replace(" bounds", "") for r in rows[len(D.CONSTRAINTS):] if r["active"]]
+        blocked = [r["name"].replace(" bounds", "").split("[")[0] for r in rows[len(D.CONSTRAINTS):] if r["active"]]
         hint = (f"; the search ended against the bounds of {', '.join(blocked)}: widen design."
                 f"{'/'.join(D.FREE[b].bounds_key for b in blocked)}") if blocked else ""
         code = fail(f"{out.message}{hint}, or relax the constraint (design.constraints, its limit)", EXIT_INPUT)
@@ -108,7 +109,7 @@ def run(args) -> int:
 
     answer = problem.values(out.best.z)
     unit = D.OBJECTIVES[design["objective"]][1]
-    stage("      answer: " + ", ".join(f"{k} = {v:.4g} {D.FREE[k].unit}" for k, v in answer.items())
+    stage("      answer: " + ", ".join(f"{f.title} = {answer[f.title]:.4g} {f.unit}" for f in problem.free)
           + f"; objective {out.best.f:.4g} {unit} (start {out.history[0].f:.4g} {unit})")
     stage(D.format_constraints(rows))
     if degen:

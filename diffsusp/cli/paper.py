@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 
 from ..errors import EXIT_OK, ConfigError
-from ..params import CORNERS
+from ..params import cylinder_labels
 from . import add_command, check_out, stage, within_budget
 
 QUICK_SEEDS, QUICK_DURATION_S = 2, 12.0
@@ -52,8 +52,9 @@ def register(sub):
                         "--set solver.duration_s wins over --quick")
     p.add_argument("--batch", type=int, default=16, metavar="B",
                    help="trajectories per compiled call (default 16); memory grows with it")
-    p.add_argument("--cylinder", default="FL", metavar="CORNER", help="the cylinder of the time figures and the "
-                   "summary (FL, FR, RL, RR; default FL, linked with FR in the 3-point default)")
+    p.add_argument("--cylinder", default=None, metavar="LABEL", help="the cylinder of the time figures and the "
+                   "summary (FL, FR, RL, RR for two axle lines, 1L, 1R, 2L, ... for more; default the first, FL or "
+                   "1L: in the 3-point default linked with its right neighbour)")
     p.set_defaults(func=run)
 
 
@@ -77,11 +78,12 @@ def run(args) -> int:
         raise ConfigError("--seeds", seeds, "an integer >= 1")
     if args.batch < 1:
         raise ConfigError("--batch", args.batch, "an integer >= 1")
-    corner = args.cylinder.strip().upper()
-    if corner not in CORNERS:
-        raise ConfigError("--cylinder", args.cylinder, "one of " + ", ".join(CORNERS))
     check_out(args.out)
     cfg = config.load_config(args.config, args.set)
+    labels = cylinder_labels(len(cfg["vehicle"]["axle_x_m"]))
+    corner = labels[0] if args.cylinder is None else args.cylinder.strip().upper()
+    if corner not in labels:
+        raise ConfigError("--cylinder", args.cylinder, "one of " + ", ".join(labels))
     duration = quick_duration_s(cfg, args.set) if args.quick else None
     study = paper.Study(seeds=seeds, batch=args.batch, corner=corner, duration_s=duration)
     sized = config.with_values(cfg, {"solver.duration_s": duration}) if duration else cfg
@@ -110,9 +112,10 @@ def off_on_table(summary: dict, corner: str) -> str:
     def row(label, a, b):
         lines.append(f"      {label:<34}{a:10.2f}{b:10.2f}{b - a:10.2f}")
 
-    for c in CORNERS:
+    labels = list(off["pressure_band_bar"])
+    for c in labels:
         row(f"pressure band {c} [bar]", off["pressure_band_bar"][c]["median"], on["pressure_band_bar"][c]["median"])
-    for c in CORNERS:
+    for c in labels:
         row(f"impact pressure {c} [bar]", off["impact_pressure_bar"][c]["median"],
             on["impact_pressure_bar"][c]["median"])
     row(f"impact pressure {corner}, flat road [bar]", foff["impact_pressure_bar"][corner]["median"],

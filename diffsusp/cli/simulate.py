@@ -8,10 +8,10 @@ import time
 import numpy as np
 
 from ..errors import EXIT_DIVERGED, EXIT_OK
-from ..params import CORNERS
+from ..params import cylinder_labels
 from . import EXIT_CODES, add_command, check_out, fail, loading, stage, within_budget
 
-OUTPUTS = ("summary.json", "timeseries.csv", "simulate.png")
+OUTPUTS = ("summary.json", "timeseries.csv", "simulate.png", "layout.png")
 
 
 def _epilog() -> str:
@@ -25,13 +25,18 @@ precedence: defaults < --config file < --set; every key with its unit and range:
 `diffsusp config > my.toml` writes all of them with units and allowed ranges, ready to edit.
 
 outputs (in --out DIR, default results/):
-  summary.json    metrics per corner FL FR RL RR (static/band/impact/min/peak pressure in bar, height
-                  change in mm, ...), their smooth versions, the resolved config, units, and
-                  run.warnings: where the run left the model's range of validity (cavitation,
-                  an accumulator beyond its stops, tyre lift-off, the linkage near its limit)
-  timeseries.csv  decimated (about every 10 ms) time series: t_s, p_FL_bar.., height_mm, roll_mrad,
-                  pitch_mrad, road_FL_mm.., wheel, stroke, tyre force, accumulator oil
+  summary.json    metrics per cylinder in cylinder order ("cylinders": FL FR RL RR for two axle
+                  lines, 1L 1R 2L .. for more; static/band/impact/min/peak pressure in bar, height
+                  change in mm, ...), their smooth versions, the resolved config, units, "layout"
+                  (groups, static load and pressure of each, load centres, support polygon,
+                  stability angles given vehicle.cg_z_m), and run.warnings: where the run left the
+                  model's range of validity (cavitation, an accumulator beyond its stops, tyre
+                  lift-off, the linkage near its limit)
+  timeseries.csv  decimated (about every 10 ms) time series: t_s, p_FL_bar.., height_mm, roll_mrad
+                  (> 0 lifts the left), pitch_mrad (> 0 lifts the rear), road_FL_mm.., wheel,
+                  stroke, tyre force, accumulator oil
   simulate.png    cylinder pressures and platform height against time
+  layout.png      plan view: axle lines, cylinders by group, load centres, support polygon, CG
 
 examples:
   diffsusp simulate
@@ -48,8 +53,14 @@ def register(sub):
 
 
 def groups_text(groups) -> str:
-    """Hydraulic groups as cylinder labels: "(FL+FR) (RL) (RR)"."""
-    return " ".join("(" + "+".join(CORNERS[c - 1] for c in g) + ")" for g in groups)
+    """Hydraulic groups (1-based cylinders) as cylinder labels: "(FL+FR) (RL) (RR)"."""
+    labels = cylinder_labels(sum(len(g) for g in groups) // 2)
+    return " ".join("(" + "+".join(labels[c - 1] for c in g) + ")" for g in groups)
+
+
+def values_text(value) -> str:
+    """A config value that is a number or a list of one per group: "0.75" or "[0.75, 1, 1]"."""
+    return f"[{', '.join(f'{v:g}' for v in value)}]" if isinstance(value, list) else f"{value:g}"
 
 
 def road_text(road: dict, short: bool = False) -> str:
@@ -82,7 +93,7 @@ def run(args) -> int:
     road = cfg["road"]
     stage(f"      ok in {time.perf_counter() - t0:.1f} s: {opts.duration_s:g} s at dt {opts.dt_s:g} s "
           f"({opts.n_steps} steps, {opts.method}), {road_text(road)} at {road['speed_kmh']:g} km/h, "
-          f"groups {groups_text(cfg['hydraulics']['groups'])}")
+          f"groups {groups_text(config.groups_of(cfg))}")
 
     stage("[2/3] compiling and running ...")
     t1 = time.perf_counter()
@@ -105,9 +116,11 @@ def run(args) -> int:
     facts = {"wall_time_s": wall, "n_steps": opts.n_steps, "save_every": opts.save_every,
              "metrics_from_s": opts.metrics_from_s, "version": _version(), "warnings": notes}
     with files.Outputs(args.out) as out:
-        out.json("summary.json", report.summary(metrics, smooth, cfg, facts))
+        out.json("summary.json", {**report.summary(metrics, smooth, cfg, facts),
+                                  "layout": report.layout_summary(cfg, params, opts)})
         out.write("timeseries.csv", lambda f: report.write_timeseries(f, trace))
         out.write("simulate.png", lambda f: _plot(f, trace, metrics, cfg, opts), "wb")
+        out.write("layout.png", lambda f: plan_view(f, cfg, opts), "wb")
     for name in OUTPUTS:
         stage(f"      {os.path.join(args.out, name)}")
     stage(f"done in {time.perf_counter() - t0:.1f} s")
@@ -121,34 +134,56 @@ def _version() -> str:
 
 
 def _plot(f, trace, metrics, cfg, opts):
-    from .. import plots
+    from .. import config, plots
 
     road = cfg["road"]
     acc = cfg["accumulator"]
-    acc_text = (f"accumulators {acc['volume_L']:g} L at {acc['precharge_bar']:g} bar, orifice {acc['orifice_mm']:g} mm"
+    acc_text = (f"accumulators {values_text(acc['volume_L'])} L at {values_text(acc['precharge_bar'])} bar, "
+                f"orifice {acc['orifice_mm']:g} mm"
                 if acc["connected"] else "accumulators isolated")
     imp = cfg["impact"]
     impact = imp["force_N"] != 0 and imp["time_s"] < opts.duration_s  # one after the end of the run is none
     title = (f"{road_text(road, short=True)} at {road['speed_kmh']:g} km/h, {acc_text}, groups "
-             f"{groups_text(cfg['hydraulics']['groups'])}\n"
+             f"{groups_text(config.groups_of(cfg))}\n"
              + (f"impact {imp['force_N']:g} N at {imp['time_s']:g} s for {imp['duration_s']:g} s" if impact
                 else "no impact within the run"))
     plots.plot_simulation(trace, metrics, f, title=title,
                           impact_time_s=imp["time_s"] if impact else None,
-                          impact_duration_s=imp["duration_s"], window_from_s=opts.metrics_from_s)
+                          impact_duration_s=imp["duration_s"], window_from_s=opts.metrics_from_s,
+                          groups=opts.groups)
+
+
+def plan_view(f, cfg, opts):
+    """layout.png: the plan view of the configured layout (``layout_plots.plan_view``)."""
+    from ..layout_plots import plan_view as draw
+
+    veh = cfg["vehicle"]
+    fig = draw(veh["axle_x_m"], veh["track_m"], opts.groups, (veh["cg_x_m"], veh["cg_y_m"]),
+               cylinder_labels(opts.n_lines), veh["cg_z_m"] or None,
+               title=f"layout: {opts.n_lines} axle lines, {len(opts.groups)} hydraulic groups")
+    fig.savefig(f, format="png", dpi=130)
 
 
 def summary_table(metrics: dict, opts) -> str:
-    """The per-corner table printed after a run."""
+    """The per-cylinder table printed after a run: a column a cylinder for two axle lines, a row a cylinder
+    for more (24 columns would not fit a terminal)."""
     rows = [("static pressure", "static_pressure_bar", "bar"),
             (f"pressure band (t >= {opts.metrics_from_s:g} s)", "pressure_band_bar", "bar"),
             ("impact pressure", "impact_pressure_bar", "bar"),
             ("min pressure", "min_pressure_bar", "bar"),
             ("peak pressure", "peak_pressure_bar", "bar")]
+    rows = [r for r in rows if r[1] in metrics]
+    labels = cylinder_labels(opts.n_lines)
     width = max(len(r[0]) for r in rows) + 6
-    lines = [f"      {'':<{width}}" + "".join(f"{c:>9}" for c in CORNERS)]
-    for label, key, unit in rows:
-        if key in metrics:
+    if len(labels) > 4:
+        heads = ["static", "band", "impact", "min", "peak"][:len(rows)]
+        lines = [f"      {'cylinder':<9}" + "".join(f"{h + ' [bar]':>14}" for h in heads)]
+        for i, c in enumerate(labels):
+            lines.append(f"      {c:<9}" + "".join(f"{float(metrics[key][i]):14.2f}" for _, key, _ in rows))
+        width = 9
+    else:
+        lines = [f"      {'':<{width}}" + "".join(f"{c:>9}" for c in labels)]
+        for label, key, unit in rows:
             lines.append(f"      {label + ' [' + unit + ']':<{width}}" + "".join(f"{x:9.2f}" for x in metrics[key]))
     if "height_change_mm" in metrics:
         lines.append(f"      {'height change [mm]':<{width}}{float(metrics['height_change_mm']):9.2f}")

@@ -55,7 +55,7 @@ def class_b_case():
 
 def knot_times(s_m, params, duration_s):
     """Times in (0, duration) at which a front (s) or rear (s + wheelbase) wheel is at distance s_m."""
-    wb = float(params.vehicle.wheelbase_m)
+    wb = float(params.vehicle.axle_x_m[0] - params.vehicle.axle_x_m[-1])
     t = np.concatenate([np.asarray(s_m) / SPEED_MPS, (np.asarray(s_m) + wb) / SPEED_MPS])
     return np.unique(t[(t > 0) & (t < duration_s)])
 

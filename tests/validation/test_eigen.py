@@ -86,7 +86,7 @@ def ingredients(params):
         V_gas=float(acc.volume_m3) * (float(acc.precharge_Pa) + P_ATM) / p_abs,  # isothermal charge
         K=float(oil.bulk_modulus_Pa), kt=float(v.tyre_stiffness_N_per_m), m=float(v.unsprung_mass_kg),
         M=float(v.sprung_mass_kg), Ix=float(v.roll_inertia_kgm2), Iy=float(v.pitch_inertia_kgm2),
-        a=0.5 * float(v.track_m), b=0.5 * float(v.wheelbase_m),
+        a=0.5 * float(v.track_m), b=0.5 * float(v.axle_x_m[0] - v.axle_x_m[-1]),
     )  # fmt: skip
 
 
@@ -116,7 +116,7 @@ def test_static_pressure_is_the_seeds():
     c = ingredients(diffsusp.default_params())
     assert c["p"] == pytest.approx(21.3e6, rel=2e-3)
     assert 0.25 * c["M"] * G_ACC / c["r"] == pytest.approx(382.5e3, rel=1e-3)
-    assert float(diffsusp.static_pressure(diffsusp.default_params())) == pytest.approx(c["p"], rel=1e-12)
+    np.testing.assert_allclose(diffsusp.static_pressure(diffsusp.default_params()), c["p"], rtol=1e-12)
 
 
 def test_rigid_suspension_platform_modes():
@@ -197,3 +197,68 @@ def test_gas_spring_platform_modes(groups, tau_s, gamma):
     print(len(groups), "groups", gamma, got, want, got / want - 1)
     np.testing.assert_allclose(got, want, rtol=0.01)
     assert np.all(np.abs(other / want - 1) > 0.02)
+
+
+def line_vehicle(n_lines, spacing_m=1.5, track_m=1.8, **changes):
+    """A symmetric N-line vehicle: lines ``spacing_m`` apart about the centre of gravity, 17 t per suspension."""
+    x = spacing_m * ((n_lines - 1) / 2 - np.arange(n_lines))
+    return undamped(vehicle__axle_x_m=x, vehicle__track_m=track_m, vehicle__sprung_mass_kg=2 * n_lines * 17e3,
+                    vehicle__roll_inertia_kgm2=2 * n_lines * 17e3 * 3.0**2 / 12,
+                    vehicle__pitch_inertia_kgm2=2 * n_lines * 17e3 * (n_lines * spacing_m) ** 2 / 12, **changes)
+
+
+def closed_form_n(params, groups):
+    """The 3 + 2N undamped frequencies (rad/s) of the quasi-static model (module docstring) of a symmetric
+    N-line vehicle, accumulators isolated: T maps (Z, theta_x, theta_y) to the suspension points
+    z_i0 = Z + a_i theta_x + b_i theta_y (a_i = y_i, b_i = -x_i about the centre of gravity at the origin);
+    every suspension carries M g / 2N at rest (the symmetric layouts below)."""
+    c = ingredients(params)
+    v = params.vehicle
+    x = np.repeat(np.asarray(v.axle_x_m, dtype=float), 2)
+    n = x.size
+    y = np.tile([0.5, -0.5], n // 2) * float(v.track_m)
+    p = c["M"] / n * G_ACC / (c["A"] * c["r"])
+    ks = p * c["A"] * c["dr"] * np.eye(n)
+    for g in groups:
+        for i in g:
+            for j in g:
+                ks[i, j] += c["A"] ** 2 * c["r"] ** 2 / (len(g) * c["V_cyl"] / c["K"])
+    T = np.stack([np.ones(n), y, -x], axis=1)
+    K = np.block([[T.T @ ks @ T, -T.T @ ks], [-ks @ T, c["kt"] * np.eye(n) + ks]])
+    mass = np.array([c["M"], c["Ix"], c["Iy"]] + [c["m"]] * n)
+    w2 = np.linalg.eigvals(K / mass[:, None])
+    assert np.all(np.abs(w2.imag) < 1e-9 * np.abs(w2)) and np.all(w2.real > 0)
+    return np.sort(np.sqrt(w2.real))
+
+
+@pytest.mark.parametrize("n_lines", [3, 6])
+@pytest.mark.parametrize("preset", ["3-point", "4-point"])
+def test_n_line_mechanical_modes(n_lines, preset):
+    """(c) A symmetric N-line vehicle (MODEL.md section 9), accumulators isolated, no damping: all 3 + 2N
+    mechanical modes against the quasi-static closed form (exact with the valves closed). Tolerance 1e-6."""
+    params = line_vehicle(n_lines, accumulator__connected=0.0)
+    groups = diffsusp.params.PRESETS[preset](n_lines)
+    got = oscillatory(eigenvalues(params, groups))
+    want = closed_form_n(params, groups)
+    print(n_lines, preset, got / want - 1)
+    assert got.shape == (3 + 2 * n_lines,)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+def test_n_line_rigid_platform_modes():
+    """(c) Rigid limit of a 6-line vehicle with every cylinder its own group (K_eff = 1e14 Pa, accumulators
+    isolated): the platform rides on its 12 tyres, heave omega^2 = 2N k_t / (M + 2N m), roll
+    k_t sum a^2 / (I_x + m sum a^2), pitch k_t sum b^2 / (I_y + m sum b^2). Tolerance 1e-3 as in (a)."""
+    params = line_vehicle(6, oil__bulk_modulus_Pa=1e14, accumulator__connected=0.0)
+    c = ingredients(params)
+    x = np.repeat(np.asarray(params.vehicle.axle_x_m, dtype=float), 2)
+    n = x.size
+    a2 = n * (0.5 * float(params.vehicle.track_m)) ** 2
+    b2 = float(np.sum(x**2))
+    kt, m = c["kt"], c["m"]
+    want = np.sort([math.sqrt(n * kt / (c["M"] + n * m)), math.sqrt(kt * a2 / (c["Ix"] + m * a2)),
+                    math.sqrt(kt * b2 / (c["Iy"] + m * b2))])
+    got = oscillatory(eigenvalues(params, tuple((i,) for i in range(n))))
+    print("rigid 6-line", got, want)
+    assert got.shape == (3,)
+    np.testing.assert_allclose(got, want, rtol=1e-3)
