@@ -21,6 +21,7 @@ mrad, cm/s, bar, L/s, L and K, all O(1), which keeps float32 usable and the Jaco
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -143,7 +144,7 @@ def cylinder_accumulator(acc: Accumulator, opts: Options) -> Accumulator:
                              f"entry per group ({len(opts.groups)})")
         return jnp.moveaxis(v[..., np.asarray(opts.corner_group)], -1, 0)
 
-    return replace(Params(accumulator=acc), **{f"accumulator__{f}": spread(getattr(acc, f)) for f in PER_GROUP}).accumulator
+    return dataclasses.replace(acc, **{f: spread(getattr(acc, f)) for f in PER_GROUP})
 
 
 class Statics(NamedTuple):
@@ -161,9 +162,10 @@ class Statics(NamedTuple):
     accumulator: Accumulator
 
 
-def statics(params: Params, opts: Options) -> Statics:
+def statics(params: Params, opts: Options, accumulator: bool = True) -> Statics:
     """The layout's lever arms and road delays and the static load split (MODEL.md section 9) of one vehicle
-    (unbatched params; a native batch vmaps it with the batch axis last)."""
+    (unbatched params; a native batch vmaps it with the batch axis last); ``accumulator=False`` leaves the
+    accumulator out (None): the rest reads only the vehicle, linkage and cylinder."""
     veh = params.vehicle
     n = jnp.shape(veh.axle_x_m)[-1] * 2
     if n != opts.n_cylinders:
@@ -175,7 +177,7 @@ def statics(params: Params, opts: Options) -> Statics:
     p_group = K.static_cylinder_force(G_group, params.linkage) / area
     load = G_group[take]
     return Statics(arms, V.line_lags(veh), load, V.static_tyre_deflection(load, veh), p_group[take], p_group,
-                   cylinder_accumulator(params.accumulator, opts))
+                   cylinder_accumulator(params.accumulator, opts) if accumulator else None)
 
 
 def static_pressure(params: Params, opts: Options = Options()):

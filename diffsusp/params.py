@@ -253,13 +253,15 @@ class Options:
 
     @property
     def block(self) -> int:
-        """Trajectories per native block: ``batch_block`` for four cylinders without links, in proportion
-        fewer for more per-cylinder state entries (2 mechanical + 3 hydraulic, 5 with links; at least 8);
-        0: one block."""
+        """Trajectories per native block: ``batch_block`` for four cylinders without links; for more
+        per-cylinder state entries (2 mechanical + 3 hydraulic, 5 with links) the power of two at or below
+        the proportional share, and at least 32 (measured on CPU, docs/performance.md: a 12- or 24-cylinder
+        block of 32 ran 10-14 % faster than one of 43 or 21); 0: one block."""
         if self.batch_block == 0:
             return 0
         entries = self.n_cylinders * (2 + (5 if self.links else 3))
-        return min(self.batch_block, max(8, round(self.batch_block * 20 / entries)))
+        share = max(1, int(self.batch_block * 20 // entries))
+        return min(self.batch_block, max(32, 1 << (share.bit_length() - 1)))
 
     @property
     def corner_group(self) -> Tuple[int, ...]:

@@ -15,6 +15,7 @@ before it and must not be used: test ``diverged_step >= 0`` (batched studies mus
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple, Optional
 
@@ -126,11 +127,12 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         def per_trajectory(f):
             return jax.vmap(lambda p: f(p, opts), in_axes=(p_axes,), out_axes=-1, axis_size=n_batch)(params)
 
-        ref_b, st = per_trajectory(model.static_state), per_trajectory(model.statics)
+        ref_b, st_b = per_trajectory(model.static_state), per_trajectory(model.statics)
+        st = _step_statics(params, p_axes, opts, st_b)
         ref = ref_b[:, 0]  # for the dtype only
     else:
         ref = ref_b = model.static_state(params, opts)
-        st = model.statics(params, opts)
+        st = st_b = model.statics(params, opts)
     scale = model.state_scale(lay, ref.dtype)
     tyre_static = st.load + params.vehicle.unsprung_mass_kg * GRAVITY
     sections = M.wk_sections(dt)
@@ -241,12 +243,12 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
 
     if batched:
         # trailing batch axis
-        carry0 = jax.vmap(start, in_axes=(0, p_axes, -1, -1), out_axes=-1)(wheel, params, ref_b, st)
+        carry0 = jax.vmap(start, in_axes=(0, p_axes, -1, -1), out_axes=-1)(wheel, params, ref_b, st_b)
 
         def saved(c: _Carry, k):
             t = k.astype(ref.dtype) * dt
             return jax.vmap(functools.partial(sample_one, t), in_axes=(-1, -1, 0, p_axes, -1))(
-                c.y, physical(c.y), wheel, params, st)
+                c.y, physical(c.y), wheel, params, st_b)
 
     else:
         carry0 = start(wheel, params, ref_b, st)
@@ -265,7 +267,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         prepare=road_ahead,
     )
     if batched:
-        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts), in_axes=(-1, -1))(carry.running, st.pressure / BAR)
+        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts), in_axes=(-1, -1))(carry.running, st_b.pressure / BAR)
         trace = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), trace) if trace else {}
         final = physical(carry.y).T
         return Result(hard, smooth, trace, final, carry.bad_step, carry.bad_entry)
@@ -298,6 +300,27 @@ def batch_axes(params: Params, opts: Options, n_batch=None):
         return allowed[shape]
 
     return jax.tree_util.tree_map_with_path(axis, params)
+
+
+def _step_statics(params: Params, p_axes, opts: Options, st_b: model.Statics) -> model.Statics:
+    """The statics as a native batch's step reads them: what the batch shares stays shared, a column (n, 1) or
+    a scalar, rather than a copy per trajectory (``st_b``, the vmapped statics): a per-trajectory copy of a
+    shared constant is one more array each stage reads (the step ran 12-15 % slower with them)."""
+    shared = lambda tree: all(a is None for a in jax.tree.leaves(tree, is_leaf=lambda x: x is None))  # noqa: E731
+    if shared((p_axes.vehicle, p_axes.linkage, p_axes.cylinder)):
+        st = model.statics(params, opts, accumulator=False)
+        st = jax.tree.map(lambda a: a[..., None] if jnp.ndim(a) else a, st)
+    else:
+        st = st_b
+    acc, cg = params.accumulator, np.asarray(opts.corner_group)
+    spread = {}
+    for f in model.PER_GROUP:
+        v, axis = jnp.asarray(getattr(acc, f)), getattr(p_axes.accumulator, f)
+        if axis is None and v.ndim:  # one per group, shared: (G,) -> (n, 1)
+            spread[f] = v[cg][:, None]
+        elif v.ndim == 2:  # per trajectory and group: (B, G) -> (n, B)
+            spread[f] = jnp.moveaxis(v[:, cg], -1, 0)
+    return st._replace(accumulator=dataclasses.replace(acc, **spread))
 
 
 def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int) -> Result:
