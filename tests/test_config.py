@@ -31,9 +31,8 @@ def test_defaults_resolve_to_the_default_vehicle():
     got = dict((jax.tree_util.keystr(k), v) for k, v in _leaves(params))
     assert got.keys() == ref.keys()
     for name, value in ref.items():
-        a, b = np.asarray(got[name], dtype=float), np.asarray(value, dtype=float)
-        assert got[name].dtype == value.dtype and a.shape == b.shape, name
-        assert np.all((a == b) | (np.abs(a - b) <= 1e-12 * np.abs(b))), name
+        assert got[name].dtype == value.dtype and got[name].shape == value.shape, name
+        np.testing.assert_allclose(got[name], value, rtol=1e-12, err_msg=name)  # inf equals inf
     default = P.Options()
     assert (opts.groups, opts.duration_s, opts.dt_s, opts.method, opts.save_every) == (
         default.groups, default.duration_s, default.dt_s, default.method, default.save_every)
