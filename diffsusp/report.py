@@ -89,12 +89,9 @@ def _cylinder_volume(volume_m3, cfg, batched):
     a list in cfg)."""
     if not isinstance(cfg["accumulator"]["volume_L"], list):
         return _per_run(volume_m3, batched)
-    from .config import groups_of
+    from .config import to_options
 
-    group = np.zeros(sum(len(g) for g in groups_of(cfg)), dtype=int)
-    for g, members in enumerate(groups_of(cfg)):
-        group[np.asarray(members) - 1] = g
-    return np.asarray(volume_m3, dtype=float)[..., group]
+    return np.asarray(volume_m3, dtype=float)[..., np.asarray(to_options(cfg).corner_group)]
 
 
 def _where(hit, value, worst, runs):

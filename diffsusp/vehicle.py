@@ -126,7 +126,8 @@ def accelerations(G, F_tyre, F_ext, veh, imp, arms):
 
 
 def static_group_loads(arms, groups, mass_kg):
-    """The force G_g on every suspension of each group at rest, N (MODEL.md section 9), (n_groups, *batch).
+    """The force G_g on every suspension of each group at rest, N (MODEL.md section 9), (n_groups,), for one
+    vehicle (a native batch vmaps it).
 
     The G_g satisfy the three equilibrium equations of the level platform, ``sum_i G_i = M g``,
     ``sum_i a_i G_i = 0``, ``sum_i b_i G_i = 0``, and among those minimise ``sum_g n_g G_g^2`` (the rigid
@@ -134,12 +135,8 @@ def static_group_loads(arms, groups, mass_kg):
     group and W = diag(n_g), ``G = W^-1 C^T (C W^-1 C^T)^-1 (M g, 0, 0)``; for three groups that is the
     unique solution ``C^-1 (M g, 0, 0)``. ``groups``: static tuples of cylinder indices.
     """
-    a, b = arms.a, arms.b
-    count = jnp.asarray([float(len(g)) for g in groups], dtype=jnp.result_type(a))
-    count = count.reshape(count.shape + (1,) * (a.ndim - 1))
-    rows = [count] + [jnp.stack([sum(v[i] for i in g) for g in groups]) for v in (a, b)]
-    C = jnp.moveaxis(jnp.stack(rows), (0, 1), (-2, -1))  # (*batch, 3, n_groups)
-    w = jnp.moveaxis(1.0 / count, 0, -1)[..., None, :] * C  # C W^-1
-    rhs = jnp.zeros(C.shape[:-2] + (3,), C.dtype).at[..., 0].set(mass_kg * GRAVITY)
-    lam = jnp.linalg.solve(w @ jnp.swapaxes(C, -1, -2), rhs[..., None])
-    return jnp.moveaxis((jnp.swapaxes(w, -1, -2) @ lam)[..., 0], -1, 0)
+    count = jnp.asarray([float(len(g)) for g in groups], dtype=jnp.result_type(arms.a))
+    C = jnp.stack([count] + [jnp.stack([sum(v[i] for i in g) for g in groups]) for v in (arms.a, arms.b)])
+    CW = C / count  # C W^-1
+    rhs = jnp.stack([mass_kg * GRAVITY, jnp.zeros_like(mass_kg), jnp.zeros_like(mass_kg)])
+    return CW.T @ jnp.linalg.solve(CW @ C.T, rhs)
