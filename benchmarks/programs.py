@@ -4,9 +4,11 @@ The scenario: the default vehicle on ISO 8608 class B roads at 10 km/h, dt = 1 m
 (the middle of shorter runs), the pressure band taken from 5 s (a quarter of shorter runs); road i of a batch
 is made from ``fold_in(PRNGKey(seed), i)``, so it is the same road in every batch size. The programs:
 
-- :func:`forward_program`: road keys -> roads -> ``simulate`` of the batch -> bands, sharded over devices
-  by the batch runner (:mod:`diffsusp.batch`);
-- :func:`diffrax_program`: the same right-hand side through ``diffrax.diffeqsolve`` (Tsit5), vmapped;
+- :func:`forward_program`: road keys -> roads -> ``simulate`` of the batch -> bands (and peaks), sharded
+  over devices by the batch runner (:mod:`diffsusp.batch`), at dt = 1 ms or at a chosen step;
+- :func:`diffrax_program`: the same right-hand side through ``diffrax.diffeqsolve`` (Tsit5, or a stiff
+  solver), vmapped; its extremes sampled every 1 ms or, ``fine``, every :data:`FINE_DT_S` and refined
+  between samples (:func:`sampled_extremes`);
 - :func:`road_program`: road generation alone, sharded over devices;
 - :func:`objective` and :func:`value_and_gradient`: the sizing objective and its derivatives by each mode
   of :data:`GRADIENT_MODES`;
@@ -35,6 +37,9 @@ from diffsusp.units import BAR, KMH
 SPEED_MPS = 10.0 * KMH
 ROAD_CLASS = "B"
 DT_S = 1.0e-3
+# The sampling of the extremes that stand for the continuous ones (the reference, the accuracy section's
+# diffrax rows): a quarter of the 1 ms step, each local extreme then refined by a parabola.
+FINE_DT_S = DT_S / 4
 
 
 def impact_time_s(duration_s):
@@ -52,9 +57,10 @@ def scenario_params(duration_s):
     return diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(impact_time_s(duration_s)))
 
 
-def scenario_options(duration_s, method="rosenbrock", **kw):
-    """Options of a benchmark run: dt = 1 ms, metrics only (no saved samples), the band from :func:`window_from_s`."""
-    return diffsusp.Options(duration_s=duration_s, dt_s=DT_S, method=method, save_every=0,
+def scenario_options(duration_s, method="rosenbrock", dt_s=DT_S, **kw):
+    """Options of a benchmark run: dt = 1 ms (or ``dt_s``), metrics only (no saved samples), the band from
+    :func:`window_from_s`."""
+    return diffsusp.Options(duration_s=duration_s, dt_s=dt_s, method=method, save_every=0,
                             metrics_from_s=window_from_s(duration_s), **kw)
 
 
@@ -65,6 +71,11 @@ def road_length_m(duration_s):
 def make_road(key, duration_s):
     """The wheel input of the class B road of ``key``, long enough for ``duration_s`` at 10 km/h."""
     return road.iso8608_road(key, ROAD_CLASS, length_m=road_length_m(duration_s), speed_mps=SPEED_MPS, ds_m=ROAD_DS_M)
+
+
+def road_batch(n, duration_s, seed=0):
+    """The wheel inputs of roads 0 .. n - 1 as one batch (leading axis), as ``simulate`` takes a batch."""
+    return jax.vmap(lambda k: make_road(k, duration_s))(road_keys(n, seed))
 
 
 def road_keys(n, seed=0):
@@ -78,6 +89,40 @@ def window_times(duration_s):
     n = int(round(duration_s / DT_S))
     k = np.arange(n)
     return DT_S * k[DT_S * k >= window_from_s(duration_s) - 1e-9 * DT_S]
+
+
+def fine_times(duration_s, dt_s=FINE_DT_S):
+    """The instants j dt_s in [0, duration) of the whole run, ``dt_s`` 1 ms over a whole number (each 1 ms
+    instant exactly ``k * DT_S``, as :func:`window_times` makes it), and the indices among them of
+    :func:`window_times`."""
+    per = int(round(DT_S / dt_s))
+    n = int(round(duration_s / DT_S))
+    j = np.arange(n * per)
+    t = dt_s * j
+    on_ms = j % per == 0
+    t[on_ms] = DT_S * (j[on_ms] // per)
+    first = n - len(window_times(duration_s))
+    return t, per * np.arange(first, n)
+
+
+def sampled_extremes(v, axis=0):
+    """(max, min) along ``axis`` of samples ``v`` of a smooth curve: the samples' own extremes, raised (or
+    lowered) where the parabola through a local extreme and its two neighbours peaks between them.
+
+    The vertex of the parabola through (a, b, c) is b - (c - a)^2 / (8 (a - 2 b + c)); at a local maximum
+    it lies within half a sample of b and above it by at most a quarter of b - min(a, c), so it never
+    overshoots by more than the samples vary. A crest of a ringing at omega falls up to half a sample from
+    the nearest one, which reads it low by up to (omega dt / 2)^2 / 2 of its amplitude (8e-4 at 50 Hz
+    sampled every 0.25 ms); the parabola's error is of the order of (omega dt)^4 / 40 instead (9e-7)."""
+    v = jnp.moveaxis(v, axis, 0)
+    a, b, c = v[:-2], v[1:-1], v[2:]
+    curv = a - 2.0 * b + c
+    vertex = b - (c - a) ** 2 / (8.0 * jnp.where(curv != 0, curv, 1.0))
+    top = (b >= a) & (b >= c) & (curv < 0)
+    bottom = (b <= a) & (b <= c) & (curv > 0)
+    hi = jnp.maximum(jnp.max(v, axis=0), jnp.max(jnp.where(top, vertex, -jnp.inf), axis=0))
+    lo = jnp.minimum(jnp.min(v, axis=0), jnp.min(jnp.where(bottom, vertex, jnp.inf), axis=0))
+    return hi, lo
 
 
 def knot_times(duration_s, n_grid, step_m, wheelbase_m):
@@ -127,35 +172,55 @@ def constant_step_times(duration_s, params):
 class RoadsSimulated:
     """The forward rows' local program for :mod:`diffsusp.batch`: this device's road keys -> its roads
     (vmapped, cast to ``dtype`` when given) -> ``simulate`` of them as one native batch (the batch on the
-    trailing axis of the state) -> the pressure bands and divergence steps."""
+    trailing axis of the state) -> the pressure bands and divergence steps, and with ``peaks`` the peak
+    pressures (left out otherwise, so that XLA drops their reduction as the 1 ms rows always have)."""
 
     duration_s: float
     dtype: Optional[Any] = None
+    peaks: bool = False
 
     def __call__(self, opts, keys, params):
         wheels = jax.vmap(lambda k: make_road(k, self.duration_s))(keys)
         if self.dtype is not None:
             wheels = jax.tree.map(lambda a: a.astype(self.dtype), wheels)
         res = simulate(params, wheels, opts)
-        return {"pressure_band_bar": res.metrics["pressure_band_bar"], "diverged_step": res.diverged_step}
+        out = {"pressure_band_bar": res.metrics["pressure_band_bar"], "diverged_step": res.diverged_step}
+        if self.peaks:
+            out["peak_pressure_bar"] = res.metrics["peak_pressure_bar"]
+        return out
 
 
-def forward_program(duration_s, method, n_devices, dtype=None) -> batch.Program:
-    """The batch runner's program of :class:`RoadsSimulated` on the first ``n_devices`` devices, each device
-    its share of the roads: ``prog.fn(*prog.place((keys,), (params,)))`` gives the bands and divergence
-    steps of every road."""
-    return batch.program(RoadsSimulated(duration_s, dtype), scenario_options(duration_s, method),
+def forward_program(duration_s, method, n_devices, dtype=None, dt_s=DT_S, peaks=False) -> batch.Program:
+    """The batch runner's program of :class:`RoadsSimulated` at the step ``dt_s`` on the first ``n_devices``
+    devices, each device its share of the roads: ``prog.fn(*prog.place((keys,), (params,)))`` gives the
+    bands and divergence steps (and with ``peaks`` the peak pressures) of every road."""
+    return batch.program(RoadsSimulated(duration_s, dtype, peaks), scenario_options(duration_s, method, dt_s),
                          jax.devices()[:n_devices])
 
 
-def diffrax_program(duration_s, adaptive, step_onto_knots=False):
-    """jit(vmap(key -> road -> diffeqsolve(Tsit5) -> (band, steps))) on model.scaled_rhs; rtol is an argument."""
-    import diffrax  # optional: only the diffrax and reference sections need it
+STIFF_SOLVERS = ("Kvaerno5", "Kvaerno4", "Kvaerno3")  # diffrax's ESDIRK methods for an ODETerm
+
+
+def diffrax_program(duration_s, adaptive, step_onto_knots=False, solver="Tsit5", sample_dt_s=None):
+    """jit(vmap(key -> road -> diffeqsolve -> (band, steps))) on model.scaled_rhs; rtol is an argument.
+
+    ``solver``: "Tsit5" or one of :data:`STIFF_SOLVERS` (adaptive only). The corner pressures are saved
+    every 1 ms of the band window; with ``sample_dt_s`` (1 ms over a whole number) every ``sample_dt_s`` of
+    the whole run instead (the solver's dense output), and the program returns a dict: the 1 ms band
+    (``band_1ms_bar``, of the samples the 1 ms one saves), the band of the window and the peak of the whole
+    run from :func:`sampled_extremes` of those samples (``band_bar``, ``peak_bar``), and ``steps``."""
+    import diffrax  # optional: only the diffrax, reference and accuracy sections need it
 
     opts = scenario_options(duration_s)
     lay = model.layout(opts)
     cg = np.asarray(opts.corner_group)
-    ts = jnp.asarray(window_times(duration_s))
+    fine = sample_dt_s is not None
+    if fine:
+        t_fine, on_window = fine_times(duration_s, sample_dt_s)
+        ts = jnp.asarray(t_fine)
+        one_ms, window = jnp.asarray(on_window), int(on_window[0])
+    else:
+        ts = jnp.asarray(window_times(duration_s))
     n_steps = opts.n_steps
     params0 = scenario_params(duration_s)
     jumps = jump_times(params0)
@@ -163,6 +228,11 @@ def diffrax_program(duration_s, adaptive, step_onto_knots=False):
     axles = np.asarray(params0.vehicle.axle_x_m, dtype=float)
     knots = knot_times(duration_s, shape.h.shape[-1], ROAD_DS_M, float(axles[0] - axles[-1]))
     grid = constant_step_times(duration_s, params0)
+    if solver != "Tsit5" and solver not in STIFF_SOLVERS:
+        raise ValueError(f"solver {solver!r}: Tsit5 or one of {', '.join(STIFF_SOLVERS)}")
+    method = getattr(diffrax, solver)()
+    if solver != "Tsit5" and not adaptive:
+        raise ValueError("the stiff solvers run with the PID controller only (their root finder takes its tolerances)")
 
     def one(key, params, tol):
         wheel = make_road(key, duration_s)
@@ -176,11 +246,17 @@ def diffrax_program(duration_s, adaptive, step_onto_knots=False):
         else:
             ctrl, dt0, max_steps = diffrax.StepTo(jnp.asarray(grid)), None, len(grid)
         sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(lambda t, y, args: f(t, y)), diffrax.Tsit5(), 0.0, duration_s, dt0, jnp.zeros(lay.size),
+            diffrax.ODETerm(lambda t, y, args: f(t, y)), method, 0.0, duration_s, dt0, jnp.zeros(lay.size),
             saveat=diffrax.SaveAt(ts=ts, fn=lambda t, y, args: to_si(y)[lay.pressure][cg] / BAR),
             stepsize_controller=ctrl, max_steps=max_steps)
         p = sol.ys
-        return jnp.max(p, axis=0) - jnp.min(p, axis=0), sol.stats["num_steps"]
+        steps = sol.stats["num_steps"]
+        if not fine:
+            return jnp.max(p, axis=0) - jnp.min(p, axis=0), steps
+        hi, lo = sampled_extremes(p[window:])
+        p1 = p[one_ms]
+        return {"band_1ms_bar": jnp.max(p1, axis=0) - jnp.min(p1, axis=0), "band_bar": hi - lo,
+                "peak_bar": sampled_extremes(p)[0], "steps": steps}
 
     return jax.jit(jax.vmap(one, in_axes=(0, None, None)))
 
@@ -201,10 +277,10 @@ def road_program(duration_s, n_devices):
     return jax.jit(fn, in_shardings=(split,), out_shardings=(split, split)), split
 
 
-def objective(duration_s, checkpoint, sensitivity="exact"):
+def objective(duration_s, checkpoint, sensitivity="exact", dt_s=DT_S):
     """J(volume_m3, precharge_Pa, keys): mean over the batch (and corners) of the smooth pressure band, bar,
-    the batch of roads simulated as one native batch."""
-    opts = scenario_options(duration_s, checkpoint_every=0 if checkpoint else -1, sensitivity=sensitivity)
+    the batch of roads simulated as one native batch at the step dt_s."""
+    opts = scenario_options(duration_s, checkpoint_every=0 if checkpoint else -1, sensitivity=sensitivity, dt_s=dt_s)
     base = scenario_params(duration_s)
 
     def J(volume_m3, precharge_Pa, keys):

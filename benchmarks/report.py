@@ -141,6 +141,73 @@ def _forward_vs_diffrax(m, t):
     return out
 
 
+def _default_row(m, t):
+    """The default settings' forward row judged (the fastest at the largest batch), or None."""
+    rows = [r for r in m.sec.get("forward", {}).get("default_rows", [])
+            if math.isclose(r.get("tolerance_bar", -1), t["tolerance_bar"])]
+    if not rows:
+        return None
+    top = max(r["batch"] for r in rows)
+    return max((r for r in rows if r["batch"] == top), key=lambda r: r["sim_s_per_wall_s"])
+
+
+def _default_throughput(m, t):
+    r = _default_row(m, t)
+    if r is None:
+        return [({}, None, "")]
+    note = (f"rosenbrock, step {r['dt_s'] * 1e3:.4g} ms chosen for {r['tolerance_bar']:g} bar, batch {r['batch']}, "
+            f"{r['devices']} device(s); {r['default_over_1ms']:.2f}x the 1 ms row (pairs in rotation)")
+    if r["batch"] != t["batch"]:
+        note += f" (the target is stated for batch {t['batch']})"
+    return [({"batch": r["batch"]}, r["sim_s_per_wall_s"], note)]
+
+
+def _accuracy_row(m, t, method="diffsusp rosenbrock"):
+    """The accuracy section's row of ``method`` at the target's tolerance, or None."""
+    return next((r for r in m.sec.get("accuracy", {}).get("rows", []) if r["method"] == method
+                 and r.get("tolerance_bar") is not None and math.isclose(r["tolerance_bar"], t["tolerance_bar"])), None)
+
+
+def fastest_as_accurate(error_bar, rows):
+    """diffrax's fastest row (of the accuracy section's) whose error is at most ``error_bar``, and what a ratio
+    to it is: ("", row) a measurement; ("lower", the most accurate row) where none is as accurate (diffrax at
+    that error would be slower still); ("upper", row) where every row is as accurate (a looser tolerance
+    might be faster). (None, None) without rows with errors."""
+    rows = [r for r in rows if r["method"].startswith("diffrax") and r.get("error_bar") is not None
+            and r.get("sim_s_per_wall_s")]
+    if not rows or error_bar is None:
+        return None, None
+    ok = [r for r in rows if r["error_bar"] <= error_bar]
+    if not ok:
+        return "lower", min(rows, key=lambda r: r["error_bar"])
+    return ("upper" if len(ok) == len(rows) else ""), max(ok, key=lambda r: r["sim_s_per_wall_s"])
+
+
+def _accuracy_vs_diffrax(m, t):
+    ds = _accuracy_row(m, t)
+    bound, dfx = fastest_as_accurate(None if ds is None else ds.get("error_bar"),
+                                     m.sec.get("accuracy", {}).get("rows", []))
+    if dfx is None:
+        return [({}, None, "")]
+    note = (f"diffsusp rosenbrock at {t['tolerance_bar']:g} bar (dt {ds['dt_s'] * 1e3:.4g} ms, error "
+            f"{ds['error_bar']:.2e} bar) vs {dfx['method']} rtol {dfx['rtol']:.0e} ({dfx['error_bar']:.2e} bar)"
+            + (f", batch {dfx['batch']}" if dfx["batch"] != ds["batch"] else "")
+            + {"": "", "lower": "; no diffrax row as accurate: a lower bound",
+               "upper": "; every diffrax row as accurate: an upper bound"}[bound])
+    return [({}, ds["sim_s_per_wall_s"] / dfx["sim_s_per_wall_s"], note)]
+
+
+def _default_error(m, t):
+    r, where = _default_row(m, t), "forward default row"
+    if r is None or not r.get("road_errors_bar"):
+        r, where = _accuracy_row(m, t), "accuracy row"
+    if r is None or not r.get("road_errors_bar"):
+        return [({}, None, "")]
+    roads = ", ".join(f"{e:.2g}" for e in r["road_errors_bar"])
+    return [({}, max(r["road_errors_bar"]), f"{where}, batch {r['batch']}, dt {r['dt_s'] * 1e3:.4g} ms; max of band "
+             f"and peak error per road: {roads} bar")]
+
+
 def _forward_vs_scipy(m, t):
     sp, best = m.sec.get("scipy", {}).get("rows"), _best_forward(m.sec)
     if not sp or best is None:
@@ -217,6 +284,8 @@ def _batch_exponent(m, t):
 
 
 MEASURES = {"forward_throughput": _forward_throughput, "forward_vs_diffrax": _forward_vs_diffrax,
+            "default_throughput": _default_throughput, "accuracy_vs_diffrax": _accuracy_vs_diffrax,
+            "default_error": _default_error,
             "forward_vs_scipy": _forward_vs_scipy, "gradient_over_forward": _gradient_over_forward,
             "gradient_memory_exponent": _gradient_memory_exponent, "gradient_peak_memory": _gradient_peak_memory,
             "compile_forward": _compile_forward, "compile_gradient": _compile_gradient,
@@ -280,6 +349,10 @@ def report(results) -> str:
         r = ref[0]
         L.append(f"\n[reference] {r['solver']}; {r['roads']} road(s), {r['duration_s']:g} s; uncertainty "
                  f"(vs rtol 1e-9) {_fmt(r['uncertainty_bar'], '.1e')} bar")
+        if r.get("peaks_bar") is not None:
+            L.append(f"  continuous band and peak (samples every {r['fine_dt_s'] * 1e3:g} ms, refined by parabolas): "
+                     f"uncertainty {_fmt(r['uncertainty_continuous_bar'], '.1e')} bar; the 1 ms samples' band is off "
+                     f"the continuous one by up to {_fmt(r['sampling_1ms_bar'], '.1e')} bar")
 
     hdr = (f"  {'method':<44} {'dev':>3} {'batch':>5} {'compile s':>9} {'wall s':>8} {'traj/s':>9} "
            f"{'sim s/s':>9} {'ms/traj':>9} {'band err bar':>12} {'div':>4}")
@@ -296,6 +369,12 @@ def report(results) -> str:
         L.append(hdr)
         for r in fw:
             L.append(line(f"diffsusp {r['method']}", r))
+        for r in sec["forward"].get("default_rows", []):
+            L.append(line(f"diffsusp {r['method']} default (dt {r['dt_s'] * 1e3:.4g} ms)", r))
+        for r in sec["forward"].get("default_rows", []):
+            L.append(f"  default settings (the step chosen for {r['tolerance_bar']:g} bar, band and peak error "
+                     f"{error_text(r.get('error_bar'))} against the continuous reference): {r['default_over_1ms']:.2f}x "
+                     f"the 1 ms row's speed, batch {r['batch']}, {r['devices']} device(s), pairs in rotation")
     sp = sec.get("scipy", {})
     if sp.get("rows"):
         r = sp["rows"][0]
@@ -326,6 +405,24 @@ def report(results) -> str:
                          f"{r['sim_s_per_wall_s'] / eq['sim_s_per_wall_s']:.2f}x")
     elif dfx.get("skipped"):
         L.append(f"\n[diffrax] not run: {dfx['skipped']}")
+    acc = sec.get("accuracy", {})
+    if acc.get("rows"):
+        L.append(f"\n[accuracy] time to accuracy: batch {acc['batch']}, 1 device, every program in rotation; errors "
+                 f"over {acc['reference_roads']} reference road(s) against the continuous band and peak (samples every "
+                 f"{acc['fine_dt_s'] * 1e3:g} ms, refined); diffsusp's step chosen for each tolerance")
+        L.append(f"  {'method':<22} {'tol / rtol':>10} {'dt ms':>7} {'steps':>7} {'batch':>5} {'compile s':>9} "
+                 f"{'wall s':>8} {'sim s/s':>9} {'band err':>9} {'peak err':>9} {'error bar':>9}")
+        for r in acc["rows"]:
+            tol = f"{r['tolerance_bar']:g} bar" if r.get("tolerance_bar") is not None else f"{r['rtol']:.0e}"
+            L.append(f"  {r['method']:<22} {tol:>10} {_fmt(None if r.get('dt_s') is None else r['dt_s'] * 1e3, '7.4g')} "
+                     f"{_fmt(r.get('steps'), '7.0f')} {r['batch']:>5} {_fmt(r.get('compile_total_s'), '9.1f')} "
+                     f"{_fmt(r.get('wall_s'), '8.3f')} {_fmt(r.get('sim_s_per_wall_s'), '9.1f')} "
+                     f"{_fmt(r.get('band_error_bar'), '9.2e')} {_fmt(r.get('peak_error_bar'), '9.2e')} "
+                     f"{_fmt(r.get('error_bar'), '9.2e')}" + (f"  ({r['note']})" if r.get("note") else ""))
+        if acc.get("figure"):
+            L.append(f"  work-precision figure: {acc['figure']}")
+    elif acc.get("skipped"):
+        L.append(f"\n[accuracy] not run: {acc['skipped']}")
     gr = sec.get("gradient", {})
     if gr.get("rows"):
         L.append("\n[gradient] value and gradient of the mean smooth pressure band w.r.t. volume and precharge; the "
@@ -401,8 +498,9 @@ def report(results) -> str:
             L.append(f"    {p['primitive']:<22} {p['where']}")
 
     L.append("\n[targets]")
-    L.append(f"  {'target':<50} {'required':<31} {'measured':>10} {'unit':<14} {'status':<7} note")
+    w = max([50] + [len(t["target"]) for t in results.get("targets", [])])  # the longest name sets the column
+    L.append(f"  {'target':<{w}} {'required':<31} {'measured':>10} {'unit':<14} {'status':<7} note")
     for t in results.get("targets", []):
-        L.append(f"  {t['target']:<50} {t['required']:<31} {_fmt(t['measured'], '10.4g')} {t['unit']:<14} "
+        L.append(f"  {t['target']:<{w}} {t['required']:<31} {_fmt(t['measured'], '10.4g')} {t['unit']:<14} "
                  f"{t['status']:<7} {t['note']}")
     return "\n".join(L)

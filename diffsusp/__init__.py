@@ -29,5 +29,8 @@ from .simulate import Result as Result
 from .simulate import SimulationError as SimulationError
 from .simulate import check as check
 from .simulate import simulate as simulate
+from .simulate import simulate_at as simulate_at
+from .stepsize import StepChoice as StepChoice
+from .stepsize import choose_step as choose_step
 
 __version__ = "0.1.0"

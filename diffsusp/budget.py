@@ -100,8 +100,9 @@ def size(cfg: dict, *, runs: int = 1, batch: int = 1, trace: bool = True, gradie
     from .integrate import chunk_length
 
     sol = cfg["solver"]
-    steps = max(1, round(sol["duration_s"] / sol["dt_s"]))
-    save_every = max(1, round(0.01 / sol["dt_s"]))
+    dt = _step_bound(sol)
+    steps = max(1, round(sol["duration_s"] / dt))
+    save_every = max(1, round(0.01 / dt))
     speed = cfg["road"]["speed_kmh"] if speed_kmh is None else speed_kmh
     samples, fft, road_key = _road(cfg, speed, speed_key)
     batch = max(1, min(batch, runs))
@@ -118,7 +119,7 @@ def size(cfg: dict, *, runs: int = 1, batch: int = 1, trace: bool = True, gradie
     ]
     memory_key = max(terms, key=lambda t: t[1])[0]
     seconds = steps * runs * STEP_SECONDS[sol["method"]] / min(batch, BATCH_SPEEDUP) * (GRADIENT_COST if gradient else 1)
-    time_key = runs_key if runs_key and runs > 1000 else ("solver.dt_s" if sol["dt_s"] < 1e-4 else "solver.duration_s")
+    time_key = runs_key if runs_key and runs > 1000 else ("solver.dt_s" if dt < 1e-4 else "solver.duration_s")
     return Size(steps, runs, samples, sum(b for _, b in terms), seconds, memory_key, time_key)
 
 
@@ -164,3 +165,13 @@ def _duration(s: float) -> str:
     if s < 2 * 86400:
         return f"{s / 3600:.1f} h"
     return f"{s / 86400:.3g} days"
+
+
+def _step_bound(sol: dict) -> float:
+    """The step a request is sized for: solver.dt_s, or for "auto" a bound below the step the chooser picks:
+    its 1 ms reference, scaled down with the cube root of the tolerance below the default (an order-3 error)."""
+    from .stepsize import REFERENCE_DT_S, TOLERANCE_BAR
+
+    if sol["dt_s"] != "auto":
+        return sol["dt_s"]
+    return REFERENCE_DT_S * min(1.0, (sol["tolerance_bar"] / TOLERANCE_BAR) ** (1.0 / 3.0))

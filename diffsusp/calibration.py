@@ -391,7 +391,7 @@ def calibrate_trace(cfg: dict, trace: dict, free_keys: Sequence[str], corner: st
     if corner not in labels:
         raise ConfigError("calibrate.corner", corner, "one of " + ", ".join(labels))
     check_trace_in_run(trace, cfg)
-    params, opts, wheel = C.build(cfg, save_every=save_interval_steps(trace["t_s"], cfg["solver"]["dt_s"]))
+    params, opts, wheel = C.build(cfg, save_every=lambda dt: save_interval_steps(trace["t_s"], dt))
     free = free_parameters(free_keys, cfg, bounds)
     u0 = to_u(free, [f.start for f in free])
     log(f"      {len(trace['t_s'])} samples over {trace['t_s'][0]:g}..{trace['t_s'][-1]:g} s, cylinder {corner}"

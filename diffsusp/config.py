@@ -44,6 +44,9 @@ SENSITIVITIES = P.SENSITIVITIES
 ROAD_DS_M = 0.05  # spacing of the generated ISO 8608 road: its Nyquist wavenumber 10 /m bounds n_max
 WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
 DT_TOLERANCE = 1e-9  # relative: duration / dt may differ from an integer by this much
+AUTO = "auto"  # solver.dt_s chosen from solver.tolerance_bar (diffsusp.stepsize)
+TOLERANCE_BAR = 0.05  # the default tolerance: diffsusp.stepsize.TOLERANCE_BAR
+PILOT_ROADS = 8  # roads of the step chooser's pilot: the configured one and as many more of its class
 UNSTABLE_RATE = 1e-3  # 1/s: a positive real part beyond this (e-fold in under 1000 s) is an unstable design
 
 
@@ -177,8 +180,11 @@ SCHEMA: tuple[Key, ...] = (
     # solver
     Key("solver", "duration_s", "float", _OPT.duration_s, "s", "> 0", "simulated time", _POS[0],
         ("options", "duration_s")),
-    Key("solver", "dt_s", "float", _OPT.dt_s, "s", "> 0, divides solver.duration_s, within the stability limit",
-        "fixed integration step", _POS[0], ("options", "dt_s")),
+    Key("solver", "dt_s", "any", AUTO, "s", f'"{AUTO}", or a step > 0 that divides solver.duration_s, within the '
+        "stability limit", f'fixed integration step; "{AUTO}": the largest that keeps the pressure band and peak within '
+        "solver.tolerance_bar (chosen by a pilot run, reported in summary.json)", parse=lambda v, k: _parse_dt(v, k)),
+    Key("solver", "tolerance_bar", "float", TOLERANCE_BAR, "bar", "> 0",
+        f'error allowed on the pressure band and peak when solver.dt_s = "{AUTO}"', _POS[0]),
     Key("solver", "metrics_from_s", "float", _OPT.metrics_from_s, "s", ">= 0 and below solver.duration_s",
         "start of the window of the pressure band, height change, Wk RMS, tyre load and travel (seed: after "
         "5 s, once the start has settled)", _NONNEG[0], ("options", "metrics_from_s")),
@@ -437,10 +443,12 @@ def _check_relations(cfg: dict):
 
     sol = cfg["solver"]
     dur, dt = sol["duration_s"], sol["dt_s"]
-    if dt > dur * (1 + DT_TOLERANCE):
+    if dt == AUTO:
+        pass
+    elif dt > dur * (1 + DT_TOLERANCE):
         raise ConfigError("solver.dt_s", dt, f"a step (s) at most solver.duration_s = {dur:g} s")
-    n = dur / dt
-    if abs(n - round(n)) > DT_TOLERANCE * n:
+    elif abs(dur / dt - round(dur / dt)) > DT_TOLERANCE * dur / dt:
+        n = dur / dt
         raise ConfigError("solver.dt_s", dt, f"a step (s) that divides solver.duration_s = {dur:g} s "
                                              f"(within {DT_TOLERANCE:g} relative), e.g. {dur / math.ceil(n):.6g}")
 
@@ -511,8 +519,12 @@ def _linearised(params, opts):
     return np.linalg.eigvals(J)
 
 
-def step_check(params, opts, warn: Callable[[str], None] = warn) -> float:
+def step_check(params, opts, warn: Callable[[str], None] = warn, chosen: bool = False) -> float:
     """|lambda| dt of the fastest relevant mode over the method's limit (1 at the limit); raises beyond it.
+
+    ``chosen``: the step was chosen from a tolerance (:func:`step_choice`), whose pilot measured the metrics'
+    accuracy at it: only stability is checked then (rk4's limit, rosenbrock's amplification), not the
+    rosenbrock methods' resolution of the oscillatory modes, which the pilot measures directly; no warnings.
 
     rk4: every mode (explicit stability, |lambda| dt < 2.78); rosenbrock and rosenbrock-dense: the oscillatory
     modes (|Im| > |Re|), which they damp instead of following when |lambda| dt > 1, but the modes of the
@@ -530,7 +542,9 @@ def step_check(params, opts, warn: Callable[[str], None] = warn) -> float:
     unstable_check(params, opts, lam)
     limit = STABILITY_LIMIT[opts.method]
     if opts.method == "rosenbrock":
-        _amplification_check(params, opts, warn)
+        _amplification_check(params, opts, warn, margin=not chosen)
+    if chosen and opts.method.startswith("rosenbrock"):
+        return 0.0
     if opts.method.startswith("rosenbrock"):
         oscillatory = np.abs(lam.imag) > np.abs(lam.real)
         what = "oscillatory mode"
@@ -555,7 +569,7 @@ def step_check(params, opts, warn: Callable[[str], None] = warn) -> float:
         raise ConfigError("solver.dt_s", opts.dt_s,
                           f"|lambda| dt <= {limit:g} for method {opts.method}: {detail}, so dt_s <= "
                           f"{limit / rate:.3g} s")
-    if ratio * WARN_FACTOR > 1.0:
+    if ratio * WARN_FACTOR > 1.0 and not chosen:
         warn(f"solver.dt_s = {opts.dt_s:g} s gives |lambda| dt = {rate * opts.dt_s:.3g}, within a factor "
              f"{WARN_FACTOR:g} of the {opts.method} limit {limit:g} ({detail}); consider dt_s <= "
              f"{limit / (WARN_FACTOR * rate):.2g} s")
@@ -586,16 +600,16 @@ def unstable_check(params, opts, lam=None):
                       f" or a lighter load) or the linkage geometry")
 
 
-def _amplification_check(params, opts, warn):
+def _amplification_check(params, opts, warn, margin=True):
     """The default method's explicit part: its step on the linearised model must not amplify (radius <= 1);
-    warn when twice the step would."""
+    warn when twice the step would (``margin``)."""
     from .model import step_amplification
 
     rho = float(step_amplification(params, opts, opts.dt_s))
     if rho > 1.0 + 1e-9:
         raise ConfigError("solver.dt_s", opts.dt_s, f"a step that does not amplify the linearised model for method "
                           f"rosenbrock (spectral radius {rho:.6f} > 1): halve dt_s or use method rosenbrock-dense")
-    if float(step_amplification(params, opts, WARN_FACTOR * opts.dt_s)) > 1.0 + 1e-9:
+    if margin and float(step_amplification(params, opts, WARN_FACTOR * opts.dt_s)) > 1.0 + 1e-9:
         warn(f"solver.dt_s = {opts.dt_s:g} s is within a factor {WARN_FACTOR:g} of the rosenbrock stability limit "
              f"of the linearised model")
 
@@ -617,14 +631,84 @@ def to_params(cfg: dict):
     return P.replace(P.default_params(), **changes)
 
 
-def to_options(cfg: dict) -> P.Options:
-    """``Options`` from a resolved config; outputs are saved about every 10 ms of simulated time."""
+def to_options(cfg: dict, dt_s: Optional[float] = None) -> P.Options:
+    """``Options`` from a resolved config; outputs are saved about every 10 ms of simulated time. ``dt_s``: the
+    step, in place of the config's (default: its number, or the chosen one where it is "auto",
+    :func:`step_of`)."""
     sol = cfg["solver"]
+    dt = step_of(cfg) if dt_s is None else dt_s
     groups = tuple(tuple(c - 1 for c in g) for g in groups_of(cfg))
-    save_every = max(1, int(round(0.01 / sol["dt_s"])))
+    save_every = max(1, int(round(0.01 / dt)))
     return P.Options(groups=groups, links=cfg["hydraulics"]["link_length_m"] > 0, duration_s=sol["duration_s"],
-                     dt_s=sol["dt_s"], method=sol["method"],
-                     save_every=save_every, sensitivity=sol["sensitivity"], metrics_from_s=sol["metrics_from_s"])
+                     dt_s=dt, method=sol["method"],
+                     save_every=save_every, sensitivity=sol["sensitivity"], metrics_from_s=sol["metrics_from_s"],
+                     cubic_extremes=True if sol["dt_s"] == AUTO else None)  # a chosen step: as its pilot measured
+
+
+def _parse_dt(v, k: Key):
+    """solver.dt_s: "auto" or a positive finite number of seconds."""
+    if v == AUTO:
+        return AUTO
+    if isinstance(v, str):
+        raise ConfigError(k.name, v, f'"{AUTO}" or a step > 0 (s)')
+    return S.check_value(dataclasses.replace(k, kind="float", parse=None, ok=_POS[0], allowed=f'> 0 or "{AUTO}"'), v)
+
+
+def step_of(cfg: dict) -> float:
+    """The step of a resolved config, s: solver.dt_s, or where it is "auto" the step :func:`step_choice` chose."""
+    dt = cfg["solver"]["dt_s"]
+    return step_choice(cfg).dt_s if dt == AUTO else dt
+
+
+def pilot_roads(cfg: dict):
+    """The step chooser's roads for a config, as a batch: the configured road and, for a random road,
+    ``PILOT_ROADS - 1`` more of its class and speed (keys folded from road.seed's)."""
+    import jax
+
+    quiet = lambda m: None  # noqa: E731 (the run itself reports on its road)
+    if cfg["road"]["kind"] != "iso8608":
+        return jax.tree.map(lambda a: a[None], wheel_input(cfg, quiet))
+    base = jax.random.PRNGKey(cfg["road"]["seed"])
+    keys = jax.numpy.stack([base] + [jax.random.fold_in(base, i) for i in range(1, PILOT_ROADS)])
+    return jax.vmap(lambda k: wheel_input(cfg, quiet, key=k))(keys)
+
+
+_CHOICES: dict = {}
+
+
+def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optional[Callable[[str], None]] = None):
+    """The step that solver.dt_s = "auto" stands for (a :class:`diffsusp.stepsize.StepChoice`), None where it
+    is a number: :func:`diffsusp.stepsize.choose_step` on :func:`pilot_roads` of each config of ``variants``
+    (default: ``cfg`` alone; a study passes the designs and roads of its range), the smallest of their steps,
+    each within the stability limit of the linearised model. Kept per process for the same configs."""
+    import json
+
+    from . import stepsize
+
+    if cfg["solver"]["dt_s"] != AUTO:
+        return None
+    variants = [cfg] if variants is None else list(variants)
+    key = json.dumps([[v[name] for name in SECTIONS] for v in variants], sort_keys=True, default=str)
+    if key in _CHOICES:
+        return _CHOICES[key]
+    best = None
+    for v in variants:
+        params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S)
+        wheels, cap = pilot_roads(v), stepsize.MAX_DT_S
+        for _ in range(40):  # each refusal lowers the cap below the refused step
+            try:
+                choice = stepsize.choose_step(params, wheels, opts, v["solver"]["tolerance_bar"], max_dt_s=cap, log=log)
+            except ValueError as e:
+                raise ConfigError("solver.dt_s", AUTO, f"a step given as a number: {e}") from None
+            try:
+                step_check(params, dataclasses.replace(opts, dt_s=choice.dt_s), chosen=True)
+                break
+            except ConfigError:
+                cap = choice.dt_s * (1 - 1e-6)
+        if best is None or choice.dt_s < best.dt_s:
+            best = choice
+    _CHOICES[key] = best
+    return best
 
 
 def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):
@@ -652,11 +736,14 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):
                           n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
 
 
-def build(cfg: dict, warn: Callable[[str], None] = warn, **options):
+def build(cfg: dict, warn: Callable[[str], None] = warn, log: Optional[Callable[[str], None]] = None,
+          variants: Optional[Sequence[dict]] = None, **options):
     """(Params, Options, wheel input) in SI from a resolved config, after the checks that need the model.
 
-    ``options``: fields of :class:`~diffsusp.params.Options` a study sets beyond the config (its decimation);
-    the checks see the options the run will have.
+    ``options``: fields of :class:`~diffsusp.params.Options` a study sets beyond the config (its decimation,
+    or a function of the step giving it); the checks see the options the run will have. Where solver.dt_s is
+    "auto", the step is chosen (:func:`step_choice` with a study's ``variants``, its trials reported through
+    ``log``) after the checks that need no simulation.
 
     Raises ConfigError for a run that cannot fit in memory (:mod:`diffsusp.budget`), a design unstable at rest,
     a time step beyond the stability limit or a bad road profile; then warns (one ``warning: ...`` line on
@@ -667,7 +754,15 @@ def build(cfg: dict, warn: Callable[[str], None] = warn, **options):
 
     from . import budget, model
 
-    params, opts = to_params(cfg), dataclasses.replace(to_options(cfg), **options)
+    from . import stepsize
+
+    auto = cfg["solver"]["dt_s"] == AUTO
+
+    def options_at(dt):  # a study's save_every may be a function of the step
+        return dataclasses.replace(to_options(cfg, dt_s=dt), **{k: (v(dt) if callable(v) else v) for k, v in options.items()})
+
+    # An "auto" step is chosen once every check that needs no simulation has passed (at the reference step).
+    params, opts = to_params(cfg), options_at(stepsize.REFERENCE_DT_S if auto else cfg["solver"]["dt_s"])
     # Memory first: a road or a series that cannot fit is refused before it is allocated.
     budget.check(cfg, budget.size(cfg, trace=opts.save_every > 0), yes=True)
     pending = []  # the warnings, printed only once every check has passed (no warning before an error)
@@ -690,7 +785,11 @@ def build(cfg: dict, warn: Callable[[str], None] = warn, **options):
                        f"pressure {', '.join(f'{v:.1f}' for v in np.unique(np.round(group_bar[low], 1)))} bar{which}: "
                        "those accumulators stay empty (inactive) at rest")
     wheel = wheel_input(cfg, pending.append)  # before the step check: a bad profile is reported without compiling
-    step_check(params, opts, pending.append)
+    if auto:  # the chooser checked its step's stability (no margin warning for a chosen step)
+        unstable_check(params, opts)
+        opts = options_at(step_choice(cfg, variants, log).dt_s)
+    else:
+        step_check(params, opts, pending.append)
     dur, imp = opts.duration_s, cfg["impact"]
     if imp["force_N"] != 0 and imp["time_s"] >= dur:
         pending.append(f"impact.time_s = {imp['time_s']:g} s is not within the run (solver.duration_s = {dur:g} s): "

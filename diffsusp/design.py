@@ -308,7 +308,8 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
         start.append(math.log(_start_value(f, cfg)))
     duration = cfg["solver"]["duration_s"]
     road = cfg["road"]
-    group_bar = np.asarray(model.statics(C.to_params(cfg), C.to_options(cfg)).group_pressure, dtype=float) / U.BAR
+    opts0 = C.to_options(cfg, dt_s=1e-3)  # the statics need no step (an "auto" one is chosen by C.build below)
+    group_bar = np.asarray(model.statics(C.to_params(cfg), opts0).group_pressure, dtype=float) / U.BAR
     low_bar, high_bar = float(np.min(group_bar)), float(np.max(group_bar))
 
     enforce = design["constraints"]
@@ -335,8 +336,10 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
         warn("the impact constraint is enforced but no impact happens in the run (impact.force_N = 0 or "
              "impact.time_s beyond solver.duration_s): it is met trivially")
 
-    # The checks that compile (time step) come last.
-    params, opts, wheel = C.build(cfg, warn, save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
+    # The checks that compile (time step) come last; an "auto" step is chosen on the ends of every free range.
+    ends = [C.with_values(cfg, {FREE[n].name: b}) for n in design["free"] for b in design[FREE[n].bounds_key]]
+    params, opts, wheel = C.build(cfg, warn, variants=[cfg] + ends,
+                                  save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
     if road["kind"] == "iso8608":
         keys = jax.random.split(jax.random.PRNGKey(road["seed"]), design["n_roads"])
         wheels = jax.vmap(lambda k: C.wheel_input(cfg, warn, key=k))(keys)

@@ -319,7 +319,7 @@ def chunk_length(n_steps: int, save_every: int, checkpoint_every: int = 0) -> in
     return max(k, int(round(target / k)) * k)
 
 
-def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None, prepare=None):
+def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None, prepare=None, active=None):
     """Run ``carry = step(k, carry)`` for k = 0..n_steps-1 in a checkpointed scan.
 
     The steps are grouped in chunks of about sqrt(n_steps); reverse mode keeps one carry per chunk and
@@ -332,7 +332,13 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
     with a leading axis of len(ks), computed once per chunk, ahead of its steps, as one vectorised
     operation (the road at every stage of every step, in place of a lookup per stage); the steps are then
     called as ``step(k, carry, inputs_k)``.
+
+    ``active``: a traced number of steps to take, at most n_steps (a program built for n_steps that runs
+    fewer: the step chooser's pilot, whose step is an argument); the steps past it leave the carry unchanged,
+    and a chunk that starts past it is skipped whole (no sample may be recorded then).
     """
+    assert active is None or sample is None, "a traced number of steps records no samples"
+    limit = n_steps if active is None else active
     k_save = max(save_every, 1)
     chunk = chunk_length(n_steps, k_save, checkpoint_every)
     n_chunks = -(-n_steps // chunk)
@@ -340,7 +346,7 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
 
     def guarded(k, c, x):
         new = step(k, c) if prepare is None else step(k, c, x)
-        return jax.tree.map(lambda a, b: jnp.where(k < n_steps, a, b), new, c)
+        return jax.tree.map(lambda a, b: jnp.where(k < limit, a, b), new, c)
 
     def block(c, k0_and_inputs):
         k0, xs = k0_and_inputs
@@ -360,6 +366,9 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
 
     if checkpoint_every >= 0:
         chunk_body = jax.checkpoint(chunk_body)
+    if active is not None:
+        taken = chunk_body
+        chunk_body = lambda c, k0: jax.lax.cond(k0 < active, taken, lambda c, k0: (c, None), c, k0)  # noqa: E731
 
     carry, outs = jax.lax.scan(chunk_body, carry, chunk * jnp.arange(n_chunks))
     if sample is None:

@@ -239,6 +239,7 @@ class Frame(NamedTuple):
     travel: jax.Array  # (n,) cylinder stroke x_i, m
     accumulator_oil: jax.Array  # (n,) V_oil, m^3
     platform_accel: jax.Array  # Z'', m/s^2
+    pressure_rate: jax.Array  # (n,) d(corner_pressure)/dt, Pa/s: the metrics' cubic between steps
 
 
 def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, valve=None, statics_=None) -> Frame:
@@ -293,7 +294,8 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
         tail = []
 
     rates = _rows([jnp.stack([Zd, thxd, thyd]), zd, jnp.stack([Zdd, thxdd, thydd]), zdd, dp, dQ, dvg, dT] + tail)
-    return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd)
+    p_rate = dp_cyl if lay.links else H.group_take(dp, cg)
+    return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd, p_rate)
 
 
 def scaled_rhs(params: Params, wheel, opts: Options):

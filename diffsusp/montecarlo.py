@@ -314,6 +314,7 @@ class Study:
     fallback_opts: Any  # Options with montecarlo.fallback_method, or None
     road_length_m: float
     spec: dict  # everything that sets a road's numbers (the chunks' specification)
+    step: Any = None  # the StepChoice of solver.dt_s = "auto", None for a given step
 
     @property
     def n_cases(self) -> int:
@@ -380,12 +381,13 @@ def _design_config(cfg: dict, design: dict, where: str) -> dict:
         raise ConfigError(f"{where}.{e.key}" if e.key.count(".") == 1 else where, e.value, e.allowed) from None
 
 
-def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
+def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: bool = True) -> Study:
     """The study of a TOML file and ``section.key=value`` overrides (``montecarlo.*`` ones included).
 
     Validates everything before anything runs (ConfigError naming the key): every section with the
     package's config loader (``[montecarlo]`` is :data:`SECTION`), every design's overrides (errors name
-    ``montecarlo.designs[i].section.key``), and the time step of every design against the stability limit.
+    ``montecarlo.designs[i].section.key``), the size (``yes``: a long run is allowed), and the time step of
+    every design against the stability limit; then chooses an "auto" step (its trials through ``log``).
     """
     import jax
 
@@ -398,17 +400,18 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
         raise ConfigError("road.kind", cfg["road"]["kind"],
                           '"iso8608": a Monte-Carlo study draws random ISO 8608 roads')
 
-    budget.check({**cfg, SECTION.name: mc}, size(cfg, mc), yes=True)  # memory: before any road or compilation
-    opts = dataclasses.replace(C.to_options(cfg), save_every=0)
+    budget.check({**cfg, SECTION.name: mc}, size(cfg, mc), yes=yes)  # before any road or compilation (the step's pilot)
+    designs = [_design_config(cfg, d, f"montecarlo.designs[{i}]") for i, d in enumerate(mc["designs"])]
+    auto = cfg["solver"]["dt_s"] == C.AUTO  # the step is chosen once every design has passed its checks
+    opts = dataclasses.replace(C.to_options(cfg, dt_s=1e-3 if auto else None), save_every=0)
     fallback = dataclasses.replace(opts, method=mc["fallback_method"]) if mc["fallback_method"] else None
     params, resolved = [], []
     pending = []  # warnings, printed once every design has passed its checks (no warning before an error)
-    for i, d in enumerate(mc["designs"]):
-        dcfg = _design_config(cfg, d, f"montecarlo.designs[{i}]")
+    for d, dcfg in zip(mc["designs"], designs):
         p = C.to_params(dcfg)
         for o in (opts, fallback) if fallback else (opts,):
             try:
-                C.step_check(p, o, pending.append)
+                C.unstable_check(p, o) if auto else C.step_check(p, o, pending.append)
             except ConfigError as e:
                 raise ConfigError(e.key, e.value, f"{e.allowed} (design {d['name']!r}, method {o.method})") from None
         group_bar = np.asarray(model.statics(p, opts).group_pressure, dtype=float) / U.BAR
@@ -426,6 +429,13 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
         params.append(jax.tree.map(lambda a: np.asarray(a, dtype=float), p))
         resolved.append({k: dcfg[k.split(".")[0]][k.split(".")[1]] for k in d["set"]})
 
+    # An "auto" step: every design on the roughest class at the fastest speed, whose roads excite the fastest content.
+    worst = {"road.class": max(mc["classes"], key=R.class_roughness), "road.speed_kmh": float(max(mc["speeds_kmh"]))}
+    choice = C.step_choice(cfg, [C.with_values(d, worst) for d in designs], log)  # None for a given step
+    if choice:
+        opts, fallback = (o and dataclasses.replace(o, dt_s=choice.dt_s) for o in (opts, fallback))
+        for p in params if fallback else ():  # the fallback method runs at the same step: stable there too
+            C.step_check(p, fallback, pending.append, chosen=True)
     for text in pending:
         warn(text)
     cases = tuple(Case(d["name"], c, v) for d in mc["designs"] for c in mc["classes"] for v in mc["speeds_kmh"])
@@ -440,6 +450,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
         "seed": mc["seed"],
         "metrics": list(mc["metrics"]),
         "metrics_from_s": cfg["solver"]["metrics_from_s"],
+        "dt_s": opts.dt_s,
         "fallback_method": mc["fallback_method"],
         "road_length_m": length,
         "road_ds_m": C.ROAD_DS_M,
@@ -450,7 +461,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn) -> Study:
         design_of_case=np.array([names.index(c.design) for c in cases], dtype=np.int32),
         gd_of_case=np.array([R.class_roughness(c.road_class) for c in cases]),
         speed_of_case=np.array([c.speed_kmh * U.KMH for c in cases]),
-        opts=opts, fallback_opts=fallback, road_length_m=length, spec=spec,
+        opts=opts, fallback_opts=fallback, road_length_m=length, spec=spec, step=choice,
     )
 
 
@@ -740,6 +751,8 @@ def statistics(study: Study, results: dict) -> dict:
                      "min_pressure_bar); roads that diverged (also with the fallback method, if any) excluded "
                      "(n_diverged); n_fallback roads computed with the fallback method",
         "method": study.opts.method,
+        "dt_s": study.opts.dt_s,
+        "step": report.step_summary(study.step, study.opts.dt_s),
         "fallback_method": study.mc["fallback_method"] or None,
         "confidence": CONFIDENCE,
         "z": Z95,

@@ -153,6 +153,18 @@ def stages(cfg: dict, study: Study) -> list:
     ]
 
 
+def step_variants(cfg: dict, study: Study) -> list:
+    """The designs an "auto" step is chosen on: the ends of both sweeps and the accumulators off, so that every
+    design of the study is run at one step that keeps the tolerance."""
+    from . import config as C
+
+    v0, p0 = cfg["accumulator"]["volume_L"], cfg["accumulator"]["precharge_bar"]
+    ends = {(v, p0) for v in (min(study.volumes_L), max(study.volumes_L))}
+    ends |= {(v0, p) for p in (min(study.precharges_bar), max(study.precharges_bar))}
+    out = [C.with_values(cfg, {"accumulator.volume_L": v, "accumulator.precharge_bar": p}) for v, p in sorted(ends)]
+    return out + [C.with_values(cfg, {"accumulator.connected": False})]
+
+
 # ------------------------------------------------------------------------------------------------ running
 def road_batch(cfg: dict, seeds: int):
     """(wheels, seeds): the config's road for seeds road.seed + i stacked on a leading axis, plus one
@@ -478,7 +490,7 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
     stage_list = stages(cfg, study)
     n_stage = len(stage_list) + 2  # building, the stages, writing
     log(f"[1/{n_stage}] building the vehicle and {study.seeds} roads")
-    params, opts, _ = C.build(cfg)
+    params, opts, _ = C.build(cfg, log=log, variants=step_variants(cfg, study))
     wheels, seeds = road_batch(cfg, study.seeds)
     n_roads = len(seeds) if seeds else 1
     static = _static(params, opts, labels.index(study.corner))

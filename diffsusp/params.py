@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Tuple
+from typing import Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -224,6 +224,10 @@ class Options:
         order 3 like the solution itself, differ from the exact derivative of the computed solution by
         about the integration error, and skip the second derivatives of the hydraulics (about 3x cheaper
         in forward mode, see docs/performance.md). The values are the same; no effect with "rk4".
+    cubic_extremes: whether the hard extremes also take the cubic between steps (``diffsusp.metrics``):
+        None: above 1 ms, where the step points alone would miss the crests of the fastest ringing (at 1 ms and
+        below they are the seed's 1 ms samples); True for a step chosen from a tolerance, whose pilot measured
+        its error so (``diffsusp.stepsize``).
     """
 
     groups: Groups = THREE_POINT
@@ -238,6 +242,7 @@ class Options:
     smooth_mm: float = 0.05
     batch_block: int = 128
     sensitivity: str = "exact"
+    cubic_extremes: Optional[bool] = None
 
     @property
     def n_steps(self) -> int:

@@ -41,6 +41,13 @@ def summary(metrics: dict, smooth: dict, cfg: dict, run: dict) -> dict:
     }
 
 
+def step_summary(choice, dt_s: float) -> dict:
+    """summary.json's "step": the step the run took and, where it was chosen from solver.tolerance_bar
+    (``choice``, a :class:`diffsusp.stepsize.StepChoice`; None for a given step), the pilot's error estimate
+    of the pressure band and peak at it, the tolerance and the steps tried."""
+    return {"dt_s": dt_s, "chosen": False} if choice is None else {"chosen": True, **choice.summary()}
+
+
 def timeseries_columns(trace: dict):
     """(column names with units, 2-D array) of the decimated trace; per-cylinder quantities get _FL.. (_1L..)."""
     names, cols = [], []
@@ -91,7 +98,8 @@ def _cylinder_volume(volume_m3, cfg, batched):
         return _per_run(volume_m3, batched)
     from .config import to_options
 
-    return np.asarray(volume_m3, dtype=float)[..., np.asarray(to_options(cfg).corner_group)]
+    groups = to_options(cfg, dt_s=1e-3).corner_group  # any step: only the grouping is read
+    return np.asarray(volume_m3, dtype=float)[..., np.asarray(groups)]
 
 
 def _where(hit, value, worst, runs):

@@ -2,7 +2,8 @@
 
 Importing diffsusp changes nothing in the process: a library user's JAX program keeps its own precision and
 XLA options. The command line calls :func:`configure` at start; a library user opts in with
-``diffsusp.configure()`` before the first computation. It does three things:
+``diffsusp.configure()`` before the first computation (the command line also asks for
+:func:`default_cpu_devices` CPU devices). It does three things:
 
 - ``jax_enable_x64``: the model is specified in double precision (model spec section 6). Without it JAX
   computes in float32, and :func:`diffsusp.simulate` says so in one warning.
@@ -27,6 +28,7 @@ from typing import Optional
 SMALL_LOOP_BYTES = 10_000_000
 UNROLL_THRESHOLD = 150
 _DEVICE_FLAG = "--xla_force_host_platform_device_count"
+_DEVICE_ENV = "JAX_NUM_CPU_DEVICES"  # JAX's own setting of the CPU device count, which wins over the flag
 
 
 def computes_on_cpu() -> bool:
@@ -71,6 +73,23 @@ def backends_started() -> bool:
         return False
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the system reports one, else every core)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity on macOS and Windows
+        return max(1, os.cpu_count() or 1)
+
+
+def default_cpu_devices() -> int:
+    """The CPU device count the command line asks for by default: one per usable core, so that the batch
+    runner shards a batch over every core; 1 (ask for none) where JAX will not compute on the CPU
+    (:func:`computes_on_cpu`) or where ``XLA_FLAGS`` or ``JAX_NUM_CPU_DEVICES`` already sets the count."""
+    if _DEVICE_FLAG in os.environ.get("XLA_FLAGS", "") or os.environ.get(_DEVICE_ENV, "").strip():
+        return 1
+    return usable_cores() if computes_on_cpu() else 1
+
+
 def with_devices(flags: str, n: int) -> str:
     """``flags`` (an XLA_FLAGS string) asking for ``n`` host-platform (CPU) devices instead of any earlier count."""
     rest = re.sub(rf"{_DEVICE_FLAG}=\S+", "", flags).split()
@@ -82,8 +101,9 @@ def configure(x64: bool = True, xla_options: bool = True, cpu_devices: Optional[
 
     x64: turn on ``jax_enable_x64``. xla_options: add :func:`default_xla_cpu_option` to ``XLA_FLAGS`` unless
     the user sets backend options there. cpu_devices: ask XLA for this many CPU devices (one per core lets
-    the batch runner shard a batch over every core). The XLA settings need JAX's backends not yet started;
-    after that they are left as they are.
+    the batch runner shard a batch over every core: :func:`default_cpu_devices`); None or 1 asks for none,
+    leaving XLA's one device or the count ``XLA_FLAGS`` sets. The XLA settings need JAX's backends not yet
+    started; after that they are left as they are.
     """
     import jax
 

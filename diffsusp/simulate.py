@@ -113,15 +113,33 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
     elementwise over the trailing batch axis, which XLA's CPU backend vectorises (a vmapped step puts the
     batch first and the 4 corners last). ``rosenbrock-dense`` (a dense Jacobian per trajectory) is vmapped.
     """
+    return _simulate(params, wheel, opts, None)
+
+
+@functools.partial(jax.jit, static_argnames=("opts",))
+def simulate_at(params: Params, wheel, opts: Options, dt_s) -> Result:
+    """:func:`simulate` with the step ``dt_s`` an argument: one compiled program runs at any step (the step
+    chooser's pilot, :mod:`diffsusp.stepsize`). ``opts.dt_s`` is the finest step it may be given (the program
+    holds ``opts.n_steps`` steps); it takes ``round(opts.duration_s / dt_s)`` of them and skips the rest.
+    The metrics are simulate's at that step with the extremes of the cubic between steps (as a chosen step
+    takes them, ``Options.cubic_extremes``); no traces (``opts.save_every`` must be 0)."""
+    if opts.save_every:
+        raise ValueError("simulate_at records no traces: opts.save_every must be 0")
+    return _simulate(params, wheel, opts, jnp.asarray(dt_s, dtype=float))
+
+
+def _simulate(params: Params, wheel, opts: Options, step_s) -> Result:
+    """:func:`simulate` at the step ``opts.dt_s`` (``step_s`` None) or at a traced ``step_s``."""
     _warn_if_float32()
     batched = wheel.h.ndim == 3
     n_batch = wheel.h.shape[0] if batched else None
     p_axes = batch_axes(params, opts, n_batch)
     if batched and opts.method == "rosenbrock-dense":
-        return jax.vmap(simulate, in_axes=(p_axes, 0, None))(params, wheel, opts)
+        return jax.vmap(_simulate, in_axes=(p_axes, 0, None, None))(params, wheel, opts, step_s)
     if batched and 0 < opts.block < n_batch:
-        return _in_blocks(params, p_axes, wheel, opts, n_batch)
-    dt = opts.dt_s
+        return _in_blocks(params, p_axes, wheel, opts, n_batch, step_s)
+    dt = opts.dt_s if step_s is None else step_s
+    active = None if step_s is None else jnp.round(opts.duration_s / step_s).astype(int)
     lay = model.layout(opts)
     if batched:
         def per_trajectory(f):
@@ -219,9 +237,8 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         else:
             k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
             y_new = I.rk4_step(f, t, c.y, dt, k1=k1, inputs=stages)
-        running = M.update(
-            c.running, t, fr, x[0], tyre_static, st.accumulator.volume_m3, params.impact.time_s, opts, sections
-        )
+        running = M.update(c.running, t, fr, x[0], tyre_static, st.accumulator.volume_m3, params.impact.time_s,
+                           opts, sections, Zd=x[3 + lay.n_cylinders], dt=dt)
         fresh = (c.bad_step < 0) & (_count_blown(y_new) > 0)
         bad_step = jnp.where(fresh, k, c.bad_step)
         # Which entry blew up is looked for only on a step where some run did (under vmap: on every step).
@@ -257,6 +274,17 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
             return sample_one(k.astype(ref.dtype) * dt, c.y, physical(c.y), wheel, params, st)
 
     carry0 = carry0._replace(valves=valves_at(jnp.asarray(0)))
+
+    def _end_sample(c: _Carry, k_end):
+        """The reductions with the state at the end of the run, t = k_end dt, folded in (the steps fold the
+        state at their start only); the pulse read at the last step's midpoint."""
+        k_end = jnp.asarray(k_end)
+        t = k_end.astype(ref.dtype) * dt
+        road = road_ahead(jnp.reshape(k_end, (1,)))
+        x = physical(c.y)
+        fr = frame_at(t, x, t - 0.5 * dt, ((road[0][0, 0], road[1][0, 0]), valves_at(k_end)[0]))
+        return M.update(c.running, t, fr, x[0], tyre_static, st.accumulator.volume_m3, params.impact.time_s,
+                        opts, sections, Zd=x[3 + lay.n_cylinders], dt=dt)
     carry, trace = I.scan_steps(
         step,
         carry0,
@@ -265,13 +293,16 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
         opts.checkpoint_every,
         sample=saved if opts.save_every else None,
         prepare=road_ahead,
+        active=active,
     )
+    if M.dense(opts, dt):  # the end of the run is a sample too: a metric still moving there is then no step short
+        carry = carry._replace(running=_end_sample(carry, opts.n_steps if active is None else active))
     if batched:
-        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts), in_axes=(-1, -1))(carry.running, st_b.pressure / BAR)
+        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts, dt), in_axes=(-1, -1))(carry.running, st_b.pressure / BAR)
         trace = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), trace) if trace else {}
         final = physical(carry.y).T
         return Result(hard, smooth, trace, final, carry.bad_step, carry.bad_entry)
-    hard, smooth = M.finish(carry.running, st.pressure / BAR, opts)
+    hard, smooth = M.finish(carry.running, st.pressure / BAR, opts, dt)
     return Result(hard, smooth, trace or {}, physical(carry.y), carry.bad_step, carry.bad_entry)
 
 
@@ -323,7 +354,7 @@ def _step_statics(params: Params, p_axes, opts: Options, st_b: model.Statics) ->
     return st._replace(accumulator=dataclasses.replace(acc, **spread))
 
 
-def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int) -> Result:
+def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int, step_s=None) -> Result:
     """A batch of B trajectories as ceil(B / opts.block) equal native blocks, one after the other
     (``lax.map``), padded with copies of the last trajectory to a whole number of blocks; the padding is
     dropped from the results. ``p_axes``: 0 for the per-trajectory params leaves, None for shared ones."""
@@ -343,7 +374,7 @@ def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int) -> Re
 
     def one(block):
         w, bp = block
-        return simulate(over_axes(lambda ax, a, b: a if ax is None else b, params, bp), w, opts)
+        return _simulate(over_axes(lambda ax, a, b: a if ax is None else b, params, bp), w, opts, step_s)
 
     out = jax.lax.map(one, (jax.tree.map(split, wheel), mapped))
     return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n_batch], out)

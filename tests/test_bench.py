@@ -50,15 +50,26 @@ def test_knot_times_are_front_and_rear_crossings():
 def _fake_results(**values):
     """A results dict with one row per section, the numbers given (defaults meet every target)."""
     v = dict(sim=5000.0, diffrax_sim=500.0, scipy_s=60.0, grad_ratio=2.0, mem_exp=0.3, rss=1.5e9, compile_fwd=3.0,
-             compile_grad=10.0, roads_s=0.2, d_exp=1.0, b_exp=1.0, grad_diff=1e-5)
+             compile_grad=10.0, roads_s=0.2, d_exp=1.0, b_exp=1.0, grad_diff=1e-5, default_sim=12000.0,
+             default_err=0.02, accuracy_dfx_sim=500.0)
     v.update(values)
     fw = {"method": "rosenbrock", "devices": 2, "batch": 1024, "duration_s": 20.0, "wall_s": 1024 * 20.0 / v["sim"],
           "sim_s_per_wall_s": v["sim"], "compile_total_s": v["compile_fwd"], "band_error_bar": 1e-4}
     fw_rk4 = dict(fw, method="rk4")
     ds = [{"method": m, "devices": 1, "batch": 256, "sim_s_per_wall_s": 5000.0, "band_error_bar": 1e-4}
           for m in ("rosenbrock", "rk4")]
+    default = dict(fw, dt_s=4e-3, tolerance_bar=0.05, sim_s_per_wall_s=v["default_sim"], default_over_1ms=2.4,
+                   road_errors_bar=[0.01, v["default_err"], 0.01, 0.01], error_bar=v["default_err"])
+    # diffsusp at 0.05 bar (error 0.02): diffrax's rtol 1e-5 is as accurate and counts, the faster 1e-3 is not
+    accuracy = [{"method": "diffsusp rosenbrock", "tolerance_bar": 0.05, "rtol": None, "dt_s": 4e-3, "batch": 256,
+                 "error_bar": 0.02, "road_errors_bar": [0.02], "sim_s_per_wall_s": 5000.0},
+                {"method": "diffrax Tsit5", "tolerance_bar": None, "rtol": 1e-3, "batch": 256, "error_bar": 0.1,
+                 "sim_s_per_wall_s": 1e5},
+                {"method": "diffrax Tsit5", "tolerance_bar": None, "rtol": 1e-5, "batch": 256, "error_bar": 0.01,
+                 "sim_s_per_wall_s": v["accuracy_dfx_sim"]}]
     return {"settings": {}, "sections": {
-        "forward": {"rows": [fw, fw_rk4]},
+        "forward": {"rows": [fw, fw_rk4], "default_rows": [default]},
+        "accuracy": {"rows": accuracy},
         "diffrax": {"rows": [{"method": "diffrax Tsit5 PID", "rtol": 1e-6, "sim_s_per_wall_s": v["diffrax_sim"],
                               "band_error_bar": 1e-4},
                              {"method": "diffrax Tsit5 constant", "rtol": None, "sim_s_per_wall_s": 1e6,
@@ -83,18 +94,25 @@ def _fake_results(**values):
 
 def test_every_target_passes_when_met_and_misses_when_not():
     targets = report.evaluate_targets(_fake_results(), benchmark.Settings())
-    assert len(targets) == 13
-    assert [t["status"] for t in targets] == ["PASS"] * 13, targets
-    assert [t["target"] for t in targets[:4]] == [
+    assert len(targets) == 16
+    assert [t["status"] for t in targets] == ["PASS"] * 16, targets
+    assert [t["target"] for t in targets[:7]] == [
         "forward throughput (batch 1024, rosenbrock)", "forward throughput (batch 1024, rk4)",
-        "forward vs diffrax at equal accuracy (rosenbrock)", "forward vs diffrax at equal accuracy (rk4)"]
+        "default settings throughput (batch 1024)",
+        "forward vs diffrax at equal accuracy (rosenbrock)", "forward vs diffrax at equal accuracy (rk4)",
+        "forward vs diffrax at equal accuracy (default tolerance)", "error at the default tolerance"]
     # diffrax: the inaccurate constant-step row (1e6 sim s/s) does not count; 10 x the accurate one
-    assert targets[2]["measured"] == pytest.approx(10.0) and targets[3]["measured"] == pytest.approx(10.0)
+    assert targets[3]["measured"] == pytest.approx(10.0) and targets[4]["measured"] == pytest.approx(10.0)
+    # the default settings: their own row; diffrax's rtol 1e-3 row is less accurate and does not count
+    assert targets[2]["measured"] == 12000.0 and "2.40x the 1 ms row" in targets[2]["note"]
+    assert targets[5]["measured"] == pytest.approx(10.0) and "rtol 1e-05" in targets[5]["note"]
+    assert targets[6]["measured"] == 0.02
     per_traj = 20.0 / 5000.0
-    assert targets[4]["measured"] == pytest.approx(60.0 / per_traj)
+    assert targets[7]["measured"] == pytest.approx(60.0 / per_traj)
     bad = _fake_results(sim=2999.0, diffrax_sim=5000.0, scipy_s=1.0, grad_ratio=3.5, mem_exp=0.7, rss=2.5e9,
-                        compile_fwd=6.0, compile_grad=16.0, roads_s=1.5, d_exp=1.2, b_exp=0.8)
-    assert [t["status"] for t in report.evaluate_targets(bad, benchmark.Settings())] == ["MISS"] * 13
+                        compile_fwd=6.0, compile_grad=16.0, roads_s=1.5, d_exp=1.2, b_exp=0.8, default_sim=9999.0,
+                        default_err=0.06, accuracy_dfx_sim=1000.0)
+    assert [t["status"] for t in report.evaluate_targets(bad, benchmark.Settings())] == ["MISS"] * 16
     # a gradient row whose derivatives are off the exact ones does not count: the exact reverse row is judged
     off = {t["target"]: t for t in report.evaluate_targets(_fake_results(grad_diff=0.01), benchmark.Settings())}
     assert off["gradient time / forward time"]["measured"] == 9.0
@@ -106,7 +124,9 @@ def test_every_target_states_its_bounds_in_its_requirement(tmp_path):
     """targets.toml: the numbers in each target's requirement in words are its bounds, and a target without
     a bound is refused."""
     doc = report.load_targets()
-    assert len(doc["target"]) == 11 and 0 < doc["gradient_agreement"] < 1
+    assert len(doc["target"]) == 14 and 0 < doc["gradient_agreement"] < 1
+    # the default settings' targets are at diffsusp's default tolerance
+    assert {t["tolerance_bar"] for t in doc["target"] if "tolerance_bar" in t} == {benchmark.DEFAULT_TOLERANCE_BAR}
     for t in doc["target"]:
         stated = [float(x) for x in re.findall(r"\d+(?:\.\d+)?", t["required"])]
         assert stated == [t[b] for b in ("min", "max", "below") if b in t], t
@@ -139,7 +159,7 @@ def test_missing_sections_are_not_run_and_the_table_says_so():
     text = report.report(results)
     for t in results["targets"]:
         assert t["target"] in text
-    assert text.count("NOT RUN") == 13
+    assert text.count("NOT RUN") == 16
 
 
 @pytest.mark.parametrize("args", [["--repeats", "0"], ["--devices", "0"], ["--sections", "forwards"],
@@ -173,7 +193,7 @@ def test_roads_and_scipy_sections_end_to_end(tmp_path):
     assert roads["roads"] == 4 and roads["wall_s"] > 0
     status = {t["target"]: t["status"] for t in doc["targets"]}
     assert status["road generation (4 roads)"] in ("PASS", "MISS")
-    assert sum(v == "NOT RUN" for v in status.values()) == 12
+    assert sum(v == "NOT RUN" for v in status.values()) == 15
     text = "\n".join(lines)
     assert "[targets]" in text and "[roads]" in text and "[scipy]" in text
     assert results["machine"]["device_count"] >= 1
@@ -258,6 +278,34 @@ def test_diffrax_at_equal_accuracy_reads_the_sweep_at_the_error_asked():
     assert up["bound"] == "upper" and up["sim_s_per_wall_s"] == pytest.approx(speed(1e-2))
     assert report.diffrax_at_equal_accuracy(None, rows) is None
     assert report.diffrax_at_equal_accuracy(1e-3, [dict(rows[0], band_error_bar=None)]) is None
+
+
+def test_fastest_as_accurate_counts_only_rows_at_most_as_wrong():
+    """The default-tolerance comparison: diffrax's fastest row with an error at most diffsusp's; none as
+    accurate: the most accurate, a lower bound; every row as accurate: an upper bound."""
+    rows = [{"method": "diffrax Tsit5", "rtol": r, "error_bar": e, "sim_s_per_wall_s": v}
+            for r, e, v in ((1e-3, 0.1, 900.0), (1e-5, 0.01, 500.0), (1e-7, 1e-4, 300.0))]
+    rows.append({"method": "diffsusp rk4", "rtol": None, "error_bar": 1e-9, "sim_s_per_wall_s": 1e6})
+    assert report.fastest_as_accurate(0.02, rows) == ("", rows[1])
+    assert report.fastest_as_accurate(1e-6, rows) == ("lower", rows[2])
+    assert report.fastest_as_accurate(0.5, rows) == ("upper", rows[0])
+    assert report.fastest_as_accurate(None, rows) == (None, None)
+
+
+def test_sampled_extremes_find_the_crest_between_samples():
+    """A 10 bar, 50 Hz ringing sampled every 0.25 ms, its crests between samples: the samples' extremes read
+    short by 5e-3 and 7.7e-3 bar, the parabolas' by under 1e-5 bar; a monotone ramp's are its ends."""
+    t, on_window = programs.fine_times(2.0)
+    assert np.all(np.diff(t) > 0) and t[0] == 0.0 and t[-1] < 2.0
+    np.testing.assert_array_equal(t[on_window], programs.window_times(2.0))  # the 1 ms samples, exactly
+    w = 2 * np.pi * 50.0
+    v = 10.0 * np.cos(w * (t[:, None] - np.array([0.125e-3, 0.9e-3])))
+    hi, lo = (np.asarray(x) for x in programs.sampled_extremes(jnp.asarray(v)))
+    assert np.max(v) < 10.0 - 4e-3 and np.min(v) > -10.0 + 4e-3
+    np.testing.assert_allclose(hi, 10.0, atol=1e-5)
+    np.testing.assert_allclose(lo, -10.0, atol=1e-5)
+    hi, lo = programs.sampled_extremes(jnp.asarray(t))
+    assert float(hi) == t[-1] and float(lo) == 0.0
 
 
 def test_the_solvers_step_over_the_impact_edges():

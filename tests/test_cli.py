@@ -194,7 +194,7 @@ def test_divergence_exits_3(workdir, capsys, monkeypatch):
 
     monkeypatch.setattr(sim, "simulate", diverging)
     rc = cli.main(["simulate", "--out", str(workdir / "out"), "--set", "solver.duration_s=2", "--set", "solver.metrics_from_s=1",
-                   "--set", "impact.time_s=1"])
+                   "--set", "impact.time_s=1", "--set", "solver.dt_s=0.001"])
     err = capsys.readouterr().err
     assert rc == 3 and "Traceback" not in err
     lines = [line for line in err.splitlines() if line.startswith("error:")]
@@ -238,3 +238,57 @@ def test_simulate_end_to_end(workdir, capsys):
     png = (out_dir / "simulate.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
     assert not [p for p in out_dir.iterdir() if p.name.startswith(".")]  # no temporary files left
+
+
+# The cheapest study that writes run.json: one case of two 1 s roads, in one chunk of two (one road per device
+# on two cores).
+TINY_MC = ["--set", "montecarlo.n_roads=2", "--set", "montecarlo.chunk_size=2", "--set", "solver.duration_s=1",
+           "--set", "solver.metrics_from_s=0.5", "--set", "impact.time_s=0.5", "--set", "solver.method=rk4",
+           "--set", "montecarlo.figures=false", "--set", 'montecarlo.classes=["A"]',
+           "--set", "montecarlo.speeds_kmh=[10.0]"]
+
+
+@pytest.mark.parametrize("off", [False, True], ids=["default", "cpu-devices-1"])
+def test_montecarlo_runs_on_every_core_by_default(off, tmp_path):
+    """``diffsusp montecarlo`` shards over one CPU device per usable core unless ``--cpu-devices 1``, and
+    run.json reports the count it ran on."""
+    from diffsusp import runtime
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env.update(MPLBACKEND="Agg", JAX_PLATFORMS="cpu")
+    args = [sys.executable, "-m", "diffsusp", "montecarlo", "--out", "mc", *TINY_MC]
+    args += ["--cpu-devices", "1"] if off else []
+    proc = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run = json.loads((tmp_path / "mc" / "run.json").read_text())
+    expected = 1 if off else runtime.usable_cores()
+    assert run["device_count"] == expected >= 1 and len(run["devices"]) == expected
+    assert f"{expected} device(s) (cpu)" in proc.stdout
+
+
+def test_cpu_devices_is_a_shared_option(capsys):
+    """Every command takes --cpu-devices, says what it does in its help, and refuses a count below 1."""
+    from diffsusp.cli import COMMANDS
+
+    for name in COMMANDS:
+        assert cli.main([name, "--help"]) == 0
+        assert "--cpu-devices N" in capsys.readouterr().out, name
+    assert cli.main(["config", "--cpu-devices", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: argument --cpu-devices: an integer >= 1") and "\n" not in err
+
+
+@pytest.mark.parametrize("flags, extra, expected", [
+    ("--xla_force_host_platform_device_count=3", [], 3),  # the user's count wins over the default
+    ("", ["--cpu-devices", "3"], 3),
+    ("--xla_force_host_platform_device_count=3", ["--cpu-devices", "1"], 3),  # 1 asks for none
+])
+def test_cpu_devices_and_the_users_xla_flags(flags, extra, expected, tmp_path):
+    """The device count JAX starts with after ``cli.main`` (the config command computes nothing)."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
+    env.update(JAX_PLATFORMS="cpu", XLA_FLAGS=flags)
+    code = f"import jax; from diffsusp import cli; cli.main(['config', *{extra!r}]); print(jax.device_count())"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                          env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split()[-1] == str(expected)

@@ -24,8 +24,8 @@ def _leaves(params):
 
 
 def test_defaults_resolve_to_the_default_vehicle():
-    cfg = C.load_config()
-    assert cfg == C.defaults()
+    cfg = C.load_config(overrides=["solver.dt_s=0.001"])  # the reference step: Options' default
+    assert cfg == C.with_values(C.defaults(), {"solver.dt_s": 1e-3})
     params, opts, wheel = C.build(cfg)
     ref = dict((jax.tree_util.keystr(k), v) for k, v in _leaves(P.default_params()))
     got = dict((jax.tree_util.keystr(k), v) for k, v in _leaves(params))
@@ -50,8 +50,8 @@ def test_schema_defaults_in_engineering_units():
                          "n_max_per_m": 2.83, "profile_csv": ""}
     assert d["impact"] == {"force_N": 1e4, "longitudinal_m": 0.0, "lateral_m": 0.0, "time_s": 10.0,
                            "duration_s": 0.1}
-    assert d["solver"] == {"duration_s": 20.0, "dt_s": 1e-3, "metrics_from_s": 5.0, "method": "rosenbrock",
-                           "sensitivity": "exact"}
+    assert d["solver"] == {"duration_s": 20.0, "dt_s": "auto", "tolerance_bar": 0.05, "metrics_from_s": 5.0,
+                           "method": "rosenbrock", "sensitivity": "exact"}
     assert len({k.name for k in C.SCHEMA}) == len(C.SCHEMA)
 
 
@@ -150,8 +150,26 @@ def test_step_limit_refused_and_warned():
     assert not warnings
     C.build(C.load_config(overrides=["solver.dt_s=0.002"]), warnings.append)  # |lambda| dt = 0.84 of 1
     assert len(warnings) == 1 and warnings[0].startswith("solver.dt_s = 0.002") and "factor 2" in warnings[0]
-    params, opts, _ = C.build(C.load_config(), warnings.append)
+    params, opts, _ = C.build(C.load_config(overrides=["solver.dt_s=0.001"]), warnings.append)
     assert len(warnings) == 1 and 0 < C.step_check(params, opts) < 0.5
+    # A chosen step: no margin warning, and within the stability limit (not the resolution rule's 2.37 ms).
+    params, opts, _ = C.build(C.load_config(), warnings.append)
+    assert len(warnings) == 1 and opts.dt_s > 2.37e-3 and C.step_check(params, opts, chosen=True) == 0.0
+
+
+def test_auto_step_is_chosen_for_the_tolerance_and_reads_back():
+    """dt_s = "auto": the step is the chooser's, within the tolerance by its pilot, larger for a looser
+    tolerance; the resolved config keeps "auto" (it reads back to the same run); a number still wins."""
+    cfg = C.load_config()
+    choice = C.step_choice(cfg)
+    assert cfg["solver"]["dt_s"] == "auto" and C.step_of(cfg) == choice.dt_s
+    assert 1e-3 < choice.dt_s <= 0.02 and choice.error_bar <= 0.5 * choice.tolerance_bar
+    assert abs(20.0 / choice.dt_s - round(20.0 / choice.dt_s)) < 1e-6 and abs(0.1 / choice.dt_s - round(0.1 / choice.dt_s)) < 1e-6
+    assert C.load_config(overrides=["solver.dt_s=0.002"])["solver"]["dt_s"] == 0.002
+    assert C.step_choice(C.load_config(overrides=["solver.dt_s=0.002"])) is None
+    loose = C.step_choice(C.load_config(overrides=["solver.tolerance_bar=0.5"]))
+    assert loose.dt_s > choice.dt_s and loose.error_bar <= 0.25
+    assert "dt_s = \"auto\"" in C.to_toml(cfg) or 'dt_s = "auto"' in C.to_toml(cfg)
 
 
 @pytest.mark.parametrize(
@@ -165,6 +183,11 @@ def test_step_limit_refused_and_warned():
         ("[linkage]\nj_deg = -30\n", "linkage.j_deg"),
         ("[linkage]\nb_deg = 75\n", "linkage.a_deg"),
         ("[oil]\nviscosity_Pa_s = 0\n", "oil.viscosity_Pa_s"),
+        ('[solver]\ndt_s = "fast"\n', "solver.dt_s"),
+        ("[solver]\ndt_s = -0.001\n", "solver.dt_s"),
+        ("[solver]\ndt_s = true\n", "solver.dt_s"),
+        ("[solver]\ntolerance_bar = 0\n", "solver.tolerance_bar"),
+        ("[solver]\ntolerance_bar = nan\n", "solver.tolerance_bar"),
         ("[accumulator]\nwall_temperature_K = -5\n", "accumulator.wall_temperature_K"),
         ("[accumulator]\nthermal_time_constant_s = 0\n", "accumulator.thermal_time_constant_s"),
         ("[accumulator]\nprecharge_bar = -3\n", "accumulator.precharge_bar"),

@@ -79,9 +79,10 @@ def test_smooth_metrics_converge_to_hard_ones(setup):
     assert np.all(res.smooth["lift_off_time_s"] >= 0) and np.all(res.smooth["lift_off_time_s"] < 1e-6)
 
 
-def test_wk_weighting_matches_iso_2631():
-    """The discrete Wk biquads reproduce the analog ISO 2631-1 Wk gain at 1 ms steps (within 2%)."""
-    dt = 1e-3
+@pytest.mark.parametrize("dt, rel", [(1e-3, 0.02), (2.5e-3, 0.025)])
+def test_wk_weighting_matches_iso_2631(dt, rel):
+    """The discrete Wk biquads reproduce the analog ISO 2631-1 Wk gain up to 40 Hz: within 2 % at 1 ms steps
+    (the bilinear transform), within 2.5 % at 2.5 ms (prewarped: unwarped it is 3.6 % low at 40 Hz)."""
     sections = M.wk_sections(dt)
     t = np.arange(0, 40.0, dt)
     for f in (0.5, 1.0, 4.0, 8.0, 16.0, 40.0):
@@ -93,7 +94,7 @@ def test_wk_weighting_matches_iso_2631():
         _, y = jax.lax.scan(body, jnp.zeros((4, 2)), x)
         y = np.asarray(y)[len(t) // 2 :]
         gain = np.sqrt(2 * np.mean(y**2))
-        assert gain == pytest.approx(float(M.wk_gain(f)), rel=0.02), f
+        assert gain == pytest.approx(float(M.wk_gain(f)), rel=rel), f
     # Tabulated Wk (ISO 2631-1 Table 3): 0.482 at 1 Hz, 1.036 at 5 Hz, 0.513 at 25 Hz, 0.405 at 31.5 Hz.
     assert float(M.wk_gain(1.0)) == pytest.approx(0.482, abs=0.01)
     assert float(M.wk_gain(5.0)) == pytest.approx(1.036, abs=0.02)

@@ -29,6 +29,7 @@ from diffsusp.errors import ConfigError
 STUDY = """\
 [solver]
 duration_s = 2.0
+dt_s = 0.001
 metrics_from_s = 0.5
 method = "rk4"
 

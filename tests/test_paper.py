@@ -22,7 +22,7 @@ DURATION_S, IMPACT_S, WINDOW_S = 3.0, 2.0, 1.0
 STUDY = paper.Study(volumes_L=(0.5, 1.0), precharges_bar=(30.0, 100.0), seeds=2, batch=4, corner="RL",
                     duration_s=DURATION_S, metrics_from_s=WINDOW_S, dpi=40)
 # RK4: accurate for the 4 mm orifice and cheaper to compile; the default ROS34PW2 runs in `diffsusp paper`
-SETTINGS = [f"impact.time_s={IMPACT_S}", "road.seed=7", "solver.method=rk4"]
+SETTINGS = [f"impact.time_s={IMPACT_S}", "road.seed=7", "solver.method=rk4", "solver.dt_s=0.001"]
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,8 @@
 
 Each command module has ``register(subparsers)``, which adds its parser (:func:`add_command` for the shared
 options) and sets ``func`` (args -> exit code; raises ConfigError for bad input). :func:`main` parses, applies the process
-settings (:func:`diffsusp.configure`: float64 and the XLA:CPU options) before JAX starts, runs the command and
+settings (:func:`diffsusp.configure`: float64, the XLA:CPU options, a CPU device per core unless
+``--cpu-devices``) before JAX starts, runs the command and
 turns errors into one ``error: ...`` line and an exit code: 0 ok, 2 bad input (config, override, road profile,
 output folder; nothing written), 3 a simulation diverged. Everything is loaded and validated before the output
 folder is created, and each run writes its files all or none (:class:`diffsusp.files.Outputs`).
@@ -51,14 +52,28 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_INPUT, f"error: {message} (see '{self.prog} --help')\n")
 
 
+def device_count(text: str) -> int:
+    """``--cpu-devices``: an integer >= 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"an integer >= 1, not {text!r}")
+    return n
+
+
 def common(p):
-    """The options every command that reads a config shares: --config and --set."""
+    """The options every command shares: --config, --set and --cpu-devices."""
     p.add_argument("--config", "-c", metavar="FILE",
                    help="TOML config file (engineering units; every key optional). Default: the default "
                         "vehicle (ISO 8608 class B at 10 km/h, 20 s, 1e4 N impact at 10 s)")
     p.add_argument("--set", "-s", metavar="SECTION.KEY=VALUE", action="append", default=[],
                    help='override one key, as a TOML value (a bare word is a string): '
                         '--set accumulator.volume_L=1.0 --set road.class=C. Repeatable; wins over --config')
+    p.add_argument("--cpu-devices", metavar="N", type=device_count, default=None,
+                   help="CPU devices a batch is sharded over (default: one per core, on the CPU only; 1 turns it "
+                        "off; a count in XLA_FLAGS wins over the default)")
 
 
 def add_command(sub, name: str, help: str, description: str, epilog: str, out: str,
@@ -112,9 +127,10 @@ def main(argv=None) -> int:
     if args.command is None:
         p.print_help()
         return EXIT_OK
-    from ..runtime import configure
+    from ..runtime import configure, default_cpu_devices
 
-    configure()
+    # Parsed before configure: XLA reads its device count only when JAX starts.
+    configure(cpu_devices=default_cpu_devices() if args.cpu_devices is None else args.cpu_devices)
     shown, warnings.showwarning = warnings.showwarning, _one_line_warning
     try:
         return args.func(args)

@@ -73,12 +73,11 @@ def run(args) -> int:
         import jax
 
         jax.distributed.initialize()
-    from .. import budget, montecarlo
+    from .. import montecarlo
     from ..simulate import SimulationError
 
-    study = montecarlo.load(args.config, args.set)
+    study = montecarlo.load(args.config, args.set, log=stage, yes=args.yes)  # refuses a long run before the pilot
     mc = study.mc
-    budget.check({**study.cfg, "montecarlo": mc}, montecarlo.size(study.cfg, mc), yes=args.yes)
     stage(f"      {study.n_cases} case(s): {len(mc['designs'])} design(s) x classes {' '.join(mc['classes'])} x "
           f"speeds {' '.join(f'{v:g}' for v in mc['speeds_kmh'])} km/h; {study.n_roads} roads per case")
     stage("[2/2] simulating (the first chunk includes compilation) ...")

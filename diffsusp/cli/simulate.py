@@ -89,9 +89,12 @@ def run(args) -> int:
         notes.append(text)
         config.warn(text)
 
-    params, opts, wheel = config.build(cfg, note)
+    params, opts, wheel = config.build(cfg, note, log=stage)
     road = cfg["road"]
-    stage(f"      ok in {time.perf_counter() - t0:.1f} s: {opts.duration_s:g} s at dt {opts.dt_s:g} s "
+    choice = config.step_choice(cfg)
+    chosen = (f" (chosen for solver.tolerance_bar = {choice.tolerance_bar:g} bar: band and peak error about "
+              f"{choice.error_bar:.2g} bar)" if choice else "")
+    stage(f"      ok in {time.perf_counter() - t0:.1f} s: {opts.duration_s:g} s at dt {opts.dt_s:.4g} s{chosen} "
           f"({opts.n_steps} steps, {opts.method}), {road_text(road)} at {road['speed_kmh']:g} km/h, "
           f"groups {groups_text(config.groups_of(cfg))}")
 
@@ -117,6 +120,7 @@ def run(args) -> int:
              "metrics_from_s": opts.metrics_from_s, "version": _version(), "warnings": notes}
     with files.Outputs(args.out) as out:
         out.json("summary.json", {**report.summary(metrics, smooth, cfg, facts),
+                                  "step": report.step_summary(choice, opts.dt_s),
                                   "layout": report.layout_summary(cfg, params, opts)})
         out.write("timeseries.csv", lambda f: report.write_timeseries(f, trace))
         out.write("simulate.png", lambda f: _plot(f, trace, metrics, cfg, opts), "wb")

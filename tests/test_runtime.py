@@ -1,0 +1,69 @@
+"""Tests of diffsusp.runtime's default CPU device count: the cores this process may use, 1 where JAX computes
+on an accelerator or the user's XLA_FLAGS or JAX_NUM_CPU_DEVICES already sets the count."""
+
+import os
+
+import pytest
+
+from diffsusp import runtime
+
+
+@pytest.fixture
+def on_cpu(monkeypatch):
+    """A process computing on the CPU with no device count of its own."""
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.delenv("JAX_NUM_CPU_DEVICES", raising=False)
+    return monkeypatch
+
+
+def test_one_device_per_core_of_the_affinity(on_cpu):
+    on_cpu.setattr(os, "sched_getaffinity", lambda pid: {0, 2, 5}, raising=False)
+    on_cpu.setattr(os, "cpu_count", lambda: 8)
+    assert runtime.usable_cores() == 3
+    assert runtime.default_cpu_devices() == 3
+
+
+def test_every_core_without_an_affinity(on_cpu):
+    on_cpu.delattr(os, "sched_getaffinity", raising=False)
+    on_cpu.setattr(os, "cpu_count", lambda: 6)
+    assert runtime.default_cpu_devices() == 6
+    on_cpu.setattr(os, "cpu_count", lambda: None)  # the system cannot tell
+    assert runtime.default_cpu_devices() == 1
+
+
+@pytest.mark.parametrize("name, value", [
+    ("XLA_FLAGS", "--xla_backend_extra_options=x --xla_force_host_platform_device_count=3"),
+    ("JAX_NUM_CPU_DEVICES", "3"),
+])
+def test_the_users_count_wins(on_cpu, name, value):
+    on_cpu.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    on_cpu.setenv(name, value)
+    assert runtime.default_cpu_devices() == 1  # ask for none: the user's count stays
+
+
+@pytest.mark.parametrize("platforms", ["cuda", "tpu,cpu", "gpu"])
+def test_one_device_off_the_cpu(on_cpu, platforms):
+    on_cpu.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    on_cpu.setenv("JAX_PLATFORMS", platforms)
+    assert runtime.default_cpu_devices() == 1
+
+
+def test_an_accelerator_plugin_means_one_device(on_cpu):
+    on_cpu.delenv("JAX_PLATFORMS")
+    on_cpu.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    on_cpu.setattr(runtime, "computes_on_cpu", lambda: False)
+    assert runtime.default_cpu_devices() == 1
+    on_cpu.setattr(runtime, "computes_on_cpu", lambda: True)
+    assert runtime.default_cpu_devices() == 2
+
+
+def test_importing_diffsusp_asks_for_no_devices():
+    """The default is the command line's: a fresh ``import diffsusp`` leaves XLA_FLAGS as it was."""
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    code = "import os, diffsusp, diffsusp.cli; print(repr(os.environ.get('XLA_FLAGS')))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 0 and out.stdout.strip() == "None", out.stderr

@@ -1,0 +1,128 @@
+"""The step chosen from a tolerance (diffsusp.stepsize) and the metrics between steps (diffsusp.metrics).
+
+Checked against what the chooser did not see: a fine reference step (0.25 ms) on other roads, a densely
+sampled cubic, the samples of the run's own trace.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffsusp
+from diffsusp import metrics, road, stepsize
+from diffsusp.config import ROAD_DS_M
+from diffsusp.simulate import simulate, simulate_at
+from diffsusp.units import KMH
+
+DURATION_S = 3.0
+OPTS = diffsusp.Options(duration_s=DURATION_S, metrics_from_s=1.0, save_every=0)
+# The impact inside the short run, so that the ladder must land on its edges.
+PARAMS = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(1.5))
+FINE_S = 2.5e-4
+
+
+def _roads(keys, road_class="C", speed_kmh=15.0):
+    speed = speed_kmh * KMH
+    length = road.road_length_m(DURATION_S, speed)
+    return jax.vmap(lambda k: road.iso8608_road(k, road_class, length_m=length, speed_mps=speed, ds_m=ROAD_DS_M))(keys)
+
+
+PILOT = _roads(jnp.stack([jax.random.PRNGKey(i) for i in range(2)]))
+UNSEEN = _roads(jnp.stack([jax.random.PRNGKey(100 + i) for i in range(3)]))
+
+
+def test_hermite_extremes_are_those_of_the_densely_sampled_cubic():
+    """Where the slope changes sign, the crest (or trough) of the cubic, as a dense sampling finds it; where it
+    keeps its sign, nothing (a double turn inside a step is not resolved), and never beyond the cubic's range."""
+    rng = np.random.default_rng(0)
+    v0, d0, v1, d1 = rng.normal(size=(4, 4000))
+    h = 0.7
+    hi, lo = (np.asarray(a) for a in metrics.hermite_extremes(*(jnp.asarray(a) for a in (v0, d0, v1, d1)), h))
+    th = np.linspace(0.0, 1.0, 20001)[:, None]
+    cubic = ((2 * th**3 - 3 * th**2 + 1) * v0 + (th**3 - 2 * th**2 + th) * h * d0
+             + (-2 * th**3 + 3 * th**2) * v1 + (th**3 - th**2) * h * d1)
+    top, bottom = cubic.max(axis=0), cubic.min(axis=0)
+    crest, trough = (d0 > 0) & (d1 < 0), (d0 < 0) & (d1 > 0)
+    assert crest.sum() > 500 and trough.sum() > 500
+    np.testing.assert_allclose(hi[crest], top[crest], atol=1e-7)
+    np.testing.assert_allclose(lo[trough], bottom[trough], atol=1e-7)
+    assert np.all(hi[~crest] == -1e30) and np.all(lo[~trough] == 1e30)
+
+
+def test_lattice_steps_divide_the_run_and_land_on_the_impact_edges():
+    steps = stepsize.lattice(20.0, [10.0, 10.1], lo=1e-4, hi=0.02)
+    assert steps.size > 10 and np.all(np.diff(steps) > 0) and steps[-1] <= 0.02
+    for edge in (20.0, 10.0, 10.1):
+        k = edge / steps
+        assert np.max(np.abs(k - np.round(k))) < 1e-6
+    assert 2.5e-3 in np.round(steps, 12) and 3e-3 not in np.round(steps, 12)  # 0.1 s / 3 ms is no whole number
+
+
+def test_simulate_at_a_traced_step_equals_simulate_at_that_step():
+    """One program for every step: the pilot's metrics at a step are simulate's at that step."""
+    for h in (1.5e-3, 2.5e-3):
+        at = simulate_at(PARAMS, PILOT, dataclasses.replace(OPTS, dt_s=FINE_S), h)
+        fixed = simulate(PARAMS, PILOT, dataclasses.replace(OPTS, dt_s=h))
+        for k in ("pressure_band_bar", "peak_pressure_bar", "impact_pressure_bar", "height_change_mm", "empty_time_s"):
+            np.testing.assert_allclose(np.asarray(at.metrics[k]), np.asarray(fixed.metrics[k]), rtol=1e-9, atol=1e-9,
+                                       err_msg=f"{k} at {h}")
+
+
+def test_extremes_between_steps_beat_the_samples():
+    """At a 4 ms step the band from the cubic is nearer the fine reference than the band of the step points."""
+    h = 4e-3
+    opts = dataclasses.replace(OPTS, dt_s=h, save_every=1)
+    res = simulate(PARAMS, UNSEEN, opts)
+    ref = simulate_at(PARAMS, UNSEEN, dataclasses.replace(OPTS, dt_s=FINE_S), FINE_S)
+    p, t = np.asarray(res.trace["pressure_bar"]), np.asarray(res.trace["t_s"])[0]
+    window = p[:, t >= OPTS.metrics_from_s - 1e-9]
+    sampled = window.max(axis=1) - window.min(axis=1)
+    band, band_ref = np.asarray(res.metrics["pressure_band_bar"]), np.asarray(ref.metrics["pressure_band_bar"])
+    assert np.all(band >= sampled - 1e-12)
+    assert np.max(np.abs(band - band_ref)) < 0.5 * np.max(np.abs(sampled - band_ref))
+
+
+def test_chosen_step_keeps_the_tolerance_on_roads_the_pilot_did_not_see():
+    tol = 0.05
+    choice = stepsize.choose_step(PARAMS, PILOT, OPTS, tol)
+    assert 1e-3 < choice.dt_s <= stepsize.MAX_DT_S and choice.error_bar <= stepsize.SAFETY * tol
+    assert all(h < choice.dt_s or not e <= stepsize.SAFETY * tol or h == choice.dt_s for h, e in choice.trials)
+    run = simulate(PARAMS, UNSEEN, dataclasses.replace(OPTS, dt_s=choice.dt_s))
+    ref = simulate_at(PARAMS, UNSEEN, dataclasses.replace(OPTS, dt_s=FINE_S), FINE_S)
+    assert np.all(np.asarray(run.diverged_step) < 0)
+    for k in stepsize.METRICS:
+        assert np.max(np.abs(np.asarray(run.metrics[k]) - np.asarray(ref.metrics[k]))) <= tol, k
+    loose = stepsize.choose_step(PARAMS, PILOT, OPTS, 1.0)
+    tight = stepsize.choose_step(PARAMS, PILOT, OPTS, 0.005)
+    assert tight.dt_s < choice.dt_s < loose.dt_s
+    assert tight.reference_dt_s <= 1e-3 and tight.error_bar <= stepsize.SAFETY * 0.005
+
+
+def test_rk4_step_stops_before_its_instability():
+    """RK4's error explodes past its stability limit: the chooser stops below it even at a loose tolerance."""
+    choice = stepsize.choose_step(PARAMS, PILOT, dataclasses.replace(OPTS, method="rk4"), 5.0)
+    from diffsusp import config as C
+
+    C.step_check(PARAMS, dataclasses.replace(OPTS, method="rk4", dt_s=choice.dt_s), chosen=True)  # raises beyond
+    assert choice.error_bar < 0.5
+
+
+@pytest.mark.slow
+def test_one_mm_orifice_over_a_bump_stays_stable_and_within_tolerance():
+    """The stiff case: a 1 mm orifice (branch |lambda| up to 1e5-3e6 1/s) over a 20 mm bump, at the step chosen
+    for 0.05 bar, against the fine reference."""
+    s = np.linspace(1.0, 1.5, 101)
+    h = 0.01 * (1.0 - np.cos(2.0 * np.pi * (s - 1.0) / 0.5))
+    wheel = jax.tree.map(lambda a: a[None], road.profile_from_arrays(s, h, h, 10.0 * KMH))
+    params = diffsusp.replace(diffsusp.default_params(), accumulator__orifice_m=jnp.asarray(1e-3),
+                              impact__force_N=jnp.asarray(0.0))
+    opts = diffsusp.Options(duration_s=4.0, metrics_from_s=0.0, save_every=0)
+    choice = stepsize.choose_step(params, wheel, opts, 0.05)
+    run = simulate(params, wheel, dataclasses.replace(opts, dt_s=choice.dt_s))
+    ref = simulate_at(params, wheel, dataclasses.replace(opts, dt_s=FINE_S), FINE_S)
+    assert np.all(np.asarray(run.diverged_step) < 0)
+    for k in stepsize.METRICS:
+        assert np.max(np.abs(np.asarray(run.metrics[k]) - np.asarray(ref.metrics[k]))) <= 0.05, k
