@@ -283,7 +283,7 @@ def test_montecarlo_with_no_valid_road_exits_3(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     rc = cli.main(["montecarlo", "--out", "mc", "--set", "montecarlo.n_roads=2", "--set", "montecarlo.chunk_size=2",
                    "--set", "road.class=H", "--set", "road.speed_kmh=30", "--set", "solver.duration_s=2",
-                   "--set", "solver.metrics_from_s=1", "--set", "impact.force_N=0", *MC])
+                   "--set", "solver.metrics_from_s=1", "--set", "impact.force_N=0", "--set", "solver.dt_s=0.001", *MC])
     err = capsys.readouterr().err
     assert rc == errors.EXIT_DIVERGED, err
     assert "no road gave a result" in err and "geometric limit" in err
