@@ -242,14 +242,8 @@ class Run:
             D = self.s.duration_s
             params, opts = scenario_params(D), scenario_options(D, method)
             wheels = road_batch(self.s.reference_roads, D, self.s.seed)
-            t0, cap = time.perf_counter(), stepsize.MAX_DT_S
-            for _ in range(40):  # each refusal lowers the cap below the refused step
-                choice = stepsize.choose_step(params, wheels, opts, tolerance_bar, max_dt_s=cap)
-                try:
-                    config.step_check(params, dataclasses.replace(opts, dt_s=choice.dt_s), chosen=True)
-                    break
-                except ConfigError:
-                    cap = choice.dt_s * (1 - 1e-6)
+            t0 = time.perf_counter()
+            choice = config.stable_choice(params, wheels, opts, tolerance_bar)
             self._steps[key] = choice
             self.log(f"      step for {method} at {tolerance_bar:g} bar: {choice.dt_s * 1e3:.4g} ms (pilot error "
                      f"{choice.error_bar:.2e} bar on {choice.trajectories} road(s), reference step "

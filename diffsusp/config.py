@@ -694,21 +694,30 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     best = None
     for v in variants:
         params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S)
-        wheels, cap = pilot_roads(v), stepsize.MAX_DT_S
-        for _ in range(40):  # each refusal lowers the cap below the refused step
-            try:
-                choice = stepsize.choose_step(params, wheels, opts, v["solver"]["tolerance_bar"], max_dt_s=cap, log=log)
-            except ValueError as e:
-                raise ConfigError("solver.dt_s", AUTO, f"a step given as a number: {e}") from None
-            try:
-                step_check(params, dataclasses.replace(opts, dt_s=choice.dt_s), chosen=True)
-                break
-            except ConfigError:
-                cap = choice.dt_s * (1 - 1e-6)
+        choice = stable_choice(params, pilot_roads(v), opts, v["solver"]["tolerance_bar"], log)
         if best is None or choice.dt_s < best.dt_s:
             best = choice
     _CHOICES[key] = best
     return best
+
+
+def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Callable[[str], None]] = None):
+    """:func:`diffsusp.stepsize.choose_step` within the stability limit of the linearised model: each step
+    :func:`step_check` refuses lowers the cap below it and the pilot (its program kept) tries again."""
+    from . import stepsize
+
+    cap = stepsize.MAX_DT_S
+    for _ in range(40):
+        try:
+            choice = stepsize.choose_step(params, wheels, opts, tolerance_bar, max_dt_s=cap, log=log)
+        except ValueError as e:
+            raise ConfigError("solver.dt_s", AUTO, f"a step given as a number: {e}") from None
+        try:
+            step_check(params, dataclasses.replace(opts, dt_s=choice.dt_s), chosen=True)
+            return choice
+        except ConfigError:
+            cap = choice.dt_s * (1 - 1e-6)
+    return choice
 
 
 def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):

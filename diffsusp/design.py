@@ -58,6 +58,7 @@ import numpy as np
 from . import batch as B
 from . import config as C
 from . import files
+from .stepsize import REFERENCE_DT_S
 from . import schema
 from . import units as U
 from .design_optimiser import Evaluation, Outcome, minimise
@@ -308,7 +309,7 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
         start.append(math.log(_start_value(f, cfg)))
     duration = cfg["solver"]["duration_s"]
     road = cfg["road"]
-    opts0 = C.to_options(cfg, dt_s=1e-3)  # the statics need no step (an "auto" one is chosen by C.build below)
+    opts0 = C.to_options(cfg, dt_s=REFERENCE_DT_S)  # the statics need no step (an "auto" one is chosen by C.build below)
     group_bar = np.asarray(model.statics(C.to_params(cfg), opts0).group_pressure, dtype=float) / U.BAR
     low_bar, high_bar = float(np.min(group_bar)), float(np.max(group_bar))
 

@@ -97,8 +97,9 @@ def _cylinder_volume(volume_m3, cfg, batched):
     if not isinstance(cfg["accumulator"]["volume_L"], list):
         return _per_run(volume_m3, batched)
     from .config import to_options
+    from .stepsize import REFERENCE_DT_S
 
-    groups = to_options(cfg, dt_s=1e-3).corner_group  # any step: only the grouping is read
+    groups = to_options(cfg, dt_s=REFERENCE_DT_S).corner_group  # any step: only the grouping is read
     return np.asarray(volume_m3, dtype=float)[..., np.asarray(groups)]
 
 
