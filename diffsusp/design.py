@@ -49,6 +49,7 @@ of :mod:`diffsusp.design_plots`, all or none).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from typing import Any, Callable, NamedTuple, Optional
@@ -337,9 +338,16 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
         warn("the impact constraint is enforced but no impact happens in the run (impact.force_N = 0 or "
              "impact.time_s beyond solver.duration_s): it is met trivially")
 
-    # The checks that compile (time step) come last; an "auto" step is chosen on the ends of every free range.
-    ends = [C.with_values(cfg, {FREE[n].name: b}) for n in design["free"] for b in design[FREE[n].bounds_key]]
-    params, opts, wheel = C.build(cfg, warn, variants=[cfg] + ends,
+    # The checks that compile (time step) come last; an "auto" step is chosen on the corners of the free box:
+    # the stiffest design is one (the least gas at the smallest volume and precharge together, not at either
+    # alone). Past three free variables, on the two extreme corners and the ends of each range.
+    spans = [[(FREE[n].name, b) for b in design[FREE[n].bounds_key]] for n in design["free"]]
+    if len(spans) <= 3:
+        picks = itertools.product(*spans)
+    else:
+        picks = [[s[0] for s in spans], [s[1] for s in spans]] + [[end] for s in spans for end in s]
+    corners = [C.with_values(cfg, dict(pick)) for pick in picks]
+    params, opts, wheel = C.build(cfg, warn, variants=[cfg] + corners,
                                   save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
     if road["kind"] == "iso8608":
         keys = jax.random.split(jax.random.PRNGKey(road["seed"]), design["n_roads"])

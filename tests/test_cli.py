@@ -233,7 +233,12 @@ def test_simulate_end_to_end(workdir, capsys):
     assert header[:8] == ["t_s", "p_FL_bar", "p_FR_bar", "p_RL_bar", "p_RR_bar", "height_mm", "roll_mrad",
                           "pitch_mrad"]
     assert {"road_FL_mm", "road_RR_mm"} <= set(header)
-    assert len(rows) == 1 + 200 and all(len(r) == len(header) for r in rows)
+    # A sample every round(10 ms / dt) steps of the step the run took (chosen from the tolerance here).
+    dt = summary["step"]["dt_s"]
+    every, n_steps = max(1, round(0.01 / dt)), round(2.0 / dt)
+    assert summary["step"]["chosen"] and 1e-4 < dt <= 0.02
+    assert len(rows) == 1 + len(range(0, n_steps, every)) and all(len(r) == len(header) for r in rows)
+    assert float(rows[2][0]) == pytest.approx(every * dt, abs=1e-4)
     assert float(rows[1][1]) == pytest.approx(213.03, abs=0.01)
     png = (out_dir / "simulate.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
