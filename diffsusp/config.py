@@ -703,9 +703,11 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
 
 def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Callable[[str], None]] = None):
     """:func:`diffsusp.stepsize.choose_step` within the stability limit of the linearised model: each step
-    :func:`step_check` refuses lowers the cap below it and the pilot (its program kept) tries again."""
+    :func:`step_check` refuses lowers the cap below it and the pilot (its program kept) tries again. A design
+    unstable at rest is refused first: no step would pass, and every try would run the pilot again."""
     from . import stepsize
 
+    unstable_check(params, opts)
     cap = stepsize.MAX_DT_S
     for _ in range(40):
         try:

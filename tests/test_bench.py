@@ -137,6 +137,7 @@ def test_every_target_states_its_bounds_in_its_requirement(tmp_path):
         report.load_targets(bad)
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_gradient_modes_agree_on_a_short_run():
     """The benchmark's forward-mode gradient equals its reverse-mode one (exact derivatives, to 1e-9), and
     holding W moves the derivatives by a small, non-zero amount (0.2 s run, 2 roads)."""
@@ -236,6 +237,7 @@ def test_forward_program_on_two_devices_equals_one():
     assert proc.stdout.startswith("ok")
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_scaling_section_fits_the_times_of_programs_called_in_rotation(tmp_path):
     """The scaling section on tiny runs: every duration and batch row carries its times in rotation (one per
     round), and the exponents are the fits to their medians."""

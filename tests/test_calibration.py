@@ -168,6 +168,7 @@ TRUE = {"vehicle.tyre_stiffness_N_per_m": 4.0e6, "accumulator.orifice_mm": 5.0} 
 NOISE_BAR, NOISE_MM = 0.1, 0.02
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_recovers_known_parameters_from_a_noisy_model_trace(tmp_path, capsys):
     """The model at known tyre stiffness and orifice makes a trace; noise is added; `diffsusp calibrate`
     started from the default vehicle finds both within 2 % (the orifice, 50 times less visible in the trace

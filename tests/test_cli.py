@@ -250,7 +250,7 @@ def test_simulate_end_to_end(workdir, capsys):
 TINY_MC = ["--set", "montecarlo.n_roads=2", "--set", "montecarlo.chunk_size=2", "--set", "solver.duration_s=1",
            "--set", "solver.metrics_from_s=0.5", "--set", "impact.time_s=0.5", "--set", "solver.method=rk4",
            "--set", "montecarlo.figures=false", "--set", 'montecarlo.classes=["A"]',
-           "--set", "montecarlo.speeds_kmh=[10.0]"]
+           "--set", "montecarlo.speeds_kmh=[10.0]", "--set", "solver.dt_s=0.002"]  # a given step: no pilot
 
 
 @pytest.mark.parametrize("off", [False, True], ids=["default", "cpu-devices-1"])

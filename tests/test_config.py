@@ -131,13 +131,13 @@ def test_iso_road_follows_the_seed():
 
 
 def test_precharge_warning(capsys):
-    C.build(C.load_config(overrides=["accumulator.precharge_bar=250"]))
+    C.build(C.load_config(overrides=["accumulator.precharge_bar=250", "solver.dt_s=0.001"]))
     err = capsys.readouterr().err.strip().splitlines()
     assert all(line.startswith("warning: ") for line in err)  # the empty accumulator's stop also warns on dt
     mine = [line for line in err if "precharge_bar" in line]
     assert len(mine) == 1 and mine[0].startswith("warning: accumulator.precharge_bar = 250")
     assert "213.0 bar" in mine[0] and "empty" in mine[0]
-    C.build(C.load_config(overrides=["accumulator.precharge_bar=200"]))
+    C.build(C.load_config(overrides=["accumulator.precharge_bar=200", "solver.dt_s=0.001"]))
     assert capsys.readouterr().err == ""  # below the static pressure: no warning
 
 

@@ -203,6 +203,7 @@ def test_short_links_pass_the_step_check_and_stay_stable():
     assert int(diffsusp.simulate(p, _bump(4, 2.0), opts).diverged_step) < 0
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_gradients_through_the_layout_match_finite_differences():
     """d(smooth pressure band) / d(cg_x_m, axle x of line 1) of a 3-line vehicle on a bump, by jax.grad and by
     central differences, to 1e-5 relative."""

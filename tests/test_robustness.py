@@ -230,12 +230,15 @@ def test_profile_span_beyond_the_float_range():
 def test_unstable_design_is_refused_the_same_way_by_every_check():
     from diffsusp import config as C
 
-    cfg = C.load_config(None, ["vehicle.tyre_stiffness_N_per_m=1e4"])
-    params, opts = C.to_params(cfg), C.to_options(cfg)
-    for method in ("rosenbrock", "rk4", "rosenbrock-dense"):
-        import dataclasses
+    import dataclasses
 
-        with pytest.raises(errors.ConfigError, match=r"unstable at rest.*\+1\.9"):
+    cfg = C.load_config(None, ["vehicle.tyre_stiffness_N_per_m=1e4"])
+    unstable = r"unstable at rest.*\+1\.9"
+    with pytest.raises(errors.ConfigError, match=unstable):  # the auto step's chooser, before any pilot run
+        C.to_options(cfg)
+    params, opts = C.to_params(cfg), C.to_options(cfg, dt_s=1e-3)
+    for method in ("rosenbrock", "rk4", "rosenbrock-dense"):
+        with pytest.raises(errors.ConfigError, match=unstable):
             C.step_check(params, dataclasses.replace(opts, method=method))
 
 
@@ -254,7 +257,8 @@ def test_short_run_prints_only_diffsusp_lines(tmp_path, monkeypatch, capsys):
         return real(trace, metrics, f, title=title, **kw)
 
     monkeypatch.setattr(plots, "plot_simulation", spy)
-    rc = cli.main(["simulate", "--out", "o", "--set", "solver.duration_s=0.05", "--set", "solver.metrics_from_s=0"])
+    rc = cli.main(["simulate", "--out", "o", "--set", "solver.duration_s=0.05", "--set", "solver.metrics_from_s=0",
+                   "--set", "solver.dt_s=0.001"])
     err = capsys.readouterr().err
     assert rc == 0, err
     lines = [line for line in err.splitlines() if line.strip()]

@@ -63,7 +63,7 @@ def test_vmap_over_keys_equals_single_runs():
     assert len(set(bands)) == 8  # different roads, different answers
 
 
-@pytest.mark.parametrize("method", ["rk4", "rosenbrock"])
+@pytest.mark.parametrize("method", ["rk4", pytest.param("rosenbrock", marks=pytest.mark.slow)])  # rk4: the fast suite
 def test_native_batch_equals_vmap(method):
     """simulate on a batch of wheel inputs (the state batch-last, per-trajectory design parameters) equals
     jax.vmap of single runs to 1e-12 in metrics, smooth metrics, traces, final state and divergence."""
@@ -84,6 +84,7 @@ def test_native_batch_equals_vmap(method):
         diffsusp.simulate(diffsusp.replace(p, accumulator__volume_m3=jnp.ones(2) * 1e-3), wheels, opts)
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_valve_window_is_read_at_each_stage_time():
     """The valves' opening, carried from each step to the next, is the one of each stage's own time:
     isolation windows opening and closing between a step's first and middle stages give the bare RK4
@@ -141,6 +142,7 @@ def test_float32_stays_near_float64(method):
     assert 0 < diff < 2e-4
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_batch_in_blocks_equals_one_block():
     """A batch run as equal blocks (5 roads in blocks of at most 2: sizes 2, 2, 1 + 1 padded) gives the
     one-block results to 1e-13, with per-trajectory parameters, and its gradient through the blocks equals
@@ -240,6 +242,7 @@ def test_gradients_match_central_differences():
         assert float(grads[i]) == pytest.approx(float(fd), rel=1e-4), names[i]
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_w_method_sensitivities_converge_to_the_exact_ones():
     """sensitivity="w-method" holds the W-matrix constant under differentiation: the values stay those of
     "exact" (to rounding), and the derivatives differ from the exact derivative of the computed solution by
@@ -269,6 +272,7 @@ def test_w_method_sensitivities_converge_to_the_exact_ones():
         diffsusp.Options(sensitivity="frozen")
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_gradients_finite_when_isolated_or_empty():
     """With the accumulator isolated (valve closed) or empty (precharge 250 bar above the 213 bar working
     pressure) the gradient w.r.t. its volume, precharge and orifice is finite; both cases in one vmap."""
@@ -286,6 +290,7 @@ def test_gradients_finite_when_isolated_or_empty():
     assert all(np.all(np.isfinite(np.asarray(g))) for g in grads)
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_divergence_is_reported_without_nan():
     """RK4 with a 2 mm orifice at dt = 1e-3 diverges (the spec's measured fact): the state freezes, the
     outputs stay finite and check() names the time and the state."""

@@ -61,6 +61,7 @@ def test_lattice_steps_divide_the_run_and_land_on_the_impact_edges():
     assert 2.5e-3 in np.round(steps, 12) and 3e-3 not in np.round(steps, 12)  # 0.1 s / 3 ms is no whole number
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_simulate_at_a_traced_step_equals_simulate_at_that_step():
     """One program for every step: the pilot's metrics at a step are simulate's at that step."""
     for h in (1.5e-3, 2.5e-3):

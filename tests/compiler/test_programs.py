@@ -61,6 +61,7 @@ def _gradient(opts, seconds):
     return jax.jit(jax.grad(obj, argnums=(0, 1))), (p.accumulator.volume_m3, p.accumulator.precharge_Pa)
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_checkpointed_gradient_equals_the_plain_one_in_a_tenth_of_the_memory():
     """The compiled gradient of a 20 s run (20 000 steps) checkpointed (chunks of ~sqrt(N) steps) equals the
     unchecked one to 1e-10, with at most 1/10 of its temporary memory (XLA's memory analysis of the compiled

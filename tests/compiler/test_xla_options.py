@@ -62,6 +62,7 @@ for batch in map(int, sys.argv[1:]):
 """
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_llvm_unroll_threshold_leaves_the_numbers():
     """LLVM's unrolling threshold that ``diffsusp.configure()`` sets on the CPU (docs/performance.md, "LLVM's
     loop unrolling") changes the compiled code of a native block, not what it computes: the final states of
