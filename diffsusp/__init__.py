@@ -3,13 +3,19 @@
 Importing diffsusp has no side effects on the process: JAX's precision and ``XLA_FLAGS`` stay as they are.
 Call :func:`configure` once, before the first computation, to run in float64 (the model is specified in
 double precision, model spec section 6) with the XLA:CPU options diffsusp is tuned for
-(:mod:`diffsusp.runtime`); the command line does this at start.
+(:mod:`diffsusp.runtime`); the command line does this at start. :func:`enable_compilation_cache` keeps the
+compiled programs on disk, so that the next process loads them instead of compiling (the command line turns it
+on unless told not to).
+
+Array shapes are part of the signatures (``help(diffsusp.simulate)``, ``help(diffsusp.Result)``):
+:mod:`diffsusp.shapes` names the dimensions (B, n_cyl, G, n_states, ...) and gives the rule for batch axes.
 """
 
 from . import hydraulics as hydraulics
 from . import kinematics as kinematics
 from . import model as model
 from . import road as road
+from . import shapes as shapes
 from . import units as units
 from . import vehicle as vehicle
 from .errors import ConfigError as ConfigError
@@ -25,6 +31,7 @@ from .params import three_point as three_point
 from .params import default_params as default_params
 from .params import replace as replace
 from .runtime import configure as configure
+from .runtime import enable_compilation_cache as enable_compilation_cache
 from .simulate import Result as Result
 from .simulate import SimulationError as SimulationError
 from .simulate import check as check

@@ -96,6 +96,48 @@ def with_devices(flags: str, n: int) -> str:
     return " ".join(rest + [f"{_DEVICE_FLAG}={n}"])
 
 
+CACHE_ENV = "DIFFSUSP_COMPILATION_CACHE"  # a folder for the cache, or one of CACHE_OFF
+CACHE_OFF = ("0", "off", "no", "false")
+
+
+def default_cache_dir() -> str:
+    """The user's cache folder for diffsusp's compiled programs: ``$XDG_CACHE_HOME/diffsusp/jax``, else
+    ``~/.cache/diffsusp/jax``."""
+    base = os.environ.get("XDG_CACHE_HOME", "").strip() or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "diffsusp", "jax")
+
+
+def cache_dir_from_env() -> Optional[str]:
+    """The folder :func:`enable_compilation_cache` uses by default: ``DIFFSUSP_COMPILATION_CACHE`` where it names
+    one, None where it turns the cache off (0, off, no, false), else :func:`default_cache_dir`."""
+    value = os.environ.get(CACHE_ENV, "").strip()
+    if value.lower() in CACHE_OFF:
+        return None
+    return value or default_cache_dir()
+
+
+def enable_compilation_cache(path: Optional[str] = None) -> Optional[str]:
+    """Keep every compiled program in JAX's persistent compilation cache in ``path`` (default:
+    :func:`cache_dir_from_env`), so that a second run of the same programs (another accumulator volume, the
+    same study again) loads them instead of compiling; returns the folder, or None where the cache stays off
+    (turned off by the environment, or the folder cannot be created). Programs of every compile time are
+    kept: most of diffsusp's take seconds, and the small ones add up across a command. Call before the first
+    computation; the command line calls it unless ``--no-compile-cache`` or the environment turns it off."""
+    import jax
+
+    path = cache_dir_from_env() if path is None else path
+    if path is None:
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None  # a read-only home: compile as without the cache
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
 def configure(x64: bool = True, xla_options: bool = True, cpu_devices: Optional[int] = None) -> None:
     """Apply diffsusp's process settings (the command line calls this at start).
 

@@ -67,3 +67,40 @@ def test_importing_diffsusp_asks_for_no_devices():
     code = "import os, diffsusp, diffsusp.cli; print(repr(os.environ.get('XLA_FLAGS')))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
     assert out.returncode == 0 and out.stdout.strip() == "None", out.stderr
+
+
+def test_cache_folder_from_the_environment(monkeypatch, tmp_path):
+    monkeypatch.delenv(runtime.CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert runtime.cache_dir_from_env() == str(tmp_path / "diffsusp" / "jax")
+    monkeypatch.setenv(runtime.CACHE_ENV, str(tmp_path / "elsewhere"))
+    assert runtime.cache_dir_from_env() == str(tmp_path / "elsewhere")
+    for off in ("0", "off", "OFF", " no "):
+        monkeypatch.setenv(runtime.CACHE_ENV, off)
+        assert runtime.cache_dir_from_env() is None
+
+
+def _simulate(tmp_path, cache, *extra):
+    """`python -m diffsusp simulate` of a short run in its own process, with the cache in ``cache``."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, runtime.CACHE_ENV: str(cache), "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"}
+    args = [sys.executable, "-m", "diffsusp", "simulate", "--out", str(tmp_path / "out"), "--cpu-devices", "1",
+            "--set", "solver.duration_s=1", "--set", "solver.dt_s=0.002", "--set", "impact.time_s=0.5",
+            "--set", "solver.metrics_from_s=0.25", *extra]
+    proc = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    return sorted(p.name for p in cache.rglob("*") if p.is_file()) if cache.exists() else []
+
+
+def test_a_second_run_compiles_nothing(tmp_path):
+    """The command line keeps its programs in the cache folder; a second run with another accumulator
+    volume (a number, not a structure) finds every program there and adds none; --no-compile-cache
+    writes nothing."""
+    cache = tmp_path / "cache"
+    first = _simulate(tmp_path, cache)
+    assert len(first) >= 2, first  # the simulation and the statics, at least
+    assert _simulate(tmp_path, cache, "--set", "accumulator.volume_L=0.8") == first
+    off = tmp_path / "off"
+    assert _simulate(tmp_path, off, "--no-compile-cache") == []

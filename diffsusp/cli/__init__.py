@@ -64,7 +64,7 @@ def device_count(text: str) -> int:
 
 
 def common(p):
-    """The options every command shares: --config, --set and --cpu-devices."""
+    """The options every command shares: --config, --set, --cpu-devices and --no-compile-cache."""
     p.add_argument("--config", "-c", metavar="FILE",
                    help="TOML config file (engineering units; every key optional). Default: the default "
                         "vehicle (ISO 8608 class B at 10 km/h, 20 s, 1e4 N impact at 10 s)")
@@ -74,6 +74,10 @@ def common(p):
     p.add_argument("--cpu-devices", metavar="N", type=device_count, default=None,
                    help="CPU devices a batch is sharded over (default: one per core, on the CPU only; 1 turns it "
                         "off; a count in XLA_FLAGS wins over the default)")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="compile every program afresh instead of loading it from the compilation cache (default: "
+                        "on, in $XDG_CACHE_HOME/diffsusp/jax or ~/.cache/diffsusp/jax; the environment variable "
+                        "DIFFSUSP_COMPILATION_CACHE names another folder, or turns it off with 0)")
 
 
 def add_command(sub, name: str, help: str, description: str, epilog: str, out: str,
@@ -127,10 +131,12 @@ def main(argv=None) -> int:
     if args.command is None:
         p.print_help()
         return EXIT_OK
-    from ..runtime import configure, default_cpu_devices
+    from ..runtime import configure, default_cpu_devices, enable_compilation_cache
 
     # Parsed before configure: XLA reads its device count only when JAX starts.
     configure(cpu_devices=default_cpu_devices() if args.cpu_devices is None else args.cpu_devices)
+    if not getattr(args, "no_compile_cache", True):
+        enable_compilation_cache()
     shown, warnings.showwarning = warnings.showwarning, _one_line_warning
     try:
         return args.func(args)
