@@ -58,19 +58,23 @@ specification the chunks are checked against).
 
 Several hosts
     Start one process per host, each with the same command line and the same DIR on a shared file system,
-    and call ``jax.distributed.initialize()`` before the study runs (``diffsusp montecarlo`` does it when
-    ``--distributed`` is given; on SLURM or TPU pods the coordinator address, process count and id are
-    found automatically, otherwise set ``JAX_COORDINATOR_ADDRESS=host0:1234``, ``JAX_NUM_PROCESSES`` and
-    ``JAX_PROCESS_ID``)::
+    and call ``jax.distributed.initialize(coordinator_address, num_processes, process_id)`` before anything
+    is computed. ``diffsusp montecarlo --distributed`` does it with ``--coordinator HOST:PORT``,
+    ``--num-processes N`` and ``--process-id I``, each defaulting to ``JAX_COORDINATOR_ADDRESS``,
+    ``JAX_NUM_PROCESSES`` or ``JAX_PROCESS_ID`` (JAX itself reads only the first); what neither gives is left
+    to JAX's cluster detection, which reads SLURM's variables under ``srun`` (one task per node)::
 
         # on each of the N hosts (process id i = 0..N-1)
-        JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=N JAX_PROCESS_ID=i \\
-            diffsusp montecarlo --distributed --config study.toml --out /shared/mc
+        diffsusp montecarlo --distributed --coordinator host0:1234 --num-processes N --process-id i \\
+            --config study.toml --out /shared/mc
+        # under SLURM
+        srun --nodes=N --ntasks-per-node=1 diffsusp montecarlo --distributed --config study.toml --out /shared/mc
 
     ``jax.devices()`` then lists every device of every host, the mesh spans them all, each process feeds
     its own devices' share of a chunk (``jax.make_array_from_callback``), the results are gathered
     (``multihost_utils.process_allgather``), and process 0 alone writes files; which chunks are done is
-    decided by process 0 and broadcast, so the hosts never disagree.
+    decided by process 0 and broadcast, so the hosts never disagree. Tested with two processes on one
+    machine (tests/test_distributed.py); several hosts and SLURM are untested.
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import os
+import re
 
-from ..errors import EXIT_DIVERGED, EXIT_OK, ConfigError
+from ..errors import EXIT_DIVERGED, EXIT_OK, NO_VALUE, ConfigError
 from . import EXIT_CODES, add_command, check_out, fail, loading, stage
 
 _EPILOG = """\
@@ -30,13 +31,25 @@ outputs (in --out DIR): roads.csv, roads.npz (per road, per corner), stats.json 
 5/50/95/99, exceedance probability with 95% Wilson interval and roads needed, per case), run.json,
 hist_<metric>.png, exceedance.png, speed.png, speed_exceedance.png
 
-several hosts: one process per host, same command with --distributed and a shared DIR (see docs/montecarlo.md)
+several hosts: one process per host, the same command with --distributed and a shared DIR; --coordinator,
+--num-processes and --process-id (or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID) say who is
+who, and under SLURM they are found (see docs/montecarlo.md):
+  diffsusp montecarlo --distributed --coordinator host0:1234 --num-processes 2 --process-id 0 --out /shared/mc
 
 examples:
   diffsusp montecarlo --set montecarlo.n_roads=200 --set 'montecarlo.speeds_kmh=[5, 10, 15]' --out runs/mc
   diffsusp montecarlo --config study.toml --out runs/mc --resume
 
 {exit_codes}"""
+
+
+# option, environment variable, metavar, what it is: the three settings of jax.distributed.initialize()
+_PROCESS_OPTIONS = (
+    ("--coordinator", "JAX_COORDINATOR_ADDRESS", "HOST:PORT", "address of process 0, where the processes meet"),
+    ("--num-processes", "JAX_NUM_PROCESSES", "N", "number of processes, one per host"),
+    ("--process-id", "JAX_PROCESS_ID", "I", "this process's id, 0 .. N-1 (process 0 writes the files)"),
+)
+_ADDRESS = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[^\s:\[\]]+):([0-9]{1,5})$")
 
 
 def _epilog() -> str:
@@ -47,7 +60,8 @@ def _epilog() -> str:
 
 
 def register(sub):
-    """Add ``diffsusp montecarlo [--config FILE] [--out DIR] [--resume] [--max-chunks N] [--set ...]``."""
+    """Add ``diffsusp montecarlo [--config FILE] [--out DIR] [--resume] [--max-chunks N] [--set ...]
+    [--distributed [--coordinator HOST:PORT] [--num-processes N] [--process-id I]]``."""
     p = add_command(
         sub, "montecarlo", help="Monte-Carlo road study: statistics over many random roads per design, class and speed",
         description="Run the configured vehicle over many random ISO 8608 roads for every design x road class x "
@@ -61,18 +75,79 @@ def register(sub):
                    help="compute at most N chunks in this session, then stop (continue later with --resume)")
     p.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (one process per host; see docs/montecarlo.md)")
+    for option, env, metavar, what in _PROCESS_OPTIONS:
+        p.add_argument(option, metavar=metavar, default=None,
+                       help=f"with --distributed: {what}; default: ${env} where set, else what JAX's cluster "
+                            "detection finds (e.g. SLURM's variables)")
     p.set_defaults(func=run)
+
+
+def _dest(option: str) -> str:
+    return option.lstrip("-").replace("-", "_")
+
+
+def process_settings(args, environ=None) -> dict:
+    """The arguments of ``jax.distributed.initialize()``: ``coordinator_address`` (str), ``num_processes`` and
+    ``process_id`` (int), each from its option, else its environment variable, else None (JAX's cluster
+    detection fills it: SLURM, Open MPI, Cloud TPU). ConfigError, naming the option or the variable, for a
+    malformed value, an id not below the count, or an option given without --distributed."""
+    environ = os.environ if environ is None else environ
+    if not args.distributed:
+        for option, *_ in _PROCESS_OPTIONS:
+            if getattr(args, _dest(option)) is not None:
+                raise ConfigError(option, getattr(args, _dest(option)), "an option of --distributed: add "
+                                  "--distributed, or leave it out for a run in this process alone")
+        return {}
+    given = {}  # dest -> (the option or variable it came from, its text)
+    for option, env, _, _ in _PROCESS_OPTIONS:
+        text = getattr(args, _dest(option))
+        if text is None and environ.get(env, "").strip():
+            given[_dest(option)] = (env, environ[env])
+        elif text is not None:
+            given[_dest(option)] = (option, text)
+    out = {"coordinator_address": None, "num_processes": None, "process_id": None}
+    if "coordinator" in given:
+        key, text = given["coordinator"]
+        m = _ADDRESS.match(text.strip())
+        if not m or not 1 <= int(m.group(2)) <= 65535:
+            raise ConfigError(key, text, "HOST:PORT, the address of process 0 and a free port in 1..65535 on it "
+                                         "(e.g. host0:1234)")
+        out["coordinator_address"] = text.strip()
+    for dest, low in (("num_processes", 1), ("process_id", 0)):
+        if dest in given:
+            key, text = given[dest]
+            if not re.fullmatch(r"[0-9]+", text.strip()) or int(text) < low:
+                raise ConfigError(key, text, f"an integer >= {low}")
+            out[dest] = int(text)
+    n, i = out["num_processes"], out["process_id"]
+    if n is not None and i is not None and i >= n:
+        raise ConfigError(given["process_id"][0], i, f"a process id in 0..{n - 1} ({given['num_processes'][0]} "
+                                                     f"= {n} processes)")
+    return out
+
+
+def initialize(settings: dict):
+    """``jax.distributed.initialize(**settings)``, before JAX starts its backends (the first computation); a
+    setting that neither the options, the environment nor a cluster supplies is refused in one line."""
+    import jax
+
+    try:
+        jax.distributed.initialize(**settings)
+    except ValueError as e:  # JAX's "coordinator_address should be defined." and its kin
+        raise ConfigError("--distributed", NO_VALUE, f"{' '.join(str(e).split())} Pass --coordinator HOST:PORT, "
+                          "--num-processes N and --process-id I (or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
+                          "JAX_PROCESS_ID), or start the processes under a cluster launcher such as SLURM's "
+                          "srun") from None
 
 
 def run(args) -> int:
     if args.max_chunks is not None and args.max_chunks < 1:
         raise ConfigError("--max-chunks", args.max_chunks, "an integer >= 1")
+    settings = process_settings(args)
     check_out(args.out)
     loading(args, "[1/2]")
     if args.distributed:
-        import jax
-
-        jax.distributed.initialize()
+        initialize(settings)
     from .. import montecarlo
     from ..simulate import SimulationError
 
