@@ -22,8 +22,9 @@ metrics: a mean-log-sum-exp soft maximum over n samples with temperature tau lie
 max - min). Over the roads the worst case is a log-sum-exp with a small temperature, again an upper bound.
 So a design that satisfies the smooth constraints satisfies the hard ones.
 
-Method: augmented Lagrangian in log space with box projection, minimised by a projected BFGS trust region
-or ``optax.adam`` (``design.method``): :mod:`diffsusp.design_optimiser`.
+Method: augmented Lagrangian in log space with box projection, minimised by a projected BFGS trust region,
+projected L-BFGS directions of ``optax.scale_by_lbfgs`` with a line search, or ``optax.adam``
+(``design.method``): :mod:`diffsusp.design_optimiser`.
 
 Start: the config's design, or (``design.start = "scan"``, default) the best of it and the cell centres of a
 coarse grid of the box, evaluated forward (their simulations are counted): near the paper's design the band
@@ -75,7 +76,7 @@ OBJECTIVES = {
     "cvar": ("CVaR: mean smooth pressure band of the worst cylinder over the worst cvar_fraction of roads",
              "bar"),
 }
-METHODS = ("bfgs", "adam")
+METHODS = ("bfgs", "lbfgs", "adam")
 RMS_SAMPLE_EVERY = 5  # steps between the pressure samples of the rms objective (see _objective_per_road)
 ROAD_TEMPERATURE = 2.5e-4  # log-sum-exp temperature of the worst road, in units of a constraint's limit
 BATCH_TRAJECTORIES = 64  # trajectories per call of the forward program (designs x roads)
@@ -159,9 +160,10 @@ KEYS: tuple[schema.Key, ...] = (
          "(forward simulations, counted); config: start from the config's design", lambda v: v in ("scan", "config")),
     _key("scan_points", "int", 3, "-", "an integer in [1, 8] with scan_points^(free variables) <= 256",
          "points per variable of the start scan", lambda v: 1 <= v <= 8),
-    _key("method", "str", "bfgs", "-", "one of bfgs, adam",
-         "inner solver of the augmented Lagrangian: projected BFGS trust region, or optax.adam",
-         lambda v: v in METHODS),
+    _key("method", "str", "bfgs", "-", "one of " + ", ".join(METHODS),
+         "inner solver of the augmented Lagrangian: bfgs, projected damped BFGS in a trust region; lbfgs, "
+         "optax.scale_by_lbfgs directions on the free variables with a projected backtracking line search; "
+         "adam, optax.adam", lambda v: v in METHODS),
     _key("iterations", "int", 30, "-", "an integer in [1, 1000]",
          "evaluations at most (each simulates every road once, with derivatives)", lambda v: 1 <= v <= 1000),
     _key("max_step", "float", 0.5, "-", "in (0, 3]",
@@ -595,7 +597,8 @@ def run(problem: Problem, progress=None, scan_progress=None) -> tuple[Outcome, d
 
     With ``design.start = "scan"`` the start is chosen by :func:`choose_start` (its simulations are counted in
     ``simulations``). Raises :class:`diffsusp.simulate.SimulationError` if a road diverges at the start
-    design; a diverged road at a later trial design rejects that step (the trust region shrinks).
+    design; a diverged road at a later trial design rejects that step (the trust region or the line-search
+    step shrinks).
     """
     from .simulate import SimulationError
 

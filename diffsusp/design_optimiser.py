@@ -1,4 +1,4 @@
-"""The optimiser of accumulator sizing: augmented Lagrangian over a box, with a projected BFGS trust region.
+"""The optimiser of accumulator sizing: augmented Lagrangian over a box, with projected quasi-Newton inner solvers.
 
 It minimises f(z) subject to g_i(z) <= 0 inside the box lower <= z <= upper (kept by projection), given a
 function that returns f, g and their gradients at z (:class:`Evaluation`); :mod:`diffsusp.design` gives it
@@ -7,7 +7,10 @@ inequality constraints, with the merit (f normalised by its value at the start, 
 
     Phi(z; lam, mu) = f^(z) + sum_i ( max(0, lam_i + mu g_i(z))^2 - lam_i^2 ) / (2 mu)
 
-minimised over the box by a projected quasi-Newton (damped BFGS) trust-region step, or by ``optax.adam``.
+minimised over the box by one of three inner solvers: a projected quasi-Newton (damped BFGS) trust-region
+step ("bfgs"), ``optax.scale_by_lbfgs`` directions on the free variables with a projected backtracking line
+search ("lbfgs"; Bertsekas 1982, projected Newton methods for problems with simple constraints, SIAM J.
+Control Optim. 20(2)), or ``optax.adam`` ("adam").
 After each accepted step whose projected gradient is below the inner tolerance the multipliers are updated
 ``lam_i <- max(0, lam_i + mu g_i)`` and mu grows tenfold when the violation did not fall by 4x. Unlike a
 penalty (which stops outside the constraint) or a barrier (which stops inside it), the method of multipliers
@@ -18,7 +21,7 @@ objective leads the first steps.
 from __future__ import annotations
 
 import time
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -45,7 +48,7 @@ class Record(NamedTuple):
     accepted: bool
     lam: np.ndarray
     mu: float
-    radius: float
+    radius: float  # trust radius (bfgs) or line-search step |t d|_inf (lbfgs), log units
     step: float
     pgrad: float
     wall_s: float
@@ -132,21 +135,120 @@ def box_newton_step(z, grad, B, lower, upper, radius):
     return s
 
 
+LBFGS_MEMORY = 10  # curvature pairs kept; more than the <= 5 design variables, so none is forgotten early
+ARMIJO = 1e-4  # sufficient decrease of the line search: Phi(z(t)) <= Phi(z) + ARMIJO grad.(z(t) - z)
+
+
+class LbfgsMemory(NamedTuple):
+    """The curvature pairs of ``optax.scale_by_lbfgs``: its state holding every accepted pair but the last, and
+    the last pair (s, y) (step in log units, change of the merit's gradient; None before the first)."""
+
+    state: Any  # optax.ScaleByLBFGSState, count >= 1
+    last: Optional[tuple]
+
+
+def _lbfgs_update(memory_size: int = LBFGS_MEMORY):
+    """(init, jitted update) of ``optax.scale_by_lbfgs``, kept per memory size so that it compiles once."""
+    if memory_size not in _LBFGS:
+        import jax
+        import optax
+
+        tx = optax.scale_by_lbfgs(memory_size=memory_size)
+        _LBFGS[memory_size] = (tx.init, jax.jit(tx.update))
+    return _LBFGS[memory_size]
+
+
+_LBFGS: dict = {}
+
+
+def lbfgs_memory(n: int) -> LbfgsMemory:
+    """An empty memory for n variables."""
+    import jax
+
+    init, update = _lbfgs_update()
+    with jax.enable_x64(True):  # the pairs are float64 whatever the process default (scoped, not global)
+        _, state = update(np.zeros(n), init(np.zeros(n)), np.zeros(n))  # count 1: later calls store pairs
+    return LbfgsMemory(state, None)
+
+
+def lbfgs_push(mem: LbfgsMemory, s, y) -> LbfgsMemory:
+    """The memory with the pair (s, y) added, or unchanged if s.y is not positive (the inverse-Hessian model
+    stays positive definite; a step of negative curvature is skipped, as in Nocedal & Wright, section 7.2)."""
+    s, y = np.asarray(s, dtype=float), np.asarray(y, dtype=float)
+    if not float(s @ y) > 1e-10 * float(np.linalg.norm(s) * np.linalg.norm(y)):
+        return mem
+    state = mem.state
+    if mem.last is not None:
+        import jax
+
+        _, update = _lbfgs_update()
+        s0, y0 = mem.last
+        with jax.enable_x64(True):
+            # One call stores the pair (params - state.params, updates - state.updates) = (s0, y0).
+            _, state = update(np.zeros_like(s0), state._replace(params=-s0, updates=-y0), np.zeros_like(s0))
+    return LbfgsMemory(state, (s, y))
+
+
+def lbfgs_product(mem: LbfgsMemory, v) -> np.ndarray:
+    """H v: the L-BFGS inverse-Hessian model of the memory's pairs times v (optax's two-loop recursion, the
+    identity scaled by s.y / y.y of the last pair; with no pair, v scaled to a length of at most 1)."""
+    import jax
+
+    init, update = _lbfgs_update()
+    v = np.asarray(v, dtype=float)
+    zero = np.zeros_like(v)
+    with jax.enable_x64(True):
+        if mem.last is None:
+            hv, _ = update(v, init(zero), zero)
+        else:
+            s, y = mem.last
+            hv, _ = update(v, mem.state._replace(params=-s, updates=v - y), zero)
+    return np.asarray(hv, dtype=float)
+
+
+def lbfgs_direction(mem: LbfgsMemory, z, grad, lower, upper) -> np.ndarray:
+    """The projected L-BFGS direction d = -P H P grad, P the projection on the free variables (those not held
+    at a bound by the gradient, :func:`_free_set`): zero on the held variables, and a descent direction of the
+    free ones since P H P is positive semi-definite. With pairs restricted to the free variables
+    (:func:`minimise` pushes them so), H models the inverse of the Hessian's free block, and d is the projected
+    Newton direction of Bertsekas (1982). Falls back to -P grad if rounding made it no descent."""
+    free = _free_set(z, grad, lower, upper)
+    v = np.where(free, grad, 0.0)
+    d = -np.where(free, lbfgs_product(mem, v), 0.0)
+    if not float(grad @ d) < 0.0:
+        d = -v
+    return d
+
+
+def _backtrack(t, phi0, slope0, phi_t, t_min_factor=0.1, t_max_factor=0.5):
+    """Next step of a backtracking line search: the minimiser of the quadratic through Phi(0), its slope
+    along the step and Phi(t), kept in [0.1 t, 0.5 t] (Nocedal & Wright, section 3.5)."""
+    curv = phi_t - phi0 - slope0 * t
+    t_new = -slope0 * t * t / (2.0 * curv) if curv > 0 else t_max_factor * t
+    return float(np.clip(t_new, t_min_factor * t, t_max_factor * t))
+
+
 def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, iterations=30, max_step=0.5,
              penalty=1e-4, tolerance=1e-3, method="bfgs", enforce=None, names: Sequence[str] = (),
              progress=None) -> Outcome:
     """Augmented-Lagrangian minimisation of f subject to g <= 0 in the box [lower, upper] (module docstring).
 
     evaluate(z) -> :class:`Evaluation` (f, g and their gradients at z); z0 is projected into the box and every
-    point evaluated lies in it. iterations: evaluations at most. max_step: trust-region radius cap (log
+    point evaluated lies in it. iterations: evaluations at most (every trial counts, rejected or not).
+    max_step: largest step (trust-region radius cap, or first trial of a line search; infinity norm, log
     units). tolerance: feasibility (g <= tolerance) and stationarity (projected gradient of the Lagrangian,
     infinity norm, relative to f at the start). method: "bfgs" (projected damped BFGS in a trust region;
-    rejected steps shrink it) or "adam" (``optax.adam`` with learning rate max_step / 5, every step taken).
+    rejected steps shrink it), "lbfgs" (:func:`lbfgs_direction` from ``optax.scale_by_lbfgs``, then a
+    backtracking line search along the projection arc z(t) = P(z + t d) from t = 1, or less so that the
+    step is at most max_step, to the Armijo condition; a rejected trial is a backtracking step) or "adam"
+    (``optax.adam`` with learning rate max_step / 5, every step taken).
     enforce: mask of the constraints used (others are reported only). names: the constraints' names, for the
     message of an infeasible end (else their index). progress(record) is called per evaluation.
     """
     import optax
 
+    if method not in ("bfgs", "lbfgs", "adam"):
+        raise ValueError(f"method must be one of bfgs, lbfgs, adam, got {method!r}")
     lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
     t0 = time.perf_counter()
     z = project(z0, lower, upper)
@@ -166,6 +268,8 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
     viol_prev = np.inf
     radius = min(0.25, max_step)
     B = None
+    mem = lbfgs_memory(n) if method == "lbfgs" else None
+    d, t_ls = None, 1.0  # lbfgs: the direction of the line search under way (None: none) and its step
     adam = optax.adam(max_step / 5.0) if method == "adam" else None
     adam_state = adam.init(z) if adam else None
     history, feasible = [], []
@@ -200,8 +304,9 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
         # the Lagrangian gradient with the new multipliers equals grad Phi with the old ones.
         for _ in range(40):
             pg = _projected_gradient_norm(cur.z, grad, lower, upper)
-            inner_done = pg <= omega if method == "bfgs" else (k % 3 == 0)
+            inner_done = pg <= omega if method != "adam" else (k % 3 == 0)
             if (fresh and inner_done) or pg <= 1e-12:
+                d = None  # the merit changed: a new direction
                 lam = np.maximum(0.0, lam + mu * cur.g)
                 if viol > tolerance and viol > 0.25 * viol_prev:
                     mu = min(10.0 * mu, 1e8)
@@ -217,6 +322,12 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
             if method == "adam":
                 upd, adam_state = adam.update(grad, adam_state, cur.z)
                 trial = project(cur.z + np.asarray(upd), lower, upper)
+            elif method == "lbfgs":
+                if d is None:
+                    d = lbfgs_direction(mem, cur.z, grad, lower, upper)
+                    t_ls = min(1.0, max_step / max(float(np.max(np.abs(d))), 1e-300))
+                radius = t_ls * float(np.max(np.abs(d)))
+                trial = project(cur.z + t_ls * d, lower, upper)
             else:
                 if B is None:
                     B = np.eye(n) * max(float(np.max(np.abs(grad))), 1e-12) / radius
@@ -237,6 +348,7 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
                       and np.all(np.isfinite(new.dg)))
         if not finite:
             radius = max(0.25 * step_len, 1e-8)
+            t_ls *= 0.25
             record(new._replace(f=float("nan")), False, "non-finite (diverged?): step rejected")
             continue
         new = masked(new)
@@ -247,6 +359,26 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
             record(new, True, "adam step")
             continue
         phi_new, grad_new = merit_and_grad(new, f_ref, lam, mu)
+        if method == "lbfgs":
+            slope = float(grad @ s)  # the merit's slope along the projected step, per unit of t / t_ls
+            if phi_new <= phi + ARMIJO * slope and phi_new < phi:
+                # Only the free variables' part of the pair: it models the Hessian's free block, whose inverse is
+                # the projected Newton step, where a full pair models the inverse Hessian's free block instead.
+                free = _free_set(cur.z, grad, lower, upper)
+                mem = lbfgs_push(mem, np.where(free, s, 0.0), np.where(free, grad_new - grad, 0.0))
+                d = None
+                cur, fresh = new, True
+                if np.max(new.g) <= tolerance:
+                    feasible.append(new)
+                record(new, True, f"accepted (t {t_ls:.3g})")
+            else:
+                t_old = t_ls
+                t_ls = _backtrack(t_ls, phi, slope / t_ls, phi_new)
+                record(new, False, f"rejected (t {t_old:.3g})")
+                if t_ls * float(np.max(np.abs(d))) < 1e-7:
+                    status, message = "stalled", f"stalled after {k} evaluations: the line search found no decrease"
+                    break
+            continue
         predicted = -float(grad @ s + 0.5 * s @ B @ s)
         rho = (phi - phi_new) / predicted if predicted > 0 else -1.0
         if phi_new < phi and rho > 1e-4:

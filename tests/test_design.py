@@ -344,6 +344,7 @@ def test_cli_constraint_no_design_meets_exits_2(capsys, tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_per_group_variables_and_constraints(tiny):
     """design.per_group on the 4-point support: one volume and one precharge per group (8 variables); with
     every group at the same values the objective and constraints equal those of the shared design, and
@@ -368,3 +369,21 @@ def test_per_group_variables_and_constraints(tiny):
     assert np.isfinite(shared.f)
     head, _ = D.history_rows(per, D.Outcome(shared, [], np.zeros(5), 0.0, "", "", 0))
     assert "volume_L_group4" in head and "precharge_bar_group1" in head
+
+
+def test_lbfgs_method_through_the_simulation(tiny):
+    """design.method = "lbfgs" reaches the optimiser through design.run: the history is the line search's
+    (accepted and rejected trials with their step t), every trial is counted as an evaluation, every design
+    lies in its box, and a second run repeats the first bit for bit."""
+    prob, _ = tiny
+    lb = D.make_problem(load(None, TINY + ["design.iterations=6", "design.method=lbfgs"]))
+    a, timing = D.run(lb)
+    b, _ = D.run(lb)
+    assert lb.design["method"] == "lbfgs"
+    assert all("(t " in r.note for r in a.history[1:]) and len(a.history) > 2
+    assert timing["evaluations"] == a.evaluations == len(a.history)
+    zs = np.array([r.z for r in a.history])
+    assert np.all(zs >= lb.lower) and np.all(zs <= lb.upper)
+    np.testing.assert_array_equal(np.array([r.z for r in b.history]), zs)
+    bfgs, _ = D.run(prob)
+    assert not np.array_equal(np.array([r.z for r in bfgs.history])[1:3], zs[1:3])  # another inner solver ran
