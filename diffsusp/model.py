@@ -19,11 +19,10 @@ The integrator advances ``y = (x - x_static) / scale``: deviations from the stat
 mrad, cm/s, bar, L/s, L and K, all O(1), which keeps float32 usable and the Jacobian well conditioned.
 """
 
-from __future__ import annotations
-
+# Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
 import dataclasses
 import functools
-from typing import NamedTuple
+from typing import Annotated, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +33,7 @@ from . import kinematics as K
 from . import road as R
 from . import vehicle as V
 from .params import Accumulator, Options, Params, cylinder_labels, replace
+from .shapes import Array, Jacobian
 
 
 class Layout(NamedTuple):
@@ -180,8 +180,8 @@ def statics(params: Params, opts: Options, accumulator: bool = True) -> Statics:
                    cylinder_accumulator(params.accumulator, opts) if accumulator else None)
 
 
-def static_pressure(params: Params, opts: Options = Options()):
-    """Static pressure of each cylinder (gauge, Pa), (n,): ``p_g = G_g L2 / (L1 A)`` of its group's load."""
+def static_pressure(params: Annotated[Params, "()"], opts: Options = Options()) -> Annotated[Array, "(n_cyl,)"]:
+    """Static pressure of each cylinder (gauge, Pa): ``p_g = G_g L2 / (L1 A)`` of its group's load."""
     return statics(params, opts).pressure
 
 
@@ -314,7 +314,7 @@ def scaled_rhs(params: Params, wheel, opts: Options):
     return f, to_si
 
 
-def linearise(params: Params, opts: Options):
+def linearise(params: Annotated[Params, "()"], opts: Options) -> Jacobian:
     """Jacobian of the scaled right-hand side at rest on a flat road with no impact (``jax.jacfwd``).
 
     Its eigenvalues are those of the SI model (the scaling is a similarity transform).

@@ -4,20 +4,19 @@ Split as in MuJoCo MJX: :class:`Params` holds only numeric leaves, so ``jax.vmap
 any of them; :class:`Options` holds what changes the compiled program (the number of cylinders and their
 hydraulic grouping, links, step, number of steps, method) and is a static argument.
 
-Shapes: most fields are one number per vehicle, the same at every cylinder. Two kinds carry an axis of their
-own, always the LAST one: per-line fields (``vehicle.axle_x_m``, shape (..., N) for N axle lines) and
-per-group fields (``accumulator.volume_m3`` and ``precharge_Pa``: a scalar for every group, or (..., G) for
-G hydraulic groups). Batch axes (a vmap, or the B trajectories of a native batch) lead. So in a native batch
-of B a per-trajectory volume is (B,), a per-trajectory, per-group one (B, G), and one per group shared by
-the batch (G,), unless G = B: then (B,) reads as per trajectory, and a shared per-group value is given as
-(B, G).
+Shapes (in the fields' annotations, with the batch rule of :mod:`diffsusp.shapes`): most fields are one number
+per vehicle, the same at every cylinder. Two kinds carry an axis of their own, always the LAST one: per-line
+fields (``vehicle.axle_x_m``, one value per axle line) and per-group fields (``accumulator.volume_m3`` and
+``precharge_Pa``: a scalar for every group, or one value per hydraulic group). Batch axes (a vmap, or the B
+trajectories of a native batch) lead. So in a native batch of B a per-trajectory volume is (B,), a
+per-trajectory, per-group one (B, G), and one per group shared by the batch (G,), unless G = B: then (B,)
+reads as per trajectory, and a shared per-group value is given as (B, G).
 
 Field names carry SI units; the config file and the CLI speak engineering units (see :mod:`diffsusp.config`).
 The defaults are the default vehicle of the model spec, section 8.
 """
 
-from __future__ import annotations
-
+# Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
 import dataclasses
 import math
 from typing import Optional, Tuple
@@ -27,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import units as U
+from .shapes import PerGroup, PerLine
 
 
 def _pytree(cls):
@@ -46,8 +46,8 @@ class Vehicle:
     roll_inertia_kgm2: float = 6.4e4
     pitch_inertia_kgm2: float = 3.75e5
     track_m: float = 2.4
-    # x of each axle line, front first (strictly decreasing); per line, so its axis is last (module docstring).
-    axle_x_m: np.ndarray = dataclasses.field(default_factory=lambda: np.array([2.5, -2.5]))
+    # x of each axle line, front first (strictly decreasing).
+    axle_x_m: PerLine = dataclasses.field(default_factory=lambda: np.array([2.5, -2.5]))
     cg_x_m: float = 0.0
     cg_y_m: float = 0.0
     unsprung_mass_kg: float = 600.0
@@ -89,15 +89,13 @@ class Oil:
 class Accumulator:
     """One diaphragm accumulator per cylinder, on that cylinder's node, behind a line and an orifice.
 
-    ``volume_m3`` and ``precharge_Pa`` are one value for every group or one per hydraulic group (last axis).
-
     ``connected`` is the 2/2 valve (1 connected, 0 isolated; numeric so that on/off can be vmapped). Between
     ``isolated_from_s`` and ``isolated_until_s`` the valve is closed whatever ``connected`` says (lifting mode).
     """
 
     connected: float = 1.0
-    volume_m3: float = 0.75e-3
-    precharge_Pa: float = 30.0 * U.BAR  # gauge, at the wall temperature
+    volume_m3: PerGroup = 0.75e-3
+    precharge_Pa: PerGroup = 30.0 * U.BAR  # gauge, at the wall temperature
     line_length_m: float = 0.5
     line_bore_m: float = 0.012
     orifice_m: float = 0.004

@@ -38,17 +38,18 @@ time derivative at every cylinder's wheel at time t: on a road, axle line i at s
 distance behind the first line, MODEL.md section 9), left wheels on track 0, right on track 1; or explicit
 per-cylinder histories in time (speed 1).
 """
-from __future__ import annotations
-
+# Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
 import dataclasses
 import functools
 import math
+from typing import Annotated
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .errors import ConfigError
+from .shapes import Array, Grid, PerRun
 
 N0_PER_M = 0.1
 ISO_CLASSES: dict[str, float] = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
@@ -77,18 +78,18 @@ def band_variance(gd_n0_m3, n_min_per_m=0.011, n_max_per_m=2.83):
 class WheelInput:
     """Elevation samples on a uniform grid plus how the cylinders' wheels read them.
 
-    h, dh: (n_tracks, N) elevation (m) and its derivative w.r.t. the grid coordinate (dimensionless for
-    roads, m/s for time histories); step, origin: grid spacing and coordinate of sample 0 (m or s);
-    speed: m/s, the front axle is at coordinate speed * t (1.0 for time histories).
+    h, dh: elevation (m) and its derivative w.r.t. the grid coordinate (dimensionless for roads, m/s for
+    time histories); step, origin: grid spacing and coordinate of sample 0 (m or s); speed: m/s, the front
+    axle is at coordinate speed * t (1.0 for time histories).
     tracks: None for a road (two tracks, left row 0 and right row 1, every axle line reading them at its
     distance behind the first), or the row of each cylinder of an explicit history (no delay);
     interp: "hermite" (cubic from h and dh, C1) or "linear" (in h; slope piecewise constant).
     """
-    h: jax.Array
-    dh: jax.Array
-    step: jax.Array
-    origin: jax.Array
-    speed: jax.Array
+    h: Grid
+    dh: Grid
+    step: PerRun
+    origin: PerRun
+    speed: PerRun
     tracks: tuple | None = None
     interp: str = "hermite"
 
@@ -263,8 +264,9 @@ def _spectra(key, gd, m, ds_m, n1, n2, surface, track_m):
 
 
 def iso8608_tracks(key, road_class="B", *, length_m, ds_m=0.05, n_min_per_m=0.011, n_max_per_m=2.83,
-                   fade_m=5.0, gd_n0_m3=None, surface=False, track_m=2.4):
-    """(h, dh), each (2, N), tracks left/right at s = ds_m * k, k < N = ceil(length_m / ds_m) + 1.
+                   fade_m=5.0, gd_n0_m3=None, surface=False, track_m=2.4
+                   ) -> tuple[Annotated[Array, "(2, n_road)"], Annotated[Array, "(2, n_road)"]]:
+    """(h, dh), tracks left/right at s = ds_m * k, k < n_road = ceil(length_m / ds_m) + 1.
 
     key: jax.random key; road_class: "A".."H", or gd_n0_m3 (m^3, may be traced) overrides it; length_m,
     ds_m, fade_m, track_m in m; band n_min..n_max in cycles/m; all but key and gd_n0_m3 are static.
@@ -304,7 +306,8 @@ def flat_road() -> WheelInput:
     return WheelInput(z, z, jnp.asarray(1.0), jnp.asarray(0.0), jnp.asarray(0.0), None, "linear")
 
 
-def profile_from_arrays(s_m, left_m, right_m, speed_mps, *, _key="road.profile") -> WheelInput:
+def profile_from_arrays(s_m: Annotated[Array, "(n_points,)"], left_m: Annotated[Array, "(n_points,)"],
+                        right_m: Annotated[Array, "(n_points,)"], speed_mps, *, _key="road.profile") -> WheelInput:
     """Explicit profile used as given (no fade): s_m strictly increasing (m), left/right elevations (m).
 
     Resampled linearly onto a uniform grid spanning [s_m[0], s_m[-1]] whose spacing is at most the smallest
@@ -365,12 +368,13 @@ def profile_from_csv(path, speed_mps) -> WheelInput:
     return profile_from_arrays(a[:, 0], 1e-3 * a[:, 1], 1e-3 * a[:, 2], speed_mps, _key=_CSV_KEY)
 
 
-def corner_history(y_m, dt_s, ydot_mps=None) -> WheelInput:
-    """Explicit inputs y (n, N) in m at t = dt_s * k (s) for the n cylinders' wheels in cylinder order (FL, FR,
-    RL, RR for two lines); zero outside [0, (N-1) dt_s].
+def corner_history(y_m: Annotated[Array, "(n_cyl, n_road)"], dt_s,
+                   ydot_mps: Annotated[Array, "(n_cyl, n_road)"] | None = None) -> WheelInput:
+    """Explicit inputs y_m in m at t = dt_s * k (s), a row for each cylinder's wheel in cylinder order (FL, FR,
+    RL, RR for two lines); zero outside [0, (n_road - 1) dt_s].
 
-    ydot_mps (4, N) in m/s gives a C1 Hermite input; without it ydot = np.gradient-style differences and
-    the input is linear between samples (its slope the segment slope, consistent with y).
+    ydot_mps in m/s gives a C1 Hermite input; without it ydot = np.gradient-style differences and the input
+    is linear between samples (its slope the segment slope, consistent with y).
     """
     y = jnp.asarray(y_m, dtype=float)
     if y.ndim != 2 or y.shape[0] < 4 or y.shape[0] % 2 or y.shape[1] < 2:

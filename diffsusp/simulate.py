@@ -13,11 +13,10 @@ into a :class:`SimulationError` with what to change. The metrics of a diverged r
 before it and must not be used: test ``diverged_step >= 0`` (batched studies must drop or flag such runs).
 """
 
-from __future__ import annotations
-
+# Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
 import dataclasses
 import functools
-from typing import NamedTuple, Optional
+from typing import Annotated, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +29,8 @@ from . import model
 from . import road as R
 from . import vehicle as V
 from .params import Options, Params
+from .road import WheelInput
+from .shapes import Metrics, PerRunIndex, State, Trace
 from .units import BAR, GRAVITY, LITRE, MM
 
 # The model at one stage of a step, jitted so that the stages of a step, alike in shapes, are traced once
@@ -41,12 +42,14 @@ BLOWUP = 1.0e4
 
 
 class Result(NamedTuple):
-    metrics: dict  # hard metrics, engineering units (see diffsusp.metrics)
-    smooth: dict  # differentiable versions, same keys
-    trace: dict  # decimated time series, engineering units
-    final_state: jax.Array  # SI state at the end
-    diverged_step: jax.Array  # -1 if the run stayed finite
-    diverged_entry: jax.Array  # index of the state entry that blew up first
+    """What :func:`simulate` returns; shapes in the annotations (:mod:`diffsusp.shapes`)."""
+
+    metrics: Metrics  # hard metrics
+    smooth: Metrics  # their differentiable versions
+    trace: Trace
+    final_state: State  # SI state at the end
+    diverged_step: PerRunIndex  # -1 if the run stayed finite
+    diverged_entry: PerRunIndex  # index of the state entry that blew up first
 
 
 class SimulationError(RuntimeError):
@@ -95,19 +98,20 @@ class Float32Warning(UserWarning):
 
 
 @functools.partial(jax.jit, static_argnames=("opts",))
-def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
+def simulate(params: Params, wheel: WheelInput, opts: Options = Options()) -> Result:
     """Simulate the vehicle on ``wheel`` inputs for ``opts.duration_s`` from rest.
 
     Args:
         params: numeric parameters, SI (``diffsusp.params.default_params()`` for the default vehicle).
-        wheel: road or wheel-input history (``diffsusp.road``); a batch of them (arrays with a leading axis
-            of B, e.g. ``jax.vmap(iso8608_road)(keys)``) simulates B trajectories; each params leaf is then
-            shared (a scalar; a per-line field (N,)) or per trajectory (shape (B,); per line (B, N); per group
-            (B, G)).
+        wheel: road or wheel-input history (``diffsusp.road``); a batch of B of them (e.g.
+            ``jax.vmap(iso8608_road)(keys)``) simulates B trajectories, each params leaf then shared by the
+            batch or one per trajectory (the batch rule of :mod:`diffsusp.shapes`).
         opts: static structure (groups, step, method, decimation).
     Returns:
-        :class:`Result` with metrics in bar, mm, s, m/s^2 and decimated traces; for a batch every leaf has
-        a leading axis of B, as ``jax.vmap(simulate)`` over the batched leaves would give (and equal to it).
+        :class:`Result`: metrics in bar, mm, s, m/s^2 and decimated traces; for a batch every leaf leads with
+        the axis of B, as ``jax.vmap(simulate)`` over the batched leaves would give (and equal to it). The
+        shapes: ``help(diffsusp.Result)``, and of the dicts' keys ``help(diffsusp.shapes.Metrics)``,
+        ``help(diffsusp.shapes.Trace)``.
 
     A batch runs natively rather than through vmap: the state is (n, B), every operation of a step is
     elementwise over the trailing batch axis, which XLA's CPU backend vectorises (a vmapped step puts the
@@ -117,7 +121,7 @@ def simulate(params: Params, wheel, opts: Options = Options()) -> Result:
 
 
 @functools.partial(jax.jit, static_argnames=("opts",))
-def simulate_at(params: Params, wheel, opts: Options, dt_s) -> Result:
+def simulate_at(params: Params, wheel: WheelInput, opts: Options, dt_s: Annotated[jax.Array, "()"]) -> Result:
     """:func:`simulate` with the step ``dt_s`` an argument: one compiled program runs at any step (the step
     chooser's pilot, :mod:`diffsusp.stepsize`). ``opts.dt_s`` is the finest step it may be given (the program
     holds ``opts.n_steps`` steps); it takes ``round(opts.duration_s / dt_s)`` of them and skips the rest.
@@ -461,9 +465,10 @@ def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple
                   f"within range): {advice}")
 
 
-def check(result: Result, opts: Options, params: Optional[Params] = None, wheel=None):
-    """Raise :class:`SimulationError` if the run diverged (outside jit; single, unbatched result); with
-    ``params`` the message gives the cause and the advice that fits it (:func:`diagnose`)."""
+def check(result: Annotated[Result, "()"], opts: Options, params: Optional[Params] = None,
+          wheel: Optional[Annotated[WheelInput, "()"]] = None) -> None:
+    """Raise :class:`SimulationError` if the run diverged (outside jit); with ``params`` the message gives the
+    cause and the advice that fits it (:func:`diagnose`)."""
     step = int(np.asarray(result.diverged_step))
     if step < 0:
         return

@@ -27,6 +27,7 @@ import numpy as np
 
 from .integrate import ORDER
 from .params import Options, Params
+from .road import WheelInput
 
 TOLERANCE_BAR = 0.05  # the default: a band is read to about 0.1 bar
 SAFETY = 0.5  # the pilot's error must stay within this fraction of the tolerance
@@ -106,7 +107,7 @@ def _pilot(opts: Options):
     return _PILOTS[opts]
 
 
-def choose_step(params: Params, wheel, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
+def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
                 max_dt_s: float = MAX_DT_S, log: Optional[Callable[[str], None]] = None) -> StepChoice:
     """The largest step whose pressure band and peak errors stay within ``tolerance_bar`` (see the module).
 
