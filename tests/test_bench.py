@@ -324,6 +324,7 @@ def test_the_solvers_step_over_the_impact_edges():
         assert np.min(np.abs(grid - e)) == pytest.approx(m, rel=1e-6)
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_constant_step_diffrax_is_accurate_only_when_it_steps_over_the_edges(monkeypatch):
     """Tsit5 at a constant 1 ms step against the rtol 1e-10 reference (2 s, one road): within 1e-6 bar of
     the band when it steps over the pulse edges; with the edges on step boundaries its stages read the

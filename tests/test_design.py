@@ -229,8 +229,31 @@ def test_figures_from_a_synthetic_map(tmp_path):
 
 
 # ----------------------------------------------------------------------------- through the simulation
-TINY = ["solver.duration_s=2", "solver.method=rk4", "impact.time_s=1.0", "solver.metrics_from_s=0.5",
-        "design.n_roads=2", "design.map_points=0", "design.start=config"]
+# A given step (the optimiser is under test here, not the step chooser: no pilot).
+TINY = ["solver.duration_s=2", "solver.dt_s=0.001", "solver.method=rk4", "impact.time_s=1.0",
+        "solver.metrics_from_s=0.5", "design.n_roads=2", "design.map_points=0", "design.start=config"]
+
+
+def test_auto_step_is_chosen_on_every_corner_of_the_free_box(monkeypatch):
+    """An "auto" step of a sizing is chosen on the start design and every corner of the free box: the stiffest
+    design (least gas) is the smallest volume and precharge together, which neither range's ends alone hold."""
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def build(cfg, warn, variants=None, **options):
+        seen.extend(variants)
+        raise Stop
+
+    monkeypatch.setattr(D.C, "build", build)
+    with pytest.raises(Stop):
+        D.make_problem(load(None, ["solver.dt_s=\"auto\"", "design.start=config"]))
+    cfg = load(None, [])
+    (v_lo, v_hi), (p_lo, p_hi) = cfg["design"]["volume_bounds_L"], cfg["design"]["precharge_bounds_bar"]
+    acc = {(v["accumulator"]["volume_L"], v["accumulator"]["precharge_bar"]) for v in seen}
+    start = (cfg["accumulator"]["volume_L"], cfg["accumulator"]["precharge_bar"])
+    assert acc == {start, (v_lo, p_lo), (v_lo, p_hi), (v_hi, p_lo), (v_hi, p_hi)}, acc
 
 
 @pytest.fixture(scope="module")

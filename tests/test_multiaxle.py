@@ -54,6 +54,7 @@ def two_line_cases():
     yield "sine", p, R.corner_history(np.stack([sine, -sine, sine, -sine]), 1e-3), o
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_two_line_default_is_todays_vehicle():
     """The two lines at +-2.5 m give the numbers of the four-corner model before the layout became data:
     every summary metric of the default, flat, bump and sine cases to 1e-12 relative (1e-9 absolute for
@@ -228,6 +229,7 @@ def test_gradients_through_the_layout_match_finite_differences():
         assert abs(float(g)) > 1e-3
 
 
+@pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_a_batch_of_layouts_equals_single_runs():
     """A native batch whose trajectories differ in axle positions (B, N) and per-group volumes (B, G)
     equals the single runs to 1e-12."""

@@ -96,11 +96,19 @@ def _simulate(tmp_path, cache, *extra):
 
 def test_a_second_run_compiles_nothing(tmp_path):
     """The command line keeps its programs in the cache folder; a second run with another accumulator
-    volume (a number, not a structure) finds every program there and adds none; --no-compile-cache
-    writes nothing."""
+    volume (a number, not a structure) finds every program there and adds none."""
     cache = tmp_path / "cache"
     first = _simulate(tmp_path, cache)
     assert len(first) >= 2, first  # the simulation and the statics, at least
     assert _simulate(tmp_path, cache, "--set", "accumulator.volume_L=0.8") == first
-    off = tmp_path / "off"
-    assert _simulate(tmp_path, off, "--no-compile-cache") == []
+
+
+def test_the_command_line_turns_the_cache_on_unless_told_not_to(monkeypatch, capsys):
+    from diffsusp import cli
+
+    calls = []
+    monkeypatch.setattr(runtime, "enable_compilation_cache", lambda path=None: calls.append(path))
+    assert cli.main(["config"]) == 0
+    assert calls == [None]  # the folder of cache_dir_from_env
+    assert cli.main(["config", "--no-compile-cache"]) == 0
+    assert calls == [None]

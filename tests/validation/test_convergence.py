@@ -124,7 +124,7 @@ def test_order_of_bare_steppers(name, method):
     _check_order(name, method, errors)
 
 
-@pytest.mark.parametrize("name", ["isolated", "default"])
+@pytest.mark.parametrize("name", [pytest.param("isolated", marks=pytest.mark.slow), "default"])  # isolated: over 40 s
 def test_order_of_simulate_default_method(name):
     """The same criteria for simulate's default method, through ``simulate``: a W-method keeps order 3 for
     any Jacobian approximation, so the approximate hydraulic Jacobian must not cost order."""
