@@ -13,6 +13,7 @@ Array shapes are part of the signatures (``help(diffsusp.simulate)``, ``help(dif
 
 from . import hydraulics as hydraulics
 from . import kinematics as kinematics
+from . import linear as linear
 from . import model as model
 from . import road as road
 from . import shapes as shapes

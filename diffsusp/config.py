@@ -747,6 +747,22 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):
                           n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
 
 
+def road_spectrum(cfg: dict, bins: Optional[int] = None):
+    """The road section as a :class:`diffsusp.linear.RoadSpectrum` (the ISO 8608 class and band, the speed; the
+    tracks independent, as :func:`wheel_input` draws them) for the linear estimate; refused for a road that is
+    not random (a flat road or a measured profile has no spectrum here)."""
+    from . import linear as L
+    from . import road as R
+
+    road = cfg["road"]
+    if road["kind"] != "iso8608":
+        raise ConfigError("road.kind", road["kind"], '"iso8608" for the linear estimate (a road spectrum)')
+    axles = cfg["vehicle"]["axle_x_m"]
+    return L.spectrum_of(R.class_roughness(road["class"]), road["speed_kmh"] * U.KMH, road["n_min_per_m"],
+                         road["n_max_per_m"], track_m=cfg["vehicle"]["track_m"], bins=L.BINS if bins is None else bins,
+                         span_m=max(axles) - min(axles))
+
+
 def build(cfg: dict, warn: Callable[[str], None] = warn, log: Optional[Callable[[str], None]] = None,
           variants: Optional[Sequence[dict]] = None, **options):
     """(Params, Options, wheel input) in SI from a resolved config, after the checks that need the model.

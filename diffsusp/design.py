@@ -252,6 +252,10 @@ class Spec(NamedTuple):
     groups: tuple  # the group of each per-group variable, None for one shared by every group
     objective: str
     cvar_fraction: float
+    spectrum: Any = None  # a diffsusp.linear.RoadSpectrum: evaluate on the linear estimate, not on the roads
+
+
+ESTIMATES = ("time", "linear", "both")  # optimize --estimate: time-domain runs, the linear estimate, or both
 
 
 @dataclasses.dataclass
@@ -292,8 +296,10 @@ class Problem:
         return {s: self.cfg[s] for s in C.SECTIONS}
 
 
-def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
+def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn, estimate: str = "time") -> Problem:
     """A :class:`Problem` from a config loaded with :data:`SECTION`; the checks that need the model, no run.
+    ``estimate="linear"``: every design is evaluated on the linear estimate (``diffsusp.linear.estimate``: the
+    road's spectrum, no time stepping and no road batch) instead of the road batch's simulations.
 
     Raises ConfigError for settings no design can satisfy (precharge rule or pressure ratio against the
     static pressure, which every run passes through at t = 0) and for a time step beyond the stability limit.
@@ -349,9 +355,16 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
     else:
         picks = [[s[0] for s in spans], [s[1] for s in spans]] + [[end] for s in spans for end in s]
     corners = [C.with_values(cfg, dict(pick)) for pick in picks]
-    params, opts, wheel = C.build(cfg, warn, variants=[cfg] + corners,
-                                  save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
-    if road["kind"] == "iso8608":
+    spectrum = None
+    if estimate == "linear":  # no step to choose and no roads: a flat road stands for the batch of one estimate
+        spectrum = C.road_spectrum(cfg)
+        params, opts = C.to_params(cfg), dataclasses.replace(opts0, save_every=0)
+        C.unstable_check(params, opts)
+        wheel = C.wheel_input(C.with_values(cfg, {"road.kind": "flat"}))
+    else:
+        params, opts, wheel = C.build(cfg, warn, variants=[cfg] + corners,
+                                      save_every=RMS_SAMPLE_EVERY if design["objective"] == "rms" else 0)
+    if road["kind"] == "iso8608" and spectrum is None:
         keys = jax.random.split(jax.random.PRNGKey(road["seed"]), design["n_roads"])
         wheels = jax.vmap(lambda k: C.wheel_input(cfg, warn, key=k))(keys)
     else:
@@ -364,7 +377,7 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn) -> Problem:
     }
     consts = {k: np.asarray(v, dtype=float) for k, v in consts.items()}
     spec = Spec(opts, tuple(f.field for f in free), tuple(f.factor for f in free), tuple(f.group for f in free),
-                design["objective"], float(design["cvar_fraction"]))
+                design["objective"], float(design["cvar_fraction"]), spectrum)
     return Problem(spec, free, params, wheels, consts, np.array(lower), np.array(upper), np.array(start),
                    design, cfg, group_bar)
 
@@ -399,6 +412,8 @@ def _objective_per_road(spec: Spec, res):
         return jnp.max(res.smooth["pressure_band_bar"], axis=-1)
     if spec.objective == "wk_accel":
         return res.smooth["wk_rms_accel_mps2"]
+    if spec.spectrum is not None:  # rms: the estimate's window RMS of the pressure
+        return jnp.max(res.rms_bar, axis=-1)
     # rms: the pressure sampled every RMS_SAMPLE_EVERY steps. The mean square of a stationary signal sampled
     # at any fixed interval is an unbiased estimate of its mean square (aliasing moves power between
     # frequencies but does not change it), so this needs no per-step reduction.
@@ -409,6 +424,24 @@ def _objective_per_road(spec: Spec, res):
     mean = jnp.sum(w * p, axis=1, keepdims=True) / jnp.sum(w)
     rms = jnp.sqrt(jnp.sum(w * (p - mean) ** 2, axis=1) / jnp.sum(w))
     return jnp.max(rms, axis=-1)
+
+
+class _Estimated(NamedTuple):
+    """The linear estimate in the place of a batched Result: one "road" (the spectrum's expectation)."""
+
+    metrics: dict
+    smooth: dict
+    diverged_step: Any
+    rms_bar: Any
+
+
+def _linear_result(params, spec: Spec) -> _Estimated:
+    import jax.numpy as jnp
+
+    from . import linear as L
+
+    m = {k: jnp.asarray(v)[None] for k, v in L.estimate(params, spec.opts, spec.spectrum).items()}
+    return _Estimated(m, m, jnp.asarray([-1]), m["pressure_rms_bar"])
 
 
 def _outputs(z, base, wheels, consts, spec: Spec):
@@ -427,7 +460,10 @@ def _outputs(z, base, wheels, consts, spec: Spec):
             per_group.setdefault(field, {})[group] = x[i] * factor
     changes.update({field: jnp.stack([v[g] for g in sorted(v)]) for field, v in per_group.items()})
     params = P.replace(base, **changes)
-    res = simulate(params, wheels, spec.opts)  # the road batch as one native batch
+    if spec.spectrum is not None:
+        res = _linear_result(params, spec)
+    else:
+        res = simulate(params, wheels, spec.opts)  # the road batch as one native batch
     opts = spec.opts
     groups = [list(g) for g in opts.groups]
     sizes = np.array([len(g) for g in groups], dtype=float)
@@ -825,6 +861,8 @@ def answer_doc(problem: Problem, out: Outcome, timing: dict, rows, degen) -> dic
         "penalty": out.mu,
         "metrics": _summary_metrics(e.aux),
         "static_pressure_bar": problem.static_bar,  # of each hydraulic group
+        "estimate": ("linear estimate: road spectrum, statistical linearisation of the orifice, Rice's expected band"
+                     if problem.spec.spectrum is not None else "time domain: simulations of the road batch"),
         "roads": {"n": problem.n_roads, "class": problem.cfg["road"]["class"],
                   "speed_kmh": problem.cfg["road"]["speed_kmh"], "seed": problem.cfg["road"]["seed"],
                   "duration_s": problem.cfg["solver"]["duration_s"], "method": problem.cfg["solver"]["method"]},

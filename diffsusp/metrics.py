@@ -106,16 +106,27 @@ def hermite_extremes(v0, d0, v1, d1, h):
     return jnp.where(crest, value, -_NONE), jnp.where(trough, value, _NONE)
 
 
-def wk_gain(f_hz):
-    """|Wk| of the analog weighting at frequencies f (Hz), for tests and plots."""
-    s = 2j * np.pi * np.asarray(f_hz, dtype=float)
+def wk_response(f_hz, xp=np):
+    """The analog Wk weighting's complex response at frequencies f (Hz); ``xp``: numpy, or jax.numpy for a
+    traced f (the linear estimate's frequencies at a traced speed)."""
+    s = 2j * np.pi * xp.asarray(f_hz)
     w = lambda f: 2 * np.pi * f  # noqa: E731
     q1 = 1 / np.sqrt(2)
     w1, w2, w3, w4, w5, w6 = w(0.4), w(100.0), w(12.5), w(12.5), w(2.37), w(3.35)
     h = s**2 / (s**2 + w1 / q1 * s + w1**2) * w2**2 / (s**2 + w2 / q1 * s + w2**2)
     h *= (s + w3) / w3 * w4**2 / (s**2 + w4 / 0.63 * s + w4**2)
     h *= (s**2 + w5 / 0.91 * s + w5**2) / (s**2 + w6 / 0.91 * s + w6**2)
-    return np.abs(h)
+    return h
+
+
+def wk_gain(f_hz):
+    """|Wk| of the analog weighting at frequencies f (Hz), for tests and plots."""
+    return np.abs(wk_response(np.asarray(f_hz, dtype=float)))
+
+
+def wk_gain_squared(f_hz):
+    """|Wk|^2 at frequencies f (Hz), traced or not (jax.numpy)."""
+    return jnp.abs(wk_response(f_hz, jnp)) ** 2
 
 
 def wk_step(state, sample, sections):

@@ -55,6 +55,7 @@ from . import files, store
 from . import params as P
 from .errors import ConfigError
 from .params import cylinder_labels
+from .stepsize import REFERENCE_DT_S
 from .units import BAR, LITRE, P_ATM
 
 PAPER_VOLUMES_L = (0.25, 0.5, 0.75, 1.0, 1.5, 2.0)  # the paper's Fig. 11 (at 30 bar); at least these
@@ -544,3 +545,102 @@ class StudyResult(NamedTuple):
     summary: dict  # the content of summary.json
     figures: dict  # file name -> matplotlib Figure, as saved
     files: list  # the paths written: the tables (sweeps.csv, traces.csv, summary.json), then the figures
+
+
+# ------------------------------------------------------------------------------------ the linear estimate
+LINEAR_METHOD = ("linear estimate: the model linearised at rest, ISO 8608 road spectrum (both tracks, each axle "
+                 "line delayed), the orifice statistically linearised, Rice's expected band (docs/model.md)")
+LINEAR_FILES = ("linear_sweeps.csv", "linear_summary.json", "linear_sweeps.png")
+_LINEAR_PER_CYLINDER = ("pressure_band_bar", "pressure_rms_bar", "impact_pressure_bar", "peak_pressure_bar",
+                        "min_pressure_bar", "empty_time_s")
+_LINEAR_SCALAR = ("height_change_mm", "wk_rms_accel_mps2")
+
+
+def linear_columns(labels) -> list:
+    return (["stage", "design", "volume_L", "precharge_bar", "accumulator"]
+            + [f"{k}_{c}" for k in _LINEAR_PER_CYLINDER for c in labels] + list(_LINEAR_SCALAR))
+
+
+def linear_sweeps(cfg: dict, study: Study) -> tuple:
+    """Every design of the study's stages on the linear estimate (one vmapped, compiled call; no roads, no
+    time stepping): (rows, seconds of the evaluation after compilation, seconds of the compilation)."""
+    from . import config as C
+    from . import linear as L
+
+    params, opts = C.to_params(cfg), C.to_options(cfg, dt_s=REFERENCE_DT_S)  # the estimate has no step
+    spectrum = C.road_spectrum(cfg)
+    designs = [(stage, d) for stage in stages(cfg, study) for d in stage.designs]
+    v = jnp.asarray([d.volume_L * LITRE for _, d in designs])
+    p = jnp.asarray([d.precharge_bar * BAR for _, d in designs])
+    on = jnp.asarray([1.0 if d.connected else 0.0 for _, d in designs])
+
+    def one(v, p, on):
+        q = P.replace(params, accumulator__volume_m3=v, accumulator__precharge_Pa=p, accumulator__connected=on)
+        return L.estimate(q, opts, spectrum)
+
+    t0 = time.perf_counter()
+    fn = jax.jit(jax.vmap(one)).lower(v, p, on).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    est = jax.tree.map(np.asarray, fn(v, p, on))
+    eval_s = time.perf_counter() - t0
+    labels = cylinder_labels(opts.n_lines)
+    rows = []
+    for i, (stage, d) in enumerate(designs):
+        row = [stage.name, d.label, d.volume_L, d.precharge_bar, "on" if d.connected else "off"]
+        row += [float(est[k][i][j]) for k in _LINEAR_PER_CYLINDER for j in range(len(labels))]
+        row += [float(est[k][i]) for k in _LINEAR_SCALAR]
+        rows.append(row)
+    return rows, eval_s, compile_s
+
+
+def linear_summary(table: dict, cfg: dict, study: Study, eval_s: float, compile_s: float) -> dict:
+    """linear_sweeps.csv's content (as read back) summarised: each stage's designs, the best of each sweep for
+    the study's cylinder, off/on, the criteria, and how fast it ran."""
+    corner = study.corner
+    band = f"pressure_band_bar_{corner}"
+    out = {"method": LINEAR_METHOD, "cylinder": corner, "stages": {}}
+    for name in ("volume", "precharge", "offon", "degeneracy"):
+        rows = select(table, stage=name)
+        out["stages"][name] = [{k: rows[k][i] for k in rows} for i in range(len(rows["stage"]))]
+    for name, key in (("volume", "volume_L"), ("precharge", "precharge_bar")):
+        rows = select(table, stage=name)
+        if len(rows["stage"]):
+            i = int(np.argmin(rows[band]))
+            out[f"{key}_min_band_{corner}"] = rows[key][i]
+    offon = select(table, stage="offon")
+    off, on = (offon["accumulator"] == "off"), (offon["accumulator"] == "on")
+    labels = cylinder_labels(len(cfg["vehicle"]["axle_x_m"]))
+    out["band_off_on_bar"] = {c: [float(offon[f"pressure_band_bar_{c}"][off][0]), float(offon[f"pressure_band_bar_{c}"][on][0])]
+                              for c in labels}
+    out["criteria"] = {"impact_limit_bar": IMPACT_LIMIT_BAR, "height_limit_mm": HEIGHT_LIMIT_MM,
+                       "impact_met_on": bool(np.max([offon[f"impact_pressure_bar_{c}"][on][0] for c in labels])
+                                             <= IMPACT_LIMIT_BAR),
+                       "height_met_on": bool(offon["height_change_mm"][on][0] < HEIGHT_LIMIT_MM)}
+    n = len(table["stage"])
+    out["run"] = {"designs": n, "evaluation_s": eval_s, "compile_s": compile_s,
+                  "designs_per_s": n / eval_s if eval_s > 0 else None}
+    out["road"] = {"class": cfg["road"]["class"], "speed_kmh": cfg["road"]["speed_kmh"],
+                   "duration_s": cfg["solver"]["duration_s"], "metrics_from_s": cfg["solver"]["metrics_from_s"]}
+    return out
+
+
+def run_linear(cfg: dict, study: Study, out: str, log: Callable[[str], None] = print) -> "StudyResult":
+    """The study's sweeps on the linear estimate, written under ``out`` (linear_sweeps.csv,
+    linear_summary.json, linear_sweeps.png; all or none), labelled as such."""
+    from . import paper_plots
+
+    if study.corner not in cylinder_labels(len(cfg["vehicle"]["axle_x_m"])):
+        raise ConfigError("--cylinder", study.corner, "one of " + ", ".join(cylinder_labels(len(cfg["vehicle"]["axle_x_m"]))))
+    log("[linear] the sweeps on the linear estimate (road spectrum, no time stepping)")
+    rows, eval_s, compile_s = linear_sweeps(cfg, study)
+    log(f"      {len(rows)} designs in {eval_s:.2f} s after {compile_s:.1f} s of compilation")
+    labels = cylinder_labels(len(cfg["vehicle"]["axle_x_m"]))
+    with files.Outputs(out) as o:
+        written = [o.csv("linear_sweeps.csv", linear_columns(labels), rows)]
+        table = read_csv(o.path("linear_sweeps.csv"))
+        summary = linear_summary(table, cfg, study, eval_s, compile_s)
+        fig = paper_plots.plot_linear_sweeps(table, study.corner, cfg)
+        written.append(o.json("linear_summary.json", summary))
+        written.append(o.figure("linear_sweeps.png", fig, study.dpi))
+    return StudyResult(summary, {"linear_sweeps.png": fig}, written)

@@ -279,3 +279,32 @@ def plot_degeneracy(sweeps: dict, corner: str, cfg: dict):
     fig.suptitle(f"isothermal charging: only V0 x p0_abs matters until a diaphragm stop is reached; {_scenario(cfg)}",
                  fontsize=10.5)
     return fig
+
+
+def plot_linear_sweeps(table: dict, corner: str, cfg: dict):
+    """The volume and precharge sweeps on the linear estimate: each cylinder's expected pressure band, the
+    accumulators-isolated band dashed."""
+    fig, axes = _figure(11, 4.2, 1, 2)
+    a, b = axes[0]
+    off = select(table, stage="offon")
+    off = {k: v[off["accumulator"] == "off"] for k, v in off.items()}
+    labels = [k[len("pressure_band_bar_"):] for k in table if k.startswith("pressure_band_bar_")]
+    for ax, stage, key, xlabel in ((a, "volume", "volume_L", "accumulator volume V0 [L]"),
+                                   (b, "precharge", "precharge_bar", "precharge p0 [bar, gauge at 20 C]")):
+        rows = select(table, stage=stage)
+        order = np.argsort(rows[key])
+        for i, c in enumerate(labels):
+            line, = ax.plot(rows[key][order], rows[f"pressure_band_bar_{c}"][order], "o-", ms=3, label=c)
+            if len(off["stage"]):
+                ax.axhline(off[f"pressure_band_bar_{c}"][0], color=line.get_color(), ls="--", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("expected pressure band [bar]")
+        _grid(ax)
+    a.set_title(f"volume sweep at {cfg['accumulator']['precharge_bar']:g} bar")
+    b.set_title(f"precharge sweep at {cfg['accumulator']['volume_L']:g} L")
+    a.legend(title="cylinder (dashed: isolated)", fontsize=8, ncol=2)
+    fig.suptitle(f"linear estimate (road spectrum, statistical linearisation, Rice's band) - {_scenario(cfg)}",
+                 fontsize=10)
+    fig.tight_layout()
+    return fig

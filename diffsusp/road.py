@@ -227,6 +227,33 @@ def _bin_powers(m, ds_m, n1, n2, surface, track_m):
     return np.diff(_surface_cumulative(edges, n1, n2)), _surface_coherence(edges, n1, n2, track_m)
 
 
+@functools.lru_cache(maxsize=32)
+def band_bins(n1, n2, bins, surface=False, track_m=2.4):
+    """(n, P, rho), each (bins,): log-spaced wavenumber bins of the band for a spectral estimate; n the bins'
+    geometric centres (cycles/m), P each bin's exact power per unit Gd(n0) (m^2 / m^3), rho its left/right
+    correlation (0 for independent tracks). The bins cover [n1, n2]; a surface's line spectrum has power
+    below n1 too (the field varies across y), so there the first bin is [0, n1 / 10] and the rest are
+    log-spaced from n1 / 10. sum(P) is the generator's variance per unit Gd(n0) (:func:`band_variance`, pi/2
+    times it for a surface)."""
+    if not surface:
+        edges = np.geomspace(n1, n2, bins + 1)
+        lo, hi = edges[:-1], edges[1:]
+        return np.sqrt(lo * hi), N0_PER_M**2 * (1 / lo - 1 / hi), np.zeros(bins)
+    edges = np.concatenate([[0.0], np.geomspace(n1 / 10, n2, bins)])
+    centre = np.sqrt(edges[:-1] * edges[1:])
+    centre[0] = 0.5 * edges[1]
+    return centre, np.diff(_surface_cumulative(edges, n1, n2)), _surface_coherence(edges, n1, n2, track_m)
+
+
+@functools.lru_cache(maxsize=8)
+def band_density(n1, n2, track_m, bins=4096):
+    """(n, G1, rho) tables of the isotropic surface's track spectrum per unit Gd(n0) (m^2 / (m^3 cycles/m)) and
+    its left/right coherence at the centres of :func:`band_bins`' surface bins, for interpolation."""
+    n, p, rho = band_bins(n1, n2, bins, True, track_m)
+    edges = np.concatenate([[0.0], np.geomspace(n1 / 10, n2, bins)])
+    return n, p / np.diff(edges), rho
+
+
 def _normal(key, shape, keep=None):
     """``jax.random.normal(key, shape)[..., :keep]``, drawn key by key (``lax.map``) when vmapped over keys:
     the same numbers, and XLA's CPU compilation of threefry batched over keys takes about 1 s, of a loop 0.2 s.

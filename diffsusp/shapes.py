@@ -39,6 +39,11 @@ DIMENSIONS = {
     "n_road": "samples of a wheel-input grid (a road: ceil(length_m / ds_m) + 1)",
     "n_tracks": "rows of a wheel-input grid: 2 for a road (left, right), n_cyl for an explicit history",
     "n_points": "rows of a measured profile (road.profile_from_arrays)",
+    "n_out": "outputs of the linearised model, 5 n_cyl + 4 (diffsusp.linear.outputs: pressures, tyre forces, "
+             "strokes, oil, line flows per cylinder; heave, roll, pitch, vertical acceleration)",
+    "K": "frequencies of a frequency response (diffsusp.linear.frequency_response)",
+    "m": "inputs of a frequency response: n_cyl wheels and the impact force, or the two road tracks and the force",
+    "n_pulse": "samples of the linear pulse response (diffsusp.linear.pulse_response)",
 }
 
 Array = jax.Array

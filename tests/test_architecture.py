@@ -14,7 +14,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "diffsusp"
 CORE = frozenset(f"diffsusp.{m}" for m in (
     "params", "units", "errors", "shapes", "kinematics", "hydraulics", "vehicle", "road", "model", "integrate",
-    "metrics", "simulate", "stepsize", "reference_numpy", "runtime"))
+    "metrics", "simulate", "stepsize", "linear", "reference_numpy", "runtime"))
 LABELS = ("FL", "FR", "RL", "RR")
 
 

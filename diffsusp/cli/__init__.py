@@ -22,7 +22,7 @@ from ..errors import EXIT_INPUT, EXIT_OK, ConfigError
 
 LONG_RUN_H = LONG_RUN_S / 3600
 
-COMMANDS = ("simulate", "config", "paper", "optimize", "montecarlo", "calibrate")
+COMMANDS = ("simulate", "config", "paper", "optimize", "montecarlo", "calibrate", "modes")
 
 DESCRIPTION = """\
 diffsusp: differentiable simulator of the hydraulic suspension of heavy transport vehicles

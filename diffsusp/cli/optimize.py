@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -32,7 +33,13 @@ outputs (in --out DIR, default results/optimize/):
 exit codes: 0 ok; 2 bad input or no feasible design in the bounds (one line saying which constraint);
 3 the simulation diverged at the start design
 
+--estimate linear: every evaluation is the linear estimate (diffsusp.linear.estimate: the road's ISO 8608
+spectrum through the model linearised at rest, the orifice statistically linearised, Rice's expected band;
+no roads, no time stepping); answer.json's "estimate" says which. --estimate both: that search first (in
+DIR/linear/), then the time-domain search from its answer.
+
 examples:
+  diffsusp optimize --estimate linear --out results/optimize-linear
   diffsusp optimize --set design.n_roads=4 --set solver.duration_s=12 --out results/quick
   diffsusp optimize --set design.free='["accumulator.volume_L"]' --set design.volume_cost_per_L=2"""
 
@@ -52,6 +59,11 @@ def register(sub):
                     "on a batch of random ISO 8608 roads, under the design constraints (impact, height, pressure "
                     "ratio, precharge rule, never empty, catalogue bounds).",
         epilog=_epilog(), out=os.path.join("results", "optimize"))
+    p.add_argument("--estimate", choices=("time", "linear", "both"), default="time",
+                   help="time: every evaluation simulates the road batch (default); linear: on the linear estimate "
+                        "(the road's spectrum, no time stepping: seconds per search; answer.json says so); both: "
+                        "a first search on the linear estimate (written to DIR/linear/), then the time-domain "
+                        "search from its answer")
     p.set_defaults(func=run)
 
 
@@ -59,29 +71,53 @@ def run(args) -> int:
     """Returns 0, 2 (bad input, infeasible) or 3 (diverged at the start)."""
     from .. import config
     from .. import design as D
-    from ..simulate import SimulationError
 
     t_all = time.perf_counter()
     loading(args, "[1/4]")
     check_out(args.out)
     cfg = config.load_config(args.config, args.set, sections=(D.SECTION,))
     design = cfg["design"]
+    start = None
+    if args.estimate in ("linear", "both"):
+        out_dir = args.out if args.estimate == "linear" else os.path.join(args.out, "linear")
+        stage("      the search on the linear estimate (road spectrum, statistical linearisation of the orifice; "
+              "no time stepping)")
+        problem = D.make_problem(cfg, estimate="linear")
+        code, outcome = _search(problem, cfg, out_dir, t_all, "linear estimate")
+        if code != EXIT_OK or args.estimate == "linear":
+            return code
+        start = outcome.best.z
+        stage("      the time-domain search from the linear estimate's answer")
     # the scan and the map forward only, every iteration with forward-mode derivatives (1 + free runs' work)
     n_free = D.free_count(design, cfg)
-    scan = design["scan_points"] ** n_free + 1 if design["start"] == "scan" else 1
+    scan = design["scan_points"] ** n_free + 1 if design["start"] == "scan" and start is None else 1
     runs = design["n_roads"] * (scan + design["iterations"] * (1 + n_free) + design["map_points"] ** 2)
     within_budget(args, cfg, runs=runs, batch=design["n_roads"], trace=False, runs_key="design.n_roads")
     problem = D.make_problem(cfg)
+    if start is not None:
+        problem = dataclasses.replace(problem, start=start, design={**problem.design, "start": "config"})
+    return _search(problem, cfg, args.out, t_all, "time domain")[0]
+
+
+def _search(problem, cfg, out_dir, t_all, label):
+    """Compile, optimise, map and write one problem: (exit code, outcome)."""
+    from .. import design as D
+    from ..simulate import SimulationError
+
+    design = problem.design
     road = cfg["road"]
+    linear = problem.spec.spectrum is not None
     names = ", ".join(f"{f.title} in [{design[f.bounds_key][0]:g}, {design[f.bounds_key][1]:g}] {f.unit}"
                       for f in problem.free)
-    stage(f"      {problem.n_roads} road(s) ISO 8608 class {road['class']} at {road['speed_kmh']:g} km/h, "
-          f"{cfg['solver']['duration_s']:g} s ({cfg['solver']['method']}); objective {design['objective']}; "
+    where = (f"the spectrum of ISO 8608 class {road['class']} at {road['speed_kmh']:g} km/h (linear estimate)" if linear
+             else f"{problem.n_roads} road(s) ISO 8608 class {road['class']} at {road['speed_kmh']:g} km/h")
+    stage(f"      {where}, {cfg['solver']['duration_s']:g} s ({cfg['solver']['method']}); objective {design['objective']}; "
           f"free: {names}; constraints: {', '.join(design['constraints'])}")
-    stage("[2/4] compiling the evaluator (objective, constraints and forward-mode derivatives) ...")
+    stage(f"[2/4] compiling the evaluator ({label}: objective, constraints and forward-mode derivatives) ...")
     _, compile_s = D.evaluator(problem, derivatives=True)
+    each = "the linear estimate" if linear else f"{problem.n_roads} simulations"
     stage(f"      compiled in {compile_s:.1f} s; optimising ({design['method']}, at most {design['iterations']} "
-          f"evaluations of {problem.n_roads} simulations each)")
+          f"evaluations of {each} each)")
 
     def scan_line(rep):
         i = rep["chosen"]
@@ -95,7 +131,7 @@ def run(args) -> int:
     try:
         out, timing = D.run(problem, progress=D.progress_line(problem, stage), scan_progress=scan_line)
     except SimulationError as e:
-        return fail(str(e), EXIT_DIVERGED)
+        return fail(str(e), EXIT_DIVERGED), None
     stage(f"      {out.message}")
     rows = D.constraint_table(problem, out.best, out.lam)
     degen = D.degeneracy(problem, out.best, rows)
@@ -105,11 +141,11 @@ def run(args) -> int:
                 f"{'/'.join(D.FREE[b].bounds_key for b in blocked)}") if blocked else ""
         code = fail(f"{out.message}{hint}, or relax the constraint (design.constraints, its limit)", EXIT_INPUT)
         print(D.format_constraints(rows), file=sys.stderr)
-        return code
+        return code, out
 
     answer = problem.values(out.best.z)
     unit = D.OBJECTIVES[design["objective"]][1]
-    stage("      answer: " + ", ".join(f"{f.title} = {answer[f.title]:.4g} {f.unit}" for f in problem.free)
+    stage(f"      answer ({label}): " + ", ".join(f"{f.title} = {answer[f.title]:.4g} {f.unit}" for f in problem.free)
           + f"; objective {out.best.f:.4g} {unit} (start {out.history[0].f:.4g} {unit})")
     stage(D.format_constraints(rows))
     if degen:
@@ -119,7 +155,7 @@ def run(args) -> int:
     map_s = map_compile = 0.0
     if design["map_points"] and len(problem.free) >= 2:
         P = design["map_points"]
-        stage(f"[3/4] objective map: {P} x {P} designs x {problem.n_roads} roads (forward only) ...")
+        stage(f"[3/4] objective map: {P} x {P} designs x {each} (forward only) ...")
 
         def grid_progress(done, total, wall):
             stage(f"      {done}/{total} designs  [{wall:.1f} s]")
@@ -130,8 +166,8 @@ def run(args) -> int:
     timing.update({"map_s": map_s, "map_compile_s": map_compile, "map_points": design["map_points"],
                    "total_s": time.perf_counter() - t_all})
 
-    stage(f"[4/4] writing {args.out}{os.sep}")
-    for path in D.write_outputs(args.out, problem, out, timing, rows, degen, axes, values):
+    stage(f"[4/4] writing {out_dir}{os.sep}")
+    for path in D.write_outputs(out_dir, problem, out, timing, rows, degen, axes, values):
         stage(f"      {path}")
     stage(f"done in {time.perf_counter() - t_all:.1f} s")
-    return EXIT_OK
+    return EXIT_OK, out

@@ -29,8 +29,12 @@ outputs (in --out DIR, default results/paper/; all of them or, if the run fails,
   fig11_volume_sweep.png, fig12_precharge_sweep.png, sweep_summary.png, fig16_pressure_off_on.png,
   fig17_height_off_on.png, impact_flat_road.png, degeneracy.png
 
+linear estimate (--estimate linear or both): every design of the stages on the model linearised at rest and
+the road's ISO 8608 spectrum (no roads, no time stepping), labelled "linear estimate" in its files.
+
 examples:
   diffsusp paper
+  diffsusp paper --estimate linear --out results/paper-linear
   diffsusp paper --quick --out results/paper-quick
   diffsusp paper --quick --set solver.duration_s=20 --out results/paper-quick-20s
   diffsusp paper --seeds 4 --set vehicle.tyre_stiffness_N_per_m=3e7 --out results/paper-stiff-tyre"""
@@ -52,6 +56,10 @@ def register(sub):
                         "--set solver.duration_s wins over --quick")
     p.add_argument("--batch", type=int, default=16, metavar="B",
                    help="trajectories per compiled call (default 16); memory grows with it")
+    p.add_argument("--estimate", choices=("time", "linear", "both"), default="time",
+                   help="time: the time-domain runs on the roads (default); linear: the sweeps on the linear "
+                        "estimate only (road spectrum, no time stepping: seconds; linear_sweeps.csv, "
+                        "linear_summary.json, linear_sweeps.png); both: the linear estimate first, then the runs")
     p.add_argument("--cylinder", default=None, metavar="LABEL", help="the cylinder of the time figures and the "
                    "summary (FL, FR, RL, RR for two axle lines, 1L, 1R, 2L, ... for more; default the first, FL or "
                    "1L: in the 3-point default linked with its right neighbour)")
@@ -86,6 +94,14 @@ def run(args) -> int:
         raise ConfigError("--cylinder", args.cylinder, "one of " + ", ".join(labels))
     duration = quick_duration_s(cfg, args.set) if args.quick else None
     study = paper.Study(seeds=seeds, batch=args.batch, corner=corner, duration_s=duration)
+    if args.estimate in ("linear", "both"):
+        linear = paper.run_linear(config.with_values(cfg, {"solver.duration_s": duration}) if duration else cfg,
+                                  study, args.out, log=stage)
+        stage(linear_table(linear.summary, corner))
+        for path in linear.files:
+            stage(f"      {path}")
+        if args.estimate == "linear":
+            return EXIT_OK
     sized = config.with_values(cfg, {"solver.duration_s": duration}) if duration else cfg
     designs = sum(len(s.designs) for s in paper.stages(cfg, study))
     # every design on every road; all the roads in memory at once (paper.road_batch)
@@ -101,6 +117,19 @@ def run(args) -> int:
         stage(f"      {path}")
     stage(f"done in {summary['run']['wall_time_s']:.1f} s")
     return EXIT_OK
+
+
+def linear_table(summary: dict, corner: str) -> str:
+    """The printed lines of the linear estimate: off/on bands, the sweeps' best designs, the speed."""
+    lines = ["      linear estimate (labelled so in every file): expected pressure band [bar], off / on"]
+    for c, (off, on) in summary["band_off_on_bar"].items():
+        lines.append(f"      {c:<6}{off:10.2f}{on:10.2f}")
+    run = summary["run"]
+    lines.append(f"      best volume (min band {corner}): {summary.get(f'volume_L_min_band_{corner}', float('nan')):g} L; "
+                 f"best precharge: {summary.get(f'precharge_bar_min_band_{corner}', float('nan')):g} bar; "
+                 f"{run['designs']} designs in {run['evaluation_s']:.2f} s ({run['designs_per_s']:.0f} designs/s) "
+                 f"after {run['compile_s']:.1f} s of compilation")
+    return "\n".join(lines)
 
 
 def off_on_table(summary: dict, corner: str) -> str:

@@ -1,0 +1,124 @@
+"""``diffsusp modes`` in process (diffsusp.cli.main): the files of one run on the default vehicle, their content
+against the linear analysis computed here, a bad override (exit 2, nothing written) and a road with no spectrum."""
+
+import csv
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from diffsusp import cli
+from diffsusp import config as C
+from diffsusp import linear as L
+from diffsusp.params import cylinder_labels
+
+FILES = {"modes.json", "frequency_response.csv", "frequency_response.png", "modes.png", "road_spectrum.json",
+         "summary.json"}
+MODE_KEYS = ("name", "frequency_hz", "damping_ratio", "eigenvalue_real_per_s", "eigenvalue_imag_per_s", "shares")
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """One ``diffsusp modes`` on the default vehicle, shared by the tests: (exit code, output folder)."""
+    out = tmp_path_factory.mktemp("modes") / "tmp"
+    return cli.main(["modes", "--out", str(out)]), out
+
+
+def _json(path):
+    with open(path, encoding="utf-8") as f:
+        return json.load(f)
+
+
+def _csv(path):
+    with open(path, encoding="utf-8", newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], np.array(rows[1:], dtype=float)
+
+
+def test_modes_writes_every_file(run):
+    rc, out = run
+    assert rc == 0
+    assert {p.name for p in out.iterdir()} == FILES
+    summary = _json(out / "summary.json")
+    assert set(summary["files"]) == FILES
+    assert "equivalent linear resistance" in summary["responses"]["state_space"]
+
+
+def test_modes_json_lists_named_modes(run):
+    """Every set of modes is there, every mode named with its frequency and damping; none below 0.01 Hz; and
+    the orifices' resistance on the road damps the accumulator-line modes more than their zero tangent."""
+    doc = _json(run[1] / "modes.json")
+    sets = ("accumulator_connected", "accumulator_isolated", "accumulator_connected_on_road")
+    assert set(sets) <= set(doc) and set(doc["neutral"]) == set(sets)
+    for key in sets:
+        assert doc[key], key
+        for mode in doc[key]:
+            assert all(k in mode for k in MODE_KEYS), mode
+            assert isinstance(mode["name"], str) and mode["name"]
+            assert mode["frequency_hz"] >= 0.01 and math.isfinite(mode["damping_ratio"])
+            lam = complex(mode["eigenvalue_real_per_s"], mode["eigenvalue_imag_per_s"])
+            assert abs(lam) / (2 * math.pi) == pytest.approx(mode["frequency_hz"], rel=1e-9)
+    names = {m["name"] for m in doc["accumulator_isolated"]}
+    assert {"heave", "roll", "pitch"} <= names
+
+    def line_damping(key):
+        return max(m["damping_ratio"] for m in doc[key] if m["name"].startswith("accumulator line"))
+
+    assert line_damping("accumulator_connected_on_road") > 2 * line_damping("accumulator_connected")
+
+
+def test_frequency_response_csv(run):
+    """400 log-spaced frequencies from 0.1 to 100 Hz; a pressure per mm of track is smaller at 0.1 Hz than at
+    the heave mode (on the road, from modes.json), and phases are degrees."""
+    out = run[1]
+    header, data = _csv(out / "frequency_response.csv")
+    f = data[:, 0]
+    assert header[0] == "f_hz" and len(f) == 400
+    np.testing.assert_allclose(f, np.geomspace(0.1, 100.0, 400), rtol=1e-7)
+    for c in cylinder_labels(2):
+        assert f"p_{c}_left_bar_per_mm" in header and f"p_{c}_force_bar_per_kN" in header
+    phases = [i for i, name in enumerate(header) if name.endswith("_phase_deg")]
+    assert len(phases) == (len(header) - 1) // 2 and np.all(np.abs(data[:, phases]) <= 180.0 + 1e-9)
+    heave = next(m for m in _json(out / "modes.json")["accumulator_connected_on_road"] if m["name"] == "heave")
+    near = int(np.argmin(np.abs(np.log(f / heave["frequency_hz"]))))
+    p = data[:, header.index("p_FL_left_bar_per_mm")]
+    assert p[0] < p[near]
+
+
+def test_road_spectrum_matches_the_estimate(run):
+    """road_spectrum.json's estimate is linear.estimate on the config's spectrum, computed here; the road's own
+    band (no impact) is within it, and the RMS is positive."""
+    doc = _json(run[1] / "road_spectrum.json")
+    cfg = C.load_config(None, [])
+    params, opts = C.to_params(cfg), C.to_options(cfg, dt_s=1e-3)
+    # compiled without XLA's backend optimisation, as the command compiles its programs: a third of the time
+    estimate = jax.jit(L.estimate, static_argnums=1, compiler_options={"xla_backend_optimization_level": 0})
+    est = estimate(params, opts, C.road_spectrum(cfg))
+    band = np.asarray(est["pressure_band_bar"])
+    np.testing.assert_allclose(doc["estimate"]["pressure_band_bar"], band, rtol=1e-9)
+    assert doc["method"].startswith("linear estimate")
+    assert np.all(np.asarray(doc["pressure_band_bar"]) <= band * (1 + 1e-12))
+    assert np.all(np.asarray(doc["pressure_rms_bar"]) > 0)
+
+
+def test_bad_override_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "bad"
+    rc = cli.main(["modes", "--set", "accumulator.volume_L=-1", "--out", str(out)])
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert rc == 2 and len(errors) == 1 and "accumulator.volume_L" in errors[0], err
+    assert not out.exists()
+
+
+def test_flat_road_writes_modes_without_road_spectrum(run, tmp_path):
+    """A road with no spectrum still gives the modes and responses (at the orifices' zero tangent)."""
+    out = tmp_path / "flat"
+    assert cli.main(["modes", "--set", 'road.kind="flat"', "--out", str(out)]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert names == FILES - {"road_spectrum.json"}
+    doc = _json(out / "modes.json")
+    assert doc["accumulator_connected"] and "accumulator_connected_on_road" not in doc
+    # the zero-tangent modes do not depend on the road
+    assert doc["accumulator_connected"] == _json(run[1] / "modes.json")["accumulator_connected"]
