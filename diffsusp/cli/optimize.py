@@ -145,8 +145,9 @@ def _search(problem, cfg, out_dir, t_all, label):
 
     answer = problem.values(out.best.z)
     unit = D.OBJECTIVES[design["objective"]][1]
-    stage(f"      answer ({label}): " + ", ".join(f"{f.title} = {answer[f.title]:.4g} {f.unit}" for f in problem.free)
-          + f"; objective {out.best.f:.4g} {unit} (start {out.history[0].f:.4g} {unit})")
+    stage("      answer: " + ", ".join(f"{f.title} = {answer[f.title]:.4g} {f.unit}" for f in problem.free)
+          + f"; objective {out.best.f:.4g} {unit} (start {out.history[0].f:.4g} {unit})"
+          + (" [linear estimate]" if linear else ""))
     stage(D.format_constraints(rows))
     if degen:
         stage("      " + degen["text"])
