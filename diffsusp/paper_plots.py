@@ -306,5 +306,4 @@ def plot_linear_sweeps(table: dict, corner: str, cfg: dict):
     a.legend(title="cylinder (dashed: isolated)", fontsize=8, ncol=2)
     fig.suptitle(f"linear estimate (road spectrum, statistical linearisation, Rice's band) - {_scenario(cfg)}",
                  fontsize=10)
-    fig.tight_layout()
     return fig
