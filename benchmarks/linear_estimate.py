@@ -20,9 +20,8 @@ import diffsusp
 from diffsusp import config as C
 from diffsusp import linear as L
 from diffsusp import params as P
-from diffsusp import road as R
 from diffsusp.simulate import simulate
-from diffsusp.units import BAR, KMH, LITRE
+from diffsusp.units import BAR, LITRE
 
 
 def timed(fn, args, repeats):
@@ -62,11 +61,8 @@ def bench(path, designs, roads, repeats, dt_s):
     h = 1e-4 * np.asarray(z0)
     fd = [(float(band(z0.at[i].add(h[i]))) - float(band(z0.at[i].add(-h[i])))) / (2 * h[i]) for i in range(2)]
 
-    speed = cfg["road"]["speed_kmh"] * KMH
-    duration = cfg["solver"]["duration_s"]
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(roads)])
-    wheels = jax.vmap(lambda k: R.iso8608_road(k, cfg["road"]["class"], length_m=R.road_length_m(duration, speed),
-                                               speed_mps=speed, ds_m=C.ROAD_DS_M))(keys)
+    wheels = jax.vmap(lambda k: C.wheel_input(cfg, key=k))(keys)
 
     def one_design(v):  # one design on the road batch, as the paper's study runs it
         return simulate(P.replace(params, accumulator__volume_m3=v), wheels, opts).metrics["pressure_band_bar"]

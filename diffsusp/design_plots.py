@@ -10,7 +10,8 @@ import math
 
 import numpy as np
 
-from .design import CONSTRAINT_TEXT, CONSTRAINTS, OBJECTIVES, Problem
+from .design import CONSTRAINTS, OBJECTIVES, Problem
+from .design_report import CONSTRAINT_TEXT
 from .design_optimiser import Outcome
 from .plots import figure
 

@@ -29,6 +29,7 @@ import numpy as np
 import diffsusp
 from diffsusp import config as C
 from diffsusp import design as D
+from diffsusp import design_report as DR
 from diffsusp import design_optimiser as O
 from diffsusp import files
 
@@ -188,7 +189,7 @@ def main(argv=None):
                     points = [(e.z, e.f, e.g, True) for e in hist]
                     evals, rejected = len(hist), 0  # the line search's trials are not told apart
                 else:
-                    show = D.progress_line(prob, say) if args.verbose and rep == 0 else None
+                    show = DR.progress_line(prob, say) if args.verbose and rep == 0 else None
                     res, timing = D.run(prob, progress=show)
                     best, status, wall = res.best, res.status, timing["evaluation_s"]
                     points = [(r.z, r.f, r.g, r.accepted) for r in res.history]

@@ -25,20 +25,15 @@ import diffsusp
 from diffsusp import config as C
 from diffsusp import linear as L
 from diffsusp import params as P
-from diffsusp import road as R
 from diffsusp.simulate import simulate
-from diffsusp.units import BAR, KMH
+from diffsusp.units import BAR
 
 SAVE_EVERY = 5
 
 
 def roads(cfg, keys):
-    road, duration = cfg["road"], cfg["solver"]["duration_s"]
-    speed = road["speed_kmh"] * KMH
-    make = lambda k: R.iso8608_road(k, road["class"], length_m=R.road_length_m(duration, speed),  # noqa: E731
-                                    speed_mps=speed, ds_m=C.ROAD_DS_M, n_min_per_m=road["n_min_per_m"],
-                                    n_max_per_m=road["n_max_per_m"])
-    return jax.vmap(make)(keys)
+    """The config's ISO 8608 road for each key (``config.wheel_input``, the road ``diffsusp simulate`` drives)."""
+    return jax.vmap(lambda k: C.wheel_input(cfg, key=k))(keys)
 
 
 def monte_carlo(params, opts, cfg, n_roads, chunk):

@@ -34,6 +34,7 @@ import numpy as np
 import diffsusp
 from diffsusp import config as C
 from diffsusp import design as D
+from diffsusp import design_report as DR
 from diffsusp import design_plots as DP
 from diffsusp import files
 from diffsusp.design_optimiser import Evaluation
@@ -61,7 +62,7 @@ def evaluate_designs(problem, designs, label):
         o, aux = fn(z)
         o = np.asarray(o, dtype=float)
         e = Evaluation(z, float(o[0]), o[1:], np.zeros(len(z)), np.zeros((len(o) - 1, len(z))), aux)
-        rows = D.constraint_table(problem, e)
+        rows = DR.constraint_table(problem, e)
         out.append({"design": name, "values": values, "objective": e.f, "wall_s": time.perf_counter() - t0,
                     "feasible": all(r["satisfied"] for r in rows if r["enforced"]),
                     "constraints": {r["name"]: {"value": r["value"], "limit": r["limit"], "satisfied": r["satisfied"],
@@ -161,7 +162,7 @@ def main(argv=None):
         p = problem_for(args.roads, args.duration, args.method, [f"design.iterations={evals}", f"design.start={start}"])
         say(f"[3/4] gradient method, {name}: at most {k} scan designs + {evals} evaluations = "
             f"{(k + evals) * prob.n_roads} simulations (1/10 of the grid's {grid_sims})")
-        res, timing = D.run(p, progress=D.progress_line(p, say), scan_progress=lambda rep: say(
+        res, timing = D.run(p, progress=DR.progress_line(p, say), scan_progress=lambda rep: say(
             f"      scan: {len(rep['designs'])} designs, start at " + ", ".join(
                 f"{key.split('.')[1]} {v:.4g}" for key, v in rep["designs"][rep["chosen"]].items())
             + f" (objective {rep['objective'][rep['chosen']]:.4g}); {rep['wall_s']:.1f} s + compile {rep['compile_s']:.1f} s"))
@@ -171,8 +172,8 @@ def main(argv=None):
         within = [r for r in res.history if r.accepted and np.max(r.g[enforce]) <= tol and r.f <= 1.005 * f_grid]
         first = within[0] if within else None
         answer = p.values(res.best.z)
-        rows = D.constraint_table(p, res.best, res.lam)
-        degen = D.degeneracy(p, res.best, rows)
+        rows = DR.constraint_table(p, res.best, res.lam)
+        degen = DR.degeneracy(p, res.best, rows)
         feasible = res.status != "infeasible"
         study[f"gradient, {name}"] = {
             "status": res.status, "message": res.message, "evaluations": res.evaluations,
@@ -189,7 +190,7 @@ def main(argv=None):
         }
         say(f"      {'answer' if feasible else 'last design'}: " + ", ".join(f"{key} = {v:.4g}" for key, v in answer.items())
             + f"; objective {res.best.f:.4f} ({100 * (res.best.f / f_grid - 1):+.3f} % vs the best grid point)")
-        say(D.format_constraints(rows))
+        say(DR.format_constraints(rows))
         if degen:
             say("      " + degen["text"])
         if first is not None:
@@ -220,7 +221,7 @@ def main(argv=None):
             f"{c[f'objective_{args.method}']:.4f}  ({100 * c['relative_difference']:+.3f} %)")
 
     study["total_wall_s"] = time.perf_counter() - t_start
-    title = D.figure_title(prob).replace("\n", f"; {P} x {P} grid\n", 1)
+    title = DR.figure_title(prob).replace("\n", f"; {P} x {P} grid\n", 1)
     v0, p0 = PAPER_DESIGN["accumulator.volume_L"], PAPER_DESIGN["accumulator.precharge_bar"]
     extra = [(grid_best["accumulator.volume_L"], grid_best["accumulator.precharge_bar"], "best grid point", "D"),
              (v0, p0, f"paper ({v0:g} L, {p0:g} bar)", "o")]
@@ -228,7 +229,7 @@ def main(argv=None):
         o.json("study.json", study)
         o.csv("grid.csv", grid_head, grid_rows)
         for p, r, _ in runs.values():
-            o.csv(f"history_{p.design['start']}.csv", *D.history_rows(p, r))
+            o.csv(f"history_{p.design['start']}.csv", *DR.history_rows(p, r))
         o.figure("path.png", DP.plot_map(prob, res, axes, values, extra_points=extra, title=title,
                                          scan=timing["scan"]["designs"]), DP.DPI)
         o.figure("history.png", DP.plot_history(prob, res, title=title), DP.DPI)

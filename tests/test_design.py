@@ -14,6 +14,7 @@ import pytest
 from diffsusp import cli, schema
 from diffsusp import config as C
 from diffsusp import design as D
+from diffsusp import design_report as DR
 from diffsusp import design_optimiser as O
 from diffsusp import design_plots as DP
 from diffsusp.errors import ConfigError
@@ -390,7 +391,7 @@ def test_per_group_variables_and_constraints(tiny):
     assert out_one[i_pre] > out_per[i_pre] + 0.05  # group 4 p0 / p_min rose by half
     assert out_one[i_ratio] == pytest.approx(out_per[i_ratio], abs=0.02)  # still the other groups' (~unchanged)
     assert np.isfinite(shared.f)
-    head, _ = D.history_rows(per, D.Outcome(shared, [], np.zeros(5), 0.0, "", "", 0))
+    head, _ = DR.history_rows(per, D.Outcome(shared, [], np.zeros(5), 0.0, "", "", 0))
     assert "volume_L_group4" in head and "precharge_bar_group1" in head
 
 

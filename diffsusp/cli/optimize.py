@@ -102,6 +102,7 @@ def run(args) -> int:
 def _search(problem, cfg, out_dir, t_all, label):
     """Compile, optimise, map and write one problem: (exit code, outcome)."""
     from .. import design as D
+    from .. import design_report as DR
     from ..simulate import SimulationError
 
     design = problem.design
@@ -129,18 +130,18 @@ def _search(problem, cfg, out_dir, t_all, label):
               f"(objective {rep['objective'][i]:.4g}, {state})")
 
     try:
-        out, timing = D.run(problem, progress=D.progress_line(problem, stage), scan_progress=scan_line)
+        out, timing = D.run(problem, progress=DR.progress_line(problem, stage), scan_progress=scan_line)
     except SimulationError as e:
         return fail(str(e), EXIT_DIVERGED), None
     stage(f"      {out.message}")
-    rows = D.constraint_table(problem, out.best, out.lam)
-    degen = D.degeneracy(problem, out.best, rows)
+    rows = DR.constraint_table(problem, out.best, out.lam)
+    degen = DR.degeneracy(problem, out.best, rows)
     if out.status == "infeasible":
         blocked = [r["name"].replace(" bounds", "").split("[")[0] for r in rows[len(D.CONSTRAINTS):] if r["active"]]
         hint = (f"; the search ended against the bounds of {', '.join(blocked)}: widen design."
                 f"{'/'.join(D.FREE[b].bounds_key for b in blocked)}") if blocked else ""
         code = fail(f"{out.message}{hint}, or relax the constraint (design.constraints, its limit)", EXIT_INPUT)
-        print(D.format_constraints(rows), file=sys.stderr)
+        print(DR.format_constraints(rows), file=sys.stderr)
         return code, out
 
     answer = problem.values(out.best.z)
@@ -148,7 +149,7 @@ def _search(problem, cfg, out_dir, t_all, label):
     stage("      answer: " + ", ".join(f"{f.title} = {answer[f.title]:.4g} {f.unit}" for f in problem.free)
           + f"; objective {out.best.f:.4g} {unit} (start {out.history[0].f:.4g} {unit})"
           + (" [linear estimate]" if linear else ""))
-    stage(D.format_constraints(rows))
+    stage(DR.format_constraints(rows))
     if degen:
         stage("      " + degen["text"])
 
@@ -168,7 +169,7 @@ def _search(problem, cfg, out_dir, t_all, label):
                    "total_s": time.perf_counter() - t_all})
 
     stage(f"[4/4] writing {out_dir}{os.sep}")
-    for path in D.write_outputs(out_dir, problem, out, timing, rows, degen, axes, values):
+    for path in DR.write_outputs(out_dir, problem, out, timing, rows, degen, axes, values):
         stage(f"      {path}")
     stage(f"done in {time.perf_counter() - t_all:.1f} s")
     return EXIT_OK, out
