@@ -57,6 +57,11 @@ COARSE_BINS = 32  # base nodes of the fixed-point iteration of the orifice's equ
 PEAKS = 8  # oscillatory modes (the lowest) with quadrature nodes of their own
 NODES_PER_DELAY = 4.0  # uniform nodes per period of the delays' oscillation in n
 MODE_NODES = 17  # nodes per mode
+# An eigenvalue within ZERO_RTOL ||a||_1 of 0 is a zero (a conserved quantity: a group's oil volume) that LAPACK
+# returned with rounding, as a real number or as a tiny complex pair depending on the CPU's kernels; the
+# smallest genuine rate (the gas's heat exchange, 0.24/s) is 1e4 times above it on the vehicles shipped.
+ZERO_RTOL = 1e-10
+REAL_RTOL = 1e-8  # |Im| within this of |lambda| (plus the zero tolerance): a real eigenvalue split by rounding
 COARSE_MODE_NODES = 9  # nodes per mode in the fixed-point iteration
 MODE_SPREAD = 1.45  # the mode nodes' reach: tan(1.45) = 8.2 half-power widths
 ITERATIONS = 6  # fixed-point iterations (tests/test_linear.py: converged to 1e-3 for the shipped vehicles)
@@ -248,6 +253,19 @@ class RoadSpectrum:
                 jnp.interp(ln, np.log(table_n), table_rho, right=0.0))
 
 
+def eigen_kinds(lam, a):
+    """(zero, oscillatory) masks of the eigenvalues ``lam`` of ``a`` (NumPy or JAX arrays): zero within
+    :data:`ZERO_RTOL` ``||a||_1`` (a conserved quantity, never a mode with a frequency), oscillatory where the
+    imaginary part is above :data:`REAL_RTOL` ``|lambda|`` plus that tolerance (a repeated real eigenvalue that
+    rounding split into a pair is real), one rule on every machine (docs/model.md, "Linear analysis")."""
+    xp = jnp if isinstance(lam, jax.Array) or isinstance(a, jax.Array) else np
+    tol = ZERO_RTOL * xp.max(xp.sum(xp.abs(a), axis=-2), axis=-1)[..., None]
+    magnitude = xp.abs(lam)
+    zero = magnitude <= tol
+    oscillatory = ~zero & (xp.imag(lam) > REAL_RTOL * magnitude + tol)
+    return zero, oscillatory
+
+
 def nodes(ss: StateSpace, spectrum: RoadSpectrum):
     """(n, weight), sorted: the quadrature's wavenumbers (cycles/m) and trapezoid weights in ln n (so that
     ``sum(weight * g(n))`` integrates g dn), the base nodes plus :data:`MODE_NODES` around each of the
@@ -257,7 +275,7 @@ def nodes(ss: StateSpace, spectrum: RoadSpectrum):
     gradient is that of the computed estimate (tests/test_linear.py: central differences to 1e-8)."""
     lam = jnp.linalg.eigvals(ss.a)
     freq = jnp.abs(lam) / (2 * jnp.pi)
-    oscillatory = jnp.imag(lam) > 1e-8 * jnp.abs(lam)  # not a real eigenvalue's rounding
+    _, oscillatory = eigen_kinds(lam, ss.a)
     k = min(PEAKS, lam.shape[0])
     order = jnp.argsort(jnp.where(oscillatory, freq, jnp.inf))[:k]
     f0, zeta = freq[order], jnp.clip(-jnp.real(lam[order]) / jnp.maximum(jnp.abs(lam[order]), 1e-300), 1e-5, 0.5)
@@ -486,6 +504,11 @@ class Mode(NamedTuple):
     eigenvalue: complex  # 1/s
     shares: dict  # {part: share of the mode's kinetic energy} (oscillatory) or of its scaled state (first order)
 
+    @property
+    def oscillatory(self) -> bool:
+        """Whether the mode oscillates (one of a conjugate pair); a zero or real eigenvalue's mode does not."""
+        return self.eigenvalue.imag > 0
+
 
 def _energy_weights(params: Params, opts: Options) -> np.ndarray:
     """Kinetic-energy weight of every state's rate (kg, kg m^2, or the line's inertance for a flow); 0 for the
@@ -534,8 +557,10 @@ def _name(shares: dict, vec_by_part: dict) -> str:
         if platform[order[1]] > 0.25 * groups["platform"]:
             name += f"-{order[1]}"
         return name
-    members = sorted((p for p in shares if p.split()[0] == top), key=shares.get, reverse=True)
-    big = [p for p in members if shares[p] >= 0.2 * shares[members[0]]]
+    members = [p for p in vec_by_part if p in shares and p.split()[0] == top]
+    largest = max(shares[p] for p in members)
+    # in the layout's order, not by share: a symmetric pair's equal shares differ by rounding only
+    big = [p for p in members if shares[p] >= 0.2 * largest]
     what = {"wheel": "wheel hop", "line": "accumulator line", "link": "link", "gas": "gas", "node": "node"}[top]
     labels = [p.split()[1] for p in big]
     name = f"{what} {', '.join(labels)}"
@@ -547,7 +572,8 @@ def _name(shares: dict, vec_by_part: dict) -> str:
 
 def modes(params: Annotated[Params, "()"], opts: Options, a=None) -> list:
     """The modes of the model linearised at rest (``a``: its :func:`state_space` matrix, if at hand): oscillatory
-    ones (one per conjugate pair) and first-order ones, sorted by frequency, each named by its dominant parts
+    ones (one per conjugate pair), first-order ones and neutral ones (a zero eigenvalue, returned as exactly 0:
+    :func:`eigen_kinds`), sorted by frequency, each named by its dominant parts
     (shares of the kinetic energy ``sum w |lambda v|^2`` over masses, inertias and line inertances for an
     oscillatory mode; of the scaled state's |v|^2 for a first-order one)."""
     a = np.asarray(state_space(params, opts).a if a is None else a, dtype=float)
@@ -556,31 +582,39 @@ def modes(params: Annotated[Params, "()"], opts: Options, a=None) -> list:
     scale = M._scale_entries(lay)
     weights = _energy_weights(params, opts)
     parts = _parts(opts)
+    zero, oscillatory = eigen_kinds(lam, a)
+    _, conjugate = eigen_kinds(np.conj(lam), a)
     found = []
     for k in range(len(lam)):
-        lk = lam[k]
-        if abs(lk.imag) <= 1e-8 * abs(lk):
-            lk = complex(lk.real, 0.0)  # a real eigenvalue with a rounding's imaginary part
-        elif lk.imag < 0:
+        if zero[k]:
+            lk = 0j  # a conserved quantity: no frequency, whatever rounding gave it
+        elif oscillatory[k]:
+            lk = complex(lam[k])
+        elif conjugate[k]:
             continue  # the conjugate of a listed mode
+        else:
+            lk = complex(lam[k].real, 0.0)  # a real eigenvalue with a rounding's imaginary part
         v = vec[:, k]
         si = v * scale
-        if lk.imag > 0:
+        if oscillatory[k]:
             energy = weights * np.abs(si) ** 2
             # a displacement entry's energy is its rate's (lambda times it) for the parts weighted by velocity
         else:
             energy = np.abs(v) ** 2
         total = energy.sum() or 1.0
         shares = {p: float(energy[idx].sum() / total) for p, idx in parts}
-        if lk.imag > 0 and sum(shares.values()) < 1e-6:  # no kinetic part (a pure hydraulic oscillation)
+        if oscillatory[k] and sum(shares.values()) < 1e-6:  # no kinetic part (a pure hydraulic oscillation)
             energy = np.abs(v) ** 2
             shares = {p: float(energy[idx].sum() / energy.sum()) for p, idx in parts}
         shares = {p: s for p, s in shares.items() if s >= 1e-3}
         by_part = {p: v[idx[-1] if p.split()[0] in ("heave", "roll", "pitch", "wheel") else idx[0]] for p, idx in parts}
         magnitude = abs(lk)
-        name = _name(shares, by_part) if magnitude > 1e-9 else "neutral (a group's oil volume, conserved)"
-        if lk.imag == 0 and magnitude > 1e-9:
-            name = f"first order: {name}"
+        if zero[k]:
+            name = f"neutral: {_name(shares, by_part)}"  # rest states along this shape (something is conserved)
+        elif oscillatory[k]:
+            name = _name(shares, by_part)
+        else:
+            name = f"first order: {_name(shares, by_part)}"
         found.append(Mode(name, magnitude / (2 * np.pi), float(-lk.real / magnitude) if magnitude > 0 else 1.0,
                           complex(lk), dict(sorted(shares.items(), key=lambda kv: -kv[1]))))
     return sorted(found, key=lambda m: (m.frequency_hz, m.name))

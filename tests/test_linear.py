@@ -103,12 +103,16 @@ def mechanical_eigenvalues(params, opts):
 def test_isolated_modes_match_the_mechanical_closed_form(name):
     """1a. Accumulators isolated: every oscillatory eigenvalue of the closed form (3 + n of them) matches the
     nearest eigenvalue of ``state_space(...).a`` to 1e-6 relative (measured 4e-8: the tyre's smooth max(0, F)
-    has slope 1 - 8e-8 at the static load), and the model has no other oscillatory modes."""
+    has slope 1 - 8e-8 at the static load), and the model has no other oscillatory modes. The model's zero
+    eigenvalues (conserved oil and gas) come out of LAPACK as real numbers of 1e-15 on some CPUs and as pairs
+    like -3e-15 +- 5e-15j on others: this test's own filter counts an eigenvalue as oscillatory only above
+    1e-8 ||a||_1 (the smallest real rate, 0.24/s, is 1e5 times that)."""
     params, opts, ss = state_space(name, connected=0.0)
     want = mechanical_eigenvalues(params, opts)
     want = want[want.imag > 0]
-    got = np.linalg.eigvals(np.asarray(ss.a))
-    oscillatory = got[got.imag > 1e-6 * np.abs(got)]
+    a = np.asarray(ss.a)
+    got = np.linalg.eigvals(a)
+    oscillatory = got[(got.imag > 1e-6 * np.abs(got)) & (np.abs(got) > 1e-8 * np.linalg.norm(a, 1))]
     nearest = np.array([got[np.argmin(np.abs(got - w))] for w in want])
     rel = np.abs(nearest - want) / np.abs(want)
     print(name, "worst relative difference", rel.max(), "of", want.size)
@@ -161,7 +165,8 @@ def test_anti_phase_accumulator_line_mode():
 def test_platform_modes_are_named_as_the_papers(name, connected):
     """1c. The lowest three oscillatory modes are heave, roll and pitch in some order, and
     ``paper.modes`` (its own eigen-decomposition and naming rule) gives each the same motion at the same
-    frequency (1e-9 relative)."""
+    frequency (1e-9 relative). A zero eigenvalue is never among them, on any CPU (``linear.modes`` returns it
+    as exactly 0)."""
     params, opts, ss = state_space(name, connected=connected)
     ours = [m for m in L.modes(params, opts, ss.a) if m.eigenvalue.imag > 1e-9 * abs(m.eigenvalue)][:3]
     print(name, connected, [(m.name, m.frequency_hz) for m in ours])
@@ -184,6 +189,65 @@ def test_real_eigenvalues_are_named_first_order(name):
              and not m.name.startswith(("first order", "neutral"))]
     assert wrong == []
 
+
+def with_zero_block(a, block):
+    """``a`` with its null space's action replaced by the small real matrix ``block`` (k x k, k the nullity):
+    ``a + N block M^T`` with N the right null space and M^T the left one scaled so that M^T N = I. The other
+    eigenvalues stay (their eigenvectors are orthogonal to M), and the zeros become ``block``'s eigenvalues:
+    what another CPU's LAPACK may return for them, built on purpose."""
+    u, sv, vt = np.linalg.svd(a)
+    k = block.shape[0]
+    assert sv[-k] < 1e-10 * sv[0] < sv[-k - 1], "the block's size is the nullity"
+    right, left = vt[-k:].T, u[:, -k:].T
+    return a + right @ block @ np.linalg.solve(left @ right, left)
+
+
+@pytest.mark.parametrize("name", VEHICLES)
+@pytest.mark.parametrize("connected", [1.0, 0.0], ids=["connected", "isolated"])
+def test_zero_eigenvalues_as_a_tiny_complex_pair_are_neutral(name, connected):
+    """1c. The model's zero eigenvalues (conserved quantities) perturbed on purpose into a complex pair of
+    1e-11 ||a|| (within the zero tolerance), and where there are four or more a second one of 1e-15, as LAPACK
+    returns them on some CPUs:
+    ``linear.modes`` lists them as neutral with frequency 0 and the same oscillatory modes as before (their
+    frequencies to 1e-9; the names of repeated eigenvalues' modes are not compared, their eigenvectors being
+    any combination), and the quadrature's mode nodes (``linear.nodes``) are the same nodes."""
+    params, opts, ss = state_space(name, connected=connected)
+    a = np.asarray(ss.a)
+    nullity = int(np.sum(np.linalg.svd(a, compute_uv=False) < 1e-10 * np.linalg.norm(a, 2)))
+    block = np.zeros((nullity, nullity))
+    norm = np.linalg.norm(a, 1)
+    scale = 1e-11 * norm  # above LAPACK's rounding of these zeros (1e-16 ||a||), below the zero tolerance
+    block[:2, :2] = [[-0.5 * scale, scale], [-scale, -0.5 * scale]]
+    if nullity >= 4:
+        block[2:4, 2:4] = [[-2.77e-15, 4.90e-15], [-4.90e-15, -2.77e-15]]
+    perturbed = with_zero_block(a, block)
+    lam = np.linalg.eigvals(perturbed)
+    assert np.any((np.abs(lam) < 1e-10 * norm) & (lam.imag > 0)), "the pair built is a complex pair"
+    before, after = L.modes(params, opts, a), L.modes(params, opts, perturbed)
+    neutral = [m for m in after if m.name.startswith("neutral")]
+    assert len(neutral) == nullity and all(m.frequency_hz == 0.0 and m.eigenvalue == 0 for m in neutral)
+    swings = [m for m in before if m.oscillatory]
+    lowest = [m.name for m in after if m.oscillatory][:3]
+    assert sorted(lowest) == sorted(m.name for m in swings[:3]) == ["heave", "pitch", "roll"]
+    np.testing.assert_allclose(sorted(m.frequency_hz for m in after if m.oscillatory),
+                               sorted(m.frequency_hz for m in swings), rtol=1e-9)
+    spectrum = L.spectrum_of(road.ISO_CLASSES["B"], SPEED_MPS)
+    n_before, _ = L.nodes(ss, spectrum)
+    n_after, _ = L.nodes(ss._replace(a=jnp.asarray(perturbed)), spectrum)
+    np.testing.assert_allclose(n_after, n_before, rtol=1e-7)
+
+
+def test_eigen_kinds_on_exact_zeros_and_repeated_eigenvalues():
+    """1c. ``linear.eigen_kinds`` on matrices with known spectra, in NumPy and in JAX: exact zeros, a zero pair
+    of rounding's size, a 4-fold real eigenvalue split by rounding into pairs of 1e-14, a genuine slow
+    oscillation (0.01 Hz on a matrix of norm 1e5) and a real rate."""
+    lam = np.array([0.0, -3e-15 + 5e-15j, -3e-15 - 5e-15j, -0.24 + 3e-14j, -0.24 - 3e-14j, -0.24, -0.24,
+                    -0.001 + 2 * np.pi * 0.01j, -0.001 - 2 * np.pi * 0.01j, -5.0, -1e4 + 1e5j, -1e4 - 1e5j])
+    a = np.diag(np.full(lam.size, 1e5))  # only its norm matters: ||a||_1 = 1e5
+    for xp in (np, jnp):
+        zero, swing = L.eigen_kinds(xp.asarray(lam), xp.asarray(a))
+        assert list(np.asarray(zero)) == [True, True, True] + [False] * 9
+        assert list(np.asarray(swing)) == [False] * 7 + [True, False, False, True, False]
 
 # ------------------------------------------------------------------------- 2. structure of the fast solve
 def dense_response(ss, f_hz):
