@@ -9,8 +9,12 @@ lever arms about the centre of gravity (``vehicle.lever_arms``) and the static l
 
 import dataclasses
 import functools
+import json
 import math
+import os
 import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -248,6 +252,50 @@ def test_eigen_kinds_on_exact_zeros_and_repeated_eigenvalues():
         zero, swing = L.eigen_kinds(xp.asarray(lam), xp.asarray(a))
         assert list(np.asarray(zero)) == [True, True, True] + [False] * 9
         assert list(np.asarray(swing)) == [False] * 7 + [True, False, False, True, False]
+
+KERNEL_PROBE = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import diffsusp
+diffsusp.configure()
+import test_linear as T
+print(json.dumps(T.mode_summary()))
+"""
+
+
+def mode_summary():
+    """{vehicle/valves: (oscillatory frequencies in Hz, neutral count, the three lowest names)} of both
+    vehicles, connected and isolated."""
+    found = {}
+    for name in VEHICLES:
+        for connected in (1.0, 0.0):
+            params, opts, ss = state_space(name, connected=connected)
+            ms = L.modes(params, opts, ss.a)
+            swings = [m for m in ms if m.oscillatory]
+            found[f"{name}/{connected:g}"] = (sorted(m.frequency_hz for m in swings),
+                                              sum(m.name.startswith("neutral") for m in ms),
+                                              sorted(m.name for m in swings[:3]))
+    return found
+
+
+def test_modes_are_the_same_under_another_lapack_kernel():
+    """1c. The modes of both vehicles computed again in a process whose OpenBLAS (NumPy's and the one JAX's
+    LAPACK calls use) runs one thread and, unless this machine sets ``OPENBLAS_CORETYPE`` itself (then its
+    setting is kept: some CPUs need it), the generic SSE3 kernels (``Prescott``): the same oscillatory modes
+    (frequencies to 1e-8), the same count of neutral modes and the same three platform modes. The kernels
+    round differently: this is how a zero eigenvalue came out as a complex pair on another CPU."""
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    if not env.get("OPENBLAS_CORETYPE"):
+        env["OPENBLAS_CORETYPE"] = "Prescott"
+    here = pathlib.Path(__file__).resolve().parent
+    proc = subprocess.run([sys.executable, "-c", KERNEL_PROBE, str(here)], env=env, capture_output=True,
+                          text=True, timeout=300, cwd=here.parent)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    theirs = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key, (freqs, neutral, names) in mode_summary().items():
+        other_freqs, other_neutral, other_names = theirs[key]
+        assert (neutral, names) == (other_neutral, other_names), key
+        np.testing.assert_allclose(other_freqs, freqs, rtol=1e-8, err_msg=key)
 
 # ------------------------------------------------------------------------- 2. structure of the fast solve
 def dense_response(ss, f_hz):
