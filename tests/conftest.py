@@ -1,7 +1,13 @@
 """Every test runs with diffsusp's process settings (float64, the XLA:CPU options), as the command line does,
 and with one compilation cache for the whole run: a program compiled by one test (or test process) is loaded,
 not compiled again, by the next that builds the same one. The folder is made for the run and removed after it;
-a DIFFSUSP_COMPILATION_CACHE set by the caller is used as it is (and kept)."""
+a DIFFSUSP_COMPILATION_CACHE set by the caller is used as it is (and kept).
+
+The fast suite (``make test``: ``-m 'not slow'``) compiles with LLVM's optimisation off
+(:data:`FAST_SUITE_XLA_FLAG`): the programs are the same HLO, fused the same way, and compile in about 60 %
+of the time, which is most of the suite's time; their numbers differ from the optimised build's by rounding
+only (tests/test_runtime.py compares the two on one run). ``make test-all`` compiles as users do. A level set
+in ``XLA_FLAGS`` by the caller is kept."""
 
 import os
 import shutil
@@ -9,6 +15,8 @@ import tempfile
 
 import diffsusp
 from diffsusp import runtime
+
+FAST_SUITE_XLA_FLAG = "--xla_backend_optimization_level=0"
 
 diffsusp.configure()
 
@@ -19,6 +27,9 @@ def pytest_configure(config):
         os.environ[runtime.CACHE_ENV] = tempfile.mkdtemp(prefix="diffsusp-test-cache-")
         config._diffsusp_cache = os.environ[runtime.CACHE_ENV]
     runtime.enable_compilation_cache()
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "not slow" in (config.option.markexpr or "") and "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FAST_SUITE_XLA_FLAG}".strip()  # before JAX starts its backends
 
 
 def pytest_unconfigure(config):

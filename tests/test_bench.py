@@ -219,6 +219,7 @@ def test_quick_benchmark_runs_end_to_end_on_two_devices(tmp_path):
     assert diffsusp.__version__ == doc["machine"]["diffsusp"]
 
 
+@pytest.mark.slow  # 11 s: test_batch's three devices stay in the fast suite; `make test-all` runs it
 def test_forward_program_on_two_devices_equals_one():
     """The sharded forward program (the batch runner's: a native batch per device under shard_map) on two fake
     CPU devices gives the bands of one device to 1e-12 (a subprocess: the device count is fixed when JAX starts)."""

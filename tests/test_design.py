@@ -300,6 +300,7 @@ def test_same_seed_same_answer_and_box_kept(tiny):
     assert other.history[0].f != a.history[0].f
 
 
+@pytest.mark.slow  # 15 s: the chunk store's resume (test_store) and the paper's killed run stay in the fast suite; `make test-all` runs it
 def test_map_resumes_from_its_chunk_store(tiny, tmp_path):
     """A map kept in a chunk store: a second run reads the finished chunks back instead of computing them, a
     removed chunk is recomputed to the same numbers, and another problem's store refuses the chunks."""

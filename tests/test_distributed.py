@@ -184,6 +184,7 @@ def _arrays(data: bytes) -> dict:
         return {k: z[k] for k in z.files}  # the header too: item range and hashes
 
 
+@pytest.mark.slow  # two processes, 40 s: resuming a killed study is in the fast suite through test_paper and test_design; `make test-all` runs it
 def test_kill_of_both_processes_loses_no_chunk(killed, resumed):
     run, before = killed
     out = resumed.out
@@ -198,6 +199,7 @@ def test_kill_of_both_processes_loses_no_chunk(killed, resumed):
     assert not [p.name for p in (out / "chunks").iterdir() if p.name.startswith(".")]  # no temporary file
 
 
+@pytest.mark.slow  # the same two-process run as the test above; `make test-all` runs it
 def test_two_processes_give_the_results_of_one(reference, resumed):
     one, two = reference.check(), resumed.out
     info = json.loads((two / "run.json").read_text())
@@ -268,3 +270,69 @@ def test_distributed_without_settings_is_refused(unset):
     err = unset.logs[0][1].read_text().strip()
     assert err.startswith("error: --distributed: ") and "--coordinator HOST:PORT" in err and "\n" not in err, err
     assert not unset.out.exists()
+
+
+@pytest.mark.parametrize("option", ["--connect-timeout", "--barrier-timeout"])
+@pytest.mark.parametrize("value", ["0", "-5", "nan", "inf", "soon"])
+def test_bad_timeouts_are_one_line_and_exit_2(option, value, tmp_path, capsys, no_cluster):
+    out = tmp_path / "never"
+    assert cli.main(["montecarlo", "--out", str(out), "--distributed", option, value]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and option in err[0] and "seconds > 0" in err[0], err
+    assert not out.exists()
+
+
+def test_a_coordinator_that_never_answers_is_given_up_in_one_line(tmp_path):
+    """Process 1 of 2 whose coordinator's port accepts connections and never speaks (no process 0 behind it):
+    after --connect-timeout, one line naming the option and the address, exit 2, no output folder."""
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)
+        where = f"127.0.0.1:{silent.getsockname()[1]}"
+        (tmp_path / "study.toml").write_text(STUDY)
+        run = Run(tmp_path, "silent", "out", 1, "--distributed", "--coordinator", where, "--num-processes", "2",
+                  "--process-id", "1", "--connect-timeout", "3")
+        codes = run.wait(timeout=90)
+    err = [line for line in run.logs[0][1].read_text().splitlines() if line.strip()]
+    assert codes == [2], run.output()
+    assert len(err) == 1 and err[0].startswith("error: --connect-timeout = 3") and where in err[0], err
+    assert "joining" in run.logs[0][0].read_text()
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_barrier_the_other_hosts_miss_is_one_line(tmp_path, capsys, monkeypatch):
+    """A process whose peers do not reach a chunk's collective within --barrier-timeout: the barrier raises
+    ``batch.HostsTimeout`` (the coordination client's own deadline, here faked), and the command says so in
+    one line naming the option, exit 2."""
+    from jax._src import distributed
+
+    from diffsusp import batch
+
+    class Client:
+        def wait_at_barrier(self, name, timeout_ms):
+            raise RuntimeError(f"DEADLINE_EXCEEDED: barrier {name} timed out after {timeout_ms} ms")
+
+    monkeypatch.setattr(batch.jax, "process_count", lambda: 2)
+    monkeypatch.setattr(distributed.global_state, "client", Client(), raising=False)
+    batch.set_barrier_timeout(2.5)
+    try:
+        with pytest.raises(batch.HostsTimeout, match="within 2.5 s"):
+            batch.wait_for_hosts("the end of a chunk")
+    finally:
+        batch.set_barrier_timeout(batch.BARRIER_TIMEOUT_S)
+    monkeypatch.undo()
+
+    from diffsusp import montecarlo
+
+    def stalls(*args, **kwargs):
+        raise batch.HostsTimeout("not every process reached the end of a chunk within 7 s")
+
+    monkeypatch.setattr(montecarlo, "run", stalls)
+    rc = cli.main(["montecarlo", "--out", str(tmp_path / "mc"), "--barrier-timeout", "7", *MC_TINY])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error: --barrier-timeout = 7") and "--resume" in err[0]
+
+
+MC_TINY = ["--set", "montecarlo.n_roads=2", "--set", "montecarlo.chunk_size=2", "--set", "solver.duration_s=1",
+           "--set", "solver.metrics_from_s=0.5", "--set", "impact.time_s=0.5", "--set", "solver.dt_s=0.002",
+           "--set", "montecarlo.figures=false"]

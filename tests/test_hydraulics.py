@@ -206,6 +206,7 @@ def test_branch_jacobian_equals_forward_mode(p, open_):
     np.testing.assert_array_less(np.abs(written - exact), 1e-12 * np.abs(exact) + floor + 1e-300)
 
 
+@pytest.mark.slow  # 17 s: the branch Jacobian's test stays in the fast suite; `make test-all` runs it
 def test_hydraulic_jacobian_pieces_are_the_rates_derivatives_in_si_and_scaled_units(p):
     """The W-matrix's pieces (``model.hydraulic_jacobian``) against ``jax.jacfwd`` of the full right-hand side
     (``model.frame``) at a state off rest, in SI units (``scaled=False``, what ROS34PW2's float64 stages use)

@@ -373,6 +373,7 @@ def ramped_sine(f_hz, amplitude_m, t):
             amplitude_m * (ramp_rate * np.sin(w * t) + ramp * w * np.cos(w * t)))
 
 
+@pytest.mark.slow  # 11 s: the dense solve's check of the response stays in the fast suite; `make test-all` runs it
 def test_frequency_response_matches_the_simulation():
     """4. A 1e-7 m sine on the left track (each left wheel delayed by its lag / speed, the right wheels at 0),
     accumulators connected, at 0.7, 3.3 and 6.1 Hz (away from the lightly damped modes; whole cycles in the
@@ -430,7 +431,7 @@ def _coarse_flow_rms(ss, resistance, opts, spectrum):
     return jnp.sqrt(jnp.sum(s, axis=0))
 
 
-@pytest.mark.parametrize("name", VEHICLES)
+@pytest.mark.parametrize("name", ["default", pytest.param("6-line", marks=pytest.mark.slow)])
 def test_equivalent_resistance_is_a_fixed_point(name):
     """5. At the returned R the coarse bins' RMS flow sigma_Q gives back ``sqrt(8/pi) k sigma_Q = R`` (1e-3
     relative; measured 4e-5, the floor of 1e-3 of the laminar resistance), and 12 iterations move R by under
@@ -452,6 +453,7 @@ def test_equivalent_resistance_is_a_fixed_point(name):
 _road_statistics = jax.jit(L.road_statistics, static_argnums=(1, 2))
 
 
+@pytest.mark.slow  # 10 s: the quadrature's accuracy claim of docs/model.md; `make test-all` runs it
 @pytest.mark.parametrize("connected", [1.0, 0.0], ids=["connected", "isolated"])
 def test_default_bins_against_4096(connected):
     """6. ``road_statistics`` at ``linear.BINS`` against 4096 bins, default vehicle: the pressure's RMS and

@@ -71,6 +71,7 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow  # 11 s: the estimate's own tests stay in the fast suite; `make test-all` runs it
 def test_paper_estimate_linear(tmp_path, capsys):
     out = tmp_path / "paper"
     assert cli.main(["paper", "--estimate", "linear", "--out", str(out)]) == 0

@@ -54,6 +54,7 @@ def test_online_metrics_equal_offline_ones(setup):
     np.testing.assert_allclose(res.metrics["lift_off_time_s"], lifted * 1e-3, rtol=1e-12)
 
 
+@pytest.mark.slow  # 20 s: the online metrics' test stays in the fast suite; `make test-all` runs it
 def test_smooth_metrics_converge_to_hard_ones(setup):
     """The mean-log-sum-exp soft extremes approach the hard ones as the temperature falls."""
     errors = []

@@ -191,6 +191,7 @@ def test_link_natural_frequency():
     assert abs(near) == pytest.approx(want, rel=1e-2)
 
 
+@pytest.mark.slow  # 12 s: the links' convergence to the lumped node stays in the fast suite; `make test-all` runs it
 def test_short_links_pass_the_step_check_and_stay_stable():
     """A 2 cm link has a 1 kHz mode (|lambda| dt = 6.6 at 1 ms): the linearly implicit method integrates it
     stably, so the step check does not refuse it, and the run stays finite."""
@@ -296,7 +297,8 @@ def test_six_line_run_reports_every_cylinder(tmp_path):
     column per cylinder; the plan view is written."""
     out = tmp_path / "six"
     sets = SIX + ["vehicle.cg_x_m=0.3", "vehicle.cg_z_m=2.0", "accumulator.volume_L=[1.0, 0.75, 0.75]",
-                  "solver.duration_s=2", "solver.metrics_from_s=0", "road.class=A"]
+                  "solver.duration_s=2", "solver.metrics_from_s=0", "road.class=A",
+                  "solver.dt_s=0.001"]  # a given step: the reports are under test here, not the step's pilot
     assert cli.main(["simulate", "--out", str(out)] + [a for s in sets for a in ("--set", s)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["cylinders"] == list(cylinder_labels(6))

@@ -104,12 +104,13 @@ CASES = {
 }
 
 
-# These run in-process through cli.main (the same code, without a Python start each); the rest as processes.
-IN_PROCESS = ("optimize 1e9 s", "paper 1e5 s", "montecarlo chunk 1e7", "-1e400 speed", "seed 2^64", "n_roads 400 digits",
-              "--out is a file", "true for a number", "[design] given to paper", "optimize shorter than the window",
-              "negative window", "NaN window", "config is a folder", "config not UTF-8", "unknown corner in groups",
-              "method in capitals", "--max-chunks 0", "--seeds 0", "iterations 1e5")
-AS_PROCESS = tuple(name for name in CASES if name not in IN_PROCESS)
+# These run as processes, where the whole of stderr (XLA's own C++ log lines too, which capsys cannot see) and
+# the real entry point are under test: one case of each class that starts JAX or parses before it. The rest run
+# in-process through cli.main, the same code without a Python and JAX start each.
+AS_PROCESS = ("duration 1e9 s", "montecarlo 1e12 roads", "400-digit mass in TOML", "1e400 mass",
+              "unstable design (soft tyres)", "unstable design in montecarlo", "--out under /proc",
+              "dt 0.01 s (no warning before the error)", "config not UTF-8")
+IN_PROCESS = tuple(name for name in CASES if name not in AS_PROCESS)
 
 
 def run_case(name: str, timeout: float = 120.0) -> dict:
@@ -160,7 +161,7 @@ def test_refused_in_one_line_in_process(name, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     before = _listing(tmp_path)
     t0 = time.perf_counter()
-    rc = cli.main([*args, *([] if "--out" in args else ["--out", str(tmp_path / "out")])])
+    rc = cli.main([*args, *([] if "--out" in args or args[0] == "config" else ["--out", str(tmp_path / "out")])])
     seconds = time.perf_counter() - t0
     captured = capsys.readouterr()
     _check(name, {"rc": rc, "stderr": captured.err, "stdout": captured.out, "seconds": seconds,
@@ -180,7 +181,7 @@ def _check(name, r):
 
 
 def test_every_class_has_cases():
-    assert len(AS_PROCESS) >= 30 and set(IN_PROCESS) <= set(CASES)
+    assert len(CASES) >= 45 and set(AS_PROCESS) <= set(CASES)
 
 
 # ------------------------------------------------------------------------------------------ in process

@@ -28,7 +28,8 @@ def test_fewer_than_three_groups_are_refused(groups):
         diffsusp.Options(groups=groups)
 
 
-@pytest.mark.parametrize("groups", [diffsusp.THREE_POINT, diffsusp.FOUR_POINT])
+# FOUR_POINT: test_multiaxle's off-centre start at rest covers the 4-point layout in the fast suite
+@pytest.mark.parametrize("groups", [diffsusp.THREE_POINT, pytest.param(diffsusp.FOUR_POINT, marks=pytest.mark.slow)])
 def test_rest_on_flat_road(groups):
     """No road, no impact: the static state is an exact equilibrium: its rates vanish to rounding, and it
     drifts less than 1e-6 m over 20 s on the 3- and 4-point supports."""
@@ -47,6 +48,7 @@ def test_rest_on_flat_road(groups):
     assert np.allclose(res.trace["pressure_bar"], np.asarray(diffsusp.static_pressure(p, opts)) / BAR, atol=1e-6)
 
 
+@pytest.mark.slow  # 13 s: native batch = vmap and vmap over a parameter stay in the fast suite; `make test-all` runs it
 def test_vmap_over_keys_equals_single_runs():
     """A batch of 8 roads (vmap over keys) equals 8 single runs to 1e-12."""
     opts = diffsusp.Options(duration_s=3.0, save_every=50, metrics_from_s=1.0, method="rk4")
@@ -123,7 +125,7 @@ def test_valve_window_is_read_at_each_stage_time():
         assert np.max(np.abs(scaled(batch[i] - finals[i]))) < 1e-9
 
 
-@pytest.mark.parametrize("method", ["rk4", "rosenbrock"])
+@pytest.mark.parametrize("method", ["rk4", pytest.param("rosenbrock", marks=pytest.mark.slow)])  # rk4: the fast suite
 def test_float32_stays_near_float64(method):
     """float32 params and road: the pressure band within 2e-4 bar of float64's (6 s, class B). Both methods
     take their stages in physical units in float64 only: in float32 those entries would lose the digits of
@@ -223,9 +225,9 @@ def _objective(names, opts, wheel, base):
 def test_gradients_match_central_differences():
     """jax.grad of a smooth metric w.r.t. volume, precharge, orifice and tyre stiffness agrees with
     central finite differences within 1e-4 relative (measured: ~1e-9)."""
-    seconds = 6.0
-    opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=3.0)
-    base = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(4.0))
+    seconds = 3.0
+    opts = diffsusp.Options(duration_s=seconds, save_every=0, metrics_from_s=1.5)
+    base = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(2.0))
     names = ["accumulator__volume_m3", "accumulator__precharge_Pa", "accumulator__orifice_m",
              "vehicle__tyre_stiffness_N_per_m"]  # fmt: skip
     x0 = [base.accumulator.volume_m3, base.accumulator.precharge_Pa, base.accumulator.orifice_m,

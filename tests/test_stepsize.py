@@ -72,6 +72,7 @@ def test_simulate_at_a_traced_step_equals_simulate_at_that_step():
                                        err_msg=f"{k} at {h}")
 
 
+@pytest.mark.slow  # 20 s: the Hermite extremes' own test stays in the fast suite; `make test-all` runs it
 def test_extremes_between_steps_beat_the_samples():
     """At a 4 ms step the band from the cubic is nearer the fine reference than the band of the step points."""
     h = 4e-3
@@ -86,6 +87,7 @@ def test_extremes_between_steps_beat_the_samples():
     assert np.max(np.abs(band - band_ref)) < 0.5 * np.max(np.abs(sampled - band_ref))
 
 
+@pytest.mark.slow  # 24 s: the auto step's choice and read-back (test_config) and the command's auto step (test_cli) stay in the fast suite; `make test-all` runs it
 def test_chosen_step_keeps_the_tolerance_on_roads_the_pilot_did_not_see():
     tol = 0.05
     choice = stepsize.choose_step(PARAMS, PILOT, OPTS, tol)

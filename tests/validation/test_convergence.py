@@ -124,7 +124,8 @@ def test_order_of_bare_steppers(name, method):
     _check_order(name, method, errors)
 
 
-@pytest.mark.parametrize("name", [pytest.param("isolated", marks=pytest.mark.slow), "default"])  # isolated: over 40 s
+@pytest.mark.slow  # over 20 s each; the bare steppers' orders stay in the fast suite; `make test-all` runs it
+@pytest.mark.parametrize("name", ["isolated", "default"])
 def test_order_of_simulate_default_method(name):
     """The same criteria for simulate's default method, through ``simulate``: a W-method keeps order 3 for
     any Jacobian approximation, so the approximate hydraulic Jacobian must not cost order."""

@@ -60,7 +60,7 @@ def run(method):
     return diffsusp.simulate(params, wheel, CLASS_B_OPTS[method])
 
 
-@pytest.mark.parametrize("method", ["rosenbrock", "rk4"])
+@pytest.mark.parametrize("method", ["rosenbrock", pytest.param("rk4", marks=pytest.mark.slow)])  # the default method: fast suite
 def test_pressure_band_matches_reference(method):
     """metrics["pressure_band_bar"] within 1 % of the reference's band at every corner (both methods; the
     acceptance criterion names the default method, RK4 is reported alongside)."""

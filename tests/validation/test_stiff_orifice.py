@@ -70,7 +70,9 @@ def with_orifice(d_mm):
 
 
 DENSE = pytest.mark.slow
-SWEEP = [("rosenbrock", d) for d in (1.0, 2.0, 3.0, 4.0, 6.0)] + [
+# 3 mm in the fast suite; the rest of the sweep, stiffer and longer to run, in `make test-all`
+SWEEP = [("rosenbrock", d) if d == 3.0 else pytest.param("rosenbrock", d, marks=pytest.mark.slow)
+         for d in (1.0, 2.0, 3.0, 4.0, 6.0)] + [
     pytest.param("rosenbrock-dense", 1.0, marks=[DENSE, pytest.mark.xfail(strict=True, reason=ONE_MM_BUG)])
 ] + [pytest.param("rosenbrock-dense", d, marks=DENSE) for d in (2.0, 3.0, 4.0, 6.0)]
 
@@ -97,6 +99,7 @@ def test_orifice_sweep_against_stiff_reference(method, d_mm):
     assert np.all(rel < BAND_RTOL), rel
 
 
+@pytest.mark.slow  # 13 s: test_cli's divergence exit stays in the fast suite; `make test-all` runs it
 def test_rk4_diverges_with_2mm_orifice_and_reports_it():
     """RK4 at dt = 1 ms with a 2 mm orifice on the class B road diverges (the spec's measured fact: measured
     at t = 3.722 s), and simulate still returns finite metrics and trace (the state is frozen at the last
