@@ -117,10 +117,44 @@ def program(local: Callable, opts: Any, devices: Optional[Sequence] = None) -> P
     return _program(local, opts, tuple(jax.devices() if devices is None else devices))
 
 
+BARRIER_TIMEOUT_S = 3600.0  # the default wait at a chunk for the other hosts, which may still be computing theirs
+_barrier = {"timeout_s": BARRIER_TIMEOUT_S, "count": 0}
+
+
+class HostsTimeout(RuntimeError):
+    """Another process did not reach a collective step within the barrier's timeout."""
+
+
+def set_barrier_timeout(seconds: float) -> None:
+    """How long :func:`wait_for_hosts` waits for the other processes (``montecarlo --barrier-timeout``)."""
+    _barrier["timeout_s"] = float(seconds)
+
+
+def wait_for_hosts(what: str) -> None:
+    """On several processes, wait until every one reaches this point (before a collective, which would wait
+    without end for a process that died or hangs), at most the barrier's timeout; :class:`HostsTimeout` past
+    it. Nothing on one process. Every process calls it in the same order (the barrier's name counts them)."""
+    if jax.process_count() <= 1:
+        return
+    from jax._src import distributed  # the coordination client's barrier with a timeout has no public name
+
+    client = getattr(distributed.global_state, "client", None)
+    if client is None:
+        return
+    _barrier["count"] += 1
+    timeout_s = _barrier["timeout_s"]
+    try:
+        client.wait_at_barrier(f"diffsusp-{_barrier['count']}", max(1, int(timeout_s * 1000)))
+    except Exception as e:  # JAX's runtime error: DEADLINE_EXCEEDED, or a peer that left
+        raise HostsTimeout(f"not every process reached {what} within {timeout_s:g} s "
+                           f"({' '.join(str(e).split())[:160]})") from None
+
+
 def _to_host(tree):
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
+        wait_for_hosts("the end of a chunk")
         tree = multihost_utils.process_allgather(tree, tiled=True)
     return jax.tree.map(np.asarray, tree)
 

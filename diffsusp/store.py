@@ -206,6 +206,9 @@ class ChunkStore:
         if jax.process_count() > 1:  # every process must agree on what is done: process 0's view wins
             from jax.experimental import multihost_utils
 
+            from .batch import wait_for_hosts
+
+            wait_for_hosts("the list of finished chunks")
             mask = np.array([c in done for c in self.chunks], dtype=np.int32)
             mask = np.asarray(multihost_utils.broadcast_one_to_all(mask))
             done = {c: done[c] for c, m in zip(self.chunks, mask) if m and c in done}

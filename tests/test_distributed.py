@@ -335,4 +335,4 @@ def test_a_barrier_the_other_hosts_miss_is_one_line(tmp_path, capsys, monkeypatc
 
 MC_TINY = ["--set", "montecarlo.n_roads=2", "--set", "montecarlo.chunk_size=2", "--set", "solver.duration_s=1",
            "--set", "solver.metrics_from_s=0.5", "--set", "impact.time_s=0.5", "--set", "solver.dt_s=0.002",
-           "--set", "montecarlo.figures=false"]
+           "--set", "solver.method=rk4", "--set", "montecarlo.figures=false"]

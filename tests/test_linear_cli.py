@@ -122,3 +122,32 @@ def test_flat_road_writes_modes_without_road_spectrum(run, tmp_path):
     assert doc["accumulator_connected"] and "accumulator_connected_on_road" not in doc
     # the zero-tangent modes do not depend on the road
     assert doc["accumulator_connected"] == _json(run[1] / "modes.json")["accumulator_connected"]
+
+
+@pytest.mark.parametrize("argv", [["modes"], ["optimize", "--estimate", "linear"], ["paper", "--estimate", "both"]])
+def test_the_linear_analysis_refuses_several_cpu_devices(argv, tmp_path, capsys):
+    """jaxlib 0.10's LAPACK kernels stall XLA:CPU's pool when it is split over several devices (docs/model.md,
+    "Linear analysis"): the commands of the linear analysis run on one device, and refuse more in one line."""
+    from diffsusp import cli
+
+    assert cli.main([*argv, "--cpu-devices", "2", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --cpu-devices = 2: 1 for the linear analysis"), err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.slow  # a process of 30-60 s; `make test-all` runs it
+def test_optimize_on_the_linear_estimate_ends_on_a_machine_of_several_cores(tmp_path):
+    """The command that stalled for ever on the default two CPU devices: it ends, exit 0, within a limit a stall
+    would exceed (the linear analysis runs on one device whatever the core count)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"}
+    env.pop("XLA_FLAGS", None)
+    proc = subprocess.run([sys.executable, "-m", "diffsusp", "optimize", "--estimate", "linear", "--out", "o",
+                           "--set", "solver.duration_s=2", "--set", "solver.metrics_from_s=0.5",
+                           "--set", "impact.time_s=1", "--set", "design.map_points=0"],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]

@@ -3,6 +3,7 @@ on an accelerator or the user's XLA_FLAGS or JAX_NUM_CPU_DEVICES already sets th
 
 import os
 
+import numpy as np
 import pytest
 
 from diffsusp import runtime
@@ -112,3 +113,30 @@ def test_the_command_line_turns_the_cache_on_unless_told_not_to(monkeypatch, cap
     assert calls == [None]  # the folder of cache_dir_from_env
     assert cli.main(["config", "--no-compile-cache"]) == 0
     assert calls == [None]
+
+
+def test_the_fast_suites_unoptimised_build_gives_the_users_numbers(tmp_path, monkeypatch, capsys):
+    """The fast suite compiles with LLVM's optimisation off (tests/conftest.py), `make test-all` and users with
+    it on: a short run of the command in this process and the same run in a process at the other level give the
+    same metrics to 1e-9 relative (the same HLO; LLVM may contract and reorder floating-point operations)."""
+    import json
+
+    from diffsusp import cli
+
+    level = "--xla_backend_optimization_level=0"
+    here = os.environ.get("XLA_FLAGS", "")
+    other = " ".join(f for f in here.split() if not f.startswith("--xla_backend_optimization_level"))
+    if level not in here:
+        other = f"{other} {level}".strip()
+    monkeypatch.setenv("XLA_FLAGS", other)
+    _simulate(tmp_path, tmp_path / "cache")
+    theirs = json.loads((tmp_path / "out" / "summary.json").read_text())["metrics"]
+    monkeypatch.undo()
+    args = ["simulate", "--out", str(tmp_path / "here"), "--set", "solver.duration_s=1", "--set", "solver.dt_s=0.002",
+            "--set", "impact.time_s=0.5", "--set", "solver.metrics_from_s=0.25"]
+    assert cli.main(args) == 0, capsys.readouterr().err
+    ours = json.loads((tmp_path / "here" / "summary.json").read_text())["metrics"]
+    for key, value in ours.items():
+        if isinstance(value, (int, float, list)):
+            np.testing.assert_allclose(np.asarray(theirs[key], dtype=float), np.asarray(value, dtype=float),
+                                       rtol=1e-9, atol=1e-12, err_msg=key)

@@ -45,6 +45,12 @@ exit codes:
      in which no road gave a result"""
 
 
+# Why the linear analysis (``modes``, ``--estimate linear|both``) runs on one CPU device: docs/model.md,
+# "Linear analysis".
+LINEAR_ONE_DEVICE = ("jaxlib 0.10's LAPACK kernels block a thread of XLA's CPU pool while they wait for work "
+                     "queued on that pool, and with a pool split over several devices its programs stall")
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with one-line usage errors (exit 2), like every other input error."""
 
@@ -73,7 +79,8 @@ def common(p):
                         '--set accumulator.volume_L=1.0 --set road.class=C. Repeatable; wins over --config')
     p.add_argument("--cpu-devices", metavar="N", type=device_count, default=None,
                    help="CPU devices a batch is sharded over (default: one per core, on the CPU only; 1 turns it "
-                        "off; a count in XLA_FLAGS wins over the default)")
+                        "off; a count in XLA_FLAGS wins over the default; always 1 for the linear analysis, modes "
+                        "and --estimate linear|both, whose LAPACK calls stall on several)")
     p.add_argument("--no-compile-cache", action="store_true",
                    help="compile every program afresh instead of loading it from the compilation cache (default: "
                         "on, in $XDG_CACHE_HOME/diffsusp/jax or ~/.cache/diffsusp/jax; the environment variable "
@@ -134,7 +141,11 @@ def main(argv=None) -> int:
     from ..runtime import configure, default_cpu_devices, enable_compilation_cache
 
     # Parsed before configure: XLA reads its device count only when JAX starts.
-    configure(cpu_devices=default_cpu_devices() if args.cpu_devices is None else args.cpu_devices)
+    linear = args.command == "modes" or getattr(args, "estimate", "time") in ("linear", "both")
+    if linear and (args.cpu_devices or 1) > 1:
+        return fail(f"--cpu-devices = {args.cpu_devices}: 1 for the linear analysis ({LINEAR_ONE_DEVICE}); leave "
+                    "--cpu-devices out", EXIT_INPUT)
+    configure(cpu_devices=1 if linear else default_cpu_devices() if args.cpu_devices is None else args.cpu_devices)
     if not getattr(args, "no_compile_cache", True):
         enable_compilation_cache()
     shown, warnings.showwarning = warnings.showwarning, _one_line_warning

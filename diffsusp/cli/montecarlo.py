@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
+import math
 import os
 import re
+import sys
 
-from ..errors import EXIT_DIVERGED, EXIT_OK, NO_VALUE, ConfigError
+from .. import batch as B
+from ..errors import EXIT_DIVERGED, EXIT_INPUT, EXIT_OK, NO_VALUE, ConfigError
 from . import EXIT_CODES, add_command, check_out, fail, loading, stage
 
 _EPILOG = """\
@@ -43,6 +47,8 @@ examples:
 {exit_codes}"""
 
 
+CONNECT_TIMEOUT_S = 60.0  # for every process to join the coordinator: processes are started together
+
 # option, environment variable, metavar, what it is: the three settings of jax.distributed.initialize()
 _PROCESS_OPTIONS = (
     ("--coordinator", "JAX_COORDINATOR_ADDRESS", "HOST:PORT", "address of process 0, where the processes meet"),
@@ -79,7 +85,25 @@ def register(sub):
         p.add_argument(option, metavar=metavar, default=None,
                        help=f"with --distributed: {what}; default: ${env} where set, else what JAX's cluster "
                             "detection finds (e.g. SLURM's variables)")
+    p.add_argument("--connect-timeout", metavar="S", type=_seconds, default=CONNECT_TIMEOUT_S,
+                   help=f"with --distributed: seconds to wait for every process to join the coordinator before "
+                        f"giving up in one line (default {CONNECT_TIMEOUT_S:g})")
+    p.add_argument("--barrier-timeout", metavar="S", type=_seconds, default=B.BARRIER_TIMEOUT_S,
+                   help=f"with --distributed: seconds to wait at a chunk for the other processes, which may still "
+                        f"be computing theirs, before giving up in one line (default {B.BARRIER_TIMEOUT_S:g}; "
+                        "finished chunks are kept for --resume)")
     p.set_defaults(func=run)
+
+
+def _seconds(text: str) -> float:
+    """A timeout in seconds: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"a number of seconds > 0, not {text!r}")
+    return value
 
 
 def _dest(option: str) -> str:
@@ -126,18 +150,45 @@ def process_settings(args, environ=None) -> dict:
     return out
 
 
-def initialize(settings: dict):
+def initialize(settings: dict, timeout_s: float = CONNECT_TIMEOUT_S):
     """``jax.distributed.initialize(**settings)``, before JAX starts its backends (the first computation); a
-    setting that neither the options, the environment nor a cluster supplies is refused in one line."""
+    setting that neither the options, the environment nor a cluster supplies is refused in one line, and so is
+    a coordinator that does not gather every process within ``timeout_s`` (``--connect-timeout``). JAX's own
+    deadline ends the process with a C++ check failure that Python cannot catch, so a timer of ours, shorter
+    than JAX's, says it in one line and exits with code 2 (nothing has been written yet)."""
+    import threading
+
     import jax
 
+    where = settings.get("coordinator_address") or "the coordinator"
+    message = (f"--connect-timeout = {timeout_s:g}: enough time for every process to join {where}: they had not "
+               f"within it; check the address and the port, and that all {settings.get('num_processes') or 'the'} "
+               "processes are started")
+
+    def give_up():
+        fail(message, EXIT_INPUT)
+        sys.stderr.flush()
+        os._exit(EXIT_INPUT)
+
+    timer = threading.Timer(timeout_s, give_up)
+    timer.daemon = True
+    timer.start()
     try:
-        jax.distributed.initialize(**settings)
+        jax.distributed.initialize(**settings, initialization_timeout=math.ceil(timeout_s) + 30)
     except ValueError as e:  # JAX's "coordinator_address should be defined." and its kin
         raise ConfigError("--distributed", NO_VALUE, f"{' '.join(str(e).split())} Pass --coordinator HOST:PORT, "
                           "--num-processes N and --process-id I (or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, "
                           "JAX_PROCESS_ID), or start the processes under a cluster launcher such as SLURM's "
                           "srun") from None
+    except Exception as e:  # a runtime error JAX raises rather than aborting on
+        raise ConfigError("--connect-timeout", timeout_s, f"{message.split(': ', 1)[1]} ({_first_line(e)})") from None
+    finally:
+        timer.cancel()
+
+
+def _first_line(e: Exception) -> str:
+    text = " ".join(str(e).split())
+    return (text[:160] + "...") if len(text) > 160 else text or type(e).__name__
 
 
 def run(args) -> int:
@@ -147,7 +198,12 @@ def run(args) -> int:
     check_out(args.out)
     loading(args, "[1/2]")
     if args.distributed:
-        initialize(settings)
+        n, i = settings.get("num_processes"), settings.get("process_id")
+        stage(f"      joining {settings.get('coordinator_address') or 'the cluster'}"
+              + (f" as process {i} of {n}" if n is not None and i is not None else "")
+              + f" (waits up to {args.connect_timeout:g} s: --connect-timeout)")
+        initialize(settings, args.connect_timeout)
+        B.set_barrier_timeout(args.barrier_timeout)
     from .. import montecarlo
     from ..simulate import SimulationError
 
@@ -160,4 +216,7 @@ def run(args) -> int:
         montecarlo.run(study, args.out, resume=args.resume, max_chunks=args.max_chunks, log=stage)
     except SimulationError as e:
         return fail(str(e), EXIT_DIVERGED)
+    except B.HostsTimeout as e:
+        raise ConfigError("--barrier-timeout", args.barrier_timeout, f"enough time for the other processes: {e}; "
+                          "the finished chunks are kept, continue with --resume") from None
     return EXIT_OK
