@@ -129,16 +129,19 @@ def check_value(k: Key, v):
     """Type and range of one value; returns it normalised (floats as float, lists copied)."""
     unit = "" if k.unit == "-" else f" ({k.unit})"
     if k.kind == "float":
+        # "> 0" reads "a number > 0"; a rule that is a phrase of its own ("a finite number") is said once
+        number = k.allowed if k.allowed.startswith(("a ", "an ")) else f"a number {k.allowed}"
+        finite = number if "finite" in number else number.replace("a number", "a finite number", 1)
         if not is_number(v):
-            raise ConfigError(k.name, v, f"a number {k.allowed}{unit}, not {type_name(v)}")
+            raise ConfigError(k.name, v, f"{number}{unit}, not {type_name(v)}")
         try:
             v = float(v)
         except OverflowError:  # an integer of hundreds of digits
             raise ConfigError(k.name, NO_VALUE, f"an integer of about {int(v.bit_length() * math.log10(2)) + 1} digits is beyond the float range "
-                                                f"(+-1.8e308); allowed: a number {k.allowed}{unit}") from None
+                                                f"(+-1.8e308); allowed: {number}{unit}") from None
         if not math.isfinite(v):
             why = " (a value beyond +-1.8e308 reads as inf)" if math.isinf(v) else ""
-            raise ConfigError(k.name, v, f"a finite number {k.allowed}{unit}{why}")
+            raise ConfigError(k.name, v, f"{finite}{unit}{why}")
     elif k.kind == "int":
         if not (isinstance(v, int) and not isinstance(v, bool)):
             raise ConfigError(k.name, v, f"{k.allowed}, not {type_name(v)}")

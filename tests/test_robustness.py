@@ -107,9 +107,8 @@ CASES = {
 # These run as processes, where the whole of stderr (XLA's own C++ log lines too, which capsys cannot see) and
 # the real entry point are under test: one case of each class that starts JAX or parses before it. The rest run
 # in-process through cli.main, the same code without a Python and JAX start each.
-AS_PROCESS = ("duration 1e9 s", "montecarlo 1e12 roads", "400-digit mass in TOML", "1e400 mass",
-              "unstable design (soft tyres)", "unstable design in montecarlo", "--out under /proc",
-              "dt 0.01 s (no warning before the error)", "config not UTF-8")
+AS_PROCESS = ("duration 1e9 s", "400-digit mass in TOML", "unstable design (soft tyres)",
+              "dt 0.01 s (no warning before the error)")
 IN_PROCESS = tuple(name for name in CASES if name not in AS_PROCESS)
 
 
@@ -273,7 +272,7 @@ def test_divergence_at_the_linkage_limit_is_told_apart():
     from diffsusp.simulate import GEOMETRY, SimulationError, check, diagnose, simulate
 
     cfg = C.load_config(None, ["road.class=H", "road.speed_kmh=30", "solver.duration_s=2", "solver.metrics_from_s=1",
-                               "impact.force_N=0"])
+                               "impact.force_N=0", "solver.dt_s=0.001"])  # a given step: the cause is under test
     params, opts, wheel = C.build(cfg)
     res = simulate(params, wheel, opts)
     assert int(res.diverged_step) >= 0

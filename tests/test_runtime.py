@@ -115,28 +115,39 @@ def test_the_command_line_turns_the_cache_on_unless_told_not_to(monkeypatch, cap
     assert calls == [None]
 
 
-def test_the_fast_suites_unoptimised_build_gives_the_users_numbers(tmp_path, monkeypatch, capsys):
-    """The fast suite compiles with LLVM's optimisation off (tests/conftest.py), `make test-all` and users with
-    it on: a short run of the command in this process and the same run in a process at the other level give the
-    same metrics to 1e-9 relative (the same HLO; LLVM may contract and reorder floating-point operations)."""
+PROBE = """
+import json, sys
+import diffsusp
+diffsusp.configure()
+import jax
+from diffsusp import road
+opts = diffsusp.Options(duration_s=1.0, dt_s=0.002, metrics_from_s=0.25, method=sys.argv[1])
+wheel = road.iso8608_road(jax.random.PRNGKey(3), "B", length_m=12.0, speed_mps=10 / 3.6)
+res = diffsusp.simulate(diffsusp.default_params(), wheel, opts)
+print(json.dumps({"final": res.final_state.tolist(),
+                  "metrics": {k: v.tolist() for k, v in res.metrics.items()}}))
+"""
+
+
+def test_the_fast_suites_unoptimised_build_gives_the_users_numbers():
+    """The fast suite compiles with LLVM's optimisation off (tests/conftest.py), `make test-all` and users with it
+    on: a class B road simulated (the default method) in a process at each level gives the same final state and metrics to 1e-9
+    relative (the same HLO; LLVM may contract and reorder floating-point operations)."""
     import json
+    import subprocess
+    import sys
 
-    from diffsusp import cli
-
-    level = "--xla_backend_optimization_level=0"
-    here = os.environ.get("XLA_FLAGS", "")
-    other = " ".join(f for f in here.split() if not f.startswith("--xla_backend_optimization_level"))
-    if level not in here:
-        other = f"{other} {level}".strip()
-    monkeypatch.setenv("XLA_FLAGS", other)
-    _simulate(tmp_path, tmp_path / "cache")
-    theirs = json.loads((tmp_path / "out" / "summary.json").read_text())["metrics"]
-    monkeypatch.undo()
-    args = ["simulate", "--out", str(tmp_path / "here"), "--set", "solver.duration_s=1", "--set", "solver.dt_s=0.002",
-            "--set", "impact.time_s=0.5", "--set", "solver.metrics_from_s=0.25"]
-    assert cli.main(args) == 0, capsys.readouterr().err
-    ours = json.loads((tmp_path / "here" / "summary.json").read_text())["metrics"]
-    for key, value in ours.items():
-        if isinstance(value, (int, float, list)):
-            np.testing.assert_allclose(np.asarray(theirs[key], dtype=float), np.asarray(value, dtype=float),
-                                       rtol=1e-9, atol=1e-12, err_msg=key)
+    out = {}
+    for level in ("0", "default"):
+        flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                         if not f.startswith("--xla_backend_optimization_level"))
+        if level == "0":
+            flags = f"{flags} --xla_backend_optimization_level=0"
+        env = {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
+        proc = subprocess.run([sys.executable, "-c", PROBE, "rosenbrock"], env=env, capture_output=True, text=True,
+                              timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        out[level] = json.loads(proc.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(out["0"]["final"], out["default"]["final"], rtol=1e-9, atol=1e-12)
+    for key, value in out["default"]["metrics"].items():
+        np.testing.assert_allclose(out["0"]["metrics"][key], value, rtol=1e-9, atol=1e-12, err_msg=key)
