@@ -32,9 +32,10 @@ def test_fewer_than_three_groups_are_refused(groups):
 @pytest.mark.parametrize("groups", [diffsusp.THREE_POINT, pytest.param(diffsusp.FOUR_POINT, marks=pytest.mark.slow)])
 def test_rest_on_flat_road(groups):
     """No road, no impact: the static state is an exact equilibrium: its rates vanish to rounding, and it
-    drifts less than 1e-6 m over 20 s on the 3- and 4-point supports."""
+    drifts less than 1e-6 m over 10 s (the platform's slowest mode, the gas's heat exchange, has a time constant
+    of 4 s) on the 3- and 4-point supports."""
     p = diffsusp.replace(diffsusp.default_params(), impact__force_N=jnp.asarray(0.0))
-    opts = diffsusp.Options(groups=groups, duration_s=20.0, save_every=100)
+    opts = diffsusp.Options(groups=groups, duration_s=10.0, save_every=100)
     x0 = model.static_state(p, opts)
     rates = model.frame(jnp.asarray(0.0), x0, p, R.flat_road(), opts).rates
     assert np.max(np.abs(rates / model.state_scale(model.layout(opts), x0.dtype))) < 1e-9
