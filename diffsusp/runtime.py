@@ -116,13 +116,17 @@ def cache_dir_from_env() -> Optional[str]:
     return value or default_cache_dir()
 
 
-def enable_compilation_cache(path: Optional[str] = None) -> Optional[str]:
+def enable_compilation_cache(path: Optional[str] = None, warn=None) -> Optional[str]:
     """Keep every compiled program in JAX's persistent compilation cache in ``path`` (default:
     :func:`cache_dir_from_env`), so that a second run of the same programs (another accumulator volume, the
     same study again) loads them instead of compiling; returns the folder, or None where the cache stays off
     (turned off by the environment, or the folder cannot be created). Programs of every compile time are
     kept: most of diffsusp's take seconds, and the small ones add up across a command. Call before the first
-    computation; the command line calls it unless ``--no-compile-cache`` or the environment turns it off."""
+    computation; the command line calls it unless ``--no-compile-cache`` or the environment turns it off.
+    A folder that cannot be created or written (read-only, full) leaves the cache off, said once through
+    ``warn`` (a function of one line of text), rather than once per program by JAX."""
+    import tempfile
+
     import jax
 
     path = cache_dir_from_env() if path is None else path
@@ -130,8 +134,15 @@ def enable_compilation_cache(path: Optional[str] = None) -> Optional[str]:
         return None
     try:
         os.makedirs(path, exist_ok=True)
-    except OSError:
-        return None  # a read-only home: compile as without the cache
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-") as probe:  # removed on close
+            probe.write(b"\0" * 4096)
+            probe.flush()
+            os.fsync(probe.fileno())
+    except OSError as e:
+        if warn is not None:
+            warn(f"the compilation cache folder {path} cannot be written ({e.strerror or type(e).__name__}): "
+                 "every program is compiled afresh (set DIFFSUSP_COMPILATION_CACHE to another folder, or 0)")
+        return None
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

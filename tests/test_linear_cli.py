@@ -151,3 +151,17 @@ def test_optimize_on_the_linear_estimate_ends_on_a_machine_of_several_cores(tmp_
                            "--set", "impact.time_s=1", "--set", "design.map_points=0"],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_modes_checks_a_profile_it_does_not_analyse(tmp_path, capsys):
+    """road.kind = "profile" with a file that does not exist: refused in one line naming road.profile_csv, as
+    simulate refuses it, although the linear analysis uses no measured profile (it says so when the file is
+    good)."""
+    from diffsusp import cli
+
+    args = ["modes", "--out", str(tmp_path / "o"), "--set", "road.kind=profile",
+            "--set", f"road.profile_csv={tmp_path / 'missing.csv'}"]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: road.profile_csv = "), err
+    assert not (tmp_path / "o").exists()

@@ -151,3 +151,30 @@ def test_the_fast_suites_unoptimised_build_gives_the_users_numbers():
     np.testing.assert_allclose(out["0"]["final"], out["default"]["final"], rtol=1e-9, atol=1e-12)
     for key, value in out["default"]["metrics"].items():
         np.testing.assert_allclose(out["0"]["metrics"][key], value, rtol=1e-9, atol=1e-12, err_msg=key)
+
+
+def test_a_cache_folder_that_cannot_be_written_is_said_once(tmp_path):
+    """A cache folder that cannot be made or written (here: under a file) leaves the cache off, said in one
+    line through ``warn``, rather than by JAX once for every program."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    said = []
+    assert runtime.enable_compilation_cache(str(blocker / "cache"), warn=said.append) is None
+    assert len(said) == 1 and "cannot be written" in said[0] and str(blocker / "cache") in said[0]
+
+
+def test_jax_cache_warnings_come_once_a_run(capsys):
+    """JAX's warning for each program the cache cannot read (a corrupt entry) or write: one line each kind,
+    whatever the number of programs; other warnings pass as they are."""
+    from diffsusp import cli
+
+    cli._CACHE_TROUBLE.clear()
+    for name in ("jit_a", "jit_b", "jit_c"):
+        cli._one_line_warning(f"Error reading persistent compilation cache entry for '{name}': "
+                              "RuntimeError: corrupt", UserWarning, "compiler.py", 1)
+        cli._one_line_warning(f"Error writing persistent compilation cache entry for '{name}': "
+                              "OSError: [Errno 28] No space left on device", UserWarning, "compiler.py", 1)
+    cli._one_line_warning("something else", UserWarning, "x.py", 1)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 3 and all(line.startswith("warning: ") for line in lines), lines
+    assert "cannot be read" in lines[0] and "cannot be written" in lines[1] and lines[2] == "warning: something else"

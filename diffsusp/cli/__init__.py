@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import sys
 import warnings
 
@@ -147,7 +148,8 @@ def main(argv=None) -> int:
                     "--cpu-devices out", EXIT_INPUT)
     configure(cpu_devices=1 if linear else default_cpu_devices() if args.cpu_devices is None else args.cpu_devices)
     if not getattr(args, "no_compile_cache", True):
-        enable_compilation_cache()
+        enable_compilation_cache(warn=lambda text: print(f"warning: {text}", file=sys.stderr))
+    _CACHE_TROUBLE.clear()
     shown, warnings.showwarning = warnings.showwarning, _one_line_warning
     try:
         return args.func(args)
@@ -170,9 +172,22 @@ def main(argv=None) -> int:
         warnings.showwarning = shown
 
 
+_CACHE_TROUBLE = set()  # "reading" / "writing": JAX's per-program cache warnings already said once
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None):
-    """Python warnings (matplotlib's, JAX's) as one ``warning: ...`` line, like diffsusp's own."""
-    print(f"warning: {' '.join(str(message).split())}", file=sys.stderr)
+    """Python warnings (matplotlib's, JAX's) as one ``warning: ...`` line, like diffsusp's own; JAX's warning
+    for each program the compilation cache cannot read or write (a corrupt entry, a full disk) once a run."""
+    text = " ".join(str(message).split())
+    trouble = re.match(r"Error (reading|writing) persistent compilation cache entry for '[^']*': (.*)", text)
+    if trouble:
+        if trouble.group(1) in _CACHE_TROUBLE:
+            return
+        _CACHE_TROUBLE.add(trouble.group(1))
+        text = (f"the compilation cache cannot be {'read' if trouble.group(1) == 'reading' else 'written'} "
+                f"({trouble.group(2)[:200]}); the programs concerned are compiled afresh (said once; "
+                "--no-compile-cache turns the cache off)")
+    print(f"warning: {text}", file=sys.stderr)
 
 
 def fail(message: str, code: int) -> int:

@@ -57,6 +57,14 @@ def run(args) -> int:
     loading(args)
     check_out(args.out, linear_report.OUTPUTS)
     cfg = config.load_config(args.config, args.set)
+    road = cfg["road"]
+    if road["kind"] == "profile":  # not analysed (the spectrum is ISO 8608's), but a bad file is still refused
+        from ..road import profile_from_csv
+        from ..units import KMH
+
+        profile_from_csv(road["profile_csv"], road["speed_kmh"] * KMH)
+        stage("      road.kind = \"profile\": the linear analysis has no road spectrum for a measured profile "
+              "(modes and frequency responses only)")
     summary, paths = linear_report.run_modes(cfg, args.out, log=stage)
     modes = summary["modes"]
     for key in ("accumulator_connected", "accumulator_isolated", "accumulator_connected_on_road"):
