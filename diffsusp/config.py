@@ -44,6 +44,7 @@ SENSITIVITIES = P.SENSITIVITIES
 ROAD_DS_M = 0.05  # spacing of the generated ISO 8608 road: its Nyquist wavenumber 10 /m bounds n_max
 WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
 DT_TOLERANCE = 1e-9  # relative: duration / dt may differ from an integer by this much
+MAX_LINES = 24  # axle lines: the layouts sized, benchmarked and tested (README: 2 to 24)
 AUTO = "auto"  # solver.dt_s chosen from solver.tolerance_bar (diffsusp.stepsize)
 TOLERANCE_BAR = 0.05  # the default tolerance: diffsusp.stepsize.TOLERANCE_BAR
 PILOT_ROADS = 8  # roads of the step chooser's pilot: the configured one and as many more of its class
@@ -80,7 +81,7 @@ SCHEMA: tuple[Key, ...] = (
     _p("vehicle", "roll_inertia_kgm2", "kg m^2", _POS, "roll inertia I_x of the sprung mass"),
     _p("vehicle", "pitch_inertia_kgm2", "kg m^2", _POS, "pitch inertia I_y of the sprung mass"),
     _p("vehicle", "track_m", "m", _POS, "track: lateral distance between the left and right suspension points"),
-    Key("vehicle", "axle_x_m", "any", [2.5, -2.5], "m", "a list of at least two finite numbers, strictly "
+    Key("vehicle", "axle_x_m", "any", [2.5, -2.5], "m", f"a list of 2 to {MAX_LINES} finite numbers, strictly "
         "decreasing (front first)", "x of each axle line from the vehicle's reference point (ISO 8855: + forward); "
         "two suspensions per line", None, ("params", "vehicle", "axle_x_m", 1.0),
         parse=lambda v, k: _check_axles(k, v)),
@@ -364,6 +365,9 @@ def _check_class(k: Key, v: str) -> str:
 
 
 def _check_axles(k: Key, v) -> list:
+    if isinstance(v, list) and len(v) > MAX_LINES:  # before any work: the step's pilot on 400 cylinders takes minutes
+        raise ConfigError(k.name, NO_VALUE, f"{len(v)} axle lines given; allowed: {k.allowed}, the layouts the "
+                          "model is sized and tested for (docs/performance.md, larger layouts)")
     if not (isinstance(v, list) and len(v) >= 2 and all(S.is_number(x) and math.isfinite(x) for x in v)):
         raise ConfigError(k.name, v, k.allowed + " (m), e.g. [2.5, -2.5]; one axle line has no pitch support"
                           if isinstance(v, list) and len(v) == 1 else k.allowed + " (m), e.g. [2.5, -2.5]")

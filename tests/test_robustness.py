@@ -99,6 +99,8 @@ CASES = {
     "--max-chunks 0": (["montecarlo", "--max-chunks", "0"], {}, 2, "--max-chunks"),
     "--seeds 0": (["paper", "--seeds", "0"], {}, 2, "--seeds"),
     "iterations 1e5": (["optimize", "--set", "design.iterations=100000"], {}, 2, "design.iterations"),
+    "200 axle lines": (["simulate", "--set", "vehicle.axle_x_m=[" + ", ".join(f"{50 - 0.5 * i:g}" for i in range(200))
+                        + "]"], {}, 2, "vehicle.axle_x_m: 200 axle lines given; allowed: a list of 2 to 24"),
     "dense method, 1e6 s": (["simulate", "--set", "solver.method=rosenbrock-dense", "--set", "solver.duration_s=1e5"],
                             {}, 2, "--yes"),
 }
