@@ -316,14 +316,16 @@ def test_statistics_of_the_chunks_equal_stats_json(workspace, base):
 
 @pytest.mark.slow
 def test_fallback_method_recomputes_diverged_roads(tmp_path):
-    """RK4 diverges with a 2 mm orifice on a class C road at 15 km/h: those roads get the ROS34PW2 numbers,
-    the same as a study run with ROS34PW2 alone."""
-    common = ["solver.duration_s=2.0", "impact.time_s=1.0", "accumulator.orifice_mm=2.0",
+    """RK4 at 1 ms diverges with a 2 mm orifice on a class C road at 15 km/h (alone: no road gives a result);
+    with the fallback those roads get the ROS34PW2 numbers, the same as a study run with ROS34PW2 alone."""
+    # A given 1 ms step: the automatic one is chosen stable for each method, and RK4 would not diverge at it.
+    common = ["solver.duration_s=2.0", "solver.dt_s=0.001", "impact.time_s=1.0", "accumulator.orifice_mm=2.0",
               "solver.metrics_from_s=0.5", "montecarlo.n_roads=4", "montecarlo.chunk_size=4",
               'montecarlo.classes=["C"]', "montecarlo.speeds_kmh=[15]", "montecarlo.figures=false"]
-    plain = MC.run(MC.load(None, common + ["solver.method=rk4"]), str(tmp_path / "rk4"), log=lambda text: None)
-    assert np.all(plain.results["diverged_step"] >= 0)
-    assert plain.stats["cases"][0]["metrics"]["peak_pressure_bar"]["n"] == 0
+    from diffsusp.simulate import SimulationError
+
+    with pytest.raises(SimulationError, match="no road gave a result: all 4 simulations diverged with rk4"):
+        MC.run(MC.load(None, common + ["solver.method=rk4"]), str(tmp_path / "rk4"), log=lambda text: None)
     mixed = MC.run(MC.load(None, common + ["solver.method=rk4", "montecarlo.fallback_method=rosenbrock"]),
                    str(tmp_path / "mixed"), log=lambda text: None)
     ref = MC.run(MC.load(None, common + ["solver.method=rosenbrock"]), str(tmp_path / "ros"), log=lambda text: None)
