@@ -23,7 +23,7 @@ run: venv
 	MPLBACKEND=Agg $(BIN)/diffsusp paper --out $(OUT)/paper
 
 test: venv
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 test-all: venv
 	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m '' -n $(TEST_WORKERS) --dist loadfile

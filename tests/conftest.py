@@ -6,7 +6,7 @@ a DIFFSUSP_COMPILATION_CACHE set by the caller is used as it is (and kept).
 The fast suite (``make test``: ``-m 'not slow'``) compiles with LLVM's optimisation off
 (:data:`FAST_SUITE_XLA_FLAG`): the programs are the same HLO, fused the same way, and compile in about 60 %
 of the time, which is most of the suite's time; their numbers differ from the optimised build's by rounding
-only (tests/test_runtime.py compares the two on one run). ``make test-all`` compiles as users do. A level set
+only (tests/test_runtime.py compares the two on one run of the command). ``make test-all`` compiles as users do. A level set
 in ``XLA_FLAGS`` by the caller is kept."""
 
 import os

@@ -253,7 +253,8 @@ TINY_MC = ["--set", "montecarlo.n_roads=2", "--set", "montecarlo.chunk_size=2", 
            "--set", "montecarlo.speeds_kmh=[10.0]", "--set", "solver.dt_s=0.002"]  # a given step: no pilot
 
 
-@pytest.mark.parametrize("off", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["default", "cpu-devices-1"])
+@pytest.mark.slow  # a Monte-Carlo process each, 10 s; the device counts' own tests (test_cpu_devices_and_the_users_xla_flags) stay fast
+@pytest.mark.parametrize("off", [False, True], ids=["default", "cpu-devices-1"])
 def test_montecarlo_runs_on_every_core_by_default(off, tmp_path):
     """``diffsusp montecarlo`` shards over one CPU device per usable core unless ``--cpu-devices 1``, and
     run.json reports the count it ran on."""

@@ -86,7 +86,10 @@ def _simulate(tmp_path, cache, *extra):
     import subprocess
     import sys
 
-    env = {**os.environ, runtime.CACHE_ENV: str(cache), "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"}
+    # at the users' optimisation level, whatever the suite's (tests/conftest.py)
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_backend_optimization_level")]
+    env = {**os.environ, runtime.CACHE_ENV: str(cache), "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": " ".join(flags)}
     args = [sys.executable, "-m", "diffsusp", "simulate", "--out", str(tmp_path / "out"), "--cpu-devices", "1",
             "--set", "solver.duration_s=1", "--set", "solver.dt_s=0.002", "--set", "impact.time_s=0.5",
             "--set", "solver.metrics_from_s=0.25", *extra]
@@ -95,62 +98,40 @@ def _simulate(tmp_path, cache, *extra):
     return sorted(p.name for p in cache.rglob("*") if p.is_file()) if cache.exists() else []
 
 
-def test_a_second_run_compiles_nothing(tmp_path):
+def test_a_second_run_compiles_nothing(tmp_path, capsys):
     """The command line keeps its programs in the cache folder; a second run with another accumulator
-    volume (a number, not a structure) finds every program there and adds none."""
+    volume (a number, not a structure) finds every program there and adds none. Its processes compile at the
+    users' optimisation level: the first run's metrics equal those of the same run in this process (the fast
+    suite compiles with LLVM's optimisation off, tests/conftest.py) to 1e-9 relative (the same HLO; LLVM may
+    contract and reorder floating-point operations)."""
+    import json
+
+    from diffsusp import cli
+
     cache = tmp_path / "cache"
     first = _simulate(tmp_path, cache)
     assert len(first) >= 2, first  # the simulation and the statics, at least
+    theirs = json.loads((tmp_path / "out" / "summary.json").read_text())["metrics"]
     assert _simulate(tmp_path, cache, "--set", "accumulator.volume_L=0.8") == first
+    args = ["simulate", "--out", str(tmp_path / "here"), "--set", "solver.duration_s=1", "--set", "solver.dt_s=0.002",
+            "--set", "impact.time_s=0.5", "--set", "solver.metrics_from_s=0.25"]
+    assert cli.main(args) == 0, capsys.readouterr().err
+    ours = json.loads((tmp_path / "here" / "summary.json").read_text())["metrics"]
+    for key, value in ours.items():
+        if not isinstance(value, dict):
+            np.testing.assert_allclose(np.asarray(theirs[key], dtype=float), np.asarray(value, dtype=float),
+                                       rtol=1e-9, atol=1e-12, err_msg=key)
 
 
 def test_the_command_line_turns_the_cache_on_unless_told_not_to(monkeypatch, capsys):
     from diffsusp import cli
 
     calls = []
-    monkeypatch.setattr(runtime, "enable_compilation_cache", lambda path=None: calls.append(path))
+    monkeypatch.setattr(runtime, "enable_compilation_cache", lambda path=None, warn=None: calls.append(path))
     assert cli.main(["config"]) == 0
     assert calls == [None]  # the folder of cache_dir_from_env
     assert cli.main(["config", "--no-compile-cache"]) == 0
     assert calls == [None]
-
-
-PROBE = """
-import json, sys
-import diffsusp
-diffsusp.configure()
-import jax
-from diffsusp import road
-opts = diffsusp.Options(duration_s=1.0, dt_s=0.002, metrics_from_s=0.25, method=sys.argv[1])
-wheel = road.iso8608_road(jax.random.PRNGKey(3), "B", length_m=12.0, speed_mps=10 / 3.6)
-res = diffsusp.simulate(diffsusp.default_params(), wheel, opts)
-print(json.dumps({"final": res.final_state.tolist(),
-                  "metrics": {k: v.tolist() for k, v in res.metrics.items()}}))
-"""
-
-
-def test_the_fast_suites_unoptimised_build_gives_the_users_numbers():
-    """The fast suite compiles with LLVM's optimisation off (tests/conftest.py), `make test-all` and users with it
-    on: a class B road simulated (the default method) in a process at each level gives the same final state and metrics to 1e-9
-    relative (the same HLO; LLVM may contract and reorder floating-point operations)."""
-    import json
-    import subprocess
-    import sys
-
-    out = {}
-    for level in ("0", "default"):
-        flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                         if not f.startswith("--xla_backend_optimization_level"))
-        if level == "0":
-            flags = f"{flags} --xla_backend_optimization_level=0"
-        env = {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}
-        proc = subprocess.run([sys.executable, "-c", PROBE, "rosenbrock"], env=env, capture_output=True, text=True,
-                              timeout=300)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        out[level] = json.loads(proc.stdout.strip().splitlines()[-1])
-    np.testing.assert_allclose(out["0"]["final"], out["default"]["final"], rtol=1e-9, atol=1e-12)
-    for key, value in out["default"]["metrics"].items():
-        np.testing.assert_allclose(out["0"]["metrics"][key], value, rtol=1e-9, atol=1e-12, err_msg=key)
 
 
 def test_a_cache_folder_that_cannot_be_written_is_said_once(tmp_path):

@@ -35,8 +35,8 @@ print(os.environ.get("XLA_FLAGS", ""), "|", any(state in line.split(" call(")[0]
 """
 
 
-@pytest.mark.parametrize("user_flags", ["", pytest.param("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0",
-                                                        marks=pytest.mark.slow)])  # the user's own option: test-all
+@pytest.mark.slow  # 8 s each, the compiled HLO of the step loop; the option's own tests stay in the fast suite
+@pytest.mark.parametrize("user_flags", ["", "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"])
 def test_step_loop_compiled_as_one_kernel_unless_the_user_sets_the_option(user_flags):
     """``diffsusp.configure()`` asks XLA:CPU to compile the step loop of a 128-trajectory block as one kernel
     (a call XLA marks ``xla_cpu_small_call``, which returns the (n, 128) state; docs/performance.md, "The step
