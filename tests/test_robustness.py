@@ -107,10 +107,10 @@ CASES = {
 
 
 # These run as processes, where the whole of stderr (XLA's own C++ log lines too, which capsys cannot see) and
-# the real entry point are under test: one case of each class that starts JAX or parses before it. The rest run
+# the real entry point are under test: a refusal while parsing, before JAX starts, and one after JAX's first
+# programs (the rest-stability check). The rest run
 # in-process through cli.main, the same code without a Python and JAX start each.
-AS_PROCESS = ("duration 1e9 s", "400-digit mass in TOML", "unstable design (soft tyres)",
-              "dt 0.01 s (no warning before the error)")
+AS_PROCESS = ("400-digit mass in TOML", "unstable design (soft tyres)")
 IN_PROCESS = tuple(name for name in CASES if name not in AS_PROCESS)
 
 

@@ -70,9 +70,9 @@ def with_orifice(d_mm):
 
 
 DENSE = pytest.mark.slow
-# 3 mm in the fast suite; the rest of the sweep, stiffer and longer to run, in `make test-all`
-SWEEP = [("rosenbrock", d) if d == 3.0 else pytest.param("rosenbrock", d, marks=pytest.mark.slow)
-         for d in (1.0, 2.0, 3.0, 4.0, 6.0)] + [
+# In `make test-all` (25 s a case unoptimised): the default vehicle against an independent stiff solver
+# (validation/test_reference_solver.py) stays in the fast suite
+SWEEP = [pytest.param("rosenbrock", d, marks=pytest.mark.slow) for d in (1.0, 2.0, 3.0, 4.0, 6.0)] + [
     pytest.param("rosenbrock-dense", 1.0, marks=[DENSE, pytest.mark.xfail(strict=True, reason=ONE_MM_BUG)])
 ] + [pytest.param("rosenbrock-dense", d, marks=DENSE) for d in (2.0, 3.0, 4.0, 6.0)]
 
