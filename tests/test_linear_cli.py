@@ -165,3 +165,18 @@ def test_modes_checks_a_profile_it_does_not_analyse(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: road.profile_csv = "), err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("name, value", [("XLA_FLAGS", "--xla_force_host_platform_device_count=4"),
+                                         ("JAX_NUM_CPU_DEVICES", "2")])
+def test_the_linear_analysis_refuses_a_device_count_from_the_environment(name, value, tmp_path, capsys,
+                                                                         monkeypatch):
+    """A CPU device count set by the environment wins over the command's one device: refused in one line
+    naming the variable, before anything runs."""
+    from diffsusp import cli
+
+    monkeypatch.setenv(name, value)
+    assert cli.main(["modes", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {name} asks for ") and "linear analysis" in err[0], err
+    assert not (tmp_path / "o").exists()
