@@ -283,6 +283,7 @@ def test_outputs_agree_with_the_per_road_csv(base):
         assert by[d, "C", 15.0] > by[d, "A", 15.0] and by[d, "C", 15.0] > by[d, "C", 5.0]
 
 
+@pytest.mark.slow  # 9 s: the study's figures; the paper's figures (test_paper) stay in the fast suite; `make test-all` runs it
 def test_figures(tmp_path):
     """The four kinds of figure, from synthetic per-road numbers (no simulation needed)."""
     study = MC.load(None, ["solver.method=rk4", "solver.duration_s=2.0", "impact.time_s=1.0",

@@ -158,6 +158,7 @@ def _bump(n_cylinders, seconds=3.0):
     return R.corner_history(rows, 1e-3)
 
 
+@pytest.mark.slow  # 9 s: the link's natural frequency (test_link_natural_frequency) stays in the fast suite; `make test-all` runs it
 def test_links_converge_to_the_lumped_node():
     """Links on, 4-point support (one cylinder per group): as the links shorten the pressures tend to those
     of the lumped node whose volume holds the manifold's too (dead volume + V_m); the differences shrink
