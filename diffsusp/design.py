@@ -555,7 +555,9 @@ class Designs:
     def __call__(self, opts, z, base, wheels, consts) -> dict:
         import jax
 
-        out, aux = jax.vmap(lambda zz: _outputs(zz, base, wheels, consts, self.spec))(z)  # opts is spec.opts
+        one = lambda zz: _outputs(zz, base, wheels, consts, self.spec)  # opts is spec.opts
+        # The linear estimate one design after another: its LAPACK calls unbatched (docs/model.md, "Linear analysis")
+        out, aux = jax.lax.map(one, z) if self.spec.spectrum is not None else jax.vmap(one)(z)
         # The aux is returned although unused: without it XLA fuses the program otherwise, to other last digits.
         return {"out": out, "aux": aux, "diverged_step": aux["diverged"]}
 

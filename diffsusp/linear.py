@@ -196,7 +196,9 @@ def _response(ss: StateSpace, s, speed_mps=None, rows=None):
     system = (s[:, None, None] * jnp.eye(len(r), dtype=a.dtype) - a[np.ix_(r, r)]
               - jnp.einsum("ip,kp,pj->kij", a_rp, lag, a_pr))
     b_r = b[:, r] + jnp.einsum("ip,kp,kpm->kim", a_rp, lag, b[:, p])
-    x = jnp.linalg.solve(system, b_r)
+    # One LAPACK solve per frequency, not one batched call: batched, jaxlib 0.10 fans it out over XLA:CPU's pool
+    # and can stall it (docs/model.md, "Linear analysis").
+    x = jax.lax.map(lambda sb: jnp.linalg.solve(*sb), (system, b_r))
     c_r = c[None, :, r] + jnp.einsum("op,kp,pj->koj", c[:, p], lag, a_pr)
     d = d + jnp.einsum("op,kp,kpm->kom", c[:, p], lag, b[:, p])
     return jnp.einsum("koj,kjm->kom", c_r, x) + d

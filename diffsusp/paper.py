@@ -562,8 +562,8 @@ def linear_columns(labels) -> list:
 
 
 def linear_sweeps(cfg: dict, study: Study) -> tuple:
-    """Every design of the study's stages on the linear estimate (one vmapped, compiled call; no roads, no
-    time stepping): (rows, seconds of the evaluation after compilation, seconds of the compilation)."""
+    """Every design of the study's stages on the linear estimate (one compiled call, the designs one after
+    another so that no LAPACK call is batched: docs/model.md, "Linear analysis"; no roads, no time stepping): (rows, seconds of the evaluation after compilation, seconds of the compilation)."""
     from . import config as C
     from . import linear as L
 
@@ -579,7 +579,7 @@ def linear_sweeps(cfg: dict, study: Study) -> tuple:
         return L.estimate(q, opts, spectrum)
 
     t0 = time.perf_counter()
-    fn = jax.jit(jax.vmap(one)).lower(v, p, on).compile()
+    fn = jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a)).lower(v, p, on).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     est = jax.tree.map(np.asarray, fn(v, p, on))

@@ -90,16 +90,6 @@ def default_cpu_devices() -> int:
     return usable_cores() if computes_on_cpu() else 1
 
 
-def requested_cpu_devices() -> Optional[tuple]:
-    """(where, count) of a CPU device count the environment sets (``XLA_FLAGS``' flag or ``JAX_NUM_CPU_DEVICES``),
-    None where it sets none; ``count`` is None where the value is not an integer."""
-    m = re.search(rf"{_DEVICE_FLAG}=(\S+)", os.environ.get("XLA_FLAGS", ""))
-    where, text = ("XLA_FLAGS", m.group(1)) if m else (_DEVICE_ENV, os.environ.get(_DEVICE_ENV, "").strip())
-    if not text:
-        return None
-    return where, int(text) if text.isdigit() else None
-
-
 def with_devices(flags: str, n: int) -> str:
     """``flags`` (an XLA_FLAGS string) asking for ``n`` host-platform (CPU) devices instead of any earlier count."""
     rest = re.sub(rf"{_DEVICE_FLAG}=\S+", "", flags).split()

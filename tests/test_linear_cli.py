@@ -124,22 +124,72 @@ def test_flat_road_writes_modes_without_road_spectrum(run, tmp_path):
     assert doc["accumulator_connected"] == _json(run[1] / "modes.json")["accumulator_connected"]
 
 
-@pytest.mark.parametrize("argv", [["modes"], ["optimize", "--estimate", "linear"], ["paper", "--estimate", "both"]])
-def test_the_linear_analysis_refuses_several_cpu_devices(argv, tmp_path, capsys):
-    """jaxlib 0.10's LAPACK kernels stall XLA:CPU's pool when it is split over several devices (docs/model.md,
-    "Linear analysis"): the commands of the linear analysis run on one device, and refuse more in one line."""
-    from diffsusp import cli
+_ON_DEVICES = """
+import json, sys
+from diffsusp import runtime
+runtime.configure(cpu_devices=int(sys.argv[1]))
+import jax
+from diffsusp import config as C, design as D
+cfg = C.load_config(None, ["solver.duration_s=2", "solver.metrics_from_s=0.5", "impact.time_s=1"],
+                    sections=(D.SECTION,))
+problem = D.make_problem(cfg, estimate="linear")
+z, report = D.choose_start(problem)  # the scan's designs, sharded over the devices: where it stalled
+out = {"devices": jax.device_count(), "scan": report["objective"]}
+if sys.argv[2] == "evaluator":  # one design with its forward-mode derivatives
+    ev = D.evaluation_of(D.evaluator(problem)[0])(z)
+    out.update(f=[ev.f], df=ev.df.tolist())
+print(json.dumps(out))
+"""
 
-    assert cli.main([*argv, "--cpu-devices", "2", "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: --cpu-devices = 2: 1 for the linear analysis"), err
-    assert not (tmp_path / "o").exists()
+
+def _on_devices(counts, what):
+    """The script above in one process per device count, all at once; their JSON results by count."""
+    import os
+    import subprocess
+    import sys
+
+    from diffsusp import runtime
+
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env.pop("JAX_NUM_CPU_DEVICES", None)
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if runtime._DEVICE_FLAG not in f)
+    procs = {n: subprocess.Popen([sys.executable, "-c", _ON_DEVICES, str(n), what], env=env, text=True,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE) for n in counts}
+    results = {}
+    try:
+        for n, proc in procs.items():
+            out, err = proc.communicate(timeout=240)  # a stall waits for ever; this runs in 15-40 s
+            assert proc.returncode == 0, err[-2000:]
+            results[n] = json.loads(out.strip().splitlines()[-1])
+    finally:
+        for proc in procs.values():
+            proc.kill()
+    return results
+
+
+@pytest.mark.parametrize("counts, what", [
+    ((2, 4), "scan"),
+    pytest.param((1, 2, 4), "evaluator", marks=pytest.mark.slow),  # 3 processes of 30 s; the scan's is the fast sibling
+])
+def test_the_linear_estimate_ends_on_several_cpu_devices(counts, what):
+    """The linear estimate's programs (the scan's batch of designs sharded over the devices; one design with its
+    derivatives) stalled for ever on two CPU devices: jaxlib 0.10's batched LAPACK calls waited on XLA:CPU's
+    pool (docs/model.md, "Linear analysis"). Now they end within a limit a stall would exceed, with the same
+    numbers on every device count: each design is the same unbatched computation whatever the sharding, so only
+    XLA's fusion of another batch shape can change the last digits (1e-9)."""
+    results = _on_devices(counts, what)
+    first = results[counts[0]]
+    assert len(first["scan"]) > 4 and np.all(np.isfinite(first["scan"]))
+    for n, r in results.items():
+        assert r["devices"] == n
+        for key in set(r) - {"devices"}:
+            np.testing.assert_allclose(r[key], first[key], rtol=1e-9, atol=0)
 
 
 @pytest.mark.slow  # a process of 30-60 s; `make test-all` runs it
 def test_optimize_on_the_linear_estimate_ends_on_a_machine_of_several_cores(tmp_path):
     """The command that stalled for ever on the default two CPU devices: it ends, exit 0, within a limit a stall
-    would exceed (the linear analysis runs on one device whatever the core count)."""
+    would exceed (its fast sibling: test_the_linear_estimate_ends_on_several_cpu_devices)."""
     import os
     import subprocess
     import sys
@@ -164,19 +214,4 @@ def test_modes_checks_a_profile_it_does_not_analyse(tmp_path, capsys):
     assert cli.main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: road.profile_csv = "), err
-    assert not (tmp_path / "o").exists()
-
-
-@pytest.mark.parametrize("name, value", [("XLA_FLAGS", "--xla_force_host_platform_device_count=4"),
-                                         ("JAX_NUM_CPU_DEVICES", "2")])
-def test_the_linear_analysis_refuses_a_device_count_from_the_environment(name, value, tmp_path, capsys,
-                                                                         monkeypatch):
-    """A CPU device count set by the environment wins over the command's one device: refused in one line
-    naming the variable, before anything runs."""
-    from diffsusp import cli
-
-    monkeypatch.setenv(name, value)
-    assert cli.main(["modes", "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"error: {name} asks for ") and "linear analysis" in err[0], err
     assert not (tmp_path / "o").exists()

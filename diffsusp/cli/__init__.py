@@ -46,12 +46,6 @@ exit codes:
      in which no road gave a result"""
 
 
-# Why the linear analysis (``modes``, ``--estimate linear|both``) runs on one CPU device: docs/model.md,
-# "Linear analysis".
-LINEAR_ONE_DEVICE = ("jaxlib 0.10's LAPACK kernels block a thread of XLA's CPU pool while they wait for work "
-                     "queued on that pool, and with a pool split over several devices its programs stall")
-
-
 class Parser(argparse.ArgumentParser):
     """argparse with one-line usage errors (exit 2), like every other input error."""
 
@@ -139,18 +133,10 @@ def main(argv=None) -> int:
     if args.command is None:
         p.print_help()
         return EXIT_OK
-    from ..runtime import configure, default_cpu_devices, enable_compilation_cache, requested_cpu_devices
+    from ..runtime import configure, default_cpu_devices, enable_compilation_cache
 
     # Parsed before configure: XLA reads its device count only when JAX starts.
-    linear = args.command == "modes" or getattr(args, "estimate", "time") in ("linear", "both")
-    if linear and (args.cpu_devices or 1) > 1:
-        return fail(f"--cpu-devices = {args.cpu_devices}: 1 for the linear analysis ({LINEAR_ONE_DEVICE}); leave "
-                    "--cpu-devices out", EXIT_INPUT)
-    asked = requested_cpu_devices() if linear else None
-    if asked and asked[1] != 1:  # the environment's count wins over configure's: refused rather than stalled
-        return fail(f"{asked[0]} asks for {asked[1] or 'several'} CPU devices: 1 for the linear analysis "
-                    f"({LINEAR_ONE_DEVICE}); unset it for this command", EXIT_INPUT)
-    configure(cpu_devices=1 if linear else default_cpu_devices() if args.cpu_devices is None else args.cpu_devices)
+    configure(cpu_devices=default_cpu_devices() if args.cpu_devices is None else args.cpu_devices)
     if not getattr(args, "no_compile_cache", True):
         enable_compilation_cache(warn=lambda text: print(f"warning: {text}", file=sys.stderr))
     _CACHE_TROUBLE.clear()
