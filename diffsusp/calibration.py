@@ -64,6 +64,11 @@ DEFAULT_BOUNDS = {
     "oil.bulk_modulus_Pa": (3.0e8, 1.8e9),  # mineral oil 1.4-1.8 GPa, less with hoses and entrained air
     ROUGHNESS_KEY: (0.125, 8.0),  # ISO 8608 class A lower bound .. class C upper bound, over class B mean
 }
+# A measured trace is checked like a config value (diffsusp.schema): each column's physical bound (refused beyond)
+# and plausible range (a warning beyond), in its unit. Gauge pressure: not below vacuum, nor above the 1 000 bar
+# bound of the accumulators' precharge; height: within 10 m.
+TRACE_LIMITS = {"t_s": ((0.0, 1e6), (0.0, 3600.0)), "pressure_bar": ((-1.01325, 1000.0), (0.0, 400.0)),
+                "height_mm": ((-1e4, 1e4), (-1000.0, 1000.0))}
 METHODS = ("lbfgs", "adam")
 MAX_STEPS = 10000
 OUTPUTS = ("calibration.json", "fit_trace.csv", "calibration.png")
@@ -94,12 +99,18 @@ def _parse_bounds(v, k: Key) -> dict:
         raise ConfigError(k.name, v, k.allowed)
     out = {}
     for name, b in v.items():
-        entry = Key(k.section, f"{k.key}.{name}", "bounds", None, "-", "[lo, hi], two numbers with 0 < lo < hi", "")
+        from . import config as C
+
+        own = C.key(name)  # a box lies within the key's own physical bound
+        entry = Key(k.section, f"{k.key}.{name}", "bounds", None, "-", "[lo, hi], two numbers with 0 < lo < hi", "",
+                    bound=own.bound if own else ())
         out[name] = tuple(schema.check_value(entry, b))
     return out
 
 
-SECTION = schema.Section("calibrate", "fitting parameters to a measured trace", (
+# (bound, plausible) of each number (diffsusp.schema).
+LIMITS = {"calibrate.steps": ((0, MAX_STEPS), (0, 1000)), "calibrate.learning_rate": ((0.0, 10.0), (1e-4, 1.0))}
+SECTION = schema.Section("calibrate", "fitting parameters to a measured trace", schema.with_limits((
     Key("calibrate", "trace_csv", "path", "", "-", "a CSV file t_s,pressure_bar[,height_mm]",
         "the measured trace (relative to the config file's folder)"),
     Key("calibrate", "free", "any", [], "-", 'a list of config keys, e.g. ["vehicle.tyre_stiffness_N_per_m"]',
@@ -117,7 +128,7 @@ SECTION = schema.Section("calibrate", "fitting parameters to a measured trace", 
         "coordinates", lambda v: 0 < v <= 10),
     Key("calibrate", "bounds", "any", {}, "-", 'a table "section.key" = [lo, hi]',
         "bounds of free keys (their units), instead of the plausible defaults", parse=_parse_bounds),
-), command="calibrate")
+), LIMITS), command="calibrate")
 
 
 # ------------------------------------------------------------------------------------ free parameters
@@ -334,7 +345,24 @@ def read_trace(path) -> dict:
         raise ConfigError(TRACE_KEY, str(path), f"times t_s >= 0 that increase strictly; line {k} does not")
     if np.any(a[:, 1] <= -1.01325):
         raise ConfigError(TRACE_KEY, str(path), "gauge pressures above -1.01325 bar (absolute vacuum)")
+    for j, column in enumerate(header):
+        lo, hi = TRACE_LIMITS[column][0]
+        bad = np.flatnonzero((a[:, j] < lo) | (a[:, j] > hi))
+        if bad.size:
+            raise ConfigError(TRACE_KEY, str(path), f"{column} within the physical bound "
+                                                    f"{schema.interval((lo, hi))}; line {bad[0] + 2} is {a[bad[0], j]:g}")
     return {"t_s": t, "pressure_bar": a[:, 1], "height_mm": a[:, 2] if a.shape[1] == 3 else None}
+
+
+def trace_warnings(trace: dict) -> list:
+    """Warnings for a trace's columns outside their plausible ranges (:data:`TRACE_LIMITS`)."""
+    out = []
+    for column, (_, (lo, hi)) in TRACE_LIMITS.items():
+        x = trace.get(column)
+        if x is not None and (np.min(x) < lo or np.max(x) > hi):
+            out.append(f"{TRACE_KEY}: {column} spans [{np.min(x):g}, {np.max(x):g}], outside the plausible range "
+                       f"{schema.interval((lo, hi))} of the vehicles diffsusp is meant for: check the column's unit")
+    return out
 
 
 def check_trace_in_run(trace: dict, cfg: dict):

@@ -210,6 +210,63 @@ SECTION_TITLES = {
     "impact": "external load pressing down on the platform",
     "solver": "fixed-step integration",
 }
+# Physical bounds (refused beyond) and plausible ranges (a warning beyond) of every number, in the key's unit:
+# (bound, plausible), (lower, upper) each, None for no limit that side (diffsusp.schema; docs/config.md). The
+# bounds are of a road vehicle on tyres: nothing longer or wider than 200 m, heavier than 10 000 t, or faster
+# than 300 km/h; rated hydraulics up to 1 000 bar. The plausible ranges span the vehicles of this class.
+LIMITS = {
+    "vehicle.sprung_mass_kg": ((None, 1e7), (1e3, 2e6)),
+    "vehicle.roll_inertia_kgm2": ((None, 1e10), (1e2, 1e8)),
+    "vehicle.pitch_inertia_kgm2": ((None, 1e11), (1e3, 1e9)),
+    "vehicle.track_m": ((None, 20.0), (0.5, 6.0)),
+    "vehicle.axle_x_m": ((-200.0, 200.0), (-50.0, 50.0)),
+    "vehicle.cg_x_m": ((-200.0, 200.0), (-50.0, 50.0)),
+    "vehicle.cg_y_m": ((-20.0, 20.0), (-3.0, 3.0)),
+    "vehicle.cg_z_m": ((None, 50.0), (0.0, 10.0)),
+    "vehicle.unsprung_mass_kg": ((None, 1e5), (10.0, 1e4)),
+    "vehicle.tyre_stiffness_N_per_m": ((None, 1e10), (1e5, 5e7)),
+    "vehicle.tyre_damping_Ns_per_m": ((None, 1e8), (0.0, 1e6)),
+    "vehicle.seal_damping_Ns_per_m": ((None, 1e8), (0.0, 1e6)),
+    "linkage.L_AB_m": ((None, 10.0), (0.05, 3.0)),
+    "linkage.L_BC_m": ((None, 10.0), (0.05, 3.0)),
+    "linkage.L_BD_m": ((None, 10.0), (0.05, 3.0)),
+    "linkage.a_deg": ((0.0, 180.0), (20.0, 160.0)),
+    "linkage.j_deg": ((-180.0, 180.0), (-90.0, 90.0)),
+    "linkage.b_deg": ((-180.0, 180.0), (-90.0, 90.0)),
+    "cylinder.bore_mm": ((None, 2000.0), (20.0, 500.0)),
+    "cylinder.oil_column_m": ((None, 10.0), (0.01, 2.0)),
+    "cylinder.dead_volume_L": ((None, 1000.0), (0.01, 50.0)),
+    "oil.density_kg_m3": ((None, 2e4), (700.0, 1100.0)),  # mercury is 13 600
+    "oil.bulk_modulus_Pa": ((None, 1e10), (1e8, 2.5e9)),  # mineral oil alone is 1.4-2 GPa; hoses lower it
+    "oil.viscosity_Pa_s": ((None, 100.0), (1e-3, 1.0)),
+    "accumulator.volume_L": ((None, 1000.0), (0.05, 100.0)),
+    "accumulator.precharge_bar": ((None, 1000.0), (1.0, 400.0)),  # accumulators are rated to 350-690 bar
+    "accumulator.line_length_m": ((None, 200.0), (0.0, 10.0)),
+    "accumulator.line_bore_mm": ((None, 500.0), (3.0, 100.0)),
+    "accumulator.orifice_mm": ((None, 500.0), (0.5, 50.0)),
+    "accumulator.discharge_coefficient": ((0.0, 1.0), (0.5, 1.0)),
+    "accumulator.gamma": ((1.0, 3.0), (1.2, 1.8)),  # nitrogen: 1.4 ideal, up to about 1.8 at high pressure
+    "accumulator.wall_temperature_K": ((None, 600.0), (230.0, 370.0)),  # -40 to +100 C
+    "accumulator.thermal_time_constant_s": ((None, 1e6), (0.1, 1000.0)),
+    "hydraulics.link_length_m": ((None, 200.0), (0.0, 30.0)),
+    "hydraulics.link_bore_mm": ((None, 500.0), (5.0, 100.0)),
+    "hydraulics.manifold_volume_L": ((None, 1000.0), (0.01, 100.0)),
+    "road.speed_kmh": ((None, 300.0), (0.5, 80.0)),
+    "road.seed": ((0, 2**32 - 1), (0, 2**32 - 1)),
+    "road.n_min_per_m": ((None, 10.0), (0.005, 0.1)),
+    "road.n_max_per_m": ((0.0, 0.5 / ROAD_DS_M), (0.5, 0.5 / ROAD_DS_M)),
+    "impact.force_N": ((-1e8, 1e8), (-1e6, 1e6)),  # 1e6 N: 100 t dropped on the platform
+    "impact.longitudinal_m": ((-200.0, 200.0), (-50.0, 50.0)),
+    "impact.lateral_m": ((-20.0, 20.0), (-3.0, 3.0)),
+    "impact.time_s": ((None, 1e6), (0.0, 3600.0)),
+    "impact.duration_s": ((None, 1e6), (0.0, 10.0)),
+    "solver.duration_s": ((None, 1e6), (0.1, 3600.0)),
+    "solver.dt_s": ((None, 1.0), (1e-5, 0.01)),  # a tiny step is refused by the time budget (diffsusp.budget)
+    "solver.tolerance_bar": ((None, 1000.0), (1e-4, 1.0)),
+    "solver.metrics_from_s": ((None, 1e6), (0.0, 3600.0)),
+}
+SCHEMA = S.with_limits(SCHEMA, LIMITS)
+
 # The core sections, read by every command, in the order of the printed config.
 CORE: tuple[Section, ...] = tuple(Section(name, title, tuple(k for k in SCHEMA if k.section == name))
                                   for name, title in SECTION_TITLES.items())
@@ -372,6 +429,8 @@ def _check_axles(k: Key, v) -> list:
         raise ConfigError(k.name, v, k.allowed + " (m), e.g. [2.5, -2.5]; one axle line has no pitch support"
                           if isinstance(v, list) and len(v) == 1 else k.allowed + " (m), e.g. [2.5, -2.5]")
     v = [float(x) for x in v]
+    for x in v:
+        S.check_bound(k, x, shown=v)
     bad = next((i for i in range(1, len(v)) if not v[i] < v[i - 1]), None)
     if bad is not None:
         what = "repeated" if v[bad] == v[bad - 1] else "not below the one before"
@@ -384,6 +443,8 @@ def _check_per_group(k: Key, v):
     values = v if isinstance(v, list) else [v]
     if not values or not all(S.is_number(x) and math.isfinite(x) and x > 0 for x in values):
         raise ConfigError(k.name, v, f"{k.allowed}, each finite and > 0 ({k.unit})")
+    for x in values:
+        S.check_bound(k, x, shown=v if isinstance(v, list) else None)
     return [float(x) for x in v] if isinstance(v, list) else float(v)
 
 
@@ -488,6 +549,22 @@ def _check_geometry(link: dict):
         raise ConfigError("linkage.a_deg", link["a_deg"],
                           f"an angle with sin(a - b) > 0 and a cylinder length AC > 0 at rest (b_deg = "
                           f"{link['b_deg']:g}): the cylinder lever arm L1 = L_AB L_BC sin(a - b) / AC must be positive")
+
+
+def implausible(cfg: dict) -> list:
+    """The warnings of a resolved config's numbers outside their plausible ranges (every section it holds that
+    is declared); a key that defaults to another's value is left to that key."""
+    out = []
+    for name, values in cfg.items():
+        section = S.REGISTRY.get(name)
+        for k in section.keys if section else ():
+            src = k.default_from.split(".") if k.default_from else None
+            if src and values[k.key] in (cfg[src[0]][src[1]], [cfg[src[0]][src[1]]]):
+                continue
+            text = S.implausible(k, values[k.key]) if k.key in values else None
+            if text:
+                out.append(text)
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ building
@@ -778,7 +855,7 @@ def build(cfg: dict, warn: Callable[[str], None] = warn, log: Optional[Callable[
 
     Raises ConfigError for a run that cannot fit in memory (:mod:`diffsusp.budget`), a design unstable at rest,
     a time step beyond the stability limit or a bad road profile; then warns (one ``warning: ...`` line on
-    stderr, or through ``warn``) for a step near the limit, a precharge that keeps the accumulators empty or an
+    stderr, or through ``warn``) for a number outside its plausible range (:func:`implausible`), a step near the limit, a precharge that keeps the accumulators empty or an
     impact after the end of the run.
     """
     import numpy as np
@@ -796,7 +873,7 @@ def build(cfg: dict, warn: Callable[[str], None] = warn, log: Optional[Callable[
     params, opts = to_params(cfg), options_at(stepsize.REFERENCE_DT_S if auto else cfg["solver"]["dt_s"])
     # Memory first: a road or a series that cannot fit is refused before it is allocated.
     budget.check(cfg, budget.size(cfg, trace=opts.save_every > 0), yes=True)
-    pending = []  # the warnings, printed only once every check has passed (no warning before an error)
+    pending = implausible(cfg)  # the warnings, printed only once every check has passed (none before an error)
     group_bar = np.asarray(model.statics(params, opts).group_pressure, dtype=float) / U.BAR
     if not np.all(np.isfinite(group_bar)):
         raise ConfigError("vehicle.sprung_mass_kg", cfg["vehicle"]["sprung_mass_kg"],
@@ -847,6 +924,13 @@ values. Every key is optional: a missing key takes the default vehicle's value. 
 section only by its command. Pressures are gauge. Axes ISO 8855 from the vehicle's reference point: x
 forward, y left, z up. Cylinders are numbered 1..2N line by line from the front, left before right (two
 lines: 1 FL, 2 FR, 3 RL, 4 RR; more: 1L, 1R, 2L, ...).
+
+Every number has a **physical bound** (inclusive; in lists, each element): beyond it no vehicle of this class
+exists (nothing longer than 200 m, heavier than 10 000 t or rated above 1 000 bar), and the value is refused in
+one line naming the key, with nothing run. Within it, the **plausible** range spans the vehicles diffsusp is
+meant for; a value beyond it (often a value in the wrong unit) runs, with one warning line naming the key. A
+measured trace (`[calibrate]`) is checked the same way: gauge pressure within [-1.01325, 1000] bar (plausible
+[0, 400]), height within 10 m (plausible 1 m), time within [0, 1e6] s.
 
 This file is generated from the schema (`diffsusp config --markdown > docs/config.md`); a test keeps the two
 the same.

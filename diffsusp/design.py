@@ -176,6 +176,24 @@ KEYS: tuple[schema.Key, ...] = (
          "points per axis of the objective map (map_points^2 designs x n_roads simulations, forward only)",
          lambda v: v == 0 or 2 <= v <= 64),
 )
+# (bound, plausible) of each number (diffsusp.schema); a box lies within its variable's own (diffsusp.config.LIMITS).
+LIMITS = {
+    **{f"design.{f.bounds_key}": C.LIMITS[f.name] for f in FREE.values()},
+    "design.n_roads": ((1, 4096), (1, 1024)),
+    "design.cvar_fraction": ((0.0, 1.0), (0.01, 1.0)),
+    "design.volume_cost_per_L": ((None, 1e6), (0.0, 1e3)),
+    "design.impact_limit_bar": ((None, 1000.0), (1.0, 200.0)),
+    "design.height_limit_mm": ((None, 1e4), (1.0, 500.0)),
+    "design.pressure_ratio_max": ((None, 1000.0), (2.0, 20.0)),
+    "design.precharge_fraction": ((0.0, 1.0), (0.5, 1.0)),
+    "design.scan_points": ((1, 8), (1, 8)),
+    "design.iterations": ((1, 1000), (1, 1000)),
+    "design.max_step": ((0.0, 3.0), (0.05, 3.0)),
+    "design.penalty": ((None, 1e6), (1e-8, 1.0)),
+    "design.tolerance": ((0.0, 0.1), (1e-6, 0.1)),
+    "design.map_points": ((0, 64), (0, 64)),
+}
+KEYS = schema.with_limits(KEYS, LIMITS)
 # The keys that steer the search, not the value of a design (left out of a map's chunk specification).
 SEARCH_KEYS = ("start", "scan_points", "method", "iterations", "max_step", "penalty", "tolerance", "map_points")
 

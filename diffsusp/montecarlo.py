@@ -168,6 +168,8 @@ def _parse_speeds(v, k):
             and all(schema.is_number(x) and math.isfinite(x) and x > 0 for x in speeds)
             and len(set(float(x) for x in speeds)) == len(speeds)):
         raise ConfigError(k.name, v, k.allowed)
+    for x in speeds:
+        schema.check_bound(k, x, shown=v)
     return [float(x) for x in speeds]
 
 
@@ -262,8 +264,18 @@ def _mc(key, kind, default, unit, allowed, description, ok=None, parse=None, def
                       default_from=default_from)
 
 
+# (bound, plausible) of each number (diffsusp.schema): a speed as road.speed_kmh; counts within what the memory
+# and time budgets (diffsusp.budget) then size.
+LIMITS = {
+    "montecarlo.n_roads": ((1, 10**9), (1, 10**6)),
+    "montecarlo.chunk_size": ((1, 10**6), (1, 65536)),
+    "montecarlo.seed": C.LIMITS["road.seed"],
+    "montecarlo.speeds_kmh": C.LIMITS["road.speed_kmh"],
+    "montecarlo.precision_probability": ((0.0, 0.5), (1e-4, 0.1)),
+    "montecarlo.precision_mean_rel": ((0.0, 1.0), (1e-4, 0.2)),
+}
 SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x road class x speed, many random "
-                         "ISO 8608 roads each", (
+                         "ISO 8608 roads each", schema.with_limits((
     _mc("n_roads", "int", 100, "-", "an integer >= 1", "random roads per case", lambda v: v >= 1),
     _mc("chunk_size", "int", 64, "-", "an integer >= 1", "simulations per chunk (one sharded call; one chunk file)",
         lambda v: v >= 1),
@@ -289,7 +301,7 @@ SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x r
         "integrator that recomputes the roads on which solver.method diverged (e.g. rosenbrock behind rk4); "
         "without one, diverged roads are excluded from the statistics", lambda v: v == "" or v in C.METHODS),
     _mc("figures", "bool", True, "-", "true or false", "write the PNG figures"),
-), command="montecarlo", check=_check)
+), LIMITS), command="montecarlo", check=_check)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -410,8 +422,9 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     opts = dataclasses.replace(C.to_options(cfg, dt_s=1e-3 if auto else None), save_every=0)
     fallback = dataclasses.replace(opts, method=mc["fallback_method"]) if mc["fallback_method"] else None
     params, resolved = [], []
-    pending = []  # warnings, printed once every design has passed its checks (no warning before an error)
+    pending = C.implausible({**cfg, SECTION.name: mc})  # printed once every design has passed its checks
     for d, dcfg in zip(mc["designs"], designs):
+        pending += [f"design {d['name']!r}: {text}" for text in C.implausible(dcfg) if text not in pending]
         p = C.to_params(dcfg)
         for o in (opts, fallback) if fallback else (opts,):
             try:

@@ -17,6 +17,13 @@ Kinds of key (``Key.kind``) and what :func:`check_value` accepts:
 
 ``Key.ok`` tests a scalar's range (its rule in words is ``Key.allowed``); ``Key.target`` says where the value
 goes in the model (``("params", section, field, factor to SI)`` or ``("options", field)``).
+
+Every number also has a **physical bound** (``Key.bound``, inclusive ``(lower, upper)``, None for no limit on
+that side): beyond it no vehicle of this class exists (a 1 000 km line, a precharge of 1e300 bar), and
+:func:`check_value` refuses it in one line, as it refuses a negative mass. Within it, ``Key.plausible`` is the
+range of the vehicles the model is meant for; beyond that :func:`implausible` returns a warning (a value typed
+in the wrong unit, mm for m), and the run goes on. Lists (per-group values, axle positions, speeds, design
+boxes) are checked element by element against their key's bound and range.
 """
 
 from __future__ import annotations
@@ -48,6 +55,8 @@ class Key:
     choices: tuple = ()
     parse: Optional[Callable[[Any, "Key"], Any]] = None
     default_from: str = ""  # "road.seed": the default is that key's resolved value
+    bound: tuple = ()  # (lower, upper), inclusive, None: no limit that side: beyond it refused
+    plausible: tuple = ()  # (lower, upper): beyond it a warning (the vehicles the model is meant for)
 
     @property
     def name(self) -> str:
@@ -55,6 +64,65 @@ class Key:
 
     def __post_init__(self):
         assert self.kind in KINDS, self.kind
+        assert not self.bound or not self.plausible or _within(self.plausible, self.bound), self.name
+
+    @property
+    def unit_text(self) -> str:
+        return "" if self.unit == "-" else f" {self.unit}"
+
+
+def with_limits(keys: Sequence[Key], limits: dict) -> tuple:
+    """The keys with their (bound, plausible) from ``limits`` ({"section.key": (bound, plausible)}); every
+    float and int key must have an entry, so that no number is declared without its bound."""
+    names = {k.name for k in keys}
+    assert set(limits) <= names, sorted(set(limits) - names)
+    missing = [k.name for k in keys if k.kind in ("float", "int") and k.name not in limits]
+    assert not missing, f"keys without a physical bound: {missing}"
+    return tuple(dataclasses.replace(k, bound=limits[k.name][0], plausible=limits[k.name][1])
+                 if k.name in limits else k for k in keys)
+
+
+def _within(inner: tuple, outer: tuple) -> bool:
+    lo, hi = outer
+    return ((lo is None or (inner[0] is not None and inner[0] >= lo))
+            and (hi is None or (inner[1] is not None and inner[1] <= hi)))
+
+
+def interval(limits: tuple) -> str:
+    """A bound or range in words: "<= 200", ">= -200", "[0.5, 10]"; "" for none."""
+    if not limits:
+        return ""
+    lo, hi = limits
+    if lo is None:
+        return f"<= {hi:g}"
+    if hi is None:
+        return f">= {lo:g}"
+    return f"[{lo:g}, {hi:g}]"
+
+
+def _outside(limits: tuple, x: float) -> bool:
+    return bool(limits) and ((limits[0] is not None and x < limits[0]) or (limits[1] is not None and x > limits[1]))
+
+
+def check_bound(k: Key, x: float, shown=None):
+    """Refuse a number of key ``k`` (an element of its list: ``shown`` is the whole value) beyond its physical
+    bound, in one line naming the key."""
+    if _outside(k.bound, x):
+        where = "" if shown is None else f" (an element is {x:g})"
+        plausible = f"; plausible: {interval(k.plausible)}{k.unit_text}" if k.plausible else ""
+        raise ConfigError(k.name, x if shown is None else shown,
+                          f"{k.allowed}, within the physical bound {interval(k.bound)}{k.unit_text} of a vehicle of "
+                          f"this class{plausible}{where}")
+
+
+def implausible(k: Key, value) -> Optional[str]:
+    """A warning where a number of ``value`` (a number or a list of numbers) lies outside the key's plausible
+    range, else None."""
+    xs = value if isinstance(value, list) else [value]
+    if not any(is_number(x) and _outside(k.plausible, x) for x in xs):
+        return None
+    return (f"{k.name} = {toml_value(value)}{k.unit_text} is outside the plausible range "
+            f"{interval(k.plausible)}{k.unit_text} of the vehicles diffsusp is meant for: check the value and its unit")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,11 +235,15 @@ def check_value(k: Key, v):
         if not (isinstance(v, list) and len(v) == 2 and all(is_number(x) and math.isfinite(x) for x in v)
                 and 0 < v[0] < v[1]):
             raise ConfigError(k.name, v, f"{k.allowed}{unit}")
+        for x in v:
+            check_bound(k, x, shown=v)
         return [float(v[0]), float(v[1])]
     if k.parse is not None:
         return k.parse(v, k)
     if k.ok is not None and not k.ok(v):
         raise ConfigError(k.name, v, k.allowed if k.kind in ("str", "int") else f"a number {k.allowed}{unit}")
+    if k.kind in ("float", "int"):
+        check_bound(k, v)
     return v
 
 
@@ -205,9 +277,11 @@ def markdown(sections: Sequence[Section]) -> str:
     for s in sections:
         read_by = "every command" if s.command is None else f"`diffsusp {s.command}`"
         out += [f"## `[{s.name}]`: {s.title}", "", f"Read by {read_by}.", "",
-                "| key | type | default | unit | allowed | description |", "|---|---|---|---|---|---|"]
+                "| key | type | default | unit | allowed | physical bound | plausible | description |",
+                "|---|---|---|---|---|---|---|---|"]
         for k in s.keys:
             out.append(f"| `{k.key}` | {k.kind} | {_md_default(k)} | {k.unit} | {_md(k.allowed)} | "
+                       f"{_md(interval(k.bound)) or '-'} | {_md(interval(k.plausible)) or '-'} | "
                        f"{_md(k.description)} |")
         out.append("")
     return "\n".join(out)

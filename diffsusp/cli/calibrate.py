@@ -77,6 +77,8 @@ def run(args) -> int:
     trace = calibration.read_trace(trace_csv)
     calibration.check_trace_in_run(trace, cfg)
     calibration.free_parameters(free, cfg, settings["bounds"])  # bad keys are reported before compiling
+    for text in calibration.trace_warnings(trace):
+        config.warn(text)
     stage(f"[2/3] fitting {', '.join(free)} (at most {settings['steps']} {settings['method']} iterations, "
           "forward-mode gradients)")
     report = calibration.calibrate_trace(cfg, trace, free, settings["corner"], settings["steps"], settings["method"],

@@ -57,6 +57,8 @@ def run(args) -> int:
     loading(args)
     check_out(args.out, linear_report.OUTPUTS)
     cfg = config.load_config(args.config, args.set)
+    for text in config.implausible(cfg):
+        config.warn(text)
     road = cfg["road"]
     if road["kind"] == "profile":  # not analysed (the spectrum is ISO 8608's), but a bad file is still refused
         from ..road import profile_from_csv
