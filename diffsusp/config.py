@@ -601,18 +601,17 @@ def _linearised(params, opts):
 
 
 def step_check(params, opts, warn: Callable[[str], None] = warn, chosen: bool = False) -> float:
-    """|lambda| dt of the fastest relevant mode over the method's limit (1 at the limit); raises beyond it.
+    """|lambda| dt of the fastest relevant mode over the method's limit (1 at the limit).
 
-    ``chosen``: the step was chosen from a tolerance (:func:`step_choice`), whose pilot measured the metrics'
-    accuracy at it: only stability is checked then (rk4's limit, rosenbrock's amplification), not the
-    rosenbrock methods' resolution of the oscillatory modes, which the pilot measures directly; no warnings.
-
-    rk4: every mode (explicit stability, |lambda| dt < 2.78); rosenbrock and rosenbrock-dense: the oscillatory
-    modes (|Im| > |Re|), which they damp instead of following when |lambda| dt > 1, but the modes of the
-    links within a group (most of the eigenvector in the cylinders' own pressures, the link flows and the
-    manifolds: a short link's kilohertz ringing, which both integrate implicitly, stably at any step, and
-    which the metrics do not resolve); rosenbrock also must not amplify the linearised model in one step
-    (its mechanical part is explicit).
+    One rule refuses a step, given or chosen (``chosen``: by :func:`step_choice` from a tolerance): its
+    stability. rk4: every mode, |lambda| dt <= 2.78; rosenbrock: its step must not amplify the linearised
+    model (its mechanical part is explicit); rosenbrock-dense is A-stable. A given step then warns within a
+    factor 2 of rk4's limit or rosenbrock's amplification, and, for both rosenbrock methods, where an
+    oscillatory mode (|Im| > |Re|) has |lambda| dt > 1 (fewer than 2 pi steps a period: the method damps it
+    instead of following it, stably; the "limit" of their ratio) or within a factor 2 of that. Left out: the
+    modes of the links within a group (most of the eigenvector in the cylinders' own pressures, the link
+    flows and the manifolds: a short link's kilohertz ringing, which both integrate implicitly and which the
+    metrics do not resolve). A chosen step gets no warning: the pilot measured the metrics' error at it.
     """
     import numpy as np
 
@@ -646,11 +645,16 @@ def step_check(params, opts, warn: Callable[[str], None] = warn, chosen: bool = 
     ratio = rate * opts.dt_s / limit
     detail = (f"the fastest {what} of the linearised model has |lambda| = {rate:.4g} 1/s "
               f"({abs(fastest.imag) / (2 * math.pi):.3g} Hz)")
-    if ratio > 1.0:
+    if ratio > 1.0 and opts.method == "rk4":
         raise ConfigError("solver.dt_s", opts.dt_s,
                           f"|lambda| dt <= {limit:g} for method {opts.method}: {detail}, so dt_s <= "
                           f"{limit / rate:.3g} s")
-    if ratio * WARN_FACTOR > 1.0 and not chosen:
+    if ratio > 1.0:  # a rosenbrock method: stable, but it damps that mode rather than following it
+        warn(f"solver.dt_s = {opts.dt_s:g} s gives |lambda| dt = {rate * opts.dt_s:.3g} > 1 ({detail}): "
+             f"{opts.method} damps that mode instead of following it, and the metrics' error at this step is not "
+             f"measured; set solver.dt_s = \"{AUTO}\" to have it measured against solver.tolerance_bar, or dt_s <= "
+             f"{limit / rate:.2g} s to resolve it")
+    elif ratio * WARN_FACTOR > 1.0 and not chosen:
         warn(f"solver.dt_s = {opts.dt_s:g} s gives |lambda| dt = {rate * opts.dt_s:.3g}, within a factor "
              f"{WARN_FACTOR:g} of the {opts.method} limit {limit:g} ({detail}); consider dt_s <= "
              f"{limit / (WARN_FACTOR * rate):.2g} s")
@@ -782,6 +786,18 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     return best
 
 
+def unmet_tolerance(choice) -> Optional[str]:
+    """The warning of a chosen step whose estimated error is above the tolerance (the finest step the pilot
+    tried did not meet it), else None."""
+    if choice is None or choice.error_bar <= choice.tolerance_bar:
+        return None
+    reached = (f"about {choice.error_bar:.3g} bar" if math.isfinite(choice.error_bar)
+               else "unknown: the pilot's runs diverged at every step tried")
+    return (f"solver.tolerance_bar = {choice.tolerance_bar:g} bar is not met: at the finest step the pilot tried, "
+            f"{choice.dt_s * 1e3:.4g} ms, the band and peak error is {reached}; give solver.dt_s as a number, or a "
+            "larger tolerance")
+
+
 def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Callable[[str], None]] = None):
     """:func:`diffsusp.stepsize.choose_step` within the stability limit of the linearised model: each step
     :func:`step_check` refuses lowers the cap below it and the pilot (its program kept) tries again. A design
@@ -790,7 +806,7 @@ def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Call
 
     unstable_check(params, opts)
     cap = stepsize.MAX_DT_S
-    for _ in range(40):
+    for attempt in range(4):
         try:
             choice = stepsize.choose_step(params, wheels, opts, tolerance_bar, max_dt_s=cap, log=log)
         except ValueError as e:
@@ -799,8 +815,30 @@ def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Call
             step_check(params, dataclasses.replace(opts, dt_s=choice.dt_s), chosen=True)
             return choice
         except ConfigError:
-            cap = choice.dt_s * (1 - 1e-6)
-    return choice
+            # Below the stability limit at once (each try runs the pilot again), then halving from there.
+            cap = (stable_step(params, opts, choice.dt_s) if attempt == 0 else choice.dt_s / 2) * (1 - 1e-6)
+    raise ConfigError("solver.dt_s", AUTO, f"a step given as a number: no step up to {cap:.3g} s that the pilot tried "
+                                           f"is stable for method {opts.method}")
+
+
+def stable_step(params, opts, dt_s: float) -> float:
+    """The largest step up to ``dt_s`` that :func:`step_check` accepts (s): rk4's limit over the fastest mode,
+    or, for rosenbrock, the amplification of its step on the linearised model bisected in log(dt)."""
+    import numpy as np
+
+    from .integrate import STABILITY_LIMIT
+    from .model import step_amplification
+
+    if opts.method == "rk4":
+        return min(dt_s, STABILITY_LIMIT["rk4"] / float(np.max(np.abs(_linearised(params, opts)))))
+    lo, hi = dt_s * 1e-4, dt_s
+    for _ in range(30):  # to 0.01 % of dt
+        mid = math.sqrt(lo * hi)
+        if float(step_amplification(params, opts, mid)) > 1.0 + 1e-9:  # one program for every mid
+            hi = mid
+        else:
+            lo = mid
+    return lo
 
 
 def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):
@@ -895,7 +933,9 @@ def build(cfg: dict, warn: Callable[[str], None] = warn, log: Optional[Callable[
     wheel = wheel_input(cfg, pending.append)  # before the step check: a bad profile is reported without compiling
     if auto:  # the chooser checked its step's stability (no margin warning for a chosen step)
         unstable_check(params, opts)
-        opts = options_at(step_choice(cfg, variants, log).dt_s)
+        choice = step_choice(cfg, variants, log)
+        opts = options_at(choice.dt_s)
+        pending += [text] if (text := unmet_tolerance(choice)) else []
     else:
         step_check(params, opts, pending.append)
     dur, imp = opts.duration_s, cfg["impact"]

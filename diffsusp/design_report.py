@@ -52,7 +52,8 @@ def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
         text, unit, op = CONSTRAINT_TEXT[name]
         enforced = name in d["constraints"]
         g = float(e.g[i])
-        ok = hard[name] <= limit[name] if name != "empty" else hard[name] == 0.0
+        # an empty time below half a step is none: its smooth form leaves values like 1e-40 s, not a step
+        ok = hard[name] <= limit[name] if name != "empty" else hard[name] <= 0.5 * problem.spec.opts.dt_s
         lam_i = 0.0 if lam is None else float(lam[i])
         active = enforced and (lam_i > 0 or abs(g) <= 10 * d["tolerance"])
         rows.append({"name": name, "what": text, "unit": unit, "limit": limit[name], "relation": op,

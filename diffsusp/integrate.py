@@ -55,9 +55,9 @@ ROS_NODES = _ALPHA.sum(axis=1)
 assert np.allclose(ROS_M, np.append(ROS_A[3, :3], 1.0), rtol=0.0, atol=1e-14)
 
 # Stability limits on |lambda| dt for the dt check (model spec section 6).
-# rk4: the explicit method's stability boundary. rosenbrock is A-stable with the exact Jacobian; its limit
-# is one of resolution: an oscillatory mode with |lambda| dt > 1 (fewer than 2 pi steps a period) is damped
-# numerically rather than followed.
+# rk4: the explicit method's stability boundary (beyond it a step is refused). rosenbrock is A-stable with the
+# exact Jacobian; its "limit" is one of resolution, a warning: an oscillatory mode with |lambda| dt > 1
+# (fewer than 2 pi steps a period) is damped numerically rather than followed.
 # "rosenbrock" (the default) treats the hydraulic sub-system implicitly and the mechanical part explicitly
 # (ROS34PW2 with a zero Jacobian there is stable to |lambda| dt = 1.6 on the imaginary axis and 2.0 on the
 # real one); the config loader also checks it by the spectral radius of its step on the linearised model.

@@ -259,14 +259,18 @@ def run_modes(cfg: dict, out: str, log: Callable[[str], None] = print,
     for key, ms in found.items():
         modes_doc[key], neutral[key] = mode_list(ms)
     modes_doc["neutral"] = neutral
+    unstable = []  # one warning for every set of modes: a design unstable at rest is analysed, not refused
     for key, ms in found.items():  # every mode, the neutral ones too: a slow one may grow
         limit = max(C.UNSTABLE_RATE, 1e-9 * max(abs(m.eigenvalue) for m in ms))  # config.unstable_check's
         growing = [m for m in ms if m.eigenvalue.real > limit]
         if growing:
             worst = max(growing, key=lambda m: m.eigenvalue.real)
-            warn(f"the linearised model is unstable at rest, {SET_NAMES[key]}: {len(growing)} mode(s) grow, the "
-                 f"fastest \"{worst.name}\" at {worst.eigenvalue.real:.3g} 1/s; its frequency responses and road "
-                 "statistics describe no steady state")
+            unstable.append(f"{SET_NAMES[key]}: {len(growing)} mode(s) grow, the fastest \"{worst.name}\" at "
+                            f"{worst.eigenvalue.real:.3g} 1/s")
+    if unstable:
+        warn("the linearised model is unstable at rest (" + "; ".join(unstable) + "): its modes are listed (a "
+             "negative damping ratio), its frequency responses and road statistics describe no steady state, and "
+             "every other command refuses this design")
     modes_doc["notes"] = {
         "frequency_hz": "undamped natural frequency |lambda| / 2 pi; damping_ratio -Re(lambda) / |lambda| "
                         "(1 for a first-order mode)",

@@ -451,6 +451,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     choice = C.step_choice(cfg, [C.with_values(d, worst) for d in designs], log)  # None for a given step
     if choice:
         opts, fallback = (o and dataclasses.replace(o, dt_s=choice.dt_s) for o in (opts, fallback))
+        pending += [text] if (text := C.unmet_tolerance(choice)) else []
         for p in params if fallback else ():  # the fallback method runs at the same step: stable there too
             C.step_check(p, fallback, pending.append, chosen=True)
     for text in pending:

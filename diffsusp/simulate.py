@@ -420,6 +420,7 @@ def _jac_and_value(frame_scaled, t, y):
 
 # Causes of a divergence that :func:`diagnose` tells apart, by what the last good state shows.
 GEOMETRY, PRESSURE, STEP = "the linkage's geometric limit", "a pressure limit", "the time step"
+INPUT = "an input the model cannot follow"  # a step half as long diverges too
 NEAR_LIMIT = 0.05  # a wheel travel within this fraction of the linkage's range of an end is at the limit
 PRESSURE_LIMIT_BAR = 2000.0  # far beyond any cylinder's rating: the hydraulics have run away
 
@@ -431,6 +432,8 @@ def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple
     balance arm exists (``kinematics.travel_range``), or a road input beyond it; a pressure limit: a node
     pressure beyond ``PRESSURE_LIMIT_BAR`` or below absolute zero; otherwise the time step, which a smaller one
     may cure (the step was checked against the linearised model at rest, not against the motion reached).
+    With the ``wheel`` input that cause is measured rather than assumed: the run is repeated at half the step,
+    and where that diverges too the cause is an input (an absurd value), not the step.
     """
     from . import kinematics as K
     from .params import cylinder_labels
@@ -459,6 +462,13 @@ def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple
         return PRESSURE, (f"a node pressure reached {worst:.0f} bar gauge (static {float(np.max(model.static_pressure(params, opts))) / BAR:.0f} "
                           "bar): the oil column is bottomed or torn; enlarge accumulator.orifice_mm or "
                           "accumulator.volume_L, or lower the load or the road input")
+    if wheel is not None:
+        half = simulate(params, wheel, dataclasses.replace(opts, dt_s=opts.dt_s / 2, save_every=0))
+        if int(np.asarray(half.diverged_step)) >= 0:
+            t_half = int(np.asarray(half.diverged_step)) * opts.dt_s / 2
+            return INPUT, (f"a step half as long ({opts.dt_s / 2:g} s) diverges too, at t = {t_half:.4f} s, so a "
+                           f"smaller step does not help ({limits}, pressures within range): check the inputs, first "
+                           "any value warned as outside its plausible range, and the load and road they meet")
     advice = ("use solver.method = \"rosenbrock\"" if opts.method == "rk4"
               else f"halve solver.dt_s (to {opts.dt_s / 2:g} s)")
     return STEP, (f"the motion reached a stiffness the step {opts.dt_s:g} s cannot follow ({limits}, pressures "

@@ -151,7 +151,11 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
         up = _ladder(steps, h_ref)
         h2 = up[0] if up else None
         ref = metrics(h_ref)
-        ref_err = 0.0 if h2 is None else difference(h2, ref) / ((h2 / h_ref) ** p - 1.0)
+        if h2 is not None:
+            ref_err = difference(h2, ref) / ((h2 / h_ref) ** p - 1.0)
+        else:  # the largest step allowed (a stability cap): its error by the step below it, unknown without one
+            down = [h for h in steps if fine * (1 - 1e-9) <= h < h_ref * (1 - 1e-9)]
+            ref_err = difference(down[-1], ref) / (1.0 - (down[-1] / h_ref) ** p) if down else math.inf
         smaller = [h for h in steps if h <= h_ref / 2 * (1 + 1e-9) and h >= fine * (1 - 1e-9)]
         if (ref is not None and ref_err <= 0.1 * tolerance_bar) or not smaller:
             break

@@ -56,7 +56,7 @@ BAD = {
     "decreasing csv": (PROFILE.format("decreasing.csv"), [], "road.profile_csv"),
     "empty csv": (PROFILE.format("empty.csv"), [], "road.profile_csv"),
     "dt too large (rk4)": ('[solver]\ndt_s = 0.05\nmethod = "rk4"\n', [], "solver.dt_s"),
-    "dt too large (rosenbrock)": ("[solver]\ndt_s = 0.004\n", [], "solver.dt_s"),
+    "dt too large (rosenbrock)": ("[solver]\ndt_s = 0.02\n", [], "solver.dt_s"),
     "dt does not divide": ("[solver]\ndt_s = 0.003\n", [], "solver.dt_s"),
     "negative duration": ("[solver]\nduration_s = -20\n", [], "solver.duration_s"),
     "negative impact duration": ("[impact]\nduration_s = -0.1\n", [], "impact.duration_s"),
@@ -189,8 +189,9 @@ def test_config_command_prints_the_resolved_defaults(capsys):
 def test_divergence_exits_3(workdir, capsys, monkeypatch):
     sim = sys.modules["diffsusp.simulate"]
 
-    def diverging(params, wheel, opts):  # the last good state: at rest, so the cause is the step
-        return sim.Result({}, {}, {}, sim.model.static_state(params, opts), jnp.asarray(1234), jnp.asarray(14))
+    def diverging(params, wheel, opts):  # the last good state: at rest; the half step runs through: the step
+        step = 1234 if opts.dt_s == 0.001 else -1
+        return sim.Result({}, {}, {}, sim.model.static_state(params, opts), jnp.asarray(step), jnp.asarray(14))
 
     monkeypatch.setattr(sim, "simulate", diverging)
     rc = cli.main(["simulate", "--out", str(workdir / "out"), "--set", "solver.duration_s=2", "--set", "solver.metrics_from_s=1",

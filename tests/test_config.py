@@ -142,19 +142,26 @@ def test_precharge_warning(capsys):
 
 
 def test_step_limit_refused_and_warned():
+    """One rule refuses a step, given or chosen: its stability (rk4's |lambda| dt <= 2.78, rosenbrock's
+    amplification of the linearised model, between 10 and 12.5 ms on the default vehicle); a given rosenbrock
+    step that damps an oscillatory mode (|lambda| dt > 1) runs with a warning, so the step "auto" chose and
+    reported (2.5 ms, beyond that rule's 2.37 ms) is accepted when given back."""
     warnings = []
     with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.05: \|lambda\| dt <= 2\.78 for method rk4"):
         C.build(C.load_config(overrides=["solver.method=rk4", "solver.dt_s=0.05"]), warnings.append)
-    with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.004: .*rosenbrock"):
-        C.build(C.load_config(overrides=["solver.dt_s=0.004"]), warnings.append)
+    with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.02: a step that does not amplify .* rosenbrock"):
+        C.build(C.load_config(overrides=["solver.dt_s=0.02"]), warnings.append)
     assert not warnings
     C.build(C.load_config(overrides=["solver.dt_s=0.002"]), warnings.append)  # |lambda| dt = 0.84 of 1
     assert len(warnings) == 1 and warnings[0].startswith("solver.dt_s = 0.002") and "factor 2" in warnings[0]
     params, opts, _ = C.build(C.load_config(overrides=["solver.dt_s=0.001"]), warnings.append)
     assert len(warnings) == 1 and 0 < C.step_check(params, opts) < 0.5
-    # A chosen step: no margin warning, and within the stability limit (not the resolution rule's 2.37 ms).
+    # A chosen step: no warning, within the stability limit (not the resolution rule's 2.37 ms)
     params, opts, _ = C.build(C.load_config(), warnings.append)
     assert len(warnings) == 1 and opts.dt_s > 2.37e-3 and C.step_check(params, opts, chosen=True) == 0.0
+    # ... and the same step given back: accepted, with the resolution warning only
+    C.build(C.load_config(overrides=[f"solver.dt_s={opts.dt_s!r}"]), warnings.append)
+    assert len(warnings) == 2 and "damps that mode instead of following it" in warnings[1], warnings
 
 
 def test_auto_step_is_chosen_for_the_tolerance_and_reads_back():

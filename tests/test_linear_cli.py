@@ -168,8 +168,8 @@ def _on_devices(counts, what):
 
 
 @pytest.mark.parametrize("counts, what", [
-    ((2, 4), "scan"),
-    pytest.param((1, 2, 4), "evaluator", marks=pytest.mark.slow),  # 3 processes of 30 s; the scan's is the fast sibling
+    ((4,), "scan"),  # more devices than the CI machine's two cores: the pool split most
+    pytest.param((1, 2, 4), "evaluator", marks=pytest.mark.slow),  # 3 processes of 30 s; the fast sibling: (4,)
 ])
 def test_the_linear_estimate_ends_on_several_cpu_devices(counts, what):
     """The linear estimate's programs (the scan's batch of designs sharded over the devices; one design with its
@@ -178,7 +178,7 @@ def test_the_linear_estimate_ends_on_several_cpu_devices(counts, what):
     numbers on every device count: each design is the same unbatched computation whatever the sharding, so only
     XLA's fusion of another batch shape can change the last digits (1e-9)."""
     results = _on_devices(counts, what)
-    first = results[counts[0]]
+    first = results[counts[0]]  # with one count, only its own end and numbers are checked
     assert len(first["scan"]) > 4 and np.all(np.isfinite(first["scan"]))
     for n, r in results.items():
         assert r["devices"] == n
@@ -201,6 +201,21 @@ def test_optimize_on_the_linear_estimate_ends_on_a_machine_of_several_cores(tmp_
                            "--set", "impact.time_s=1", "--set", "design.map_points=0"],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_modes_analyses_a_design_unstable_at_rest(run, tmp_path, capsys):
+    """The one command that does not refuse a design unstable at rest (its --help says so): exit 0, every file,
+    one warning naming the growing mode beside the plausibility warning of the soft tyre, and the growing
+    mode listed with a negative damping ratio."""
+    out = tmp_path / "o"
+    assert cli.main(["modes", "--out", str(out), "--set", "vehicle.tyre_stiffness_N_per_m=1e4"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and err[0].startswith("warning: vehicle.tyre_stiffness_N_per_m = "), err
+    assert err[1].startswith("warning: the linearised model is unstable at rest (") and "refuses" in err[1], err
+    assert {p.name for p in out.iterdir()} == FILES
+    modes = _json(out / "modes.json")["accumulator_connected"]
+    assert min(m["damping_ratio"] for m in modes) < 0
+    assert "not refused" in cli.parser()._subparsers._group_actions[0].choices["modes"].epilog
 
 
 def test_modes_checks_a_profile_it_does_not_analyse(tmp_path, capsys):

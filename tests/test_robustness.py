@@ -10,12 +10,14 @@ validity warnings and the divergence causes, which need a simulation, are tested
 """
 
 import concurrent.futures
+import math
 import os
 import subprocess
 import sys
 import tempfile
 import time
 
+import jax.numpy as jnp
 import pytest
 
 from diffsusp import cli, errors
@@ -71,7 +73,7 @@ CASES = {
     "--out is a file": (["simulate", "--out", "f.txt"], {"f.txt": "x"}, 2, "--out"),
     "simulate.png is a folder": (["simulate", "--out", "o"], {"o/simulate.png/keep": ""}, 2, "simulate.png"),
     # 7. one line means one line
-    "dt 0.01 s (no warning before the error)": (["simulate", "--set", "solver.dt_s=0.01"], {}, 2, "solver.dt_s"),
+    "dt 0.02 s (no warning before the error)": (["simulate", "--set", "solver.dt_s=0.02"], {}, 2, "solver.dt_s"),
     # 8. small things
     "top-level key": (["simulate", "--config", "c.toml"], {"c.toml": "sprung_mass_kg = 5\n"}, 2, "[vehicle]"),
     "key with a trailing space": (["simulate", "--config", "c.toml"], {"c.toml": '[vehicle]\n"sprung_mass_kg " = 5\n'},
@@ -282,6 +284,52 @@ def test_divergence_at_the_linkage_limit_is_told_apart():
     assert cause == GEOMETRY and "dt_s" not in advice
     with pytest.raises(SimulationError, match="geometric limit"):
         check(res, opts, params, wheel)
+
+
+def test_a_divergence_a_smaller_step_does_not_cure_is_not_blamed_on_the_step(monkeypatch):
+    """Where the state shows neither the linkage's limit nor a pressure limit, diagnose runs the half step
+    (stubbed here to diverge too, and to diverge not): only where the half step runs through is the advice to
+    halve the step; otherwise it names the inputs."""
+    import importlib
+
+    from diffsusp import config as C
+
+    S = importlib.import_module("diffsusp.simulate")  # the module; the package exports its function
+    cfg = C.load_config(None, ["solver.duration_s=1", "solver.metrics_from_s=0", "impact.force_N=0",
+                               "solver.dt_s=0.001", "road.kind=flat"])
+    params, opts, wheel = C.build(cfg)
+    rest = S.simulate(params, wheel, opts)
+    diverged = rest._replace(diverged_step=jnp.asarray(500))
+    calls = []
+    for half_diverges, cause in ((True, S.INPUT), (False, S.STEP)):
+        def half(p, w, o, _d=half_diverges):
+            calls.append(o.dt_s)
+            return diverged if _d else rest
+        monkeypatch.setattr(S, "simulate", half)
+        got, advice = S.diagnose(diverged, params, opts, wheel)
+        assert got == cause, advice
+        assert ("halve solver.dt_s" in advice) == (cause == S.STEP), advice
+    assert calls == [opts.dt_s / 2] * 2
+
+
+def test_an_unmet_tolerance_and_an_unstable_pilot_step_are_told():
+    """The pilot's finest step above the tolerance (or diverged) gives a warning with the error reached; a
+    chosen step beyond rosenbrock's stability is capped by bisection at once, not in 1e-6 decrements."""
+    from diffsusp import config as C
+    from diffsusp import stepsize
+
+    choice = stepsize.StepChoice(2.5e-4, math.inf, 0.05, 2.5e-4, math.inf, (), 8)
+    text = C.unmet_tolerance(choice)
+    assert text.startswith("solver.tolerance_bar = 0.05 bar is not met") and "diverged" in text
+    assert "about 0.2 bar" in C.unmet_tolerance(choice._replace(error_bar=0.2))
+    assert C.unmet_tolerance(choice._replace(error_bar=0.02)) is None
+    cfg = C.load_config(None, ["solver.dt_s=0.001"])
+    params, opts = C.to_params(cfg), C.to_options(cfg)
+    dt = C.stable_step(params, opts, 0.02)
+    assert 0.01 <= dt < 0.0125  # docs/model.md: the default vehicle's limit lies between them
+    C.step_check(params, C.to_options(cfg, dt_s=dt), chosen=True)
+    with pytest.raises(C.ConfigError, match="does not amplify"):
+        C.step_check(params, C.to_options(cfg, dt_s=dt * 1.01), chosen=True)
 
 
 def test_montecarlo_with_no_valid_road_exits_3(tmp_path, monkeypatch, capsys):

@@ -81,13 +81,20 @@ def test_cache_folder_from_the_environment(monkeypatch, tmp_path):
         assert runtime.cache_dir_from_env() is None
 
 
-def _simulate(tmp_path, cache, *extra):
-    """`python -m diffsusp simulate` of a short run in its own process, with the cache in ``cache``."""
+def _simulate(tmp_path, cache, *extra, other_level=False):
+    """`python -m diffsusp simulate` of a short run in its own process, with the cache in ``cache``; at this
+    process's optimisation level, or (``other_level``) at the other of the users' level and the fast suite's
+    (tests/conftest.py)."""
     import subprocess
     import sys
 
-    # at the users' optimisation level, whatever the suite's (tests/conftest.py)
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_backend_optimization_level")]
+    from conftest import FAST_SUITE_XLA_FLAG
+
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    if other_level:
+        fast = FAST_SUITE_XLA_FLAG in flags
+        flags = [f for f in flags if not f.startswith("--xla_backend_optimization_level")]
+        flags += [] if fast else [FAST_SUITE_XLA_FLAG]
     env = {**os.environ, runtime.CACHE_ENV: str(cache), "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu",
            "XLA_FLAGS": " ".join(flags)}
     args = [sys.executable, "-m", "diffsusp", "simulate", "--out", str(tmp_path / "out"), "--cpu-devices", "1",
@@ -98,21 +105,26 @@ def _simulate(tmp_path, cache, *extra):
     return sorted(p.name for p in cache.rglob("*") if p.is_file()) if cache.exists() else []
 
 
-def test_a_second_run_compiles_nothing(tmp_path, capsys):
+def test_a_second_run_compiles_nothing(tmp_path):
     """The command line keeps its programs in the cache folder; a second run with another accumulator
-    volume (a number, not a structure) finds every program there and adds none. Its processes compile at the
-    users' optimisation level: the first run's metrics equal those of the same run in this process (the fast
-    suite compiles with LLVM's optimisation off, tests/conftest.py) to 1e-9 relative (the same HLO; LLVM may
-    contract and reorder floating-point operations)."""
+    volume (a number, not a structure) finds every program there and adds none."""
+    cache = tmp_path / "cache"
+    first = _simulate(tmp_path, cache)
+    assert len(first) >= 2, first  # the simulation and the statics, at least
+    assert _simulate(tmp_path, cache, "--set", "accumulator.volume_L=0.8") == first
+
+
+@pytest.mark.slow  # a process at the other optimisation level; the fast sibling: test_a_second_run_compiles_nothing
+def test_the_fast_suites_build_gives_the_users_numbers(tmp_path, capsys):
+    """The fast suite compiles with LLVM's optimisation off (tests/conftest.py): the same run at the users'
+    level and at the fast suite's, one in a process and one here, gives the same metrics to 1e-9 relative
+    (the same HLO; LLVM may contract and reorder floating-point operations)."""
     import json
 
     from diffsusp import cli
 
-    cache = tmp_path / "cache"
-    first = _simulate(tmp_path, cache)
-    assert len(first) >= 2, first  # the simulation and the statics, at least
+    _simulate(tmp_path, tmp_path / "cache", other_level=True)
     theirs = json.loads((tmp_path / "out" / "summary.json").read_text())["metrics"]
-    assert _simulate(tmp_path, cache, "--set", "accumulator.volume_L=0.8") == first
     args = ["simulate", "--out", str(tmp_path / "here"), "--set", "solver.duration_s=1", "--set", "solver.dt_s=0.002",
             "--set", "impact.time_s=0.5", "--set", "solver.metrics_from_s=0.25"]
     assert cli.main(args) == 0, capsys.readouterr().err

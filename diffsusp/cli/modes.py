@@ -33,6 +33,9 @@ outputs (in --out DIR, default results/modes/; all of them or, if the run fails,
                           and diffsusp.linear.estimate's metrics (only for road.kind = "iso8608")
   summary.json            the inputs, the state space the responses use, the files, the wall time
 
+A design unstable at rest is analysed here, not refused (exit 0, with one warning): its growing modes are
+what the analysis is for (negative damping ratio in modes.json); every other command refuses it (exit 2).
+
 examples:
   diffsusp modes
   diffsusp modes --config configs/module_6_lines.toml

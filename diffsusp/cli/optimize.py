@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 import time
 
 from ..errors import EXIT_DIVERGED, EXIT_INPUT, EXIT_OK
@@ -140,9 +139,8 @@ def _search(problem, cfg, out_dir, t_all, label):
         blocked = [r["name"].replace(" bounds", "").split("[")[0] for r in rows[len(D.CONSTRAINTS):] if r["active"]]
         hint = (f"; the search ended against the bounds of {', '.join(blocked)}: widen design."
                 f"{'/'.join(D.FREE[b].bounds_key for b in blocked)}") if blocked else ""
-        code = fail(f"{out.message}{hint}, or relax the constraint (design.constraints, its limit)", EXIT_INPUT)
-        print(DR.format_constraints(rows), file=sys.stderr)
-        return code, out
+        stage(DR.format_constraints(rows))  # the table on stdout, before the one line of the error on stderr
+        return fail(f"{out.message}{hint}, or relax the constraint (design.constraints, its limit)", EXIT_INPUT), out
 
     answer = problem.values(out.best.z)
     unit = D.OBJECTIVES[design["objective"]][1]
