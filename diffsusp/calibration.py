@@ -102,8 +102,8 @@ def _parse_bounds(v, k: Key) -> dict:
         from . import config as C
 
         own = C.key(name)  # a box lies within the key's own physical bound
-        entry = Key(k.section, f"{k.key}.{name}", "bounds", None, "-", "[lo, hi], two numbers with 0 < lo < hi", "",
-                    bound=own.bound if own else ())
+        entry = Key(k.section, f"{k.key}.{name}", "bounds", None, own.unit if own else "-",
+                    "[lo, hi], two numbers with 0 < lo < hi", "", bound=own.bound if own else ())
         out[name] = tuple(schema.check_value(entry, b))
     return out
 

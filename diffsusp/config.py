@@ -690,13 +690,20 @@ def _amplification_check(params, opts, warn, margin=True):
     warn when twice the step would (``margin``)."""
     from .model import step_amplification
 
-    rho = float(step_amplification(params, opts, opts.dt_s))
+    structure = _structure(opts)
+    rho = float(step_amplification(params, structure, opts.dt_s))
     if rho > 1.0 + 1e-9:
         raise ConfigError("solver.dt_s", opts.dt_s, f"a step that does not amplify the linearised model for method "
                           f"rosenbrock (spectral radius {rho:.6f} > 1): halve dt_s or use method rosenbrock-dense")
-    if margin and float(step_amplification(params, opts, WARN_FACTOR * opts.dt_s)) > 1.0 + 1e-9:
+    if margin and float(step_amplification(params, structure, WARN_FACTOR * opts.dt_s)) > 1.0 + 1e-9:
         warn(f"solver.dt_s = {opts.dt_s:g} s is within a factor {WARN_FACTOR:g} of the rosenbrock stability limit "
              f"of the linearised model")
+
+
+def _structure(opts):
+    """The options the linearised model's programs depend on (layout and method), so that they are compiled
+    once for every run length and step (the step is an argument of theirs)."""
+    return P.Options(groups=opts.groups, links=opts.links, method=opts.method)
 
 
 def to_params(cfg: dict):
@@ -834,7 +841,7 @@ def stable_step(params, opts, dt_s: float) -> float:
     lo, hi = dt_s * 1e-4, dt_s
     for _ in range(30):  # to 0.01 % of dt
         mid = math.sqrt(lo * hi)
-        if float(step_amplification(params, opts, mid)) > 1.0 + 1e-9:  # one program for every mid
+        if float(step_amplification(params, _structure(opts), mid)) > 1.0 + 1e-9:
             hi = mid
         else:
             lo = mid

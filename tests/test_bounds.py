@@ -102,8 +102,9 @@ def test_a_montecarlo_design_is_bound_as_the_config_is():
     from diffsusp import montecarlo as M
 
     with pytest.raises(ConfigError) as e:
-        M.load(overrides=['montecarlo.designs=[{name = "x", "hydraulics.link_length_m" = 1e6}]'])
-    assert e.value.key == "montecarlo.designs[0].hydraulics.link_length_m", str(e.value)
+        M.load(overrides=['montecarlo.designs=[{name = "x", "accumulator.volume_L" = 2000}]'])
+    assert e.value.key == "montecarlo.designs[0].accumulator.volume_L", str(e.value)
+    assert "physical bound <= 1000 L" in str(e.value), str(e.value)
 
 
 def _trace(tmp_path, pressure_bar):
