@@ -124,7 +124,7 @@ _FLOAT32_PROBE = """
 import warnings, diffsusp
 from diffsusp import road as R
 from diffsusp.simulate import Float32Warning
-opts = diffsusp.Options(duration_s=0.01, save_every=0, metrics_from_s=0.0)
+opts = diffsusp.Options(duration_s=0.01, save_every=0, metrics_from_s=0.0, method="rk4")  # the least to compile
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     diffsusp.simulate(diffsusp.default_params(), R.flat_road(), opts).final_state.block_until_ready()

@@ -208,6 +208,20 @@ def test_cli_infeasible_or_bad_settings_exit_2_before_running(capsys, tmp_path, 
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow  # a whole search (30 s); the fast sibling: test_infeasible_box_ends_with_a_status_not_a_nan
+def test_an_infeasible_search_says_so_in_one_line(capsys, tmp_path):
+    """Limits no design in the box can meet: exit 2, one line on stderr naming the constraint and the bounds
+    the search ended against; the constraint table on stdout; nothing written."""
+    args = ["optimize", "--estimate", "linear", "--out", str(tmp_path / "o"), "--set", "solver.duration_s=2",
+            "--set", "solver.metrics_from_s=0.5", "--set", "impact.time_s=1", "--set", "design.map_points=0",
+            "--set", "design.impact_limit_bar=0.01", "--set", "design.height_limit_mm=0.01"]
+    code, out, err = _main(capsys, args)
+    lines = [x for x in err.strip().splitlines() if x.strip()]
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("error: no design in the bounds"), err
+    assert "VIOLATED" in out and "time with an empty accumulator" in out
+    assert not (tmp_path / "o").exists()
+
+
 def test_figures_from_a_synthetic_map(tmp_path):
     """plot_map / plot_history draw contours, constraint boundaries and the path from given arrays (no run)."""
     free = (D.FREE[D.VOLUME], D.FREE[D.PRECHARGE])

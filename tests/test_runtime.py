@@ -109,9 +109,10 @@ def test_a_second_run_compiles_nothing(tmp_path):
     """The command line keeps its programs in the cache folder; a second run with another accumulator
     volume (a number, not a structure) finds every program there and adds none."""
     cache = tmp_path / "cache"
-    first = _simulate(tmp_path, cache)
+    least = ("--set", "solver.method=rk4", "--set", "road.kind=flat")  # the fewest and smallest programs
+    first = _simulate(tmp_path, cache, *least)
     assert len(first) >= 2, first  # the simulation and the statics, at least
-    assert _simulate(tmp_path, cache, "--set", "accumulator.volume_L=0.8") == first
+    assert _simulate(tmp_path, cache, *least, "--set", "accumulator.volume_L=0.8") == first
 
 
 @pytest.mark.slow  # a process at the other optimisation level; the fast sibling: test_a_second_run_compiles_nothing
