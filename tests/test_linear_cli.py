@@ -134,15 +134,11 @@ cfg = C.load_config(None, ["solver.duration_s=2", "solver.metrics_from_s=0.5", "
                     sections=(D.SECTION,))
 problem = D.make_problem(cfg, estimate="linear")
 z, report = D.choose_start(problem)  # the scan's designs, sharded over the devices: where it stalled
-out = {"devices": jax.device_count(), "scan": report["objective"]}
-if sys.argv[2] == "evaluator":  # one design with its forward-mode derivatives
-    ev = D.evaluation_of(D.evaluator(problem)[0])(z)
-    out.update(f=[ev.f], df=ev.df.tolist())
-print(json.dumps(out))
+print(json.dumps({"devices": jax.device_count(), "scan": report["objective"]}))
 """
 
 
-def _on_devices(counts, what):
+def _on_devices(counts):
     """The script above in one process per device count, all at once; their JSON results by count."""
     import os
     import subprocess
@@ -153,7 +149,7 @@ def _on_devices(counts, what):
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     env.pop("JAX_NUM_CPU_DEVICES", None)
     env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if runtime._DEVICE_FLAG not in f)
-    procs = {n: subprocess.Popen([sys.executable, "-c", _ON_DEVICES, str(n), what], env=env, text=True,
+    procs = {n: subprocess.Popen([sys.executable, "-c", _ON_DEVICES, str(n)], env=env, text=True,
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE) for n in counts}
     results = {}
     try:
@@ -167,17 +163,18 @@ def _on_devices(counts, what):
     return results
 
 
-@pytest.mark.parametrize("counts, what", [
-    ((4,), "scan"),  # more devices than the CI machine's two cores: the pool split most
-    pytest.param((1, 2, 4), "evaluator", marks=pytest.mark.slow),  # 3 processes of 30 s; the fast sibling: (4,)
+@pytest.mark.parametrize("counts", [
+    (4,),  # more devices than the CI machine's two cores: the pool split most
+    pytest.param((1, 2, 4), marks=pytest.mark.slow),  # 3 processes at once; the fast sibling: (4,)
 ])
-def test_the_linear_estimate_ends_on_several_cpu_devices(counts, what):
-    """The linear estimate's programs (the scan's batch of designs sharded over the devices; one design with its
-    derivatives) stalled for ever on two CPU devices: jaxlib 0.10's batched LAPACK calls waited on XLA:CPU's
-    pool (docs/model.md, "Linear analysis"). Now they end within a limit a stall would exceed, with the same
-    numbers on every device count: each design is the same unbatched computation whatever the sharding, so only
-    XLA's fusion of another batch shape can change the last digits (1e-9)."""
-    results = _on_devices(counts, what)
+def test_the_linear_estimate_ends_on_several_cpu_devices(counts):
+    """The linear estimate's scan (a batch of designs sharded over the devices) stalled for ever on two CPU
+    devices: jaxlib 0.10's batched LAPACK calls waited on XLA:CPU's pool (docs/model.md, "Linear analysis").
+    Now it ends within a limit a stall would exceed, with the same numbers on every device count: each design
+    is the same unbatched computation whatever the sharding, so only XLA's fusion of another batch shape can
+    change the last digits (1e-9). The whole command, scan and optimiser, on the default devices: the slow
+    test below."""
+    results = _on_devices(counts)
     first = results[counts[0]]  # with one count, only its own end and numbers are checked
     assert len(first["scan"]) > 4 and np.all(np.isfinite(first["scan"]))
     for n, r in results.items():
