@@ -9,6 +9,7 @@ import pytest
 
 from diffsusp import calibration
 from diffsusp import config as C
+from diffsusp import design as D
 from diffsusp import schema as S
 from diffsusp.cli.config import all_sections
 from diffsusp.errors import ConfigError
@@ -44,9 +45,11 @@ def _with_others(k, x) -> list:
     divides it, a band's n_min below its n_max, a design's start within its box)."""
     extra = {"solver.metrics_from_s": [f"solver.duration_s={x + 1:g}"],
              "solver.dt_s": [f"solver.duration_s={40 * x:g}", f"solver.metrics_from_s={x:g}"],
-             "road.n_min_per_m": [f"road.n_max_per_m={C.LIMITS['road.n_max_per_m'][0][1]:g}"]}.get(k.name, [])
-    free = [f for f in __import__("diffsusp.design", fromlist=["FREE"]).FREE.values()
-            if k.name == f"design.{f.bounds_key}"]
+             "road.n_min_per_m": [f"road.n_max_per_m={C.LIMITS['road.n_max_per_m'][0][1]:g}"],
+             # a linkage that keeps a static position: cos(a - j) > 0 and sin(a - b) > 0
+             "linkage.a_deg": [f"linkage.j_deg={x - 20:g}"],
+             "linkage.b_deg": [f"linkage.a_deg={x + 20:g}", f"linkage.j_deg={x:g}"]}.get(k.name, [])
+    free = [f for f in D.FREE.values() if k.name == f"design.{f.bounds_key}"]
     extra += [f"{f.name}={0.75 * x:g}" for f in free]
     return [_text(k, x), *extra]
 
@@ -70,15 +73,11 @@ def test_beyond_the_upper_bound_is_refused_in_one_line(k):
 @pytest.mark.parametrize("k", [k for k in NUMBERS if k.plausible[1] is not None
                                and (k.bound[1] is None or k.plausible[1] < k.bound[1])], ids=lambda k: k.name)
 def test_beyond_the_plausible_range_warns_and_runs(k):
-    """A value between the plausible range and the bound loads (unless another key's rule refuses it) and is
-    named in a warning."""
+    """A value between the plausible range and the bound loads (with the keys its rules tie it to set to fit)
+    and is named in a warning."""
     hi, bound = k.plausible[1], k.bound[1]
     x = (hi + bound) / 2 if bound is not None else hi * 2 if hi > 0 else hi + 1.0
-    try:
-        cfg = _load(*_with_others(k, x), k=k)
-    except ConfigError as e:  # the linkage's angles: a geometry with no static position
-        assert k.section == "linkage" and "physical bound" not in str(e), str(e)
-        return
+    cfg = _load(*_with_others(k, x), k=k)
     warnings = C.implausible(cfg)
     others = len(_with_others(k, x)) - 1  # a design's start in its implausible box warns too
     assert any(w.startswith(f"{k.name} = ") for w in warnings) and len(warnings) <= 1 + others, warnings
