@@ -97,12 +97,14 @@ from benchmarks.report import GB  # noqa: E402
 from benchmarks.timing import (  # noqa: E402
     available_memory_bytes, fit_exponent, interleaved_calls, memory_stats, peak_rss_bytes, rotated_calls, speeds,
     time_program)
-from diffsusp import batch, config, reference_numpy, stepsize  # noqa: E402
+from diffsusp.io import batch  # noqa: E402
+from diffsusp.setup import config
+from diffsusp.core import reference_numpy, stepsize
 from diffsusp.cli import check_out  # noqa: E402
 from diffsusp.errors import EXIT_INPUT, EXIT_OK, ConfigError  # noqa: E402
-from diffsusp.files import atomic_write, to_json, write_text  # noqa: E402
+from diffsusp.io.files import atomic_write, to_json, write_text  # noqa: E402
 from diffsusp.units import BAR, LITRE  # noqa: E402
-from diffsusp.simulate import simulate  # noqa: E402
+from diffsusp.core.simulate import simulate  # noqa: E402
 
 SECTIONS = ("reference", "forward", "scipy", "diffrax", "accuracy", "gradient", "scaling", "layouts", "roads", "float32")
 METHODS = ("rosenbrock", "rk4")
@@ -570,7 +572,7 @@ def section_accuracy(run: Run):
 def work_precision_figure(doc, path):
     """Error (bar) against simulated seconds per wall second, both logarithmic, one line with markers per
     solver, diffsusp's points labelled with their tolerance: written to ``path`` (PNG); its file name."""
-    from diffsusp.plots import figure
+    from diffsusp.io.plots import figure
 
     fig, ax = figure(7.5, 5.0)
     markers = dict(zip(("diffsusp rosenbrock", "diffsusp rk4", "diffrax Tsit5"), "osD"))

@@ -34,7 +34,7 @@ import jax  # noqa: E402
 
 import diffsusp  # noqa: E402
 from benchmarks import programs  # noqa: E402
-from diffsusp import hydraulics, integrate, kinematics, metrics, model, road, vehicle  # noqa: E402
+from diffsusp.core import hydraulics, integrate, kinematics, metrics, model, road, vehicle  # noqa: E402
 
 ELEMENTWISE = set(
     "add subtract multiply divide maximum minimum abs negate exponential log log-plus-one sqrt rsqrt select compare "

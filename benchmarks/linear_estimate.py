@@ -17,10 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffsusp
-from diffsusp import config as C
-from diffsusp import linear as L
-from diffsusp import params as P
-from diffsusp.simulate import simulate
+from diffsusp.setup import config as C
+from diffsusp.core import linear as L
+from diffsusp.core import params as P
+from diffsusp.core.simulate import simulate
 from diffsusp.units import BAR, LITRE
 
 

@@ -41,7 +41,8 @@ import jax  # noqa: E402
 
 import diffsusp  # noqa: E402
 from benchmarks import programs  # noqa: E402
-from diffsusp import files, runtime  # noqa: E402
+from diffsusp.io import files  # noqa: E402
+from diffsusp import runtime
 
 # Names of the trace events that contain kernels rather than being one (the executor, loops and conditionals,
 # Python frames).

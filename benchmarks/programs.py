@@ -29,9 +29,10 @@ from jax.extend import core as jcore
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 import diffsusp
-from diffsusp import batch, model, road
-from diffsusp.config import ROAD_DS_M  # the spacing of every ISO 8608 road diffsusp generates
-from diffsusp.simulate import simulate
+from diffsusp.io import batch
+from diffsusp.core import model, road
+from diffsusp.setup.config import ROAD_DS_M  # the spacing of every ISO 8608 road diffsusp generates
+from diffsusp.core.simulate import simulate
 from diffsusp.units import BAR, KMH
 
 SPEED_MPS = 10.0 * KMH

@@ -5,7 +5,7 @@ XLA options. The command line calls :func:`configure` at start; a library user o
 ``diffsusp.configure()`` before the first computation (the command line also asks for
 :func:`default_cpu_devices` CPU devices). It does three things:
 
-- ``jax_enable_x64``: the model is specified in double precision (model spec section 6). Without it JAX
+- ``jax_enable_x64``: the model is specified in double precision (docs/model.md section 6). Without it JAX
   computes in float32, and :func:`diffsusp.simulate` says so in one warning.
 - XLA:CPU's small-loop threshold (``xla_cpu_small_while_loop_byte_threshold``, :data:`SMALL_LOOP_BYTES`):
   a while loop that moves up to this many bytes an iteration is compiled as one kernel, so that a step of a

@@ -1,4 +1,4 @@
-"""Engineering units at the edges, SI inside (model spec section 1).
+"""Engineering units at the edges, SI inside (docs/model.md section 1).
 
 Every user-facing name carries its unit (``volume_L``, ``precharge_bar``); the model works in SI. These
 constants convert: ``value_SI = value_eng * FACTOR`` and back by division.

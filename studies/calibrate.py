@@ -53,10 +53,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import diffsusp
-from diffsusp import calibration
-from diffsusp import config as C
-from diffsusp import files, paper
-from diffsusp.params import CORNERS
+from diffsusp.studies.calibration import study as calibration
+from diffsusp.setup import config as C
+from diffsusp.io import files
+from diffsusp.studies.paper import study as paper
+from diffsusp.core.params import CORNERS
 from diffsusp.units import BAR, LITRE
 
 TARGETS = {  # the paper's reported numbers (bar)
@@ -115,7 +116,7 @@ def check_on_roads(cfg, free, theta, corner, roads, first_seed, log):
 
 
 def figure(doc):
-    from diffsusp.plots import figure as new_figure
+    from diffsusp.io.plots import figure as new_figure
 
     hist = doc["history"]
     it = [h["iteration"] for h in hist]

@@ -27,11 +27,11 @@ import time
 import numpy as np
 
 import diffsusp
-from diffsusp import config as C
-from diffsusp import design as D
-from diffsusp import design_report as DR
-from diffsusp import design_optimiser as O
-from diffsusp import files
+from diffsusp.setup import config as C
+from diffsusp.studies.design import study as D
+from diffsusp.studies.design import report as DR
+from diffsusp.studies.design import optimiser as O
+from diffsusp.io import files
 
 PAPER_DESIGN = {"accumulator.volume_L": 0.75, "accumulator.precharge_bar": 30.0}
 

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 import diffsusp
-from diffsusp import road
+from diffsusp.core import road
 
 SPEED = 10 / 3.6
 

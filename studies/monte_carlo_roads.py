@@ -38,8 +38,8 @@ if "--xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
 else:
     diffsusp.configure(cpu_devices=os.cpu_count() or 1)
 
-from diffsusp import files  # noqa: E402
-from diffsusp import montecarlo as MC  # noqa: E402
+from diffsusp.io import files  # noqa: E402
+from diffsusp.studies.montecarlo import study as MC  # noqa: E402
 from diffsusp.errors import ConfigError  # noqa: E402
 
 ROADS = 1000  # roads per case of the full study

@@ -32,12 +32,12 @@ import jax
 import numpy as np
 
 import diffsusp
-from diffsusp import config as C
-from diffsusp import design as D
-from diffsusp import design_report as DR
-from diffsusp import design_plots as DP
-from diffsusp import files
-from diffsusp.design_optimiser import Evaluation
+from diffsusp.setup import config as C
+from diffsusp.studies.design import study as D
+from diffsusp.studies.design import report as DR
+from diffsusp.studies.design import plots as DP
+from diffsusp.io import files
+from diffsusp.studies.design.optimiser import Evaluation
 
 PAPER_DESIGN = {"accumulator.volume_L": 0.75, "accumulator.precharge_bar": 30.0}
 

@@ -30,9 +30,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from diffsusp import road, stepsize  # noqa: E402
-from diffsusp.config import PILOT_ROADS, ROAD_DS_M  # noqa: E402
-from diffsusp.simulate import simulate, simulate_at  # noqa: E402
+from diffsusp.core import road, stepsize  # noqa: E402
+from diffsusp.setup.config import PILOT_ROADS, ROAD_DS_M  # noqa: E402
+from diffsusp.core.simulate import simulate, simulate_at  # noqa: E402
 from diffsusp.units import KMH, LITRE  # noqa: E402
 
 METRICS = ("pressure_band_bar", "peak_pressure_bar", "min_pressure_bar", "impact_pressure_bar", "height_change_mm",

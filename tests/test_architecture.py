@@ -12,9 +12,10 @@ import tomllib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "diffsusp"
-CORE = frozenset(f"diffsusp.{m}" for m in (
-    "params", "units", "errors", "shapes", "kinematics", "hydraulics", "vehicle", "road", "model", "integrate",
-    "metrics", "simulate", "stepsize", "linear", "reference_numpy", "runtime"))
+BASE = frozenset(f"diffsusp.{m}" for m in ("units", "errors", "shapes", "runtime"))
+CORE = BASE | frozenset(f"diffsusp.core.{m}" for m in (
+    "params", "kinematics", "hydraulics", "vehicle", "road", "model", "integrate", "metrics", "simulate",
+    "stepsize", "linear", "reference_numpy", "layout")) | {"diffsusp.core"}
 LABELS = ("FL", "FR", "RL", "RR")
 
 
@@ -122,8 +123,8 @@ def test_importing_diffsusp_changes_nothing_until_configure():
 
 _FLOAT32_PROBE = """
 import warnings, diffsusp
-from diffsusp import road as R
-from diffsusp.simulate import Float32Warning
+from diffsusp.core import road as R
+from diffsusp.core.simulate import Float32Warning
 opts = diffsusp.Options(duration_s=0.01, save_every=0, metrics_from_s=0.0, method="rk4")  # the least to compile
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
@@ -147,7 +148,7 @@ def _label_literals(path):
 
 
 def test_the_cylinder_labels_are_written_once():
-    """``("FL", "FR", "RL", "RR")`` is written in ``diffsusp/params.py`` (``CORNERS``) and nowhere else in
+    """``("FL", "FR", "RL", "RR")`` is written in ``diffsusp/core/params.py`` (``CORNERS``) and nowhere else in
     diffsusp: every other module takes them from there."""
     found = {p.relative_to(ROOT).as_posix(): lines for p in _modules().values() if (lines := _label_literals(p))}
-    assert found.keys() == {"diffsusp/params.py"} and len(found["diffsusp/params.py"]) == 1, found
+    assert found.keys() == {"diffsusp/core/params.py"} and len(found["diffsusp/core/params.py"]) == 1, found

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffsusp import batch as B
+from diffsusp.io import batch as B
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,7 +56,7 @@ def test_equal_programs_share_one_compilation():
 
 THREE_DEVICES = """
 import numpy as np, jax
-from diffsusp import batch as B
+from diffsusp.io import batch as B
 import test_batch as T
 assert jax.device_count() == 3
 out = B.run(T.Toy(2.5), (T.X, T.INDEX), (T.TABLE,), 1.0, fallback_opts=0.5)

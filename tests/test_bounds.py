@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from diffsusp import calibration
-from diffsusp import config as C
-from diffsusp import design as D
-from diffsusp import schema as S
+from diffsusp.studies.calibration import study as calibration
+from diffsusp.setup import config as C
+from diffsusp.studies.design import study as D
+from diffsusp.setup import schema as S
 from diffsusp.cli.config import all_sections
 from diffsusp.errors import ConfigError
 
@@ -98,7 +98,7 @@ def test_the_issues_examples_are_refused(override, key):
 
 
 def test_a_montecarlo_design_is_bound_as_the_config_is():
-    from diffsusp import montecarlo as M
+    from diffsusp.studies.montecarlo import study as M
 
     with pytest.raises(ConfigError) as e:
         M.load(overrides=['montecarlo.designs=[{name = "x", "accumulator.volume_L" = 2000}]'])

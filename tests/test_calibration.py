@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import calibration
+from diffsusp.studies.calibration import study as calibration
 from diffsusp import cli
-from diffsusp import config as C
+from diffsusp.setup import config as C
 from diffsusp.errors import ConfigError
 
 GOOD = "t_s,pressure_bar\n" + "".join(f"{0.01 * k:.2f},{213 + np.sin(k):.4f}\n" for k in range(20))

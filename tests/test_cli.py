@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import pytest
 
 from diffsusp import cli
-from diffsusp import config as C
+from diffsusp.setup import config as C
 
 CSV_HEADER = "s_m,left_mm,right_mm"
 PROFILES = {
@@ -187,7 +187,7 @@ def test_config_command_prints_the_resolved_defaults(capsys):
 
 
 def test_divergence_exits_3(workdir, capsys, monkeypatch):
-    sim = sys.modules["diffsusp.simulate"]
+    sim = sys.modules["diffsusp.core.simulate"]
 
     def diverging(params, wheel, opts):  # the last good state: at rest; the half step runs through: the step
         step = 1234 if opts.dt_s == 0.001 else -1

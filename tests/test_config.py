@@ -7,9 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffsusp import config as C
-from diffsusp import params as P
-from diffsusp import road as R
+from diffsusp.setup import config as C
+from diffsusp.core import params as P
+from diffsusp.core import road as R
 from diffsusp.errors import ConfigError
 
 

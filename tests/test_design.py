@@ -11,12 +11,13 @@ import os
 import numpy as np
 import pytest
 
-from diffsusp import cli, schema
-from diffsusp import config as C
-from diffsusp import design as D
-from diffsusp import design_report as DR
-from diffsusp import design_optimiser as O
-from diffsusp import design_plots as DP
+from diffsusp import cli
+from diffsusp.setup import schema
+from diffsusp.setup import config as C
+from diffsusp.studies.design import study as D
+from diffsusp.studies.design import report as DR
+from diffsusp.studies.design import optimiser as O
+from diffsusp.studies.design import plots as DP
 from diffsusp.errors import ConfigError
 
 BOX = (np.array([-5.0, -5.0]), np.array([5.0, 5.0]))

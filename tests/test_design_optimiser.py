@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy import optimize
 
-from diffsusp import config as C
-from diffsusp import design as D
-from diffsusp import design_optimiser as O
+from diffsusp.setup import config as C
+from diffsusp.studies.design import study as D
+from diffsusp.studies.design import optimiser as O
 from diffsusp.errors import ConfigError
 
 M = 5  # constraint slots of the sizing problem; unused ones are held at -1 (inactive)

@@ -306,7 +306,7 @@ def test_a_barrier_the_other_hosts_miss_is_one_line(tmp_path, capsys, monkeypatc
     one line naming the option, exit 2."""
     from jax._src import distributed
 
-    from diffsusp import batch
+    from diffsusp.io import batch
 
     class Client:
         def wait_at_barrier(self, name, timeout_ms):
@@ -322,7 +322,7 @@ def test_a_barrier_the_other_hosts_miss_is_one_line(tmp_path, capsys, monkeypatc
         batch.set_barrier_timeout(batch.BARRIER_TIMEOUT_S)
     monkeypatch.undo()
 
-    from diffsusp import montecarlo
+    from diffsusp.studies.montecarlo import study as montecarlo
 
     def stalls(*args, **kwargs):
         raise batch.HostsTimeout("not every process reached the end of a chunk within 7 s")

@@ -7,7 +7,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from diffsusp import files
+from diffsusp.io import files
 
 
 def test_outputs_move_into_place_only_when_the_run_ends_well(tmp_path):

@@ -1,4 +1,4 @@
-"""Hydraulics (seed Eqs. 7-20, model spec section 4): gas law limits, Eq. 20, stops, branch constants."""
+"""Hydraulics (seed Eqs. 7-20, docs/model.md section 4): gas law limits, Eq. 20, stops, branch constants."""
 
 import jax
 import jax.numpy as jnp
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import hydraulics as H
-from diffsusp import integrate as I
-from diffsusp import road as R
+from diffsusp.core import hydraulics as H
+from diffsusp.core import integrate as I
+from diffsusp.core import road as R
 from diffsusp.units import BAR, LITRE, P_ATM
 
 
@@ -211,8 +211,8 @@ def test_hydraulic_jacobian_pieces_are_the_rates_derivatives_in_si_and_scaled_un
     """The W-matrix's pieces (``model.hydraulic_jacobian``) against ``jax.jacfwd`` of the full right-hand side
     (``model.frame``) at a state off rest, in SI units (``scaled=False``, what ROS34PW2's float64 stages use)
     and scaled by ``model.state_scale`` (d(rate_i / s_i) / d(x_j / s_j)), what the float32 stages use."""
-    from diffsusp import model
-    from diffsusp.params import Options
+    from diffsusp.core import model
+    from diffsusp.core.params import Options
 
     opts = Options()
     lay = model.layout(opts)

@@ -1,4 +1,4 @@
-"""Integrators (model spec section 6): orders, the W-method property, the arrow solver (the checkpointed
+"""Integrators (docs/model.md section 6): orders, the W-method property, the arrow solver (the checkpointed
 gradient's memory: tests/compiler/test_programs.py)."""
 
 import jax
@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffsusp import integrate as I
+from diffsusp.core import integrate as I
 
 
 def _oscillator(t, y):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import kinematics as K
+from diffsusp.core import kinematics as K
 from diffsusp import units as U
 
 

@@ -7,23 +7,23 @@ import math
 import numpy as np
 import pytest
 
-from diffsusp import layout as L
-from diffsusp import layout_plots as LP
-from diffsusp.params import CORNERS
+from diffsusp.core import layout as L
+from diffsusp.io import layout_plots as LP
+from diffsusp.core.params import CORNERS
 
 AXLES = np.array([2.5, -2.5])  # today's vehicle: wheelbase 5 m, track 2.4 m
 TRACK = 2.4
 
 
 def three_point(n_lines):
-    """MODEL.md section 9's 3-point preset (m = N // 2): both sides of lines 1..m, left of m+1..N, right of
+    """docs/model.md section 9's 3-point preset (m = N // 2): both sides of lines 1..m, left of m+1..N, right of
     m+1..N, as 0-based cylinder indices."""
     m = n_lines // 2
     return tuple(range(2 * m)), tuple(range(2 * m, 2 * n_lines, 2)), tuple(range(2 * m + 1, 2 * n_lines, 2))
 
 
 def four_point(n_lines):
-    """MODEL.md section 9's 4-point preset: left / right of lines 1..m, left / right of lines m+1..N."""
+    """docs/model.md section 9's 4-point preset: left / right of lines 1..m, left / right of lines m+1..N."""
     m = n_lines // 2
     return (tuple(range(0, 2 * m, 2)), tuple(range(1, 2 * m, 2)), tuple(range(2 * m, 2 * n_lines, 2)),
             tuple(range(2 * m + 1, 2 * n_lines, 2)))

@@ -2,7 +2,7 @@
 solve, the road bins' closed-form variance, the time-domain simulation, the fixed point's own equation, a finer
 quadrature, finite differences and a Monte Carlo of a Gaussian process.
 
-The closed forms are assembled from MODEL.md (sections 3-5 and 9) and the parameters; the model code they read
+The closed forms are assembled from docs/model.md (sections 3-5 and 9) and the parameters; the model code they read
 is only the linkage's lever ratio r(u) = L1/L2 (``kinematics.stroke_and_ratio``, dr/du by ``jax.grad``), the
 lever arms about the centre of gravity (``vehicle.lever_arms``) and the static loads (``model.statics``).
 """
@@ -22,13 +22,14 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import config as C
-from diffsusp import kinematics, paper, road
-from diffsusp import linear as L
-from diffsusp import model as M
-from diffsusp import vehicle as V
-from diffsusp.params import Options
-from diffsusp.params import replace as _replace
+from diffsusp.setup import config as C
+from diffsusp.core import kinematics, road
+from diffsusp.studies.paper import study as paper
+from diffsusp.core import linear as L
+from diffsusp.core import model as M
+from diffsusp.core import vehicle as V
+from diffsusp.core.params import Options
+from diffsusp.core.params import replace as _replace
 from diffsusp.units import KMH, P_ATM
 
 SIX_LINES = str(pathlib.Path(__file__).resolve().parent.parent / "configs" / "module_6_lines.toml")
@@ -65,7 +66,7 @@ def state_space(name, links=False, connected=1.0, tau_s=None):
 
 # ------------------------------------------------------------------------------------- 1. modes, closed forms
 def mechanical_eigenvalues(params, opts):
-    """Eigenvalues (1/s) of the mechanical model with the accumulators isolated, assembled from MODEL.md.
+    """Eigenvalues (1/s) of the mechanical model with the accumulators isolated, assembled from docs/model.md.
 
     q = (Z, theta_x, theta_y, z_1..z_n); u_i = z_i - (Z + a_i theta_x + b_i theta_y) compresses suspension i
     (stroke x = -r u, r = L1/L2), whose force on wheel (down) and platform (up) is G_i = p_g A r(u_i) + c_s u_i'.

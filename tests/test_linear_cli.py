@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from diffsusp import cli
-from diffsusp import config as C
-from diffsusp import linear as L
-from diffsusp.params import cylinder_labels
+from diffsusp.setup import config as C
+from diffsusp.core import linear as L
+from diffsusp.core.params import cylinder_labels
 
 FILES = {"modes.json", "frequency_response.csv", "frequency_response.png", "modes.png", "road_spectrum.json",
          "summary.json"}
@@ -129,7 +129,8 @@ import json, sys
 from diffsusp import runtime
 runtime.configure(cpu_devices=int(sys.argv[1]))
 import jax
-from diffsusp import config as C, design as D
+from diffsusp.setup import config as C
+from diffsusp.studies.design import study as D
 cfg = C.load_config(None, ["solver.duration_s=2", "solver.metrics_from_s=0.5", "impact.time_s=1"],
                     sections=(D.SECTION,))
 problem = D.make_problem(cfg, estimate="linear")

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from diffsusp import cli
-from diffsusp import config as C
-from diffsusp import linear as L
-from diffsusp import model as M
-from diffsusp import params as P
+from diffsusp.setup import config as C
+from diffsusp.core import linear as L
+from diffsusp.core import model as M
+from diffsusp.core import params as P
 from diffsusp.shapes import Metrics
 from diffsusp.units import BAR, LITRE
 

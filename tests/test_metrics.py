@@ -1,4 +1,4 @@
-"""Metrics (model spec section 7): online reductions equal offline ones, smooth -> hard, Wk weighting."""
+"""Metrics (docs/model.md section 7): online reductions equal offline ones, smooth -> hard, Wk weighting."""
 
 import jax
 import jax.numpy as jnp
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import metrics as M
-from diffsusp import road as R
+from diffsusp.core import metrics as M
+from diffsusp.core import road as R
 
 SPEED = 10 / 3.6
 SECONDS = 3.0

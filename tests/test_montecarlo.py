@@ -19,11 +19,12 @@ import textwrap
 import numpy as np
 import pytest
 
-from diffsusp import cli, files
-from diffsusp import estimators as E
-from diffsusp import montecarlo as MC
-from diffsusp.params import CORNERS
-from diffsusp import montecarlo_plots as plots
+from diffsusp import cli
+from diffsusp.io import files
+from diffsusp.studies.montecarlo import estimators as E
+from diffsusp.studies.montecarlo import study as MC
+from diffsusp.core.params import CORNERS
+from diffsusp.studies.montecarlo import plots
 from diffsusp.errors import ConfigError
 
 STUDY = """\
@@ -64,7 +65,8 @@ DEVICE_SCRIPT = textwrap.dedent("""\
     import numpy as np
     import jax
     import diffsusp
-    from diffsusp import montecarlo as MC, road as R
+    from diffsusp.studies.montecarlo import study as MC
+    from diffsusp.core import road as R
     diffsusp.configure()  # float64, as the command line and tests/conftest.py
     config_path, out = sys.argv[1], sys.argv[2]
     assert jax.device_count() == 4, jax.devices()
@@ -323,7 +325,7 @@ def test_fallback_method_recomputes_diverged_roads(tmp_path):
     common = ["solver.duration_s=2.0", "solver.dt_s=0.001", "impact.time_s=1.0", "accumulator.orifice_mm=2.0",
               "solver.metrics_from_s=0.5", "montecarlo.n_roads=4", "montecarlo.chunk_size=4",
               'montecarlo.classes=["C"]', "montecarlo.speeds_kmh=[15]", "montecarlo.figures=false"]
-    from diffsusp.simulate import SimulationError
+    from diffsusp.core.simulate import SimulationError
 
     with pytest.raises(SimulationError, match="no road gave a result: all 4 simulations diverged with rk4"):
         MC.run(MC.load(None, common + ["solver.method=rk4"]), str(tmp_path / "rk4"), log=lambda text: None)

@@ -1,4 +1,4 @@
-"""Multi-axle vehicles (MODEL.md section 9): the two-line default unchanged, the static load split, the road's
+"""Multi-axle vehicles (docs/model.md section 9): the two-line default unchanged, the static load split, the road's
 delays, links within a group, gradients through the layout, and the refusals of a bad layout.
 
 The eigenfrequencies of N-line vehicles against closed forms are in tests/validation/test_eigen.py.
@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import cli, model
-from diffsusp import hydraulics as H
-from diffsusp import road as R
-from diffsusp.params import PRESETS, Options, cylinder_labels, four_point, three_point
+from diffsusp import cli
+from diffsusp.core import model
+from diffsusp.core import hydraulics as H
+from diffsusp.core import road as R
+from diffsusp.core.params import PRESETS, Options, cylinder_labels, four_point, three_point
 from diffsusp.units import BAR, GRAVITY
 
 REFERENCE = pathlib.Path(__file__).parent / "data" / "two_line_reference.json"
@@ -196,7 +197,7 @@ def test_link_natural_frequency():
 def test_short_links_pass_the_step_check_and_stay_stable():
     """A 2 cm link has a 1 kHz mode (|lambda| dt = 6.6 at 1 ms): the linearly implicit method integrates it
     stably, so the step check does not refuse it, and the run stays finite."""
-    from diffsusp import config as C
+    from diffsusp.setup import config as C
 
     p = replace(diffsusp.default_params(), link__length_m=0.02)
     opts = Options(groups=diffsusp.FOUR_POINT, links=True, duration_s=2.0, metrics_from_s=0.0, save_every=0)

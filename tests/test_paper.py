@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import cli, paper, paper_plots
-from diffsusp import config as C
+from diffsusp import cli
+from diffsusp.studies.paper import study as paper, plots as paper_plots
+from diffsusp.setup import config as C
 from diffsusp.cli import paper as paper_cli
 from diffsusp.units import BAR
 
@@ -156,7 +157,7 @@ def test_flat_road_impact_within_the_step_response_bound(study):
     """The impact alone (flat road): a linear suspension answers a rectangular pulse of force F with at
     most twice the static pressure rise (F/4 per corner, times L2/L1 / A): the paper's 12 bar is out of reach."""
     _, _, sweeps, _ = study
-    a, j = math.radians(75.0), math.radians(60.5)  # the default linkage (model spec section 8)
+    a, j = math.radians(75.0), math.radians(60.5)  # the default linkage (docs/model.md section 8)
     ac = math.sqrt(0.7**2 + 0.3**2 - 2 * 0.7 * 0.3 * math.cos(a))
     L1, L2 = 0.7 * 0.3 * math.sin(a) / ac, 0.7 * math.cos(a - j)
     static_rise = 1.0e4 / 4 * (L2 / L1) / (math.pi / 4 * 0.1512**2) / BAR  # 3.19 bar
@@ -168,7 +169,7 @@ def test_flat_road_impact_within_the_step_response_bound(study):
 
 def test_equal_gas_springs_give_equal_bands(study):
     """Equal V0 x p0_abs with isothermal charging: the same gas volume and stiffness at the working point
-    (V_g = V0 p0_abs / p_abs), so while no stop is reached the runs agree (model spec section 4)."""
+    (V_g = V0 p0_abs / p_abs), so while no stop is reached the runs agree (docs/model.md section 4)."""
     _, _, sweeps, _ = study
     assert paper.degenerate_precharge_bar(0.75, 0.75, 30.0) == pytest.approx(30.0)
     t = paper.select(sweeps, stage="degeneracy")

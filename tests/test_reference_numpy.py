@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import model, road
-from diffsusp import params as P
-from diffsusp import reference_numpy as RN
+from diffsusp.core import model, road
+from diffsusp.core import params as P
+from diffsusp.core import reference_numpy as RN
 
 SPEED = 10 / 3.6
 RTOL = 1e-10

@@ -1,4 +1,4 @@
-"""Tests of diffsusp.road (section 2 of the model specification: ISO 8608 roads and wheel inputs)."""
+"""Tests of diffsusp.road (docs/model.md section 2: ISO 8608 roads and wheel inputs)."""
 import dataclasses
 
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import integrate, special
 
-from diffsusp import road
+from diffsusp.core import road
 from diffsusp.errors import ConfigError
 
 N1, N2 = 0.011, 2.83

@@ -189,8 +189,8 @@ def test_every_class_has_cases():
 
 # ------------------------------------------------------------------------------------------ in process
 def test_budget_estimates_grow_with_the_request():
-    from diffsusp import budget
-    from diffsusp import config as C
+    from diffsusp.setup import budget
+    from diffsusp.setup import config as C
 
     base = budget.size(C.defaults())
     longer = budget.size(C.load_config(None, ["solver.duration_s=200"]))
@@ -203,7 +203,7 @@ def test_budget_estimates_grow_with_the_request():
 
 
 def test_build_refuses_what_cannot_fit_for_library_users():
-    from diffsusp import config as C
+    from diffsusp.setup import config as C
 
     cfg = C.load_config(None, ["road.n_min_per_m=1e-9"])
     with pytest.raises(errors.ConfigError, match="road.n_min_per_m"):
@@ -217,7 +217,7 @@ def test_values_are_shown_in_toml_spelling():
 
 
 def test_utf8_bom_is_accepted_in_toml(tmp_path):
-    from diffsusp import config as C
+    from diffsusp.setup import config as C
 
     path = tmp_path / "bom.toml"
     path.write_bytes(b"\xef\xbb\xbf[accumulator]\nvolume_L = 1.5\n")
@@ -225,14 +225,14 @@ def test_utf8_bom_is_accepted_in_toml(tmp_path):
 
 
 def test_profile_span_beyond_the_float_range():
-    from diffsusp import road as R
+    from diffsusp.core import road as R
 
     with pytest.raises(errors.ConfigError, match="road.profile"):
         R.profile_from_arrays([-1e308, 0.0, 1e308], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 3.0)
 
 
 def test_unstable_design_is_refused_the_same_way_by_every_check():
-    from diffsusp import config as C
+    from diffsusp.setup import config as C
 
     import dataclasses
 
@@ -251,7 +251,7 @@ def test_short_run_prints_only_diffsusp_lines(tmp_path, monkeypatch, capsys):
     the figure's title says there is no impact (the default one, at 10 s, falls after the end)."""
     monkeypatch.chdir(tmp_path)
     titles = []
-    from diffsusp import plots
+    from diffsusp.io import plots
 
     real = plots.plot_simulation
 
@@ -272,8 +272,8 @@ def test_short_run_prints_only_diffsusp_lines(tmp_path, monkeypatch, capsys):
 
 def test_divergence_at_the_linkage_limit_is_told_apart():
     """Class H at 30 km/h: the wheels reach the end of the arm's travel; the advice is not a smaller step."""
-    from diffsusp import config as C
-    from diffsusp.simulate import GEOMETRY, SimulationError, check, diagnose, simulate
+    from diffsusp.setup import config as C
+    from diffsusp.core.simulate import GEOMETRY, SimulationError, check, diagnose, simulate
 
     cfg = C.load_config(None, ["road.class=H", "road.speed_kmh=30", "solver.duration_s=2", "solver.metrics_from_s=1",
                                "impact.force_N=0", "solver.dt_s=0.001"])  # a given step: the cause is under test
@@ -292,9 +292,9 @@ def test_a_divergence_a_smaller_step_does_not_cure_is_not_blamed_on_the_step(mon
     halve the step; otherwise it names the inputs."""
     import importlib
 
-    from diffsusp import config as C
+    from diffsusp.setup import config as C
 
-    S = importlib.import_module("diffsusp.simulate")  # the module; the package exports its function
+    S = importlib.import_module("diffsusp.core.simulate")
     cfg = C.load_config(None, ["solver.duration_s=1", "solver.metrics_from_s=0", "impact.force_N=0",
                                "solver.dt_s=0.001", "road.kind=flat"])
     params, opts, wheel = C.build(cfg)
@@ -315,8 +315,8 @@ def test_a_divergence_a_smaller_step_does_not_cure_is_not_blamed_on_the_step(mon
 def test_an_unmet_tolerance_and_an_unstable_pilot_step_are_told():
     """The pilot's finest step above the tolerance (or diverged) gives a warning with the error reached; a
     chosen step beyond rosenbrock's stability is capped by bisection at once, not in 1e-6 decrements."""
-    from diffsusp import config as C
-    from diffsusp import stepsize
+    from diffsusp.setup import config as C
+    from diffsusp.core import stepsize
 
     choice = stepsize.StepChoice(2.5e-4, math.inf, 0.05, 2.5e-4, math.inf, (), 8)
     text = C.unmet_tolerance(choice)

@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import road as R
+from diffsusp.core import road as R
 from diffsusp import shapes
-from diffsusp.params import Accumulator, Vehicle
-from diffsusp.simulate import SimulationError, batch_axes
+from diffsusp.core.params import Accumulator, Vehicle
+from diffsusp.core.simulate import SimulationError, batch_axes
 
 SPEED = 10 / 3.6
 DURATION_S = 0.05

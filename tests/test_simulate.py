@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import model
-from diffsusp import road as R
-from diffsusp.simulate import batch_axes
+from diffsusp.core import model
+from diffsusp.core import road as R
+from diffsusp.core.simulate import batch_axes
 from diffsusp.units import BAR
 
 SPEED = 10 / 3.6
@@ -23,7 +23,7 @@ def _road(key, seconds, road_class="B"):
 @pytest.mark.parametrize("groups", [((0, 1, 2, 3),), ((0, 2), (1, 3))])
 def test_fewer_than_three_groups_are_refused(groups):
     """One group (all four cylinders joined) leaves the platform no roll or pitch stiffness, the sides joined
-    ((FL, RL), (FR, RR)) none in pitch: no static load split exists (MODEL.md section 9), so Options refuses."""
+    ((FL, RL), (FR, RR)) none in pitch: no static load split exists (docs/model.md section 9), so Options refuses."""
     with pytest.raises(ValueError, match="at least three groups"):
         diffsusp.Options(groups=groups)
 
@@ -93,7 +93,7 @@ def test_valve_window_is_read_at_each_stage_time():
     isolation windows opening and closing between a step's first and middle stages give the bare RK4
     stepper's steps on ``model.scaled_rhs`` (which computes the opening from t at every stage) to 1e-9 scaled
     units, single and as a native batch of per-trajectory windows; the window one step later differs."""
-    from diffsusp import integrate, model
+    from diffsusp.core import integrate, model
 
     seconds, dt = 0.3, 1e-3
     opts = diffsusp.Options(duration_s=seconds, dt_s=dt, save_every=0, method="rk4")

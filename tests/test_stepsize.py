@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import metrics, road, stepsize
-from diffsusp.config import ROAD_DS_M
-from diffsusp.simulate import simulate, simulate_at
+from diffsusp.core import metrics, road, stepsize
+from diffsusp.setup.config import ROAD_DS_M
+from diffsusp.core.simulate import simulate, simulate_at
 from diffsusp.units import KMH
 
 DURATION_S = 3.0
@@ -107,7 +107,7 @@ def test_chosen_step_keeps_the_tolerance_on_roads_the_pilot_did_not_see():
 def test_rk4_step_stops_before_its_instability():
     """RK4's error explodes past its stability limit: the chooser stops below it even at a loose tolerance."""
     choice = stepsize.choose_step(PARAMS, PILOT, dataclasses.replace(OPTS, method="rk4"), 5.0)
-    from diffsusp import config as C
+    from diffsusp.setup import config as C
 
     C.step_check(PARAMS, dataclasses.replace(OPTS, method="rk4", dt_s=choice.dt_s), chosen=True)  # raises beyond
     assert choice.error_bar < 0.5

@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from diffsusp import store as S
+from diffsusp.io import store as S
 from diffsusp.errors import ConfigError
 
 SPEC = {"seed": 3, "cases": ["a", "b"]}

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import config, report
-from diffsusp import kinematics as K
-from diffsusp import metrics as M
-from diffsusp import road as R
+from diffsusp.setup import config
+from diffsusp.io import report
+from diffsusp.core import kinematics as K
+from diffsusp.core import metrics as M
+from diffsusp.core import road as R
 from diffsusp import units as U
-from diffsusp.params import CORNERS
+from diffsusp.core.params import CORNERS
 
 DT, SECONDS = 1e-3, 2.0
 

@@ -18,7 +18,7 @@ import re
 import sys
 import warnings
 
-from ..budget import LONG_RUN_S
+from ..setup.budget import LONG_RUN_S
 from ..errors import EXIT_INPUT, EXIT_OK, ConfigError
 
 LONG_RUN_H = LONG_RUN_S / 3600
@@ -100,7 +100,7 @@ def within_budget(args, cfg: dict, values=None, **size):
     """Refuse, before anything is compiled, a request that cannot fit in memory or (without --yes) would
     compute longer than ``budget.LONG_RUN_S``; ``size``: the arguments of :func:`diffsusp.budget.size`,
     ``values``: those of command-line options it may name."""
-    from .. import budget
+    from ..setup import budget
 
     budget.check(cfg, budget.size(cfg, **size), yes=args.yes, values=values)
 
@@ -196,7 +196,7 @@ def check_out(out: str, names=()):
     anything runs; the test writes a probe folder where the output folder would go and removes it."""
     import tempfile
 
-    from ..files import blocked
+    from ..io.files import blocked
 
     if not out.strip():
         raise ConfigError("--out", out, "a folder name (an empty string names no folder)")

@@ -5,11 +5,16 @@ from __future__ import annotations
 import os
 
 from ..errors import EXIT_OK, NO_VALUE, ConfigError
-from . import EXIT_CODES, add_command, check_out, stage, within_budget
+from . import EXIT_CODES
+from . import add_command
+from . import check_out
+from . import stage
+from . import within_budget
 
 
 def _epilog() -> str:
-    from .. import calibration, schema
+    from ..studies.calibration import study as calibration
+    from ..setup import schema
 
     bounds = "\n".join(f"  {k:<34} [{lo:g}, {hi:g}]" for k, (lo, hi) in calibration.DEFAULT_BOUNDS.items())
     return f"""\
@@ -54,8 +59,8 @@ def register(sub):
 
 
 def run(args) -> int:
-    from .. import calibration
-    from .. import config
+    from ..studies.calibration import study as calibration
+    from ..setup import config
 
     cfg = config.load_config(args.config, args.set, sections=(calibration.SECTION,))
     settings = cfg.pop(calibration.SECTION.name)  # the rest is the model's config, as calibration.json records it

@@ -6,7 +6,8 @@ import argparse
 import sys
 
 from ..errors import EXIT_OK
-from . import EXIT_CODES, common
+from . import EXIT_CODES
+from . import common
 
 
 def register(sub):
@@ -24,8 +25,10 @@ def register(sub):
 
 def all_sections() -> tuple:
     """The study sections, in command order, after importing their modules (which declare them)."""
-    from .. import schema
-    from .. import calibration, design, montecarlo  # noqa: F401  (each declares its section)
+    from ..setup import schema
+    from ..studies.calibration import study as calibration  # noqa: F401  (each declares its section)
+    from ..studies.design import study as design
+    from ..studies.montecarlo import study as montecarlo
 
     from . import COMMANDS
 
@@ -35,7 +38,7 @@ def all_sections() -> tuple:
 
 
 def run(args) -> int:
-    from .. import config
+    from ..setup import config
 
     cfg = config.load_config(args.config, args.set)  # a bad --set is an error here too
     if args.markdown:

@@ -7,7 +7,11 @@ import os
 import time
 
 from ..errors import EXIT_OK
-from . import EXIT_CODES, add_command, check_out, loading, stage
+from . import EXIT_CODES
+from . import add_command
+from . import check_out
+from . import loading
+from . import stage
 
 EPILOG = f"""\
 The model is linearised at rest on flat ground (no time stepping): its modes with the accumulators connected
@@ -54,7 +58,8 @@ def register(sub):
 
 
 def run(args) -> int:
-    from .. import config, linear_report
+    from ..setup import config
+    from ..studies.modes import report as linear_report
 
     t0 = time.perf_counter()
     loading(args)
@@ -64,7 +69,7 @@ def run(args) -> int:
         config.warn(text)
     road = cfg["road"]
     if road["kind"] == "profile":  # not analysed (the spectrum is ISO 8608's), but a bad file is still refused
-        from ..road import profile_from_csv
+        from ..core.road import profile_from_csv
         from ..units import KMH
 
         profile_from_csv(road["profile_csv"], road["speed_kmh"] * KMH)

@@ -7,7 +7,12 @@ import os
 import time
 
 from ..errors import EXIT_DIVERGED, EXIT_INPUT, EXIT_OK
-from . import add_command, check_out, fail, loading, stage, within_budget
+from . import add_command
+from . import check_out
+from . import fail
+from . import loading
+from . import stage
+from . import within_budget
 
 EPILOG = """\
 [design] keys (TOML section, or --set design.key=value; every key optional; units and ranges:
@@ -44,7 +49,8 @@ examples:
 
 
 def _epilog() -> str:
-    from .. import design, schema
+    from ..studies.design import study as design
+    from ..setup import schema
 
     keys = schema.help_text((design.SECTION,))
     objs = "\n".join(f"  {k:<9} {v[0]} [{v[1]}]" for k, v in design.OBJECTIVES.items())
@@ -68,8 +74,8 @@ def register(sub):
 
 def run(args) -> int:
     """Returns 0, 2 (bad input, infeasible) or 3 (diverged at the start)."""
-    from .. import config
-    from .. import design as D
+    from ..setup import config
+    from ..studies.design import study as D
 
     t_all = time.perf_counter()
     loading(args, "[1/4]")
@@ -100,9 +106,9 @@ def run(args) -> int:
 
 def _search(problem, cfg, out_dir, t_all, label):
     """Compile, optimise, map and write one problem: (exit code, outcome)."""
-    from .. import design as D
-    from .. import design_report as DR
-    from ..simulate import SimulationError
+    from ..studies.design import study as D
+    from ..studies.design import report as DR
+    from ..core.simulate import SimulationError
 
     design = problem.design
     road = cfg["road"]

@@ -6,8 +6,11 @@ from __future__ import annotations
 import os
 
 from ..errors import EXIT_OK, ConfigError
-from ..params import cylinder_labels
-from . import add_command, check_out, stage, within_budget
+from ..core.params import cylinder_labels
+from . import add_command
+from . import check_out
+from . import stage
+from . import within_budget
 
 QUICK_SEEDS, QUICK_DURATION_S = 2, 12.0
 
@@ -69,7 +72,7 @@ def register(sub):
 def quick_duration_s(cfg: dict, overrides) -> float | None:
     """--quick's run length for a loaded config: None (the config's) where ``--set solver.duration_s`` is
     given, else 12 s, or the impact time + 2 s where the impact ends too close to 12 s."""
-    from ..config import parse_override
+    from ..setup.config import parse_override
 
     if any(parse_override(text)[:2] == ("solver", "duration_s") for text in overrides):
         return None
@@ -79,7 +82,8 @@ def quick_duration_s(cfg: dict, overrides) -> float | None:
 
 
 def run(args) -> int:
-    from .. import config, paper
+    from ..setup import config
+    from ..studies.paper import study as paper
 
     seeds = args.seeds if args.seeds is not None else (QUICK_SEEDS if args.quick else paper.Study.seeds)
     if seeds < 1:

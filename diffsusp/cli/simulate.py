@@ -8,14 +8,20 @@ import time
 import numpy as np
 
 from ..errors import EXIT_DIVERGED, EXIT_OK
-from ..params import cylinder_labels
-from . import EXIT_CODES, add_command, check_out, fail, loading, stage, within_budget
+from ..core.params import cylinder_labels
+from . import EXIT_CODES
+from . import add_command
+from . import check_out
+from . import fail
+from . import loading
+from . import stage
+from . import within_budget
 
 OUTPUTS = ("summary.json", "timeseries.csv", "simulate.png", "layout.png")
 
 
 def _epilog() -> str:
-    from .. import config
+    from ..setup import config
 
     return f"""\
 configuration (TOML, every key optional; missing keys take the default vehicle's values;
@@ -78,8 +84,10 @@ def run(args) -> int:
 
     import jax
 
-    from .. import config, files, report
-    from ..simulate import SimulationError, check, simulate
+    from ..setup import config
+    from ..io import files
+    from ..io import report
+    from ..core.simulate import SimulationError, check, simulate
 
     cfg = config.load_config(args.config, args.set)
     within_budget(args, cfg)
@@ -138,7 +146,8 @@ def _version() -> str:
 
 
 def _plot(f, trace, metrics, cfg, opts):
-    from .. import config, plots
+    from ..setup import config
+    from ..io import plots
 
     road = cfg["road"]
     acc = cfg["accumulator"]
@@ -159,7 +168,7 @@ def _plot(f, trace, metrics, cfg, opts):
 
 def plan_view(f, cfg, opts):
     """layout.png: the plan view of the configured layout (``layout_plots.plan_view``)."""
-    from ..layout_plots import plan_view as draw
+    from ..io.layout_plots import plan_view as draw
 
     veh = cfg["vehicle"]
     fig = draw(veh["axle_x_m"], veh["track_m"], opts.groups, (veh["cg_x_m"], veh["cg_y_m"]),

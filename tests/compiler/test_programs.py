@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import road as R
+from diffsusp.core import road as R
 
 SPEED = 10 / 3.6
 

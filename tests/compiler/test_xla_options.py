@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import model
+from diffsusp.core import model
 
 
 def _in_fresh_process(probe, xla_flags, *args):
@@ -24,7 +24,7 @@ def _in_fresh_process(probe, xla_flags, *args):
 _LOOP_PROBE = """
 import jax, jax.numpy as jnp, diffsusp, os
 diffsusp.configure()
-from diffsusp import model, road as R
+from diffsusp.core import model, road as R
 opts = diffsusp.Options(duration_s=0.05, save_every=0, metrics_from_s=0.0)
 roads = jax.tree.map(lambda a: jnp.broadcast_to(a, (128,) + a.shape), R.flat_road())  # one block of 128
 run = jax.jit(lambda p: diffsusp.simulate(p, roads, opts).final_state)
@@ -52,7 +52,7 @@ def test_step_loop_compiled_as_one_kernel_unless_the_user_sets_the_option(user_f
 _UNROLL_PROBE = """
 import jax, numpy as np, os, sys, diffsusp
 diffsusp.configure()
-from diffsusp import road as R
+from diffsusp.core import road as R
 for batch in map(int, sys.argv[1:]):
     keys = jax.random.split(jax.random.PRNGKey(3), batch)
     roads = jax.vmap(lambda k: R.iso8608_road(k, "B", length_m=40.0, speed_mps=10.0))(keys)

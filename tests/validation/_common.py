@@ -20,9 +20,9 @@ import numpy as np
 import optimistix as optx
 
 import diffsusp  # noqa: F401  (the package; tests/conftest.py configures float64)
-from diffsusp import integrate, model, road
-from diffsusp import params as P
-from diffsusp.params import Options
+from diffsusp.core import integrate, model, road
+from diffsusp.core import params as P
+from diffsusp.core.params import Options
 from diffsusp.units import BAR
 
 SPEED_MPS = 10.0 / 3.6  # the seed's 10 km/h

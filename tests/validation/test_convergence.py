@@ -1,4 +1,4 @@
-"""Order of convergence of the fixed-step methods on the full model (model spec section 6: "dt halving must
+"""Order of convergence of the fixed-step methods on the full model (docs/model.md section 6: "dt halving must
 show the method's order of convergence (at least 2)").
 
 A 2 s run on a smooth wheel input (four sines per corner, through ``road.corner_history`` with the exact
@@ -35,8 +35,8 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import model, road
-from diffsusp.params import Options
+from diffsusp.core import model, road
+from diffsusp.core.params import Options
 
 from ._common import fixed_step_final, make_reference, replace
 

@@ -40,8 +40,8 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import kinematics
-from diffsusp.params import FOUR_POINT, THREE_POINT, Options
+from diffsusp.core import kinematics
+from diffsusp.core.params import FOUR_POINT, THREE_POINT, Options
 
 from ._common import replace
 
@@ -234,10 +234,10 @@ def closed_form_n(params, groups):
 @pytest.mark.parametrize("n_lines", [3, 6])
 @pytest.mark.parametrize("preset", ["3-point", "4-point"])
 def test_n_line_mechanical_modes(n_lines, preset):
-    """(c) A symmetric N-line vehicle (MODEL.md section 9), accumulators isolated, no damping: all 3 + 2N
+    """(c) A symmetric N-line vehicle (docs/model.md section 9), accumulators isolated, no damping: all 3 + 2N
     mechanical modes against the quasi-static closed form (exact with the valves closed). Tolerance 1e-6."""
     params = line_vehicle(n_lines, accumulator__connected=0.0)
-    groups = diffsusp.params.PRESETS[preset](n_lines)
+    groups = diffsusp.core.params.PRESETS[preset](n_lines)
     got = oscillatory(eigenvalues(params, groups))
     want = closed_form_n(params, groups)
     print(n_lines, preset, got / want - 1)

@@ -1,4 +1,4 @@
-"""Hydraulic impact (seed Eqs. 7-14, model spec section 4): closed forms and the segmented line.
+"""Hydraulic impact (seed Eqs. 7-14, docs/model.md section 4): closed forms and the segmented line.
 
 "A sudden flow stop in it must give a surge within 5 % of rho c v and a period of 4 l / c."
 """
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp import hydraulics as H
-from diffsusp import integrate
+from diffsusp.core import hydraulics as H
+from diffsusp.core import integrate
 
 RHO, K_EFF = 870.0, 1.2e9  # the default oil of the spec's table (section 8), typed in here on purpose
 C_DEFAULT = math.sqrt(K_EFF / RHO)  # 1174.44 m/s

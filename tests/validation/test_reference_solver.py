@@ -1,4 +1,4 @@
-"""diffsusp against an independent adaptive solver on the seed's scenario (model spec section 6: "an
+"""diffsusp against an independent adaptive solver on the seed's scenario (docs/model.md section 6: "an
 independent adaptive or stiff solver (diffrax, at tight tolerances) is the reference in tests").
 
 Scenario: default vehicle (3-point support, 4 mm orifice), ISO 8608 class B road at 10 km/h (key 0), 8 s,

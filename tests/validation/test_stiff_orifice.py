@@ -1,4 +1,4 @@
-"""Stiff throttle orifices (model spec section 6: "Classical RK4 ... diverges with a 2 mm one: the orifice's
+"""Stiff throttle orifices (docs/model.md section 6: "Classical RK4 ... diverges with a 2 mm one: the orifice's
 resistance grows with the flow and makes the branch stiff ... The method must stay stable there").
 
 The branch's eigenvalue is about -rho |Q| / (Cd^2 A_d^2 I): it grows as d^-4 and with the flow, and vanishes

@@ -1,0 +1,354 @@
+"""Metrics reduced online from every integration step (docs/model.md section 7), hard and smooth.
+
+Like the seed's 1 ms sampling, every metric sees every step, never the decimated outputs. Per cylinder
+(all 2N, in cylinder order) unless stated:
+
+- pressure band: max - min of the node pressure over t >= ``metrics_from_s`` (5 s), bar;
+- impact pressure: max over [t_imp, t_imp + 1 s] minus the mean over [t_imp - 1 s, t_imp), bar;
+- minimum and peak pressure over the whole run, bar;
+- platform height change: max - min of Z over t >= 5 s, mm (one number);
+- ISO 2631-1 Wk-weighted RMS vertical acceleration of the platform over t >= 5 s, m/s^2 (one number);
+- dynamic tyre load coefficient: RMS of the tyre-force fluctuation / static tyre force, over t >= 5 s;
+- suspension travel: max - min of the cylinder stroke over t >= 5 s, mm;
+- empty time: time with the accumulator's oil below 1% of V0, s;
+- range of validity (whole run, for :func:`diffsusp.report.validity`): the lowest and highest accumulator
+  oil volume ``min_accumulator_oil_L`` / ``max_accumulator_oil_L``, L; the lowest and highest cylinder
+  stroke ``min_stroke_mm`` / ``max_stroke_mm``, mm; the lift-off time ``lift_off_time_s``: time with the
+  tyre force below 1% of its static value, s.
+
+Above the seed's 1 ms sampling (:data:`WK_DT_S`) the step points alone would miss the crests of the fastest
+pressure ringing, so the hard pressure and height extremes (band, peak, minimum, impact maximum, height
+change) also take those of the cubic Hermite between consecutive steps, through the values and the rates
+the step computes anyway (:func:`hermite_extremes`), and the mean before the impact is the cubic's
+integral; the Wk biquads are prewarped (:func:`wk_sections`). ``Options.cubic_extremes`` overrides the rule.
+
+Smooth versions replace max/min by a mean-log-sum-exp ``tau log(mean exp(v / tau))`` (which lies between
+``max - tau log n`` and ``max`` and tends to max as tau -> 0; tau = ``Options.smooth_bar`` for pressures,
+``smooth_mm`` for heights, travel and stroke, :data:`SMOOTH_OIL_L` for oil volumes) and the empty and
+lift-off indicators by logistics of width 0.1% of V0 and of the static tyre force.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .params import Accumulator
+from ..units import BAR, LITRE, MM
+
+EMPTY_FRACTION = 0.01
+LIFT_OFF_FRACTION = 0.01  # a tyre force below this fraction of its static value counts as lifted off
+INDICATOR_WIDTH = 1e-3  # width of the smooth indicators' logistics, as a fraction of V0 or of the static force
+# Temperature of the soft extremes of the oil volume: the indicators' width at the default V0, in litres.
+SMOOTH_OIL_L = INDICATOR_WIDTH * Accumulator().volume_m3 / LITRE
+IMPACT_WINDOW_S = 1.0
+# The seed's sampling interval: at and below it the step points are the samples of the extremes and the Wk
+# biquads are the plain bilinear transform; above it the cubic between steps and prewarped biquads.
+WK_DT_S = 1.0e-3
+_NONE = 1e30  # the sentinel of an extreme with no sample
+
+
+def _bilinear(b, a, dt, w0=None):
+    """Discrete biquad (b, a) of the analog H(s) = (b0 s^2 + b1 s + b2) / (a0 s^2 + a1 s + a2), prewarped at
+    w0 (rad/s: exact there) if given; NumPy for a step given as a number, jax.numpy for a traced one (the step
+    chooser's pilot)."""
+    xp = np if isinstance(dt, (int, float, np.floating)) else jnp
+    k = 2.0 / dt if w0 is None else w0 / xp.tan(0.5 * w0 * dt)
+    bz = xp.stack([b[0] * k**2 + b[1] * k + b[2], 2 * (b[2] - b[0] * k**2), b[0] * k**2 - b[1] * k + b[2]])
+    az = xp.stack([a[0] * k**2 + a[1] * k + a[2], 2 * (a[2] - a[0] * k**2), a[0] * k**2 - a[1] * k + a[2]])
+    return bz / az[0], az / az[0]
+
+
+def wk_sections(dt):
+    """Analog ISO 2631-1 Wk weighting (band limits, a-v transition, upward step) as biquads at step dt: the
+    plain bilinear transform up to 1 ms (:data:`WK_DT_S`); above, each biquad prewarped at its natural
+    frequency (unwarped, the 100 Hz low pass falls to 85 Hz at 2.5 ms: the gain 3.6 % low at 40 Hz, against
+    2.4 % prewarped; tests/test_metrics.py)."""
+    w = lambda f: 2 * np.pi * f  # noqa: E731
+    q1 = 1 / np.sqrt(2)
+    w1, w2, w3, w4, w5, w6 = w(0.4), w(100.0), w(12.5), w(12.5), w(2.37), w(3.35)
+    q4, q5, q6 = 0.63, 0.91, 0.91
+    analog = [
+        ([1.0, 0.0, 0.0], [1.0, w1 / q1, w1**2]),  # high pass
+        ([0.0, 0.0, w2**2], [1.0, w2 / q1, w2**2]),  # low pass
+        ([0.0, w4**2 / w3, w4**2], [1.0, w4 / q4, w4**2]),  # acceleration-velocity transition
+        ([1.0, w5 / q5, w5**2], [1.0, w6 / q6, w6**2]),  # upward step: (f5/f6)^2 below, 1 above
+    ]
+    prewarp = not isinstance(dt, (int, float)) or dt > WK_DT_S * (1.0 + 1e-9)
+    natural = (w1, w2, w4, np.sqrt(w5 * w6))
+    return [_bilinear(b, a, dt, w0 if prewarp else None) for (b, a), w0 in zip(analog, natural)]
+
+
+def hermite_extremes(v0, d0, v1, d1, h):
+    """(highest, lowest) value inside (0, h) of the cubic Hermite through v0 with slope d0 at 0 and v1 with
+    slope d1 at h (elementwise); -/+1e30 where the slope keeps its sign (no interior crest or trough).
+
+    With theta = t / h the cubic is ``v0 + theta (b + theta (c + theta d))``, b = h d0, c = 3 (v1 - v0) -
+    2 h d0 - h d1, d = -2 (v1 - v0) + h d0 + h d1; its local error is O(h^4), far below the integrator's.
+    A slope that changes sign has one root in (0, 1), of ``3 d x^2 + 2 c x + b``: ``b / q`` or ``q / (3 d)``
+    with ``q = -(c + sign(c) sqrt(c^2 - 3 b d))`` (no cancellation). A step whose slope keeps its sign but
+    turns twice inside it is a wiggle the step does not resolve: it is not looked for.
+    """
+    b, u1, rise = h * d0, h * d1, v1 - v0
+    c = 3.0 * rise - 2.0 * b - u1
+    d = -2.0 * rise + b + u1
+    crest, trough = (b > 0) & (u1 < 0), (b < 0) & (u1 > 0)
+    turns = crest | trough
+    q = -(c + jnp.where(c >= 0, 1.0, -1.0) * jnp.sqrt(jnp.where(turns, jnp.maximum(c * c - 3.0 * b * d, 0.0), 1.0)))
+    safe = lambda den: jnp.where(jnp.abs(den) > 1e-300, den, 1.0)  # noqa: E731
+    first, second = b / safe(q), q / safe(3.0 * d)
+    theta = jnp.clip(jnp.where((first >= 0.0) & (first <= 1.0) & (jnp.abs(q) > 1e-300), first, second), 0.0, 1.0)
+    theta = jnp.where(turns, theta, 0.5)
+    value = v0 + theta * (b + theta * (c + theta * d))
+    return jnp.where(crest, value, -_NONE), jnp.where(trough, value, _NONE)
+
+
+def wk_response(f_hz, xp=np):
+    """The analog Wk weighting's complex response at frequencies f (Hz); ``xp``: numpy, or jax.numpy for a
+    traced f (the linear estimate's frequencies at a traced speed)."""
+    s = 2j * np.pi * xp.asarray(f_hz)
+    w = lambda f: 2 * np.pi * f  # noqa: E731
+    q1 = 1 / np.sqrt(2)
+    w1, w2, w3, w4, w5, w6 = w(0.4), w(100.0), w(12.5), w(12.5), w(2.37), w(3.35)
+    h = s**2 / (s**2 + w1 / q1 * s + w1**2) * w2**2 / (s**2 + w2 / q1 * s + w2**2)
+    h *= (s + w3) / w3 * w4**2 / (s**2 + w4 / 0.63 * s + w4**2)
+    h *= (s**2 + w5 / 0.91 * s + w5**2) / (s**2 + w6 / 0.91 * s + w6**2)
+    return h
+
+
+def wk_gain(f_hz):
+    """|Wk| of the analog weighting at frequencies f (Hz), for tests and plots."""
+    return np.abs(wk_response(np.asarray(f_hz, dtype=float)))
+
+
+def wk_gain_squared(f_hz):
+    """|Wk|^2 at frequencies f (Hz), traced or not (jax.numpy)."""
+    return jnp.abs(wk_response(f_hz, jnp)) ** 2
+
+
+def wk_step(state, sample, sections):
+    """One sample through the Wk biquads (direct form II transposed); state (4, 2). Returns (state, out)."""
+    sig = sample
+    states = []
+    for k, (b, a) in enumerate(sections):
+        out = b[0] * sig + state[k, 0]
+        states.append(jnp.stack([b[1] * sig - a[1] * out + state[k, 1], b[2] * sig - a[2] * out]))
+        sig = out
+    return jnp.stack(states), sig
+
+
+class SoftExtreme(NamedTuple):
+    """Running hard max and mean-log-sum-exp of ``v / tau`` over the samples with weight 1."""
+
+    hard: jax.Array
+    log_shift: jax.Array
+    sum_exp: jax.Array
+    count: jax.Array
+
+    @staticmethod
+    def start(v, tau):
+        v = jnp.asarray(v, dtype=float)
+        return SoftExtreme(jnp.full_like(v, -1e30), v / tau, jnp.zeros_like(v), jnp.zeros_like(v))
+
+    def add(self, v, w, tau):
+        shift = jnp.maximum(self.log_shift, jnp.where(w > 0, v / tau, self.log_shift))
+        return SoftExtreme(
+            jnp.maximum(self.hard, jnp.where(w > 0, v, -1e30)),
+            shift,
+            # v / tau may exceed the shift only where w = 0: keep that exponent finite (no inf * 0).
+            self.sum_exp * jnp.exp(self.log_shift - shift) + w * jnp.exp(jnp.where(w > 0, v / tau - shift, -1e3)),
+            self.count + w,
+        )
+
+    def add_one(self, v, tau):
+        """:meth:`add` with weight 1, with one exponential: of minus the distance between v / tau and the shift."""
+        d = v / tau - self.log_shift
+        e = jnp.exp(-jnp.abs(d))
+        return SoftExtreme(jnp.maximum(self.hard, v), jnp.maximum(self.log_shift, v / tau),
+                           jnp.where(d > 0, self.sum_exp * e + 1.0, self.sum_exp + e), self.count + 1.0)
+
+    def also(self, v, w):
+        """A value between samples (weight w > 0: inside the window) for the hard extreme only: the smooth one
+        is a mean over the samples, which more samples would not change. None: nothing."""
+        if v is None:
+            return self
+        return self._replace(hard=jnp.maximum(self.hard, jnp.where(w > 0, v, -_NONE)))
+
+    @staticmethod
+    def none(shape):
+        """No samples yet and no shift: the first sample sets the shift (for values far from any guess)."""
+        return SoftExtreme(*(jnp.full(shape, v, dtype=float) for v in (-1e30, -1e30, 0.0, 0.0)))
+
+    def value(self, tau):
+        """(hard, smooth); 0 for an empty window (no samples) rather than -inf."""
+        seen = self.count > 0
+        soft = tau * (self.log_shift + jnp.log(jnp.maximum(self.sum_exp, 1e-300) / jnp.maximum(self.count, 1.0)))
+        return jnp.where(seen, self.hard, 0.0), jnp.where(seen, soft, 0.0)
+
+
+class Running(NamedTuple):
+    p_max: SoftExtreme  # window t >= metrics_from, bar
+    p_min: SoftExtreme  # of -p
+    p_low: SoftExtreme  # whole run, of -p
+    p_peak: SoftExtreme  # whole run
+    imp_max: SoftExtreme  # [t_imp, t_imp + 1 s]
+    pre_sum: jax.Array  # sum of p over [t_imp - 1 s, t_imp)
+    pre_count: jax.Array
+    z_max: SoftExtreme  # mm
+    z_min: SoftExtreme
+    x_max: SoftExtreme  # stroke, mm
+    x_min: SoftExtreme
+    wk_state: jax.Array  # (4 sections, 2) direct-form-II-transposed states
+    wk_sq: jax.Array
+    tyre_sq: jax.Array  # (n,) sum of squared relative tyre-force fluctuation
+    window_count: jax.Array
+    empty_steps: jax.Array  # (n,)
+    empty_soft: jax.Array  # (n,)
+    # Whole run, (4n,): oil L, -oil L, stroke mm, -stroke mm; one reduction, so the scan carries 4 more leaves.
+    whole: SoftExtreme
+    lift: jax.Array  # (2, n): steps with the tyre lifted off, and the sum of their logistic
+    # The previous sample, for the cubic between it and this one: (2, n + 1) values and rates of the pressures
+    # (bar) and the heave (mm), and its window weights (band, impact, before it).
+    last: jax.Array
+    last_weights: jax.Array
+
+
+def _whole_tau(opts):
+    """Temperatures of the whole-run reduction's 4n entries: oil volumes (L), then strokes (mm)."""
+    return np.repeat([SMOOTH_OIL_L, opts.smooth_mm], 2 * opts.n_cylinders)
+
+
+def start(p_bar, z_mm, x_mm, opts) -> Running:
+    """The reductions before the first sample: p_bar the static pressure of each cylinder (n,), bar."""
+    tb, tm = opts.smooth_bar, opts.smooth_mm
+    n = opts.n_cylinders
+    p = jnp.asarray(p_bar) * jnp.ones(n)
+    return Running(
+        SoftExtreme.start(p, tb), SoftExtreme.start(-p, tb), SoftExtreme.start(-p, tb), SoftExtreme.start(p, tb),
+        SoftExtreme.start(p, tb), jnp.zeros(n), jnp.zeros(()),
+        SoftExtreme.start(z_mm, tm), SoftExtreme.start(-z_mm, tm),
+        SoftExtreme.start(x_mm, tm), SoftExtreme.start(-x_mm, tm),
+        jnp.zeros((4, 2)), jnp.zeros(()), jnp.zeros(n), jnp.zeros(()), jnp.zeros(n), jnp.zeros(n),
+        SoftExtreme.none(4 * n), jnp.zeros((2, n)),
+        jnp.zeros((2, n + 1)), jnp.zeros(3),
+    )  # fmt: skip
+
+
+def _neg(v):
+    return None if v is None else -v
+
+
+def dense(opts, dt) -> bool:
+    """Whether the extremes take the cubic between steps: ``opts.cubic_extremes`` where set, else for a step
+    longer than the seed's 1 ms sampling (:data:`WK_DT_S`), whose samples the step points alone would skip (at
+    1 ms and below the step points are the samples, docs/model.md section 7). A traced step (the pilot) always."""
+    if not isinstance(dt, (int, float)):
+        return True
+    return opts.cubic_extremes if opts.cubic_extremes is not None else dt > WK_DT_S * (1.0 + 1e-9)
+
+
+def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sections, Zd=None, dt=None) -> Running:
+    """Fold the sample at time t (a :class:`diffsusp.model.Frame`, the heave Z, m, and its rate Zd, m/s) and,
+    where :func:`dense`, the cubic since the previous sample, a step ``dt`` earlier (default ``opts.dt_s``),
+    into the reductions. ``sections``: :func:`wk_sections` at ``dt``."""
+    tb, tm = opts.smooth_bar, opts.smooth_mm
+    dt = opts.dt_s if dt is None else dt
+    p = fr.corner_pressure / BAR
+    z = Z / MM
+    x = fr.travel / MM
+    win = jnp.where(t >= opts.metrics_from_s - 1e-9 * opts.dt_s, 1.0, 0.0)
+    one = jnp.ones(())
+    imp = jnp.where((t >= impact_time_s) & (t <= impact_time_s + IMPACT_WINDOW_S), 1.0, 0.0)
+    pre = jnp.where((t >= impact_time_s - IMPACT_WINDOW_S) & (t < impact_time_s), 1.0, 0.0)
+
+    # The cubic since the previous sample (none before the first) of the pressures and the heave: its interior
+    # extremes, each weighted by the window holding both its ends. (The strokes, slower, keep their samples.)
+    n = opts.n_cylinders
+    p_hi = p_lo = z_hi = z_lo = w_win = w_imp = seen = None  # none between samples (the reductions skip them)
+    now, w_pre, pre_add = r.last, pre, pre * p
+    if dense(opts, dt):
+        zd = jnp.zeros_like(z) if Zd is None else Zd / MM
+        now = jnp.stack([jnp.concatenate([p, z[None]]), jnp.concatenate([fr.pressure_rate / BAR, zd[None]])])
+        hi, lo = hermite_extremes(r.last[0], r.last[1], now[0], now[1], dt)
+        (p_hi, z_hi), (p_lo, z_lo) = ((v[:n], v[n]) for v in (hi, lo))
+        seen = jnp.where(t > 0.5 * dt, 1.0, 0.0)
+        w_win, w_imp, w_pre = (jnp.where((seen > 0) & (r.last_weights[i] > 0) & w, 1.0, 0.0) for i, w in
+                               enumerate((win > 0, imp > 0, t <= impact_time_s + 1e-9 * opts.dt_s)))
+        # The mean before the impact by the cubic's integral (4th order) rather than the samples' (1st).
+        pre_add = w_pre * (0.5 * (r.last[0][:n] + p) + dt * (r.last[1][:n] - now[1][:n]) / 12.0)
+
+    wk_state, sig = wk_step(r.wk_state, fr.platform_accel, sections)
+    oil = fr.accumulator_oil / v0_m3
+    oil_L = fr.accumulator_oil / LITRE
+    tyre = fr.tyre_force / tyre_static_N
+    tau_whole = _whole_tau(opts).reshape((4 * opts.n_cylinders,) + (1,) * (x.ndim - 1))  # against any trailing batch axis
+    return Running(
+        r.p_max.add(p, win, tb).also(p_hi, w_win), r.p_min.add(-p, win, tb).also(_neg(p_lo), w_win),
+        r.p_low.add(-p, one, tb).also(_neg(p_lo), seen), r.p_peak.add(p, one, tb).also(p_hi, seen),
+        r.imp_max.add(p, imp, tb).also(p_hi, w_imp), r.pre_sum + pre_add, r.pre_count + w_pre,
+        r.z_max.add(z, win, tm).also(z_hi, w_win), r.z_min.add(-z, win, tm).also(_neg(z_lo), w_win),
+        r.x_max.add(x, win, tm), r.x_min.add(-x, win, tm),
+        wk_state, r.wk_sq + win * sig**2,
+        r.tyre_sq + win * (fr.tyre_force / tyre_static_N - 1.0) ** 2, r.window_count + win,
+        r.empty_steps + jnp.where(oil < EMPTY_FRACTION, 1.0, 0.0),
+        r.empty_soft + jax.nn.sigmoid((EMPTY_FRACTION - oil) / INDICATOR_WIDTH),
+        r.whole.add_one(jnp.concatenate([oil_L, -oil_L, x, -x]), tau_whole),
+        r.lift + jnp.stack([jnp.where(tyre < LIFT_OFF_FRACTION, 1.0, 0.0),
+                            jax.nn.sigmoid((LIFT_OFF_FRACTION - tyre) / INDICATOR_WIDTH)]),
+        now, jnp.stack([w * jnp.ones_like(z) for w in (win, imp, pre)]) if dense(opts, dt) else r.last_weights,
+    )  # fmt: skip
+
+
+def finish(r: Running, static_bar, opts, dt=None):
+    """(hard, smooth) dicts of metrics in engineering units; keys carry units. ``dt``: the step (default
+    ``opts.dt_s``)."""
+    tb, tm = opts.smooth_bar, opts.smooth_mm
+    dt = opts.dt_s if dt is None else dt
+    (pmax, pmax_s), (nmin, nmin_s) = r.p_max.value(tb), r.p_min.value(tb)
+    (nlow, nlow_s), (peak, peak_s) = r.p_low.value(tb), r.p_peak.value(tb)
+    (imax, imax_s) = r.imp_max.value(tb)
+    pre_mean = r.pre_sum / jnp.maximum(r.pre_count, 1.0)
+    (zmax, zmax_s), (nzmin, nzmin_s) = r.z_max.value(tm), r.z_min.value(tm)
+    (xmax, xmax_s), (nxmin, nxmin_s) = r.x_max.value(tm), r.x_min.value(tm)
+    whole, whole_s = (v.reshape(4, -1) for v in r.whole.value(_whole_tau(opts)))  # rows as in update
+    n = jnp.maximum(r.window_count, 1.0)
+    has_imp = r.imp_max.count > 0
+    common = {
+        "static_pressure_bar": jnp.asarray(static_bar) * jnp.ones(opts.n_cylinders),
+        "wk_rms_accel_mps2": jnp.sqrt(r.wk_sq / n),
+        "dynamic_tyre_load": jnp.sqrt(r.tyre_sq / n),
+    }
+    hard = dict(
+        common,
+        pressure_band_bar=pmax + nmin,
+        impact_pressure_bar=jnp.where(has_imp, imax - pre_mean, 0.0),
+        min_pressure_bar=-nlow,
+        peak_pressure_bar=peak,
+        height_change_mm=zmax + nzmin,
+        suspension_travel_mm=xmax + nxmin,
+        empty_time_s=r.empty_steps * dt,
+        min_accumulator_oil_L=-whole[1],
+        max_accumulator_oil_L=whole[0],
+        min_stroke_mm=-whole[3],
+        max_stroke_mm=whole[2],
+        lift_off_time_s=r.lift[0] * dt,
+    )
+    smooth = dict(
+        common,
+        pressure_band_bar=pmax_s + nmin_s,
+        impact_pressure_bar=jnp.where(has_imp, imax_s - pre_mean, 0.0),
+        min_pressure_bar=-nlow_s,
+        peak_pressure_bar=peak_s,
+        height_change_mm=zmax_s + nzmin_s,
+        suspension_travel_mm=xmax_s + nxmin_s,
+        empty_time_s=r.empty_soft * dt,
+        min_accumulator_oil_L=-whole_s[1],
+        max_accumulator_oil_L=whole_s[0],
+        min_stroke_mm=-whole_s[3],
+        max_stroke_mm=whole_s[2],
+        lift_off_time_s=r.lift[1] * dt,
+    )
+    return hard, smooth

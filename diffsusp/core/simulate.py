@@ -1,0 +1,496 @@
+"""``simulate``: one pure function from parameters and wheel inputs to metrics and decimated outputs.
+
+``simulate(params, wheel, opts)`` is jit-, vmap- and grad-compatible: ``params`` (a :class:`Params`
+pytree) and ``wheel`` (a :class:`diffsusp.road.WheelInput`) are numeric pytrees, ``opts`` (an
+:class:`Options`) is static. It starts from the static equilibrium, advances the scaled state with the
+chosen fixed-step method in a checkpointed ``lax.scan``, reduces the metrics online at every step and
+returns the outputs decimated every ``opts.save_every`` steps.
+
+A run that blows up (a non-finite state or a deviation beyond 1e4 scaled units: 10 m, 10 000 bar)
+freezes its state at the last good step and reports the step and the state entry in
+``Result.diverged_step`` / ``diverged_entry``, so that no NaN reaches the outputs; :func:`check` turns that
+into a :class:`SimulationError` with what to change. The metrics of a diverged run cover only the steps
+before it and must not be used: test ``diverged_step >= 0`` (batched studies must drop or flag such runs).
+"""
+
+# Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
+import dataclasses
+import functools
+from typing import Annotated, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import hydraulics as H
+from . import integrate as I
+from . import metrics as M
+from . import model
+from . import road as R
+from . import vehicle as V
+from .params import Options, Params
+from .road import WheelInput
+from ..shapes import Metrics, PerRunIndex, State, Trace
+from ..units import BAR, GRAVITY, LITRE, MM
+
+# The model at one stage of a step, jitted so that the stages of a step, alike in shapes, are traced once
+# (XLA inlines the calls: the compiled program is the same).
+_stage_frame = jax.jit(model.frame, static_argnums=(4,))
+
+# A scaled deviation beyond this is no physical state: 10 m, 10 000 bar, 100 m/s, 10 m^3 of oil.
+BLOWUP = 1.0e4
+
+
+class Result(NamedTuple):
+    """What :func:`simulate` returns; shapes in the annotations (:mod:`diffsusp.shapes`)."""
+
+    metrics: Metrics  # hard metrics
+    smooth: Metrics  # their differentiable versions
+    trace: Trace
+    final_state: State  # SI state at the end
+    diverged_step: PerRunIndex  # -1 if the run stayed finite
+    diverged_entry: PerRunIndex  # index of the state entry that blew up first
+
+
+class SimulationError(RuntimeError):
+    """A run diverged: says when, which state and what to change."""
+
+
+class _Carry(NamedTuple):
+    y: jax.Array
+    running: M.Running
+    bad_step: jax.Array
+    bad_entry: jax.Array
+    # The valves' opening at the stage times of the step about to be taken, computed by the step before.
+    # Computed inside the step from its time (or read from inputs computed ahead for the chunk), it was
+    # recomputed (or re-read) in every kernel that uses it: 12-18 % of a step (docs/performance.md).
+    valves: jax.Array
+
+
+def _sample(t, y, x, fr, wheel, st, opts):
+    yr, _ = R.evaluate(wheel, t, st.lag)
+    return {
+        "t_s": t,
+        "pressure_bar": fr.corner_pressure / BAR,
+        "height_mm": x[0] / MM,
+        "roll_mrad": x[1] * 1e3,  # ISO 8855: > 0 lifts the left side
+        "pitch_mrad": x[2] * 1e3,  # > 0 lifts the rear
+        "wheel_mm": x[model.layout(opts).wheels] / MM,
+        "road_mm": yr / MM,
+        "stroke_mm": fr.travel / MM,
+        "tyre_force_kN": fr.tyre_force / 1e3,
+        "accumulator_oil_L": fr.accumulator_oil / LITRE,
+    }
+
+
+def _warn_if_float32():
+    """One warning (at trace time) where JAX computes in float32 because x64 is off: no silent float32."""
+    if not jax.config.jax_enable_x64:
+        import warnings
+
+        warnings.warn("diffsusp: jax_enable_x64 is off, so this simulation computes in float32 (the model is "
+                      "specified in float64): call diffsusp.configure() before the first computation",
+                      Float32Warning, stacklevel=3)
+
+
+class Float32Warning(UserWarning):
+    """A simulation traced with x64 off (float32)."""
+
+
+@functools.partial(jax.jit, static_argnames=("opts",))
+def simulate(params: Params, wheel: WheelInput, opts: Options = Options()) -> Result:
+    """Simulate the vehicle on ``wheel`` inputs for ``opts.duration_s`` from rest.
+
+    Args:
+        params: numeric parameters, SI (``diffsusp.params.default_params()`` for the default vehicle).
+        wheel: road or wheel-input history (``diffsusp.road``); a batch of B of them (e.g.
+            ``jax.vmap(iso8608_road)(keys)``) simulates B trajectories, each params leaf then shared by the
+            batch or one per trajectory (the batch rule of :mod:`diffsusp.shapes`).
+        opts: static structure (groups, step, method, decimation).
+    Returns:
+        :class:`Result`: metrics in bar, mm, s, m/s^2 and decimated traces; for a batch every leaf leads with
+        the axis of B, as ``jax.vmap(simulate)`` over the batched leaves would give (and equal to it). The
+        shapes: ``help(diffsusp.Result)``, and of the dicts' keys ``help(diffsusp.shapes.Metrics)``,
+        ``help(diffsusp.shapes.Trace)``.
+
+    A batch runs natively rather than through vmap: the state is (n, B), every operation of a step is
+    elementwise over the trailing batch axis, which XLA's CPU backend vectorises (a vmapped step puts the
+    batch first and the 4 corners last). ``rosenbrock-dense`` (a dense Jacobian per trajectory) is vmapped.
+    """
+    return _simulate(params, wheel, opts, None)
+
+
+@functools.partial(jax.jit, static_argnames=("opts",))
+def simulate_at(params: Params, wheel: WheelInput, opts: Options, dt_s: Annotated[jax.Array, "()"]) -> Result:
+    """:func:`simulate` with the step ``dt_s`` an argument: one compiled program runs at any step (the step
+    chooser's pilot, :mod:`diffsusp.stepsize`). ``opts.dt_s`` is the finest step it may be given (the program
+    holds ``opts.n_steps`` steps); it takes ``round(opts.duration_s / dt_s)`` of them and skips the rest.
+    The metrics are simulate's at that step with the extremes of the cubic between steps (as a chosen step
+    takes them, ``Options.cubic_extremes``); no traces (``opts.save_every`` must be 0)."""
+    if opts.save_every:
+        raise ValueError("simulate_at records no traces: opts.save_every must be 0")
+    return _simulate(params, wheel, opts, jnp.asarray(dt_s, dtype=float))
+
+
+def _simulate(params: Params, wheel, opts: Options, step_s) -> Result:
+    """:func:`simulate` at the step ``opts.dt_s`` (``step_s`` None) or at a traced ``step_s``."""
+    _warn_if_float32()
+    batched = wheel.h.ndim == 3
+    n_batch = wheel.h.shape[0] if batched else None
+    p_axes = batch_axes(params, opts, n_batch)
+    if batched and opts.method == "rosenbrock-dense":
+        return jax.vmap(_simulate, in_axes=(p_axes, 0, None, None))(params, wheel, opts, step_s)
+    if batched and 0 < opts.block < n_batch:
+        return _in_blocks(params, p_axes, wheel, opts, n_batch, step_s)
+    dt = opts.dt_s if step_s is None else step_s
+    active = None if step_s is None else jnp.round(opts.duration_s / step_s).astype(int)
+    lay = model.layout(opts)
+    if batched:
+        def per_trajectory(f):
+            return jax.vmap(lambda p: f(p, opts), in_axes=(p_axes,), out_axes=-1, axis_size=n_batch)(params)
+
+        ref_b, st_b = per_trajectory(model.static_state), per_trajectory(model.statics)
+        st = _step_statics(params, p_axes, opts, st_b)
+        ref = ref_b[:, 0]  # for the dtype only
+    else:
+        ref = ref_b = model.static_state(params, opts)
+        st = st_b = model.statics(params, opts)
+    scale = model.state_scale(lay, ref.dtype)
+    tyre_static = st.load + params.vehicle.unsprung_mass_kg * GRAVITY
+    sections = M.wk_sections(dt)
+    hydraulics = model.hydraulic_structure(opts)
+    # Per-entry constants broadcast against the trailing batch axis of the state.
+    scale_b = scale[:, None] if batched else scale
+
+    def frame_at(t, x, t_pulse, inputs):
+        road, valve = inputs
+        return _stage_frame(t, x, params, wheel, opts, t_pulse, road, valve, st)
+
+    def physical(y):
+        """The SI state of the scaled deviation y (``model.scaled_rhs``'s map)."""
+        return ref_b + scale_b * y
+
+    def frame_scaled(t, y, t_pulse, inputs):
+        x = physical(y)
+        fr = frame_at(t, x, t_pulse, inputs)
+        return fr.rates / scale_b, (x, fr)
+
+    # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
+    # (``road.evaluate`` at the stage times as the steppers compute them, so the same values as a lookup
+    # per stage, which cost 6 % more, ``docs/performance.md``; the last stage's from the next step's first,
+    # the same time to rounding): (4 stages, n cylinders[, B]) a step.
+    segments = R.segment_table(wheel)  # once, outside the loop
+
+    def stage_times(ks, nodes=None):
+        """The stage times of steps ks, shape ks.shape + (4,) + (1,) if batched (against the batch axis)."""
+        times = I.stage_times(ks.astype(ref.dtype) * dt, dt, opts.method, nodes)
+        return times.reshape(times.shape + (1,) * batched)
+
+    nodes, sources = I.distinct_nodes(opts.method)
+
+    def road_ahead(ks):
+        """The road at the stages of steps ks: looked up at the step's distinct times only (two of RK4's four,
+        three of ROS34PW2's), the last stage's from the next step's first (``integrate.distinct_nodes``)."""
+        corners_axis = -1 - batched  # (..., nodes, 1 cylinder[, 1 batch])
+        ks_ahead = jnp.concatenate([ks, ks[-1:] + 1]) if any(ahead for _, ahead in sources) else ks
+        times = jnp.expand_dims(stage_times(ks_ahead, nodes), corners_axis)
+        n = ks.shape[0]
+        return tuple(
+            jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)
+            for a in R.evaluate(wheel, times, st.lag, segments)
+        )
+
+    def valves_at(k):
+        """The valves' opening at the stage times of step k: (4 stages[, 1 or B])."""
+        return H.valve_open(stage_times(k), params.accumulator)
+
+    def step(k, c: _Carry, road) -> _Carry:
+        t = k.astype(ref.dtype) * dt
+        mid = t + 0.5 * dt  # the step's rectangular-pulse reading time (see model.frame)
+        stages = [((road[0][i], road[1][i]), c.valves[i]) for i in range(4)]
+
+        def f(tt, y, inputs_i):
+            return frame_scaled(tt, y, mid, inputs_i)[0]
+
+        def rates(tt, x, inputs_i):  # the SI rates, for the stages taken in physical units
+            return frame_at(tt, x, mid, inputs_i).rates
+
+        if ref.dtype == jnp.float64 and opts.method != "rosenbrock-dense":
+            # RK4 is affine invariant, and so is a W-method whose W-matrix is transformed with the state (the
+            # Jacobian pieces in SI units): the stages are taken in physical units, so that the state is scaled
+            # once a step rather than at every stage (the same step to rounding; docs/performance.md). In
+            # float32 the physical entries would lose the digits of their small excursions from rest (a band
+            # 20x further from float64's, tests/test_simulate.py::test_float32_stays_near_float64).
+            x = physical(c.y)
+            fr = frame_at(t, x, mid, stages[0])
+            if opts.method == "rosenbrock":
+                jac = model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], scaled=False, statics_=st)
+                solve = model.hydraulic_solver(hydraulics, _held(jac, opts), dt)
+                x_new = I.rosenbrock_step(rates, t, x, dt, k1=fr.rates, solve=solve, inputs=stages)
+            else:
+                x_new = I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages)
+            y_new = (x_new - ref_b) / scale_b
+        elif opts.method == "rosenbrock":
+            k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
+            jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], statics_=st), opts)
+            solve = model.hydraulic_solver(hydraulics, jac, dt)
+            y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve, inputs=stages)
+        elif opts.method == "rosenbrock-dense":
+            J, (k1, (x, fr)) = _jac_and_value(lambda tt, yy: frame_scaled(tt, yy, mid, stages[0]), t, c.y)
+            y_new = I.rosenbrock_step(f, t, c.y, dt, J=_held(J, opts), k1=k1, inputs=stages)
+        else:
+            k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
+            y_new = I.rk4_step(f, t, c.y, dt, k1=k1, inputs=stages)
+        running = M.update(c.running, t, fr, x[0], tyre_static, st.accumulator.volume_m3, params.impact.time_s,
+                           opts, sections, Zd=x[3 + lay.n_cylinders], dt=dt)
+        fresh = (c.bad_step < 0) & (_count_blown(y_new) > 0)
+        bad_step = jnp.where(fresh, k, c.bad_step)
+        # Which entry blew up is looked for only on a step where some run did (under vmap: on every step).
+        entry = c.bad_entry.dtype
+        worst = jax.lax.cond(
+            jnp.any(fresh), lambda: _largest_entry(y_new).astype(entry), lambda: jnp.zeros(jnp.shape(fresh), entry)
+        )
+        bad_entry = jnp.where(fresh, worst, c.bad_entry)
+        y_next = jnp.where((bad_step < 0), y_new, c.y)
+        return _Carry(y_next, running, bad_step, bad_entry, valves_at(k + 1))
+
+    def start(w, p, x0, s):
+        fr0 = model.frame(jnp.asarray(0.0), x0, p, w, opts, statics_=s)
+        running = M.start(s.pressure / BAR, 0.0, fr0.travel / MM, opts)
+        return _Carry(jnp.zeros(lay.size, ref.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
+
+    def sample_one(t, y, x, w, p, s):
+        return _sample(t, y, x, model.frame(t, x, p, w, opts, statics_=s), w, s, opts)
+
+    if batched:
+        # trailing batch axis
+        carry0 = jax.vmap(start, in_axes=(0, p_axes, -1, -1), out_axes=-1)(wheel, params, ref_b, st_b)
+
+        def saved(c: _Carry, k):
+            t = k.astype(ref.dtype) * dt
+            return jax.vmap(functools.partial(sample_one, t), in_axes=(-1, -1, 0, p_axes, -1))(
+                c.y, physical(c.y), wheel, params, st_b)
+
+    else:
+        carry0 = start(wheel, params, ref_b, st)
+
+        def saved(c: _Carry, k):
+            return sample_one(k.astype(ref.dtype) * dt, c.y, physical(c.y), wheel, params, st)
+
+    carry0 = carry0._replace(valves=valves_at(jnp.asarray(0)))
+
+    def _end_sample(c: _Carry, k_end):
+        """The reductions with the state at the end of the run, t = k_end dt, folded in (the steps fold the
+        state at their start only); the pulse read at the last step's midpoint."""
+        k_end = jnp.asarray(k_end)
+        t = k_end.astype(ref.dtype) * dt
+        road = road_ahead(jnp.reshape(k_end, (1,)))
+        x = physical(c.y)
+        fr = frame_at(t, x, t - 0.5 * dt, ((road[0][0, 0], road[1][0, 0]), valves_at(k_end)[0]))
+        return M.update(c.running, t, fr, x[0], tyre_static, st.accumulator.volume_m3, params.impact.time_s,
+                        opts, sections, Zd=x[3 + lay.n_cylinders], dt=dt)
+    carry, trace = I.scan_steps(
+        step,
+        carry0,
+        opts.n_steps,
+        opts.save_every,
+        opts.checkpoint_every,
+        sample=saved if opts.save_every else None,
+        prepare=road_ahead,
+        active=active,
+    )
+    if M.dense(opts, dt):  # the end of the run is a sample too: a metric still moving there is then no step short
+        carry = carry._replace(running=_end_sample(carry, opts.n_steps if active is None else active))
+    if batched:
+        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts, dt), in_axes=(-1, -1))(carry.running, st_b.pressure / BAR)
+        trace = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), trace) if trace else {}
+        final = physical(carry.y).T
+        return Result(hard, smooth, trace, final, carry.bad_step, carry.bad_entry)
+    hard, smooth = M.finish(carry.running, st.pressure / BAR, opts, dt)
+    return Result(hard, smooth, trace or {}, physical(carry.y), carry.bad_step, carry.bad_entry)
+
+
+# Params fields with an axis of their own, last (diffsusp.params): always (per line) or optionally (per group).
+_PER_LINE = ("axle_x_m",)
+_PER_GROUP = model.PER_GROUP
+
+
+def batch_axes(params: Params, opts: Options, n_batch=None):
+    """0 for the params leaves that carry the batch's axis (first), None for those shared by a batch of
+    ``n_batch`` trajectories (all None for a single run); refuses a leaf of any other shape."""
+    n, lines, groups = n_batch, opts.n_lines, len(opts.groups)
+
+    def axis(path, a):
+        name, shape = path[-1].name, tuple(jnp.shape(a))
+        if name in _PER_LINE:
+            allowed = {(lines,): None, (n, lines): 0}
+        elif name in _PER_GROUP:  # (G,) shared by a batch unless G = B: then (B,) is per trajectory
+            allowed = {(): None, (groups,): None, (n,): 0, (n, groups): 0}
+        else:
+            allowed = {(): None, (n,): 0}
+        allowed = {k: v for k, v in allowed.items() if None not in k}  # a single run: no batch shapes
+        if shape not in allowed:
+            raise ValueError(f"params field {name} of shape {shape}: {' or '.join(map(str, allowed))} for "
+                             f"{lines} axle lines, {groups} groups" + (f" and a batch of {n}" if n else ""))
+        return allowed[shape]
+
+    return jax.tree_util.tree_map_with_path(axis, params)
+
+
+def _step_statics(params: Params, p_axes, opts: Options, st_b: model.Statics) -> model.Statics:
+    """The statics as a native batch's step reads them: what the batch shares stays shared, a column (n, 1) or
+    a scalar, rather than a copy per trajectory (``st_b``, the vmapped statics): a per-trajectory copy of a
+    shared constant is one more array each stage reads (the step ran 12-15 % slower with them)."""
+    shared = lambda tree: all(a is None for a in jax.tree.leaves(tree, is_leaf=lambda x: x is None))  # noqa: E731
+    if shared((p_axes.vehicle, p_axes.linkage, p_axes.cylinder)):
+        st = model.statics(params, opts, accumulator=False)
+        st = jax.tree.map(lambda a: a[..., None] if jnp.ndim(a) else a, st)
+    else:
+        st = st_b
+    acc, cg = params.accumulator, np.asarray(opts.corner_group)
+    spread = {}
+    for f in model.PER_GROUP:
+        v, axis = jnp.asarray(getattr(acc, f)), getattr(p_axes.accumulator, f)
+        if axis is None and v.ndim:  # one per group, shared: (G,) -> (n, 1)
+            spread[f] = v[cg][:, None]
+        elif v.ndim == 2:  # per trajectory and group: (B, G) -> (n, B)
+            spread[f] = jnp.moveaxis(v[:, cg], -1, 0)
+    return st._replace(accumulator=dataclasses.replace(acc, **spread))
+
+
+def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int, step_s=None) -> Result:
+    """A batch of B trajectories as ceil(B / opts.block) equal native blocks, one after the other
+    (``lax.map``), padded with copies of the last trajectory to a whole number of blocks; the padding is
+    dropped from the results. ``p_axes``: 0 for the per-trajectory params leaves, None for shared ones."""
+    n_blocks = -(-n_batch // opts.block)
+    size = -(-n_batch // n_blocks)  # equal blocks, at most n_blocks - 1 padded trajectories
+    pad = n_blocks * size - n_batch
+
+    def split(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+        return a.reshape((n_blocks, size) + a.shape[1:])
+
+    # lax.map maps every leaf it is given: shared leaves stay outside, as None in the mapped tree.
+    def over_axes(f, *trees):
+        return jax.tree.map(f, p_axes, *trees, is_leaf=lambda x: x is None)
+
+    mapped = over_axes(lambda ax, a: None if ax is None else split(a), params)
+
+    def one(block):
+        w, bp = block
+        return _simulate(over_axes(lambda ax, a, b: a if ax is None else b, params, bp), w, opts, step_s)
+
+    out = jax.lax.map(one, (jax.tree.map(split, wheel), mapped))
+    return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n_batch], out)
+
+
+def _held(jacobian, opts: Options):
+    """The W-matrix's Jacobian as derivatives see it: constant for ``opts.sensitivity == "w-method"``."""
+    return jax.lax.stop_gradient(jacobian) if opts.sensitivity == "w-method" else jacobian
+
+
+def _count_blown(y):
+    """How many entries of y (state axis 0; (n,) or (n, B)) are NaN or beyond ``BLOWUP`` in size.
+
+    Counted by a product with a vector of ones rather than a reduction over axis 0: XLA's CPU backend emits
+    that reduction, fused with the step's last update, as a scalar loop per trajectory, which cost 11 % of
+    a ROS34PW2 step (``docs/performance.md``). The count of 0/1 entries is exact.
+    """
+    blown = ~(jnp.abs(y) < BLOWUP)  # NaN compares False: counted too
+    return jnp.ones(y.shape[0], y.dtype) @ blown.astype(y.dtype)
+
+
+def _largest_entry(y):
+    """argmax_i |y_i| over the state axis 0 with NaN as the largest (works for (n,) and (n, B))."""
+    a = jnp.abs(y)
+    a = jnp.where(jnp.isnan(a), jnp.inf, a)
+    return jnp.argmax(a, axis=0)
+
+
+def _jac_and_value(frame_scaled, t, y):
+    """Jacobian of the scaled rates in y, the rates and the frame, from one forward-mode pass."""
+
+    def rates(yy):
+        r, aux = frame_scaled(t, yy)
+        return r, (r, aux)
+
+    J, aux = jax.jacfwd(rates, has_aux=True)(y)
+    return J, aux
+
+
+# Causes of a divergence that :func:`diagnose` tells apart, by what the last good state shows.
+GEOMETRY, PRESSURE, STEP = "the linkage's geometric limit", "a pressure limit", "the time step"
+INPUT = "an input the model cannot follow"  # a step half as long diverges too
+NEAR_LIMIT = 0.05  # a wheel travel within this fraction of the linkage's range of an end is at the limit
+PRESSURE_LIMIT_BAR = 2000.0  # far beyond any cylinder's rating: the hydraulics have run away
+
+
+def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple[str, str]:
+    """(cause, advice) of a diverged single run, read from its last good state (``Result.final_state``).
+
+    The linkage's geometric limit: a wheel travel within ``NEAR_LIMIT`` of an end of the range in which the
+    balance arm exists (``kinematics.travel_range``), or a road input beyond it; a pressure limit: a node
+    pressure beyond ``PRESSURE_LIMIT_BAR`` or below absolute zero; otherwise the time step, which a smaller one
+    may cure (the step was checked against the linearised model at rest, not against the motion reached).
+    With the ``wheel`` input that cause is measured rather than assumed: the run is repeated at half the step,
+    and where that diverges too the cause is an input (an absurd value), not the step.
+    """
+    from . import kinematics as K
+    from .params import cylinder_labels
+    from ..units import P_ATM
+
+    x = np.asarray(result.final_state, dtype=float)
+    lay = model.layout(opts)
+    link = params.linkage
+    labels = cylinder_labels(opts.n_lines)
+    u = x[lay.wheels] - np.asarray(V.attachment_heights(x[0], x[1], x[2], model.statics(params, opts).arms))
+    lo, hi = (float(np.asarray(v)) for v in K.travel_range(link))
+    span = hi - lo
+    road_mm = 0.0
+    if wheel is not None and np.size(wheel.h):
+        road_mm = float(np.max(np.abs(np.asarray(wheel.h)))) / MM
+    near = [labels[i] for i in range(len(u)) if u[i] - lo < NEAR_LIMIT * span or hi - u[i] < NEAR_LIMIT * span]
+    limits = f"the balance arm allows wheel travel from {lo / MM:+.0f} to {hi / MM:+.0f} mm"
+    if near:
+        where = f"wheel travel {', '.join(f'{c} {u[labels.index(c)] / MM:+.0f} mm' for c in near)}"
+        road = f" (the road spans +-{road_mm:.0f} mm)" if road_mm else ""
+        return GEOMETRY, (f"{where} and {limits}{road}: a smaller step does not help; use a smoother road "
+                          "(road.class) or a lower road.speed_kmh, or a linkage with more travel (linkage)")
+    p_bar = x[lay.pressure] / BAR
+    worst = float(p_bar[np.argmax(np.abs(p_bar))])
+    if worst > PRESSURE_LIMIT_BAR or worst < -P_ATM / BAR:
+        return PRESSURE, (f"a node pressure reached {worst:.0f} bar gauge (static {float(np.max(model.static_pressure(params, opts))) / BAR:.0f} "
+                          "bar): the oil column is bottomed or torn; enlarge accumulator.orifice_mm or "
+                          "accumulator.volume_L, or lower the load or the road input")
+    if wheel is not None:
+        half = simulate(params, wheel, dataclasses.replace(opts, dt_s=opts.dt_s / 2, save_every=0))
+        if int(np.asarray(half.diverged_step)) >= 0:
+            t_half = int(np.asarray(half.diverged_step)) * opts.dt_s / 2
+            return INPUT, (f"a step half as long ({opts.dt_s / 2:g} s) diverges too, at t = {t_half:.4f} s, so a "
+                           f"smaller step does not help ({limits}, pressures within range): check the inputs, first "
+                           "any value warned as outside its plausible range, and the load and road they meet")
+    advice = ("use solver.method = \"rosenbrock\"" if opts.method == "rk4"
+              else f"halve solver.dt_s (to {opts.dt_s / 2:g} s)")
+    return STEP, (f"the motion reached a stiffness the step {opts.dt_s:g} s cannot follow ({limits}, pressures "
+                  f"within range): {advice}")
+
+
+def check(result: Annotated[Result, "()"], opts: Options, params: Optional[Params] = None,
+          wheel: Optional[Annotated[WheelInput, "()"]] = None) -> None:
+    """Raise :class:`SimulationError` if the run diverged (outside jit); with ``params`` the message gives the
+    cause and the advice that fits it (:func:`diagnose`)."""
+    step = int(np.asarray(result.diverged_step))
+    if step < 0:
+        return
+    names = model.layout(opts).names()
+    entry = names[int(np.asarray(result.diverged_entry))]
+    if params is None:
+        hint = ("use solver method 'rosenbrock'" if opts.method == "rk4" else "halve solver.dt_s") + \
+            ", or enlarge accumulator.orifice_mm / check the hard stops (accumulator.volume_L, precharge_bar)"
+    else:
+        cause, advice = diagnose(result, params, opts, wheel)
+        hint = f"cause: {cause}; {advice}"
+    raise SimulationError(
+        f"the simulation diverged at t = {step * opts.dt_s:.4f} s: {entry} blew up (dt_s = {opts.dt_s:g}, "
+        f"method {opts.method}); {hint}"
+    )

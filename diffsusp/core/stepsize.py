@@ -1,0 +1,180 @@
+"""The integration step chosen from a tolerance on the pressure metrics (docs/model.md section 6).
+
+:func:`choose_step` runs a pilot: the given roads and designs, as one native batch, through one compiled
+program whose step is an argument (:func:`diffsusp.simulate.simulate_at`), at a reference step and then at
+growing steps on a ladder. The error of a step is the largest difference, over the pilot's trajectories and
+cylinders, of its pressure band and peak from the reference's, plus the reference's own error (estimated by
+step doubling with the method's order). The chosen step is the largest of the ladder such that it and every
+smaller one keep that error within ``SAFETY`` times the tolerance (the margin is for the roads and designs
+the pilot did not see); a step that diverges, or whose error grows much faster than the method's order
+predicts from the step below (the onset of an instability, :data:`GROWTH`), fails. Every step of the ladder divides the run and lands on
+the impact's edges, so a rectangular pulse acts on whole steps. docs/model.md says why this mechanism and
+what it measured.
+
+One step per program: a study chooses once, with its whole range of designs and roads in the pilot, so
+that its designs share one compiled program and its objective stays smooth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .integrate import ORDER
+from .params import Options, Params
+from .road import WheelInput
+
+TOLERANCE_BAR = 0.05  # the default: a band is read to about 0.1 bar
+SAFETY = 0.5  # the pilot's error must stay within this fraction of the tolerance
+METRICS = ("pressure_band_bar", "peak_pressure_bar")  # the metrics the tolerance is on
+REFERENCE_DT_S = 1.0e-3  # the reference step, halved (at most twice) while its own error exceeds a tenth
+# of the tolerance
+REFERENCE_HALVINGS = 2
+LADDER_RATIO = 2.0 ** 0.25  # successive steps tried grow by at least this factor
+# A step whose error grows more than this factor beyond the method's order from the step below it is past
+# the onset of an instability (RK4 near its limit: 4e-4 -> 0.14 bar for a 21 % larger step): it fails.
+GROWTH = 4.0
+MAX_DT_S = 0.02  # no step beyond this is tried (50 Hz: the road and wheel-hop content needs more)
+
+
+class StepChoice(NamedTuple):
+    dt_s: float  # the chosen step, s
+    error_bar: float  # the pilot's estimate of the band and peak error at dt_s, bar
+    tolerance_bar: float
+    reference_dt_s: float
+    reference_error_bar: float  # the reference's own estimated error, bar
+    trials: tuple  # ((dt_s, error_bar), ...) of the ladder, ascending; inf where the run diverged
+    trajectories: int  # runs in the pilot
+
+    def summary(self) -> dict:
+        """The choice for summary.json: the step, its error estimate and how it was found."""
+        return {"dt_s": self.dt_s, "error_bar": self.error_bar, "tolerance_bar": self.tolerance_bar,
+                "reference_dt_s": self.reference_dt_s, "reference_error_bar": self.reference_error_bar,
+                "pilot_trajectories": self.trajectories,
+                "trials": [{"dt_s": h, "error_bar": (e if math.isfinite(e) else None)} for h, e in self.trials]}
+
+
+def impact_edges(params: Params, duration_s: float) -> np.ndarray:
+    """The instants inside the run at which a rectangular impact pulse switches (none for a smooth pulse or
+    no force), for every trajectory's impact."""
+    imp = params.impact
+    force, rise = np.ravel(np.asarray(imp.force_N, float)), np.ravel(np.asarray(imp.rise_s, float))
+    if not np.any(force != 0) or np.all(rise > 0):
+        return np.zeros(0)
+    t0 = np.ravel(np.asarray(imp.time_s, float))
+    edges = np.unique(np.concatenate([t0, t0 + np.ravel(np.asarray(imp.duration_s, float))]))
+    return edges[(edges > 0) & (edges < duration_s)]
+
+
+def lattice(duration_s: float, edges=(), lo: float = 1e-5, hi: float = MAX_DT_S) -> np.ndarray:
+    """The steps ``duration / n`` in [lo, hi] on which every edge falls on a step boundary (within 1e-9 of a
+    step), ascending."""
+    n = np.arange(max(1, math.ceil(duration_s / hi - 1e-9)), math.floor(duration_s / lo + 1e-9) + 1)
+    h = duration_s / n
+    edges = np.asarray(edges, float)
+    if edges.size:
+        k = edges[None, :] / h[:, None]
+        h = h[np.all(np.abs(k - np.round(k)) < 1e-6, axis=1)]
+    return np.sort(h)
+
+
+def _ladder(steps: np.ndarray, start: float) -> list:
+    """From ``start`` up, the steps of the lattice that grow by at least :data:`LADDER_RATIO` each."""
+    out = [start]
+    for h in steps:
+        if h >= out[-1] * LADDER_RATIO * (1 - 1e-9):
+            out.append(float(h))
+    return out[1:]
+
+
+_PILOTS: dict = {}
+
+
+def _pilot(opts: Options):
+    """The compiled pilot of ``opts`` (its dt_s the finest step): (params, wheel, dt) -> metrics, diverged."""
+    from .simulate import simulate_at
+
+    if opts not in _PILOTS:
+        def run(params, wheel, dt):
+            res = simulate_at(params, wheel, opts, dt)
+            return {k: res.metrics[k] for k in METRICS}, res.diverged_step
+        _PILOTS[opts] = jax.jit(run)
+    return _PILOTS[opts]
+
+
+def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
+                max_dt_s: float = MAX_DT_S, log: Optional[Callable[[str], None]] = None) -> StepChoice:
+    """The largest step whose pressure band and peak errors stay within ``tolerance_bar`` (see the module).
+
+    Args:
+        params, wheel: the pilot, as :func:`~diffsusp.simulate.simulate` takes them (a batch of roads, params
+            per trajectory for several designs).
+        opts: the run's structure (method, groups, duration, window); its dt_s is ignored.
+        tolerance_bar: the error allowed on the band and peak, bar.
+        max_dt_s: the largest step to try (the stability limit of the linearised model, from the caller).
+        log: called with one line per trial.
+    """
+    duration = opts.duration_s
+    steps = lattice(duration, impact_edges(params, duration), hi=min(max_dt_s, MAX_DT_S))
+    if steps.size == 0:
+        raise ValueError(f"no step up to {max_dt_s:g} s divides solver.duration_s = {duration:g} s and lands "
+                         "on the impact's edges")
+    below = steps[steps <= REFERENCE_DT_S * (1 + 1e-9)]
+    h_ref = float(below[-1] if below.size else steps[0])
+    finest = [h for h in steps if h <= h_ref / 2**REFERENCE_HALVINGS * (1 + 1e-9)]
+    fine = float(finest[-1]) if finest else h_ref
+    if log:
+        log(f"      choosing the step for {tolerance_bar:g} bar: a pilot of {_count(wheel)} run(s) of "
+            f"{duration:g} s ({opts.method}), one program for every step tried ...")
+    run = _pilot(dataclasses.replace(opts, dt_s=fine, save_every=0))
+    p = ORDER[opts.method]
+    cache = {}
+
+    def metrics(h):
+        if h not in cache:
+            m, diverged = run(params, wheel, jnp.asarray(h))
+            ok = bool(np.all(np.asarray(diverged) < 0))
+            cache[h] = (np.stack([np.asarray(m[k], float) for k in METRICS]) if ok else None)
+        return cache[h]
+
+    def difference(h, ref):
+        m = metrics(h)
+        return math.inf if m is None or ref is None else float(np.max(np.abs(m - ref)))
+
+    # The reference and its own error, by doubling: e(h) ~ |m(h2) - m(h)| / ((h2 / h)^p - 1).
+    while True:
+        up = _ladder(steps, h_ref)
+        h2 = up[0] if up else None
+        ref = metrics(h_ref)
+        if h2 is not None:
+            ref_err = difference(h2, ref) / ((h2 / h_ref) ** p - 1.0)
+        else:  # the largest step allowed (a stability cap): its error by the step below it, unknown without one
+            down = [h for h in steps if fine * (1 - 1e-9) <= h < h_ref * (1 - 1e-9)]
+            ref_err = difference(down[-1], ref) / (1.0 - (down[-1] / h_ref) ** p) if down else math.inf
+        smaller = [h for h in steps if h <= h_ref / 2 * (1 + 1e-9) and h >= fine * (1 - 1e-9)]
+        if (ref is not None and ref_err <= 0.1 * tolerance_bar) or not smaller:
+            break
+        h_ref = float(smaller[-1])
+    if log:
+        log(f"      reference step {h_ref * 1e3:.4g} ms (its own error about {ref_err:.2g} bar)")
+    chosen, err, trials = h_ref, ref_err, []
+    for h in _ladder(steps, h_ref):
+        e = difference(h, ref) + ref_err
+        trials.append((h, e))
+        if log:
+            log(f"      step {h * 1e3:.4g} ms: band and peak error {e:.2g} bar" if math.isfinite(e) else
+                f"      step {h * 1e3:.4g} ms: diverged")
+        expected = GROWTH * max(err, 1e-3 * tolerance_bar) * (h / chosen) ** p
+        if not (e <= SAFETY * tolerance_bar and e <= expected):
+            break
+        chosen, err = h, e
+    return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel))
+
+
+def _count(wheel) -> int:
+    return int(wheel.h.shape[0]) if wheel.h.ndim == 3 else 1
