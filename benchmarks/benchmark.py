@@ -33,7 +33,7 @@ lowering, then XLA compilation). Sections (``docs/performance.md`` says what eac
    1 ms; diffsusp's speed is compared with diffrax's at diffsusp's accuracy
    (:func:`~benchmarks.report.diffrax_at_equal_accuracy`).
 5. ``accuracy``: time to accuracy. For each tolerance (1 ... 1e-3 bar) and diffsusp method, the step
-   ``stepsize.choose_step`` picks on the reference roads (capped below any step ``config.step_check``
+   ``stepsize.choose_step`` picks on the reference roads (capped below any step ``build.step_check``
    refuses, as ``solver.dt_s = "auto"`` does) and the forward program at that step; diffrax Tsit5 and a
    stiff solver (Kvaerno5; at a smaller batch where batch 256 would be far too slow) with the PID
    controller, rtol 1e-3 down to the first as accurate as diffsusp's most accurate row (or 1e-9), saving
@@ -98,7 +98,7 @@ from benchmarks.timing import (  # noqa: E402
     available_memory_bytes, fit_exponent, interleaved_calls, memory_stats, peak_rss_bytes, rotated_calls, speeds,
     time_program)
 from diffsusp.io import batch  # noqa: E402
-from diffsusp.setup import config
+from diffsusp.setup import build
 from diffsusp.core import reference_numpy, stepsize
 from diffsusp.cli import check_out  # noqa: E402
 from diffsusp.errors import EXIT_INPUT, EXIT_OK, ConfigError  # noqa: E402
@@ -238,14 +238,14 @@ class Run:
     def step_choice(self, method, tolerance_bar):
         """diffsusp's step for ``method`` at ``tolerance_bar`` (a :class:`diffsusp.stepsize.StepChoice`), chosen
         on the reference roads as ``solver.dt_s = "auto"`` chooses it: the chooser capped below each step the
-        stability check refuses (``diffsusp.config.step_choice``). Cached per method and tolerance."""
+        stability check refuses (``diffsusp.setup.build.step_choice``). Cached per method and tolerance."""
         key = (method, tolerance_bar)
         if key not in self._steps:
             D = self.s.duration_s
             params, opts = scenario_params(D), scenario_options(D, method)
             wheels = road_batch(self.s.reference_roads, D, self.s.seed)
             t0 = time.perf_counter()
-            choice = config.stable_choice(params, wheels, opts, tolerance_bar)
+            choice = build.stable_choice(params, wheels, opts, tolerance_bar)
             self._steps[key] = choice
             self.log(f"      step for {method} at {tolerance_bar:g} bar: {choice.dt_s * 1e3:.4g} ms (pilot error "
                      f"{choice.error_bar:.2e} bar on {choice.trajectories} road(s), reference step "

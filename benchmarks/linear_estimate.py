@@ -18,6 +18,7 @@ import numpy as np
 
 import diffsusp
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.core import linear as L
 from diffsusp.core import params as P
 from diffsusp.core.simulate import simulate
@@ -38,9 +39,9 @@ def timed(fn, args, repeats):
 
 def bench(path, designs, roads, repeats, dt_s):
     cfg = C.load_config(path, [])
-    params, opts = C.to_params(cfg), C.to_options(cfg, dt_s=dt_s)
+    params, opts = build.to_params(cfg), build.to_options(cfg, dt_s=dt_s)
     opts = dataclasses.replace(opts, save_every=0)
-    spectrum = C.road_spectrum(cfg)
+    spectrum = build.road_spectrum(cfg)
     volumes = jnp.linspace(0.5, 2.0, designs) * LITRE
     precharge = jnp.full(designs, cfg["accumulator"]["precharge_bar"] * BAR)
 
@@ -62,7 +63,7 @@ def bench(path, designs, roads, repeats, dt_s):
     fd = [(float(band(z0.at[i].add(h[i]))) - float(band(z0.at[i].add(-h[i])))) / (2 * h[i]) for i in range(2)]
 
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(roads)])
-    wheels = jax.vmap(lambda k: C.wheel_input(cfg, key=k))(keys)
+    wheels = jax.vmap(lambda k: build.wheel_input(cfg, key=k))(keys)
 
     def one_design(v):  # one design on the road batch, as the paper's study runs it
         return simulate(P.replace(params, accumulator__volume_m3=v), wheels, opts).metrics["pressure_band_bar"]

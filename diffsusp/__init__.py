@@ -42,6 +42,6 @@ from .errors import ConfigError as ConfigError
 from .runtime import configure as configure
 from .runtime import enable_compilation_cache as enable_compilation_cache
 
-_moved.install()  # diffsusp.road, diffsusp.config, ...: the flat names of earlier versions still import
+_moved.install()  # diffsusp.road, diffsusp.setup.config, ...: the flat names of earlier versions still import
 
 __version__ = "0.1.0"

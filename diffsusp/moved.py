@@ -53,7 +53,11 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
 def install():
     """Register the core's old names now and the finder for the others (once per process)."""
+    package = sys.modules[__package__]
     for name in _CORE:
-        sys.modules.setdefault(f"{__package__}.{name}", importlib.import_module(f"{__package__}.core.{name}"))
+        module = importlib.import_module(f"{__package__}.core.{name}")
+        sys.modules.setdefault(f"{__package__}.{name}", module)
+        if not hasattr(package, name):  # diffsusp.simulate stays the function
+            setattr(package, name, module)
     if not any(isinstance(f, _Alias) for f in sys.meta_path):
         sys.meta_path.insert(0, _Alias())

@@ -55,6 +55,7 @@ import numpy as np
 import diffsusp
 from diffsusp.studies.calibration import study as calibration
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.io import files
 from diffsusp.studies.paper import study as paper
 from diffsusp.core.params import CORNERS
@@ -96,7 +97,8 @@ def paper_objective(params, wheels, opts, free, corner):
 def check_on_roads(cfg, free, theta, corner, roads, first_seed, log):
     """Hard metrics of the fitted vehicle (off and on) on ``roads`` other roads, one batched call."""
     cfg = C.with_values(cfg, {"road.seed": first_seed})
-    params, opts, _ = C.build(cfg, warn=lambda m: None, save_every=100)
+    run = build.run(cfg, warn=lambda m: None, save_every=100)
+    params, opts = run.params, run.opts
     wheels, seeds = paper.road_batch(cfg, roads)
     params, wheels = calibration.apply(free, theta, params, wheels)  # the roughness scales every stacked road
     v0, p0 = cfg["accumulator"]["volume_L"], cfg["accumulator"]["precharge_bar"]
@@ -188,7 +190,8 @@ def main(argv=None):
     path = os.path.join(args.out, "calibrate_seed.json")
     log(f"[1/4] base vehicle and {args.roads} roads")
     cfg = C.load_config(None, args.set)
-    params, opts, _ = C.build(cfg, save_every=0)
+    run = build.run(cfg, save_every=0)
+    params, opts = run.params, run.opts
     wheels, seeds = paper.road_batch(cfg, args.roads)
     wheels = jax.tree.map(lambda a: a[: len(seeds)], wheels)  # without the flat road
     bounds = PLAUSIBLE if args.bounds == "plausible" else WIDE

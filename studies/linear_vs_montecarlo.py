@@ -23,6 +23,7 @@ import numpy as np
 
 import diffsusp
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.core import linear as L
 from diffsusp.core import params as P
 from diffsusp.core.simulate import simulate
@@ -32,8 +33,8 @@ SAVE_EVERY = 5
 
 
 def roads(cfg, keys):
-    """The config's ISO 8608 road for each key (``config.wheel_input``, the road ``diffsusp simulate`` drives)."""
-    return jax.vmap(lambda k: C.wheel_input(cfg, key=k))(keys)
+    """The config's ISO 8608 road for each key (``build.wheel_input``, the road ``diffsusp simulate`` drives)."""
+    return jax.vmap(lambda k: build.wheel_input(cfg, key=k))(keys)
 
 
 def monte_carlo(params, opts, cfg, n_roads, chunk):
@@ -67,10 +68,10 @@ def rms_se(rms_per_road):
 
 
 def compare(cfg, connected, n_roads, chunk, dt_s):
-    params = P.replace(C.to_params(cfg), accumulator__connected=jnp.asarray(float(connected)),
+    params = P.replace(build.to_params(cfg), accumulator__connected=jnp.asarray(float(connected)),
                        impact__force_N=jnp.asarray(0.0))
-    opts = dataclasses.replace(C.to_options(cfg, dt_s=dt_s), save_every=SAVE_EVERY)
-    spectrum = C.road_spectrum(cfg)
+    opts = dataclasses.replace(build.to_options(cfg, dt_s=dt_s), save_every=SAVE_EVERY)
+    spectrum = build.road_spectrum(cfg)
     t0 = time.perf_counter()
     est = jax.jit(L.estimate, static_argnums=1)(params, opts, spectrum)
     stats = jax.jit(L.road_statistics, static_argnums=1)(params, opts, spectrum)

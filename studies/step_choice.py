@@ -3,7 +3,7 @@
     python studies/step_choice.py [--tolerance BAR] [--roads N] [--cases NAME ...]
 
 For each case: ``diffsusp.stepsize.choose_step`` on the case's pilot roads (the first eight, as
-``diffsusp.config.PILOT_ROADS``, or the one profile), then the run at the chosen step on ``--roads`` roads (the pilot's and as many unseen ones) and
+``diffsusp.setup.build.PILOT_ROADS``, or the one profile), then the run at the chosen step on ``--roads`` roads (the pilot's and as many unseen ones) and
 the same roads at a fine reference step (0.25 ms, extremes from the cubic between steps, the same program
 for both); per metric, the largest difference over roads and cylinders. Cases: the default scenario (class B
 road at 10 km/h, 20 s, the impact at 10 s), a class C road at 15 km/h, the 1 mm orifice on that road, the
@@ -31,7 +31,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from diffsusp.core import road, stepsize  # noqa: E402
-from diffsusp.setup.config import PILOT_ROADS, ROAD_DS_M  # noqa: E402
+from diffsusp.setup.config import ROAD_DS_M
+from diffsusp.setup.build import PILOT_ROADS  # noqa: E402
 from diffsusp.core.simulate import simulate, simulate_at  # noqa: E402
 from diffsusp.units import KMH, LITRE  # noqa: E402
 

@@ -6,6 +6,7 @@ until ``diffsusp.configure()`` is called, and that a float32 simulation says so 
 import ast
 import os
 import pathlib
+import re
 import subprocess
 import sys
 import tomllib
@@ -77,6 +78,104 @@ def test_the_physics_core_imports_only_the_physics_core():
     assert CORE <= set(modules), sorted(CORE - set(modules))
     outside = {n: sorted(i for i in _imports(n, modules) if _within(i, "diffsusp") and i not in CORE) for n in sorted(CORE)}
     assert not {n: found for n, found in outside.items() if found}
+
+
+LAYERS = (  # docs/architecture.md "Who imports whom": a module imports its own layer or lower ones only
+    ("base", ("diffsusp.errors", "diffsusp.units", "diffsusp.shapes", "diffsusp.runtime")),
+    ("core", ("diffsusp.core", "diffsusp", "diffsusp.moved")),  # the package exports the core; moved: old names
+    ("setup", ("diffsusp.setup",)),
+    ("io", ("diffsusp.io",)),
+    ("studies", ("diffsusp.studies",)),
+    ("cli", ("diffsusp.cli", "diffsusp.__main__")),
+)
+
+
+def _layer(name):
+    """The index in :data:`LAYERS` of a module of diffsusp (the longest matching prefix)."""
+    best = max(((len(p), i) for i, (_, prefixes) in enumerate(LAYERS) for p in prefixes if _within(name, p)),
+               default=None)
+    assert best is not None, f"{name} is in no layer of LAYERS: add it there and to docs/architecture.md"
+    return best[1]
+
+
+def _graph():
+    modules = _modules()
+    return {n: sorted(i for i in _imports(n, modules) if i in modules and i != n) for n in modules}
+
+
+def test_every_module_imports_only_its_layer_and_lower_ones():
+    """Base < core < setup < io < studies < cli, imports inside functions included: no module imports a higher
+    layer (the physics core knows no config, the setup writes no files, no study is imported below the
+    command line)."""
+    graph = _graph()
+    assert len(graph) > 40
+    upward = {n: [i for i in found if _layer(i) > _layer(n)] for n, found in graph.items()}
+    assert not {n: found for n, found in upward.items() if found}
+
+
+def test_no_import_cycle():
+    """The import graph of diffsusp, imports inside functions included, has no cycle: every module can be
+    read (and imported) after the modules it names, never in a loop closed by a deferred import."""
+    graph = _graph()
+    graph.pop("diffsusp.moved")  # it names every module as an alias target, by design
+    state, cycles = {}, []
+
+    def visit(n, path):
+        state[n] = "open"
+        for m in graph.get(n, ()):
+            if state.get(m) == "open":
+                cycles.append(path[path.index(m):] + [m])
+            elif m not in state:
+                visit(m, path + [m])
+        state[n] = "done"
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n, [n])
+    assert not cycles, [" -> ".join(c) for c in cycles]
+
+
+def test_the_layout_of_the_docs_is_the_package():
+    """docs/architecture.md's layout names every module of diffsusp by its path (``core/model.py``; a folder's
+    ``__init__.py`` by the folder) and no module that does not exist."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    layout = text[text.index("## Layout"):text.index("### What moved")]
+    tokens = set(re.findall(r"[\w/]+\.py|[\w/]+/", layout))
+    files = {p.relative_to(PACKAGE).as_posix() for p in PACKAGE.rglob("*.py")}
+    folders = {f.rpartition("/")[0] + "/" for f in files if "/" in f}
+    studies = {f.split("/")[1] for f in files if f.startswith("studies/") and f.count("/") == 2}
+    named = set()
+    for f in files:
+        folder, _, name = f.rpartition("/")
+        in_study = folder.startswith("studies/") and re.search(rf"{folder}/[^\n]*(\n {{20,}}[^\n]*)*", layout)
+        if f in tokens or (name == "__init__.py" and f"{folder}/" in tokens) or (
+                in_study and re.search(rf"\b{re.escape(name)}\b", in_study.group(0))):
+            named.add(f)
+    assert named == files, sorted(files - named)
+    listed = {t for t in tokens if "/" in t and t.endswith(".py") and not t.startswith(("benchmarks", "tests"))}
+    assert listed <= files, sorted(listed - files)
+    assert folders <= tokens | {"studies/"} and studies, sorted(folders - tokens)
+
+
+def test_the_old_module_names_still_import():
+    """``diffsusp.road``, ``diffsusp.config``, ``diffsusp.design``, ... (the flat names of earlier versions) import
+    as the modules they are now: the same objects, not copies, and ``diffsusp.simulate`` stays the function."""
+    lines = _in_fresh_python(_MOVED_PROBE)
+    assert lines[-1] == "ok", lines
+
+
+_MOVED_PROBE = """
+import importlib, diffsusp
+from diffsusp.moved import MOVED
+for old, new in MOVED.items():
+    a, b = importlib.import_module("diffsusp." + old), importlib.import_module("diffsusp." + new)
+    assert a is b and a.__spec__.name == "diffsusp." + new, (old, new)
+from diffsusp import config, design, road
+from diffsusp.simulate import Float32Warning
+assert callable(diffsusp.simulate) and not isinstance(diffsusp.simulate, type(road)), diffsusp.simulate
+assert design.make_problem and config.load_config and road.flat_road and diffsusp.params.CORNERS
+print("ok")
+"""
 
 
 def test_benchmarks_and_studies_are_neither_installed_nor_imported():

@@ -12,6 +12,7 @@ import diffsusp
 from diffsusp.studies.calibration import study as calibration
 from diffsusp import cli
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.errors import ConfigError
 
 GOOD = "t_s,pressure_bar\n" + "".join(f"{0.01 * k:.2f},{213 + np.sin(k):.4f}\n" for k in range(20))
@@ -176,7 +177,8 @@ def test_recovers_known_parameters_from_a_noisy_model_trace(tmp_path, capsys):
     cfg = C.load_config(None, [f"{k}={v}" for k, v in TRUE.items()] + [
         "road.class=C", "road.seed=3", "solver.duration_s=4.0", "solver.metrics_from_s=1.0", "solver.method=rk4",
         "impact.time_s=3.0"])
-    params, opts, wheel = C.build(cfg, warn=lambda m: None)
+    run = build.run(cfg, warn=lambda m: None)
+    params, opts, wheel = run.params, run.opts, run.wheel
     truth = diffsusp.simulate(params, wheel, opts)  # saved every 10 ms
     t = np.asarray(truth.trace["t_s"])
     rng = np.random.default_rng(0)

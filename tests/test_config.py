@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.core import params as P
 from diffsusp.core import road as R
 from diffsusp.errors import ConfigError
@@ -26,7 +27,8 @@ def _leaves(params):
 def test_defaults_resolve_to_the_default_vehicle():
     cfg = C.load_config(overrides=["solver.dt_s=0.001"])  # the reference step: Options' default
     assert cfg == C.with_values(C.defaults(), {"solver.dt_s": 1e-3})
-    params, opts, wheel = C.build(cfg)
+    run = build.run(cfg)
+    params, opts, wheel = run.params, run.opts, run.wheel
     ref = dict((jax.tree_util.keystr(k), v) for k, v in _leaves(P.default_params()))
     got = dict((jax.tree_util.keystr(k), v) for k, v in _leaves(params))
     assert got.keys() == ref.keys()
@@ -84,10 +86,10 @@ def test_overrides_and_precedence(tmp_path):
     assert C.load_config(overrides=["accumulator.connected=false"])["accumulator"]["connected"] is False
     assert C.load_config(overrides=["hydraulics.groups=[[1],[2],[3,4]]"])["hydraulics"]["groups"] == [[1], [2], [3, 4]]
     assert C.groups_of(C.load_config(overrides=['hydraulics.groups="4-point"'])) == [[1], [2], [3], [4]]
-    params = C.to_params(C.load_config(overrides=["accumulator.volume_L=1.0", "cylinder.bore_mm=160"]))
+    params = build.to_params(C.load_config(overrides=["accumulator.volume_L=1.0", "cylinder.bore_mm=160"]))
     assert float(params.accumulator.volume_m3) == pytest.approx(1e-3, rel=1e-15)
     assert float(params.cylinder.bore_m) == pytest.approx(0.16, rel=1e-15)
-    opts = C.to_options(C.load_config(overrides=["hydraulics.groups=4-point", "solver.dt_s=0.002"]))
+    opts = build.to_options(C.load_config(overrides=["hydraulics.groups=4-point", "solver.dt_s=0.002"]))
     assert opts.groups == P.FOUR_POINT and opts.n_steps == 10000 and opts.save_every == 5
 
 
@@ -112,32 +114,32 @@ def test_profile_and_flat_roads_build(tmp_path):
     cfg = C.load_config(overrides=["road.kind=profile", f'road.profile_csv="{csv}"', "solver.duration_s=2",
                                      "solver.metrics_from_s=0"])
     warnings = []
-    wheel = C.wheel_input(cfg, warnings.append)
+    wheel = build.wheel_input(cfg, warnings.append)
     assert isinstance(wheel, R.WheelInput) and wheel.interp == "linear" and not warnings
     y, _ = R.evaluate(wheel, 10.0 / (10 / 3.6), jnp.asarray([0.0, 0.0, 5.0, 5.0]))
     assert float(y[0]) == pytest.approx(5e-3) and float(y[1]) == pytest.approx(-5e-3)
     long = C.load_config(overrides=["road.kind=profile", f'road.profile_csv="{csv}"', "solver.duration_s=60"])
-    C.wheel_input(long, warnings.append)
+    build.wheel_input(long, warnings.append)
     assert len(warnings) == 1 and "road.profile_csv" in warnings[0]
-    flat = C.wheel_input(C.load_config(overrides=["road.kind=flat"]))
+    flat = build.wheel_input(C.load_config(overrides=["road.kind=flat"]))
     assert float(np.abs(np.asarray(flat.h)).max()) == 0.0
 
 
 def test_iso_road_follows_the_seed():
     cfg = C.load_config(overrides=["solver.duration_s=2", "solver.metrics_from_s=0"])
-    a, b = C.wheel_input(cfg), C.wheel_input(cfg)
-    c = C.wheel_input(C.load_config(overrides=["solver.duration_s=2", "solver.metrics_from_s=0", "road.seed=1"]))
+    a, b = build.wheel_input(cfg), build.wheel_input(cfg)
+    c = build.wheel_input(C.load_config(overrides=["solver.duration_s=2", "solver.metrics_from_s=0", "road.seed=1"]))
     assert np.array_equal(np.asarray(a.h), np.asarray(b.h)) and not np.array_equal(np.asarray(a.h), np.asarray(c.h))
 
 
 def test_precharge_warning(capsys):
-    C.build(C.load_config(overrides=["accumulator.precharge_bar=250", "solver.dt_s=0.001"]))
+    build.run(C.load_config(overrides=["accumulator.precharge_bar=250", "solver.dt_s=0.001"]))
     err = capsys.readouterr().err.strip().splitlines()
     assert all(line.startswith("warning: ") for line in err)  # the empty accumulator's stop also warns on dt
     mine = [line for line in err if "precharge_bar" in line]
     assert len(mine) == 1 and mine[0].startswith("warning: accumulator.precharge_bar = 250")
     assert "213.0 bar" in mine[0] and "empty" in mine[0]
-    C.build(C.load_config(overrides=["accumulator.precharge_bar=200", "solver.dt_s=0.001"]))
+    build.run(C.load_config(overrides=["accumulator.precharge_bar=200", "solver.dt_s=0.001"]))
     assert capsys.readouterr().err == ""  # below the static pressure: no warning
 
 
@@ -148,19 +150,21 @@ def test_step_limit_refused_and_warned():
     reported (2.5 ms, beyond that rule's 2.37 ms) is accepted when given back."""
     warnings = []
     with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.05: \|lambda\| dt <= 2\.78 for method rk4"):
-        C.build(C.load_config(overrides=["solver.method=rk4", "solver.dt_s=0.05"]), warnings.append)
+        build.run(C.load_config(overrides=["solver.method=rk4", "solver.dt_s=0.05"]), warnings.append)
     with pytest.raises(ConfigError, match=r"^solver\.dt_s = 0\.02: a step that does not amplify .* rosenbrock"):
-        C.build(C.load_config(overrides=["solver.dt_s=0.02"]), warnings.append)
+        build.run(C.load_config(overrides=["solver.dt_s=0.02"]), warnings.append)
     assert not warnings
-    C.build(C.load_config(overrides=["solver.dt_s=0.002"]), warnings.append)  # |lambda| dt = 0.84 of 1
+    build.run(C.load_config(overrides=["solver.dt_s=0.002"]), warnings.append)  # |lambda| dt = 0.84 of 1
     assert len(warnings) == 1 and warnings[0].startswith("solver.dt_s = 0.002") and "factor 2" in warnings[0]
-    params, opts, _ = C.build(C.load_config(overrides=["solver.dt_s=0.001"]), warnings.append)
-    assert len(warnings) == 1 and 0 < C.step_check(params, opts) < 0.5
+    run = build.run(C.load_config(overrides=["solver.dt_s=0.001"]), warnings.append)
+    params, opts = run.params, run.opts
+    assert len(warnings) == 1 and 0 < build.step_check(params, opts) < 0.5
     # A chosen step: no warning, within the stability limit (not the resolution rule's 2.37 ms)
-    params, opts, _ = C.build(C.load_config(), warnings.append)
-    assert len(warnings) == 1 and opts.dt_s > 2.37e-3 and C.step_check(params, opts, chosen=True) == 0.0
+    run = build.run(C.load_config(), warnings.append)
+    params, opts = run.params, run.opts
+    assert len(warnings) == 1 and opts.dt_s > 2.37e-3 and build.step_check(params, opts, chosen=True) == 0.0
     # ... and the same step given back: accepted, with the resolution warning only
-    C.build(C.load_config(overrides=[f"solver.dt_s={opts.dt_s!r}"]), warnings.append)
+    build.run(C.load_config(overrides=[f"solver.dt_s={opts.dt_s!r}"]), warnings.append)
     assert len(warnings) == 2 and "damps that mode instead of following it" in warnings[1], warnings
 
 
@@ -168,13 +172,13 @@ def test_auto_step_is_chosen_for_the_tolerance_and_reads_back():
     """dt_s = "auto": the step is the chooser's, within the tolerance by its pilot, larger for a looser
     tolerance; the resolved config keeps "auto" (it reads back to the same run); a number still wins."""
     cfg = C.load_config()
-    choice = C.step_choice(cfg)
-    assert cfg["solver"]["dt_s"] == "auto" and C.step_of(cfg) == choice.dt_s
+    choice = build.step_choice(cfg)
+    assert cfg["solver"]["dt_s"] == "auto" and build.step_of(cfg) == choice.dt_s
     assert 1e-3 < choice.dt_s <= 0.02 and choice.error_bar <= 0.5 * choice.tolerance_bar
     assert abs(20.0 / choice.dt_s - round(20.0 / choice.dt_s)) < 1e-6 and abs(0.1 / choice.dt_s - round(0.1 / choice.dt_s)) < 1e-6
     assert C.load_config(overrides=["solver.dt_s=0.002"])["solver"]["dt_s"] == 0.002
-    assert C.step_choice(C.load_config(overrides=["solver.dt_s=0.002"])) is None
-    loose = C.step_choice(C.load_config(overrides=["solver.tolerance_bar=0.5"]))
+    assert build.step_choice(C.load_config(overrides=["solver.dt_s=0.002"])) is None
+    loose = build.step_choice(C.load_config(overrides=["solver.tolerance_bar=0.5"]))
     assert loose.dt_s > choice.dt_s and loose.error_bar <= 0.25
     assert "dt_s = \"auto\"" in C.to_toml(cfg) or 'dt_s = "auto"' in C.to_toml(cfg)
 

@@ -262,7 +262,7 @@ def test_auto_step_is_chosen_on_every_corner_of_the_free_box(monkeypatch):
         seen.extend(variants)
         raise Stop
 
-    monkeypatch.setattr(D.C, "build", build)
+    monkeypatch.setattr(D.build, "run", build)
     with pytest.raises(Stop):
         D.make_problem(load(None, ["solver.dt_s=\"auto\"", "design.start=config"]))
     cfg = load(None, [])

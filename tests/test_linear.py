@@ -23,6 +23,7 @@ import pytest
 
 import diffsusp
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.core import kinematics, road
 from diffsusp.studies.paper import study as paper
 from diffsusp.core import linear as L
@@ -50,7 +51,7 @@ def vehicle(name, links=False):
     """(params, opts, cfg) of the default vehicle or the 6-line config, with links of 1 m or none."""
     cfg = C.load_config(SIX_LINES if name == "6-line" else None,
                         ["hydraulics.link_length_m=1.0"] if links else [])
-    return C.to_params(cfg), C.to_options(cfg, dt_s=1e-3), cfg
+    return build.to_params(cfg), build.to_options(cfg, dt_s=1e-3), cfg
 
 
 @functools.lru_cache(maxsize=None)
@@ -439,7 +440,7 @@ def test_equivalent_resistance_is_a_fixed_point(name):
     1e-3 from the default number (measured 1e-5)."""
     _, opts, ss = state_space(name)
     _, _, cfg = vehicle(name)
-    spectrum = C.road_spectrum(cfg)
+    spectrum = build.road_spectrum(cfg)
     resistance = np.asarray(_equivalent_resistance(ss, spectrum, opts, L.ITERATIONS))
     more = np.asarray(_equivalent_resistance(ss, spectrum, opts, 12))
     sigma = np.asarray(_coarse_flow_rms(ss, resistance, opts, spectrum))
@@ -460,7 +461,7 @@ def test_default_bins_against_4096(connected):
     """6. ``road_statistics`` at ``linear.BINS`` against 4096 bins, default vehicle: the pressure's RMS and
     expected band within 2.5 % (measured: +0.8 to +1.0 % connected, +1.3 to +2.1 % isolated; docs/model.md)."""
     params, opts, cfg = vehicle("default")
-    spectrum = C.road_spectrum(cfg)
+    spectrum = build.road_spectrum(cfg)
     assert spectrum.bins == L.BINS
     params = replace(params, accumulator__connected=connected)
     # two programs: independent heavy branches in one jitted program have hung on the 2-core CPU backend
@@ -483,7 +484,7 @@ def test_pressure_band_gradient():
     three calls (1e-10). The quadrature's mode nodes move with the eigenvalues and the derivative follows them
     (measured: 7e-9 apart)."""
     params, opts, cfg = vehicle("default")
-    spectrum = C.road_spectrum(cfg)
+    spectrum = build.road_spectrum(cfg)
 
     def band(x):
         p = replace(params, accumulator__volume_m3=x[0], accumulator__precharge_Pa=x[1])

@@ -11,6 +11,7 @@ import pytest
 
 from diffsusp import cli
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.core import linear as L
 from diffsusp.core.params import cylinder_labels
 
@@ -92,10 +93,10 @@ def test_road_spectrum_matches_the_estimate(run):
     band (no impact) is within it, and the RMS is positive."""
     doc = _json(run[1] / "road_spectrum.json")
     cfg = C.load_config(None, [])
-    params, opts = C.to_params(cfg), C.to_options(cfg, dt_s=1e-3)
+    params, opts = build.to_params(cfg), build.to_options(cfg, dt_s=1e-3)
     # compiled without XLA's backend optimisation, as the command compiles its programs: a third of the time
     estimate = jax.jit(L.estimate, static_argnums=1, compiler_options={"xla_backend_optimization_level": 0})
-    est = estimate(params, opts, C.road_spectrum(cfg))
+    est = estimate(params, opts, build.road_spectrum(cfg))
     band = np.asarray(est["pressure_band_bar"])
     np.testing.assert_allclose(doc["estimate"]["pressure_band_bar"], band, rtol=1e-9)
     assert doc["method"].startswith("linear estimate")
@@ -130,6 +131,7 @@ from diffsusp import runtime
 runtime.configure(cpu_devices=int(sys.argv[1]))
 import jax
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.studies.design import study as D
 cfg = C.load_config(None, ["solver.duration_s=2", "solver.metrics_from_s=0.5", "impact.time_s=1"],
                     sections=(D.SECTION,))

@@ -11,6 +11,7 @@ import pytest
 
 from diffsusp import cli
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.core import linear as L
 from diffsusp.core import model as M
 from diffsusp.core import params as P
@@ -24,12 +25,12 @@ ESTIMATE = jax.jit(L.estimate, static_argnums=1)  # one compilation for every ca
 @pytest.fixture(scope="module")
 def vehicle():
     cfg = C.load_config(None, [])
-    return cfg, C.to_params(cfg), C.to_options(cfg, dt_s=1e-3), C.road_spectrum(cfg)
+    return cfg, build.to_params(cfg), build.to_options(cfg, dt_s=1e-3), build.road_spectrum(cfg)
 
 
 def _estimate(overrides=()):
     cfg = C.load_config(None, list(overrides))
-    return ESTIMATE(C.to_params(cfg), C.to_options(cfg, dt_s=1e-3), C.road_spectrum(cfg))
+    return ESTIMATE(build.to_params(cfg), build.to_options(cfg, dt_s=1e-3), build.road_spectrum(cfg))
 
 
 def test_estimate_has_the_metrics_of_simulate(vehicle):
@@ -63,7 +64,7 @@ def test_estimate_vmaps_and_jits_like_simulate(vehicle):
 def test_a_road_without_a_spectrum_is_refused():
     cfg = C.load_config(None, ['road.kind="flat"'])
     with pytest.raises(C.ConfigError, match="road.kind"):
-        C.road_spectrum(cfg)
+        build.road_spectrum(cfg)
 
 
 def _rows(path):

@@ -197,12 +197,12 @@ def test_link_natural_frequency():
 def test_short_links_pass_the_step_check_and_stay_stable():
     """A 2 cm link has a 1 kHz mode (|lambda| dt = 6.6 at 1 ms): the linearly implicit method integrates it
     stably, so the step check does not refuse it, and the run stays finite."""
-    from diffsusp.setup import config as C
+    from diffsusp.setup import build
 
     p = replace(diffsusp.default_params(), link__length_m=0.02)
     opts = Options(groups=diffsusp.FOUR_POINT, links=True, duration_s=2.0, metrics_from_s=0.0, save_every=0)
     assert np.max(np.abs(np.linalg.eigvals(np.asarray(model.linearise(p, opts))))) * opts.dt_s > 5
-    assert C.step_check(p, opts, warn=lambda text: None) < 1.0
+    assert build.step_check(p, opts, warn=lambda text: None) < 1.0
     assert float(model.step_amplification(p, opts, opts.dt_s)) <= 1 + 1e-9
     assert int(diffsusp.simulate(p, _bump(4, 2.0), opts).diverged_step) < 0
 

@@ -14,8 +14,9 @@ import pytest
 
 import diffsusp
 from diffsusp import cli
-from diffsusp.studies.paper import study as paper, plots as paper_plots
+from diffsusp.studies.paper import plots as paper_plots, report as paper_report, study as paper
 from diffsusp.setup import config as C
+from diffsusp.setup import build
 from diffsusp.cli import paper as paper_cli
 from diffsusp.units import BAR
 
@@ -64,11 +65,12 @@ def test_sweep_equals_individual_runs(study):
     for stage, design, seed, sets in cases:
         cfg = C.load_config(None, SETTINGS + [f"road.seed={seed}", f"solver.duration_s={DURATION_S}",
                                               f"solver.metrics_from_s={WINDOW_S}"] + sets)
-        params, opts, wheel = C.build(cfg, warn=lambda m: None)
+        run = build.run(cfg, warn=lambda m: None)
+        params, opts, wheel = run.params, run.opts, run.wheel
         opts = dataclasses.replace(opts, metrics_from_s=WINDOW_S)
         res = diffsusp.simulate(params, wheel, opts)
         row = _row(sweeps, stage=stage, design=design, road_seed=float(seed))
-        for key, stem, unit in paper._METRICS_PER_CORNER:
+        for key, stem, unit in paper_report._METRICS_PER_CORNER:
             for i, c in enumerate(diffsusp.params.CORNERS):
                 np.testing.assert_allclose(row[f"{stem}_{c}_{unit}"], float(res.metrics[key][i]), rtol=1e-9,
                                            atol=1e-9, err_msg=f"{stage} {design} {key} {c}")

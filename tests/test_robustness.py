@@ -204,10 +204,11 @@ def test_budget_estimates_grow_with_the_request():
 
 def test_build_refuses_what_cannot_fit_for_library_users():
     from diffsusp.setup import config as C
+    from diffsusp.setup import build
 
     cfg = C.load_config(None, ["road.n_min_per_m=1e-9"])
     with pytest.raises(errors.ConfigError, match="road.n_min_per_m"):
-        C.build(cfg)
+        build.run(cfg)
 
 
 def test_values_are_shown_in_toml_spelling():
@@ -233,17 +234,18 @@ def test_profile_span_beyond_the_float_range():
 
 def test_unstable_design_is_refused_the_same_way_by_every_check():
     from diffsusp.setup import config as C
+    from diffsusp.setup import build
 
     import dataclasses
 
     cfg = C.load_config(None, ["vehicle.tyre_stiffness_N_per_m=1e4"])
     unstable = r"unstable at rest.*\+1\.9"
     with pytest.raises(errors.ConfigError, match=unstable):  # the auto step's chooser, before any pilot run
-        C.to_options(cfg)
-    params, opts = C.to_params(cfg), C.to_options(cfg, dt_s=1e-3)
+        build.to_options(cfg)
+    params, opts = build.to_params(cfg), build.to_options(cfg, dt_s=1e-3)
     for method in ("rosenbrock", "rk4", "rosenbrock-dense"):
         with pytest.raises(errors.ConfigError, match=unstable):
-            C.step_check(params, dataclasses.replace(opts, method=method))
+            build.step_check(params, dataclasses.replace(opts, method=method))
 
 
 def test_short_run_prints_only_diffsusp_lines(tmp_path, monkeypatch, capsys):
@@ -273,11 +275,13 @@ def test_short_run_prints_only_diffsusp_lines(tmp_path, monkeypatch, capsys):
 def test_divergence_at_the_linkage_limit_is_told_apart():
     """Class H at 30 km/h: the wheels reach the end of the arm's travel; the advice is not a smaller step."""
     from diffsusp.setup import config as C
+    from diffsusp.setup import build
     from diffsusp.core.simulate import GEOMETRY, SimulationError, check, diagnose, simulate
 
     cfg = C.load_config(None, ["road.class=H", "road.speed_kmh=30", "solver.duration_s=2", "solver.metrics_from_s=1",
                                "impact.force_N=0", "solver.dt_s=0.001"])  # a given step: the cause is under test
-    params, opts, wheel = C.build(cfg)
+    run = build.run(cfg)
+    params, opts, wheel = run.params, run.opts, run.wheel
     res = simulate(params, wheel, opts)
     assert int(res.diverged_step) >= 0
     cause, advice = diagnose(res, params, opts, wheel)
@@ -293,11 +297,13 @@ def test_a_divergence_a_smaller_step_does_not_cure_is_not_blamed_on_the_step(mon
     import importlib
 
     from diffsusp.setup import config as C
+    from diffsusp.setup import build
 
     S = importlib.import_module("diffsusp.core.simulate")
     cfg = C.load_config(None, ["solver.duration_s=1", "solver.metrics_from_s=0", "impact.force_N=0",
                                "solver.dt_s=0.001", "road.kind=flat"])
-    params, opts, wheel = C.build(cfg)
+    run = build.run(cfg)
+    params, opts, wheel = run.params, run.opts, run.wheel
     rest = S.simulate(params, wheel, opts)
     diverged = rest._replace(diverged_step=jnp.asarray(500))
     calls = []
@@ -316,20 +322,21 @@ def test_an_unmet_tolerance_and_an_unstable_pilot_step_are_told():
     """The pilot's finest step above the tolerance (or diverged) gives a warning with the error reached; a
     chosen step beyond rosenbrock's stability is capped by bisection at once, not in 1e-6 decrements."""
     from diffsusp.setup import config as C
+    from diffsusp.setup import build
     from diffsusp.core import stepsize
 
     choice = stepsize.StepChoice(2.5e-4, math.inf, 0.05, 2.5e-4, math.inf, (), 8)
-    text = C.unmet_tolerance(choice)
+    text = build.unmet_tolerance(choice)
     assert text.startswith("solver.tolerance_bar = 0.05 bar is not met") and "diverged" in text
-    assert "about 0.2 bar" in C.unmet_tolerance(choice._replace(error_bar=0.2))
-    assert C.unmet_tolerance(choice._replace(error_bar=0.02)) is None
+    assert "about 0.2 bar" in build.unmet_tolerance(choice._replace(error_bar=0.2))
+    assert build.unmet_tolerance(choice._replace(error_bar=0.02)) is None
     cfg = C.load_config(None, ["solver.dt_s=0.001"])
-    params, opts = C.to_params(cfg), C.to_options(cfg)
-    dt = C.stable_step(params, opts, 0.02)
+    params, opts = build.to_params(cfg), build.to_options(cfg)
+    dt = build.stable_step(params, opts, 0.02)
     assert 0.01 <= dt < 0.0125  # docs/model.md: the default vehicle's limit lies between them
-    C.step_check(params, C.to_options(cfg, dt_s=dt), chosen=True)
+    build.step_check(params, build.to_options(cfg, dt_s=dt), chosen=True)
     with pytest.raises(C.ConfigError, match="does not amplify"):
-        C.step_check(params, C.to_options(cfg, dt_s=dt * 1.01), chosen=True)
+        build.step_check(params, build.to_options(cfg, dt_s=dt * 1.01), chosen=True)
 
 
 def test_montecarlo_with_no_valid_road_exits_3(tmp_path, monkeypatch, capsys):

@@ -107,9 +107,9 @@ def test_chosen_step_keeps_the_tolerance_on_roads_the_pilot_did_not_see():
 def test_rk4_step_stops_before_its_instability():
     """RK4's error explodes past its stability limit: the chooser stops below it even at a loose tolerance."""
     choice = stepsize.choose_step(PARAMS, PILOT, dataclasses.replace(OPTS, method="rk4"), 5.0)
-    from diffsusp.setup import config as C
+    from diffsusp.setup import build
 
-    C.step_check(PARAMS, dataclasses.replace(OPTS, method="rk4", dt_s=choice.dt_s), chosen=True)  # raises beyond
+    build.step_check(PARAMS, dataclasses.replace(OPTS, method="rk4", dt_s=choice.dt_s), chosen=True)  # raises beyond
     assert choice.error_bar < 0.5
 
 

@@ -125,7 +125,7 @@ def _cases():
         "flat road": ({}, "flat", set()),
         "class B road": ({}, "class B road", set()),
         "step up 0.1 m": ({}, "step up 0.1 m", {"cavitation"}),
-        # The 300 bar: the accumulators stay empty (config.build says so) 0.4 % of V0 past the stop.
+        # The 300 bar: the accumulators stay empty (build.run says so) 0.4 % of V0 past the stop.
         "300 bar precharge": ({"accumulator__precharge_Pa": 300 * U.BAR}, "flat", set()),
         "empty stop overrun": ({"accumulator__precharge_Pa": overrun}, "flat", {"accumulator empty"}),
         "bottomed": ({"accumulator__precharge_Pa": bottomed}, "flat", {"accumulator bottomed"}),

@@ -6,7 +6,7 @@ settings (:func:`diffsusp.configure`: float64, the XLA:CPU options, a CPU device
 ``--cpu-devices``) before JAX starts, runs the command and
 turns errors into one ``error: ...`` line and an exit code: 0 ok, 2 bad input (config, override, road profile,
 output folder; nothing written), 3 a simulation diverged. Everything is loaded and validated before the output
-folder is created, and each run writes its files all or none (:class:`diffsusp.files.Outputs`).
+folder is created, and each run writes its files all or none (:class:`diffsusp.io.files.Outputs`).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import re
 import sys
 import warnings
 
-from ..setup.budget import LONG_RUN_S
 from ..errors import EXIT_INPUT, EXIT_OK, ConfigError
+from ..setup.budget import LONG_RUN_S
 
 LONG_RUN_H = LONG_RUN_S / 3600
 
@@ -98,7 +98,7 @@ def add_command(sub, name: str, help: str, description: str, epilog: str, out: s
 
 def within_budget(args, cfg: dict, values=None, **size):
     """Refuse, before anything is compiled, a request that cannot fit in memory or (without --yes) would
-    compute longer than ``budget.LONG_RUN_S``; ``size``: the arguments of :func:`diffsusp.budget.size`,
+    compute longer than ``budget.LONG_RUN_S``; ``size``: the arguments of :func:`diffsusp.setup.budget.size`,
     ``values``: those of command-line options it may name."""
     from ..setup import budget
 

@@ -5,16 +5,12 @@ from __future__ import annotations
 import os
 
 from ..errors import EXIT_OK, NO_VALUE, ConfigError
-from . import EXIT_CODES
-from . import add_command
-from . import check_out
-from . import stage
-from . import within_budget
+from . import EXIT_CODES, add_command, check_out, stage, within_budget
 
 
 def _epilog() -> str:
-    from ..studies.calibration import study as calibration
     from ..setup import schema
+    from ..studies.calibration import section as calibration
 
     bounds = "\n".join(f"  {k:<34} [{lo:g}, {hi:g}]" for k, (lo, hi) in calibration.DEFAULT_BOUNDS.items())
     return f"""\
@@ -59,8 +55,8 @@ def register(sub):
 
 
 def run(args) -> int:
-    from ..studies.calibration import study as calibration
     from ..setup import config
+    from ..studies.calibration import study as calibration
 
     cfg = config.load_config(args.config, args.set, sections=(calibration.SECTION,))
     settings = cfg.pop(calibration.SECTION.name)  # the rest is the model's config, as calibration.json records it

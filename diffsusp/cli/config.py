@@ -6,8 +6,7 @@ import argparse
 import sys
 
 from ..errors import EXIT_OK
-from . import EXIT_CODES
-from . import common
+from . import EXIT_CODES, common
 
 
 def register(sub):
@@ -26,10 +25,9 @@ def register(sub):
 def all_sections() -> tuple:
     """The study sections, in command order, after importing their modules (which declare them)."""
     from ..setup import schema
-    from ..studies.calibration import study as calibration  # noqa: F401  (each declares its section)
-    from ..studies.design import study as design
-    from ..studies.montecarlo import study as montecarlo
-
+    from ..studies.calibration import section as _calibrate  # noqa: F401  (each declares its section)
+    from ..studies.design import section as _design  # noqa: F401
+    from ..studies.montecarlo import section as _montecarlo  # noqa: F401
     from . import COMMANDS
 
     # In command order, whatever order their modules were imported in.

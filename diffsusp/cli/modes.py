@@ -1,5 +1,5 @@
 """``diffsusp modes``: the linear analysis of the configured vehicle (modes, frequency responses, the road
-spectrum's statistics), its progress and printed tables; the analysis is :func:`diffsusp.linear_report.run_modes`."""
+spectrum's statistics), its progress and printed tables; the analysis is :func:`diffsusp.studies.modes.report.run_modes`."""
 
 from __future__ import annotations
 
@@ -7,11 +7,7 @@ import os
 import time
 
 from ..errors import EXIT_OK
-from . import EXIT_CODES
-from . import add_command
-from . import check_out
-from . import loading
-from . import stage
+from . import EXIT_CODES, add_command, check_out, loading, stage
 
 EPILOG = f"""\
 The model is linearised at rest on flat ground (no time stepping): its modes with the accumulators connected

@@ -8,14 +8,9 @@ import os
 import re
 import sys
 
-from ..io import batch as B
 from ..errors import EXIT_DIVERGED, EXIT_INPUT, EXIT_OK, NO_VALUE, ConfigError
-from . import EXIT_CODES
-from . import add_command
-from . import check_out
-from . import fail
-from . import loading
-from . import stage
+from ..io import batch as B
+from . import EXIT_CODES, add_command, check_out, fail, loading, stage
 
 _EPILOG = """\
 keys (all optional; with units and ranges: docs/config.md):
@@ -65,7 +60,7 @@ _ADDRESS = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[^\s:\[\]]+):([0-9]{1,5})$")
 
 def _epilog() -> str:
     from ..setup import schema
-    from ..studies.montecarlo.study import SECTION
+    from ..studies.montecarlo.section import SECTION
 
     return _EPILOG.format(keys=schema.help_text((SECTION,)), exit_codes=EXIT_CODES)
 
@@ -209,8 +204,8 @@ def run(args) -> int:
               + f" (waits up to {args.connect_timeout:g} s: --connect-timeout)")
         initialize(settings, args.connect_timeout)
         B.set_barrier_timeout(args.barrier_timeout)
-    from ..studies.montecarlo import study as montecarlo
     from ..core.simulate import SimulationError
+    from ..studies.montecarlo import study as montecarlo
 
     study = montecarlo.load(args.config, args.set, log=stage, yes=args.yes)  # refuses a long run before the pilot
     mc = study.mc

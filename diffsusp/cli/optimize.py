@@ -1,4 +1,4 @@
-"""``diffsusp optimize``: size the accumulators by gradient descent over a batch of roads (diffsusp.design)."""
+"""``diffsusp optimize``: size the accumulators by gradient descent over a batch of roads (diffsusp.studies.design.study)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,7 @@ import os
 import time
 
 from ..errors import EXIT_DIVERGED, EXIT_INPUT, EXIT_OK
-from . import add_command
-from . import check_out
-from . import fail
-from . import loading
-from . import stage
-from . import within_budget
+from . import add_command, check_out, fail, loading, stage, within_budget
 
 EPILOG = """\
 [design] keys (TOML section, or --set design.key=value; every key optional; units and ranges:
@@ -49,8 +44,8 @@ examples:
 
 
 def _epilog() -> str:
-    from ..studies.design import study as design
     from ..setup import schema
+    from ..studies.design import section as design
 
     keys = schema.help_text((design.SECTION,))
     objs = "\n".join(f"  {k:<9} {v[0]} [{v[1]}]" for k, v in design.OBJECTIVES.items())
@@ -106,9 +101,9 @@ def run(args) -> int:
 
 def _search(problem, cfg, out_dir, t_all, label):
     """Compile, optimise, map and write one problem: (exit code, outcome)."""
-    from ..studies.design import study as D
-    from ..studies.design import report as DR
     from ..core.simulate import SimulationError
+    from ..studies.design import report as DR
+    from ..studies.design import study as D
 
     design = problem.design
     road = cfg["road"]

@@ -1,16 +1,13 @@
 """``diffsusp paper``: the paper's accumulator study (volume and precharge sweeps, off/on), its options, progress
-and the printed off/on table; the study itself is :func:`diffsusp.paper.run_study`."""
+and the printed off/on table; the study itself is :func:`diffsusp.studies.paper.study.run_study`."""
 
 from __future__ import annotations
 
 import os
 
-from ..errors import EXIT_OK, ConfigError
 from ..core.params import cylinder_labels
-from . import add_command
-from . import check_out
-from . import stage
-from . import within_budget
+from ..errors import EXIT_OK, ConfigError
+from . import add_command, check_out, stage, within_budget
 
 QUICK_SEEDS, QUICK_DURATION_S = 2, 12.0
 

@@ -7,15 +7,9 @@ import time
 
 import numpy as np
 
-from ..errors import EXIT_DIVERGED, EXIT_OK
 from ..core.params import cylinder_labels
-from . import EXIT_CODES
-from . import add_command
-from . import check_out
-from . import fail
-from . import loading
-from . import stage
-from . import within_budget
+from ..errors import EXIT_DIVERGED, EXIT_OK
+from . import EXIT_CODES, add_command, check_out, fail, loading, stage, within_budget
 
 OUTPUTS = ("summary.json", "timeseries.csv", "simulate.png", "layout.png")
 
@@ -84,10 +78,9 @@ def run(args) -> int:
 
     import jax
 
-    from ..setup import config
-    from ..io import files
-    from ..io import report
     from ..core.simulate import SimulationError, check, simulate
+    from ..io import files, report
+    from ..setup import build, config
 
     cfg = config.load_config(args.config, args.set)
     within_budget(args, cfg)
@@ -97,9 +90,10 @@ def run(args) -> int:
         notes.append(text)
         config.warn(text)
 
-    params, opts, wheel = config.build(cfg, note, log=stage)
+    run = build.run(cfg, note, log=stage)
+    params, opts, wheel = run.params, run.opts, run.wheel
     road = cfg["road"]
-    choice = config.step_choice(cfg)
+    choice = run.choice
     chosen = (f" (chosen for solver.tolerance_bar = {choice.tolerance_bar:g} bar: band and peak error about "
               f"{choice.error_bar:.2g} bar)" if choice else "")
     stage(f"      ok in {time.perf_counter() - t0:.1f} s: {opts.duration_s:g} s at dt {opts.dt_s:.4g} s{chosen} "
@@ -146,8 +140,8 @@ def _version() -> str:
 
 
 def _plot(f, trace, metrics, cfg, opts):
-    from ..setup import config
     from ..io import plots
+    from ..setup import config
 
     road = cfg["road"]
     acc = cfg["accumulator"]

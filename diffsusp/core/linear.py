@@ -39,14 +39,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..shapes import Array
+from ..units import BAR, LITRE, MM
 from . import hydraulics as H
 from . import metrics as MT
 from . import model as M
 from . import road as R
 from . import vehicle as V
 from .params import Options, Params, cylinder_labels, replace
-from ..shapes import Array
-from ..units import BAR, LITRE, MM
 
 PER_CYLINDER_OUTPUTS = ("pressure_Pa", "tyre_force_N", "stroke_m", "oil_m3", "flow_m3ps")
 PLATFORM_OUTPUTS = ("heave_m", "roll_rad", "pitch_rad", "accel_mps2")

@@ -11,7 +11,7 @@ Like the seed's 1 ms sampling, every metric sees every step, never the decimated
 - dynamic tyre load coefficient: RMS of the tyre-force fluctuation / static tyre force, over t >= 5 s;
 - suspension travel: max - min of the cylinder stroke over t >= 5 s, mm;
 - empty time: time with the accumulator's oil below 1% of V0, s;
-- range of validity (whole run, for :func:`diffsusp.report.validity`): the lowest and highest accumulator
+- range of validity (whole run, for :func:`diffsusp.io.report.validity`): the lowest and highest accumulator
   oil volume ``min_accumulator_oil_L`` / ``max_accumulator_oil_L``, L; the lowest and highest cylinder
   stroke ``min_stroke_mm`` / ``max_stroke_mm``, mm; the lift-off time ``lift_off_time_s``: time with the
   tyre force below 1% of its static value, s.
@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .params import Accumulator
 from ..units import BAR, LITRE, MM
+from .params import Accumulator
 
 EMPTY_FRACTION = 0.01
 LIFT_OFF_FRACTION = 0.01  # a tyre force below this fraction of its static value counts as lifted off

@@ -28,12 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..shapes import Array, Jacobian
 from . import hydraulics as H
 from . import kinematics as K
 from . import road as R
 from . import vehicle as V
 from .params import Accumulator, Options, Params, cylinder_labels, replace
-from ..shapes import Array, Jacobian
 
 
 class Layout(NamedTuple):

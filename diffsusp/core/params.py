@@ -12,7 +12,7 @@ trajectories of a native batch) lead. So in a native batch of B a per-trajectory
 per-trajectory, per-group one (B, G), and one per group shared by the batch (G,), unless G = B: then (B,)
 reads as per trajectory, and a shared per-group value is given as (B, G).
 
-Field names carry SI units; the config file and the CLI speak engineering units (see :mod:`diffsusp.config`).
+Field names carry SI units; the config file and the CLI speak engineering units (see :mod:`diffsusp.setup.config`).
 The defaults are the default vehicle of docs/model.md section 8.
 """
 

@@ -1,7 +1,7 @@
 """The plan view of a multi-axle layout: cylinders coloured by hydraulic group, the groups' load centres, the
 support polygon, the CG and the static stability angle of each side (:mod:`diffsusp.layout`).
 
-Returns a matplotlib ``Figure`` drawn without pyplot (:func:`diffsusp.plots.figure`); the caller saves it.
+Returns a matplotlib ``Figure`` drawn without pyplot (:func:`diffsusp.io.plots.figure`); the caller saves it.
 """
 
 from __future__ import annotations

@@ -12,10 +12,10 @@ import jax
 import numpy as np
 
 from ..core import kinematics as K
-from .files import unit_of
 from ..core.metrics import LIFT_OFF_FRACTION
 from ..core.params import cylinder_labels
 from ..units import BAR, LITRE, MM, P_ATM
+from .files import unit_of
 
 _TRACE_ORDER = ("t_s", "pressure_bar", "height_mm", "roll_mrad", "pitch_mrad", "road_mm", "wheel_mm",
                 "stroke_mm", "tyre_force_kN", "accumulator_oil_L")
@@ -96,8 +96,8 @@ def _cylinder_volume(volume_m3, cfg, batched):
     a list in cfg)."""
     if not isinstance(cfg["accumulator"]["volume_L"], list):
         return _per_run(volume_m3, batched)
-    from ..setup.config import to_options
     from ..core.stepsize import REFERENCE_DT_S
+    from ..setup.build import to_options
 
     groups = to_options(cfg, dt_s=REFERENCE_DT_S).corner_group  # any step: only the grouping is read
     return np.asarray(volume_m3, dtype=float)[..., np.asarray(groups)]
@@ -206,8 +206,7 @@ def layout_summary(cfg: dict, params, opts) -> dict:
     """summary.json's ``"layout"``: the axle lines and cylinders (ISO 8855 axes from the reference point), each
     hydraulic group's cylinders, static load per suspension and pressure, its load centre, the support
     polygon of those centres, and (given ``vehicle.cg_z_m``) the stability angles of its sides."""
-    from ..core import layout
-    from ..core import model
+    from ..core import layout, model
 
     veh = cfg["vehicle"]
     labels = labels_of(opts.n_cylinders)

@@ -7,7 +7,7 @@ continues where it stopped. :class:`ChunkStore` ``(folder, kind, spec, n_items, 
 those files:
 
 - :meth:`~ChunkStore.write` ``(start, stop, arrays)``: one chunk, any named arrays with a leading item axis
-  ``(stop - start, ...)``, written under a temporary name and renamed (:func:`diffsusp.files.atomic_write`),
+  ``(stop - start, ...)``, written under a temporary name and renamed (:func:`diffsusp.io.files.atomic_write`),
   so a killed run leaves only whole chunks. The file records its item range (and an ``item`` array), the
   chunk format ``diffsusp-<kind>-chunk/1``, the SHA-256 of the study's specification ``spec`` (a JSON
   document of everything that sets an item's numbers, not the chunk size nor the item count), the SHA-256 of

@@ -6,16 +6,12 @@ the default vehicle (docs/model.md section 8, i.e. the defaults of :class:`diffs
 :class:`diffsusp.params.Options` converted to engineering units). Every key name carries its unit
 (``volume_L``, ``precharge_bar``, ``speed_kmh``); the model itself works in SI (:mod:`diffsusp.units`).
 
-Three steps, each raising :class:`diffsusp.errors.ConfigError` (one line naming ``section.key``, the value
-and what is allowed) on bad input:
-
-- :func:`load_config` reads the file and the ``section.key=value`` overrides, checks names, types, ranges
-  and the cross-key rules that need no model (groups partition the corners, n_min < n_max, dt divides the
-  duration, the linkage geometry is valid) and returns the resolved config (a dict of sections).
-- :func:`build` converts it to SI (``Params``, ``Options``, wheel input), then checks what needs the model:
-  the step against the fastest mode of the linearised model (``model.linearise``; refused beyond
-  ``integrate.STABILITY_LIMIT``, warned within a factor 2 of it), the precharge against the static cylinder
-  pressure (a warning: the accumulators would stay empty), and the road profile file.
+Loading, checking and printing; nothing here compiles or simulates. :func:`load_config` reads the file and
+the ``section.key=value`` overrides, checks names, types, ranges and the cross-key rules that need no model
+(groups partition the corners, n_min < n_max, dt divides the duration, the linkage geometry is valid) and
+returns the resolved config (a dict of sections), raising :class:`diffsusp.errors.ConfigError` (one line naming
+``section.key``, the value and what is allowed) on bad input. :func:`diffsusp.setup.build.run` then turns it
+into the run every study takes, after the checks that need the model.
 
 Precedence: defaults < file < overrides. Relative ``road.profile_csv`` paths resolve against the config
 file's folder when they come from the file, against the working directory when they come from an override.
@@ -28,12 +24,12 @@ import math
 import os
 import sys
 import tomllib
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
-from ..core import params as P
-from . import schema as S
 from .. import units as U
+from ..core import params as P
 from ..errors import NO_VALUE, ConfigError
+from . import schema as S
 from .schema import Key, Section
 
 GROUP_PRESETS = tuple(P.PRESETS)  # "3-point", "4-point": resolved for the number of axle lines
@@ -42,13 +38,10 @@ ROAD_CLASSES = tuple("ABCDEFGH")
 METHODS = P.METHODS
 SENSITIVITIES = P.SENSITIVITIES
 ROAD_DS_M = 0.05  # spacing of the generated ISO 8608 road: its Nyquist wavenumber 10 /m bounds n_max
-WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
 DT_TOLERANCE = 1e-9  # relative: duration / dt may differ from an integer by this much
 MAX_LINES = 24  # axle lines: the layouts sized, benchmarked and tested (README: 2 to 24)
 AUTO = "auto"  # solver.dt_s chosen from solver.tolerance_bar (diffsusp.stepsize)
 TOLERANCE_BAR = 0.05  # the default tolerance: diffsusp.stepsize.TOLERANCE_BAR
-PILOT_ROADS = 8  # roads of the step chooser's pilot: the configured one and as many more of its class
-UNSTABLE_RATE = 1e-3  # 1/s: a positive real part beyond this (e-fold in under 1000 s) is an unstable design
 
 
 # --------------------------------------------------------------------------------------------------- schema
@@ -211,7 +204,7 @@ SECTION_TITLES = {
     "solver": "fixed-step integration",
 }
 # Physical bounds (refused beyond) and plausible ranges (a warning beyond) of every number, in the key's unit:
-# (bound, plausible), (lower, upper) each, None for no limit that side (diffsusp.schema; docs/config.md). The
+# (bound, plausible), (lower, upper) each, None for no limit that side (diffsusp.setup.schema; docs/config.md). The
 # bounds are of a road vehicle on tyres: nothing longer or wider than 200 m, heavier than 10 000 t, or faster
 # than 300 km/h; rated hydraulics up to 1 000 bar. The plausible ranges span the vehicles of this class.
 LIMITS = {
@@ -261,7 +254,7 @@ LIMITS = {
     "impact.time_s": ((None, 1e6), (0.0, 3600.0)),
     "impact.duration_s": ((None, 1e6), (0.0, 10.0)),
     "solver.duration_s": ((None, 1e6), (0.1, 3600.0)),
-    "solver.dt_s": ((None, 1.0), (1e-5, 0.01)),  # a tiny step is refused by the time budget (diffsusp.budget)
+    "solver.dt_s": ((None, 1.0), (1e-5, 0.01)),  # a tiny step is refused by the time budget (diffsusp.setup.budget)
     "solver.tolerance_bar": ((None, 1000.0), (1e-4, 1.0)),
     "solver.metrics_from_s": ((None, 1e6), (0.0, 3600.0)),
 }
@@ -363,7 +356,7 @@ def load_config(path=None, overrides: Sequence[str] = (), sections: Sequence[Sec
     The one loader of every section: the core sections (:data:`CORE`) always, and the ``sections`` of the
     command at hand (a study's ``[design]``, ``[montecarlo]``, ``[calibrate]``). Precedence: defaults < file <
     overrides. Returns ``{section: {key: value}}`` with every key; raises ConfigError on the first problem
-    found. The checks that need the model (time step, precharge) run in :func:`build`.
+    found. The checks that need the model (time step, precharge) run in :func:`diffsusp.setup.build.run`.
     """
     accepted = {s.name: s for s in CORE + tuple(sections)}
     raw = {name: {} for name in accepted}
@@ -573,170 +566,6 @@ def warn(message: str):
     print(f"warning: {_one_line(message)}", file=sys.stderr)
 
 
-_LINEARISE = None
-
-
-def jacobian_at_rest(params, opts):
-    """The Jacobian of the model linearised at rest (``model.linearise``) for the structure of ``opts``
-    (groups, links), jitted once and kept."""
-    global _LINEARISE
-    import jax
-    import numpy as np
-
-    from ..core import model
-
-    if _LINEARISE is None:
-        _LINEARISE = jax.jit(model.linearise, static_argnums=1)
-    return np.asarray(_LINEARISE(params, P.Options(groups=opts.groups, links=opts.links)))
-
-
-def _linearised(params, opts):
-    """Eigenvalues (1/s) of the linearised model at rest."""
-    import numpy as np
-
-    J = jacobian_at_rest(params, opts)
-    if not np.all(np.isfinite(J)):
-        raise ConfigError("vehicle", "non-finite Jacobian", "parameters whose model is finite at rest")
-    return np.linalg.eigvals(J)
-
-
-def step_check(params, opts, warn: Callable[[str], None] = warn, chosen: bool = False) -> float:
-    """|lambda| dt of the fastest relevant mode over the method's limit (1 at the limit).
-
-    One rule refuses a step, given or chosen (``chosen``: by :func:`step_choice` from a tolerance): its
-    stability. rk4: every mode, |lambda| dt <= 2.78; rosenbrock: its step must not amplify the linearised
-    model (its mechanical part is explicit); rosenbrock-dense is A-stable. A given step then warns within a
-    factor 2 of rk4's limit or rosenbrock's amplification, and, for both rosenbrock methods, where an
-    oscillatory mode (|Im| > |Re|) has |lambda| dt > 1 (fewer than 2 pi steps a period: the method damps it
-    instead of following it, stably; the "limit" of their ratio) or within a factor 2 of that. Left out: the
-    modes of the links within a group (most of the eigenvector in the cylinders' own pressures, the link
-    flows and the manifolds: a short link's kilohertz ringing, which both integrate implicitly and which the
-    metrics do not resolve). A chosen step gets no warning: the pilot measured the metrics' error at it.
-    """
-    import numpy as np
-
-    from ..core import model
-    from ..core.integrate import STABILITY_LIMIT
-
-    lam = _linearised(params, opts)
-    unstable_check(params, opts, lam)
-    limit = STABILITY_LIMIT[opts.method]
-    if opts.method == "rosenbrock":
-        _amplification_check(params, opts, warn, margin=not chosen)
-    if chosen and opts.method.startswith("rosenbrock"):
-        return 0.0
-    if opts.method.startswith("rosenbrock"):
-        oscillatory = np.abs(lam.imag) > np.abs(lam.real)
-        what = "oscillatory mode"
-        if opts.links:
-            lam, vectors = np.linalg.eig(jacobian_at_rest(params, opts))
-            lay = model.layout(opts)
-            link = np.r_[lay.pressure, lay.cylinder_pressure, lay.link_flow]
-            share = np.sum(np.abs(vectors[link]) ** 2, axis=0) / np.sum(np.abs(vectors) ** 2, axis=0)
-            oscillatory = (np.abs(lam.imag) > np.abs(lam.real)) & (share < 0.5)
-            what = "oscillatory mode (but the links')"
-        lam = lam[oscillatory]
-    else:
-        what = "mode"
-    if lam.size == 0:
-        return 0.0
-    fastest = lam[np.argmax(np.abs(lam))]
-    rate = float(np.abs(fastest))
-    ratio = rate * opts.dt_s / limit
-    detail = (f"the fastest {what} of the linearised model has |lambda| = {rate:.4g} 1/s "
-              f"({abs(fastest.imag) / (2 * math.pi):.3g} Hz)")
-    if ratio > 1.0 and opts.method == "rk4":
-        raise ConfigError("solver.dt_s", opts.dt_s,
-                          f"|lambda| dt <= {limit:g} for method {opts.method}: {detail}, so dt_s <= "
-                          f"{limit / rate:.3g} s")
-    if ratio > 1.0:  # a rosenbrock method: stable, but it damps that mode rather than following it
-        warn(f"solver.dt_s = {opts.dt_s:g} s gives |lambda| dt = {rate * opts.dt_s:.3g} > 1 ({detail}): "
-             f"{opts.method} damps that mode instead of following it, and the metrics' error at this step is not "
-             f"measured; set solver.dt_s = \"{AUTO}\" to have it measured against solver.tolerance_bar, or dt_s <= "
-             f"{limit / rate:.2g} s to resolve it")
-    elif ratio * WARN_FACTOR > 1.0 and not chosen:
-        warn(f"solver.dt_s = {opts.dt_s:g} s gives |lambda| dt = {rate * opts.dt_s:.3g}, within a factor "
-             f"{WARN_FACTOR:g} of the {opts.method} limit {limit:g} ({detail}); consider dt_s <= "
-             f"{limit / (WARN_FACTOR * rate):.2g} s")
-    return ratio
-
-
-def unstable_check(params, opts, lam=None):
-    """Refuse a design that is unstable at rest (an eigenvalue of the linearised model with a positive real
-    part): it departs from rest by itself, so no time step can follow it and no metric means anything."""
-    import numpy as np
-
-    from ..core import model
-
-    lam = _linearised(params, opts) if lam is None else lam
-    growth = float(np.max(lam.real))
-    if growth <= max(UNSTABLE_RATE, 1e-9 * float(np.max(np.abs(lam)))):
-        return
-    J = jacobian_at_rest(params, opts)
-    values, vectors = np.linalg.eig(J)
-    mode = np.abs(vectors[:, int(np.argmax(values.real))])
-    names = model.layout(opts).names()
-    main = [names[i].split(" [")[0] for i in np.argsort(mode)[::-1][:3] if mode[i] > 0.3 * mode.max()]
-    kind = "a static divergence" if abs(lam[np.argmax(lam.real)].imag) < 1e-9 * growth else "a growing oscillation"
-    raise ConfigError("the design", NO_VALUE,
-                      f"unstable at rest: the linearised model has an eigenvalue with real part +{growth:.3g} 1/s "
-                      f"({kind}, mostly {', '.join(main)}), so any disturbance grows e-fold every {1 / growth:.3g} s "
-                      f"whatever the time step; change the vehicle (e.g. stiffer tyres, vehicle.tyre_stiffness_N_per_m,"
-                      f" or a lighter load) or the linkage geometry")
-
-
-def _amplification_check(params, opts, warn, margin=True):
-    """The default method's explicit part: its step on the linearised model must not amplify (radius <= 1);
-    warn when twice the step would (``margin``)."""
-    from ..core.model import step_amplification
-
-    structure = _structure(opts)
-    rho = float(step_amplification(params, structure, opts.dt_s))
-    if rho > 1.0 + 1e-9:
-        raise ConfigError("solver.dt_s", opts.dt_s, f"a step that does not amplify the linearised model for method "
-                          f"rosenbrock (spectral radius {rho:.6f} > 1): halve dt_s or use method rosenbrock-dense")
-    if margin and float(step_amplification(params, structure, WARN_FACTOR * opts.dt_s)) > 1.0 + 1e-9:
-        warn(f"solver.dt_s = {opts.dt_s:g} s is within a factor {WARN_FACTOR:g} of the rosenbrock stability limit "
-             f"of the linearised model")
-
-
-def _structure(opts):
-    """The options the linearised model's programs depend on (layout and method), so that they are compiled
-    once for every run length and step (the step is an argument of theirs)."""
-    return P.Options(groups=opts.groups, links=opts.links, method=opts.method)
-
-
-def to_params(cfg: dict):
-    """``Params`` (SI, float64 leaves like ``default_params()``) from a resolved config."""
-    import jax.numpy as jnp
-
-    import numpy as np
-
-    changes = {}
-    for k in SCHEMA:
-        if k.target and k.target[0] == "params":
-            _, section, field, factor = k.target
-            value = cfg[k.section][k.key]
-            if k.name == "hydraulics.link_length_m" and value == 0:
-                continue  # no links: the library's default link stays (Options.links is off)
-            changes[f"{section}__{field}"] = jnp.asarray(np.asarray(value, dtype=float) * factor, dtype=float)
-    return P.replace(P.default_params(), **changes)
-
-
-def to_options(cfg: dict, dt_s: Optional[float] = None) -> P.Options:
-    """``Options`` from a resolved config; outputs are saved about every 10 ms of simulated time. ``dt_s``: the
-    step, in place of the config's (default: its number, or the chosen one where it is "auto",
-    :func:`step_of`)."""
-    sol = cfg["solver"]
-    dt = step_of(cfg) if dt_s is None else dt_s
-    groups = tuple(tuple(c - 1 for c in g) for g in groups_of(cfg))
-    save_every = max(1, int(round(0.01 / dt)))
-    return P.Options(groups=groups, links=cfg["hydraulics"]["link_length_m"] > 0, duration_s=sol["duration_s"],
-                     dt_s=dt, method=sol["method"],
-                     save_every=save_every, sensitivity=sol["sensitivity"], metrics_from_s=sol["metrics_from_s"],
-                     cubic_extremes=True if sol["dt_s"] == AUTO else None)  # a chosen step: as its pilot measured
-
-
 def _parse_dt(v, k: Key):
     """solver.dt_s: "auto" or a positive finite number of seconds."""
     if v == AUTO:
@@ -745,214 +574,6 @@ def _parse_dt(v, k: Key):
         raise ConfigError(k.name, v, f'"{AUTO}" or a step > 0 (s)')
     return S.check_value(dataclasses.replace(k, kind="float", parse=None, ok=_POS[0], allowed=f'> 0 or "{AUTO}"'), v)
 
-
-def step_of(cfg: dict) -> float:
-    """The step of a resolved config, s: solver.dt_s, or where it is "auto" the step :func:`step_choice` chose."""
-    dt = cfg["solver"]["dt_s"]
-    return step_choice(cfg).dt_s if dt == AUTO else dt
-
-
-def pilot_roads(cfg: dict):
-    """The step chooser's roads for a config, as a batch: the configured road and, for a random road,
-    ``PILOT_ROADS - 1`` more of its class and speed (keys folded from road.seed's)."""
-    import jax
-
-    quiet = lambda m: None  # noqa: E731 (the run itself reports on its road)
-    if cfg["road"]["kind"] != "iso8608":
-        return jax.tree.map(lambda a: a[None], wheel_input(cfg, quiet))
-    base = jax.random.PRNGKey(cfg["road"]["seed"])
-    keys = jax.numpy.stack([base] + [jax.random.fold_in(base, i) for i in range(1, PILOT_ROADS)])
-    return jax.vmap(lambda k: wheel_input(cfg, quiet, key=k))(keys)
-
-
-_CHOICES: dict = {}
-
-
-def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optional[Callable[[str], None]] = None):
-    """The step that solver.dt_s = "auto" stands for (a :class:`diffsusp.stepsize.StepChoice`), None where it
-    is a number: :func:`diffsusp.stepsize.choose_step` on :func:`pilot_roads` of each config of ``variants``
-    (default: ``cfg`` alone; a study passes the designs and roads of its range), the smallest of their steps,
-    each within the stability limit of the linearised model. Kept per process for the same configs."""
-    import json
-
-    from ..core import stepsize
-
-    if cfg["solver"]["dt_s"] != AUTO:
-        return None
-    variants = [cfg] if variants is None else list(variants)
-    key = json.dumps([[v[name] for name in SECTIONS] for v in variants], sort_keys=True, default=str)
-    if key in _CHOICES:
-        return _CHOICES[key]
-    best = None
-    for v in variants:
-        params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S)
-        choice = stable_choice(params, pilot_roads(v), opts, v["solver"]["tolerance_bar"], log)
-        if best is None or choice.dt_s < best.dt_s:
-            best = choice
-    _CHOICES[key] = best
-    return best
-
-
-def unmet_tolerance(choice) -> Optional[str]:
-    """The warning of a chosen step whose estimated error is above the tolerance (the finest step the pilot
-    tried did not meet it), else None."""
-    if choice is None or choice.error_bar <= choice.tolerance_bar:
-        return None
-    reached = (f"about {choice.error_bar:.3g} bar" if math.isfinite(choice.error_bar)
-               else "unknown: the pilot's runs diverged at every step tried")
-    return (f"solver.tolerance_bar = {choice.tolerance_bar:g} bar is not met: at the finest step the pilot tried, "
-            f"{choice.dt_s * 1e3:.4g} ms, the band and peak error is {reached}; give solver.dt_s as a number, or a "
-            "larger tolerance")
-
-
-def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Callable[[str], None]] = None):
-    """:func:`diffsusp.stepsize.choose_step` within the stability limit of the linearised model: each step
-    :func:`step_check` refuses lowers the cap below it and the pilot (its program kept) tries again. A design
-    unstable at rest is refused first: no step would pass, and every try would run the pilot again."""
-    from ..core import stepsize
-
-    unstable_check(params, opts)
-    cap = stepsize.MAX_DT_S
-    for attempt in range(4):
-        try:
-            choice = stepsize.choose_step(params, wheels, opts, tolerance_bar, max_dt_s=cap, log=log)
-        except ValueError as e:
-            raise ConfigError("solver.dt_s", AUTO, f"a step given as a number: {e}") from None
-        try:
-            step_check(params, dataclasses.replace(opts, dt_s=choice.dt_s), chosen=True)
-            return choice
-        except ConfigError:
-            # Below the stability limit at once (each try runs the pilot again), then halving from there.
-            cap = (stable_step(params, opts, choice.dt_s) if attempt == 0 else choice.dt_s / 2) * (1 - 1e-6)
-    raise ConfigError("solver.dt_s", AUTO, f"a step given as a number: no step up to {cap:.3g} s that the pilot tried "
-                                           f"is stable for method {opts.method}")
-
-
-def stable_step(params, opts, dt_s: float) -> float:
-    """The largest step up to ``dt_s`` that :func:`step_check` accepts (s): rk4's limit over the fastest mode,
-    or, for rosenbrock, the amplification of its step on the linearised model bisected in log(dt)."""
-    import numpy as np
-
-    from ..core.integrate import STABILITY_LIMIT
-    from ..core.model import step_amplification
-
-    if opts.method == "rk4":
-        return min(dt_s, STABILITY_LIMIT["rk4"] / float(np.max(np.abs(_linearised(params, opts)))))
-    lo, hi = dt_s * 1e-4, dt_s
-    for _ in range(30):  # to 0.01 % of dt
-        mid = math.sqrt(lo * hi)
-        if float(step_amplification(params, _structure(opts), mid)) > 1.0 + 1e-9:
-            hi = mid
-        else:
-            lo = mid
-    return lo
-
-
-def wheel_input(cfg: dict, warn: Callable[[str], None] = warn, key=None):
-    """Wheel input of the road section (ISO 8608 random road, flat road, or a CSV profile); ``key``: the PRNG key
-    of the random road instead of ``road.seed``'s (a batch of roads: vmap over keys)."""
-    import jax
-    import numpy as np
-
-    from ..core import road as R
-
-    road, duration = cfg["road"], cfg["solver"]["duration_s"]
-    speed = road["speed_kmh"] * U.KMH
-    if road["kind"] == "flat":
-        return R.flat_road()
-    if road["kind"] == "profile":
-        wheel = R.profile_from_csv(road["profile_csv"], speed)
-        end = float(np.asarray(wheel.origin) + np.asarray(wheel.step) * (wheel.h.shape[-1] - 1))
-        if end < speed * duration:
-            warn(f"road.profile_csv ends at s = {end:g} m but the front axle travels {speed * duration:g} m in "
-                  f"solver.duration_s = {duration:g} s: the road is flat beyond")
-        return wheel
-    key = jax.random.PRNGKey(road["seed"]) if key is None else key
-    return R.iso8608_road(key, road["class"],
-                          length_m=R.road_length_m(duration, speed), speed_mps=speed, ds_m=ROAD_DS_M,
-                          n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
-
-
-def road_spectrum(cfg: dict, bins: Optional[int] = None):
-    """The road section as a :class:`diffsusp.linear.RoadSpectrum` (the ISO 8608 class and band, the speed; the
-    tracks independent, as :func:`wheel_input` draws them) for the linear estimate; refused for a road that is
-    not random (a flat road or a measured profile has no spectrum here)."""
-    from ..core import linear as L
-    from ..core import road as R
-
-    road = cfg["road"]
-    if road["kind"] != "iso8608":
-        raise ConfigError("road.kind", road["kind"], '"iso8608" for the linear estimate (a road spectrum)')
-    axles = cfg["vehicle"]["axle_x_m"]
-    return L.spectrum_of(R.class_roughness(road["class"]), road["speed_kmh"] * U.KMH, road["n_min_per_m"],
-                         road["n_max_per_m"], track_m=cfg["vehicle"]["track_m"], bins=L.BINS if bins is None else bins,
-                         span_m=max(axles) - min(axles))
-
-
-def build(cfg: dict, warn: Callable[[str], None] = warn, log: Optional[Callable[[str], None]] = None,
-          variants: Optional[Sequence[dict]] = None, **options):
-    """(Params, Options, wheel input) in SI from a resolved config, after the checks that need the model.
-
-    ``options``: fields of :class:`~diffsusp.params.Options` a study sets beyond the config (its decimation,
-    or a function of the step giving it); the checks see the options the run will have. Where solver.dt_s is
-    "auto", the step is chosen (:func:`step_choice` with a study's ``variants``, its trials reported through
-    ``log``) after the checks that need no simulation.
-
-    Raises ConfigError for a run that cannot fit in memory (:mod:`diffsusp.budget`), a design unstable at rest,
-    a time step beyond the stability limit or a bad road profile; then warns (one ``warning: ...`` line on
-    stderr, or through ``warn``) for a number outside its plausible range (:func:`implausible`), a step near the limit, a precharge that keeps the accumulators empty or an
-    impact after the end of the run.
-    """
-    import numpy as np
-
-    from . import budget
-    from ..core import model
-
-    from ..core import stepsize
-
-    auto = cfg["solver"]["dt_s"] == AUTO
-
-    def options_at(dt):  # a study's save_every may be a function of the step
-        return dataclasses.replace(to_options(cfg, dt_s=dt), **{k: (v(dt) if callable(v) else v) for k, v in options.items()})
-
-    # An "auto" step is chosen once every check that needs no simulation has passed (at the reference step).
-    params, opts = to_params(cfg), options_at(stepsize.REFERENCE_DT_S if auto else cfg["solver"]["dt_s"])
-    # Memory first: a road or a series that cannot fit is refused before it is allocated.
-    budget.check(cfg, budget.size(cfg, trace=opts.save_every > 0), yes=True)
-    pending = implausible(cfg)  # the warnings, printed only once every check has passed (none before an error)
-    group_bar = np.asarray(model.statics(params, opts).group_pressure, dtype=float) / U.BAR
-    if not np.all(np.isfinite(group_bar)):
-        raise ConfigError("vehicle.sprung_mass_kg", cfg["vehicle"]["sprung_mass_kg"],
-                          f"a load and geometry giving a finite static pressure (got {group_bar.tolist()} bar)")
-    if np.any(group_bar <= 0):
-        veh, g = cfg["vehicle"], int(np.argmin(group_bar))
-        raise ConfigError("vehicle.cg_x_m", veh["cg_x_m"],
-                          f"a centre of gravity (here x = {veh['cg_x_m']:g}, y = {veh['cg_y_m']:g} m) inside the "
-                          f"support of the hydraulic groups: group {g + 1} would carry {group_bar[g]:.1f} bar at "
-                          "rest (<= 0), so the payload is outside the support polygon of the groups' load centres; "
-                          "move vehicle.cg_x_m / cg_y_m or regroup (hydraulics.groups)")
-    acc = cfg["accumulator"]
-    precharge = np.broadcast_to(np.asarray(acc["precharge_bar"], dtype=float), group_bar.shape)
-    if acc["connected"] and np.any(low := precharge >= group_bar):
-        which = "" if low.all() else " of " + ", ".join(f"group {g + 1}" for g in np.flatnonzero(low))
-        pending.append(f"accumulator.precharge_bar = {acc['precharge_bar']} bar is not below the static cylinder "
-                       f"pressure {', '.join(f'{v:.1f}' for v in np.unique(np.round(group_bar[low], 1)))} bar{which}: "
-                       "those accumulators stay empty (inactive) at rest")
-    wheel = wheel_input(cfg, pending.append)  # before the step check: a bad profile is reported without compiling
-    if auto:  # the chooser checked its step's stability (no margin warning for a chosen step)
-        unstable_check(params, opts)
-        choice = step_choice(cfg, variants, log)
-        opts = options_at(choice.dt_s)
-        pending += [text] if (text := unmet_tolerance(choice)) else []
-    else:
-        step_check(params, opts, pending.append)
-    dur, imp = opts.duration_s, cfg["impact"]
-    if imp["force_N"] != 0 and imp["time_s"] >= dur:
-        pending.append(f"impact.time_s = {imp['time_s']:g} s is not within the run (solver.duration_s = {dur:g} s): "
-                       "no impact")
-    for text in pending:
-        warn(text)
-    return params, opts, wheel
 
 
 # ------------------------------------------------------------------------------------------------ printing

@@ -1,8 +1,8 @@
 """Config sections: the one way a section of the config file is declared, checked and printed.
 
-Every section (``[vehicle]`` .. ``[solver]`` in :mod:`diffsusp.config`, ``[design]``, ``[montecarlo]``,
+Every section (``[vehicle]`` .. ``[solver]`` in :mod:`diffsusp.setup.config`, ``[design]``, ``[montecarlo]``,
 ``[calibrate]`` in their study modules) is a :class:`Section` of :class:`Key` entries, owned by the module
-whose concept it configures. :func:`diffsusp.config.load` reads a TOML file and ``--set`` overrides for all
+whose concept it configures. :func:`diffsusp.setup.config.load` reads a TOML file and ``--set`` overrides for all
 of them; every error is a :class:`~diffsusp.errors.ConfigError` naming ``section.key``, the value and what is
 allowed. ``docs/config.md`` is generated from the sections (:func:`markdown`).
 
@@ -33,8 +33,7 @@ import difflib
 import math
 from typing import Any, Callable, Optional, Sequence
 
-from ..errors import NO_VALUE, ConfigError
-from ..io.files import toml_value
+from ..errors import NO_VALUE, ConfigError, toml_value
 
 KINDS = ("float", "int", "bool", "str", "path", "names", "bounds", "any")
 

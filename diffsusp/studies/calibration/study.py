@@ -38,99 +38,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import re
 import time
 from typing import Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from ...io import files
-from ...setup import schema
+from ...core.params import cylinder_labels
 from ...errors import ConfigError
-from ...core.params import CORNERS, cylinder_labels
-from ...setup.schema import Key
+from ...setup import schema
+from .report import trace_report
+from .section import DEFAULT_BOUNDS, METHODS, MIN_TRACE_POINTS, ROUGHNESS_KEY, TRACE_COLUMNS, TRACE_KEY, TRACE_LIMITS
 
-TRACE_KEY = "calibrate.trace"
-TRACE_COLUMNS = ("t_s", "pressure_bar", "height_mm")
-MIN_TRACE_POINTS = 10
-ROUGHNESS_KEY = "road.roughness_scale"
-# Physically plausible ranges (engineering units of the config keys); any other float key of the model
-# gets [start / 3, start * 3] unless [calibrate.bounds] says otherwise.
-DEFAULT_BOUNDS = {
-    "vehicle.tyre_stiffness_N_per_m": (1.0e6, 1.2e7),  # one to a pair of heavy tyres per suspension
-    "vehicle.tyre_damping_Ns_per_m": (2.0e2, 2.0e4),
-    "vehicle.seal_damping_Ns_per_m": (5.0e2, 5.0e4),
-    "accumulator.orifice_mm": (1.5, 10.0),  # below the 12 mm line bore
-    "oil.bulk_modulus_Pa": (3.0e8, 1.8e9),  # mineral oil 1.4-1.8 GPa, less with hoses and entrained air
-    ROUGHNESS_KEY: (0.125, 8.0),  # ISO 8608 class A lower bound .. class C upper bound, over class B mean
-}
-# A measured trace is checked like a config value (diffsusp.schema): each column's physical bound (refused beyond)
-# and plausible range (a warning beyond), in its unit. Gauge pressure: not below vacuum, nor above the 1 000 bar
-# bound of the accumulators' precharge; height: within 10 m.
-TRACE_LIMITS = {"t_s": ((0.0, 1e6), (0.0, 3600.0)), "pressure_bar": ((-1.01325, 1000.0), (0.0, 400.0)),
-                "height_mm": ((-1e4, 1e4), (-1000.0, 1000.0))}
-METHODS = ("lbfgs", "adam")
-MAX_STEPS = 10000
-OUTPUTS = ("calibration.json", "fit_trace.csv", "calibration.png")
-SERIES_COLUMNS = ("t_s", "measured_pressure_bar", "start_pressure_bar", "fitted_pressure_bar",
-                  "measured_height_mm", "start_height_mm", "fitted_height_mm")
-
-
-# ------------------------------------------------------------------------------------ config section
-def _parse_free(v, k: Key) -> list:
-    if not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
-        raise ConfigError(k.name, v, k.allowed)
-    return list(v)
-
-
-def _parse_corner(v: str, k: Key) -> str:
-    """A cylinder label (FL, FR, RL, RR, or 1L, 1R, ... for more than two lines; checked against the layout in
-    :func:`calibrate_trace`)."""
-    c = v.strip().upper()
-    if c not in CORNERS and not re.fullmatch(r"[1-9][0-9]*[LR]", c):
-        raise ConfigError(k.name, v, k.allowed)
-    return c
-
-
-def _parse_bounds(v, k: Key) -> dict:
-    """``{"section.key": [lo, hi]}`` -> ``{"section.key": (lo, hi)}``; an entry's error names
-    ``calibrate.bounds.section.key``."""
-    if not isinstance(v, dict):
-        raise ConfigError(k.name, v, k.allowed)
-    out = {}
-    for name, b in v.items():
-        from ...setup import config as C
-
-        own = C.key(name)  # a box lies within the key's own physical bound
-        entry = Key(k.section, f"{k.key}.{name}", "bounds", None, own.unit if own else "-",
-                    "[lo, hi], two numbers with 0 < lo < hi", "", bound=own.bound if own else ())
-        out[name] = tuple(schema.check_value(entry, b))
-    return out
-
-
-# (bound, plausible) of each number (diffsusp.schema).
-LIMITS = {"calibrate.steps": ((0, MAX_STEPS), (0, 1000)), "calibrate.learning_rate": ((0.0, 10.0), (1e-4, 1.0))}
-SECTION = schema.Section("calibrate", "fitting parameters to a measured trace", schema.with_limits((
-    Key("calibrate", "trace_csv", "path", "", "-", "a CSV file t_s,pressure_bar[,height_mm]",
-        "the measured trace (relative to the config file's folder)"),
-    Key("calibrate", "free", "any", [], "-", 'a list of config keys, e.g. ["vehicle.tyre_stiffness_N_per_m"]',
-        f"keys to fit: float keys of the model, or {ROUGHNESS_KEY} (a factor on the road's Gd(n0))",
-        parse=_parse_free),
-    Key("calibrate", "corner", "str", "FL", "-", "a cylinder label: " + ", ".join(CORNERS) + " for two axle lines, "
-        "1L, 1R, 2L, ... for more", "the measured cylinder",
-        parse=_parse_corner),
-    Key("calibrate", "steps", "int", 30, "-", f"an integer in [0, {MAX_STEPS}]", "iterations at most",
-        lambda v: 0 <= v <= MAX_STEPS),
-    Key("calibrate", "method", "str", "lbfgs", "-", "one of " + ", ".join(METHODS),
-        "lbfgs: quasi-Newton, line search on loss values; adam: for noisy objectives",
-        lambda v: v in METHODS),
-    Key("calibrate", "learning_rate", "float", 0.1, "-", "in (0, 10]", "adam only: step in the log-sigmoid "
-        "coordinates", lambda v: 0 < v <= 10),
-    Key("calibrate", "bounds", "any", {}, "-", 'a table "section.key" = [lo, hi]',
-        "bounds of free keys (their units), instead of the plausible defaults", parse=_parse_bounds),
-), LIMITS), command="calibrate")
-
+# The names of the study's section and report are the study's too (diffsusp.studies.calibration.study.SECTION, ...).
+from .report import OUTPUTS, write_outputs, write_progress  # noqa: F401
+from .section import LIMITS, MAX_STEPS, SECTION  # noqa: F401
 
 # ------------------------------------------------------------------------------------ free parameters
 @dataclasses.dataclass(frozen=True)
@@ -414,13 +335,14 @@ def calibrate_trace(cfg: dict, trace: dict, free_keys: Sequence[str], corner: st
                     log: Callable[[str], None] = print, on_step: Optional[Callable[[list], None]] = None) -> dict:
     """Fit ``free_keys`` of the config ``cfg`` to a measured ``trace`` (:func:`read_trace`); returns the
     report (start and fitted values, bounds, residuals, history) and the series for the figure."""
-    from ...setup import config as C
+    from ...setup import build
 
     labels = cylinder_labels(len(cfg["vehicle"]["axle_x_m"]))
     if corner not in labels:
         raise ConfigError("calibrate.corner", corner, "one of " + ", ".join(labels))
     check_trace_in_run(trace, cfg)
-    params, opts, wheel = C.build(cfg, save_every=lambda dt: save_interval_steps(trace["t_s"], dt))
+    run = build.run(cfg, save_every=lambda dt: save_interval_steps(trace["t_s"], dt))
+    params, opts, wheel = run.params, run.opts, run.wheel
     free = free_parameters(free_keys, cfg, bounds)
     u0 = to_u(free, [f.start for f in free])
     log(f"      {len(trace['t_s'])} samples over {trace['t_s'][0]:g}..{trace['t_s'][-1]:g} s, cylinder {corner}"
@@ -431,99 +353,3 @@ def calibrate_trace(cfg: dict, trace: dict, free_keys: Sequence[str], corner: st
     return trace_report(result, free, trace, corner, opts)
 
 
-def _rms(x) -> float:
-    return float(np.sqrt(np.mean(np.square(x))))
-
-
-def trace_report(result: Fit, free, trace, corner, opts) -> dict:
-    def residuals(aux):
-        r = {"pressure_rms_bar": _rms(aux["pressure_bar"] - trace["pressure_bar"])}
-        if trace["height_mm"] is not None:
-            dz = (aux["height_mm"] - np.mean(aux["height_mm"])) - (trace["height_mm"] - np.mean(trace["height_mm"]))
-            r["height_rms_mm"] = _rms(dz)
-        r["diverged_at_s"] = None if int(aux["diverged_step"]) < 0 else int(aux["diverged_step"]) * opts.dt_s
-        return r
-
-    return {
-        "parameters": [{"key": f.key, "start": f.start, "fitted": float(v), "lower_bound": f.lo, "upper_bound": f.hi,
-                        "at_bound": bool(min(v / f.lo, f.hi / v) < 1.001)}
-                       for f, v in zip(free, result.theta)],
-        "loss_start": result.history[0]["loss"], "loss_fitted": result.loss,
-        "residuals_start": residuals(result.aux_start), "residuals_fitted": residuals(result.aux_best),
-        "measured_pressure_std_bar": float(np.std(trace["pressure_bar"])),
-        "corner": corner, "samples": int(len(trace["t_s"])), "iterations": len(result.history) - 1,
-        "stopped": result.stopped,
-        "history": result.history, "wall_time_s": result.wall_s,
-        "series": {"t_s": trace["t_s"], "measured_pressure_bar": trace["pressure_bar"],
-                   "start_pressure_bar": np.asarray(result.aux_start["pressure_bar"]),
-                   "fitted_pressure_bar": np.asarray(result.aux_best["pressure_bar"]),
-                   **({} if trace["height_mm"] is None else {
-                       "measured_height_mm": trace["height_mm"],
-                       "start_height_mm": np.asarray(result.aux_start["height_mm"]),
-                       "fitted_height_mm": np.asarray(result.aux_best["height_mm"])})},
-    }
-
-
-# ---------------------------------------------------------------------------------------------- outputs
-def write_progress(out: str, history: list, free_keys: Sequence[str], trace_csv: str, cfg: dict) -> str:
-    """``calibration.json`` with the iterations so far (``"status": "running"``): an interrupted fit keeps them."""
-    doc = {"status": "running", "free": list(free_keys), "history": history, "trace_csv": trace_csv, "config": cfg}
-    path = os.path.join(out, OUTPUTS[0])
-    files.write_text(path, files.to_json(doc))
-    return path
-
-
-def write_outputs(out: str, report: dict, trace_csv: str, cfg: dict) -> list:
-    """The final :data:`OUTPUTS` of :func:`calibrate_trace`'s report, all or none (the final
-    ``calibration.json`` replaces :func:`write_progress`'s); returns their paths."""
-    doc = {"status": "done", **{k: v for k, v in report.items() if k != "series"}, "trace_csv": trace_csv,
-           "config": cfg}
-    series = report["series"]
-    names = [k for k in SERIES_COLUMNS if k in series]
-    title = f"calibration to {os.path.basename(trace_csv)}: cylinder {report['corner']}"
-    with files.Outputs(out) as o:
-        paths = [o.json(OUTPUTS[0], doc),
-                 o.csv(OUTPUTS[1], names, zip(*(np.asarray(series[k], dtype=float) for k in names))),
-                 o.figure(OUTPUTS[2], fit_figure(report, title), dpi=120)]
-    return paths
-
-
-def fit_figure(report: dict, title: str):
-    """Measured, start and fitted pressure (and height) against time, and the loss over the iterations."""
-    from ...io.plots import figure
-
-    s = report["series"]
-    has_z = "measured_height_mm" in s
-    fig, axes = figure(11.5, 8.0 if has_z else 6.4, 3 if has_z else 2, 1,
-                       height_ratios=(3, 2, 2) if has_z else (3, 2))
-    c = report["corner"]
-    r0, r1 = report["residuals_start"], report["residuals_fitted"]
-    a = axes[0]
-    a.plot(s["t_s"], s["measured_pressure_bar"], ".", color="0.35", markersize=2.5, label="measured")
-    a.plot(s["t_s"], s["start_pressure_bar"], color="#d62728", linewidth=1.0, alpha=0.8,
-           label=f"start (RMS misfit {r0['pressure_rms_bar']:.2f} bar)")
-    a.plot(s["t_s"], s["fitted_pressure_bar"], color="#1f77b4", linewidth=1.3,
-           label=f"fitted (RMS misfit {r1['pressure_rms_bar']:.2f} bar)")
-    a.set_ylabel(f"pressure {c} [bar]")
-    a.set_xlabel("time [s]")
-    a.legend(loc="upper left", fontsize=8.5)
-    if has_z:
-        b = axes[1]
-        b.plot(s["t_s"], s["measured_height_mm"] - np.mean(s["measured_height_mm"]), ".", color="0.35",
-               markersize=2.5, label="measured (mean removed)")
-        b.plot(s["t_s"], s["fitted_height_mm"] - np.mean(s["fitted_height_mm"]), color="#1f77b4", linewidth=1.3,
-               label=f"fitted (RMS misfit {r1['height_rms_mm']:.2f} mm)")
-        b.set_ylabel("platform height [mm]")
-        b.set_xlabel("time [s]")
-        b.legend(loc="upper left", fontsize=8.5)
-    h = axes[-1]
-    it = [e["iteration"] for e in report["history"]]
-    h.semilogy(it, [e["loss"] for e in report["history"]], "o-", markersize=3, color="k")
-    h.set_xlabel("iteration")
-    h.set_ylabel("loss (normalised misfit) [-]")
-    fitted = ", ".join(f"{p['key']} {p['start']:.4g} -> {p['fitted']:.4g}" for p in report["parameters"])
-    h.set_title(fitted, loc="left", fontsize=9)
-    for ax in axes:
-        ax.grid(True, alpha=0.35)
-    fig.suptitle(title, fontsize=11)
-    return fig

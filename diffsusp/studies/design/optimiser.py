@@ -1,16 +1,16 @@
 """The optimiser of accumulator sizing: augmented Lagrangian over a box, with projected quasi-Newton inner solvers.
 
 It minimises f(z) subject to g_i(z) <= 0 inside the box lower <= z <= upper (kept by projection), given a
-function that returns f, g and their gradients at z (:class:`Evaluation`); :mod:`diffsusp.design` gives it
+function that returns f, g and their gradients at z (:class:`Evaluation`); :mod:`diffsusp.studies.design.study` gives it
 the sizing problem in log space. Method: augmented Lagrangian (Powell-Hestenes-Rockafellar) for the
 inequality constraints, with the merit (f normalised by its value at the start, f^ = f / f_0)::
 
     Phi(z; lam, mu) = f^(z) + sum_i ( max(0, lam_i + mu g_i(z))^2 - lam_i^2 ) / (2 mu)
 
-minimised over the box by one of three inner solvers: a projected quasi-Newton (damped BFGS) trust-region
-step ("bfgs"), ``optax.scale_by_lbfgs`` directions on the free variables with a projected backtracking line
-search ("lbfgs"; Bertsekas 1982, projected Newton methods for problems with simple constraints, SIAM J.
-Control Optim. 20(2)), or ``optax.adam`` ("adam").
+minimised over the box by one of three inner solvers (:data:`SOLVERS`, each an :class:`InnerSolver`): a
+projected quasi-Newton (damped BFGS) trust-region step ("bfgs"), ``optax.scale_by_lbfgs`` directions on the
+free variables with a projected backtracking line search ("lbfgs"; Bertsekas 1982, projected Newton methods
+for problems with simple constraints, SIAM J. Control Optim. 20(2)), or ``optax.adam`` ("adam").
 After each accepted step whose projected gradient is below the inner tolerance the multipliers are updated
 ``lam_i <- max(0, lam_i + mu g_i)`` and mu grows tenfold when the violation did not fall by 4x. Unlike a
 penalty (which stops outside the constraint) or a barrier (which stops inside it), the method of multipliers
@@ -228,6 +228,165 @@ def _backtrack(t, phi0, slope0, phi_t, t_min_factor=0.1, t_max_factor=0.5):
     return float(np.clip(t_new, t_min_factor * t, t_max_factor * t))
 
 
+class InnerSolver(NamedTuple):
+    """An inner solver of the merit over the box, in the optax style: pure functions of an explicit state.
+
+    init(z) -> state. update(state, z, grad, new_merit) -> (trial, state): the next point to evaluate from the
+    iterate z and the merit's gradient there (new_merit: the multipliers changed since the last call).
+    judge(state, z, s, phi, grad, merit) -> (accepted, note, stall, state): the verdict on the step s = trial - z
+    given the merit (phi, its gradient) at the trial, or None when the trial was not finite; stall is the reason
+    to stop, or None. inner_done(pg, omega, k): whether the inner problem counts as solved at evaluation k.
+    Every state has a field ``radius`` (the history's column of that name).
+    """
+
+    init: Callable
+    update: Callable
+    judge: Callable
+    inner_done: Callable
+
+
+class BfgsState(NamedTuple):
+    """State of the "bfgs" solver: the Hessian model (None before the first step) and the trust radius."""
+
+    B: Optional[np.ndarray]
+    radius: float
+
+
+class LbfgsState(NamedTuple):
+    """State of the "lbfgs" solver: curvature pairs, line search (d None when a new one is due, t) and |t d|_inf."""
+
+    mem: LbfgsMemory
+    d: Optional[np.ndarray]
+    t: float
+    radius: float
+
+
+class AdamState(NamedTuple):
+    """State of the "adam" solver: optax's state and a radius that only a non-finite trial changes."""
+
+    opt: Any
+    radius: float
+
+
+def _solved_to_omega(pg, omega, k) -> bool:
+    """The inner problem is solved once the projected gradient of the merit is below omega."""
+    return pg <= omega
+
+
+def _every_third(pg, omega, k) -> bool:
+    """The inner problem counts as solved at every third evaluation."""
+    return k % 3 == 0
+
+
+def _shrunk_radius(s) -> float:
+    """The radius after a rejected or non-finite step s: a quarter of its length."""
+    return max(0.25 * float(np.max(np.abs(s))), 1e-8)
+
+
+def bfgs_solver(lower, upper, max_step) -> InnerSolver:
+    """The projected damped-BFGS trust-region solver ("bfgs"): :func:`box_newton_step`, rejected steps shrink it."""
+
+    def init(z):
+        """No Hessian model yet, the first trust radius."""
+        return BfgsState(None, min(0.25, max_step))
+
+    def update(state, z, grad, new_merit):
+        """The box Newton step of the model, B scaled from the first gradient so that its step fills the radius."""
+        B = state.B
+        if B is None:
+            B = np.eye(z.shape[0]) * max(float(np.max(np.abs(grad))), 1e-12) / state.radius
+        return z + box_newton_step(z, grad, B, lower, upper, state.radius), state._replace(B=B)
+
+    def judge(state, z, s, phi, grad, merit):
+        """Accept on a sufficient ratio rho of actual to predicted decrease, updating B and the radius by rho."""
+        if merit is None:
+            return False, None, None, state._replace(radius=_shrunk_radius(s))
+        phi_new, grad_new = merit
+        B, radius = state.B, state.radius
+        step_len = float(np.max(np.abs(s)))
+        predicted = -float(grad @ s + 0.5 * s @ B @ s)
+        rho = (phi - phi_new) / predicted if predicted > 0 else -1.0
+        if phi_new < phi and rho > 1e-4:
+            B = _bfgs_update(B, s, grad_new - grad)
+            if rho > 0.75 and step_len >= 0.99 * radius:
+                radius = min(2.0 * radius, max_step)
+            elif rho < 0.25:
+                radius = max(0.5 * step_len, 1e-8)
+            if rho > 1.5 and step_len < 0.99 * radius:
+                # The merit fell more than twice as fast as the model predicted on a step short of the
+                # trust radius: B overstates the curvature (the objective is concave in log space below the
+                # knee of the band curve, where damped BFGS keeps B positive but too large). Halve it.
+                B = 0.5 * B
+            return True, f"accepted (rho {rho:.2f})", None, BfgsState(B, radius)
+        radius = _shrunk_radius(s)
+        stall = "the trust region collapsed" if radius < 1e-7 else None
+        return False, f"rejected (rho {rho:.2f})", stall, state._replace(radius=radius)
+
+    return InnerSolver(init, update, judge, _solved_to_omega)
+
+
+def lbfgs_solver(lower, upper, max_step) -> InnerSolver:
+    """The projected L-BFGS solver ("lbfgs"): :func:`lbfgs_direction`, then a backtracking projected line search."""
+
+    def init(z):
+        """An empty memory and no line search under way."""
+        return LbfgsState(lbfgs_memory(z.shape[0]), None, 1.0, min(0.25, max_step))
+
+    def update(state, z, grad, new_merit):
+        """The next trial P(z + t d) of the line search, starting a new one (t = 1 or less) when due."""
+        d, t = state.d, state.t
+        if d is None or new_merit:
+            d = lbfgs_direction(state.mem, z, grad, lower, upper)
+            t = min(1.0, max_step / max(float(np.max(np.abs(d))), 1e-300))
+        return project(z + t * d, lower, upper), state._replace(d=d, t=t, radius=t * float(np.max(np.abs(d))))
+
+    def judge(state, z, s, phi, grad, merit):
+        """Accept on the Armijo condition, storing the pair; else backtrack, stalling when the step vanishes."""
+        if merit is None:
+            return False, None, None, state._replace(t=state.t * 0.25, radius=_shrunk_radius(s))
+        phi_new, grad_new = merit
+        t = state.t
+        slope = float(grad @ s)  # the merit's slope along the whole projected step; slope / t is per unit of t
+        if phi_new <= phi + ARMIJO * slope and phi_new < phi:
+            # Only the free variables' part of the pair: it models the Hessian's free block, whose inverse is
+            # the projected Newton step, where a full pair models the inverse Hessian's free block instead.
+            free = _free_set(z, grad, lower, upper)
+            mem = lbfgs_push(state.mem, np.where(free, s, 0.0), np.where(free, grad_new - grad, 0.0))
+            return True, f"accepted (t {t:.3g})", None, state._replace(mem=mem, d=None)
+        t_new = _backtrack(t, phi, slope / t, phi_new)
+        stall = "the line search found no decrease" if t_new * float(np.max(np.abs(state.d))) < 1e-7 else None
+        return False, f"rejected (t {t:.3g})", stall, state._replace(t=t_new)
+
+    return InnerSolver(init, update, judge, _solved_to_omega)
+
+
+def adam_solver(lower, upper, max_step) -> InnerSolver:
+    """The ``optax.adam`` solver ("adam"), learning rate max_step / 5, every finite step taken."""
+    import optax
+
+    tx = optax.adam(max_step / 5.0)
+
+    def init(z):
+        """optax's state at z."""
+        return AdamState(tx.init(z), min(0.25, max_step))
+
+    def update(state, z, grad, new_merit):
+        """One adam step from z, projected into the box."""
+        upd, opt = tx.update(grad, state.opt, z)
+        return project(z + np.asarray(upd), lower, upper), state._replace(opt=opt)
+
+    def judge(state, z, s, phi, grad, merit):
+        """Every finite step is taken."""
+        if merit is None:
+            return False, None, None, state._replace(radius=_shrunk_radius(s))
+        return True, "adam step", None, state
+
+    return InnerSolver(init, update, judge, _every_third)
+
+
+SOLVERS = {"bfgs": bfgs_solver, "lbfgs": lbfgs_solver, "adam": adam_solver}  # method name -> solver factory
+
+
 def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, iterations=30, max_step=0.5,
              penalty=1e-4, tolerance=1e-3, method="bfgs", enforce=None, names: Sequence[str] = (),
              progress=None) -> Outcome:
@@ -237,25 +396,23 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
     point evaluated lies in it. iterations: evaluations at most (every trial counts, rejected or not).
     max_step: largest step (trust-region radius cap, or first trial of a line search; infinity norm, log
     units). tolerance: feasibility (g <= tolerance) and stationarity (projected gradient of the Lagrangian,
-    infinity norm, relative to f at the start). method: "bfgs" (projected damped BFGS in a trust region;
-    rejected steps shrink it), "lbfgs" (:func:`lbfgs_direction` from ``optax.scale_by_lbfgs``, then a
-    backtracking line search along the projection arc z(t) = P(z + t d) from t = 1, or less so that the
-    step is at most max_step, to the Armijo condition; a rejected trial is a backtracking step) or "adam"
-    (``optax.adam`` with learning rate max_step / 5, every step taken).
+    infinity norm, relative to f at the start). method: the inner solver (:data:`SOLVERS`): "bfgs" (projected
+    damped BFGS in a trust region; rejected steps shrink it), "lbfgs" (:func:`lbfgs_direction` from
+    ``optax.scale_by_lbfgs``, then a backtracking line search along the projection arc z(t) = P(z + t d) from
+    t = 1, or less so that the step is at most max_step, to the Armijo condition; a rejected trial is a
+    backtracking step) or "adam" (``optax.adam`` with learning rate max_step / 5, every step taken).
     enforce: mask of the constraints used (others are reported only). names: the constraints' names, for the
     message of an infeasible end (else their index). progress(record) is called per evaluation.
     """
-    import optax
-
-    if method not in ("bfgs", "lbfgs", "adam"):
-        raise ValueError(f"method must be one of bfgs, lbfgs, adam, got {method!r}")
+    if method not in SOLVERS:
+        raise ValueError(f"method must be one of {', '.join(SOLVERS)}, got {method!r}")
     lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
     t0 = time.perf_counter()
     z = project(z0, lower, upper)
     cur = evaluate(z)
     if not (np.isfinite(cur.f) and np.all(np.isfinite(cur.g))):
         raise FloatingPointError("the start design gives a non-finite objective or constraint")
-    m, n = cur.g.shape[0], z.shape[0]
+    m = cur.g.shape[0]
     mask = np.ones(m, bool) if enforce is None else np.asarray(enforce, bool)
 
     def masked(e: Evaluation) -> Evaluation:
@@ -266,15 +423,10 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
     lam, mu = np.zeros(m), float(penalty)
     omega = 0.1  # inner stationarity tolerance, tightened at each multiplier update
     viol_prev = np.inf
-    radius = min(0.25, max_step)
-    B = None
-    mem = lbfgs_memory(n) if method == "lbfgs" else None
-    d, t_ls = None, 1.0  # lbfgs: the direction of the line search under way (None: none) and its step
-    adam = optax.adam(max_step / 5.0) if method == "adam" else None
-    adam_state = adam.init(z) if adam else None
+    solver = SOLVERS[method](lower, upper, max_step)
+    state = solver.init(z)
     history, feasible = [], []
     status, message = "iterations", f"stopped after {iterations} evaluations"
-    note = "start"
     step_len = 0.0
 
     def lagrangian_pg(e, lam_):
@@ -282,31 +434,29 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
 
     def record(e, accepted, note_):
         phi, _ = merit_and_grad(e, f_ref, lam, mu)
-        rec = Record(len(history), e.z.copy(), float(e.f), e.g.copy(), phi, accepted, lam.copy(), mu, radius,
-                     step_len, lagrangian_pg(e, lam), time.perf_counter() - t0, note_)
+        rec = Record(len(history), e.z.copy(), float(e.f), e.g.copy(), phi, accepted, lam.copy(), mu,
+                     state.radius, step_len, lagrangian_pg(e, lam), time.perf_counter() - t0, note_)
         history.append(rec)
         if progress:
             progress(rec)
 
     if np.max(cur.g) <= tolerance:
         feasible.append(cur)
-    record(cur, True, note)
+    record(cur, True, "start")
     fresh = True  # cur is a new point: the multipliers may be updated there
     k = 1
     done = False
     while k < iterations and not done:
         phi, grad = merit_and_grad(cur, f_ref, lam, mu)
         viol = float(max(0.0, np.max(cur.g)))
-        trial = None
         # Outer (multiplier) updates: once the inner problem is solved to omega at a new point (adam: every
         # third step), and again, without a new evaluation, while the box leaves no step to take (the point is
         # then an exact minimiser of Phi over the box). Since max(0, lam + mu g) are the weights of grad Phi,
         # the Lagrangian gradient with the new multipliers equals grad Phi with the old ones.
         for _ in range(40):
             pg = _projected_gradient_norm(cur.z, grad, lower, upper)
-            inner_done = pg <= omega if method != "adam" else (k % 3 == 0)
-            if (fresh and inner_done) or pg <= 1e-12:
-                d = None  # the merit changed: a new direction
+            new_merit = (fresh and solver.inner_done(pg, omega, k)) or pg <= 1e-12
+            if new_merit:
                 lam = np.maximum(0.0, lam + mu * cur.g)
                 if viol > tolerance and viol > 0.25 * viol_prev:
                     mu = min(10.0 * mu, 1e8)
@@ -319,19 +469,7 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
                     done = True
                     break
             fresh = False
-            if method == "adam":
-                upd, adam_state = adam.update(grad, adam_state, cur.z)
-                trial = project(cur.z + np.asarray(upd), lower, upper)
-            elif method == "lbfgs":
-                if d is None:
-                    d = lbfgs_direction(mem, cur.z, grad, lower, upper)
-                    t_ls = min(1.0, max_step / max(float(np.max(np.abs(d))), 1e-300))
-                radius = t_ls * float(np.max(np.abs(d)))
-                trial = project(cur.z + t_ls * d, lower, upper)
-            else:
-                if B is None:
-                    B = np.eye(n) * max(float(np.max(np.abs(grad))), 1e-12) / radius
-                trial = cur.z + box_newton_step(cur.z, grad, B, lower, upper, radius)
+            trial, state = solver.update(state, cur.z, grad, new_merit)
             step_len = float(np.max(np.abs(trial - cur.z)))
             if step_len >= 1e-10:
                 break
@@ -347,61 +485,19 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
         finite = bool(np.isfinite(new.f) and np.all(np.isfinite(new.g)) and np.all(np.isfinite(new.df))
                       and np.all(np.isfinite(new.dg)))
         if not finite:
-            radius = max(0.25 * step_len, 1e-8)
-            t_ls *= 0.25
+            *_, state = solver.judge(state, cur.z, s, phi, grad, None)
             record(new._replace(f=float("nan")), False, "non-finite (diverged?): step rejected")
             continue
         new = masked(new)
-        if method == "adam":
+        accepted, note, stall, state = solver.judge(state, cur.z, s, phi, grad, merit_and_grad(new, f_ref, lam, mu))
+        if accepted:
             cur, fresh = new, True
             if np.max(new.g) <= tolerance:
                 feasible.append(new)
-            record(new, True, "adam step")
-            continue
-        phi_new, grad_new = merit_and_grad(new, f_ref, lam, mu)
-        if method == "lbfgs":
-            slope = float(grad @ s)  # the merit's slope along the projected step, per unit of t / t_ls
-            if phi_new <= phi + ARMIJO * slope and phi_new < phi:
-                # Only the free variables' part of the pair: it models the Hessian's free block, whose inverse is
-                # the projected Newton step, where a full pair models the inverse Hessian's free block instead.
-                free = _free_set(cur.z, grad, lower, upper)
-                mem = lbfgs_push(mem, np.where(free, s, 0.0), np.where(free, grad_new - grad, 0.0))
-                d = None
-                cur, fresh = new, True
-                if np.max(new.g) <= tolerance:
-                    feasible.append(new)
-                record(new, True, f"accepted (t {t_ls:.3g})")
-            else:
-                t_old = t_ls
-                t_ls = _backtrack(t_ls, phi, slope / t_ls, phi_new)
-                record(new, False, f"rejected (t {t_old:.3g})")
-                if t_ls * float(np.max(np.abs(d))) < 1e-7:
-                    status, message = "stalled", f"stalled after {k} evaluations: the line search found no decrease"
-                    break
-            continue
-        predicted = -float(grad @ s + 0.5 * s @ B @ s)
-        rho = (phi - phi_new) / predicted if predicted > 0 else -1.0
-        if phi_new < phi and rho > 1e-4:
-            B = _bfgs_update(B, s, grad_new - grad)
-            if rho > 0.75 and step_len >= 0.99 * radius:
-                radius = min(2.0 * radius, max_step)
-            elif rho < 0.25:
-                radius = max(0.5 * step_len, 1e-8)
-            if rho > 1.5 and step_len < 0.99 * radius:
-                # The merit fell more than twice as fast as the model predicted on a step short of the
-                # trust radius: B overstates the curvature (the objective is concave in log space below the
-                # knee of the band curve, where damped BFGS keeps B positive but too large). Halve it.
-                B = 0.5 * B
-            cur, fresh = new, True
-            if np.max(new.g) <= tolerance:
-                feasible.append(new)
-            record(new, True, f"accepted (rho {rho:.2f})")
-        else:
-            radius = max(0.25 * step_len, 1e-8)
-            record(new, False, f"rejected (rho {rho:.2f})")
-            if radius < 1e-7:
-                status, message = "stalled", f"stalled after {k} evaluations: the trust region collapsed"
-                break
+        record(new, accepted, note)
+        if stall:
+            status, message = "stalled", f"stalled after {k} evaluations: {stall}"
+            break
 
     best = cur
     if np.max(cur.g) > tolerance:
@@ -414,5 +510,3 @@ def minimise(evaluate: Callable[[np.ndarray], Evaluation], z0, lower, upper, *, 
                        f"violated point violates {names[worst] if len(names) == m else worst} by "
                        f"{100 * cur.g[worst]:.3g} % of its limit")
     return Outcome(best, history, lam, mu, status, message, len(history))
-
-

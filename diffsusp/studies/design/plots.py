@@ -1,7 +1,7 @@
 """The figures of accumulator sizing: the iterate path over the objective's map, and the history.
 
 Each function returns a matplotlib ``Figure`` (drawn without pyplot, so no display is needed); the caller
-saves it (:meth:`diffsusp.files.Outputs.figure`).
+saves it (:meth:`diffsusp.io.files.Outputs.figure`).
 """
 
 from __future__ import annotations
@@ -10,10 +10,10 @@ import math
 
 import numpy as np
 
-from .study import CONSTRAINTS, OBJECTIVES, Problem
-from .report import CONSTRAINT_TEXT
-from .optimiser import Outcome
 from ...io.plots import figure
+from .optimiser import Outcome
+from .section import CONSTRAINT_TEXT, CONSTRAINTS, OBJECTIVES
+from .study import Problem
 
 DPI = 130
 
@@ -25,7 +25,7 @@ def plot_map(problem: Problem, out: Outcome, axes=None, values=None, extra_point
     """Iterate path over the objective's contour map with the constraint boundaries (g = 0).
 
     extra_points: (x, y, label, marker) in engineering units; scan: the start scan's designs ({name: value},
-    engineering units, as in the report of :func:`diffsusp.design.choose_start`)."""
+    engineering units, as in the report of :func:`diffsusp.studies.design.study.choose_start`)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
     from matplotlib.ticker import FixedLocator, FormatStrFormatter

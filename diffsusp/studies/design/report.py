@@ -1,5 +1,5 @@
 """The sizing's reports: the constraint table, the V0 x p0 degeneracy statement, answer.json, history.csv, the
-progress line and the output files of ``diffsusp optimize`` (the problem and the search: :mod:`diffsusp.design`)."""
+progress line and the output files of ``diffsusp optimize`` (the problem and the search: :mod:`diffsusp.studies.design.study`)."""
 
 from __future__ import annotations
 
@@ -8,21 +8,14 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ...io import files
-from ... import units as U
-from .study import CONSTRAINTS, OBJECTIVES, PRECHARGE, VOLUME, Problem
-from .optimiser import Evaluation, Outcome
 from ...core.params import cylinder_labels
+from ...io import files
+from . import plots as P
+from .optimiser import Evaluation, Outcome
+from .section import CONSTRAINT_TEXT, CONSTRAINTS, OBJECTIVES, P_ATM_BAR, PRECHARGE, VOLUME
+from .study import Problem
 
 # ----------------------------------------------------------------------------------------------- reporting
-P_ATM_BAR = U.P_ATM / U.BAR
-CONSTRAINT_TEXT = {
-    "impact": ("impact pressure", "bar", "<="),
-    "height": ("platform height change", "mm", "<"),
-    "ratio": ("diaphragm pressure ratio p_max / p0", "-", "<="),
-    "precharge": ("precharge / lowest working pressure", "-", "<="),
-    "empty": ("time with an empty accumulator", "s", "="),
-}
 
 
 def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
@@ -122,7 +115,7 @@ def _summary_metrics(aux) -> dict:
 
 
 def answer_doc(problem: Problem, out: Outcome, timing: dict, rows, degen) -> dict:
-    """The content of answer.json; arrays stay numpy (:func:`diffsusp.files.to_json` writes them as lists)."""
+    """The content of answer.json; arrays stay numpy (:func:`diffsusp.io.files.to_json` writes them as lists)."""
     e = out.best
     d = problem.design
     name, unit = OBJECTIVES[d["objective"]]
@@ -206,8 +199,7 @@ def figure_title(problem: Problem) -> str:
 def write_outputs(out_dir: str, problem: Problem, out: Outcome, timing: dict, rows, degen, axes=None,
                   values=None) -> list:
     """history.csv, answer.json (with the map when ``axes`` is given), path.png (two or more free variables)
-    and history.png into ``out_dir``, all or none (:class:`diffsusp.files.Outputs`); returns their paths."""
-    from . import plots as P
+    and history.png into ``out_dir``, all or none (:class:`diffsusp.io.files.Outputs`); returns their paths."""
 
     scan = timing.get("scan")
     doc = answer_doc(problem, out, timing, rows, degen)

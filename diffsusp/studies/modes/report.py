@@ -2,7 +2,7 @@
 responses to the road and to the impact, and its statistics on the config's ISO 8608 road spectrum
 (:mod:`diffsusp.linear`; docs/model.md, "Linear analysis"). Nothing is time-stepped.
 
-Outputs (:data:`OUTPUTS`, in one folder, all or none through :class:`diffsusp.files.Outputs`):
+Outputs (:data:`OUTPUTS`, in one folder, all or none through :class:`diffsusp.io.files.Outputs`):
 
 - ``modes.json``: the modes with the accumulators connected and isolated (orifices at their zero tangent) and,
   for an ISO 8608 road, connected with each orifice at its equivalent linear resistance on that road; modes
@@ -28,12 +28,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ...setup import config as C
-from ...io import files
 from ...core import linear as L
-from ...errors import ConfigError
 from ...core.metrics import wk_response
 from ...core.params import cylinder_labels, default_params, replace
+from ...errors import ConfigError
+from ...io import files
+from ...setup import build
+from ...setup import config as C
 from ...units import BAR, KMH, KN, LITRE, MM
 
 OUTPUTS = ("modes.json", "frequency_response.csv", "frequency_response.png", "modes.png", "road_spectrum.json",
@@ -41,7 +42,6 @@ OUTPUTS = ("modes.json", "frequency_response.csv", "frequency_response.png", "mo
 MIN_MODE_HZ = 0.01  # below: the neutral modes (oil shared by linked cylinders, rigid-body drift), counted only
 F_MIN_HZ, F_MAX_HZ, N_FREQUENCIES = 0.1, 100.0, 400
 METHOD = "linear estimate: ISO 8608 spectrum, statistical linearisation of the orifice, Rice expected band"
-DT_S = 1e-3  # Options need a step; the linear analysis takes none, and this one needs no choosing
 RESISTANCE_UNIT = BAR / LITRE  # Pa s/m^3 in one bar s/L
 MRAD = 1e-3  # rad
 SET_NAMES = {"accumulator_connected": "accumulators connected",
@@ -216,7 +216,8 @@ def run_modes(cfg: dict, out: str, log: Callable[[str], None] = print,
     from ... import __version__
 
     t0 = time.perf_counter()
-    params, opts = C.to_params(cfg), C.to_options(cfg, dt_s=DT_S)
+    run = build.at_rest(cfg, refuse_unstable=False)  # an unstable design is analysed, with a warning
+    params, opts = run.params, run.opts
     if cfg["impact"]["duration_s"] == 0:
         # linear.state_space reads the force inside the pulse, which a pulse of no length does not have: the
         # model gets the default pulse's length with no force, which is what a pulse of no length is
@@ -228,7 +229,7 @@ def run_modes(cfg: dict, out: str, log: Callable[[str], None] = print,
     labels = cylinder_labels(opts.n_lines)
     speed = cfg["road"]["speed_kmh"] * KMH
     try:
-        spectrum = C.road_spectrum(cfg)
+        spectrum = run.spectrum()
     except ConfigError as e:
         spectrum = None
         log(f"      note: no road spectrum ({e}): road_spectrum.json is not written, and the frequency "
@@ -261,7 +262,7 @@ def run_modes(cfg: dict, out: str, log: Callable[[str], None] = print,
     modes_doc["neutral"] = neutral
     unstable = []  # one warning for every set of modes: a design unstable at rest is analysed, not refused
     for key, ms in found.items():  # every mode, the neutral ones too: a slow one may grow
-        limit = max(C.UNSTABLE_RATE, 1e-9 * max(abs(m.eigenvalue) for m in ms))  # config.unstable_check's
+        limit = max(build.UNSTABLE_RATE, 1e-9 * max(abs(m.eigenvalue) for m in ms))  # build.unstable_check's
         growing = [m for m in ms if m.eigenvalue.real > limit]
         if growing:
             worst = max(growing, key=lambda m: m.eigenvalue.real)

@@ -1,8 +1,8 @@
 """The figures of a Monte-Carlo road study: histograms, exceedance curves, metrics and probabilities against speed.
 
-Each function takes the :class:`~diffsusp.montecarlo.Study`, its per-road results and its statistics and returns
+Each function takes the :class:`~diffsusp.studies.montecarlo.study.Study`, its per-road results and its statistics and returns
 a matplotlib ``Figure`` (drawn without pyplot, so no display is needed); the caller saves it
-(:meth:`diffsusp.files.Outputs.figure`).
+(:meth:`diffsusp.io.files.Outputs.figure`).
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from ...io.files import unit_of
-from .study import METRICS, worst
 from ...io.plots import figure
+from .section import METRICS, worst
 
 DPI = 110
 _COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#7f7f7f")

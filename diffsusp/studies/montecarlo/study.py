@@ -2,10 +2,10 @@
 
 A study is a grid of *cases*, design x road class x speed, each run on the same ``n_roads`` random roads
 (``diffsusp montecarlo``, :mod:`diffsusp.cli.montecarlo`). Its config section ``[montecarlo]`` is
-:data:`SECTION`, read with the other sections by :func:`diffsusp.config.load_config`; :func:`load` turns the
+:data:`SECTION`, read with the other sections by :func:`diffsusp.setup.config.load_config`; :func:`load` turns the
 resolved config into a :class:`Study`. Every simulation is the ordinary :func:`diffsusp.simulate.simulate` of
 the configured vehicle; this module only organises many of them. The figures are in
-:mod:`diffsusp.montecarlo_plots`.
+:mod:`diffsusp.studies.montecarlo.plots`.
 
 Roads and seeds
     Road ``r`` (0-based) of every case is drawn from the key ``fold_in(PRNGKey(seed), r)``: the key depends
@@ -20,7 +20,7 @@ Roads and seeds
 
 Work units
     The (case, road) pairs are numbered road-major, ``item = road * n_cases + case``, and cut into chunks of
-    ``chunk_size`` items (the last one shorter). One chunk is one call of :func:`diffsusp.batch.run` on
+    ``chunk_size`` items (the last one shorter). One chunk is one call of :func:`diffsusp.io.batch.run` on
     :class:`RoadProgram`: each device draws its share of the roads from their keys and runs ``simulate`` on
     them as one native batch (per-item roads and design parameters), the items split over a one-axis mesh
     of all devices (``jax.devices()``; the chunk is padded to a multiple of the device count, the padding
@@ -28,7 +28,7 @@ Work units
 
 Chunk files and ``--resume``
     Each finished chunk is written atomically to ``DIR/chunks/chunk_<start>-<stop>.npz``
-    (:class:`diffsusp.store.ChunkStore`), so a killed run leaves only whole chunks. Each file holds its item
+    (:class:`diffsusp.io.store.ChunkStore`), so a killed run leaves only whole chunks. Each file holds its item
     range, the SHA-256 of the study specification (config, designs, cases, seed, kept metrics, road length:
     everything that sets a road's numbers, not chunk size nor road count), the SHA-256 of the model's
     source code, and the SHA-256 of its own arrays. ``--resume`` reuses a chunk only when all of these
@@ -80,230 +80,34 @@ Several hosts
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import json
 import math
 import os
-import re
 import sys
 import time
 from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from ...io import batch as B
-from ...setup import budget
-from ...setup import config as C
-from ...io import files
-from ...io import report
-from ...setup import schema
 from ... import units as U
 from ...errors import ConfigError
-from .estimators import CONFIDENCE, Z95, describe, roads_for_probability, wilson_interval
-from ...core.params import cylinder_labels
+from ...io import batch as B
+from ...io import files, report
 from ...io.store import ChunkStore, chunk_format, code_hash, digest, is_writer
+from ...setup import budget, build
+from ...setup import config as C
+from .estimators import CONFIDENCE, Z95, describe, roads_for_probability, wilson_interval
+from .report import write_outputs
+from .section import SECTION, parse_criterion, worst
 
-FALLBACK_FOR = {"rk4": "rosenbrock", "rosenbrock": "rosenbrock-dense"}  # the next more robust method
+# The names of the study's section and report are the study's too (diffsusp.studies.montecarlo.study.SECTION, ...).
+from .report import road_columns, road_rows, summary_table, write_roads_npz  # noqa: F401
+from .section import LIMITS, METRICS, Criterion  # noqa: F401
+
 CHUNK_FORMAT = chunk_format("montecarlo")  # "diffsusp-montecarlo-chunk/1": existing studies resume
 STATS_FORMAT = "diffsusp-montecarlo-stats/1"
 
-# name -> (per corner, worst-cylinder reduction, label) of the hard metrics of diffsusp.metrics.finish
-METRICS = {
-    "peak_pressure_bar": (True, "max", "peak pressure"),
-    "impact_pressure_bar": (True, "max", "impact pressure"),
-    "pressure_band_bar": (True, "max", "pressure band"),
-    "min_pressure_bar": (True, "min", "minimum pressure"),
-    "static_pressure_bar": (True, "max", "static pressure"),
-    "height_change_mm": (False, "max", "platform height change"),
-    "suspension_travel_mm": (True, "max", "suspension travel"),
-    "wk_rms_accel_mps2": (False, "max", "Wk-weighted RMS acceleration"),
-    "dynamic_tyre_load": (True, "max", "dynamic tyre load coefficient"),
-    "empty_time_s": (True, "max", "time with an empty accumulator"),
-}
-
-
-def _quantity(name: str) -> str:
-    """A metric's name without its unit suffix (:data:`diffsusp.files.UNIT_SUFFIXES`)."""
-    suffix = next((s for s, _ in files.UNIT_SUFFIXES if name.endswith(s)), "")
-    return name[: len(name) - len(suffix)]
-
 
 # --------------------------------------------------------------------------------------- [montecarlo] keys
-@dataclasses.dataclass(frozen=True)
-class Criterion:
-    """``metric > threshold`` (or ``<``, ``>=``, ``<=``) on the worst cylinder's value, in the metric's unit."""
-
-    metric: str
-    op: str
-    threshold: float
-
-    @property
-    def text(self) -> str:
-        return f"{self.metric} {self.op} {self.threshold:g}"
-
-    def exceeds(self, x):
-        x = np.asarray(x, dtype=float)
-        return {">": x > self.threshold, ">=": x >= self.threshold, "<": x < self.threshold,
-                "<=": x <= self.threshold}[self.op]
-
-
-_CRITERION = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=|>|<)\s*([-+]?[0-9.]+(?:[eE][-+]?[0-9]+)?)\s*$")
-_DESIGN_SECTIONS = ("vehicle", "linkage", "cylinder", "oil", "accumulator", "impact")
-_DESIGNS_ALLOWED = ('a non-empty list of tables {name = "...", "section.key" = value, ...} with distinct names and '
-                    "keys of the vehicle, linkage, cylinder, oil, accumulator or impact sections")
-_CRITERIA_ALLOWED = 'a list of "metric > value" or "metric < value" strings (value in the metric\'s unit)'
-
-
-def _parse_classes(v, k):
-    classes = [v] if isinstance(v, str) else v
-    if not (isinstance(classes, list) and classes and all(isinstance(c, str) for c in classes)):
-        raise ConfigError(k.name, v, k.allowed)
-    classes = [c.strip().upper() for c in classes]
-    if any(c not in C.ROAD_CLASSES for c in classes) or len(set(classes)) != len(classes):
-        raise ConfigError(k.name, v, k.allowed)
-    return classes
-
-
-def _parse_speeds(v, k):
-    speeds = [v] if schema.is_number(v) else v
-    if not (isinstance(speeds, list) and speeds
-            and all(schema.is_number(x) and math.isfinite(x) and x > 0 for x in speeds)
-            and len(set(float(x) for x in speeds)) == len(speeds)):
-        raise ConfigError(k.name, v, k.allowed)
-    for x in speeds:
-        schema.check_bound(k, x, shown=v)
-    return [float(x) for x in speeds]
-
-
-def _parse_metrics(v, k):
-    if not (isinstance(v, list) and v and all(isinstance(m, str) for m in v)):
-        raise ConfigError(k.name, v, k.allowed)
-    for m in v:
-        if m not in METRICS:
-            close = difflib.get_close_matches(m, list(METRICS), n=1)
-            raise ConfigError(k.name, m, (f"did you mean {close[0]}? " if close else "") + k.allowed)
-    if len(set(v)) != len(v):
-        raise ConfigError(k.name, v, "each metric once")
-    return list(v)
-
-
-def _parse_criteria(v, k):
-    """The criteria as their normalised texts ("impact_pressure_bar > 20"); errors name ``criteria[i]``."""
-    if not (isinstance(v, list) and all(isinstance(c, str) for c in v)):
-        raise ConfigError(k.name, v, k.allowed)
-    parsed = []
-    for i, text in enumerate(v):
-        c = parse_criterion(text, f"{k.name}[{i}]")
-        if c.text in (p.text for p in parsed):
-            raise ConfigError(f"{k.name}[{i}]", text, "each criterion once")
-        parsed.append(c)
-    return [c.text for c in parsed]
-
-
-def _flatten(table: dict, where: str) -> dict:
-    """{"accumulator": {"volume_L": 1}} or {"accumulator.volume_L": 1} -> {"accumulator.volume_L": 1}."""
-    out = {}
-    for k, v in table.items():
-        if k == "name":
-            continue
-        if isinstance(v, dict):
-            for k2, v2 in v.items():
-                if isinstance(v2, dict):
-                    raise ConfigError(f"{where}.{k}.{k2}", v2, "a value, not a table")
-                out[f"{k}.{k2}"] = v2
-        else:
-            out[k] = v
-    return out
-
-
-def _parse_designs(designs, where: str) -> list:
-    """[{"name": str, "set": {"section.key": value}}], names distinct, keys of the numeric sections."""
-    if isinstance(designs, dict):
-        designs = [designs]
-    if not (isinstance(designs, list) and designs and all(isinstance(d, dict) for d in designs)):
-        raise ConfigError(where, designs, _DESIGNS_ALLOWED)
-    out, names = [], set()
-    for i, d in enumerate(designs):
-        at = f"{where}[{i}]"
-        name = d.get("name", f"design {i + 1}")
-        if not (isinstance(name, str) and name.strip()):
-            raise ConfigError(f"{at}.name", name, "a non-empty string")
-        if name in names:
-            raise ConfigError(f"{at}.name", name, "a name not used by another design")
-        names.add(name)
-        changes = _flatten(d, at)
-        for k in changes:
-            parts = k.split(".")
-            if len(parts) != 2:
-                raise ConfigError(f"{at}.{k}", changes[k], 'a key "section.key", e.g. "accumulator.volume_L"')
-            if parts[0] not in _DESIGN_SECTIONS:
-                raise ConfigError(f"{at}.{k}", changes[k],
-                                  f"a key of the sections {', '.join(_DESIGN_SECTIONS)} (road and solver keys are "
-                                  "shared by all cases: set them in their own sections or in montecarlo.classes/"
-                                  "speeds_kmh)")
-        out.append({"name": name, "set": changes})
-    return out
-
-
-def _check(mc: dict, cfg: dict) -> dict:
-    """The rules between the keys and with the core config; the designs parsed (their default included)."""
-    # classes and speeds default to the core road's single value
-    for k in ("classes", "speeds_kmh"):
-        if not isinstance(mc[k], list):
-            mc[k] = [mc[k]]
-    # a criterion's metric is kept even if montecarlo.metrics does not list it
-    mc["metrics"] = mc["metrics"] + [c.metric for c in map(parse_criterion, mc["criteria"])
-                                     if c.metric not in mc["metrics"]]
-    fb = mc["fallback_method"]
-    if fb == cfg["solver"]["method"]:
-        raise ConfigError("montecarlo.fallback_method", fb, f"a method other than solver.method = {fb!r}, or \"\"")
-    mc["designs"] = _parse_designs(mc["designs"], "montecarlo.designs")
-    return mc
-
-
-def _mc(key, kind, default, unit, allowed, description, ok=None, parse=None, default_from=""):
-    return schema.Key("montecarlo", key, kind, default, unit, allowed, description, ok, parse=parse,
-                      default_from=default_from)
-
-
-# (bound, plausible) of each number (diffsusp.schema): a speed as road.speed_kmh; counts within what the memory
-# and time budgets (diffsusp.budget) then size.
-LIMITS = {
-    "montecarlo.n_roads": ((1, 10**9), (1, 10**6)),
-    "montecarlo.chunk_size": ((1, 10**6), (1, 65536)),
-    "montecarlo.seed": C.LIMITS["road.seed"],
-    "montecarlo.speeds_kmh": C.LIMITS["road.speed_kmh"],
-    "montecarlo.precision_probability": ((0.0, 0.5), (1e-4, 0.1)),
-    "montecarlo.precision_mean_rel": ((0.0, 1.0), (1e-4, 0.2)),
-}
-SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x road class x speed, many random "
-                         "ISO 8608 roads each", schema.with_limits((
-    _mc("n_roads", "int", 100, "-", "an integer >= 1", "random roads per case", lambda v: v >= 1),
-    _mc("chunk_size", "int", 64, "-", "an integer >= 1", "simulations per chunk (one sharded call; one chunk file)",
-        lambda v: v >= 1),
-    _mc("seed", "int", None, "-", "an integer in [0, 2^32)",
-        "base random seed: road r of every case uses fold_in(PRNGKey(seed), r)", lambda v: 0 <= v < 2**32,
-        default_from="road.seed"),
-    _mc("classes", "any", None, "-", "a non-empty list of ISO 8608 classes A..H, each once",
-        "road classes; default [road.class]", parse=_parse_classes, default_from="road.class"),
-    _mc("speeds_kmh", "any", None, "km/h", "a non-empty list of distinct speeds > 0 (km/h)",
-        "speeds; default [road.speed_kmh]", parse=_parse_speeds, default_from="road.speed_kmh"),
-    _mc("designs", "any", [{"name": "as configured"}], "-", _DESIGNS_ALLOWED,
-        "designs: config overrides applied on top of the configured vehicle"),
-    _mc("metrics", "any", ["peak_pressure_bar", "impact_pressure_bar", "pressure_band_bar", "height_change_mm"], "-",
-        "a non-empty list of metric names: " + ", ".join(METRICS), "metrics kept per road", parse=_parse_metrics),
-    _mc("criteria", "any", ["impact_pressure_bar > 20", "height_change_mm > 50"], "-", _CRITERIA_ALLOWED,
-        "exceedance criteria (the paper's: impact pressure <= 20 bar, height change < 50 mm)",
-        parse=_parse_criteria),
-    _mc("precision_probability", "float", 0.01, "-", "in (0, 0.5]",
-        "wanted half-width of the 95% interval of each exceedance probability", lambda v: 0 < v <= 0.5),
-    _mc("precision_mean_rel", "float", 0.01, "-", "in (0, 1)",
-        "wanted half-width of the 95% interval of each mean, relative to the mean", lambda v: 0 < v < 1),
-    _mc("fallback_method", "str", "", "-", "one of " + ", ".join(C.METHODS) + ', or "" (none)',
-        "integrator that recomputes the roads on which solver.method diverged (e.g. rosenbrock behind rk4); "
-        "without one, diverged roads are excluded from the statistics", lambda v: v == "" or v in C.METHODS),
-    _mc("figures", "bool", True, "-", "true or false", "write the PNG figures"),
-), LIMITS), command="montecarlo", check=_check)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -373,18 +177,8 @@ class Study:
         return code_hash()
 
 
-def parse_criterion(text: str, key: str = "montecarlo.criteria") -> Criterion:
-    """The criterion of a text such as "impact_pressure_bar > 20"; ConfigError naming ``key`` otherwise."""
-    m = _CRITERION.match(text)
-    if not m:
-        raise ConfigError(key, text, _CRITERIA_ALLOWED + ', e.g. "impact_pressure_bar > 20"')
-    if m.group(1) not in METRICS:
-        raise ConfigError(key, text, "a metric among: " + ", ".join(METRICS))
-    return Criterion(m.group(1), m.group(2), float(m.group(3)))
-
-
 def size(cfg: dict, mc: dict):
-    """The study's size (:func:`diffsusp.budget.size`): every case's roads, a chunk in memory at once."""
+    """The study's size (:func:`diffsusp.setup.budget.size`): every case's roads, a chunk in memory at once."""
     n_cases = len(mc["designs"]) * len(mc["classes"]) * len(mc["speeds_kmh"])
     return budget.size(cfg, runs=mc["n_roads"] * n_cases, batch=mc["chunk_size"], trace=False,
                        speed_kmh=max(mc["speeds_kmh"]), speed_key="montecarlo.speeds_kmh",
@@ -409,7 +203,6 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     """
     import jax
 
-    from ...core import model
     from ...core import road as R
 
     cfg = C.load_config(path, overrides, sections=(SECTION,))
@@ -421,19 +214,19 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     budget.check({**cfg, SECTION.name: mc}, size(cfg, mc), yes=yes)  # before any road or compilation (the step's pilot)
     designs = [_design_config(cfg, d, f"montecarlo.designs[{i}]") for i, d in enumerate(mc["designs"])]
     auto = cfg["solver"]["dt_s"] == C.AUTO  # the step is chosen once every design has passed its checks
-    opts = dataclasses.replace(C.to_options(cfg, dt_s=1e-3 if auto else None), save_every=0)
+    opts = dataclasses.replace(build.to_options(cfg, dt_s=1e-3 if auto else None), save_every=0)
     fallback = dataclasses.replace(opts, method=mc["fallback_method"]) if mc["fallback_method"] else None
     params, resolved = [], []
     pending = C.implausible({**cfg, SECTION.name: mc})  # printed once every design has passed its checks
     for d, dcfg in zip(mc["designs"], designs):
         pending += [f"design {d['name']!r}: {text}" for text in C.implausible(dcfg) if text not in pending]
-        p = C.to_params(dcfg)
+        p = build.to_params(dcfg)
         for o in (opts, fallback) if fallback else (opts,):
             try:
-                C.unstable_check(p, o) if auto else C.step_check(p, o, pending.append)
+                build.unstable_check(p, o) if auto else build.step_check(p, o, pending.append)
             except ConfigError as e:
                 raise ConfigError(e.key, e.value, f"{e.allowed} (design {d['name']!r}, method {o.method})") from None
-        group_bar = np.asarray(model.statics(p, opts).group_pressure, dtype=float) / U.BAR
+        group_bar = build.static_bar(dcfg)
         acc = dcfg["accumulator"]
         precharge = np.broadcast_to(np.asarray(acc["precharge_bar"], dtype=float), group_bar.shape)
         if acc["connected"] and np.any(precharge >= group_bar):
@@ -450,12 +243,12 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
 
     # An "auto" step: every design on the roughest class at the fastest speed, whose roads excite the fastest content.
     worst = {"road.class": max(mc["classes"], key=R.class_roughness), "road.speed_kmh": float(max(mc["speeds_kmh"]))}
-    choice = C.step_choice(cfg, [C.with_values(d, worst) for d in designs], log)  # None for a given step
+    choice = build.step_choice(cfg, [C.with_values(d, worst) for d in designs], log)  # None for a given step
     if choice:
         opts, fallback = (o and dataclasses.replace(o, dt_s=choice.dt_s) for o in (opts, fallback))
-        pending += [text] if (text := C.unmet_tolerance(choice)) else []
+        pending += [text] if (text := build.unmet_tolerance(choice)) else []
         for p in params if fallback else ():  # the fallback method runs at the same step: stable there too
-            C.step_check(p, fallback, pending.append, chosen=True)
+            build.step_check(p, fallback, pending.append, chosen=True)
     for text in pending:
         warn(text)
     cases = tuple(Case(d["name"], c, v) for d in mc["designs"] for c in mc["classes"] for v in mc["speeds_kmh"])
@@ -488,7 +281,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
 # ------------------------------------------------------------------------------------- batched computation
 @dataclasses.dataclass(frozen=True)
 class RoadProgram:
-    """One device's share of a chunk (the local program of :func:`diffsusp.batch.run`): its roads drawn from
+    """One device's share of a chunk (the local program of :func:`diffsusp.io.batch.run`): its roads drawn from
     their keys, its designs taken from the stacked ones, and ``simulate`` on them as one native batch.
 
     Its fields are the study's static road settings and kept metrics; equal instances are equal programs,
@@ -716,7 +509,7 @@ def assemble(study: Study, items: dict) -> dict:
 
 # ---------------------------------------------------------------------------------------------- statistics
 def validity(study: Study, results: dict) -> list:
-    """The range-of-validity warnings of every case (:func:`diffsusp.report.validity` over its valid roads)."""
+    """The range-of-validity warnings of every case (:func:`diffsusp.io.report.validity` over its valid roads)."""
     lines = []
     for i, case in enumerate(study.cases):
         ok = results["diverged_step"][i] < 0
@@ -727,15 +520,6 @@ def validity(study: Study, results: dict) -> list:
                                 study.cfg)
         lines += [f"{case.label}: {text}" for text in found]
     return lines
-
-
-def worst(name: str, values) -> np.ndarray:
-    """Worst-cylinder value of a metric (max over the cylinders, min for min_pressure_bar); scalars as they are."""
-    per_corner, how, _ = METRICS[name]
-    v = np.asarray(values, dtype=float)
-    if not per_corner:
-        return v
-    return v.min(axis=-1) if how == "min" else v.max(axis=-1)
 
 
 def statistics(study: Study, results: dict) -> dict:
@@ -784,115 +568,6 @@ def statistics(study: Study, results: dict) -> dict:
         "warnings": validity(study, results),
         "config": {**study.cfg, SECTION.name: mc},
     }
-
-
-# ------------------------------------------------------------------------------------------------- outputs
-def road_columns(study: Study) -> list:
-    """Column names of roads.csv (units in the names)."""
-    cols = ["case", "design", "road_class", "speed_kmh", "road", "diverged", "fallback"]
-    for m in study.metrics:
-        q = _quantity(m)
-        tail = m[len(q):]  # the unit suffix of the name: _bar, _mm, _mps2, _s, or none
-        if METRICS[m][0]:
-            cols += [f"{q}_worst{tail}"] + [f"{q}_{c}{tail}" for c in cylinder_labels(study.opts.n_lines)]
-        else:
-            cols.append(f"{q}{tail}")
-    return cols
-
-
-def road_rows(study: Study, results: dict):
-    """The rows of roads.csv, one per case and road: the case, the road index, whether it diverged, worst and
-    per-corner values (every digit, and ``nan`` written as such)."""
-    for i, case in enumerate(study.cases):
-        for r in range(study.n_roads):
-            row = [i, case.design, case.road_class, f"{case.speed_kmh:g}", r, int(results["diverged_step"][i, r] >= 0),
-                   int(results["fallback"][i, r])]
-            for m in study.metrics:
-                v = np.asarray(results[m][i, r], dtype=float)
-                vals = [worst(m, v)] + list(v) if METRICS[m][0] else [v]
-                row += [repr(float(x)) for x in vals]
-            yield row
-
-
-def write_roads_npz(f, study: Study, results: dict):
-    np.savez(f, **{m: results[m] for m in study.metrics},
-             **{f"{m}_worst": worst(m, results[m]) for m in study.metrics},
-             diverged_step=results["diverged_step"], fallback=results["fallback"],
-             case_design=np.array([c.design for c in study.cases]),
-             case_road_class=np.array([c.road_class for c in study.cases]),
-             case_speed_kmh=np.array([c.speed_kmh for c in study.cases]),
-             road=np.arange(study.n_roads), cylinders=np.array(cylinder_labels(study.opts.n_lines)),
-             units=np.array(json.dumps({m: files.unit_of(m) for m in study.metrics})))
-
-
-def summary_table(study: Study, stats: dict) -> str:
-    """Terminal tables per case: metric statistics (worst cylinder) and exceedance probabilities."""
-    cases = stats["cases"]
-    labels = [f"{c['design']} | {c['road_class']} | {c['speed_kmh']:g}" for c in cases]
-    lw = max(len(x) for x in labels + ["design | class | km/h"]) + 2
-    lines = ["metrics, worst cylinder: mean +/- half-width of its 95% interval, and 95th percentile"]
-    w = 32
-    lines.append(f"{'':<{lw}}{'':>6}" + "".join(f"{(METRICS[m][2][:w - 8] + ' [' + files.unit_of(m) + ']'):>{w}}"
-                                              for m in study.metrics))
-    lines.append(f"{'design | class | km/h':<{lw}}{'n':>6}" + "".join(f"{'mean    +/-     p95':>{w}}"
-                                                                      for _ in study.metrics))
-    for label, c in zip(labels, cases):
-        row = f"{label:<{lw}}{c['n_roads'] - c['n_diverged']:>6}"
-        for m in study.metrics:
-            s = c["metrics"][m]
-            if s.get("n", 0) > 1:
-                half = 0.5 * (s["mean_ci95"][1] - s["mean_ci95"][0])
-                row += f"{s['mean']:>{w - 16}.4g} {half:>7.2g} {s['p95']:>7.4g}"
-            else:
-                row += f"{'-':>{w}}"
-        lines.append(row)
-    if study.criteria:
-        h = study.mc["precision_probability"]
-        lines += ["", f"exceedance probability [95% Wilson interval], and roads needed for +/- {100 * h:g} "
-                      "percentage points"]
-        w = max(36, *(len(c.text) + 2 for c in study.criteria))
-        lines.append(f"{'design | class | km/h':<{lw}}{'n':>6}" + "".join(f"{c.text:>{w}}" for c in study.criteria))
-        for label, c in zip(labels, cases):
-            row = f"{label:<{lw}}{c['n_roads'] - c['n_diverged']:>6}"
-            for cr in study.criteria:
-                e = c["criteria"][cr.text]
-                cell = (f"{100 * e['probability']:5.1f}% [{100 * e['ci95'][0]:4.1f}, {100 * e['ci95'][1]:5.1f}]  "
-                        f"n {e['roads_for_precision']:>6}" if e["n"] else "-")
-                row += f"{cell:>{w}}"
-            lines.append(row)
-    fb = study.mc["fallback_method"]
-    for c in cases:
-        if c["n_fallback"]:
-            lines.append(f"note: {c['n_fallback']} road(s) of {c['design']}, class {c['road_class']}, "
-                         f"{c['speed_kmh']:g} km/h diverged with {study.opts.method} and were recomputed with {fb}")
-        if c["n_diverged"]:
-            other = FALLBACK_FOR.get(study.opts.method)
-            hint = "" if fb or not other else f' (set montecarlo.fallback_method = "{other}" to recompute them)'
-            lines.append(f"warning: {c['n_diverged']} road(s) diverged in {c['design']}, class {c['road_class']}, "
-                         f"{c['speed_kmh']:g} km/h and are excluded from its statistics, which are biased low{hint}")
-    return "\n".join(lines)
-
-
-def write_outputs(study: Study, results: dict, stats: dict, run_info: dict, out_dir: str, log=print):
-    """roads.csv, roads.npz, stats.json, run.json and the figures, all or none (:class:`diffsusp.files.Outputs`)."""
-    from . import plots
-
-    with files.Outputs(out_dir) as o:
-        o.csv("roads.csv", road_columns(study), road_rows(study, results))
-        o.write("roads.npz", lambda f: write_roads_npz(f, study, results), "wb")
-        o.json("stats.json", stats)
-        if study.mc["figures"]:
-            for m in study.metrics:
-                o.figure(f"hist_{m}.png", plots.plot_histograms(study, results, stats, m), dpi=plots.DPI)
-            for name, fn in (("exceedance.png", plots.plot_exceedance), ("speed.png", plots.plot_speed),
-                             ("speed_exceedance.png", plots.plot_speed_exceedance)):
-                if fn is plots.plot_speed_exceedance and not study.criteria:
-                    continue
-                o.figure(name, fn(study, results, stats), dpi=plots.DPI)
-        o.json("run.json", run_info)
-    log(summary_table(study, stats))
-    for name in o.names:
-        log(f"  {os.path.join(out_dir, name)}")
 
 
 # ------------------------------------------------------------------------------------------------ throughput

@@ -1,6 +1,6 @@
-"""The figures of the paper's study (:mod:`diffsusp.paper`), drawn from its tables as read back from disk.
+"""The figures of the paper's study (:mod:`diffsusp.studies.paper.study`), drawn from its tables as read back from disk.
 
-Each function takes the columns of ``sweeps.csv`` and ``traces.csv`` (:func:`diffsusp.paper.read_csv`) and
+Each function takes the columns of ``sweeps.csv`` and ``traces.csv`` (:func:`diffsusp.studies.paper.study.read_csv`) and
 returns a matplotlib Figure; every plotted line carries a ``gid`` naming the rows it shows, so a test can
 find it and compare its numbers with the files. :func:`draw` makes all of them, by file name.
 """
@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .study import HEIGHT_LIMIT_MM, IMPACT_LIMIT_BAR, PAPER_REPORTED, in_order, road_name, select
 from ...io.plots import figure
 from ...units import BAR, P_ATM
+from .report import in_order, road_name, select
+from .section import HEIGHT_LIMIT_MM, IMPACT_LIMIT_BAR, PAPER_REPORTED
 
 FIGURES = ("fig11_volume_sweep.png", "fig12_precharge_sweep.png", "sweep_summary.png", "fig16_pressure_off_on.png",
            "fig17_height_off_on.png", "impact_flat_road.png", "degeneracy.png")
