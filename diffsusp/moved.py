@@ -29,7 +29,7 @@ MOVED = {  # old name (under diffsusp) -> the module it is now
     "montecarlo": "studies.montecarlo.study", "montecarlo_plots": "studies.montecarlo.plots",
     "estimators": "studies.montecarlo.estimators",
     "calibration": "studies.calibration.study",
-    "linear_report": "studies.modes.report",
+    "linear_report": "studies.modes.study",
 }
 
 

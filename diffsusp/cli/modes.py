@@ -1,5 +1,5 @@
 """``diffsusp modes``: the linear analysis of the configured vehicle (modes, frequency responses, the road
-spectrum's statistics), its progress and printed tables; the analysis is :func:`diffsusp.studies.modes.report.run_modes`."""
+spectrum's statistics), its progress and printed tables; the analysis is :func:`diffsusp.studies.modes.study.run_modes`."""
 
 from __future__ import annotations
 
@@ -56,6 +56,7 @@ def register(sub):
 def run(args) -> int:
     from ..setup import config
     from ..studies.modes import report as linear_report
+    from ..studies.modes import study as modes_study
 
     t0 = time.perf_counter()
     loading(args)
@@ -71,7 +72,7 @@ def run(args) -> int:
         profile_from_csv(road["profile_csv"], road["speed_kmh"] * KMH)
         stage("      road.kind = \"profile\": the linear analysis has no road spectrum for a measured profile "
               "(modes and frequency responses only)")
-    summary, paths = linear_report.run_modes(cfg, args.out, log=stage)
+    summary, paths = modes_study.run_modes(cfg, args.out, log=stage)
     modes = summary["modes"]
     for key in ("accumulator_connected", "accumulator_isolated", "accumulator_connected_on_road"):
         if key in modes:

@@ -16,8 +16,6 @@ from .section import CONSTRAINT_TEXT, CONSTRAINTS, OBJECTIVES, P_ATM_BAR, PRECHA
 from .study import Problem
 
 # ----------------------------------------------------------------------------------------------- reporting
-
-
 def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
     """Every constraint at a design: limit, smooth (guaranteed) value, hard value, g, active (a multiplier, or
     g within 10 x design.tolerance of 0), satisfied."""

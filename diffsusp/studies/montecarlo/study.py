@@ -108,8 +108,6 @@ STATS_FORMAT = "diffsusp-montecarlo-stats/1"
 
 
 # --------------------------------------------------------------------------------------- [montecarlo] keys
-
-
 @dataclasses.dataclass(frozen=True)
 class Case:
     design: str

@@ -70,8 +70,6 @@ WORK = ".paper-partial"  # the chunk stores of an unfinished run, inside the out
 
 
 # ---------------------------------------------------------------------------------------------- the study
-
-
 def step_variants(cfg: dict, study: Study) -> list:
     """The designs an "auto" step is chosen on: the ends of both sweeps and the accumulators off, so that every
     design of the study is run at one step that keeps the tolerance."""
