@@ -61,26 +61,30 @@ class _Carry(NamedTuple):
     running: M.Running
     bad_step: jax.Array
     bad_entry: jax.Array
-    # The valves' opening at the stage times of the step about to be taken, computed by the step before.
-    # Computed inside the step from its time (or read from inputs computed ahead for the chunk), it was
-    # recomputed (or re-read) in every kernel that uses it: 12-18 % of a step (docs/performance.md).
+    # The valves' opening at the stage times of the step about to be taken, computed by the step before, since
+    # computing it inside the step (or reading it from the chunk's inputs) repeats it in every kernel that uses
+    # it: 12-18 % of a step (docs/performance.md).
     valves: jax.Array
 
 
-def _sample(t, y, x, fr, wheel, st, opts):
-    yr, _ = R.evaluate(wheel, t, st.lag)
-    return {
-        "t_s": t,
-        "pressure_bar": fr.corner_pressure / BAR,
-        "height_mm": x[0] / MM,
-        "roll_mrad": x[1] * 1e3,  # ISO 8855: > 0 lifts the left side
-        "pitch_mrad": x[2] * 1e3,  # > 0 lifts the rear
-        "wheel_mm": x[model.layout(opts).wheels] / MM,
-        "road_mm": yr / MM,
-        "stroke_mm": fr.travel / MM,
-        "tyre_force_kN": fr.tyre_force / 1e3,
-        "accumulator_oil_L": fr.accumulator_oil / LITRE,
-    }
+class _Run(NamedTuple):
+    """What every stage of a run reads and none changes: its inputs and the constants derived from them once."""
+
+    params: Params
+    wheel: WheelInput
+    statics: model.Statics  # as a step reads them: a native batch's shared entries stay unbatched
+    statics_b: model.Statics  # one per trajectory, batch last (for a single run the step's)
+    ref: jax.Array  # the SI static state the scaled state deviates from: (n[, B])
+    scale: jax.Array  # the scale of each state entry, against the trailing batch axis: (n[, 1])
+    tyre_static: jax.Array  # the tyres' static load, N
+    sections: list  # the Wk weighting's biquads at the step (metrics.wk_sections)
+    segments: jax.Array  # the road's interpolants, built once outside the loop (road.segment_table)
+    dt: float | jax.Array  # opts.dt_s, or simulate_at's traced step
+
+    @property
+    def batched(self) -> bool:
+        """Whether the state carries a trailing batch axis (a native batch of wheel inputs)."""
+        return self.wheel.h.ndim == 3
 
 
 def _warn_if_float32():
@@ -144,170 +148,233 @@ def _simulate(params: Params, wheel, opts: Options, step_s) -> Result:
         return _in_blocks(params, p_axes, wheel, opts, n_batch, step_s)
     dt = opts.dt_s if step_s is None else step_s
     active = None if step_s is None else jnp.round(opts.duration_s / step_s).astype(int)
-    lay = model.layout(opts)
-    if batched:
-        def per_trajectory(f):
-            return jax.vmap(lambda p: f(p, opts), in_axes=(p_axes,), out_axes=-1, axis_size=n_batch)(params)
+    run = _prepare(params, wheel, opts, p_axes, dt)
+    carry = _start(run, opts, p_axes)
+    carry, trace = _integrate(run, opts, p_axes, carry, active)
+    if M.dense(opts, dt):  # the end of the run is a sample too: a metric still moving there is then no step short
+        carry = carry._replace(running=_end_sample(run, opts, carry, opts.n_steps if active is None else active))
+    return _finish(run, opts, carry, trace)
 
-        ref_b, st_b = per_trajectory(model.static_state), per_trajectory(model.statics)
+
+def _prepare(params: Params, wheel, opts: Options, p_axes, dt) -> _Run:
+    """The rest state, statics and constants of a run, computed once rather than at every step."""
+    batched = wheel.h.ndim == 3
+    if batched:
+        n_batch = wheel.h.shape[0]
+        ref = _per_trajectory(model.static_state, params, opts, p_axes, n_batch)
+        st_b = _per_trajectory(model.statics, params, opts, p_axes, n_batch)
         st = _step_statics(params, p_axes, opts, st_b)
-        ref = ref_b[:, 0]  # for the dtype only
     else:
-        ref = ref_b = model.static_state(params, opts)
+        ref = model.static_state(params, opts)
         st = st_b = model.statics(params, opts)
-    scale = model.state_scale(lay, ref.dtype)
+    scale = model.state_scale(model.layout(opts), ref.dtype)
     tyre_static = st.load + params.vehicle.unsprung_mass_kg * GRAVITY
     sections = M.wk_sections(dt)
-    hydraulics = model.hydraulic_structure(opts)
-    # Per-entry constants broadcast against the trailing batch axis of the state.
-    scale_b = scale[:, None] if batched else scale
+    scale_b = scale[:, None] if batched else scale  # per-entry constants broadcast against the batch axis
+    return _Run(params, wheel, st, st_b, ref, scale_b, tyre_static, sections, R.segment_table(wheel), dt)
 
-    def frame_at(t, x, t_pulse, inputs):
-        road, valve = inputs
-        return _stage_frame(t, x, params, wheel, opts, t_pulse, road, valve, st)
 
-    def physical(y):
-        """The SI state of the scaled deviation y (``model.scaled_rhs``'s map)."""
-        return ref_b + scale_b * y
+def _per_trajectory(f, params: Params, opts: Options, p_axes, n_batch: int):
+    """``f(params, opts)`` of each trajectory of a native batch, batch last, as the batched state holds it."""
+    return jax.vmap(lambda p: f(p, opts), in_axes=(p_axes,), out_axes=-1, axis_size=n_batch)(params)
 
-    def frame_scaled(t, y, t_pulse, inputs):
-        x = physical(y)
-        fr = frame_at(t, x, t_pulse, inputs)
-        return fr.rates / scale_b, (x, fr)
 
-    # The road at every stage of every step of a chunk, sampled ahead in one vectorised lookup
-    # (``road.evaluate`` at the stage times as the steppers compute them, so the same values as a lookup
-    # per stage, which cost 6 % more, ``docs/performance.md``; the last stage's from the next step's first,
-    # the same time to rounding): (4 stages, n cylinders[, B]) a step.
-    segments = R.segment_table(wheel)  # once, outside the loop
-
-    def stage_times(ks, nodes=None):
-        """The stage times of steps ks, shape ks.shape + (4,) + (1,) if batched (against the batch axis)."""
-        times = I.stage_times(ks.astype(ref.dtype) * dt, dt, opts.method, nodes)
-        return times.reshape(times.shape + (1,) * batched)
-
-    nodes, sources = I.distinct_nodes(opts.method)
-
-    def road_ahead(ks):
-        """The road at the stages of steps ks: looked up at the step's distinct times only (two of RK4's four,
-        three of ROS34PW2's), the last stage's from the next step's first (``integrate.distinct_nodes``)."""
-        corners_axis = -1 - batched  # (..., nodes, 1 cylinder[, 1 batch])
-        ks_ahead = jnp.concatenate([ks, ks[-1:] + 1]) if any(ahead for _, ahead in sources) else ks
-        times = jnp.expand_dims(stage_times(ks_ahead, nodes), corners_axis)
-        n = ks.shape[0]
-        return tuple(
-            jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)
-            for a in R.evaluate(wheel, times, st.lag, segments)
-        )
-
-    def valves_at(k):
-        """The valves' opening at the stage times of step k: (4 stages[, 1 or B])."""
-        return H.valve_open(stage_times(k), params.accumulator)
-
-    def step(k, c: _Carry, road) -> _Carry:
-        t = k.astype(ref.dtype) * dt
-        mid = t + 0.5 * dt  # the step's rectangular-pulse reading time (see model.frame)
-        stages = [((road[0][i], road[1][i]), c.valves[i]) for i in range(4)]
-
-        def f(tt, y, inputs_i):
-            return frame_scaled(tt, y, mid, inputs_i)[0]
-
-        def rates(tt, x, inputs_i):  # the SI rates, for the stages taken in physical units
-            return frame_at(tt, x, mid, inputs_i).rates
-
-        if ref.dtype == jnp.float64 and opts.method != "rosenbrock-dense":
-            # RK4 is affine invariant, and so is a W-method whose W-matrix is transformed with the state (the
-            # Jacobian pieces in SI units): the stages are taken in physical units, so that the state is scaled
-            # once a step rather than at every stage (the same step to rounding; docs/performance.md). In
-            # float32 the physical entries would lose the digits of their small excursions from rest (a band
-            # 20x further from float64's, tests/test_simulate.py::test_float32_stays_near_float64).
-            x = physical(c.y)
-            fr = frame_at(t, x, mid, stages[0])
-            if opts.method == "rosenbrock":
-                jac = model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], scaled=False, statics_=st)
-                solve = model.hydraulic_solver(hydraulics, _held(jac, opts), dt)
-                x_new = I.rosenbrock_step(rates, t, x, dt, k1=fr.rates, solve=solve, inputs=stages)
-            else:
-                x_new = I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages)
-            y_new = (x_new - ref_b) / scale_b
-        elif opts.method == "rosenbrock":
-            k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
-            jac = _held(model.hydraulic_jacobian(t, x, params, opts, fr.rates, dt, stages[0][1], statics_=st), opts)
-            solve = model.hydraulic_solver(hydraulics, jac, dt)
-            y_new = I.rosenbrock_step(f, t, c.y, dt, k1=k1, solve=solve, inputs=stages)
-        elif opts.method == "rosenbrock-dense":
-            J, (k1, (x, fr)) = _jac_and_value(lambda tt, yy: frame_scaled(tt, yy, mid, stages[0]), t, c.y)
-            y_new = I.rosenbrock_step(f, t, c.y, dt, J=_held(J, opts), k1=k1, inputs=stages)
-        else:
-            k1, (x, fr) = frame_scaled(t, c.y, mid, stages[0])
-            y_new = I.rk4_step(f, t, c.y, dt, k1=k1, inputs=stages)
-        running = M.update(c.running, t, fr, x[0], tyre_static, st.accumulator.volume_m3, params.impact.time_s,
-                           opts, sections, Zd=x[3 + lay.n_cylinders], dt=dt)
-        fresh = (c.bad_step < 0) & (_count_blown(y_new) > 0)
-        bad_step = jnp.where(fresh, k, c.bad_step)
-        # Which entry blew up is looked for only on a step where some run did (under vmap: on every step).
-        entry = c.bad_entry.dtype
-        worst = jax.lax.cond(
-            jnp.any(fresh), lambda: _largest_entry(y_new).astype(entry), lambda: jnp.zeros(jnp.shape(fresh), entry)
-        )
-        bad_entry = jnp.where(fresh, worst, c.bad_entry)
-        y_next = jnp.where((bad_step < 0), y_new, c.y)
-        return _Carry(y_next, running, bad_step, bad_entry, valves_at(k + 1))
-
-    def start(w, p, x0, s):
-        fr0 = model.frame(jnp.asarray(0.0), x0, p, w, opts, statics_=s)
-        running = M.start(s.pressure / BAR, 0.0, fr0.travel / MM, opts)
-        return _Carry(jnp.zeros(lay.size, ref.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
-
-    def sample_one(t, y, x, w, p, s):
-        return _sample(t, y, x, model.frame(t, x, p, w, opts, statics_=s), w, s, opts)
-
-    if batched:
-        # trailing batch axis
-        carry0 = jax.vmap(start, in_axes=(0, p_axes, -1, -1), out_axes=-1)(wheel, params, ref_b, st_b)
-
-        def saved(c: _Carry, k):
-            t = k.astype(ref.dtype) * dt
-            return jax.vmap(functools.partial(sample_one, t), in_axes=(-1, -1, 0, p_axes, -1))(
-                c.y, physical(c.y), wheel, params, st_b)
-
+def _start(run: _Run, opts: Options, p_axes) -> _Carry:
+    """The carry at t = 0: at rest, the reductions seeded from the statics, no divergence yet."""
+    if run.batched:
+        start = jax.vmap(functools.partial(_rest_carry, opts), in_axes=(0, p_axes, -1, -1), out_axes=-1)
+        carry = start(run.wheel, run.params, run.ref, run.statics_b)
     else:
-        carry0 = start(wheel, params, ref_b, st)
+        carry = _rest_carry(opts, run.wheel, run.params, run.ref, run.statics)
+    return carry._replace(valves=_valves_at(run, opts, jnp.asarray(0)))
 
-        def saved(c: _Carry, k):
-            return sample_one(k.astype(ref.dtype) * dt, c.y, physical(c.y), wheel, params, st)
 
-    carry0 = carry0._replace(valves=valves_at(jnp.asarray(0)))
+def _rest_carry(opts: Options, wheel, params: Params, x0, st) -> _Carry:
+    """One trajectory's carry at rest, without the valves (which the whole batch computes at once)."""
+    fr0 = model.frame(jnp.asarray(0.0), x0, params, wheel, opts, statics_=st)
+    running = M.start(st.pressure / BAR, 0.0, fr0.travel / MM, opts)
+    return _Carry(jnp.zeros(model.layout(opts).size, x0.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
 
-    def _end_sample(c: _Carry, k_end):
-        """The reductions with the state at the end of the run, t = k_end dt, folded in (the steps fold the
-        state at their start only); the pulse read at the last step's midpoint."""
-        k_end = jnp.asarray(k_end)
-        t = k_end.astype(ref.dtype) * dt
-        road = road_ahead(jnp.reshape(k_end, (1,)))
-        x = physical(c.y)
-        fr = frame_at(t, x, t - 0.5 * dt, ((road[0][0, 0], road[1][0, 0]), valves_at(k_end)[0]))
-        return M.update(c.running, t, fr, x[0], tyre_static, st.accumulator.volume_m3, params.impact.time_s,
-                        opts, sections, Zd=x[3 + lay.n_cylinders], dt=dt)
-    carry, trace = I.scan_steps(
-        step,
-        carry0,
+
+def _integrate(run: _Run, opts: Options, p_axes, carry: _Carry, active):
+    """All the steps in a checkpointed scan, the road sampled a chunk ahead: (carry at the end, traces or None)."""
+    return I.scan_steps(
+        functools.partial(_step, run, opts),
+        carry,
         opts.n_steps,
         opts.save_every,
         opts.checkpoint_every,
-        sample=saved if opts.save_every else None,
-        prepare=road_ahead,
+        sample=functools.partial(_record, run, opts, p_axes) if opts.save_every else None,
+        prepare=functools.partial(_road_ahead, run, opts),
         active=active,
     )
-    if M.dense(opts, dt):  # the end of the run is a sample too: a metric still moving there is then no step short
-        carry = carry._replace(running=_end_sample(carry, opts.n_steps if active is None else active))
-    if batched:
-        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts, dt), in_axes=(-1, -1))(carry.running, st_b.pressure / BAR)
+
+
+def _step(run: _Run, opts: Options, k, c: _Carry, road) -> _Carry:
+    """Step k: advance the state, fold it into the reductions, freeze a run that blew up."""
+    t = k.astype(run.ref.dtype) * run.dt
+    mid = t + 0.5 * run.dt  # the step's rectangular-pulse reading time (see model.frame)
+    stages = [((road[0][i], road[1][i]), c.valves[i]) for i in range(4)]
+    y_new, x, fr = _advance(run, opts, t, mid, c.y, stages)
+    running = _fold(run, opts, c.running, t, x, fr)
+    y_next, bad_step, bad_entry = _guard(c, k, y_new)
+    return _Carry(y_next, running, bad_step, bad_entry, _valves_at(run, opts, k + 1))
+
+
+def _advance(run: _Run, opts: Options, t, mid, y, stages):
+    """The scaled state a step on with ``opts.method``, and the SI state and frame at its start (for the metrics)."""
+    p, st, dt = run.params, run.statics, run.dt
+    f = functools.partial(_scaled_rates, run, opts, mid)
+    if run.ref.dtype == jnp.float64 and opts.method != "rosenbrock-dense":
+        # RK4 is affine invariant, and so is a W-method whose W-matrix is transformed with the state (the
+        # Jacobian pieces in SI units): the stages are taken in physical units, so that the state is scaled
+        # once a step rather than at every stage (the same step to rounding; docs/performance.md). In
+        # float32 the physical entries would lose the digits of their small excursions from rest (a band
+        # 20x further from float64's, tests/test_simulate.py::test_float32_stays_near_float64).
+        rates = functools.partial(_rates, run, opts, mid)
+        x = _physical(run, y)
+        fr = _frame(run, opts, mid, t, x, stages[0])
+        if opts.method == "rosenbrock":
+            jac = model.hydraulic_jacobian(t, x, p, opts, fr.rates, dt, stages[0][1], scaled=False, statics_=st)
+            solve = model.hydraulic_solver(model.hydraulic_structure(opts), _held(jac, opts), dt)
+            x_new = I.rosenbrock_step(rates, t, x, dt, k1=fr.rates, solve=solve, inputs=stages)
+        else:
+            x_new = I.rk4_step(rates, t, x, dt, k1=fr.rates, inputs=stages)
+        return (x_new - run.ref) / run.scale, x, fr
+    if opts.method == "rosenbrock":
+        k1, (x, fr) = _frame_scaled(run, opts, mid, t, y, stages[0])
+        jac = _held(model.hydraulic_jacobian(t, x, p, opts, fr.rates, dt, stages[0][1], statics_=st), opts)
+        solve = model.hydraulic_solver(model.hydraulic_structure(opts), jac, dt)
+        return I.rosenbrock_step(f, t, y, dt, k1=k1, solve=solve, inputs=stages), x, fr
+    if opts.method == "rosenbrock-dense":
+        first = functools.partial(_frame_scaled, run, opts, mid, inputs=stages[0])
+        J, (k1, (x, fr)) = _jac_and_value(first, t, y)
+        return I.rosenbrock_step(f, t, y, dt, J=_held(J, opts), k1=k1, inputs=stages), x, fr
+    k1, (x, fr) = _frame_scaled(run, opts, mid, t, y, stages[0])
+    return I.rk4_step(f, t, y, dt, k1=k1, inputs=stages), x, fr
+
+
+def _fold(run: _Run, opts: Options, running: M.Running, t, x, fr) -> M.Running:
+    """The reductions with the SI state ``x`` and its frame at time t folded in: the metrics are computed online."""
+    return M.update(running, t, fr, x[0], run.tyre_static, run.statics.accumulator.volume_m3,
+                    run.params.impact.time_s, opts, run.sections, Zd=x[3 + model.layout(opts).n_cylinders], dt=run.dt)
+
+
+def _guard(c: _Carry, k, y_new):
+    """(state, diverged step, entry) after step k: a run that blew up keeps its last good state, so no NaN spreads."""
+    fresh = (c.bad_step < 0) & (_count_blown(y_new) > 0)
+    bad_step = jnp.where(fresh, k, c.bad_step)
+    # Which entry blew up is looked for only on a step where some run did (under vmap: on every step).
+    entry = c.bad_entry.dtype
+    worst = jax.lax.cond(
+        jnp.any(fresh), lambda: _largest_entry(y_new).astype(entry), lambda: jnp.zeros(jnp.shape(fresh), entry)
+    )
+    bad_entry = jnp.where(fresh, worst, c.bad_entry)
+    return jnp.where((bad_step < 0), y_new, c.y), bad_step, bad_entry
+
+
+def _record(run: _Run, opts: Options, p_axes, c: _Carry, k):
+    """The decimated outputs before step k, for the traces."""
+    t = k.astype(run.ref.dtype) * run.dt
+    x = _physical(run, c.y)
+    if run.batched:
+        sample = jax.vmap(functools.partial(_sample, opts, t), in_axes=(-1, 0, p_axes, -1))
+        return sample(x, run.wheel, run.params, run.statics_b)
+    return _sample(opts, t, x, run.wheel, run.params, run.statics)
+
+
+def _sample(opts: Options, t, x, wheel, params: Params, st):
+    """One trajectory's outputs at time t in the units the traces report."""
+    fr = model.frame(t, x, params, wheel, opts, statics_=st)
+    yr, _ = R.evaluate(wheel, t, st.lag)
+    return {
+        "t_s": t,
+        "pressure_bar": fr.corner_pressure / BAR,
+        "height_mm": x[0] / MM,
+        "roll_mrad": x[1] * 1e3,  # ISO 8855: > 0 lifts the left side
+        "pitch_mrad": x[2] * 1e3,  # > 0 lifts the rear
+        "wheel_mm": x[model.layout(opts).wheels] / MM,
+        "road_mm": yr / MM,
+        "stroke_mm": fr.travel / MM,
+        "tyre_force_kN": fr.tyre_force / 1e3,
+        "accumulator_oil_L": fr.accumulator_oil / LITRE,
+    }
+
+
+def _end_sample(run: _Run, opts: Options, c: _Carry, k_end) -> M.Running:
+    """The reductions with the state at t = k_end dt folded in, since the steps fold the state at their start only."""
+    k_end = jnp.asarray(k_end)
+    t = k_end.astype(run.ref.dtype) * run.dt
+    road = _road_ahead(run, opts, jnp.reshape(k_end, (1,)))
+    x = _physical(run, c.y)
+    # The pulse is read at the last step's midpoint.
+    fr = _frame(run, opts, t - 0.5 * run.dt, t, x, ((road[0][0, 0], road[1][0, 0]), _valves_at(run, opts, k_end)[0]))
+    return _fold(run, opts, c.running, t, x, fr)
+
+
+def _finish(run: _Run, opts: Options, carry: _Carry, trace) -> Result:
+    """The metrics from the reductions and the SI final state, batch first, as the caller reads them."""
+    if run.batched:
+        hard, smooth = jax.vmap(lambda r, sb: M.finish(r, sb, opts, run.dt), in_axes=(-1, -1))(
+            carry.running, run.statics_b.pressure / BAR)
         trace = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), trace) if trace else {}
-        final = physical(carry.y).T
-        return Result(hard, smooth, trace, final, carry.bad_step, carry.bad_entry)
-    hard, smooth = M.finish(carry.running, st.pressure / BAR, opts, dt)
-    return Result(hard, smooth, trace or {}, physical(carry.y), carry.bad_step, carry.bad_entry)
+        return Result(hard, smooth, trace, _physical(run, carry.y).T, carry.bad_step, carry.bad_entry)
+    hard, smooth = M.finish(carry.running, run.statics.pressure / BAR, opts, run.dt)
+    return Result(hard, smooth, trace or {}, _physical(run, carry.y), carry.bad_step, carry.bad_entry)
+
+
+def _physical(run: _Run, y):
+    """The SI state of the scaled deviation y (``model.scaled_rhs``'s map)."""
+    return run.ref + run.scale * y
+
+
+def _frame(run: _Run, opts: Options, t_pulse, t, x, inputs):
+    """The model at one stage, its road and valves read ahead (``inputs``), the pulse at ``t_pulse``."""
+    road, valve = inputs
+    return _stage_frame(t, x, run.params, run.wheel, opts, t_pulse, road, valve, run.statics)
+
+
+def _frame_scaled(run: _Run, opts: Options, t_pulse, t, y, inputs):
+    """The scaled rates at the scaled state y, and (SI state, frame) for the metrics."""
+    x = _physical(run, y)
+    fr = _frame(run, opts, t_pulse, t, x, inputs)
+    return fr.rates / run.scale, (x, fr)
+
+
+def _scaled_rates(run: _Run, opts: Options, t_pulse, t, y, inputs):
+    """The scaled rates alone, as a stepper calls them at its later stages."""
+    return _frame_scaled(run, opts, t_pulse, t, y, inputs)[0]
+
+
+def _rates(run: _Run, opts: Options, t_pulse, t, x, inputs):
+    """The SI rates, for the stages taken in physical units."""
+    return _frame(run, opts, t_pulse, t, x, inputs).rates
+
+
+def _stage_times(run: _Run, opts: Options, ks, nodes=None):
+    """The stage times of steps ks, shape ks.shape + (4,) + (1,) if batched (against the batch axis)."""
+    times = I.stage_times(ks.astype(run.ref.dtype) * run.dt, run.dt, opts.method, nodes)
+    return times.reshape(times.shape + (1,) * run.batched)
+
+
+def _road_ahead(run: _Run, opts: Options, ks):
+    """The road at the 4 stages of steps ks, (len(ks), 4, n cylinders[, B]), sampled a chunk ahead of its steps."""
+    # One vectorised lookup at the step's distinct times only (integrate.distinct_nodes) gives the values of a
+    # lookup per stage, which costs 6 % more (docs/performance.md).
+    nodes, sources = I.distinct_nodes(opts.method)
+    corners_axis = -1 - run.batched  # (..., nodes, 1 cylinder[, 1 batch])
+    ks_ahead = jnp.concatenate([ks, ks[-1:] + 1]) if any(ahead for _, ahead in sources) else ks
+    times = jnp.expand_dims(_stage_times(run, opts, ks_ahead, nodes), corners_axis)
+    n = ks.shape[0]
+    return tuple(
+        jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)
+        for a in R.evaluate(run.wheel, times, run.statics.lag, run.segments)
+    )
+
+
+def _valves_at(run: _Run, opts: Options, k):
+    """The valves' opening at the stage times of step k: (4 stages[, 1 or B])."""
+    return H.valve_open(_stage_times(run, opts, k), run.params.accumulator)
 
 
 # Params fields with an axis of their own, last (diffsusp.params): always (per line) or optionally (per group).
