@@ -83,7 +83,8 @@ class Metrics(TypedDict):
 
 class Trace(TypedDict, total=False):
     """The time series of a run, sampled every ``Options.save_every`` steps from t = 0: a dict of arrays, each
-    key ending with its unit; every key, or none (``{}``) where ``save_every`` is 0."""
+    key ending with its unit; every key, or none (``{}``) where ``save_every`` is 0; on a route also the keys
+    of :class:`RouteTrace`."""
 
     t_s: Series
     pressure_bar: CylinderSeries
@@ -97,6 +98,30 @@ class Trace(TypedDict, total=False):
     accumulator_oil_L: CylinderSeries
 
 
+class RouteTrace(TypedDict):
+    """The time series a run on a route adds to its :class:`Trace` (docs/model.md section 10); its heights
+    (``height_mm``, ``road_mm``, ``wheel_mm``) are then from the route's ground under the vehicle."""
+
+    route_s_m: Series
+    speed_kmh: Series
+    ground_mm: Series
+    grade_percent: Series
+    cross_slope_percent: Series
+    a_x_mps2: Series
+    a_y_mps2: Series
+
+
+class StabilityMetrics(TypedDict):
+    """The metrics a run with ``Options.support`` adds to its :class:`Metrics` (docs/model.md section 10): the
+    smallest stability angle of the support over the run, when, and on which edge (k: from the k-th group of
+    the support to the next), and each group's smallest load over its static load."""
+
+    min_stability_angle_deg: PerRun
+    min_stability_time_s: PerRun
+    min_stability_edge: PerRun
+    min_group_load_fraction: PerGroup
+
+
 def _listing(cls) -> str:
     """The keys of a TypedDict with their shapes, one a line (indented as a class docstring's lines are):
     ``help`` shows a dict type's docstring but not its keys."""
@@ -105,5 +130,5 @@ def _listing(cls) -> str:
     return "\n".join(f"        {name:<{width}}  {' '.join(hint.__metadata__)}" for name, hint in hints.items())
 
 
-for _cls in (Metrics, Trace):
+for _cls in (Metrics, Trace, RouteTrace, StabilityMetrics):
     _cls.__doc__ += "\n\n    Keys and shapes:\n\n" + _listing(_cls)

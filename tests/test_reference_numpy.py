@@ -7,6 +7,7 @@ off centre, per-group accumulators, explicit wheel histories, links) check both 
 Closed forms check the NumPy load split and links on their own.
 """
 
+import dataclasses
 import functools
 
 import jax
@@ -79,13 +80,33 @@ CASES = {
         {**SIX_LINES, "accumulator__volume_m3": [0.75e-3, 1.0e-3, 0.5e-3, 1.5e-3], "accumulator__isolated_from_s": 3.0,
          "accumulator__isolated_until_s": 8.0, "impact__lateral_m": 0.3, "impact__longitudinal_m": -1.5},
         P.four_point(6), True, "road"),
+    "route, 6 lines, CG 2 m high: a ramp and a cambered left bend, slowing": (
+        {**SIX_LINES, "vehicle__cg_z_m": 2.0}, P.three_point(6), False, "route"),
+    "route, default vehicle, CG 1.5 m high, 4-point: braking to a stop on a right bend": (
+        {"vehicle__cg_z_m": 1.5, "vehicle__cg_y_m": 0.1}, P.FOUR_POINT, False, "route-stop"),
 }
+ROUTES = {  # (lengths, grades, cross-slopes, curvatures, end speeds, transition), docs/model.md section 10
+    "route": ([12.0, 15.0, 40.0], [0.0, 0.08, 0.03], [0.0, 0.02, -0.03], [0.0, 1 / 40.0, 1 / 25.0],
+              [SPEED, 0.8 * SPEED, 0.5 * SPEED], 6.0),
+    "route-stop": ([20.0, 10.0], [0.0, -0.05], [0.01, 0.04], [0.0, -1 / 30.0], [SPEED, 0.0], 20.0),
+}
+
+
+@functools.lru_cache(maxsize=None)
+def _route_wheel(name):
+    """The ISO 8608 road of the cases with a route of ROUTES on top (its ground and its motion)."""
+    from diffsusp.core import route as RT
+
+    lengths, grades, cross, kappa, speeds, transition = ROUTES[name]
+    return dataclasses.replace(_wheel(), route=RT.make(lengths, grades, cross, kappa, speeds, SPEED, transition))
 
 
 def _case(case):
     changes, groups, links, wheel = CASES[case]
     p = _params(**changes)
     opts = diffsusp.Options(groups=groups, links=links)
+    if wheel.startswith("route"):
+        return p, opts, groups, links, _route_wheel(wheel)
     return p, opts, groups, links, _wheel() if wheel == "road" else _history(2 * len(np.atleast_1d(
         np.asarray(p.vehicle.axle_x_m))))
 

@@ -30,7 +30,7 @@ lift-off indicators by logistics of width 0.1% of V0 and of the static tyre forc
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -214,6 +214,19 @@ class Running(NamedTuple):
     # (bar) and the heave (mm), and its window weights (band, impact, before it).
     last: jax.Array
     last_weights: jax.Array
+    # Given Options.support: the stability over the whole run, (1 + G,) of minus the smallest stability angle
+    # (deg) and minus each group's load fraction, and (time s, edge) of the smallest angle.
+    stability: Optional[SoftExtreme] = None
+    stability_at: Optional[jax.Array] = None
+
+
+SMOOTH_FRACTION = 1e-3  # temperature of the smooth minimum of a group's load fraction
+
+
+def _stability_tau(opts, ndim=1):
+    """Temperatures of the stability reduction's entries: the angle (deg), then the groups' load fractions."""
+    tau = np.asarray([opts.smooth_deg] + [SMOOTH_FRACTION] * len(opts.groups))
+    return tau.reshape(tau.shape + (1,) * (ndim - 1))
 
 
 def _whole_tau(opts):
@@ -234,6 +247,8 @@ def start(p_bar, z_mm, x_mm, opts) -> Running:
         jnp.zeros((4, 2)), jnp.zeros(()), jnp.zeros(n), jnp.zeros(()), jnp.zeros(n), jnp.zeros(n),
         SoftExtreme.none(4 * n), jnp.zeros((2, n)),
         jnp.zeros((2, n + 1)), jnp.zeros(3),
+        SoftExtreme.none(1 + len(opts.groups)) if opts.support else None,
+        jnp.zeros(2) if opts.support else None,
     )  # fmt: skip
 
 
@@ -250,7 +265,8 @@ def dense(opts, dt) -> bool:
     return opts.cubic_extremes if opts.cubic_extremes is not None else dt > WK_DT_S * (1.0 + 1e-9)
 
 
-def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sections, Zd=None, dt=None) -> Running:
+def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sections, Zd=None, dt=None,
+           stability=None) -> Running:
     """Fold the sample at time t (a :class:`diffsusp.model.Frame`, the heave Z, m, and its rate Zd, m/s) and,
     where :func:`dense`, the cubic since the previous sample, a step ``dt`` earlier (default ``opts.dt_s``),
     into the reductions. ``sections``: :func:`wk_sections` at ``dt``."""
@@ -299,7 +315,22 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
         r.lift + jnp.stack([jnp.where(tyre < LIFT_OFF_FRACTION, 1.0, 0.0),
                             jax.nn.sigmoid((LIFT_OFF_FRACTION - tyre) / INDICATOR_WIDTH)]),
         now, jnp.stack([w * jnp.ones_like(z) for w in (win, imp, pre)]) if dense(opts, dt) else r.last_weights,
+        *_stability_update(r, t, stability, opts),
     )  # fmt: skip
+
+
+def _stability_update(r: Running, t, stability, opts):
+    """(stability, stability_at) with a sample folded in: ``stability`` (angles (edges, *batch) deg, each group's
+    load over its static one (G, *batch)), None where the run has no support."""
+    if r.stability is None:
+        return None, None
+    angles, fractions = stability
+    worst = jnp.min(angles, axis=0)
+    v = jnp.concatenate([-worst[None], -fractions])
+    lower = -worst > r.stability.hard[0]
+    at = jnp.stack([jnp.where(lower, t, r.stability_at[0]),
+                    jnp.where(lower, jnp.argmin(angles, axis=0).astype(worst.dtype), r.stability_at[1])])
+    return r.stability.add_one(v, _stability_tau(opts, v.ndim)), at
 
 
 def finish(r: Running, static_bar, opts, dt=None):
@@ -321,8 +352,16 @@ def finish(r: Running, static_bar, opts, dt=None):
         "wk_rms_accel_mps2": jnp.sqrt(r.wk_sq / n),
         "dynamic_tyre_load": jnp.sqrt(r.tyre_sq / n),
     }
+    hard, smooth = {}, {}
+    if r.stability is not None:  # given Options.support (docs/model.md section 10)
+        v, v_s = r.stability.value(_stability_tau(opts, r.stability.hard.ndim))
+        hard = {"min_stability_angle_deg": -v[0], "min_group_load_fraction": -v[1:],
+                "min_stability_time_s": r.stability_at[0], "min_stability_edge": r.stability_at[1]}
+        smooth = {"min_stability_angle_deg": -v_s[0], "min_group_load_fraction": -v_s[1:],
+                  "min_stability_time_s": r.stability_at[0], "min_stability_edge": r.stability_at[1]}
     hard = dict(
         common,
+        **hard,
         pressure_band_bar=pmax + nmin,
         impact_pressure_bar=jnp.where(has_imp, imax - pre_mean, 0.0),
         min_pressure_bar=-nlow,
@@ -338,6 +377,7 @@ def finish(r: Running, static_bar, opts, dt=None):
     )
     smooth = dict(
         common,
+        **smooth,
         pressure_band_bar=pmax_s + nmin_s,
         impact_pressure_bar=jnp.where(has_imp, imax_s - pre_mean, 0.0),
         min_pressure_bar=-nlow_s,

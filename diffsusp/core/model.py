@@ -32,6 +32,7 @@ from ..shapes import Array, Jacobian
 from . import hydraulics as H
 from . import kinematics as K
 from . import road as R
+from . import route as RT
 from . import vehicle as V
 from .params import Accumulator, Options, Params, cylinder_labels, replace
 
@@ -274,11 +275,12 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     p = x[lay.cylinder_pressure] if lay.links else H.group_take(p_node, cg)
     G = p * area * ratio + veh.seal_damping_Ns_per_m * ud
 
-    y_road, yd_road = R.evaluate(wheel, t, st.lag) if road is None else road
+    y_road, yd_road = R.evaluate(wheel, t, st.lag, lateral_m=V.lateral_positions(veh, st.arms)) if road is None else road
     F_tyre = V.tyre_force(st.tyre_deflection + y_road - z, yd_road - zd, veh)
     imp = params.impact
     F_ext = V.impact_force(t if t_pulse is None else jnp.where(imp.rise_s > 0, t, t_pulse), imp)
-    Zdd, thxdd, thydd, zdd = V.accelerations(G, F_tyre, F_ext, veh, imp, st.arms)
+    Zdd, thxdd, thydd, zdd = V.accelerations(G, F_tyre, F_ext, veh, imp, st.arms, (thx, thy),
+                                             route_accelerations(wheel, t, veh))
 
     open_ = H.valve_open(t, acc) if valve is None else valve
     dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil)
@@ -296,6 +298,43 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     rates = _rows([jnp.stack([Zd, thxd, thyd]), zd, jnp.stack([Zdd, thxdd, thydd]), zdd, dp, dQ, dvg, dT] + tail)
     p_rate = dp_cyl if lay.links else H.group_take(dp, cg)
     return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd, p_rate)
+
+
+def route_accelerations(wheel, t, veh):
+    """(a_x, a_y) of the sprung mass at time t on the wheel input's route (m/s^2; a_y = v^2 kappa at the centre
+    of gravity's distance), None without a route (docs/model.md section 10)."""
+    route = getattr(wheel, "route", None)
+    if route is None:
+        return None
+    s, v, ax = RT.motion(route, t)
+    return ax, v * v * RT.curvature(route, s - (V.per_cylinder(veh.axle_x_m)[0] - veh.cg_x_m))
+
+
+class Ground(NamedTuple):
+    """The route's ground under the centre of gravity at a time: its height (m) and rate (m/s), the grade and
+    cross-slope there (fractions), the route's accelerations (m/s^2), its distance and speed (m, m/s)."""
+
+    height: jax.Array
+    rate: jax.Array
+    grade: jax.Array
+    cross_slope: jax.Array
+    a_x: jax.Array
+    a_y: jax.Array
+    s: jax.Array
+    speed: jax.Array
+
+
+def route_ground(wheel, t, veh):
+    """The :class:`Ground` under the centre of gravity at time t on the wheel input's route, None without one: what
+    heights are measured from on a route (docs/model.md section 10)."""
+    route = getattr(wheel, "route", None)
+    if route is None:
+        return None
+    s, v, ax = RT.motion(route, t)
+    s_cg = s - (V.per_cylinder(veh.axle_x_m)[0] - veh.cg_x_m)
+    height, slope, cross = RT.ground(route, s_cg, veh.cg_y_m)
+    grade = RT.ground(route, s_cg, 0.0)[1]
+    return Ground(height, v * slope, grade, cross, ax, v * v * RT.curvature(route, s_cg), s, v)
 
 
 def scaled_rhs(params: Params, wheel, opts: Options):

@@ -50,6 +50,7 @@ class Vehicle:
     axle_x_m: PerLine = dataclasses.field(default_factory=lambda: np.array([2.5, -2.5]))
     cg_x_m: float = 0.0
     cg_y_m: float = 0.0
+    cg_z_m: float = 0.0  # above the ground: the M h (a + g theta) moments (docs/model.md section 10)
     unsprung_mass_kg: float = 600.0
     tyre_stiffness_N_per_m: float = 3.0e6
     tyre_damping_Ns_per_m: float = 2.0e3
@@ -226,6 +227,11 @@ class Options:
         None: above 1 ms, where the step points alone would miss the crests of the fastest ringing (at 1 ms and
         below they are the seed's 1 ms samples); True for a step chosen from a tolerance, whose pilot measured
         its error so (``diffsusp.stepsize``).
+    support: the groups at the corners of the support polygon of their load centres, counter-clockwise seen
+        from above (``diffsusp.layout.hull_order``); given, the run reports its stability (the smallest
+        stability angle and each group's smallest load, docs/model.md section 10; needs ``vehicle.cg_z_m`` > 0).
+        (): none.
+    smooth_deg: temperature of the smooth minimum of the stability angle.
     """
 
     groups: Groups = THREE_POINT
@@ -241,6 +247,8 @@ class Options:
     batch_block: int = 128
     sensitivity: str = "exact"
     cubic_extremes: Optional[bool] = None
+    support: Tuple[int, ...] = ()
+    smooth_deg: float = 0.05
 
     @property
     def n_steps(self) -> int:
@@ -285,5 +293,8 @@ class Options:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if self.sensitivity not in SENSITIVITIES:
             raise ValueError(f"sensitivity must be one of {SENSITIVITIES}, got {self.sensitivity!r}")
+        if self.support and (len(set(self.support)) != len(self.support) or len(self.support) < 3
+                             or not set(self.support) <= set(range(len(self.groups)))):
+            raise ValueError(f"support must list at least three distinct groups (0-based), got {self.support}")
         if not isinstance(self.batch_block, int) or self.batch_block < 0:
             raise ValueError(f"batch_block must be >= 0 (0: one block), got {self.batch_block}")

@@ -29,9 +29,11 @@ Equations (SI; ISO 8855 axes x forward, y left, z up; cylinder i at (x_i, y_i), 
   suspension force ``G = p A L1/L2 + c_s du/dt`` with p the pressure in the cylinder and u the wheel height
   relative to its attachment ``z_i0 = Z + a_i theta_x + b_i theta_y`` (Eq. 22; theta_x > 0 lifts the left,
   theta_y > 0 the rear);
-- platform (Eq. 23): ``M Z'' = sum G - M g - F_ext``, ``I_x theta_x'' = sum a_i G_i - F_ext (y_F - cg_y)``,
-  ``I_y theta_y'' = sum b_i G_i + F_ext (x_F - cg_x)`` with (x_F, y_F) = (impact.longitudinal_m,
-  impact.lateral_m); wheels (Eq. 24): ``m z'' = F_t - G - m g``;
+- platform (Eq. 23, and section 10): ``M Z'' = sum G - M g - F_ext``,
+  ``I_x theta_x'' = sum a_i G_i - F_ext (y_F - cg_y) + M h (a_y + g theta_x)``,
+  ``I_y theta_y'' = sum b_i G_i + F_ext (x_F - cg_x) + M h (g theta_y - a_x)`` with (x_F, y_F) =
+  (impact.longitudinal_m, impact.lateral_m), h = cg_z_m and (a_x, a_y) the route's (0 without one);
+  wheels (Eq. 24): ``m z'' = F_t - G - m g``;
 - tyre: ``F_t = 0.5 (r + sqrt(r^2 + eps^2))``, ``r = k_t (delta_st + y - z) + c_t (y' - z')``, delta_st such
   that F_t at rest is G_static,i + m g exactly;
 - static load split (section 9): every cylinder of group g carries G_g, the G_g minimise ``sum n_g G_g^2``
@@ -53,7 +55,9 @@ Equations (SI; ISO 8855 axes x forward, y left, z up; cylinder i at (x_i, y_i), 
 - impact: ``F_ext = F (e((t - t0)/rise) - e((t - t0 - T)/rise))``, ``e(s) = (1 - cos(pi clip(s, 0, 1)))/2``;
 - road: cubic Hermite in (h, dh/ds) on the grid (or linear in h), zero outside the grid, ``y' = v dy/ds``;
   a road (``tracks`` None) gives cylinder 2k track 0 and 2k + 1 track 1, line i at s = v t - (x_1 - x_i);
-  explicit histories give cylinder i row ``tracks[i]`` with no lag.
+  explicit histories give cylinder i row ``tracks[i]`` with no lag;
+- route (section 10): line 1 at s(t) instead of v t (constant acceleration along each segment), the ground
+  ``integral of grade ds + y cross_slope(s)`` added at every wheel, ``a_y = v^2 kappa`` at the CG's distance.
 """
 
 from __future__ import annotations
@@ -277,11 +281,77 @@ class Constants:
         return acc["connected"] * (0.0 if isolated else 1.0)
 
 
+class Route:
+    """A route (docs/model.md section 10) from the arrays of a ``diffsusp.core.route.Route``, evaluated segment by
+    segment in NumPy: s(t), v(t), a_x(t), and the grade, cross-slope and curvature at a distance, each moving
+    between segments over a raised cosine of length ``transition_m`` centred on the boundary (overlapping
+    transitions add)."""
+
+    def __init__(self, route):
+        f = lambda a: np.asarray(a, dtype=float)  # noqa: E731
+        self.length, self.grade, self.cross = f(route.length_m), f(route.grade), f(route.cross_slope)
+        self.kappa, self.v_end = f(route.curvature_per_m), f(route.speed_mps)
+        self.width = float(np.asarray(route.transition_m))
+        self.start = np.concatenate([[0.0], np.cumsum(self.length)[:-1]])  # where each segment starts, m
+        v_start = np.concatenate([[float(np.asarray(route.start_speed_mps))], self.v_end[:-1]])
+        self.pieces, t = [], 0.0  # (start time, start distance, start speed, acceleration) of each piece
+        for s0, length, v0, v1 in zip(self.start, self.length, v_start, self.v_end):
+            if v0 + v1 <= 0.0:  # at rest from here on
+                self.pieces.append((t, s0, 0.0, 0.0))
+                break
+            self.pieces.append((t, s0, v0, (v1 * v1 - v0 * v0) / (2.0 * length)))
+            t += 2.0 * length / (v0 + v1)
+        else:
+            self.pieces.append((t, self.start[-1] + self.length[-1], self.v_end[-1], 0.0))  # on past the end
+
+    def motion(self, t):
+        """(s, v, a_x) at time t (s)."""
+        t0, s0, v0, a = self.pieces[0]
+        for piece in self.pieces:
+            if t >= piece[0]:
+                t0, s0, v0, a = piece
+        dt = t - t0
+        return s0 + v0 * dt + 0.5 * a * dt * dt, v0 + a * dt, a
+
+    def _blend(self, values, s):
+        """(value, d/ds, integral from 0) of a segment property at distance s (array)."""
+        s = np.asarray(s, dtype=float)
+        value, slope, integral = values[0] + 0.0 * s, 0.0 * s, values[0] * s
+        w = self.width
+        for k in range(1, values.size):
+            jump, x = values[k] - values[k - 1], s - self.start[k]
+            x0 = -self.start[k]  # the transition's coordinate at s = 0
+            if w > 0:
+                inside = np.abs(x) < w / 2
+                u = np.clip(x / w, -0.5, 0.5)
+                value = value + jump * np.where(inside, 0.5 * (1 + np.sin(np.pi * u)), (x > 0) * 1.0)
+                slope = slope + jump * np.where(inside, np.pi / (2 * w) * np.cos(np.pi * u), 0.0)
+
+                def area(x):  # integral of the step from -infinity to x
+                    return np.where(np.abs(x) < w / 2, 0.5 * (x + w / 2) - w / (2 * np.pi) * np.cos(np.pi * np.clip(x / w, -0.5, 0.5)),
+                                    np.maximum(x, 0.0))
+                integral = integral + jump * (area(x) - area(x0))
+            else:
+                value = value + jump * (x > 0)
+                integral = integral + jump * (np.maximum(x, 0.0) - max(x0, 0.0))
+        return value, slope, integral
+
+    def ground(self, s, y):
+        """(height, its rate along s) of the ground at distances s and lateral positions y (arrays, m)."""
+        grade, _, z = self._blend(self.grade, s)
+        cross, dcross, _ = self._blend(self.cross, s)
+        return z + y * cross, grade + y * dcross
+
+    def curvature(self, s):
+        return self._blend(self.kappa, s)[0]
+
+
 class Road:
     """Wheel inputs from the arrays of a ``diffsusp.road.WheelInput`` (h, dh, step, origin, speed, tracks,
     interp), evaluated in NumPy for the cylinders of axle lines at ``axle_x_m`` (m, front first)."""
 
-    def __init__(self, wheel, axle_x_m):
+    def __init__(self, wheel, axle_x_m, track_m=None):
+        self.route = Route(wheel.route) if getattr(wheel, "route", None) is not None and wheel.tracks is None else None
         self.h = np.asarray(wheel.h, dtype=float)
         self.dh = np.asarray(wheel.dh, dtype=float)
         self.step = float(np.asarray(wheel.step))
@@ -300,11 +370,13 @@ class Road:
             self.lag = np.zeros(n)
         self.hermite = wheel.interp == "hermite"
         self.n = self.h.shape[-1]
+        self.y = np.tile([0.5, -0.5], n) [:n] * (0.0 if track_m is None else float(track_m))  # left +, right -
 
     def __call__(self, t, lag_m=None):
         """(y, dy/dt), each (n,), m and m/s, per cylinder at time t (s); ``lag_m`` (n,) overrides the lags."""
         lag = self.lag if lag_m is None else np.asarray(lag_m, dtype=float)
-        u = (self.speed * t - lag - self.origin) / self.step
+        s_front, speed = (self.speed * t, self.speed) if self.route is None else self.route.motion(t)[:2]
+        u = (s_front - lag - self.origin) / self.step
         inside = (u >= 0.0) & (u <= self.n - 1)
         k = np.clip(np.floor(u), 0, self.n - 2).astype(int)
         s = u - k
@@ -316,7 +388,11 @@ class Road:
             dyds = 6 * (s2 - s) * (h0 - h1) + (3 * s2 - 4 * s + 1) * m0 + (3 * s2 - 2 * s) * m1
         else:
             y, dyds = h0 + s * (h1 - h0), h1 - h0
-        return np.where(inside, y, 0.0), np.where(inside, self.speed * dyds / self.step, 0.0)
+        y, yd = np.where(inside, y, 0.0), np.where(inside, speed * dyds / self.step, 0.0)
+        if self.route is None:
+            return y, yd
+        height, slope = self.route.ground(s_front - lag, self.y)
+        return y + height, yd + speed * slope
 
 
 def rates(t, x, c: Constants, road: Road):
@@ -343,8 +419,16 @@ def rates(t, x, c: Constants, road: Road):
     F_ext = c.impact_force(t)
     imp = c.impact
     Zdd = (G.sum() - F_ext) / veh["sprung_mass_kg"] - GRAVITY
-    thxdd = ((c.arm_x * G).sum() - F_ext * (imp["lateral_m"] - veh.get("cg_y_m", 0.0))) / veh["roll_inertia_kgm2"]
-    thydd = ((c.arm_y * G).sum() + F_ext * (imp["longitudinal_m"] - veh.get("cg_x_m", 0.0))) / veh["pitch_inertia_kgm2"]
+    # The horizontal tyre forces (reacting the route's accelerations and the tilted weight) act h below the CG.
+    ax = ay = 0.0
+    if road.route is not None:
+        s_front, v, ax = road.route.motion(t)
+        ay = v * v * float(road.route.curvature(s_front - (c.axle_x[0] - veh.get("cg_x_m", 0.0))))
+    mh = veh["sprung_mass_kg"] * veh.get("cg_z_m", 0.0)
+    roll = (c.arm_x * G).sum() - F_ext * (imp["lateral_m"] - veh.get("cg_y_m", 0.0)) + mh * (ay + GRAVITY * thx)
+    pitch = (c.arm_y * G).sum() + F_ext * (imp["longitudinal_m"] - veh.get("cg_x_m", 0.0)) + mh * (GRAVITY * thy - ax)
+    thxdd = roll / veh["roll_inertia_kgm2"]
+    thydd = pitch / veh["pitch_inertia_kgm2"]
     zdd = (F_tyre - G) / veh["unsprung_mass_kg"] - GRAVITY
 
     open_ = c.valve_open(t)
@@ -378,7 +462,7 @@ class ScaledRHS:
 
     def __init__(self, params, wheel, groups, links=False):
         self.constants = Constants(params, groups, links)
-        self.road = Road(wheel, self.constants.axle_x)
+        self.road = Road(wheel, self.constants.axle_x, self.constants.vehicle["track_m"])
         self.ref = self.constants.static_state()
         self.scale_ = self.constants.scale()
         self.size = self.ref.shape[0]

@@ -50,6 +50,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..shapes import Array, Grid, PerRun
+from . import route as RT
 
 N0_PER_M = 0.1
 ISO_CLASSES: dict[str, float] = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
@@ -72,7 +73,7 @@ def band_variance(gd_n0_m3, n_min_per_m=0.011, n_max_per_m=2.83):
     return gd_n0_m3 * N0_PER_M**2 * (1.0 / n_min_per_m - 1.0 / n_max_per_m)
 
 
-@functools.partial(jax.tree_util.register_dataclass, data_fields=["h", "dh", "step", "origin", "speed"],
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["h", "dh", "step", "origin", "speed", "route"],
                    meta_fields=["tracks", "interp"])
 @dataclasses.dataclass(frozen=True)
 class WheelInput:
@@ -84,6 +85,8 @@ class WheelInput:
     tracks: None for a road (two tracks, left row 0 and right row 1, every axle line reading them at its
     distance behind the first), or the row of each cylinder of an explicit history (no delay);
     interp: "hermite" (cubic from h and dh, C1) or "linear" (in h; slope piecewise constant).
+    route: None, or a :class:`diffsusp.core.route.Route` (a road only): the front axle is then at the route's
+    distance s(t) instead of speed * t, and the route's ground (grade, cross-slope) adds to the tracks.
     """
     h: Grid
     dh: Grid
@@ -92,6 +95,7 @@ class WheelInput:
     speed: PerRun
     tracks: tuple | None = None
     interp: str = "hermite"
+    route: RT.Route | None = None
 
 
 def segment_table(wheel: WheelInput):
@@ -120,7 +124,7 @@ def cylinder_rows(wheel: WheelInput, n_cylinders: int):
     return np.asarray(wheel.tracks)
 
 
-def evaluate(wheel: WheelInput, t, lag_m, table=None):
+def evaluate(wheel: WheelInput, t, lag_m, table=None, lateral_m=None):
     """(y, ydot), each (n,), in m and m/s at time t (s) for the n cylinders' wheels; lag_m (n,) or (n, B):
     the distance of each cylinder's axle line behind the first, m (``vehicle.line_lags``; an explicit
     history ignores it but for its length).
@@ -129,7 +133,8 @@ def evaluate(wheel: WheelInput, t, lag_m, table=None):
     wheel inputs (h, dh: (B, n_tracks, N); step, origin, speed: (B,)) gives (n, B) arrays: the batched
     simulation keeps the batch on the last axis. t may carry leading axes of its own (shape (..., 1) for
     a single input, (..., 1, 1) for a batch): the result then has them too. ``table``: the input's
-    :func:`segment_table`, if already built (default: built here).
+    :func:`segment_table`, if already built (default: built here). ``lateral_m``: each cylinder's y (m, + left),
+    shaped like lag_m, for a wheel input with a route (its cross-slope).
     """
     batch = wheel.h.shape[:-2]
     if len(batch) > 1:
@@ -137,9 +142,14 @@ def evaluate(wheel: WheelInput, t, lag_m, table=None):
     lag = jnp.asarray(lag_m, dtype=jnp.result_type(wheel.h))
     n_cyl = lag.shape[0]
     rows = cylinder_rows(wheel, n_cyl)
+    route = wheel.route if wheel.tracks is None else None
     if wheel.tracks is None:
         lag = lag.reshape(lag.shape + (1,) * (1 + len(batch) - lag.ndim))
-        position = wheel.speed * t - lag - wheel.origin
+        if route is None:
+            position = wheel.speed * t - lag - wheel.origin
+        else:
+            s_front, speed, _ = RT.motion(route, t)
+            position = s_front - lag - wheel.origin
     else:
         position = wheel.speed * t - wheel.origin
     u = position / wheel.step
@@ -168,8 +178,14 @@ def evaluate(wheel: WheelInput, t, lag_m, table=None):
         c0, c1, c2, c3 = seg[..., 0], seg[..., 1], seg[..., 2], seg[..., 3]
         y = c0 + tau * (c1 + tau * (c2 + tau * c3))
         dydu = c1 + tau * (2.0 * c2 + tau * (3.0 * c3))
-    ydot = wheel.speed * dydu / wheel.step
-    return jnp.where(inside, y, 0.0), jnp.where(inside, ydot, 0.0)
+    if route is None:
+        ydot = wheel.speed * dydu / wheel.step
+        return jnp.where(inside, y, 0.0), jnp.where(inside, ydot, 0.0)
+    ydot = speed * dydu / wheel.step
+    lateral = jnp.asarray(lateral_m, dtype=lag.dtype)
+    lateral = lateral.reshape(lateral.shape + (1,) * (lag.ndim - lateral.ndim))
+    height, slope, _ = RT.ground(route, s_front - lag, lateral)
+    return jnp.where(inside, y, 0.0) + height, jnp.where(inside, ydot, 0.0) + speed * slope
 
 
 def _grid(length_m, ds_m, n1, n2):

@@ -31,7 +31,7 @@ from . import vehicle as V
 from .params import Options, Params
 from .road import WheelInput
 from ..shapes import Metrics, PerRunIndex, State, Trace
-from ..units import BAR, GRAVITY, LITRE, MM
+from ..units import BAR, GRAVITY, KMH, LITRE, MM
 
 # The model at one stage of a step, jitted so that the stages of a step, alike in shapes, are traced once
 # (XLA inlines the calls: the compiled program is the same).
@@ -256,8 +256,21 @@ def _advance(run: _Run, opts: Options, t, mid, y, stages):
 
 def _fold(run: _Run, opts: Options, running: M.Running, t, x, fr) -> M.Running:
     """The reductions with the SI state ``x`` and its frame at time t folded in: the metrics are computed online."""
-    return M.update(running, t, fr, x[0], run.tyre_static, run.statics.accumulator.volume_m3,
-                    run.params.impact.time_s, opts, run.sections, Zd=x[3 + model.layout(opts).n_cylinders], dt=run.dt)
+    Z, Zd = x[0], x[3 + model.layout(opts).n_cylinders]
+    veh = run.params.vehicle
+    ground = model.route_ground(run.wheel, t, veh)
+    if ground is not None:  # heights from the route's ground under the vehicle (docs/model.md section 10)
+        Z, Zd = Z - ground.height, Zd - ground.rate
+    stability = None
+    if opts.support:  # the stability angles and each group's load (the sum of its tyres' forces) over its static one
+        accel = None if ground is None else (ground.a_x, ground.a_y)
+        angles = V.stability_angles(veh, run.statics.arms, opts.groups, opts.support, (x[1], x[2]), accel)
+        n_groups = len(opts.groups)
+        loads = H.group_sum(fr.tyre_force, opts.corner_group, n_groups) / H.group_sum(
+            run.tyre_static * jnp.ones_like(fr.tyre_force), opts.corner_group, n_groups)
+        stability = (angles, loads)
+    return M.update(running, t, fr, Z, run.tyre_static, run.statics.accumulator.volume_m3,
+                    run.params.impact.time_s, opts, run.sections, Zd=Zd, dt=run.dt, stability=stability)
 
 
 def _guard(c: _Carry, k, y_new):
@@ -286,19 +299,30 @@ def _record(run: _Run, opts: Options, p_axes, c: _Carry, k):
 def _sample(opts: Options, t, x, wheel, params: Params, st):
     """One trajectory's outputs at time t in the units the traces report."""
     fr = model.frame(t, x, params, wheel, opts, statics_=st)
-    yr, _ = R.evaluate(wheel, t, st.lag)
-    return {
+    veh = params.vehicle
+    yr, _ = R.evaluate(wheel, t, st.lag, lateral_m=V.lateral_positions(veh, st.arms))
+    ground = model.route_ground(wheel, t, veh)
+    height, wheels = x[0], x[model.layout(opts).wheels]
+    if ground is not None:  # heights from the ground plane under the vehicle; the attitude stays the world's
+        plane = ground.height - ground.grade * st.arms.b + ground.cross_slope * st.arms.a
+        height, yr, wheels = height - ground.height, yr - plane, wheels - plane
+    out = {
         "t_s": t,
         "pressure_bar": fr.corner_pressure / BAR,
-        "height_mm": x[0] / MM,
+        "height_mm": height / MM,
         "roll_mrad": x[1] * 1e3,  # ISO 8855: > 0 lifts the left side
         "pitch_mrad": x[2] * 1e3,  # > 0 lifts the rear
-        "wheel_mm": x[model.layout(opts).wheels] / MM,
+        "wheel_mm": wheels / MM,
         "road_mm": yr / MM,
         "stroke_mm": fr.travel / MM,
         "tyre_force_kN": fr.tyre_force / 1e3,
         "accumulator_oil_L": fr.accumulator_oil / LITRE,
     }
+    if ground is not None:
+        out.update({"route_s_m": ground.s, "speed_kmh": ground.speed / KMH, "ground_mm": ground.height / MM,
+                    "grade_percent": 100 * ground.grade, "cross_slope_percent": 100 * ground.cross_slope,
+                    "a_x_mps2": ground.a_x, "a_y_mps2": ground.a_y})
+    return out
 
 
 def _end_sample(run: _Run, opts: Options, c: _Carry, k_end) -> M.Running:
@@ -368,7 +392,8 @@ def _road_ahead(run: _Run, opts: Options, ks):
     n = ks.shape[0]
     return tuple(
         jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)
-        for a in R.evaluate(run.wheel, times, run.statics.lag, run.segments)
+        for a in R.evaluate(run.wheel, times, run.statics.lag, run.segments,
+                            V.lateral_positions(run.params.vehicle, run.statics.arms))
     )
 
 

@@ -109,14 +109,27 @@ def impact_force(t, imp):
     return imp.force_N * on
 
 
-def accelerations(G, F_tyre, F_ext, veh, imp, arms):
+def lateral_positions(veh, arms):
+    """y of each suspension point, m (2N, *batch): + track/2 on the left, - on the right."""
+    return arms.side * (0.5 * veh.track_m)
+
+
+def accelerations(G, F_tyre, F_ext, veh, imp, arms, theta=None, accel=None):
     """Seed Eqs. 23-24 about the centre of gravity: (Z'', theta_x'', theta_y'', z_i'') from the suspension
-    forces G and tyre forces, (2N, *batch) each; arms: :func:`lever_arms`."""
+    forces G and tyre forces, (2N, *batch) each; arms: :func:`lever_arms`. With ``theta`` (theta_x, theta_y) the
+    platform's attitude and ``accel`` (a_x, a_y) the route's accelerations (None: 0), the horizontal tyre forces
+    that react them and the tilted weight act h = ``cg_z_m`` below the centre of gravity: ``M h (a_y + g
+    theta_x)`` in roll and ``M h (g theta_y - a_x)`` in pitch (docs/model.md section 10)."""
     total = jnp.sum(G, axis=0)
     Zdd = (total - F_ext) / veh.sprung_mass_kg - GRAVITY
     # sum a_i G_i and sum b_i G_i in the split form of Arms.
     roll = 0.5 * veh.track_m * jnp.sum(arms.side * G, axis=0) - veh.cg_y_m * total
     pitch = arms.half * jnp.sum(-arms.xi * G, axis=0) + (veh.cg_x_m - arms.mid) * total
+    if theta is not None:
+        ax, ay = (0.0, 0.0) if accel is None else accel
+        mh = veh.sprung_mass_kg * veh.cg_z_m
+        roll = roll + mh * (ay + GRAVITY * theta[0])
+        pitch = pitch + mh * (GRAVITY * theta[1] - ax)
     load_a = imp.lateral_m - veh.cg_y_m
     load_b = -(imp.longitudinal_m - veh.cg_x_m)
     thxdd = (roll - F_ext * load_a) / veh.roll_inertia_kgm2
@@ -140,3 +153,29 @@ def static_group_loads(arms, groups, mass_kg):
     CW = C / count  # C W^-1
     rhs = jnp.stack([mass_kg * GRAVITY, jnp.zeros_like(mass_kg), jnp.zeros_like(mass_kg)])
     return CW.T @ jnp.linalg.solve(CW @ C.T, rhs)
+
+
+def support_vertices(veh, arms, groups, support):
+    """The load centres of the ``support`` groups (their cylinders' mean plan position), in that order: (x, y),
+    m, each (len(support), *batch)."""
+    x = per_cylinder(veh.axle_x_m)
+    y = lateral_positions(veh, arms)
+    centre = lambda v, g: sum(v[i] for i in groups[g]) / len(groups[g])  # noqa: E731
+    return jnp.stack([centre(x, g) for g in support]), jnp.stack([centre(y, g) for g in support])
+
+
+def stability_angles(veh, arms, groups, support, theta, accel):
+    """The stability angle of every edge of the support polygon (deg, (edges, *batch); > 0 inside), docs/model.md
+    section 10: the resultant of gravity and the sprung mass's inertia meets the ground at
+    ``P = (x_cg + h (theta_y - a_x / g), y_cg - h (theta_x + a_y / g))``; an edge's angle is atan(d / h), d the
+    signed distance of P inside it (the polygon's orientation taken from its signed area)."""
+    h = veh.cg_z_m
+    ax, ay = (0.0, 0.0) if accel is None else accel
+    px = veh.cg_x_m + h * (theta[1] - ax / GRAVITY)
+    py = veh.cg_y_m - h * (theta[0] + ay / GRAVITY)
+    vx, vy = support_vertices(veh, arms, groups, support)
+    ex, ey = jnp.roll(vx, -1, axis=0) - vx, jnp.roll(vy, -1, axis=0) - vy
+    area = jnp.sum(vx * jnp.roll(vy, -1, axis=0) - jnp.roll(vx, -1, axis=0) * vy, axis=0)
+    d = jnp.sign(area) * (ex * (py - vy) - ey * (px - vx)) / jnp.sqrt(ex * ex + ey * ey)
+    return jnp.degrees(jnp.arctan2(d, h))
+

@@ -133,12 +133,24 @@ def validity(metrics: dict, params, cfg: dict, runs: str = "roads") -> list[str]
     - tyre lift-off: ``lift_off_time_s`` above 10 % of the run;
     - linkage near its geometric limit: the stroke within 10 % of the width of
       :func:`diffsusp.kinematics.stroke_range` from either end;
-    - cylinder near its bottom: the stroke below -x0 (no oil column left) plus 10 % of x0.
+    - cylinder near its bottom: the stroke below -x0 (no oil column left) plus 10 % of x0;
+    - stability (a run with ``Options.support``): ``min_stability_angle_deg`` below ``route.stability_limit_deg``.
     """
     m = {k: np.asarray(v, dtype=float) for k, v in metrics.items() if k in VALIDITY_METRICS}
     p = jax.tree.map(np.asarray, params)
     batched = any(v.ndim == 2 for v in m.values())
     acc, lines = p.accumulator, []
+
+    limit = cfg.get("route", {}).get("stability_limit_deg")
+    if limit is not None and "min_stability_angle_deg" in metrics:
+        angle = np.asarray(metrics["min_stability_angle_deg"], dtype=float)
+        if np.any(angle < limit):
+            worst = int(np.argmin(angle)) if angle.ndim else None
+            on = "" if worst is None else f" (on {int(np.sum(angle < limit))} of {angle.size} {runs}, least on {worst})"
+            lines.append(f"stability: the smallest stability angle of the support is {float(np.min(angle)):.3g} deg"
+                         f"{on}, below route.stability_limit_deg = {limit:g} deg: a lower centre of gravity "
+                         "(vehicle.cg_z_m), a gentler route (slower in the bends, less cross-slope) or a wider "
+                         "support")
 
     if "min_pressure_bar" in m and np.any(hit := m["min_pressure_bar"] < CAVITATION_BAR):
         where, v, at, _ = _where(hit, m["min_pressure_bar"], "min", runs)

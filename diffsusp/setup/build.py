@@ -189,7 +189,19 @@ def to_options(cfg: dict, dt_s: Optional[float] = None) -> P.Options:
     return P.Options(groups=groups, links=cfg["hydraulics"]["link_length_m"] > 0, duration_s=sol["duration_s"],
                      dt_s=dt, method=sol["method"],
                      save_every=save_every, sensitivity=sol["sensitivity"], metrics_from_s=sol["metrics_from_s"],
-                     cubic_extremes=True if sol["dt_s"] == C.AUTO else None)  # a chosen step: as its pilot measured
+                     cubic_extremes=True if sol["dt_s"] == C.AUTO else None,  # a chosen step: as its pilot measured
+                     support=support_of(cfg, groups))
+
+
+def support_of(cfg: dict, groups) -> tuple:
+    """The groups at the corners of the support polygon, counter-clockwise (``Options.support``), where the
+    centre of gravity's height is given (vehicle.cg_z_m > 0: the run reports its stability); () otherwise."""
+    from ..core import layout
+
+    veh = cfg["vehicle"]
+    if not veh["cg_z_m"] > 0:
+        return ()
+    return tuple(int(g) for g in layout.hull_order(layout.group_centres(veh["axle_x_m"], veh["track_m"], groups)))
 
 
 def step_of(cfg: dict) -> float:
@@ -294,29 +306,54 @@ def stable_step(params, opts, dt_s: float) -> float:
     return lo
 
 
+def route_of(cfg: dict):
+    """The config's route as a :class:`diffsusp.core.route.Route` (SI), None without segments."""
+    from ..core import route as RT
+
+    segments = C.route_segments(cfg)
+    if not segments:
+        return None
+    return RT.make([g["length_m"] for g in segments], [g["grade_percent"] / 100 for g in segments],
+                   [g["cross_slope_percent"] / 100 for g in segments],
+                   [1.0 / g["radius_m"] if g["radius_m"] else 0.0 for g in segments],
+                   [g["speed_kmh"] * U.KMH for g in segments], cfg["road"]["speed_kmh"] * U.KMH,
+                   cfg["route"]["transition_m"])
+
+
+def travel_m(cfg: dict) -> float:
+    """The distance the front axle covers in the run, m: the road's speed times the duration, or along the route."""
+    from ..core import route as RT
+
+    duration, route = cfg["solver"]["duration_s"], route_of(cfg)
+    if route is None:
+        return cfg["road"]["speed_kmh"] * U.KMH * duration
+    return float(RT.motion(route, duration)[0])
+
+
 def wheel_input(cfg: dict, warn: Callable[[str], None] = C.warn, key=None):
-    """Wheel input of the road section (ISO 8608 random road, flat road, or a CSV profile); ``key``: the PRNG key
-    of the random road instead of ``road.seed``'s (a batch of roads: vmap over keys)."""
+    """Wheel input of the road section (ISO 8608 random road, flat road, or a CSV profile) with the route on top;
+    ``key``: the PRNG key of the random road instead of ``road.seed``'s (a batch of roads: vmap over keys)."""
     import jax
     import numpy as np
 
     from ..core import road as R
 
     road, duration = cfg["road"], cfg["solver"]["duration_s"]
-    speed = road["speed_kmh"] * U.KMH
+    speed, travel = road["speed_kmh"] * U.KMH, travel_m(cfg)
     if road["kind"] == "flat":
-        return R.flat_road()
-    if road["kind"] == "profile":
+        wheel = R.flat_road()
+    elif road["kind"] == "profile":
         wheel = R.profile_from_csv(road["profile_csv"], speed)
         end = float(np.asarray(wheel.origin) + np.asarray(wheel.step) * (wheel.h.shape[-1] - 1))
-        if end < speed * duration:
-            warn(f"road.profile_csv ends at s = {end:g} m but the front axle travels {speed * duration:g} m in "
-                  f"solver.duration_s = {duration:g} s: the road is flat beyond")
-        return wheel
-    key = jax.random.PRNGKey(road["seed"]) if key is None else key
-    return R.iso8608_road(key, road["class"],
-                          length_m=R.road_length_m(duration, speed), speed_mps=speed, ds_m=C.ROAD_DS_M,
-                          n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
+        if end < travel:
+            warn(f"road.profile_csv ends at s = {end:g} m but the front axle travels {travel:g} m in "
+                 f"solver.duration_s = {duration:g} s: the road is flat beyond")
+    else:
+        key = jax.random.PRNGKey(road["seed"]) if key is None else key
+        wheel = R.iso8608_road(key, road["class"], length_m=R.road_length_m(1.0, travel), speed_mps=speed,
+                               ds_m=C.ROAD_DS_M, n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
+    route = route_of(cfg)
+    return wheel if route is None else dataclasses.replace(wheel, route=route)
 
 
 def road_spectrum(cfg: dict, bins: Optional[int] = None):

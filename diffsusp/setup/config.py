@@ -63,6 +63,54 @@ def _p(section, key, unit, rule, description, field=None, factor=1.0, psection=N
                ("params", psection, field, factor))
 
 
+SEGMENT_KEYS = {  # key: (default, unit, bound, plausible, what) of a route segment; None default: required
+    "length_m": (None, "m", (0.0, 1e6), (0.5, 1e4), "> 0"),
+    "grade_percent": (0.0, "%", (-30.0, 30.0), (-15.0, 15.0), "in [-30, 30]"),
+    "cross_slope_percent": (0.0, "%", (-30.0, 30.0), (-15.0, 15.0), "in [-30, 30]"),
+    "radius_m": (0.0, "m", (-1e6, 1e6), (-1e6, 1e6), "0 (straight) or |radius| >= vehicle.track_m"),
+    "speed_kmh": (None, "km/h", (0.0, 300.0), (0.0, 80.0), ">= 0"),
+}
+_SEGMENTS_ALLOWED = ("a list of tables {length_m = ..., grade_percent = ..., cross_slope_percent = ..., radius_m = ..., "
+                     "speed_kmh = ...}")
+
+
+def _parse_segments(k: Key, v) -> list:
+    """route.segments: every segment a table of SEGMENT_KEYS, each number finite and within its bound; a missing
+    speed_kmh is None here (the previous segment's end speed, resolved in :func:`route_segments`)."""
+    if not isinstance(v, list) or not all(isinstance(seg, dict) for seg in v):
+        raise ConfigError(k.name, v, _SEGMENTS_ALLOWED)
+    out = []
+    for i, seg in enumerate(v):
+        where = f"{k.name}[{i}]"
+        unknown = sorted(set(seg) - set(SEGMENT_KEYS))
+        if unknown:
+            raise ConfigError(f"{where}.{unknown[0]}", seg[unknown[0]], "one of the keys " + ", ".join(SEGMENT_KEYS))
+        row = {}
+        for name, (default, unit, bound, _, allowed) in SEGMENT_KEYS.items():
+            value = seg.get(name, default)
+            if value is None and name == "length_m":
+                raise ConfigError(f"{where}.length_m", NO_VALUE, "a segment length (m) > 0")
+            if value is not None:
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                    raise ConfigError(f"{where}.{name}", value, f"a finite number, {allowed} ({unit})")
+                if value < bound[0] or value > bound[1] or (name == "length_m" and value <= 0):
+                    raise ConfigError(f"{where}.{name}", value, f"{allowed} ({unit})")
+                value = float(value)
+            row[name] = value
+        out.append(row)
+    return out
+
+
+def route_segments(cfg: dict) -> list:
+    """The route's segments with every speed resolved (a missing one: the previous segment's end speed, the first's
+    road.speed_kmh)."""
+    speed, out = cfg["road"]["speed_kmh"], []
+    for seg in cfg["route"]["segments"]:
+        speed = speed if seg["speed_kmh"] is None else seg["speed_kmh"]
+        out.append({**seg, "speed_kmh": speed})
+    return out
+
+
 def _range(lo, hi, lo_open=True, hi_open=True):
     text = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
     return (lambda v: (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)), f"in {text}"
@@ -82,8 +130,8 @@ SCHEMA: tuple[Key, ...] = (
        "(+ forward)"),
     _p("vehicle", "cg_y_m", "m", (math.isfinite, "a finite number"), "y of the sprung mass's centre of gravity "
        "(+ left)"),
-    Key("vehicle", "cg_z_m", "float", 0.0, "m", ">= 0 (0: not given)", "height of the centre of gravity above "
-        "the ground, for the stability angles of the support (not used by the dynamics)", _NONNEG[0]),
+    _p("vehicle", "cg_z_m", "m", _NONNEG, "height of the centre of gravity above the ground: the moments M h (a + "
+       "g theta) of the dynamics (docs/model.md section 10) and the stability angles (0: at the ground, no angles)"),
     _p("vehicle", "unsprung_mass_kg", "kg", _POS, "unsprung mass per suspension (balance arm + wheels)"),
     _p("vehicle", "tyre_stiffness_N_per_m", "N/m", _POS, "tyre vertical stiffness per suspension"),
     _p("vehicle", "tyre_damping_Ns_per_m", "N s/m", _NONNEG, "tyre vertical damping per suspension"),
@@ -158,6 +206,15 @@ SCHEMA: tuple[Key, ...] = (
         lambda v: 0 < v <= 0.5 / ROAD_DS_M),
     Key("road", "profile_csv", "path", "", "-", 'a CSV file "s_m,left_mm,right_mm", required for kind "profile"',
         "measured road profile (relative to the config file's folder)"),
+    # route: grades, cross-slopes, bends and speed changes (docs/model.md section 10)
+    Key("route", "segments", "any", [], "-", _SEGMENTS_ALLOWED, "the route, segment after segment along the "
+        "distance of line 1: length_m, grade_percent (+ uphill), cross_slope_percent (+ left side higher), radius_m "
+        "(+ left turn; 0 or absent: straight), speed_kmh (at the segment's end; absent: the previous speed); none: "
+        "today's level, straight road at road.speed_kmh", parse=lambda v, k: _parse_segments(k, v)),
+    Key("route", "transition_m", "float", 5.0, "m", ">= 0", "length of the raised-cosine change of grade, "
+        "cross-slope and curvature, centred on each segment boundary (overlapping ones add)", _NONNEG[0]),
+    Key("route", "stability_limit_deg", "float", 7.0, "deg", "in (0, 90)", "smallest stability angle of the "
+        "support a run may reach before a warning (needs vehicle.cg_z_m)", lambda v: 0 < v < 90),
     # impact: external load on the platform
     Key("impact", "force_N", "float", _si_default("impact", "force_N"), "N", "of any sign",
         "downward force on the platform (rectangular pulse); 0: none", None,
@@ -200,6 +257,7 @@ SECTION_TITLES = {
     "accumulator": "diaphragm gas accumulator, one per cylinder, behind a line and an orifice",
     "hydraulics": "hydraulic grouping of the cylinders, and the links within a group",
     "road": "road input",
+    "route": "the route on top of the road: ramps, camber, bends, speed changes",
     "impact": "external load pressing down on the platform",
     "solver": "fixed-step integration",
 }
@@ -248,6 +306,8 @@ LIMITS = {
     "road.seed": ((0, 2**32 - 1), (0, 2**32 - 1)),
     "road.n_min_per_m": ((None, 10.0), (0.005, 0.1)),
     "road.n_max_per_m": ((0.0, 0.5 / ROAD_DS_M), (0.5, 0.5 / ROAD_DS_M)),
+    "route.transition_m": ((None, 1e4), (0.0, 200.0)),
+    "route.stability_limit_deg": ((0.0, 90.0), (3.0, 20.0)),
     "impact.force_N": ((-1e8, 1e8), (-1e6, 1e6)),  # 1e6 N: 100 t dropped on the platform
     "impact.longitudinal_m": ((-200.0, 200.0), (-50.0, 50.0)),
     "impact.lateral_m": ((-20.0, 20.0), (-3.0, 3.0)),
@@ -515,6 +575,12 @@ def _check_relations(cfg: dict):
                           f"a window start (s) below solver.duration_s = {dur:g} s, or the windowed metrics (pressure "
                           f"band, height change) would be empty; e.g. --set solver.metrics_from_s={0.25 * dur:g}")
 
+    track = cfg["vehicle"]["track_m"]
+    for i, seg in enumerate(cfg["route"]["segments"]):
+        if seg["radius_m"] != 0 and abs(seg["radius_m"]) < track:
+            raise ConfigError(f"route.segments[{i}].radius_m", seg["radius_m"],
+                              f"0 (straight) or a radius (m) of at least the track vehicle.track_m = {track:g} m")
+
     _check_geometry(cfg["linkage"])
     n_groups = len(groups_of(cfg))
     for name in ("accumulator.volume_L", "accumulator.precharge_bar"):
@@ -557,6 +623,13 @@ def implausible(cfg: dict) -> list:
             text = S.implausible(k, values[k.key]) if k.key in values else None
             if text:
                 out.append(text)
+    for i, seg in enumerate(cfg.get("route", {}).get("segments", [])):
+        for name, (_, unit, _, plausible, _) in SEGMENT_KEYS.items():
+            value = seg[name]
+            if value is not None and not plausible[0] <= value <= plausible[1]:
+                what = " (the small-angle model's range)" if unit == "%" else ""
+                out.append(f"route.segments[{i}].{name} = {value:g} {unit} is outside the plausible range "
+                           f"[{plausible[0]:g}, {plausible[1]:g}] {unit}{what}; the run goes on")
     return out
 
 

@@ -1,0 +1,143 @@
+"""The route (docs/model.md section 10): grades, cross-slopes, curves and speed changes along the distance s
+travelled by axle line 1, prescribed before the run.
+
+A route is K segments, each with a length, a grade (fraction, + uphill), a cross-slope (fraction, + left side
+higher), a curvature (1/m, + left turn) and the speed reached at its end. Grade, cross-slope and curvature go
+from one segment's value to the next over a raised-cosine transition of length ``transition_m`` centred on the
+segment boundary; transitions that overlap (a transition longer than a segment) add, so the property still
+moves smoothly from each segment's value to the next. Before s = 0 and after the last segment the first and
+last segments' values go on. The speed changes at constant acceleration along each segment (linearly in time),
+from the previous segment's end speed (the first from ``start_speed_mps``); a segment that starts and ends at
+rest is where the vehicle stands for the rest of the run, and past the last segment it goes on at the last
+speed. So the route fixes s(t), v(t), a_x(t) = dv/dt and a_y(t) = v^2 kappa(s) before the run: none of them is
+a state.
+
+Every function broadcasts: the segment arrays may carry leading batch axes ``(..., K)``, which line up with the
+trailing axes of the times or distances they are evaluated at.
+"""
+# Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+
+@functools.partial(jax.tree_util.register_dataclass,
+                   data_fields=["length_m", "grade", "cross_slope", "curvature_per_m", "speed_mps", "start_speed_mps",
+                                "transition_m"], meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class Route:
+    """K segments (each field (..., K) but the last two, (...)): length (m), grade and cross-slope (fractions:
+    percent / 100), curvature (1/m, + left; 0 straight), end speed (m/s); the speed at s = 0 (m/s) and the
+    length of the transitions between segments (m, 0: steps)."""
+
+    length_m: jax.Array
+    grade: jax.Array
+    cross_slope: jax.Array
+    curvature_per_m: jax.Array
+    speed_mps: jax.Array
+    start_speed_mps: jax.Array
+    transition_m: jax.Array
+
+
+def make(length_m, grade, cross_slope, curvature_per_m, speed_mps, start_speed_mps, transition_m=0.0) -> Route:
+    """A :class:`Route` of arrays (float of the default precision) from sequences or arrays."""
+    f = lambda v: jnp.asarray(v, dtype=jnp.result_type(float))  # noqa: E731
+    return Route(f(length_m), f(grade), f(cross_slope), f(curvature_per_m), f(speed_mps), f(start_speed_mps),
+                 f(transition_m))
+
+
+def boundaries(route: Route):
+    """The distance (m) at which each segment starts, (..., K): 0 for the first."""
+    ends = jnp.cumsum(route.length_m, axis=-1)
+    return ends - route.length_m
+
+
+def _start_speeds(route: Route):
+    """Each segment's speed at its start (m/s), (..., K): the previous segment's end speed."""
+    first = jnp.expand_dims(route.start_speed_mps, -1)
+    return jnp.concatenate([first, route.speed_mps[..., :-1]], axis=-1)
+
+
+def schedule(route: Route):
+    """(start time (s), start speed (m/s), acceleration (m/s^2), start distance (m)) of each segment and of the
+    tail past the last one (which keeps the last speed), (..., K + 1) each. A segment that starts and ends at
+    rest never ends: the segments after it start at t = infinity."""
+    v0, v1 = _start_speeds(route), route.speed_mps
+    moving = v0 + v1 > 0
+    duration = jnp.where(moving, 2.0 * route.length_m / jnp.where(moving, v0 + v1, 1.0), jnp.inf)
+    accel = jnp.where(moving, (v1 * v1 - v0 * v0) / (2.0 * route.length_m), 0.0)
+    ends = jnp.cumsum(duration, axis=-1)  # inf from a segment that never ends on
+    start = jnp.concatenate([jnp.zeros_like(ends[..., :1]), ends], axis=-1)
+    s0 = boundaries(route)
+    return (start, jnp.concatenate([v0, v1[..., -1:]], axis=-1),
+            jnp.concatenate([accel, jnp.zeros_like(accel[..., -1:])], axis=-1),
+            jnp.concatenate([s0, s0[..., -1:] + route.length_m[..., -1:]], axis=-1))
+
+
+def motion(route: Route, t):
+    """(s, v, a_x) at times t: the distance of line 1 along the route (m), its speed (m/s) and acceleration
+    (m/s^2). Shape: t's broadcast against the route's batch axes."""
+    start, v0, accel, s0 = schedule(route)
+    t = jnp.asarray(t)
+    # The segment under way: the last whose start time has passed (the first before t = 0).
+    k = jnp.clip(jnp.sum(t[..., None] >= start, axis=-1) - 1, 0, start.shape[-1] - 1)
+    shape = jnp.broadcast_shapes(k.shape, start.shape[:-1])
+    k = jnp.broadcast_to(k, shape)[..., None]
+    pick = lambda a: jnp.take_along_axis(jnp.broadcast_to(a, shape + a.shape[-1:]), k, axis=-1)[..., 0]  # noqa: E731
+    dt = t - pick(start)
+    vk, ak = pick(v0), pick(accel)
+    return pick(s0) + dt * (vk + 0.5 * ak * dt), vk + ak * dt, ak
+
+
+def _step(x, width):
+    """The raised-cosine step from 0 (x <= -width / 2) to 1 (x >= width / 2), and its derivative in x."""
+    w = jnp.maximum(width, 1e-9)
+    inside = jnp.abs(x) < 0.5 * width
+    u = jnp.clip(x / w, -0.5, 0.5)
+    value = jnp.where(inside, 0.5 * (1.0 + jnp.sin(jnp.pi * u)), (x > 0).astype(jnp.result_type(x)))
+    slope = jnp.where(inside, 0.5 * jnp.pi / w * jnp.cos(jnp.pi * u), 0.0)
+    return value, slope
+
+
+def _ramp(x, width):
+    """The integral of :func:`_step` from -infinity to x: 0 before the transition, x after it."""
+    w = jnp.maximum(width, 1e-9)
+    inside = jnp.abs(x) < 0.5 * width
+    u = jnp.clip(x / w, -0.5, 0.5)
+    return jnp.where(inside, 0.5 * (x + 0.5 * w) - w / (2.0 * jnp.pi) * jnp.cos(jnp.pi * u), jnp.maximum(x, 0.0))
+
+
+def _profile(values, route: Route, s):
+    """A segment property at distances s: (its value, its derivative in s, its integral from 0 to s)."""
+    jumps = values[..., 1:] - values[..., :-1]
+    at = boundaries(route)[..., 1:]
+    width = route.transition_m[..., None]
+    x = jnp.asarray(s)[..., None] - at
+    step, slope = _step(x, width)
+    ramp = _ramp(x, width) - _ramp(-at, width)  # from s = 0
+    first = values[..., 0]
+    s = jnp.asarray(s)
+    return (first + jnp.sum(jumps * step, axis=-1), jnp.sum(jumps * slope, axis=-1),
+            first * s + jnp.sum(jumps * ramp, axis=-1))
+
+
+def ground(route: Route, s, y_m):
+    """(height (m), slope along s (-), cross-slope's rate along s (1/m)) of the route's ground at distance s and
+    lateral position y_m (+ left): ``z(s) + y cross_slope(s)``, z the integral of the grade from s = 0."""
+    grade, _, z = _profile(route.grade, route, s)
+    cross, dcross, _ = _profile(route.cross_slope, route, s)
+    return z + y_m * cross, grade + y_m * dcross, cross
+
+
+def curvature(route: Route, s):
+    """The route's curvature at distance s (1/m, + left)."""
+    return _profile(route.curvature_per_m, route, s)[0]
+
+
+def lateral_acceleration(route: Route, t, s_offset_m):
+    """a_y = v^2 kappa (m/s^2, + left) at times t, the curvature read at s(t) - s_offset_m (the centre of gravity's
+    distance behind line 1)."""
+    s, v, _ = motion(route, t)
+    return v * v * curvature(route, s - s_offset_m)

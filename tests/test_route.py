@@ -1,0 +1,210 @@
+"""Routes and the centre of gravity's height (docs/model.md section 10): a level straight route at the road's
+speed is today's road; the steady bend, camber and braking load the groups as the three-group lever rule with
+the moments M h (a_y + g theta_x) and M h (g theta_y - a_x); the route's motion and ground against closed forms;
+bad segments refused in one line; the smooth stability angle's gradient against finite differences."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import diffsusp
+from diffsusp.core import model
+from diffsusp.core import road as R
+from diffsusp.core import route as RT
+from diffsusp.core import vehicle as V
+from diffsusp.errors import ConfigError
+from diffsusp.setup import build
+from diffsusp.setup import config as C
+from diffsusp.units import GRAVITY
+
+SPEED = 10 / 3.6
+OPTS = diffsusp.Options(duration_s=2.0, dt_s=2e-3, save_every=50, metrics_from_s=0.5, method="rk4")  # the least to compile
+
+
+def _level(speed=SPEED, length=1e3):
+    """One level, straight segment at constant speed: today's road."""
+    return RT.make([length], [0.0], [0.0], [0.0], [speed], speed, 5.0)
+
+
+def test_the_motion_and_ground_of_a_route_are_the_closed_forms():
+    """Constant acceleration along each segment (s, v, a from the speeds at its ends), standing once at rest, and
+    the ground the integral of the grade with the raised-cosine transitions (their integral in closed form)."""
+    r = RT.make([100.0, 50.0], [0.0, 0.08], [0.0, 0.02], [0.0, 0.01], [SPEED, 0.0], SPEED, 10.0)
+    s, v, a = (np.asarray(q) for q in RT.motion(r, jnp.asarray([10.0, 36.0 + 10.0, 1e3])))
+    t1 = 100.0 / SPEED  # the first segment at constant speed, then 50 m to rest: a = -v^2 / 100
+    assert np.allclose([s[0], v[0], a[0]], [SPEED * 10.0, SPEED, 0.0], rtol=1e-14)
+    dt = 46.0 - t1
+    decel = SPEED**2 / 100.0
+    np.testing.assert_allclose([s[1], v[1], a[1]], [100 + SPEED * dt - 0.5 * decel * dt**2, SPEED - decel * dt, -decel],
+                               rtol=1e-12)
+    np.testing.assert_allclose([s[2], v[2]], [150.0, 0.0], atol=1e-9)  # stood since reaching the end
+    # Past the transition the ground is the grade's integral from its midpoint: z = 0.08 (s - 100) + y cross.
+    z, slope, cross = (np.asarray(q) for q in RT.ground(r, jnp.asarray([50.0, 120.0, 200.0]), 1.2))
+    np.testing.assert_allclose(z, [0.0, 0.08 * 20 + 1.2 * 0.02, 0.08 * 100 + 1.2 * 0.02], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(slope, [0.0, 0.08, 0.08], atol=1e-15)
+    assert float(RT.curvature(r, 100.0)) == pytest.approx(0.005, rel=1e-12)  # halfway through the transition
+
+
+@pytest.mark.parametrize("road", ["iso8608", "flat"])
+def test_a_level_straight_route_at_the_roads_speed_is_todays_road(road):
+    """No route, or one level straight segment at the road's speed, gives the same metrics and trace to 1e-12."""
+    p = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(1.0))
+    if road == "flat":
+        wheel = R.flat_road()
+    else:
+        wheel = R.iso8608_road(jax.random.PRNGKey(3), "B", length_m=R.road_length_m(2.0, SPEED), speed_mps=SPEED)
+    today = diffsusp.simulate(p, wheel, OPTS)
+    routed = diffsusp.simulate(p, dataclasses.replace(wheel, route=_level()), OPTS)
+    for key, value in today.metrics.items():
+        np.testing.assert_allclose(routed.metrics[key], value, rtol=1e-12, atol=1e-12, err_msg=key)
+    for key, value in today.trace.items():
+        np.testing.assert_allclose(routed.trace[key], value, rtol=1e-12, atol=1e-12, err_msg=key)
+    assert {"ground_mm", "a_x_mps2", "a_y_mps2"} <= set(routed.trace) and not set(today.trace) & {"ground_mm"}
+
+
+def _steady_state(params, wheel, opts, t=5.0):
+    """The root of the right-hand side at time t (the route's accelerations steady there) that keeps the
+    quantities the model conserves (each group's oil: the left null vectors of its Jacobian at rest) at their
+    rest values: Newton's method on the scaled state; (state, its largest scaled rate)."""
+    x0 = x = model.static_state(params, opts)
+    rates = jax.jit(lambda x: model.frame(jnp.asarray(t), x, params, wheel, opts).rates)
+    jac = jax.jit(jax.jacfwd(lambda x: model.frame(jnp.asarray(t), x, params, wheel, opts).rates))
+    scale = np.asarray(model.state_scale(model.layout(opts), x.dtype))
+    J0 = np.asarray(jac(x0)) * scale[None, :] / scale[:, None]
+    u, sv, _ = np.linalg.svd(J0)
+    kept = u[:, sv < 1e-9 * sv[0]].T  # rows c with c J = 0: c y is constant in time
+    assert 1 <= len(kept) <= len(opts.groups), sv[-5:]
+    for _ in range(15):
+        f = np.asarray(rates(x)) / scale
+        if np.max(np.abs(f)) < 1e-11:
+            break
+        J = np.asarray(jac(x)) * scale[None, :] / scale[:, None]
+        drift = kept @ ((np.asarray(x) - np.asarray(x0)) / scale)
+        step = np.linalg.lstsq(np.vstack([J, kept]), -np.concatenate([f, drift]), rcond=1e-12)[0]
+        x = x + step * scale
+    return x, float(np.max(np.abs(np.asarray(rates(x)) / scale)))
+
+
+@pytest.mark.parametrize("case", ["bend", "camber", "braking"])
+def test_steady_group_loads_are_the_lever_rule_with_the_height_moments(case):
+    """At the model's steady state (the root of its right-hand side) in a steady bend (a_y = v^2 / R), on a
+    steady cross-slope, and braking at a constant a_x, the suspensions carry the weight and the extra moments
+    M h (a_y + g theta_x) and M h (g theta_y - a_x), theta the steady attitude, to 1e-9; the groups' loads are
+    the three-group lever rule with those moments to 1 % (docs/model.md section 10)."""
+    h = 2.5
+    p = diffsusp.replace(diffsusp.default_params(), impact__force_N=jnp.asarray(0.0), vehicle__cg_z_m=jnp.asarray(h),
+                         vehicle__cg_y_m=jnp.asarray(0.05))
+    opts = diffsusp.Options()
+    speed = 15 / 3.6
+    segments = {  # one segment from s = 0 on, so that nothing changes along it
+        "bend": ([1e4], [0.0], [0.0], [1 / 40.0], [speed], speed),
+        "camber": ([1e4], [0.0], [0.04], [0.0], [0.0], 0.0),  # standing on the slope
+        "braking": ([100.0], [0.0], [0.0], [0.0], [0.0], speed),  # 100 m to rest: a steady deceleration for 48 s
+    }[case]
+    wheel = dataclasses.replace(R.flat_road(), route=RT.make(*segments, 0.0))
+    x, residual = _steady_state(p, wheel, opts)
+    assert residual < 1e-9, residual
+    fr = model.frame(jnp.asarray(5.0), x, p, wheel, opts)
+    st = model.statics(p, opts)
+    G = np.asarray(fr.suspension_force)
+    theta_x, theta_y = float(x[1]), float(x[2])
+    s, v, ax = (float(q) for q in RT.motion(wheel.route, 5.0))
+    ay = v * v * float(RT.curvature(wheel.route, s))
+    veh = p.vehicle
+    M, a, b = float(veh.sprung_mass_kg), np.asarray(st.arms.a), np.asarray(st.arms.b)
+    # The platform at rest in the moving frame: weight, the suspensions' forces and the moments of the horizontal
+    # tyre forces h below the centre of gravity, exactly (to 1e-9 of M g and of M g times the track).
+    W = M * GRAVITY
+    np.testing.assert_allclose(G.sum(), W, rtol=1e-9)
+    np.testing.assert_allclose((a * G).sum(), -M * h * (ay + GRAVITY * theta_x), atol=1e-9 * W * 2.4)
+    np.testing.assert_allclose((b * G).sum(), -M * h * (GRAVITY * theta_y - ax), atol=1e-9 * W * 2.4)
+    # The lever rule of the three groups' load centres with those moments: the groups' loads to 1 %, the
+    # difference being the two suspensions of a group at different strokes (the linkage's ratio L1/L2 changes
+    # with the stroke, so their forces differ at one pressure); the rule itself holds for equal forces.
+    C3 = np.array([[len(g), sum(a[i] for i in g), sum(b[i] for i in g)] for g in opts.groups]).T
+    rhs = [W, -M * h * (ay + GRAVITY * theta_x), -M * h * (GRAVITY * theta_y - ax)]
+    per_suspension = np.linalg.solve(C3, rhs)
+    got = np.array([G[list(g)].mean() for g in opts.groups])
+    np.testing.assert_allclose(got, per_suspension, rtol=1e-2)
+    # The case does tilt the platform the way it should (theta_x > 0 lifts the left side: the inner side of a left bend; theta_y > 0 the rear: braking).
+    moved = {"bend": ay > 0.4 and theta_x > 0, "camber": theta_x > 0.02, "braking": ax < -0.05 and theta_y > 0}[case]
+    assert moved, (ay, theta_x, theta_y, ax)
+
+
+def test_bad_route_segments_are_refused_in_one_line():
+    """Each with the key of the segment and what is allowed (the command line turns it into exit 2)."""
+    base = ["vehicle.cg_z_m=2.0"]
+    cases = {
+        "route.segments[0].length_m": "route.segments=[{length_m=0.0}]",
+        "route.segments[1].length_m": "route.segments=[{length_m=10.0}, {length_m=-5.0}]",
+        "route.segments[0].grade_percent": "route.segments=[{length_m=10.0, grade_percent=31.0}]",
+        "route.segments[0].cross_slope_percent": "route.segments=[{length_m=10.0, cross_slope_percent=nan}]",
+        "route.segments[0].speed_kmh": "route.segments=[{length_m=10.0, speed_kmh=-1.0}]",
+        "route.segments[0].radius_m": "route.segments=[{length_m=10.0, radius_m=1.0}]",
+        "route.segments[0].curve": "route.segments=[{length_m=10.0, curve=1.0}]",
+        "route.transition_m": "route.transition_m=-1.0",
+        "vehicle.cg_z_m": "vehicle.cg_z_m=-0.5",
+    }
+    for key, text in cases.items():
+        with pytest.raises(ConfigError) as e:
+            C.load_config(None, base + [text])
+        assert e.value.key == key, (key, e.value.key, str(e.value))
+    steep = C.load_config(None, base + ["route.segments=[{length_m=10.0, grade_percent=20.0}]"])
+    assert any("grade_percent = 20" in w and "small-angle" in w for w in C.implausible(steep))
+
+
+def test_the_route_of_a_config_and_its_road_length():
+    """Speeds default to the previous segment's (the first to road.speed_kmh); the random road covers the
+    distance the route reaches in the run, and the stability needs the centre of gravity's height."""
+    cfg = C.load_config(None, ["route.segments=[{length_m=20.0, speed_kmh=5.0}, {length_m=30.0, grade_percent=8}]",
+                               "solver.duration_s=40", "vehicle.cg_z_m=2.0"])
+    assert [s["speed_kmh"] for s in C.route_segments(cfg)] == [5.0, 5.0]
+    route = build.route_of(cfg)
+    np.testing.assert_allclose(np.asarray(route.grade), [0.0, 0.08])
+    travel = build.travel_m(cfg)
+    t20 = 20.0 / ((10.0 + 5.0) / 2 / 3.6)  # the first segment at its mean speed
+    assert travel == pytest.approx(20.0 + 5 / 3.6 * (40.0 - t20), rel=1e-12)
+    wheel = build.wheel_input(cfg, warn=lambda m: None)
+    assert float(wheel.step) * (wheel.h.shape[-1] - 1) >= travel
+    assert build.to_options(cfg, dt_s=1e-3).support != ()
+    assert build.to_options(C.load_config(None, []), dt_s=1e-3).support == ()
+
+
+def test_the_smooth_stability_angle_has_the_gradient_of_its_finite_differences():
+    """d(smooth smallest stability angle) / d(cg_z_m, the bend's end speed, the accumulator volume) against
+    central differences on a short run in a bend."""
+    opts = dataclasses.replace(OPTS, support=(0, 2, 1), duration_s=1.0)  # (FL+FR) (RR) (RL) counter-clockwise
+
+    def angle(h, speed, volume):
+        p = diffsusp.replace(diffsusp.default_params(), vehicle__cg_z_m=h, accumulator__volume_m3=volume,
+                             impact__force_N=jnp.asarray(0.0))
+        r = RT.make([3.0, 100.0], [0.0, 0.0], [0.0, 0.02], [0.0, 1 / 30.0], [SPEED, 0.0], SPEED, 2.0)
+        r = dataclasses.replace(r, speed_mps=jnp.stack([jnp.asarray(SPEED, dtype=float), speed]))
+        return diffsusp.simulate(p, dataclasses.replace(R.flat_road(), route=r), opts).smooth["min_stability_angle_deg"]
+
+    x0 = (jnp.asarray(2.0), jnp.asarray(8 / 3.6), jnp.asarray(0.75e-3))
+    grads = jax.grad(angle, argnums=(0, 1, 2))(*x0)
+    f = jax.jit(angle)
+    for i, (g, step) in enumerate(zip(grads, (1e-4, 1e-4, 1e-8))):
+        up = list(x0); up[i] = x0[i] + step  # noqa: E702
+        dn = list(x0); dn[i] = x0[i] - step  # noqa: E702
+        fd = (float(f(*up)) - float(f(*dn))) / (2 * step)
+        assert abs(float(g) - fd) <= 1e-4 * max(abs(fd), 1e-3), (i, float(g), fd)
+    assert float(grads[0]) < 0  # a taller load is less stable
+
+
+def test_the_stability_angle_of_a_vehicle_at_rest_is_the_static_geometrys():
+    """Standing level, P is the centre of gravity: the angles are those of layout.py's support polygon."""
+    from diffsusp.core import layout
+
+    p = diffsusp.replace(diffsusp.default_params(), vehicle__cg_z_m=jnp.asarray(2.0), vehicle__cg_x_m=jnp.asarray(0.3))
+    opts = diffsusp.Options()
+    centres = layout.group_centres([2.5, -2.5], 2.4, opts.groups)
+    order = tuple(layout.hull_order(centres))
+    st = model.statics(p, opts)
+    got = np.asarray(V.stability_angles(p.vehicle, st.arms, opts.groups, order, (0.0, 0.0), None))
+    static = layout.stability_angles(layout.support_polygon(centres), (0.3, 0.0), 2.0)
+    np.testing.assert_allclose(np.sort(got), np.sort(np.asarray(static.angle_deg)), rtol=1e-12)
