@@ -29,6 +29,9 @@ PROFILE = '[road]\nkind = "profile"\nprofile_csv = "{}"\n'
 BAD = {
     "unknown section": ("[accumulators]\nvolume_L = 1.0\n", [], "accumulators"),
     "unknown key": ("[accumulator]\nvolume_l = 1.0\n", [], "accumulator.volume_l"),
+    "route segment of no length": ("[route]\nsegments = [{length_m = 0.0}]\n", [], "route.segments[0].length_m"),
+    "route grade too steep": (None, ["--set", "route.segments=[{length_m=10.0, grade_percent=40.0}]"],
+                              "route.segments[0].grade_percent"),
     "wrong type (array)": ("[accumulator]\nvolume_L = [1.0]\n", [], "accumulator.volume_L"),
     "wrong type (groups)": ("[hydraulics]\ngroups = 3\n", [], "hydraulics.groups"),
     "string for number": ('[vehicle]\nsprung_mass_kg = "68000"\n', [], "vehicle.sprung_mass_kg"),

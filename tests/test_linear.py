@@ -31,7 +31,7 @@ from diffsusp.core import model as M
 from diffsusp.core import vehicle as V
 from diffsusp.core.params import Options
 from diffsusp.core.params import replace as _replace
-from diffsusp.units import KMH, P_ATM
+from diffsusp.units import GRAVITY, KMH, P_ATM
 
 SIX_LINES = str(pathlib.Path(__file__).resolve().parent.parent / "configs" / "module_6_lines.toml")
 VEHICLES = ("default", "6-line")
@@ -74,8 +74,9 @@ def mechanical_eigenvalues(params, opts):
     The valves closed, group g's node is an oil spring: p_g = p_g0 + K_eff / V_g sum_{i in g} A r u_i with
     V_g = n_g (V_dead + A x0). Linearised, dG = Ks u + c_s u' with Ks = p A dr/du on the diagonal (the geometric
     stiffness) plus A^2 r^2 K_eff / V_g between the cylinders of a group. With T (n x 3) the rows (1, a_i, b_i):
-    M q'' + C q' + K q = 0, K = [[T' Ks T, -T' Ks], [-Ks T, k_t I + Ks]], C the same with c_s for Ks and c_t on
-    the wheels; returned as the eigenvalues of its state-space form."""
+    M q'' + C q' + K q = 0, K = [[T' Ks T, -T' Ks], [-Ks T, k_t I + Ks]] less M g h on the roll and pitch diagonal
+    (the weight h = cg_z_m above the ground, docs/model.md section 10), C the same with c_s for Ks and c_t on the
+    wheels; returned as the eigenvalues of its state-space form."""
     veh, cyl, oil = params.vehicle, params.cylinder, params.oil
     n = opts.n_cylinders
     area = math.pi * float(cyl.bore_m) ** 2 / 4.0
@@ -96,6 +97,9 @@ def mechanical_eigenvalues(params, opts):
     kt, ct, cs = (float(veh.tyre_stiffness_N_per_m), float(veh.tyre_damping_Ns_per_m),
                   float(veh.seal_damping_Ns_per_m))
     stiffness = np.block([[T.T @ ks @ T, -T.T @ ks], [-ks @ T, kt * np.eye(n) + ks]])
+    tilt = float(veh.sprung_mass_kg) * GRAVITY * float(veh.cg_z_m)  # the tilted weight's moment per radian
+    stiffness[1, 1] -= tilt
+    stiffness[2, 2] -= tilt
     damping = np.block([[cs * T.T @ T, -cs * T.T], [-cs * T, (ct + cs) * np.eye(n)]])
     mass = np.array([float(veh.sprung_mass_kg), float(veh.roll_inertia_kgm2), float(veh.pitch_inertia_kgm2)]
                     + [float(veh.unsprung_mass_kg)] * n)

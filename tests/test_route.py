@@ -48,7 +48,7 @@ def test_the_motion_and_ground_of_a_route_are_the_closed_forms():
     assert float(RT.curvature(r, 100.0)) == pytest.approx(0.005, rel=1e-12)  # halfway through the transition
 
 
-@pytest.mark.parametrize("road", ["iso8608", "flat"])
+@pytest.mark.parametrize("road", ["iso8608", pytest.param("flat", marks=pytest.mark.slow)])  # flat: the same path
 def test_a_level_straight_route_at_the_roads_speed_is_todays_road(road):
     """No route, or one level straight segment at the road's speed, gives the same metrics and trace to 1e-12."""
     p = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(1.0))
@@ -173,6 +173,7 @@ def test_the_route_of_a_config_and_its_road_length():
     assert build.to_options(C.load_config(None, []), dt_s=1e-3).support == ()
 
 
+@pytest.mark.slow  # a gradient program of its own (30 s); the fast sibling: test_the_stability_angle_of_a_vehicle_at_rest_is_the_static_geometrys
 def test_the_smooth_stability_angle_has_the_gradient_of_its_finite_differences():
     """d(smooth smallest stability angle) / d(cg_z_m, the bend's end speed, the accumulator volume) against
     central differences on a short run in a bend."""
