@@ -53,6 +53,7 @@ PerRunIndex = Annotated[Array, "(B?,)", "int"]
 PerCylinder = Annotated[Array, "(B?, n_cyl)"]
 PerLine = Annotated[Array, "(B?, n_lines)"]
 PerGroup = Annotated[Array, "(B?, G?)"]
+GroupValues = Annotated[Array, "(B?, G)"]  # one number per hydraulic group, in group order
 State = Annotated[Array, "(B?, n_states)"]
 Series = Annotated[Array, "(B?, n_saved)"]
 CylinderSeries = Annotated[Array, "(B?, n_saved, n_cyl)"]
@@ -119,7 +120,7 @@ class StabilityMetrics(TypedDict):
     min_stability_angle_deg: PerRun
     min_stability_time_s: PerRun
     min_stability_edge: PerRun
-    min_group_load_fraction: PerGroup
+    min_group_load_fraction: GroupValues
 
 
 def _listing(cls) -> str:

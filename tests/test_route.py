@@ -75,8 +75,10 @@ def _steady_state(params, wheel, opts, t=5.0):
     scale = np.asarray(model.state_scale(model.layout(opts), x.dtype))
     J0 = np.asarray(jac(x0)) * scale[None, :] / scale[:, None]
     u, sv, _ = np.linalg.svd(J0)
-    kept = u[:, sv < 1e-9 * sv[0]].T  # rows c with c J = 0: c y is constant in time
-    assert 1 <= len(kept) <= len(opts.groups), sv[-5:]
+    # Rows c with c J = 0 (c y constant in time): one per group's oil. Their singular values are rounding (1e-18 of
+    # the largest here), the smallest others 1e-8 of it: the threshold sits in the middle of that gap.
+    kept = u[:, sv < 1e-13 * sv[0]].T
+    assert len(kept) == len(opts.groups), sv[-5:] / sv[0]
     for _ in range(15):
         f = np.asarray(rates(x)) / scale
         if np.max(np.abs(f)) < 1e-11:
@@ -209,3 +211,18 @@ def test_the_stability_angle_of_a_vehicle_at_rest_is_the_static_geometrys():
     got = np.asarray(V.stability_angles(p.vehicle, st.arms, opts.groups, order, (0.0, 0.0), None))
     static = layout.stability_angles(layout.support_polygon(centres), (0.3, 0.0), 2.0)
     np.testing.assert_allclose(np.sort(got), np.sort(np.asarray(static.angle_deg)), rtol=1e-12)
+
+
+@pytest.mark.slow  # two programs (batch and single, 25 s); the fast sibling: tests/test_shapes.py's route shapes
+def test_a_batch_of_routes_equals_the_single_runs():
+    """A native batch of two routes (different speeds: the route's leaves with a batch axis) gives each run's
+    metrics, the stability's included, to 1e-9 of the single runs."""
+    opts = dataclasses.replace(OPTS, duration_s=1.0, metrics_from_s=0.25, support=(0, 2, 1))
+    p = diffsusp.replace(diffsusp.default_params(), vehicle__cg_z_m=jnp.asarray(2.0), impact__time_s=jnp.asarray(0.5))
+    base = R.iso8608_road(jax.random.PRNGKey(1), "B", length_m=R.road_length_m(1.0, 2 * SPEED), speed_mps=SPEED)
+    wheels = [dataclasses.replace(base, route=RT.make([2.0, 50.0], [0.0, 0.05], [0.0, 0.03], [0.0, 1 / 30],
+                                                      [v, 0.5 * v], v, 2.0)) for v in (SPEED, 1.5 * SPEED)]
+    batch = diffsusp.simulate(p, jax.tree.map(lambda *a: jnp.stack(a), *wheels), opts)
+    for b, wheel in enumerate(wheels):
+        for key, value in diffsusp.simulate(p, wheel, opts).metrics.items():
+            np.testing.assert_allclose(batch.metrics[key][b], value, rtol=1e-9, atol=1e-9, err_msg=key)

@@ -38,7 +38,8 @@ ANNOTATED = {
     "profile_from_arrays": R.profile_from_arrays, "profile_from_csv": R.profile_from_csv,
     "corner_history": R.corner_history,
 }
-CLASSES = (diffsusp.Result, shapes.Metrics, shapes.Trace, R.WheelInput, Vehicle, Accumulator)
+CLASSES = (diffsusp.Result, shapes.Metrics, shapes.Trace, shapes.RouteTrace, shapes.StabilityMetrics, R.WheelInput,
+           Vehicle, Accumulator)
 
 
 def _hints(obj):
@@ -190,6 +191,31 @@ def test_check_reads_a_single_result(runs):
     diffsusp.check(zeros._replace(diverged_step=jnp.asarray(-1), diverged_entry=jnp.asarray(-1)), runs["opts"])
     with pytest.raises(SimulationError, match=re.escape("T_gas_RR [K] blew up")):
         diffsusp.check(zeros._replace(diverged_step=jnp.asarray(3), diverged_entry=jnp.asarray(last)), runs["opts"])
+
+
+def test_a_route_with_stability_adds_the_annotated_keys(runs):
+    """On a route, with ``Options.support``: the trace gains RouteTrace's keys and the metrics
+    StabilityMetrics', each of its annotated shape, for one road and a batch of B routes (shapes only)."""
+    import dataclasses
+
+    from diffsusp.core import route as RT
+
+    opts = dataclasses.replace(runs["opts"], support=(0, 2, 1))
+    p = diffsusp.replace(runs["p"], vehicle__cg_z_m=jnp.asarray(2.0))
+
+    def routed(key, speed):
+        r = RT.make([2.0, 50.0], [0.0, 0.05], [0.0, 0.03], [0.0, 1 / 30], [speed, speed], speed, 1.0)
+        return dataclasses.replace(_road(key), route=r)
+
+    single = jax.eval_shape(lambda w: diffsusp.simulate(p, w, opts), jax.eval_shape(routed, jax.random.PRNGKey(0), SPEED))
+    wheels = jax.eval_shape(jax.vmap(routed), jax.random.split(jax.random.PRNGKey(1), B), jnp.full(B, SPEED))
+    batch = jax.eval_shape(lambda w: diffsusp.simulate(p, w, opts), wheels)
+    for res, batched in ((single, False), (batch, True)):
+        assert set(res.trace) == set(_hints(shapes.Trace)) | set(_hints(shapes.RouteTrace))
+        assert set(res.metrics) == set(_hints(shapes.Metrics)) | set(_hints(shapes.StabilityMetrics))
+        _check_fields(res.trace, shapes.RouteTrace, runs["sizes"], batched)
+        _check_fields(res.metrics, shapes.StabilityMetrics, runs["sizes"], batched)
+        _check_fields(res.smooth, shapes.StabilityMetrics, runs["sizes"], batched)
 
 
 def _three_lines(links):

@@ -354,11 +354,9 @@ def finish(r: Running, static_bar, opts, dt=None):
     }
     hard, smooth = {}, {}
     if r.stability is not None:  # given Options.support (docs/model.md section 10)
-        v, v_s = r.stability.value(_stability_tau(opts, r.stability.hard.ndim))
-        hard = {"min_stability_angle_deg": -v[0], "min_group_load_fraction": -v[1:],
-                "min_stability_time_s": r.stability_at[0], "min_stability_edge": r.stability_at[1]}
-        smooth = {"min_stability_angle_deg": -v_s[0], "min_group_load_fraction": -v_s[1:],
-                  "min_stability_time_s": r.stability_at[0], "min_stability_edge": r.stability_at[1]}
+        at = {"min_stability_time_s": r.stability_at[0], "min_stability_edge": r.stability_at[1]}
+        hard, smooth = ({"min_stability_angle_deg": -v[0], "min_group_load_fraction": -v[1:], **at}
+                        for v in r.stability.value(_stability_tau(opts, r.stability.hard.ndim)))
     hard = dict(
         common,
         **hard,

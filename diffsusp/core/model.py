@@ -300,14 +300,20 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd, p_rate)
 
 
+def _at_centre_of_gravity(route, t, veh):
+    """(s, v, a_x, s_cg) at time t: line 1's distance, speed and acceleration, and the centre of gravity's distance."""
+    s, v, ax = RT.motion(route, t)
+    return s, v, ax, s - (V.per_cylinder(veh.axle_x_m)[0] - veh.cg_x_m)
+
+
 def route_accelerations(wheel, t, veh):
     """(a_x, a_y) of the sprung mass at time t on the wheel input's route (m/s^2; a_y = v^2 kappa at the centre
     of gravity's distance), None without a route (docs/model.md section 10)."""
     route = getattr(wheel, "route", None)
     if route is None:
         return None
-    s, v, ax = RT.motion(route, t)
-    return ax, v * v * RT.curvature(route, s - (V.per_cylinder(veh.axle_x_m)[0] - veh.cg_x_m))
+    _, v, ax, s_cg = _at_centre_of_gravity(route, t, veh)
+    return ax, v * v * RT.curvature(route, s_cg)
 
 
 class Ground(NamedTuple):
@@ -330,11 +336,10 @@ def route_ground(wheel, t, veh):
     route = getattr(wheel, "route", None)
     if route is None:
         return None
-    s, v, ax = RT.motion(route, t)
-    s_cg = s - (V.per_cylinder(veh.axle_x_m)[0] - veh.cg_x_m)
-    height, slope, cross = RT.ground(route, s_cg, veh.cg_y_m)
-    grade = RT.ground(route, s_cg, 0.0)[1]
-    return Ground(height, v * slope, grade, cross, ax, v * v * RT.curvature(route, s_cg), s, v)
+    s, v, ax, s_cg = _at_centre_of_gravity(route, t, veh)
+    z, grade, cross, dcross = RT.surface(route, s_cg)
+    y = veh.cg_y_m
+    return Ground(z + y * cross, v * (grade + y * dcross), grade, cross, ax, v * v * RT.curvature(route, s_cg), s, v)
 
 
 def scaled_rhs(params: Params, wheel, opts: Options):

@@ -352,6 +352,8 @@ class Road:
 
     def __init__(self, wheel, axle_x_m, track_m=None):
         self.route = Route(wheel.route) if getattr(wheel, "route", None) is not None and wheel.tracks is None else None
+        if self.route is not None and track_m is None:
+            raise ValueError("a wheel input with a route needs track_m (its cross-slope at each wheel)")
         self.h = np.asarray(wheel.h, dtype=float)
         self.dh = np.asarray(wheel.dh, dtype=float)
         self.step = float(np.asarray(wheel.step))

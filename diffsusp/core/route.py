@@ -123,21 +123,20 @@ def _profile(values, route: Route, s):
             first * s + jnp.sum(jumps * ramp, axis=-1))
 
 
-def ground(route: Route, s, y_m):
-    """(height (m), slope along s (-), cross-slope's rate along s (1/m)) of the route's ground at distance s and
-    lateral position y_m (+ left): ``z(s) + y cross_slope(s)``, z the integral of the grade from s = 0."""
+def surface(route: Route, s):
+    """(height of the centre line z(s) (m), grade (-), cross-slope (-), its rate along s (1/m)) at distance s."""
     grade, _, z = _profile(route.grade, route, s)
     cross, dcross, _ = _profile(route.cross_slope, route, s)
+    return z, grade, cross, dcross
+
+
+def ground(route: Route, s, y_m):
+    """(height (m), slope along s (-), cross-slope (-)) of the route's ground at distance s and lateral position
+    y_m (+ left): ``z(s) + y cross_slope(s)``, z the integral of the grade from s = 0."""
+    z, grade, cross, dcross = surface(route, s)
     return z + y_m * cross, grade + y_m * dcross, cross
 
 
 def curvature(route: Route, s):
     """The route's curvature at distance s (1/m, + left)."""
     return _profile(route.curvature_per_m, route, s)[0]
-
-
-def lateral_acceleration(route: Route, t, s_offset_m):
-    """a_y = v^2 kappa (m/s^2, + left) at times t, the curvature read at s(t) - s_offset_m (the centre of gravity's
-    distance behind line 1)."""
-    s, v, _ = motion(route, t)
-    return v * v * curvature(route, s - s_offset_m)

@@ -77,6 +77,7 @@ class _Run(NamedTuple):
     ref: jax.Array  # the SI static state the scaled state deviates from: (n[, B])
     scale: jax.Array  # the scale of each state entry, against the trailing batch axis: (n[, 1])
     tyre_static: jax.Array  # the tyres' static load, N
+    group_static: Optional[jax.Array]  # each group's static tyre load, N (G[, B]), where the run reports its stability
     sections: list  # the Wk weighting's biquads at the step (metrics.wk_sections)
     segments: jax.Array  # the road's interpolants, built once outside the loop (road.segment_table)
     dt: float | jax.Array  # opts.dt_s, or simulate_at's traced step
@@ -169,9 +170,12 @@ def _prepare(params: Params, wheel, opts: Options, p_axes, dt) -> _Run:
         st = st_b = model.statics(params, opts)
     scale = model.state_scale(model.layout(opts), ref.dtype)
     tyre_static = st.load + params.vehicle.unsprung_mass_kg * GRAVITY
+    group_static = (H.group_sum(tyre_static * jnp.ones(tyre_static.shape[:1] + ref.shape[1:], ref.dtype),
+                                opts.corner_group, len(opts.groups)) if opts.support else None)
     sections = M.wk_sections(dt)
     scale_b = scale[:, None] if batched else scale  # per-entry constants broadcast against the batch axis
-    return _Run(params, wheel, st, st_b, ref, scale_b, tyre_static, sections, R.segment_table(wheel), dt)
+    return _Run(params, wheel, st, st_b, ref, scale_b, tyre_static, group_static, sections, R.segment_table(wheel),
+                dt)
 
 
 def _per_trajectory(f, params: Params, opts: Options, p_axes, n_batch: int):
@@ -265,10 +269,7 @@ def _fold(run: _Run, opts: Options, running: M.Running, t, x, fr) -> M.Running:
     if opts.support:  # the stability angles and each group's load (the sum of its tyres' forces) over its static one
         accel = None if ground is None else (ground.a_x, ground.a_y)
         angles = V.stability_angles(veh, run.statics.arms, opts.groups, opts.support, (x[1], x[2]), accel)
-        n_groups = len(opts.groups)
-        loads = H.group_sum(fr.tyre_force, opts.corner_group, n_groups) / H.group_sum(
-            run.tyre_static * jnp.ones_like(fr.tyre_force), opts.corner_group, n_groups)
-        stability = (angles, loads)
+        stability = (angles, H.group_sum(fr.tyre_force, opts.corner_group, len(opts.groups)) / run.group_static)
     return M.update(running, t, fr, Z, run.tyre_static, run.statics.accumulator.volume_m3,
                     run.params.impact.time_s, opts, run.sections, Zd=Zd, dt=run.dt, stability=stability)
 

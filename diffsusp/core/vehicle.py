@@ -174,6 +174,9 @@ def stability_angles(veh, arms, groups, support, theta, accel):
     px = veh.cg_x_m + h * (theta[1] - ax / GRAVITY)
     py = veh.cg_y_m - h * (theta[0] + ay / GRAVITY)
     vx, vy = support_vertices(veh, arms, groups, support)
+    # A batch's shared layout has no batch axis of its own: one against the trajectories' (B,) points.
+    against = lambda v: v.reshape(v.shape + (1,) * max(0, jnp.ndim(px) - (v.ndim - 1)))  # noqa: E731
+    vx, vy = against(vx), against(vy)
     ex, ey = jnp.roll(vx, -1, axis=0) - vx, jnp.roll(vy, -1, axis=0) - vy
     area = jnp.sum(vx * jnp.roll(vy, -1, axis=0) - jnp.roll(vx, -1, axis=0) * vy, axis=0)
     d = jnp.sign(area) * (ex * (py - vy) - ey * (px - vx)) / jnp.sqrt(ex * ex + ey * ey)
