@@ -226,3 +226,16 @@ def test_a_batch_of_routes_equals_the_single_runs():
     for b, wheel in enumerate(wheels):
         for key, value in diffsusp.simulate(p, wheel, opts).metrics.items():
             np.testing.assert_allclose(batch.metrics[key][b], value, rtol=1e-9, atol=1e-9, err_msg=key)
+
+
+def test_the_route_table_the_steps_read_is_the_route():
+    """The run looks the route's ground up in a table sampled once (route.table, cubic Hermite) instead of
+    evaluating its transitions at every step: on a 70 m ramp with 5 m transitions the table's height is within
+    1e-8 m of the closed form, its grade and cross-slope within 1e-6, and its curvature within 1e-6 of 1/30 m."""
+    r = RT.make([20.0, 30.0, 200.0], [0.0, 0.08, -0.02], [0.0, 0.02, 0.0], [0.0, 1 / 30, 0.0], [3.0] * 3, 3.0, 5.0)
+    tab = RT.table(r, -8.0, 61.0)
+    s = jnp.linspace(-7.9, 60.9, 7001)
+    z, grade, cross, dcross = RT.surface(r, s)
+    got = RT.lookup(tab, s)
+    for value, want, tol in zip(got, (z, grade, cross, dcross, RT.curvature(r, s)), (1e-8, 1e-6, 1e-6, 1e-4, 1e-6 / 30)):
+        assert float(jnp.max(jnp.abs(value - want))) < tol

@@ -250,7 +250,8 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     the midpoint of its step, so that a pulse edge on a step boundary acts on exactly the steps it covers
     (reading it at each stage would make the error first order in dt); smooth pulses are read at t.
     ``road``: the wheel inputs ``road.evaluate(wheel, t, lag)`` if already sampled (the simulation
-    samples them ahead for a whole chunk of steps); default: looked up here.
+    samples them ahead for a whole chunk of steps), and on a route its accelerations
+    (:func:`route_accelerations`) as a third entry; default: looked up here.
     ``valve``: the valves' opening ``hydraulics.valve_open(t, accumulator)`` if already computed (the
     simulation computes it a step ahead and carries it); default: computed here.
     ``statics_``: :func:`statics` of the run, if already computed (the simulation computes it once).
@@ -275,12 +276,14 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     p = x[lay.cylinder_pressure] if lay.links else H.group_take(p_node, cg)
     G = p * area * ratio + veh.seal_damping_Ns_per_m * ud
 
-    y_road, yd_road = R.evaluate(wheel, t, st.lag, lateral_m=V.lateral_positions(veh, st.arms)) if road is None else road
+    if road is None:
+        road = R.evaluate(wheel, t, st.lag, lateral_m=V.lateral_positions(veh, st.arms))
+    y_road, yd_road = road[:2]
     F_tyre = V.tyre_force(st.tyre_deflection + y_road - z, yd_road - zd, veh)
     imp = params.impact
     F_ext = V.impact_force(t if t_pulse is None else jnp.where(imp.rise_s > 0, t, t_pulse), imp)
-    Zdd, thxdd, thydd, zdd = V.accelerations(G, F_tyre, F_ext, veh, imp, st.arms, (thx, thy),
-                                             route_accelerations(wheel, t, veh))
+    accel = road[2] if len(road) > 2 else route_accelerations(wheel, t, veh)
+    Zdd, thxdd, thydd, zdd = V.accelerations(G, F_tyre, F_ext, veh, imp, st.arms, (thx, thy), accel)
 
     open_ = H.valve_open(t, acc) if valve is None else valve
     dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil)
@@ -300,20 +303,23 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd, p_rate)
 
 
-def _at_centre_of_gravity(route, t, veh):
-    """(s, v, a_x, s_cg) at time t: line 1's distance, speed and acceleration, and the centre of gravity's distance."""
-    s, v, ax = RT.motion(route, t)
+def _at_centre_of_gravity(route, t, veh, motion=None):
+    """(s, v, a_x, s_cg) at time t: line 1's distance, speed and acceleration (``motion``, if computed), and the
+    centre of gravity's distance."""
+    s, v, ax = RT.motion(route, t) if motion is None else motion
     return s, v, ax, s - (V.per_cylinder(veh.axle_x_m)[0] - veh.cg_x_m)
 
 
-def route_accelerations(wheel, t, veh):
+def route_accelerations(wheel, t, veh, table=None, motion=None):
     """(a_x, a_y) of the sprung mass at time t on the wheel input's route (m/s^2; a_y = v^2 kappa at the centre
-    of gravity's distance), None without a route (docs/model.md section 10)."""
+    of gravity's distance), None without a route (docs/model.md section 10). ``table``: the route's
+    :func:`diffsusp.core.route.table` to look the curvature up in; ``motion``: its (s, v, a_x) at t if computed."""
     route = getattr(wheel, "route", None)
     if route is None:
         return None
-    _, v, ax, s_cg = _at_centre_of_gravity(route, t, veh)
-    return ax, v * v * RT.curvature(route, s_cg)
+    _, v, ax, s_cg = _at_centre_of_gravity(route, t, veh, motion)
+    kappa = RT.curvature(route, s_cg) if table is None else RT.lookup(table, s_cg)[4]
+    return ax, v * v * kappa
 
 
 class Ground(NamedTuple):
@@ -330,16 +336,22 @@ class Ground(NamedTuple):
     speed: jax.Array
 
 
-def route_ground(wheel, t, veh):
+def route_ground(wheel, t, veh, table=None, motion=None):
     """The :class:`Ground` under the centre of gravity at time t on the wheel input's route, None without one: what
-    heights are measured from on a route (docs/model.md section 10)."""
+    heights are measured from on a route (docs/model.md section 10). ``table``: the route's
+    :func:`diffsusp.core.route.table` to look the ground up in (default: evaluated); ``motion``: the route's
+    (s, v, a_x) at t, if computed."""
     route = getattr(wheel, "route", None)
     if route is None:
         return None
-    s, v, ax, s_cg = _at_centre_of_gravity(route, t, veh)
-    z, grade, cross, dcross = RT.surface(route, s_cg)
+    s, v, ax, s_cg = _at_centre_of_gravity(route, t, veh, motion)
+    if table is None:
+        z, grade, cross, dcross = RT.surface(route, s_cg)
+        kappa = RT.curvature(route, s_cg)
+    else:
+        z, grade, cross, dcross, kappa = RT.lookup(table, s_cg)
     y = veh.cg_y_m
-    return Ground(z + y * cross, v * (grade + y * dcross), grade, cross, ax, v * v * RT.curvature(route, s_cg), s, v)
+    return Ground(z + y * cross, v * (grade + y * dcross), grade, cross, ax, v * v * kappa, s, v)
 
 
 def scaled_rhs(params: Params, wheel, opts: Options):

@@ -124,7 +124,7 @@ def cylinder_rows(wheel: WheelInput, n_cylinders: int):
     return np.asarray(wheel.tracks)
 
 
-def evaluate(wheel: WheelInput, t, lag_m, table=None, lateral_m=None):
+def evaluate(wheel: WheelInput, t, lag_m, table=None, lateral_m=None, route_table=None, motion=None):
     """(y, ydot), each (n,), in m and m/s at time t (s) for the n cylinders' wheels; lag_m (n,) or (n, B):
     the distance of each cylinder's axle line behind the first, m (``vehicle.line_lags``; an explicit
     history ignores it but for its length).
@@ -134,7 +134,9 @@ def evaluate(wheel: WheelInput, t, lag_m, table=None, lateral_m=None):
     simulation keeps the batch on the last axis. t may carry leading axes of its own (shape (..., 1) for
     a single input, (..., 1, 1) for a batch): the result then has them too. ``table``: the input's
     :func:`segment_table`, if already built (default: built here). ``lateral_m``: each cylinder's y (m, + left),
-    shaped like lag_m, for a wheel input with a route (its cross-slope).
+    shaped like lag_m, for a wheel input with a route (its cross-slope); ``route_table``: its
+    :func:`diffsusp.core.route.table`, if built (the ground looked up rather than evaluated); ``motion``: the
+    route's (s, v, a_x) at t (:func:`diffsusp.core.route.motion`), if already computed.
     """
     batch = wheel.h.shape[:-2]
     if len(batch) > 1:
@@ -148,7 +150,7 @@ def evaluate(wheel: WheelInput, t, lag_m, table=None, lateral_m=None):
         if route is None:
             position = wheel.speed * t - lag - wheel.origin
         else:
-            s_front, speed, _ = RT.motion(route, t)
+            s_front, speed, _ = RT.motion(route, t) if motion is None else motion
             position = s_front - lag - wheel.origin
     else:
         position = wheel.speed * t - wheel.origin
@@ -184,7 +186,11 @@ def evaluate(wheel: WheelInput, t, lag_m, table=None, lateral_m=None):
     ydot = speed * dydu / wheel.step
     lateral = jnp.asarray(lateral_m, dtype=lag.dtype)
     lateral = lateral.reshape(lateral.shape + (1,) * (lag.ndim - lateral.ndim))
-    height, slope, _ = RT.ground(route, s_front - lag, lateral)
+    if route_table is None:
+        height, slope, _ = RT.ground(route, s_front - lag, lateral)
+    else:
+        z, grade, cross, dcross, _ = RT.lookup(route_table, s_front - lag)
+        height, slope = z + lateral * cross, grade + lateral * dcross
     return jnp.where(inside, y, 0.0) + height, jnp.where(inside, ydot, 0.0) + speed * slope
 
 

@@ -83,9 +83,9 @@ def motion(route: Route, t):
     t = jnp.asarray(t)
     # The segment under way: the last whose start time has passed (the first before t = 0).
     k = jnp.clip(jnp.sum(t[..., None] >= start, axis=-1) - 1, 0, start.shape[-1] - 1)
-    shape = jnp.broadcast_shapes(k.shape, start.shape[:-1])
-    k = jnp.broadcast_to(k, shape)[..., None]
-    pick = lambda a: jnp.take_along_axis(jnp.broadcast_to(a, shape + a.shape[-1:]), k, axis=-1)[..., 0]  # noqa: E731
+    # A few segments: the pick as a masked sum (elementwise) rather than a gather, which is slow inside a loop.
+    one = k[..., None] == jnp.arange(start.shape[-1])
+    pick = lambda a: jnp.sum(jnp.where(one, a, 0.0), axis=-1)  # noqa: E731
     dt = t - pick(start)
     vk, ak = pick(v0), pick(accel)
     return pick(s0) + dt * (vk + 0.5 * ak * dt), vk + ak * dt, ak
@@ -140,3 +140,56 @@ def ground(route: Route, s, y_m):
 def curvature(route: Route, s):
     """The route's curvature at distance s (1/m, + left)."""
     return _profile(route.curvature_per_m, route, s)[0]
+
+
+TABLE_POINTS = 4097  # samples of a run's route table (its spacing: the distance covered over 4096)
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["origin_m", "step_m", "values"], meta_fields=[])
+@dataclasses.dataclass(frozen=True)
+class Table:
+    """The route's centre-line height z and cross-slope c with their derivatives along s, sampled on a uniform
+    grid before a run, for the cubic Hermite lookups of the steps (no transcendental function in the step):
+    ``values`` (..., TABLE_POINTS, 6) of (z, grade, c, dc/ds, kappa, dkappa/ds)."""
+
+    origin_m: jax.Array
+    step_m: jax.Array
+    values: jax.Array
+
+
+def table(route: Route, start_m, end_m) -> Table:
+    """The :class:`Table` of one route (unbatched) over [start_m, end_m] (m; behind the rearmost line at the start,
+    past the front line at the end; a native batch vmaps it). Its cubic reproduces the raised-cosine transitions to
+    about (step / transition)^4 of their rise: 2e-9 m for an 8 % grade change over 5 m at 0.1 m spacing."""
+    step = (end_m - start_m) / (TABLE_POINTS - 1)
+    grid = start_m + step * jnp.arange(TABLE_POINTS)
+    kappa, dkappa, _ = _profile(route.curvature_per_m, route, grid)
+    return Table(jnp.asarray(start_m), jnp.asarray(step), jnp.stack(surface(route, grid) + (kappa, dkappa), axis=-1))
+
+
+def lookup(tab: Table, s):
+    """(z, grade, c, dc/ds, kappa) at distances s from a :class:`Table` (its cubic, clamped to its range); the
+    table's batch axes line up with the trailing axes of s."""
+    u = jnp.clip((s - tab.origin_m) / tab.step_m, 0.0, TABLE_POINTS - 1.0)
+    k0 = jnp.clip(jnp.floor(u), 0, TABLE_POINTS - 2)
+    tau = u - k0
+    k = k0.astype(jnp.int32)
+    v = tab.values
+    if v.ndim == 2:
+        lo, hi = v[k], v[k + 1]
+    else:  # one table per trajectory (B, points, 4), against s (..., B)
+        b = jnp.broadcast_to(jnp.arange(v.shape[0]), k.shape)
+        lo, hi = v[b, k], v[b, k + 1]
+    h = tab.step_m
+
+    def hermite(f0, f1, m0, m1):
+        t2, t3 = tau * tau, tau * tau * tau
+        value = (2 * t3 - 3 * t2 + 1) * f0 + (t3 - 2 * t2 + tau) * h * m0 + (3 * t2 - 2 * t3) * f1 + (t3 - t2) * h * m1
+        slope = (6 * (t2 - tau) * (f0 - f1) / h + (3 * t2 - 4 * tau + 1) * m0 + (3 * t2 - 2 * tau) * m1)
+        return value, slope
+
+    z, grade = hermite(lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1])
+    c, dc = hermite(lo[..., 2], hi[..., 2], lo[..., 3], hi[..., 3])
+    kappa, _ = hermite(lo[..., 4], hi[..., 4], lo[..., 5], hi[..., 5])
+    return z, grade, c, dc, kappa
+

@@ -27,6 +27,7 @@ from . import integrate as I
 from . import metrics as M
 from . import model
 from . import road as R
+from . import route as RT
 from . import vehicle as V
 from .params import Options, Params
 from .road import WheelInput
@@ -78,6 +79,7 @@ class _Run(NamedTuple):
     scale: jax.Array  # the scale of each state entry, against the trailing batch axis: (n[, 1])
     tyre_static: jax.Array  # the tyres' static load, N
     group_static: Optional[jax.Array]  # each group's static tyre load, N (G[, B]), where the run reports its stability
+    route_table: Optional[RT.Table]  # the route's ground sampled once for the steps' lookups (route.table), or None
     sections: list  # the Wk weighting's biquads at the step (metrics.wk_sections)
     segments: jax.Array  # the road's interpolants, built once outside the loop (road.segment_table)
     dt: float | jax.Array  # opts.dt_s, or simulate_at's traced step
@@ -174,8 +176,21 @@ def _prepare(params: Params, wheel, opts: Options, p_axes, dt) -> _Run:
                                 opts.corner_group, len(opts.groups)) if opts.support else None)
     sections = M.wk_sections(dt)
     scale_b = scale[:, None] if batched else scale  # per-entry constants broadcast against the batch axis
-    return _Run(params, wheel, st, st_b, ref, scale_b, tyre_static, group_static, sections, R.segment_table(wheel),
-                dt)
+    return _Run(params, wheel, st, st_b, ref, scale_b, tyre_static, group_static, _route_table(wheel, st, opts),
+                sections, R.segment_table(wheel), dt)
+
+
+def _route_table(wheel, st, opts: Options):
+    """The route's ground on a grid from behind the rearmost line to past where the front line is a second after
+    the run, once per run: the steps look it up (a cubic) instead of evaluating its transitions. None: no route."""
+    route = getattr(wheel, "route", None)
+    if route is None or wheel.tracks is not None:
+        return None
+    start = -jnp.max(st.lag) - 1.0
+    end = lambda r: RT.motion(r, opts.duration_s + 1.0)[0] + 1.0  # noqa: E731
+    if route.length_m.ndim == 2:  # one route per trajectory
+        return jax.vmap(lambda r: RT.table(r, start, end(r)))(route)
+    return RT.table(route, start, end(route))
 
 
 def _per_trajectory(f, params: Params, opts: Options, p_axes, n_batch: int):
@@ -218,11 +233,16 @@ def _step(run: _Run, opts: Options, k, c: _Carry, road) -> _Carry:
     """Step k: advance the state, fold it into the reductions, freeze a run that blew up."""
     t = k.astype(run.ref.dtype) * run.dt
     mid = t + 0.5 * run.dt  # the step's rectangular-pulse reading time (see model.frame)
-    stages = [((road[0][i], road[1][i]), c.valves[i]) for i in range(4)]
+    stages = [(_stage_road(road, i), c.valves[i]) for i in range(4)]
     y_new, x, fr = _advance(run, opts, t, mid, c.y, stages)
-    running = _fold(run, opts, c.running, t, x, fr)
+    running = _fold(run, opts, c.running, t, x, fr, _stage_road(road, 0))
     y_next, bad_step, bad_entry = _guard(c, k, y_new)
     return _Carry(y_next, running, bad_step, bad_entry, _valves_at(run, opts, k + 1))
+
+
+def _stage_road(road, i):
+    """Stage i's entry of a step's road read ahead: (y, ydot[, (a_x, a_y), the route's Ground])."""
+    return tuple(jax.tree.map(lambda a: a[i], part) for part in road)
 
 
 def _advance(run: _Run, opts: Options, t, mid, y, stages):
@@ -258,11 +278,12 @@ def _advance(run: _Run, opts: Options, t, mid, y, stages):
     return I.rk4_step(f, t, y, dt, k1=k1, inputs=stages), x, fr
 
 
-def _fold(run: _Run, opts: Options, running: M.Running, t, x, fr) -> M.Running:
-    """The reductions with the SI state ``x`` and its frame at time t folded in: the metrics are computed online."""
+def _fold(run: _Run, opts: Options, running: M.Running, t, x, fr, road) -> M.Running:
+    """The reductions with the SI state ``x`` and its frame at time t folded in (``road``: the step's road read
+    ahead, its route's ground at t the last entry): the metrics are computed online."""
     Z, Zd = x[0], x[3 + model.layout(opts).n_cylinders]
     veh = run.params.vehicle
-    ground = model.route_ground(run.wheel, t, veh)
+    ground = road[3] if len(road) > 3 else None
     if ground is not None:  # heights from the route's ground under the vehicle (docs/model.md section 10)
         Z, Zd = Z - ground.height, Zd - ground.rate
     stability = None
@@ -333,8 +354,9 @@ def _end_sample(run: _Run, opts: Options, c: _Carry, k_end) -> M.Running:
     road = _road_ahead(run, opts, jnp.reshape(k_end, (1,)))
     x = _physical(run, c.y)
     # The pulse is read at the last step's midpoint.
-    fr = _frame(run, opts, t - 0.5 * run.dt, t, x, ((road[0][0, 0], road[1][0, 0]), _valves_at(run, opts, k_end)[0]))
-    return _fold(run, opts, c.running, t, x, fr)
+    at_end = _stage_road(jax.tree.map(lambda a: a[0], road), 0)
+    fr = _frame(run, opts, t - 0.5 * run.dt, t, x, (at_end, _valves_at(run, opts, k_end)[0]))
+    return _fold(run, opts, c.running, t, x, fr, at_end)
 
 
 def _finish(run: _Run, opts: Options, carry: _Carry, trace) -> Result:
@@ -383,7 +405,8 @@ def _stage_times(run: _Run, opts: Options, ks, nodes=None):
 
 
 def _road_ahead(run: _Run, opts: Options, ks):
-    """The road at the 4 stages of steps ks, (len(ks), 4, n cylinders[, B]), sampled a chunk ahead of its steps."""
+    """The road at the 4 stages of steps ks, (len(ks), 4, n cylinders[, B]), sampled a chunk ahead of its steps;
+    on a route also its accelerations there, (a_x, a_y) of (len(ks), 4[, B]) each, as a third entry."""
     # One vectorised lookup at the step's distinct times only (integrate.distinct_nodes) gives the values of a
     # lookup per stage, which costs 6 % more (docs/performance.md).
     nodes, sources = I.distinct_nodes(opts.method)
@@ -391,11 +414,17 @@ def _road_ahead(run: _Run, opts: Options, ks):
     ks_ahead = jnp.concatenate([ks, ks[-1:] + 1]) if any(ahead for _, ahead in sources) else ks
     times = jnp.expand_dims(_stage_times(run, opts, ks_ahead, nodes), corners_axis)
     n = ks.shape[0]
-    return tuple(
-        jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)
-        for a in R.evaluate(run.wheel, times, run.statics.lag, run.segments,
-                            V.lateral_positions(run.params.vehicle, run.statics.arms))
-    )
+    pick = lambda a: jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)  # noqa: E731
+    lateral = V.lateral_positions(run.params.vehicle, run.statics.arms)
+    if run.route_table is None:
+        return tuple(pick(a) for a in R.evaluate(run.wheel, times, run.statics.lag, run.segments, lateral))
+    # The route's motion and accelerations depend on time only: computed once with the road, not at every stage.
+    motion = RT.motion(run.wheel.route, jnp.squeeze(times, corners_axis))
+    road = R.evaluate(run.wheel, times, run.statics.lag, run.segments, lateral, run.route_table,
+                      tuple(jnp.expand_dims(m, corners_axis) for m in motion))
+    ground = model.route_ground(run.wheel, None, run.params.vehicle, run.route_table, motion)
+    accel = (ground.a_x, ground.a_y)
+    return tuple(pick(a) for a in road) + (tuple(pick(a) for a in accel), jax.tree.map(pick, ground))
 
 
 def _valves_at(run: _Run, opts: Options, k):
