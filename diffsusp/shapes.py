@@ -57,6 +57,7 @@ GroupValues = Annotated[Array, "(B?, G)"]  # one number per hydraulic group, in 
 State = Annotated[Array, "(B?, n_states)"]
 Series = Annotated[Array, "(B?, n_saved)"]
 CylinderSeries = Annotated[Array, "(B?, n_saved, n_cyl)"]
+GroupSeries = Annotated[Array, "(B?, n_saved, G)"]
 Grid = Annotated[Array, "(B?, n_tracks, n_road)"]
 Jacobian = Annotated[Array, "(n_states, n_states)"]
 
@@ -85,7 +86,7 @@ class Metrics(TypedDict):
 class Trace(TypedDict, total=False):
     """The time series of a run, sampled every ``Options.save_every`` steps from t = 0: a dict of arrays, each
     key ending with its unit; every key, or none (``{}``) where ``save_every`` is 0; on a route also the keys
-    of :class:`RouteTrace`."""
+    of :class:`RouteTrace`, and given ``Options.support`` those of :class:`StabilityTrace`."""
 
     t_s: Series
     pressure_bar: CylinderSeries
@@ -112,6 +113,17 @@ class RouteTrace(TypedDict):
     a_y_mps2: Series
 
 
+class StabilityTrace(TypedDict):
+    """The time series a run with ``Options.support`` adds to its :class:`Trace` (docs/model.md section 10):
+    where the resultant of gravity and inertia meets the ground (the vehicle's plan, m), the support's smallest
+    stability angle, and each group's load (its tyres' vertical forces) over its static load."""
+
+    resultant_x_m: Series
+    resultant_y_m: Series
+    stability_angle_deg: Series
+    group_load_fraction: GroupSeries
+
+
 class StabilityMetrics(TypedDict):
     """The metrics a run with ``Options.support`` adds to its :class:`Metrics` (docs/model.md section 10): the
     smallest stability angle of the support over the run, when, and on which edge (k: from the k-th group of
@@ -131,5 +143,5 @@ def _listing(cls) -> str:
     return "\n".join(f"        {name:<{width}}  {' '.join(hint.__metadata__)}" for name, hint in hints.items())
 
 
-for _cls in (Metrics, Trace, RouteTrace, StabilityMetrics):
+for _cls in (Metrics, Trace, RouteTrace, StabilityTrace, StabilityMetrics):
     _cls.__doc__ += "\n\n    Keys and shapes:\n\n" + _listing(_cls)

@@ -28,7 +28,7 @@ def load(path=None, sets=()):
     return C.load_config(path, sets, sections=(D.SECTION,))
 
 
-def analytic(fun, m=5):
+def analytic(fun, m=len(D.CONSTRAINTS)):
     """Evaluation function of an analytic problem fun(z) -> (f, g) in numpy. Its gradients are central
     differences, exact (to rounding) for the quadratic objectives and linear constraints used here."""
 
@@ -231,14 +231,14 @@ def test_figures_from_a_synthetic_map(tmp_path):
                      213.0)
     axes = np.exp([np.linspace(lower[i], upper[i], 5) for i in range(2)])
     X, Y = np.meshgrid(*axes, indexing="ij")
-    vals = np.zeros((5, 5, 6))
+    m = len(D.CONSTRAINTS)
+    vals = -np.ones((5, 5, 1 + m))
     vals[..., 0] = 100 / (X * Y)
     vals[..., 4] = Y / 150 - 1  # a precharge-like boundary
-    vals[..., [1, 2, 3, 5]] = -1
-    recs = [O.Record(i, prob.start + 0.3 * i, 10.0 - i, -np.ones(5), 0.0, i != 1, np.zeros(5), 0.01, 0.5, 0.3,
+    recs = [O.Record(i, prob.start + 0.3 * i, 10.0 - i, -np.ones(m), 0.0, i != 1, np.zeros(m), 0.01, 0.5, 0.3,
                      0.0, 0.0, "") for i in range(3)]
-    best = O.Evaluation(recs[-1].z, 8.0, -np.ones(5), np.zeros(2), np.zeros((5, 2)))
-    out = O.Outcome(best, recs, np.zeros(5), 0.01, "converged", "", 3)
+    best = O.Evaluation(recs[-1].z, 8.0, -np.ones(m), np.zeros(2), np.zeros((m, 2)))
+    out = O.Outcome(best, recs, np.zeros(m), 0.01, "converged", "", 3)
     DP.plot_map(prob, out, axes, vals, extra_points=[(1.0, 50.0, "grid best", "D")]).savefig(tmp_path / "p.png")
     DP.plot_history(prob, out).savefig(tmp_path / "h.png")
     assert (tmp_path / "p.png").stat().st_size > 10_000 and (tmp_path / "h.png").stat().st_size > 10_000
@@ -350,8 +350,10 @@ def test_cli_run_writes_outputs(capsys, tmp_path):
     assert "start scan: the config's design and 4 cell centres" in stdout
     doc = json.loads((out / "answer.json").read_text())
     names = [r["name"] for r in doc["constraints"]]
-    assert names[:5] == list(D.CONSTRAINTS) and "accumulator.volume_L bounds" in names
-    assert all(isinstance(r["active"], bool) and r["value"] is not None for r in doc["constraints"])
+    assert names[:len(D.CONSTRAINTS)] == list(D.CONSTRAINTS) and "accumulator.volume_L bounds" in names
+    assert all(isinstance(r["active"], bool) for r in doc["constraints"])
+    # every value is there but the stability angle's, absent (null) without vehicle.cg_z_m
+    assert [r["name"] for r in doc["constraints"] if r["value"] is None] == ["stability"]
     assert set(doc["design"]) == {"accumulator.volume_L", "accumulator.precharge_bar"}
     assert "pressure_band_bar" in doc["metrics"]["hard"] and "fixed_by" in doc["degeneracy"]
     rows = (out / "history.csv").read_text().strip().splitlines()
@@ -407,7 +409,7 @@ def test_per_group_variables_and_constraints(tiny):
     assert out_one[i_pre] > out_per[i_pre] + 0.05  # group 4 p0 / p_min rose by half
     assert out_one[i_ratio] == pytest.approx(out_per[i_ratio], abs=0.02)  # still the other groups' (~unchanged)
     assert np.isfinite(shared.f)
-    head, _ = DR.history_rows(per, D.Outcome(shared, [], np.zeros(5), 0.0, "", "", 0))
+    head, _ = DR.history_rows(per, D.Outcome(shared, [], np.zeros(len(D.CONSTRAINTS)), 0.0, "", "", 0))
     assert "volume_L_group4" in head and "precharge_bar_group1" in head
 
 
@@ -427,3 +429,23 @@ def test_lbfgs_method_through_the_simulation(tiny):
     np.testing.assert_array_equal(np.array([r.z for r in b.history]), zs)
     bfgs, _ = D.run(prob)
     assert not np.array_equal(np.array([r.z for r in bfgs.history])[1:3], zs[1:3])  # another inner solver ran
+
+
+def test_the_stability_constraint_bounds_the_smallest_angle_from_below():
+    """design.constraints with "stability" on a bend (vehicle.cg_z_m given): g = 1 - (smooth angle - tau log n) /
+    route.stability_limit_deg, its guaranteed value at most the hard smallest angle of every road, and its
+    derivative with respect to the accumulator volume that of central differences."""
+    bend = ["vehicle.cg_z_m=2.5", "impact.force_N=0", "route.segments=[{length_m=1.0}, {length_m=100.0, radius_m=15.0}]",
+            "route.stability_limit_deg=12", 'design.constraints=["impact", "stability"]', "design.free=[\"accumulator.volume_L\"]"]
+    prob = D.make_problem(load(None, TINY + bend))
+    fn, _ = D.evaluator(prob, derivatives=True)
+    ev = D.evaluation_of(fn)
+    e = ev(prob.start)
+    row = next(r for r in DR.constraint_table(prob, e) if r["name"] == "stability")
+    k = D.CONSTRAINTS.index("stability")
+    assert row["enforced"] and row["relation"] == ">=" and row["limit"] == 12.0
+    assert row["value_guaranteed"] <= row["value"] < 12.0  # a lower bound, and this bend violates the limit
+    assert e.g[k] > 0 and abs(e.g[k] - (1 - row["value_guaranteed"] / 12.0)) < 0.05  # one road of two is the worst
+    h = 1e-4
+    fd = (ev(prob.start + h).g[k] - ev(prob.start - h).g[k]) / (2 * h)
+    assert e.dg[k, 0] == pytest.approx(fd, rel=1e-4, abs=1e-7) and abs(fd) > 1e-4

@@ -162,3 +162,17 @@ def test_plan_view_without_a_polygon_or_height_and_with_the_cg_outside(tmp_path)
     fig = LP.plan_view(AXLES, TRACK, four_point(2), (3.0, 0.0), labels(2), cg_z_m=1.5)
     assert fig.axes[0].get_title(loc="left").endswith("CG OUTSIDE the support polygon: smallest stability angle "
                                                       "-18.4° towards the front (CG height 1.5 m)")
+
+
+def test_the_inner_polygon_is_every_side_moved_inwards():
+    """A 2 m square moved in by 0.25 m is the 1.5 m square; a triangle by more than its inradius is empty; each
+    vertex of an inner polygon is at least the offset inside every side (at the limit angle)."""
+    square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    inner = L.inner_polygon(square, 0.25)
+    np.testing.assert_allclose(np.sort(np.abs(inner), axis=0), np.full((4, 2), 0.75), atol=1e-12)
+    tri = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 4.0]])  # inradius (3 + 4 - 5) / 2 = 1
+    assert len(L.inner_polygon(tri, 1.01)) == 0
+    inner = L.inner_polygon(tri, 0.5)
+    for v in inner:
+        assert L.stability_angles(tri, v, 1.0).min_distance_m == pytest.approx(0.5, abs=1e-12) or \
+            L.stability_angles(tri, v, 1.0).min_distance_m > 0.5

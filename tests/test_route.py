@@ -239,3 +239,124 @@ def test_the_route_table_the_steps_read_is_the_route():
     got = RT.lookup(tab, s)
     for value, want, tol in zip(got, (z, grade, cross, dcross, RT.curvature(r, s)), (1e-8, 1e-6, 1e-6, 1e-4, 1e-6 / 30)):
         assert float(jnp.max(jnp.abs(value - want))) < tol
+
+
+def _steady_bend(h=2.5, speed=15 / 3.6, radius=40.0):
+    """(params, wheel, opts with the support, the steady state) of the default vehicle in a steady left bend."""
+    from diffsusp.core import layout
+
+    p = diffsusp.replace(diffsusp.default_params(), impact__force_N=jnp.asarray(0.0), vehicle__cg_z_m=jnp.asarray(h),
+                         vehicle__cg_y_m=jnp.asarray(0.05))
+    order = tuple(int(g) for g in layout.hull_order(layout.group_centres([2.5, -2.5], 2.4, diffsusp.Options().groups)))
+    opts = diffsusp.Options(support=order)
+    wheel = dataclasses.replace(R.flat_road(), route=RT.make([1e4], [0.0], [0.0], [1 / radius], [speed], speed, 0.0))
+    x, residual = _steady_state(p, wheel, opts)
+    assert residual < 1e-9, residual
+    return p, wheel, opts, x
+
+
+def test_the_stability_angle_of_a_steady_bend_is_the_static_geometrys_at_p():
+    """At the model's steady state in a bend its stability angle is layout.py's static one with P at the steady
+    attitude, P = (x_cg + h (theta_y - a_x / g), y_cg - h (theta_x + a_y / g)) (docs/model.md section 10), to
+    1e-9 deg; P moved by h a_y / g alone (the rigid vehicle) misses it by more than 0.1 deg."""
+    from diffsusp.core import layout
+
+    h, speed = 2.5, 15 / 3.6
+    p, wheel, opts, x = _steady_bend(h, speed)
+    theta_x, theta_y, ay = float(x[1]), float(x[2]), speed * speed / 40.0
+    st = model.statics(p, opts)
+    steady = float(jnp.min(V.stability_angles(p.vehicle, st.arms, opts.groups, opts.support, (x[1], x[2]), (0.0, ay))))
+    poly = layout.support_polygon(layout.group_centres([2.5, -2.5], 2.4, opts.groups))
+    P = (h * theta_y, 0.05 - h * (theta_x + ay / GRAVITY))
+    assert steady == pytest.approx(layout.stability_angles(poly, P, h).min_angle_deg, abs=1e-9)
+    rigid = layout.stability_angles(poly, (0.0, 0.05 - h * ay / GRAVITY), h).min_angle_deg
+    assert abs(rigid - steady) > 0.1  # the platform's own roll moves P too
+
+
+def test_a_run_in_a_steady_bend_approaches_its_steady_state():
+    """Entering the bend at speed (a_y a step at t = 0) rings the lightly damped platform modes (heave's damping
+    ratio is 0.4 %); 30 s later the groups' loads are within 0.5 % of the steady state's and the stability
+    angle within 0.02 deg (the road flat: only the bend moves it)."""
+    from diffsusp.core import hydraulics as H
+
+    p, wheel, opts, x = _steady_bend()
+    st = model.statics(p, opts)
+    steady = float(jnp.min(V.stability_angles(p.vehicle, st.arms, opts.groups, opts.support, (x[1], x[2]),
+                                              (0.0, (15 / 3.6) ** 2 / 40.0))))
+    fr = model.frame(jnp.asarray(5.0), x, p, wheel, opts)
+    static = H.group_sum(st.load + p.vehicle.unsprung_mass_kg * GRAVITY, opts.corner_group, len(opts.groups))
+    loads = np.asarray(H.group_sum(fr.tyre_force, opts.corner_group, len(opts.groups)) / static)
+    run = diffsusp.simulate(p, wheel, dataclasses.replace(opts, duration_s=30.0 + 4e-3, dt_s=4e-3, method="rosenbrock",
+                                                          save_every=7500, metrics_from_s=1.0))
+    assert float(run.trace["t_s"][-1]) == pytest.approx(30.0)
+    np.testing.assert_allclose(np.asarray(run.trace["group_load_fraction"])[-1], loads, rtol=5e-3)
+    assert float(run.trace["stability_angle_deg"][-1]) == pytest.approx(steady, abs=0.02)
+
+
+def test_a_montecarlo_study_scales_the_routes_speeds_and_reports_its_stability():
+    """montecarlo.speeds_kmh scales a route's whole speed profile (every segment's speed times speed /
+    road.speed_kmh); the road covers the fastest case's distance; the stability criterion runs per road, a
+    faster bend the less stable (one program for both cases)."""
+    from diffsusp.studies.montecarlo import study as MC
+
+    extra = ["vehicle.cg_z_m=2.0", "road.speed_kmh=10", "solver.duration_s=2", "solver.dt_s=0.002",
+             "solver.method=rk4", "solver.metrics_from_s=0.5", "impact.force_N=0", "montecarlo.n_roads=2",
+             "route.segments=[{length_m=3.0, speed_kmh=10.0}, {length_m=200.0, radius_m=20.0, speed_kmh=20.0}]",
+             "montecarlo.speeds_kmh=[5, 10]", 'montecarlo.criteria=["min_stability_angle_deg < 7"]']
+    study = MC.load(None, extra, warn=lambda text: None)
+    speeds = np.asarray(study.route_of_case.speed_mps) * 3.6
+    np.testing.assert_allclose(speeds, [[5.0, 10.0], [10.0, 20.0]], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(study.route_of_case.start_speed_mps) * 3.6, [5.0, 10.0], rtol=1e-12)
+    assert study.road_length_m >= build.travel_m(C.at_speed(study.cfg, 10.0))
+    out = MC.compute_items(study, np.arange(4))  # item = road * n_cases + case
+    angle = out["min_stability_angle_deg"].reshape(2, 2)  # (road, case)
+    assert np.all(np.isfinite(angle)) and np.all(angle[:, 1] < angle[:, 0] - 0.1), angle
+
+
+def test_stability_criteria_and_constraints_need_the_centre_of_gravitys_height():
+    """Listing min_stability_angle_deg in a Monte-Carlo study, or the stability constraint in a sizing,
+    without vehicle.cg_z_m is refused naming cg_z_m; designs whose routes differ in their number of segments
+    are refused naming route.segments."""
+    from diffsusp.studies.design import study as D
+    from diffsusp.studies.montecarlo import study as MC
+
+    with pytest.raises(ConfigError) as e:
+        MC.load(None, ['montecarlo.criteria=["min_stability_angle_deg < 7"]'], warn=lambda text: None)
+    assert e.value.key == "vehicle.cg_z_m" and "min_stability_angle_deg" in str(e.value)
+    with pytest.raises(ConfigError) as e:
+        MC.load(None, ["vehicle.cg_z_m=2.0", "route.segments=[{length_m=10.0}]", "solver.dt_s=0.001",
+                       'montecarlo.designs=[{name="a"}, {name="b", "route.segments"=[{length_m=5.0}, {length_m=5.0}]}]'],
+                warn=lambda text: None)
+    assert e.value.key == "route.segments" and "'b'" in str(e.value)
+    cfg = C.load_config(None, ['design.constraints=["impact", "stability"]'], sections=(D.SECTION,))
+    with pytest.raises(ConfigError) as e:
+        D.make_problem(cfg, warn=lambda text: None)
+    assert e.value.key == "vehicle.cg_z_m" and "stability" in str(e.value)
+
+
+def test_the_files_and_figures_of_a_run_with_stability(tmp_path):
+    """summary.json lists the groups (G1..) beside the per-group metrics and names the weakest edge by its two
+    groups; timeseries.csv labels the per-group columns G1..; the figures draw (synthetic trace, no run)."""
+    from diffsusp.io import layout_plots, plots, report
+
+    opts = diffsusp.Options(support=(0, 2, 1))
+    n = 200
+    t = np.linspace(0.0, 20.0, n)
+    metrics = {"static_pressure_bar": np.full(4, 60.0), "min_stability_angle_deg": np.asarray(9.5),
+               "min_stability_time_s": np.asarray(12.0), "min_stability_edge": np.asarray(1.0),
+               "min_group_load_fraction": np.array([0.9, 0.8, 0.95])}
+    doc = report.summary(metrics, {}, {}, {}, opts)
+    assert doc["groups"] == ["G1", "G2", "G3"] and doc["metrics"]["min_stability_edge"] == ["G3", "G2"]
+    trace = {"t_s": t, "pressure_bar": np.full((n, 4), 60.0), "height_mm": np.zeros(n),
+             "stability_angle_deg": 10 + np.cos(t), "group_load_fraction": np.ones((n, 3)),
+             "route_s_m": 2.0 * t, "speed_kmh": np.full(n, 7.2), "resultant_x_m": 0.1 * np.sin(t),
+             "resultant_y_m": 0.05 * np.cos(t)}
+    names, _ = report.timeseries_columns(trace)
+    assert {"group_load_G1_fraction", "group_load_G3_fraction", "stability_angle_deg"} <= set(names)
+    plots.plot_simulation(trace, metrics, tmp_path / "s.png", segment_ends_m=[10.0, 50.0], stability_limit_deg=7.0)
+    plots.plot_route(RT.make([10.0, 30.0], [0.0, 0.08], [0.0, 0.02], [0.0, 1 / 30], [2.0, 2.0], 2.0, 5.0), trace,
+                     tmp_path / "r.png")
+    layout_plots.plan_view([2.5, -2.5], 2.4, opts.groups, (0.0, 0.0), ["FL", "FR", "RL", "RR"], 2.0,
+                           resultant=(trace["resultant_x_m"], trace["resultant_y_m"], trace["stability_angle_deg"]),
+                           limit_deg=7.0).savefig(tmp_path / "l.png")
+    assert all((tmp_path / f).stat().st_size > 20_000 for f in ("s.png", "r.png", "l.png"))

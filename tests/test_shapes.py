@@ -38,7 +38,7 @@ ANNOTATED = {
     "profile_from_arrays": R.profile_from_arrays, "profile_from_csv": R.profile_from_csv,
     "corner_history": R.corner_history,
 }
-CLASSES = (diffsusp.Result, shapes.Metrics, shapes.Trace, shapes.RouteTrace, shapes.StabilityMetrics, R.WheelInput,
+CLASSES = (diffsusp.Result, shapes.Metrics, shapes.Trace, shapes.RouteTrace, shapes.StabilityTrace, shapes.StabilityMetrics, R.WheelInput,
            Vehicle, Accumulator)
 
 
@@ -194,7 +194,7 @@ def test_check_reads_a_single_result(runs):
 
 
 def test_a_route_with_stability_adds_the_annotated_keys(runs):
-    """On a route, with ``Options.support``: the trace gains RouteTrace's keys and the metrics
+    """On a route, with ``Options.support``: the trace gains RouteTrace's and StabilityTrace's keys and the metrics
     StabilityMetrics', each of its annotated shape, for one road and a batch of B routes (shapes only)."""
     import dataclasses
 
@@ -211,9 +211,10 @@ def test_a_route_with_stability_adds_the_annotated_keys(runs):
     wheels = jax.eval_shape(jax.vmap(routed), jax.random.split(jax.random.PRNGKey(1), B), jnp.full(B, SPEED))
     batch = jax.eval_shape(lambda w: diffsusp.simulate(p, w, opts), wheels)
     for res, batched in ((single, False), (batch, True)):
-        assert set(res.trace) == set(_hints(shapes.Trace)) | set(_hints(shapes.RouteTrace))
+        assert set(res.trace) == set(_hints(shapes.Trace)) | set(_hints(shapes.RouteTrace)) | set(_hints(shapes.StabilityTrace))
         assert set(res.metrics) == set(_hints(shapes.Metrics)) | set(_hints(shapes.StabilityMetrics))
         _check_fields(res.trace, shapes.RouteTrace, runs["sizes"], batched)
+        _check_fields(res.trace, shapes.StabilityTrace, runs["sizes"], batched)
         _check_fields(res.metrics, shapes.StabilityMetrics, runs["sizes"], batched)
         _check_fields(res.smooth, shapes.StabilityMetrics, runs["sizes"], batched)
 

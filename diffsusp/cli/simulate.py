@@ -34,9 +34,16 @@ outputs (in --out DIR, default results/):
                   lift-off, the linkage near its limit)
   timeseries.csv  decimated (about every 10 ms) time series: t_s, p_FL_bar.., height_mm, roll_mrad
                   (> 0 lifts the left), pitch_mrad (> 0 lifts the rear), road_FL_mm.., wheel,
-                  stroke, tyre force, accumulator oil
-  simulate.png    cylinder pressures and platform height against time
-  layout.png      plan view: axle lines, cylinders by group, load centres, support polygon, CG
+                  stroke, tyre force, accumulator oil; on a route route_s_m, speed_kmh, ground_mm,
+                  grade_percent, cross_slope_percent, a_x_mps2, a_y_mps2 (heights then from the
+                  route's ground under the centre of gravity); given vehicle.cg_z_m
+                  stability_angle_deg, resultant_x_m/_y_m, group_load_G1_fraction..
+  simulate.png    cylinder pressures and platform height against time; given vehicle.cg_z_m also
+                  the support's stability angle and each group's load, a route's segments shaded
+  layout.png      plan view: axle lines, cylinders by group, load centres, support polygon, CG;
+                  given vehicle.cg_z_m the resultant's ground point over the run and the polygon of
+                  route.stability_limit_deg
+  route.png       with [route]: height, grade, cross-slope, curvature and speed against distance
 
 examples:
   diffsusp simulate
@@ -74,7 +81,7 @@ def road_text(road: dict, short: bool = False) -> str:
 def run(args) -> int:
     t0 = time.perf_counter()
     loading(args)
-    check_out(args.out, OUTPUTS)
+    check_out(args.out, OUTPUTS + ("route.png",))
 
     import jax
 
@@ -121,13 +128,15 @@ def run(args) -> int:
     facts = {"wall_time_s": wall, "n_steps": opts.n_steps, "save_every": opts.save_every,
              "metrics_from_s": opts.metrics_from_s, "version": _version(), "warnings": notes}
     with files.Outputs(args.out) as out:
-        out.json("summary.json", {**report.summary(metrics, smooth, cfg, facts),
+        out.json("summary.json", {**report.summary(metrics, smooth, cfg, facts, opts),
                                   "step": report.step_summary(choice, opts.dt_s),
                                   "layout": report.layout_summary(cfg, params, opts)})
         out.write("timeseries.csv", lambda f: report.write_timeseries(f, trace))
         out.write("simulate.png", lambda f: _plot(f, trace, metrics, cfg, opts), "wb")
-        out.write("layout.png", lambda f: plan_view(f, cfg, opts), "wb")
-    for name in OUTPUTS:
+        out.write("layout.png", lambda f: plan_view(f, cfg, opts, trace), "wb")
+        if cfg["route"]["segments"]:
+            out.write("route.png", lambda f: route_figure(f, trace, cfg), "wb")
+    for name in OUTPUTS + (("route.png",) if cfg["route"]["segments"] else ()):
         stage(f"      {os.path.join(args.out, name)}")
     stage(f"done in {time.perf_counter() - t0:.1f} s")
     return EXIT_OK
@@ -154,20 +163,38 @@ def _plot(f, trace, metrics, cfg, opts):
              f"{groups_text(config.groups_of(cfg))}\n"
              + (f"impact {imp['force_N']:g} N at {imp['time_s']:g} s for {imp['duration_s']:g} s" if impact
                 else "no impact within the run"))
+    segments = cfg["route"]["segments"]
+    ends = np.cumsum([g["length_m"] for g in segments]).tolist() if segments else None
     plots.plot_simulation(trace, metrics, f, title=title,
                           impact_time_s=imp["time_s"] if impact else None,
                           impact_duration_s=imp["duration_s"], window_from_s=opts.metrics_from_s,
-                          groups=opts.groups)
+                          groups=opts.groups, segment_ends_m=ends,
+                          stability_limit_deg=cfg["route"]["stability_limit_deg"])
 
 
-def plan_view(f, cfg, opts):
-    """layout.png: the plan view of the configured layout (``layout_plots.plan_view``)."""
+def route_figure(f, trace, cfg):
+    """route.png: the route against distance (``plots.plot_route``)."""
+    from ..io import plots
+    from ..setup import build
+
+    n = len(cfg["route"]["segments"])
+    plots.plot_route(build.route_of(cfg), trace, f, title=f"the route: {n} segment{'s' * (n != 1)} (dotted: their ends), transitions "
+                     f"{cfg['route']['transition_m']:g} m")
+
+
+def plan_view(f, cfg, opts, trace=None):
+    """layout.png: the plan view of the configured layout (``layout_plots.plan_view``), with the resultant's
+    track over the run where the trace has it."""
     from ..io.layout_plots import plan_view as draw
 
     veh = cfg["vehicle"]
+    resultant = None
+    if trace is not None and "resultant_x_m" in trace:
+        resultant = (trace["resultant_x_m"], trace["resultant_y_m"], trace["stability_angle_deg"])
     fig = draw(veh["axle_x_m"], veh["track_m"], opts.groups, (veh["cg_x_m"], veh["cg_y_m"]),
                cylinder_labels(opts.n_lines), veh["cg_z_m"] or None,
-               title=f"layout: {opts.n_lines} axle lines, {len(opts.groups)} hydraulic groups")
+               title=f"layout: {opts.n_lines} axle lines, {len(opts.groups)} hydraulic groups",
+               resultant=resultant, limit_deg=cfg["route"]["stability_limit_deg"] if veh["cg_z_m"] else None)
     fig.savefig(f, format="png", dpi=130)
 
 

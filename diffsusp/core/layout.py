@@ -168,6 +168,29 @@ def stability_angles(polygon, cg_xy, cg_z_m: float, vertex_groups=None) -> Stabi
                      direction_name(azimuth[k]))
 
 
+def inner_polygon(polygon, offset_m: float):
+    """The points of a counter-clockwise convex polygon at least ``offset_m`` inside every side: the polygon
+    clipped by each side moved inwards (the region where a stability angle stays above atan(offset / h)),
+    (K', 2) vertices, counter-clockwise; empty (0, 2) where no such point is."""
+    poly = np.asarray(polygon, dtype=float).reshape(-1, 2)
+    region = poly.copy()
+    for k in range(len(poly)):
+        a, edge = poly[k], poly[(k + 1) % len(poly)] - poly[k]
+        inward = np.array([-edge[1], edge[0]]) / np.linalg.norm(edge)
+        depth = (region - a) @ inward - offset_m  # >= 0: inside this side's offset half-plane
+        out = []
+        for i in range(len(region)):  # Sutherland-Hodgman against one half-plane
+            j = (i + 1) % len(region)
+            if depth[i] >= 0:
+                out.append(region[i])
+            if (depth[i] >= 0) != (depth[j] >= 0):
+                out.append(region[i] + depth[i] / (depth[i] - depth[j]) * (region[j] - region[i]))
+        region = np.asarray(out, dtype=float).reshape(-1, 2)
+        if len(region) == 0:
+            break
+    return region
+
+
 def layout_stability(axle_x_m, track_m: float, groups, cg_xy, cg_z_m: float) -> Stability:
     """:func:`stability_angles` of a layout (axle lines in m, groups of cylinder indices), its sides named by
     0-based group index."""

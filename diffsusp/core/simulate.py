@@ -344,6 +344,14 @@ def _sample(opts: Options, t, x, wheel, params: Params, st):
         out.update({"route_s_m": ground.s, "speed_kmh": ground.speed / KMH, "ground_mm": ground.height / MM,
                     "grade_percent": 100 * ground.grade, "cross_slope_percent": 100 * ground.cross_slope,
                     "a_x_mps2": ground.a_x, "a_y_mps2": ground.a_y})
+    if opts.support:  # where the resultant meets the ground, the support's smallest angle, each group's load
+        accel = None if ground is None else (ground.a_x, ground.a_y)
+        theta = (x[1], x[2])
+        px, py = V.resultant_point(veh, theta, accel)
+        angles = V.stability_angles(veh, st.arms, opts.groups, opts.support, theta, accel)
+        static = H.group_sum(st.load + veh.unsprung_mass_kg * GRAVITY, opts.corner_group, len(opts.groups))
+        out.update({"resultant_x_m": px, "resultant_y_m": py, "stability_angle_deg": jnp.min(angles, axis=0),
+                    "group_load_fraction": H.group_sum(fr.tyre_force, opts.corner_group, len(opts.groups)) / static})
     return out
 
 

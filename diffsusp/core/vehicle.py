@@ -164,15 +164,21 @@ def support_vertices(veh, arms, groups, support):
     return jnp.stack([centre(x, g) for g in support]), jnp.stack([centre(y, g) for g in support])
 
 
+def resultant_point(veh, theta, accel):
+    """Where the resultant of gravity and the sprung mass's inertia meets the ground, P = (x, y) in m of the
+    vehicle's plan (docs/model.md section 10); ``theta`` = (roll, pitch), ``accel`` = (a_x, a_y) or None."""
+    h = veh.cg_z_m
+    ax, ay = (0.0, 0.0) if accel is None else accel
+    return veh.cg_x_m + h * (theta[1] - ax / GRAVITY), veh.cg_y_m - h * (theta[0] + ay / GRAVITY)
+
+
 def stability_angles(veh, arms, groups, support, theta, accel):
     """The stability angle of every edge of the support polygon (deg, (edges, *batch); > 0 inside), docs/model.md
     section 10: the resultant of gravity and the sprung mass's inertia meets the ground at
     ``P = (x_cg + h (theta_y - a_x / g), y_cg - h (theta_x + a_y / g))``; an edge's angle is atan(d / h), d the
     signed distance of P inside it (the polygon's orientation taken from its signed area)."""
     h = veh.cg_z_m
-    ax, ay = (0.0, 0.0) if accel is None else accel
-    px = veh.cg_x_m + h * (theta[1] - ax / GRAVITY)
-    py = veh.cg_y_m - h * (theta[0] + ay / GRAVITY)
+    px, py = resultant_point(veh, theta, accel)
     vx, vy = support_vertices(veh, arms, groups, support)
     # A batch's shared layout has no batch axis of its own: one against the trajectories' (B,) points.
     against = lambda v: v.reshape(v.shape + (1,) * max(0, jnp.ndim(px) - (v.ndim - 1)))  # noqa: E731

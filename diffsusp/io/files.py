@@ -29,7 +29,8 @@ from ..errors import toml_value  # noqa: F401  (the TOML spelling of a value, sh
 
 # Suffix of a name -> its unit, longest suffix first where two end alike.
 UNIT_SUFFIXES = (("_bar", "bar"), ("_mm", "mm"), ("_mps2", "m/s^2"), ("_kN", "kN"), ("_mrad", "mrad"),
-                 ("_L", "L"), ("_s", "s"))
+                 ("_L", "L"), ("_s", "s"), ("_m", "m"), ("_deg", "deg"), ("_kmh", "km/h"), ("_percent", "%"),
+                 ("_fraction", "-"))
 
 
 def unit_of(name: str) -> str:

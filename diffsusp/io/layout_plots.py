@@ -27,7 +27,8 @@ def _side_text_alignment(normal):
     return ha, va
 
 
-def plan_view(axle_x_m, track_m: float, groups, cg_xy, labels, cg_z_m: float | None = None, title: str = ""):
+def plan_view(axle_x_m, track_m: float, groups, cg_xy, labels, cg_z_m: float | None = None, title: str = "",
+              resultant=None, limit_deg: float | None = None):
     """Plan view of a layout, seen from above: x forward to the right, y left upwards (ISO 8855), in m.
 
     axle_x_m: (N,) x of the axle lines (m); track_m: track (m); groups: tuples of 0-based cylinder indices;
@@ -35,7 +36,10 @@ def plan_view(axle_x_m, track_m: float, groups, cg_xy, labels, cg_z_m: float | N
     (``params.cylinder_labels``); cg_z_m: the CG height (m): when given, each side of the support polygon is
     marked with the tilt (degrees) and the distance (m) at which the CG passes over it, the smallest in red.
     Groups whose centres span no polygon (fewer than three, or collinear) are drawn without one, and the
-    title says so. Returns the Figure.
+    title says so. resultant: (x, y, angle) over a run (m, m, deg: the resultant's ground point P and the
+    support's smallest stability angle, docs/model.md section 10): drawn as P's track with its closest approach
+    marked; limit_deg (with cg_z_m): the inner polygon of the points whose stability angle is that limit.
+    Returns the Figure.
     """
     from matplotlib.lines import Line2D
     from matplotlib.patches import Polygon
@@ -110,6 +114,22 @@ def plan_view(axle_x_m, track_m: float, groups, cg_xy, labels, cg_z_m: float | N
                     f"smallest stability angle {st.min_angle_deg:.1f}° towards the {st.direction} "
                     f"(CG height {cg_z_m:g} m)")
             handles.append(Line2D([], [], ls="", label="side: tilt angle [°] / CG distance [m]"))
+            if limit_deg is not None:
+                inner = L.inner_polygon(poly, float(cg_z_m) * np.tan(np.radians(limit_deg)))
+                if len(inner) >= 3:
+                    ax.add_patch(Polygon(inner, closed=True, fill=False, edgecolor="#c00000", lw=1.0, ls=":",
+                                         zorder=2))
+                handles.append(Line2D([], [], color="#c00000", lw=1.0, ls=":",
+                                      label=f"stability angle {limit_deg:g}° (the limit)"
+                                      + ("" if len(inner) >= 3 else ": no point inside reaches it")))
+        if resultant is not None:
+            px, py, angle = (np.asarray(v, dtype=float) for v in resultant)
+            ax.plot(px, py, color="#7b3294", lw=1.2, zorder=6)
+            k = int(np.argmin(angle))
+            ax.plot(px[k], py[k], "v", ms=9, color="#7b3294", mec="k", mew=0.6, zorder=9)
+            handles.append(Line2D([], [], color="#7b3294", lw=1.2, label="P over the run (resultant's ground point)"))
+            handles.append(Line2D([], [], marker="v", color="#7b3294", mec="k", mew=0.6, ls="", ms=8,
+                                  label=f"closest approach: {angle[k]:.1f}°"))
 
     ax.plot(*cg, "o", ms=11, mfc="white", mec="k", mew=1.5, zorder=7)
     ax.plot(*cg, "+", ms=11, color="k", mew=1.5, zorder=8)

@@ -64,9 +64,47 @@ def _pressure_lines(ax, t, p, metrics, groups):
                 label=f"group {g + 1} [{names}]: worst {labels[worst]} (band {bands[worst]:.1f} bar)")
 
 
+def _segment_spans(trace, segment_ends_m):
+    """(start, end) times of every route segment from the trace's distance ``route_s_m``, for shading; the last
+    segment runs to the end of the trace (it goes on)."""
+    t, s = np.asarray(trace["t_s"], dtype=float), np.asarray(trace["route_s_m"], dtype=float)
+    ends = [float(t[np.searchsorted(s, e)]) if e <= s[-1] else float(t[-1]) for e in segment_ends_m[:-1]]
+    starts = [float(t[0])] + ends
+    return list(zip(starts, ends + [float(t[-1])]))
+
+
+def _stability_panels(ax_a, ax_g, trace, metrics, limit_deg):
+    """The support's smallest stability angle against time with its limit and its minimum marked, and each
+    group's load over its static load (docs/model.md section 10)."""
+    t = np.asarray(trace["t_s"], dtype=float)
+    angle = np.asarray(trace["stability_angle_deg"], dtype=float)
+    ax_a.plot(t, angle, color="#444444", linewidth=1.4, label="smallest stability angle of the support")
+    if limit_deg is not None:
+        ax_a.axhline(limit_deg, color="#d62728", linewidth=1.0, linestyle="--", label=f"limit {limit_deg:g} deg")
+    low = _value(metrics, "min_stability_angle_deg")
+    at = _value(metrics, "min_stability_time_s")
+    if low is not None and at is not None:
+        ax_a.plot([at], [low], "v", color="#d62728", markersize=7, label=f"minimum {low:.1f} deg at {at:.1f} s")
+    ax_a.set_ylabel("stability angle [deg]")
+    ax_a.set_title("stability angle of the support (the resultant's ground point inside the polygon of the groups' "
+                   "load centres)", fontsize=10, loc="left")
+    loads = np.asarray(trace["group_load_fraction"], dtype=float)
+    lows = np.asarray(metrics.get("min_group_load_fraction", np.full(loads.shape[1], np.nan)), dtype=float)
+    for g in range(loads.shape[1]):
+        ax_g.plot(t, loads[:, g], color=_GROUP_COLOURS[g % len(_GROUP_COLOURS)], linewidth=1.3,
+                  label=f"G{g + 1}  (min {lows[g]:.3f})")
+    ax_g.axhline(1.0, color="0.35", linewidth=0.8, linestyle=":", label="static load")
+    ax_g.set_ylabel("group load / static [-]")
+    ax_g.set_title("each hydraulic group's load (its tyres' vertical forces) over its static load", fontsize=10,
+                   loc="left")
+
+
 def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact_time_s=None,
-                    impact_duration_s=0.0, window_from_s=5.0, groups=None, fmt="png", dpi=130):
-    """Write a two-panel figure to ``path``: cylinder pressure per cylinder (bar) and platform height (mm).
+                    impact_duration_s=0.0, window_from_s=5.0, groups=None, segment_ends_m=None,
+                    stability_limit_deg=None, fmt="png", dpi=130):
+    """Write the figure of a run to ``path``: cylinder pressure per cylinder (bar) and platform height (mm);
+    with stability in the trace (a run with ``Options.support``) also the support's stability angle and the
+    groups' loads; on a route (``segment_ends_m``: each segment's end, m along it) its segments shaded.
 
     trace: decimated time series of :func:`diffsusp.simulate.simulate` (``t_s``, ``pressure_bar`` (k, n),
         ``height_mm`` (k,)); metrics: its hard metrics (pressure band, height change: shown in the legends);
@@ -80,8 +118,22 @@ def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact
     z = np.asarray(trace["height_mm"], dtype=float)
     t_end = float(t[-1]) if t.size else 0.0
 
-    fig, (ax_p, ax_z) = figure(11.5, 6.6, 2, 1, sharex=True, height_ratios=(3, 2))
+    stable = "stability_angle_deg" in trace
+    if stable:
+        fig, (ax_p, ax_z, ax_a, ax_g) = figure(11.5, 10.5, 4, 1, sharex=True, height_ratios=(3, 2, 2, 2))
+        _stability_panels(ax_a, ax_g, trace, metrics, stability_limit_deg)
+        axes = (ax_p, ax_z, ax_a, ax_g)
+    else:
+        fig, (ax_p, ax_z) = figure(11.5, 6.6, 2, 1, sharex=True, height_ratios=(3, 2))
+        axes = (ax_p, ax_z)
     fig.suptitle(title, fontsize=12)
+    if segment_ends_m is not None and "route_s_m" in trace and t.size:
+        for k, (a, b) in enumerate(_segment_spans(trace, segment_ends_m)):
+            for ax in axes:
+                if k % 2:
+                    ax.axvspan(a, b, color="#1f77b4", alpha=0.06, linewidth=0)
+            ax_p.text(0.5 * (a + b), 0.98, f"segment {k + 1}", ha="center", va="top", fontsize=8, color="0.3",
+                      transform=ax_p.get_xaxis_transform())
 
     _pressure_lines(ax_p, t, p, metrics, groups)
     if "static_pressure_bar" in metrics:
@@ -95,11 +147,13 @@ def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact
     ax_z.plot(t, z, color="#444444", linewidth=1.4, label=label)
     ax_z.axhline(0.0, color="0.35", linewidth=0.8, linestyle=":", label="static position")
     ax_z.set_ylabel("platform height [mm]")
-    ax_z.set_xlabel("time [s]")
-    ax_z.set_title("platform height relative to the static position", fontsize=10, loc="left")
+    axes[-1].set_xlabel("time [s]")
+    ax_z.set_title("platform height relative to the static position"
+                   + (" above the route's ground under the centre of gravity" if "route_s_m" in trace else ""),
+                   fontsize=10, loc="left")
 
     has_impact = impact_time_s is not None and 0.0 <= impact_time_s <= t_end
-    for ax in (ax_p, ax_z):
+    for ax in axes:
         ax.grid(True, which="major", alpha=0.35)
         ax.minorticks_on()
         ax.grid(True, which="minor", alpha=0.12)
@@ -116,8 +170,47 @@ def plot_simulation(trace, metrics, path, title="diffsusp simulation", *, impact
                   fontsize=8, color="0.35", transform=ax_p.get_xaxis_transform())
     if t.size:
         ax_z.set_xlim(t[0], t_end)
-    for ax in (ax_p, ax_z):  # outside the axes: the traces stay visible
+    for ax in axes:  # outside the axes: the traces stay visible
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8.5, framealpha=0.9)
 
+    fig.savefig(path, format=fmt, dpi=dpi)
+    return path
+
+
+def plot_route(route, trace, path, title="the route", fmt="png", dpi=130):
+    """Write the route's figure to ``path``: its centre line's height and grade, its cross-slope, curvature and
+    the speed driven, against distance along it (docs/model.md section 10). ``route``: a
+    :class:`diffsusp.core.route.Route`; ``trace``: the run's (its ``route_s_m`` and ``speed_kmh``)."""
+    from ..core import route as RT
+
+    s_run = np.asarray(trace["route_s_m"], dtype=float)
+    ends = np.cumsum(np.asarray(route.length_m, dtype=float))
+    s = np.linspace(0.0, max(float(ends[-1]), float(s_run.max(initial=0.0))), 1200)
+    z, grade, cross, _ = (np.asarray(v, dtype=float) for v in RT.surface(route, s))
+    kappa = np.asarray(RT.curvature(route, s), dtype=float)
+
+    fig, axes = figure(10.0, 8.0, 4, 1, sharex=True)
+    fig.suptitle(title, fontsize=12)
+    ax_z, ax_c, ax_k, ax_v = axes
+    ax_z.plot(s, z, color="#444444", lw=1.4, label="height of the centre line")
+    ax_z.set_ylabel("height [m]")
+    twin = ax_z.twinx()
+    twin.plot(s, 100 * grade, color="#1f77b4", lw=1.0, ls="--", label="grade")
+    twin.set_ylabel("grade [%]", color="#1f77b4")
+    ax_z.set_title("height and grade (+ uphill)", fontsize=10, loc="left")
+    ax_c.plot(s, 100 * cross, color="#2ca02c", lw=1.4)
+    ax_c.set_ylabel("cross-slope [%]")
+    ax_c.set_title("cross-slope (+ raises the left side)", fontsize=10, loc="left")
+    ax_k.plot(s, 1e3 * kappa, color="#ff7f0e", lw=1.4)
+    ax_k.set_ylabel("curvature [1/km]")
+    ax_k.set_title("curvature (+ turning left; the radius is its inverse)", fontsize=10, loc="left")
+    ax_v.plot(s_run, np.asarray(trace["speed_kmh"], dtype=float), color="#7b3294", lw=1.4)
+    ax_v.set_ylabel("speed [km/h]")
+    ax_v.set_xlabel("distance of the front line along the route [m]")
+    ax_v.set_title(f"speed driven (the run covers {float(s_run.max(initial=0.0)):.1f} m)", fontsize=10, loc="left")
+    for ax in axes:
+        ax.grid(True, alpha=0.35)
+        for e in ends[:-1]:
+            ax.axvline(e, color="0.5", lw=0.8, ls=":")
     fig.savefig(path, format=fmt, dpi=dpi)
     return path

@@ -27,16 +27,30 @@ def labels_of(n_cylinders: int):
     return cylinder_labels(n_cylinders // 2)
 
 
-def summary(metrics: dict, smooth: dict, cfg: dict, run: dict) -> dict:
-    """The content of summary.json: metrics (per-cylinder lists in cylinder order, scalars), config, units,
-    the cylinders' labels."""
+def group_labels(n_groups: int):
+    """The hydraulic groups' labels G1..Gn, in the order of ``hydraulics.groups`` (layout's order)."""
+    return tuple(f"G{g + 1}" for g in range(n_groups))
+
+
+def summary(metrics: dict, smooth: dict, cfg: dict, run: dict, opts=None) -> dict:
+    """The content of summary.json: metrics (per-cylinder lists in cylinder order, per-group lists in group
+    order, scalars), config, units, the cylinders' and the groups' labels. Given ``opts`` with a support, the
+    edge of the smallest stability angle is written as the two groups it joins (``["G1", "G3"]``)."""
     n = len(np.asarray(metrics["static_pressure_bar"]))
+    out = {k: np.asarray(v, dtype=float) for k, v in metrics.items()}
+    groups = {}
+    if opts is not None:
+        labels = group_labels(len(opts.groups))
+        groups = {"groups": list(labels)}
+        if "min_stability_edge" in out and opts.support:
+            k, m = int(out["min_stability_edge"]), len(opts.support)
+            out["min_stability_edge"] = [labels[opts.support[k]], labels[opts.support[(k + 1) % m]]]
     return {
-        "metrics": {**{k: np.asarray(v, dtype=float) for k, v in metrics.items()},
-                    "smooth": {k: np.asarray(v, dtype=float) for k, v in smooth.items()}},
+        "metrics": {**out, "smooth": {k: np.asarray(v, dtype=float) for k, v in smooth.items()}},
         "config": cfg,
         "units": {k: unit_of(k) for k in metrics},
         "cylinders": list(labels_of(n)),
+        **groups,
         "run": run,
     }
 
@@ -60,7 +74,8 @@ def timeseries_columns(trace: dict):
         elif v.ndim == 2:
             quantity, unit = k.rsplit("_", 1)
             quantity = _ALIAS.get(quantity, quantity)
-            names += [f"{quantity}_{c}_{unit}" for c in labels_of(v.shape[1])]
+            labels = group_labels(v.shape[1]) if k.startswith("group_") else labels_of(v.shape[1])
+            names += [f"{quantity}_{c}_{unit}" for c in labels]
             cols += list(v.T)
     return names, np.stack(cols, axis=1)
 

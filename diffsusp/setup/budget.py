@@ -78,6 +78,10 @@ def _road(cfg: dict, speed_kmh: float, speed_key: str) -> tuple[int, int, str]:
     road, duration = cfg["road"], cfg["solver"]["duration_s"]
     if road["kind"] != "iso8608":
         return 0, 0, "road.profile_csv"  # a profile is capped at road._MAX_PROFILE_POINTS; flat: none
+    # A route's fastest segment, its speeds scaled as montecarlo.speeds_kmh scales them: a bound on its distance.
+    scale = speed_kmh / road["speed_kmh"]
+    speed_kmh = max([speed_kmh] + [g["speed_kmh"] * scale for g in cfg.get("route", {}).get("segments", ())
+                                   if g["speed_kmh"] is not None])
     length = min(speed_kmh * U.KMH * duration + 1.0, 1e300)  # beyond: no machine holds it either way
     n = math.ceil(length / ROAD_DS_M) + 1
     low = math.ceil(min(4.0 / (road["n_min_per_m"] * ROAD_DS_M), 1e300))

@@ -111,6 +111,17 @@ def route_segments(cfg: dict) -> list:
     return out
 
 
+def at_speed(cfg: dict, speed_kmh: float) -> dict:
+    """A copy of a resolved config driven at ``speed_kmh``: road.speed_kmh set and a route's whole speed profile
+    scaled with it (every segment's speed times speed_kmh / road.speed_kmh), as montecarlo.speeds_kmh asks."""
+    out = S.copy(cfg)
+    factor = speed_kmh / cfg["road"]["speed_kmh"]
+    out["road"]["speed_kmh"] = float(speed_kmh)
+    out["route"]["segments"] = [{**g, "speed_kmh": None if g["speed_kmh"] is None else g["speed_kmh"] * factor}
+                                for g in cfg["route"]["segments"]]
+    return out
+
+
 def _range(lo, hi, lo_open=True, hi_open=True):
     text = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
     return (lambda v: (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)), f"in {text}"

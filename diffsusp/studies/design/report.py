@@ -32,19 +32,23 @@ def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
         "ratio": float(np.max(peak / p0)),
         "precharge": float(np.max(p0 / low)),
         "empty": float(np.max(h["empty_time_s"])),
+        # absent (NaN) without a support: no vehicle.cg_z_m
+        "stability": float(np.min(h["min_stability_angle_deg"])) if "min_stability_angle_deg" in h else math.nan,
     }
     smooth = {"impact": float(np.max(val["impact_bar"])), "height": float(np.max(val["height_mm"])),
               "ratio": float(np.max(val["ratio"])), "precharge": float(np.max(val["precharge_over_pmin"])),
-              "empty": float(np.max(val["empty_s"]))}
+              "empty": float(np.max(val["empty_s"])), "stability": float(np.min(val["stability_deg"]))}
     limit = {"impact": float(c["impact_limit_bar"]), "height": float(c["height_limit_mm"]),
-             "ratio": float(c["pressure_ratio_max"]), "precharge": float(c["precharge_fraction"]), "empty": 0.0}
+             "ratio": float(c["pressure_ratio_max"]), "precharge": float(c["precharge_fraction"]), "empty": 0.0,
+             "stability": float(c["stability_limit_deg"])}
     rows = []
     for i, name in enumerate(CONSTRAINTS):
         text, unit, op = CONSTRAINT_TEXT[name]
         enforced = name in d["constraints"]
         g = float(e.g[i])
         # an empty time below half a step is none: its smooth form leaves values like 1e-40 s, not a step
-        ok = hard[name] <= limit[name] if name != "empty" else hard[name] <= 0.5 * problem.spec.opts.dt_s
+        ok = {"empty": lambda v: v <= 0.5 * problem.spec.opts.dt_s,
+              "stability": lambda v: not v < limit[name]}.get(name, lambda v: v <= limit[name])(hard[name])
         lam_i = 0.0 if lam is None else float(lam[i])
         active = enforced and (lam_i > 0 or abs(g) <= 10 * d["tolerance"])
         rows.append({"name": name, "what": text, "unit": unit, "limit": limit[name], "relation": op,
@@ -167,7 +171,8 @@ def format_constraints(rows) -> str:
         state = ("ACTIVE" if r["active"] else "inactive") if r["enforced"] else "not enforced"
         if not r["satisfied"]:
             state += "  VIOLATED"
-        lines.append(f"  {r['what'][:44]:<44} {lim_t:>12} {r['value']:11.4g} {r['value_guaranteed']:11.4g}  {state}")
+        value, sure = (f"{r[k]:11.4g}" if math.isfinite(r[k]) else f"{'-':>11}" for k in ("value", "value_guaranteed"))
+        lines.append(f"  {r['what'][:44]:<44} {lim_t:>12} {value} {sure}  {state}")
     return "\n".join(lines)
 
 

@@ -11,7 +11,9 @@ from ...errors import ConfigError
 from ...setup import config as C
 from ...setup import schema
 
-CONSTRAINTS = ("impact", "height", "ratio", "precharge", "empty")
+CONSTRAINTS = ("impact", "height", "ratio", "precharge", "empty", "stability")
+# Enforced unless design.constraints says otherwise; "stability" needs vehicle.cg_z_m and is only asked for.
+DEFAULT_CONSTRAINTS = ("impact", "height", "ratio", "precharge", "empty")
 
 OBJECTIVES = {
     "band": ("mean over the roads of the smooth pressure band of the worst cylinder", "bar"),
@@ -86,8 +88,9 @@ KEYS: tuple[schema.Key, ...] = (
          lambda v: 0 < v <= 1),
     _key("volume_cost_per_L", "float", 0.0, "objective unit per L", ">= 0",
          "cost added per litre of accumulator volume (mass, price); 0: none", lambda v: v >= 0),
-    _key("constraints", "names", list(CONSTRAINTS), "-", "a list of distinct names among " + ", ".join(CONSTRAINTS),
-         "constraints enforced (all are reported)", choices=CONSTRAINTS),
+    _key("constraints", "names", list(DEFAULT_CONSTRAINTS), "-", "a list of distinct names among "
+         + ", ".join(CONSTRAINTS), "constraints enforced (all are reported; stability, the smallest stability angle "
+         "at least route.stability_limit_deg, needs vehicle.cg_z_m)", choices=CONSTRAINTS),
     _key("impact_limit_bar", "float", 20.0, "bar", "> 0", "impact pressure limit (every cylinder, every road)",
          lambda v: v > 0),
     _key("height_limit_mm", "float", 50.0, "mm", "> 0", "platform height change limit", lambda v: v > 0),
@@ -212,4 +215,5 @@ CONSTRAINT_TEXT = {
     "ratio": ("diaphragm pressure ratio p_max / p0", "-", "<="),
     "precharge": ("precharge / lowest working pressure", "-", "<="),
     "empty": ("time with an empty accumulator", "s", "="),
+    "stability": ("smallest stability angle of the support", "deg", ">="),
 }

@@ -169,6 +169,12 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn, estimate: str 
                           f"{high_bar:.1f} / {ratio:g} = {high_bar / ratio:.1f} bar (the most loaded group): the peak "
                           "pressure is at least the static one, so no design in these bounds meets the pressure-ratio "
                           "limit")
+    if "stability" in enforce and not cfg["vehicle"]["cg_z_m"] > 0:
+        raise ConfigError("vehicle.cg_z_m", cfg["vehicle"]["cg_z_m"], "> 0 (m, the centre of gravity's height above "
+                          "the ground) for the constraint stability in design.constraints")
+    if "stability" in enforce and not build.to_options(cfg, dt_s=1e-3).support:  # any step: the grouping is read
+        raise ConfigError("hydraulics.groups", cfg["hydraulics"]["groups"], "three or more groups whose load centres "
+                          "span a support polygon, for the constraint stability in design.constraints")
     if "impact" in enforce and (cfg["impact"]["force_N"] == 0 or cfg["impact"]["time_s"] >= duration):
         warn("the impact constraint is enforced but no impact happens in the run (impact.force_N = 0 or "
              "impact.time_s beyond solver.duration_s): it is met trivially")
@@ -197,7 +203,7 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn, estimate: str 
     consts = {
         "impact_limit_bar": design["impact_limit_bar"], "height_limit_mm": design["height_limit_mm"],
         "pressure_ratio_max": ratio, "precharge_fraction": frac,
-        "volume_cost_per_L": design["volume_cost_per_L"],
+        "volume_cost_per_L": design["volume_cost_per_L"], "stability_limit_deg": cfg["route"]["stability_limit_deg"],
         "enforce": [1.0 if c in enforce else 0.0 for c in CONSTRAINTS],
     }
     consts = {k: np.asarray(v, dtype=float) for k, v in consts.items()}
@@ -315,12 +321,17 @@ def _outputs(z, base, wheels, consts, spec: Spec):
     # A step with the oil below 1 % of V0 has a logistic indicator > 1/2, so a smooth empty time below half a
     # step means no empty step at all; log2 keeps the scale of a long emptiness moderate.
     empty = jnp.max(s["empty_time_s"], axis=-1)
+    # The smooth minimum of the stability angle lies in [min, min + tau log n]: less that margin bounds it below.
+    # Without a support (no vehicle.cg_z_m) there is no angle: the row reads -1 (met) and cannot be enforced.
+    stable = "min_stability_angle_deg" in s
+    angle = s["min_stability_angle_deg"] - opts.smooth_deg * log_n if stable else jnp.full_like(height, jnp.nan)
     g_road = jnp.stack([
         impact / consts["impact_limit_bar"] - 1.0,
         height / consts["height_limit_mm"] - 1.0,
         ratio / consts["pressure_ratio_max"] - 1.0,
         pre / consts["precharge_fraction"] - 1.0,
         jnp.log2(1.0 + empty / (0.5 * opts.dt_s)) - 1.0,
+        1.0 - angle / consts["stability_limit_deg"] if stable else -jnp.ones_like(height),
     ])
     g = _logsumexp_max(g_road, ROAD_TEMPERATURE, axis=1)
     aux = {
@@ -330,7 +341,7 @@ def _outputs(z, base, wheels, consts, spec: Spec):
         "hard": dict(h),
         "smooth": dict(s),
         "value": {"impact_bar": impact, "height_mm": height, "ratio": ratio, "precharge_over_pmin": pre,
-                  "empty_s": empty},
+                  "empty_s": empty, "stability_deg": angle},
     }
     return jnp.concatenate([f[None], g]), aux
 
@@ -507,7 +518,7 @@ def run(problem: Problem, progress=None, scan_progress=None) -> tuple[Outcome, d
 
 
 def forward_batch(problem: Problem, zs, progress=None, store: Optional[ChunkStore] = None):
-    """Objective and constraints (N, 6) of N designs (log space), forward only, in chunks of
+    """Objective and constraints (N, 7) of N designs (log space), forward only, in chunks of
     :func:`chunk_designs` designs, each one call of :func:`diffsusp.io.batch.run` (one compiled program, shared by
     the start scan and the map); a design on which a road diverged gives NaN. ``store`` (:func:`map_store`)
     keeps the finished chunks, and those it already holds are read back, not computed (resume).

@@ -27,6 +27,7 @@ METRICS = {
     "wk_rms_accel_mps2": (False, "max", "Wk-weighted RMS acceleration"),
     "dynamic_tyre_load": (True, "max", "dynamic tyre load coefficient"),
     "empty_time_s": (True, "max", "time with an empty accumulator"),
+    "min_stability_angle_deg": (False, "min", "smallest stability angle"),  # needs vehicle.cg_z_m (docs/model.md 10)
 }
 
 
@@ -55,10 +56,10 @@ class Criterion:
 
 _CRITERION = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=|>|<)\s*([-+]?[0-9.]+(?:[eE][-+]?[0-9]+)?)\s*$")
 
-_DESIGN_SECTIONS = ("vehicle", "linkage", "cylinder", "oil", "accumulator", "impact")
+_DESIGN_SECTIONS = ("vehicle", "linkage", "cylinder", "oil", "accumulator", "impact", "route")
 
 _DESIGNS_ALLOWED = ('a non-empty list of tables {name = "...", "section.key" = value, ...} with distinct names and '
-                    "keys of the vehicle, linkage, cylinder, oil, accumulator or impact sections")
+                    "keys of the vehicle, linkage, cylinder, oil, accumulator, impact or route sections")
 
 _CRITERIA_ALLOWED = 'a list of "metric > value" or "metric < value" strings (value in the metric\'s unit)'
 

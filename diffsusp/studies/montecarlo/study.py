@@ -130,6 +130,7 @@ class Study:
     design_of_case: np.ndarray
     gd_of_case: np.ndarray  # ISO 8608 Gd(n0), m^3
     speed_of_case: np.ndarray  # m/s
+    route_of_case: Any  # the route of each case (a Route, leaves (n_cases, ...)), or None without a route
     opts: Any  # Options (static)
     fallback_opts: Any  # Options with montecarlo.fallback_method, or None
     road_length_m: float
@@ -235,13 +236,17 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
         if "impact_pressure_bar" in mc["metrics"] and (imp["force_N"] == 0 or imp["time_s"] >= opts.duration_s):
             pending.append(f"design {d['name']!r}: no impact within the run (impact.force_N = {imp['force_N']:g} N "
                            f"at impact.time_s = {imp['time_s']:g} s, solver.duration_s = {opts.duration_s:g} s): "
-                           "impact_pressure_bar is 0")
+                           + ("impact_pressure_bar is 0" if imp["time_s"] >= opts.duration_s else
+                              "impact_pressure_bar is the road's own pressure rise after impact.time_s"))
         params.append(jax.tree.map(lambda a: np.asarray(a, dtype=float), p))
         resolved.append({k: dcfg[k.split(".")[0]][k.split(".")[1]] for k in d["set"]})
 
-    # An "auto" step: every design on the roughest class at the fastest speed, whose roads excite the fastest content.
-    worst = {"road.class": max(mc["classes"], key=R.class_roughness), "road.speed_kmh": float(max(mc["speeds_kmh"]))}
-    choice = build.step_choice(cfg, [C.with_values(d, worst) for d in designs], log)  # None for a given step
+    _stability_needs(mc, designs, opts)
+    # An "auto" step: every design on the roughest class at the fastest speed (a route's speeds scaled with it),
+    # whose roads excite the fastest content.
+    fastest = float(max(mc["speeds_kmh"]))
+    worst = {"road.class": max(mc["classes"], key=R.class_roughness)}
+    choice = build.step_choice(cfg, [C.at_speed(C.with_values(d, worst), fastest) for d in designs], log)
     if choice:
         opts, fallback = (o and dataclasses.replace(o, dt_s=choice.dt_s) for o in (opts, fallback))
         pending += [text] if (text := build.unmet_tolerance(choice)) else []
@@ -252,7 +257,10 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     cases = tuple(Case(d["name"], c, v) for d in mc["designs"] for c in mc["classes"] for v in mc["speeds_kmh"])
     names = [d["name"] for d in mc["designs"]]
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *params)
-    length = R.road_length_m(opts.duration_s, max(mc["speeds_kmh"]) * U.KMH)
+    # A case's route: its design's, its speed profile scaled to the case's speed (docs/model.md section 10).
+    case_cfgs = [C.at_speed(designs[names.index(c.design)], c.speed_kmh) for c in cases]
+    routes = _case_routes(cases, case_cfgs)
+    length = R.road_length_m(1.0, max(build.travel_m(c) for c in case_cfgs))
     spec = {
         "format": CHUNK_FORMAT,
         "config": cfg,
@@ -271,9 +279,43 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
         cfg=cfg, mc=mc, cases=cases, params=stacked,
         design_of_case=np.array([names.index(c.design) for c in cases], dtype=np.int32),
         gd_of_case=np.array([R.class_roughness(c.road_class) for c in cases]),
-        speed_of_case=np.array([c.speed_kmh * U.KMH for c in cases]),
+        speed_of_case=np.array([c.speed_kmh * U.KMH for c in cases]), route_of_case=routes,
         opts=opts, fallback_opts=fallback, road_length_m=length, spec=spec, step=choice,
     )
+
+
+def _stability_needs(mc: dict, designs: list, opts):
+    """A study that lists a stability metric needs a centre of gravity's height and a support polygon in every
+    design: without them the metric is absent, so the criterion or the column is refused (naming the key)."""
+    if "min_stability_angle_deg" not in mc["metrics"]:
+        return
+    for i, d in enumerate(designs):
+        if not d["vehicle"]["cg_z_m"] > 0:
+            where = f"montecarlo.designs[{i}].vehicle.cg_z_m" if "vehicle.cg_z_m" in mc["designs"][i]["set"] \
+                else "vehicle.cg_z_m"
+            raise ConfigError(where, d["vehicle"]["cg_z_m"], "> 0 (m, the centre of gravity's height above the "
+                              "ground) for the metric min_stability_angle_deg (montecarlo.metrics or criteria)")
+    if not opts.support:
+        raise ConfigError("hydraulics.groups", designs[0]["hydraulics"]["groups"],
+                          "three or more groups whose load centres span a support polygon, for the metric "
+                          "min_stability_angle_deg (montecarlo.metrics or montecarlo.criteria)")
+
+
+def _case_routes(cases: tuple, case_cfgs: list):
+    """Every case's route stacked over the cases (a Route, leaves (n_cases, K)), None where no design has one;
+    the designs' routes need one number of segments (one program runs them all)."""
+    import jax
+
+    counts = [len(c["route"]["segments"]) for c in case_cfgs]
+    if not any(counts):
+        return None
+    odd = next((k for k, n in enumerate(counts) if n != counts[0]), None)
+    if odd is not None:
+        raise ConfigError("route.segments", f"{counts[odd]} segments in design {cases[odd].design!r}",
+                          f"the same number of segments in every design ({counts[0]} in {cases[0].design!r}): "
+                          "one program runs them all")
+    routes = [build.route_of(c) for c in case_cfgs]
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x, dtype=float) for x in xs]), *routes)
 
 
 # ------------------------------------------------------------------------------------- batched computation
@@ -292,21 +334,24 @@ class RoadProgram:
     n_max_per_m: float
     metrics: tuple
 
-    def road(self, road_idx, case, key, gd, speed):
+    def road(self, road_idx, case, key, gd, speed, routes=None):
         import jax
 
         from ...core import road as R
 
-        return R.iso8608_road(jax.random.fold_in(key, road_idx), length_m=self.road_length_m,
-                              speed_mps=speed[case], ds_m=self.ds_m, n_min_per_m=self.n_min_per_m,
-                              n_max_per_m=self.n_max_per_m, gd_n0_m3=gd[case])
+        wheel = R.iso8608_road(jax.random.fold_in(key, road_idx), length_m=self.road_length_m,
+                               speed_mps=speed[case], ds_m=self.ds_m, n_min_per_m=self.n_min_per_m,
+                               n_max_per_m=self.n_max_per_m, gd_n0_m3=gd[case])
+        if routes is None:
+            return wheel
+        return dataclasses.replace(wheel, route=jax.tree.map(lambda v: v[case], routes))
 
-    def __call__(self, opts, road_idx, case, key, gd, speed, design_of_case, params) -> dict:
+    def __call__(self, opts, road_idx, case, key, gd, speed, routes, design_of_case, params) -> dict:
         import jax
 
         from ...core.simulate import simulate
 
-        wheels = jax.vmap(self.road, in_axes=(0, 0, None, None, None))(road_idx, case, key, gd, speed)
+        wheels = jax.vmap(self.road, in_axes=(0, 0, None, None, None, None))(road_idx, case, key, gd, speed, routes)
         p = B.take(params, design_of_case[case])  # per-item design: (items,) leaves
         res = simulate(p, wheels, opts)  # one native batch (trajectories on the trailing axis of the state)
         out = {m: res.metrics[m] for m in self.metrics}
@@ -323,7 +368,8 @@ def diagnose_item(study: Study, item: int):
 
     case, road_idx = item % study.n_cases, item // study.n_cases
     key = np.asarray(jax.random.PRNGKey(study.mc["seed"]))
-    wheel = road_program(study).road(road_idx, case, key, study.gd_of_case, study.speed_of_case)
+    wheel = road_program(study).road(road_idx, case, key, study.gd_of_case, study.speed_of_case,
+                                     study.route_of_case)
     params = B.take(study.params, study.design_of_case[case])
     result = simulate(params, wheel, study.opts)
     c = study.cases[case]
@@ -355,7 +401,7 @@ def compute_items(study: Study, items, batch: Optional[int] = None) -> dict:
     road_idx = (items // study.n_cases).astype(np.int32)
     case = (items % study.n_cases).astype(np.int32)
     key = np.asarray(jax.random.PRNGKey(study.mc["seed"]))  # raw uint32 key data, the same on every host
-    shared = (key, study.gd_of_case, study.speed_of_case, study.design_of_case, study.params)
+    shared = (key, study.gd_of_case, study.speed_of_case, study.route_of_case, study.design_of_case, study.params)
     return B.run(road_program(study), (road_idx, case), shared, study.opts, fallback_opts=study.fallback_opts,
                  batch=batch)
 
