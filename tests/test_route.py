@@ -360,3 +360,26 @@ def test_the_files_and_figures_of_a_run_with_stability(tmp_path):
                            resultant=(trace["resultant_x_m"], trace["resultant_y_m"], trace["stability_angle_deg"]),
                            limit_deg=7.0).savefig(tmp_path / "l.png")
     assert all((tmp_path / f).stat().st_size > 20_000 for f in ("s.png", "r.png", "l.png"))
+
+
+@pytest.mark.parametrize("name", ["ramp", "bend"])
+def test_the_shipped_route_examples_load_as_documented(name):
+    """configs/ramp.toml and bend.toml: the 6-line module with the 150 t transformer (3.0 m), a 3-point support
+    whose weakest side is 8.4 deg at rest, the ramp's 8 % up to a stop, the bend's 25 m radius on 1 % camber."""
+    import pathlib
+
+    from diffsusp.core import layout
+
+    path = pathlib.Path(__file__).resolve().parent.parent / "configs" / f"{name}.toml"
+    cfg = C.load_config(str(path), [])
+    veh = cfg["vehicle"]
+    assert veh["cg_z_m"] == 3.0 and veh["sprung_mass_kg"] == 204000.0 and len(veh["axle_x_m"]) == 6
+    groups = [tuple(i - 1 for i in g) for g in C.groups_of(cfg)]
+    st = layout.layout_stability(veh["axle_x_m"], veh["track_m"], groups, (veh["cg_x_m"], veh["cg_y_m"]), veh["cg_z_m"])
+    assert st.min_angle_deg == pytest.approx(8.37, abs=0.01)
+    segments = C.route_segments(cfg)
+    if name == "ramp":
+        assert [g["grade_percent"] for g in segments] == [0.0, 8.0, 8.0] and segments[-1]["speed_kmh"] == 0.0
+        assert build.travel_m(cfg) == pytest.approx(38.0, abs=1e-9)  # it stops at the route's end and stands
+    else:
+        assert segments[1]["radius_m"] == 25.0 and segments[1]["cross_slope_percent"] == 1.0
