@@ -188,8 +188,10 @@ def evaluate(wheel: WheelInput, t, lag_m, table=None, lateral_m=None, route_tabl
     lateral = lateral.reshape(lateral.shape + (1,) * (lag.ndim - lateral.ndim))
     if route_table is None:
         height, slope, _ = RT.ground(route, s_front - lag, lateral)
-    else:
-        z, grade, cross, dcross, _ = RT.lookup(route_table, s_front - lag)
+    else:  # one lookup per axle line (its two cylinders are at one distance), then each side's y
+        line = s_front - lag[0::2]
+        z, grade, cross, dcross = (jnp.repeat(q, 2, axis=-1 - len(batch))
+                                   for q in RT.lookup(route_table, line, curvature=False)[:4])
         height, slope = z + lateral * cross, grade + lateral * dcross
     return jnp.where(inside, y, 0.0) + height, jnp.where(inside, ydot, 0.0) + speed * slope
 

@@ -81,14 +81,16 @@ def motion(route: Route, t):
     (m/s^2). Shape: t's broadcast against the route's batch axes."""
     start, v0, accel, s0 = schedule(route)
     t = jnp.asarray(t)
-    # The segment under way: the last whose start time has passed (the first before t = 0).
-    k = jnp.clip(jnp.sum(t[..., None] >= start, axis=-1) - 1, 0, start.shape[-1] - 1)
-    # A few segments: the pick as a masked sum (elementwise) rather than a gather, which is slow inside a loop.
-    one = k[..., None] == jnp.arange(start.shape[-1])
-    pick = lambda a: jnp.sum(jnp.where(one, a, 0.0), axis=-1)  # noqa: E731
-    dt = t - pick(start)
-    vk, ak = pick(v0), pick(accel)
-    return pick(s0) + dt * (vk + 0.5 * ak * dt), vk + ak * dt, ak
+    # The segment under way: the last whose start time has passed (the first before t = 0), picked by a loop
+    # over the few segments that keeps t's axes innermost (elementwise and vectorised), not by a gather, which
+    # is slow inside a loop, nor along a short trailing segment axis.
+    at = lambda a, k: a[..., k]  # noqa: E731
+    t0, vk, ak, sk = at(start, 0), at(v0, 0), at(accel, 0), at(s0, 0)
+    for k in range(1, start.shape[-1]):
+        later = t >= at(start, k)
+        t0, vk, ak, sk = (jnp.where(later, at(a, k), b) for a, b in ((start, t0), (v0, vk), (accel, ak), (s0, sk)))
+    dt = t - t0
+    return sk + dt * (vk + 0.5 * ak * dt), vk + ak * dt, ak
 
 
 def _step(x, width):
@@ -145,16 +147,28 @@ def curvature(route: Route, s):
 TABLE_POINTS = 4097  # samples of a run's route table (its spacing: the distance covered over 4096)
 
 
-@functools.partial(jax.tree_util.register_dataclass, data_fields=["origin_m", "step_m", "values"], meta_fields=[])
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["origin_m", "step_m", "values", "curvature"],
+                   meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class Table:
-    """The route's centre-line height z and cross-slope c with their derivatives along s, sampled on a uniform
-    grid before a run, for the cubic Hermite lookups of the steps (no transcendental function in the step):
-    ``values`` (..., TABLE_POINTS, 6) of (z, grade, c, dc/ds, kappa, dkappa/ds)."""
+    """The route's centre-line height z, cross-slope c and curvature kappa sampled on a uniform grid before a run,
+    for the steps' lookups (no transcendental function in the step): each grid segment's cubic Hermite of the
+    three, through their values and exact derivatives along s at its ends, as polynomial coefficients in the
+    segment's coordinate tau in [0, 1]: ``values`` (..., TABLE_POINTS - 1, 8), (c_0..c_3) of z and of c, which
+    every wheel reads, and ``curvature`` (..., TABLE_POINTS - 1, 4) of kappa, which only the centre of gravity
+    reads. A lookup gathers one contiguous row and evaluates it by Horner's rule (as the road's segment table)."""
 
     origin_m: jax.Array
     step_m: jax.Array
     values: jax.Array
+    curvature: jax.Array
+
+
+def _coefficients(f, m, step):
+    """(c_0, c_1, c_2, c_3) of each segment's cubic Hermite through values f and slopes m (per metre) at its ends."""
+    f0, f1, m0, m1 = f[:-1], f[1:], m[:-1] * step, m[1:] * step
+    rise = f1 - f0
+    return f0, m0, 3.0 * rise - 2.0 * m0 - m1, m0 + m1 - 2.0 * rise
 
 
 def table(route: Route, start_m, end_m) -> Table:
@@ -163,33 +177,35 @@ def table(route: Route, start_m, end_m) -> Table:
     about (step / transition)^4 of their rise: 2e-9 m for an 8 % grade change over 5 m at 0.1 m spacing."""
     step = (end_m - start_m) / (TABLE_POINTS - 1)
     grid = start_m + step * jnp.arange(TABLE_POINTS)
+    z, grade, cross, dcross = surface(route, grid)
     kappa, dkappa, _ = _profile(route.curvature_per_m, route, grid)
-    return Table(jnp.asarray(start_m), jnp.asarray(step), jnp.stack(surface(route, grid) + (kappa, dkappa), axis=-1))
+    rows = [c for f, m in ((z, grade), (cross, dcross)) for c in _coefficients(f, m, step)]
+    return Table(jnp.asarray(start_m), jnp.asarray(step), jnp.stack(rows, axis=-1),
+                 jnp.stack(_coefficients(kappa, dkappa, step), axis=-1))
 
 
-def lookup(tab: Table, s):
+def lookup(tab: Table, s, curvature: bool = True):
     """(z, grade, c, dc/ds, kappa) at distances s from a :class:`Table` (its cubic, clamped to its range); the
-    table's batch axes line up with the trailing axes of s."""
+    table's batch axes line up with the trailing axes of s. ``curvature`` False: kappa is None (not gathered)."""
     u = jnp.clip((s - tab.origin_m) / tab.step_m, 0.0, TABLE_POINTS - 1.0)
     k0 = jnp.clip(jnp.floor(u), 0, TABLE_POINTS - 2)
     tau = u - k0
     k = k0.astype(jnp.int32)
-    v = tab.values
-    if v.ndim == 2:
-        lo, hi = v[k], v[k + 1]
-    else:  # one table per trajectory (B, points, 4), against s (..., B)
-        b = jnp.broadcast_to(jnp.arange(v.shape[0]), k.shape)
-        lo, hi = v[b, k], v[b, k + 1]
-    h = tab.step_m
 
-    def hermite(f0, f1, m0, m1):
-        t2, t3 = tau * tau, tau * tau * tau
-        value = (2 * t3 - 3 * t2 + 1) * f0 + (t3 - 2 * t2 + tau) * h * m0 + (3 * t2 - 2 * t3) * f1 + (t3 - t2) * h * m1
-        slope = (6 * (t2 - tau) * (f0 - f1) / h + (3 * t2 - 4 * tau + 1) * m0 + (3 * t2 - 2 * tau) * m1)
+    def rows(v):
+        if v.ndim == 2:
+            return v[k]
+        # one table per trajectory (B, points - 1, width), against s (..., B): one flat gather of whole rows
+        return v.reshape(-1, v.shape[-1])[jnp.arange(v.shape[0]) * v.shape[1] + k]
+
+    def horner(c):
+        value = c[..., 0] + tau * (c[..., 1] + tau * (c[..., 2] + tau * c[..., 3]))
+        slope = (c[..., 1] + tau * (2.0 * c[..., 2] + tau * (3.0 * c[..., 3]))) / tab.step_m
         return value, slope
 
-    z, grade = hermite(lo[..., 0], hi[..., 0], lo[..., 1], hi[..., 1])
-    c, dc = hermite(lo[..., 2], hi[..., 2], lo[..., 3], hi[..., 3])
-    kappa, _ = hermite(lo[..., 4], hi[..., 4], lo[..., 5], hi[..., 5])
+    row = rows(tab.values)
+    z, grade = horner(row[..., 0:4])
+    c, dc = horner(row[..., 4:8])
+    kappa = horner(rows(tab.curvature))[0] if curvature else None
     return z, grade, c, dc, kappa
 

@@ -1,0 +1,69 @@
+"""What a route costs: the default vehicle's forward program on a batch of class B roads without a route, with
+a route (docs/model.md section 10), and with a route and the stability metrics (``vehicle.cg_z_m`` > 0), in one
+process, the calls alternated, medians over repeats, compilation excluded.
+
+    python benchmarks/route_cost.py                  # 64 roads, 20 s at 2.5 ms, ROS34PW2, 15 rounds
+    python benchmarks/route_cost.py --batch 256 --method rk4 --repeats 9
+"""
+
+import argparse
+import dataclasses
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+import diffsusp
+from diffsusp.core import road as R
+from diffsusp.core import route as RT
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch", type=int, default=64, help="roads simulated together (default 64)")
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
+    ap.add_argument("--dt", type=float, default=2.5e-3, help="step, s (default 2.5e-3: the chosen default)")
+    ap.add_argument("--method", default="rosenbrock", help="integrator (default rosenbrock)")
+    ap.add_argument("--repeats", type=int, default=15, help="rounds of alternated calls (default 15)")
+    args = ap.parse_args(argv)
+    diffsusp.configure()
+
+    speed = 10 / 3.6
+    opts = diffsusp.Options(duration_s=args.duration, dt_s=args.dt, save_every=0, metrics_from_s=5.0,
+                            method=args.method)
+    # 20 m level, 30 m of 8 % grade and 2 % cross-slope in a 30 m bend, then level; 5 m transitions
+    route = RT.make([20.0, 30.0, 200.0], [0.0, 0.08, 0.0], [0.0, 0.02, 0.0], [0.0, 1 / 30, 0.0], [speed] * 3, speed,
+                    5.0)
+    keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
+    length = R.road_length_m(args.duration, speed)
+    roads = jax.vmap(lambda k: R.iso8608_road(k, "B", length_m=length, speed_mps=speed))(keys)
+    routed = dataclasses.replace(roads, route=jax.tree.map(lambda a: jnp.broadcast_to(a, (args.batch,) + a.shape),
+                                                           route))
+    p = diffsusp.default_params()
+    tall = diffsusp.replace(p, vehicle__cg_z_m=jnp.asarray(2.0))
+    support = dataclasses.replace(opts, support=(0, 2, 1))  # (FL+FR) (RR) (RL), counter-clockwise
+    cases = {"no route": (p, roads, opts), "route": (p, routed, opts),
+             "route + stability (cg_z_m = 2 m)": (tall, routed, support)}
+    programs = {}
+    for name, (params, wheel, o) in cases.items():
+        fn = jax.jit(lambda pp, w, o=o: diffsusp.simulate(pp, w, o).metrics["pressure_band_bar"])
+        jax.block_until_ready(fn(params, wheel))
+        programs[name] = (fn, params, wheel)
+    times = {name: [] for name in cases}
+    for _ in range(args.repeats):
+        for name, (fn, params, wheel) in programs.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(params, wheel))
+            times[name].append(time.perf_counter() - t0)
+    base = statistics.median(times["no route"])
+    print(f"{args.batch} class B roads x {args.duration:g} s at dt {args.dt:g} s, {args.method}, "
+          f"{jax.device_count()} device(s); medians of {args.repeats} alternated calls")
+    print(f"{'run':<36}{'s per call':>12}{'simulated s per s':>20}{'vs no route':>14}")
+    for name, ts in times.items():
+        m = statistics.median(ts)
+        print(f"{name:<36}{m:>12.3f}{args.batch * args.duration / m:>20.0f}{100 * (m / base - 1):>+13.0f}%")
+
+
+if __name__ == "__main__":
+    main()
