@@ -431,6 +431,8 @@ def test_lbfgs_method_through_the_simulation(tiny):
     assert not np.array_equal(np.array([r.z for r in bfgs.history])[1:3], zs[1:3])  # another inner solver ran
 
 
+@pytest.mark.slow  # a gradient program of its own (11 s); the fast siblings: test_gradients_match_finite_differences
+# (the other constraints) and tests/test_route.py's refusal of the constraint without vehicle.cg_z_m
 def test_the_stability_constraint_bounds_the_smallest_angle_from_below():
     """design.constraints with "stability" on a bend (vehicle.cg_z_m given): g = 1 - (smooth angle - tau log n) /
     route.stability_limit_deg, its guaranteed value at most the hard smallest angle of every road, and its

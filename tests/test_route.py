@@ -273,6 +273,7 @@ def test_the_stability_angle_of_a_steady_bend_is_the_static_geometrys_at_p():
     assert abs(rigid - steady) > 0.1  # the platform's own roll moves P too
 
 
+@pytest.mark.slow  # a 30 s run (8 s); the fast siblings: the steady state's loads and angle above
 def test_a_run_in_a_steady_bend_approaches_its_steady_state():
     """Entering the bend at speed (a_y a step at t = 0) rings the lightly damped platform modes (heave's damping
     ratio is 0.4 %); 30 s later the groups' loads are within 0.5 % of the steady state's and the stability
@@ -383,3 +384,21 @@ def test_the_shipped_route_examples_load_as_documented(name):
         assert build.travel_m(cfg) == pytest.approx(38.0, abs=1e-9)  # it stops at the route's end and stands
     else:
         assert segments[1]["radius_m"] == 25.0 and segments[1]["cross_slope_percent"] == 1.0
+
+
+def test_a_vehicle_that_tips_over_in_a_bend_is_diagnosed_as_tipped():
+    """configs/bend.toml at 14 km/h tips over (the platform rolls until the linkage runs out): the divergence's
+    cause is the tipping, over the edge it tipped, with the keys that change it, not the linkage or the road."""
+    import pathlib
+
+    from diffsusp.core.simulate import TIPPED, SimulationError, check, diagnose, simulate
+
+    path = pathlib.Path(__file__).resolve().parent.parent / "configs" / "bend.toml"
+    cfg = C.load_config(str(path), ["road.speed_kmh=14", "solver.dt_s=0.001", "solver.duration_s=6",
+                                    "road.kind=flat"])
+    run = build.run(cfg, lambda text: None)
+    result = simulate(run.params, run.wheel, dataclasses.replace(run.opts, save_every=0))
+    cause, advice = diagnose(result, run.params, run.opts, run.wheel)
+    assert cause == TIPPED and "G3-G1" in advice and "vehicle.cg_z_m" in advice and "route.segments" in advice
+    with pytest.raises(SimulationError, match="tipped over"):
+        check(result, run.opts, run.params, run.wheel)

@@ -551,6 +551,7 @@ def _jac_and_value(frame_scaled, t, y):
 # Causes of a divergence that :func:`diagnose` tells apart, by what the last good state shows.
 GEOMETRY, PRESSURE, STEP = "the linkage's geometric limit", "a pressure limit", "the time step"
 INPUT = "an input the model cannot follow"  # a step half as long diverges too
+TIPPED = "the vehicle tipped over its support"  # the resultant's ground point left the support polygon
 NEAR_LIMIT = 0.05  # a wheel travel within this fraction of the linkage's range of an end is at the limit
 PRESSURE_LIMIT_BAR = 2000.0  # far beyond any cylinder's rating: the hydraulics have run away
 
@@ -558,6 +559,9 @@ PRESSURE_LIMIT_BAR = 2000.0  # far beyond any cylinder's rating: the hydraulics 
 def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple[str, str]:
     """(cause, advice) of a diverged single run, read from its last good state (``Result.final_state``).
 
+    Tipped over: given ``Options.support``, the smallest stability angle before the divergence was negative (the
+    resultant of gravity and inertia met the ground outside the support polygon: a tall load in a bend, on a
+    cross-slope or braking, docs/model.md section 10), whatever the state then blew up in.
     The linkage's geometric limit: a wheel travel within ``NEAR_LIMIT`` of an end of the range in which the
     balance arm exists (``kinematics.travel_range``), or a road input beyond it; a pressure limit: a node
     pressure beyond ``PRESSURE_LIMIT_BAR`` or below absolute zero; otherwise the time step, which a smaller one
@@ -570,6 +574,18 @@ def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple
     from ..units import P_ATM
 
     x = np.asarray(result.final_state, dtype=float)
+    if opts.support:  # the angles of the last good state, with the route's accelerations then
+        t = int(np.asarray(result.diverged_step)) * opts.dt_s
+        accel = None if wheel is None else model.route_accelerations(wheel, t, params.vehicle)
+        angles = np.asarray(V.stability_angles(params.vehicle, model.statics(params, opts).arms, opts.groups,
+                                               opts.support, (x[1], x[2]), accel))
+        if np.min(angles) < 0:
+            k, m = int(np.argmin(angles)), len(opts.support)
+            edge = f"G{opts.support[k] + 1}-G{opts.support[(k + 1) % m] + 1}"
+            return TIPPED, (f"the stability angle of the support was {float(np.min(angles)):.1f} deg at t = {t:.2f} s "
+                            f"over the edge {edge} (the resultant's ground point outside the polygon of the groups' "
+                            "load centres): lower the centre of gravity (vehicle.cg_z_m) or drive the route slower, "
+                            "with wider bends or less cross-slope (route.segments)")
     lay = model.layout(opts)
     link = params.linkage
     labels = cylinder_labels(opts.n_lines)
