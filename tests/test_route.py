@@ -386,6 +386,30 @@ def test_the_shipped_route_examples_load_as_documented(name):
         assert segments[1]["radius_m"] == 25.0 and segments[1]["cross_slope_percent"] == 1.0
 
 
+def test_a_last_good_state_outside_the_support_is_diagnosed_as_tipped():
+    """diagnose() on a state rolled 0.3 rad to the right with a tall load in a bend (no run): the cause is the
+    tipping, over the right edge, naming vehicle.cg_z_m and route.segments; upright, it is not."""
+    from diffsusp.core.simulate import TIPPED, diagnose
+
+    from diffsusp.core import layout
+
+    p = diffsusp.replace(diffsusp.default_params(), vehicle__cg_z_m=jnp.asarray(2.5))
+    order = tuple(int(g) for g in layout.hull_order(layout.group_centres([2.5, -2.5], 2.4, diffsusp.Options().groups)))
+    opts = diffsusp.Options(support=order)
+    wheel = dataclasses.replace(R.flat_road(), route=RT.make([1e4], [0.0], [0.0], [1 / 40.0], [SPEED], SPEED, 0.0))
+    x = model.static_state(p, opts)
+    x_tipped = x.at[1].set(-0.3)  # > 0 lifts the left: -0.3 rad lifts the right side, P far to the right
+
+    def result(state):
+        zeros = {}
+        return diffsusp.Result(zeros, zeros, {}, state, jnp.asarray(10), jnp.asarray(0))
+
+    cause, advice = diagnose(result(x_tipped), p, opts, wheel)
+    assert cause == TIPPED and "vehicle.cg_z_m" in advice and "route.segments" in advice, advice
+    assert diagnose(result(x), p, opts, None)[0] != TIPPED
+
+
+@pytest.mark.slow  # a 6-line run to its divergence (10 s); the fast sibling: the diagnosis of a tipped state above
 def test_a_vehicle_that_tips_over_in_a_bend_is_diagnosed_as_tipped():
     """configs/bend.toml at 14 km/h tips over (the platform rolls until the linkage runs out): the divergence's
     cause is the tipping, over the edge it tipped, with the keys that change it, not the linkage or the road."""
