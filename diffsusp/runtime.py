@@ -19,6 +19,8 @@ where ``XLA_FLAGS`` already sets ``xla_backend_extra_options``. Measured effects
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import re
 from typing import Optional
@@ -96,6 +98,27 @@ def with_devices(flags: str, n: int) -> str:
     return " ".join(rest + [f"{_DEVICE_FLAG}={n}"])
 
 
+# Physics sources whose change changes a run's numbers: chunks record their hash (stale-chunk check), and the
+# step's pilot keys its kept answers with it.
+MODEL_MODULES = ("params", "units", "road", "route", "kinematics", "hydraulics", "vehicle", "model", "integrate",
+                 "simulate", "metrics", "stepsize")
+
+
+@functools.lru_cache(maxsize=1)
+def code_hash() -> str:
+    """SHA-256 of the sources of the model modules (a chunk computed by other model code is stale).
+
+    Read once per process, close to when those modules were imported: it describes the code that runs.
+    """
+    h = hashlib.sha256()
+    package = os.path.dirname(os.path.abspath(__file__))  # diffsusp/
+    for name in MODEL_MODULES:
+        folder = package if name == "units" else os.path.join(package, "core")
+        with open(os.path.join(folder, f"{name}.py"), "rb") as f:
+            h.update(name.encode() + b"\0" + f.read() + b"\0")
+    return h.hexdigest()
+
+
 CACHE_ENV = "DIFFSUSP_COMPILATION_CACHE"  # a folder for the cache, or one of CACHE_OFF
 CACHE_OFF = ("0", "off", "no", "false")
 
@@ -147,6 +170,19 @@ def enable_compilation_cache(path: Optional[str] = None, warn=None) -> Optional[
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
+
+
+STEP_CACHE = "diffsusp-steps"  # the pilot's kept answers, a folder inside the compilation cache's
+
+
+def step_cache_dir() -> Optional[str]:
+    """Where the step's pilot keeps its answers (:func:`diffsusp.setup.build.step_choice`): a folder inside the
+    compilation cache's while :func:`enable_compilation_cache` has turned that cache on, else None (a library
+    user who keeps no compiled programs keeps no steps either)."""
+    import jax
+
+    path = jax.config.jax_compilation_cache_dir
+    return os.path.join(path, STEP_CACHE) if path else None
 
 
 def configure(x64: bool = True, xla_options: bool = True, cpu_devices: Optional[int] = None) -> None:

@@ -1,5 +1,6 @@
 """Tests of diffsusp.config: schema, defaults = the default vehicle, overrides, validation, build."""
 
+import math
 import tomllib
 
 import jax
@@ -181,6 +182,35 @@ def test_auto_step_is_chosen_for_the_tolerance_and_reads_back():
     loose = build.step_choice(C.load_config(overrides=["solver.tolerance_bar=0.5"]))
     assert loose.dt_s > choice.dt_s and loose.error_bar <= 0.25
     assert "dt_s = \"auto\"" in C.to_toml(cfg) or 'dt_s = "auto"' in C.to_toml(cfg)
+
+
+def test_the_chosen_step_is_kept_on_disk_and_read_back(tmp_path, monkeypatch):
+    """The pilot's answer is kept in the cache folder: a second choice for the same config reads it without
+    running the pilot and says so; another config, or an unreadable file, runs the pilot again."""
+    from diffsusp import runtime
+
+    from diffsusp.core import stepsize
+
+    monkeypatch.setattr(runtime, "step_cache_dir", lambda: str(tmp_path))
+    monkeypatch.setattr(build, "_CHOICES", {})
+    # The pilot itself is tested elsewhere: here it answers at once (a diverged trial included).
+    first = stepsize.StepChoice(2.5e-3, 0.022, 0.05, 5e-4, 3e-4, ((2.5e-3, 0.022), (5e-3, math.inf)), 4)
+    ran = []
+    monkeypatch.setattr(build, "stable_choice", lambda *a, **k: ran.append(1) or first)
+    cfg = C.load_config(overrides=["road.kind=flat"])
+    assert build.step_choice(cfg) == first and len(ran) == 1
+    kept = list(tmp_path.glob("*.json"))
+    assert len(kept) == 1
+    monkeypatch.setattr(build, "_CHOICES", {})
+    lines = []
+    assert build.step_choice(cfg, log=lines.append) == first and len(ran) == 1
+    assert len(lines) == 1 and "chosen by an earlier run" in lines[0]
+    build.step_choice(C.with_values(cfg, {"accumulator.volume_L": 1.0}))  # another config: another file
+    assert len(ran) == 2 and len(list(tmp_path.glob("*.json"))) == 2
+    kept[0].write_text("{not json")
+    monkeypatch.setattr(build, "_CHOICES", {})
+    assert build.step_choice(cfg) == first and len(ran) == 3  # unreadable: the pilot runs and rewrites it
+    assert build._read_choice(str(kept[0])) == first
 
 
 @pytest.mark.parametrize(

@@ -28,7 +28,6 @@ On several hosts only process 0 writes (the others return the path); every proce
 
 from __future__ import annotations
 
-import functools
 import glob
 import hashlib
 import json
@@ -39,26 +38,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..errors import ConfigError
+from ..runtime import MODEL_MODULES, code_hash  # noqa: F401  (the model's sources, which chunks record)
 from .files import atomic_write, to_json, write_text
-
-# Physics sources whose change changes an item's numbers: chunks record their hash (stale-chunk check).
-MODEL_MODULES = ("params", "units", "road", "kinematics", "hydraulics", "vehicle", "model", "integrate",
-                 "simulate", "metrics")
-
-
-@functools.lru_cache(maxsize=1)
-def code_hash() -> str:
-    """SHA-256 of the sources of the model modules (a chunk computed by other model code is stale).
-
-    Read once per process, close to when those modules were imported: it describes the code that runs.
-    """
-    h = hashlib.sha256()
-    package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # diffsusp/
-    for name in MODEL_MODULES:
-        folder = package if name == "units" else os.path.join(package, "core")
-        with open(os.path.join(folder, f"{name}.py"), "rb") as f:
-            h.update(name.encode() + b"\0" + f.read() + b"\0")
-    return h.hexdigest()
 
 
 def digest(doc) -> str:

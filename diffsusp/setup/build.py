@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Any, Callable, Optional, Sequence
 
 from .. import units as U
@@ -230,7 +231,9 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     """The step that solver.dt_s = "auto" stands for (a :class:`diffsusp.stepsize.StepChoice`), None where it
     is a number: :func:`diffsusp.stepsize.choose_step` on :func:`pilot_roads` of each config of ``variants``
     (default: ``cfg`` alone; a study passes the designs and roads of its range), the smallest of their steps,
-    each within the stability limit of the linearised model. Kept per process for the same configs."""
+    each within the stability limit of the linearised model. Kept per process for the same configs, and on
+    disk beside the compiled programs (:func:`diffsusp.runtime.step_cache_dir`) for the same configs and model
+    code: a second command with the same vehicle and road reads the step instead of running the pilot."""
     import json
 
     from ..core import stepsize
@@ -241,14 +244,82 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     key = json.dumps([[v[name] for name in C.SECTIONS] for v in variants], sort_keys=True, default=str)
     if key in _CHOICES:
         return _CHOICES[key]
-    best = None
+    path = _kept_choice_path(key, variants)
+    best = _read_choice(path)
+    if best is not None:
+        if log is not None:
+            log(f"      step {best.dt_s * 1e3:.4g} ms: chosen by an earlier run of this config and model code "
+                f"(kept in {os.path.dirname(path)})")
+        _CHOICES[key] = best
+        return best
     for v in variants:
         params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S)
         choice = stable_choice(params, pilot_roads(v), opts, v["solver"]["tolerance_bar"], log)
         if best is None or choice.dt_s < best.dt_s:
             best = choice
     _CHOICES[key] = best
+    _keep_choice(path, best)
     return best
+
+
+def _kept_choice_path(key: str, variants) -> Optional[str]:
+    """The file of a step choice kept on disk: named by the SHA-256 of the configs (a road profile's contents
+    included, not only its name), the model's code and the JAX version; None without a cache folder."""
+    import hashlib
+
+    import jax
+
+    from .. import runtime
+
+    folder = runtime.step_cache_dir()
+    if folder is None:
+        return None
+    h = hashlib.sha256(key.encode())
+    for v in variants:
+        if v["road"]["kind"] == "profile":
+            with open(v["road"]["profile_csv"], "rb") as f:
+                h.update(hashlib.sha256(f.read()).digest())
+    h.update(f"{runtime.code_hash()} {jax.__version__} x64={jax.config.jax_enable_x64}".encode())
+    return os.path.join(folder, h.hexdigest()[:32] + ".json")
+
+
+def _read_choice(path: Optional[str]):
+    """The :class:`diffsusp.stepsize.StepChoice` kept in ``path``; None where there is none or it is unreadable
+    (the pilot then runs again and rewrites it)."""
+    import json
+
+    from ..core import stepsize
+
+    if path is None or not os.path.exists(path):
+        return None
+    try:
+        with open(path, encoding="utf-8") as f:
+            doc = json.load(f)
+        trials = tuple((float(h), math.inf if e is None else float(e)) for h, e in doc["trials"])
+        return stepsize.StepChoice(float(doc["dt_s"]), float(doc["error_bar"]), float(doc["tolerance_bar"]),
+                                   float(doc["reference_dt_s"]), float(doc["reference_error_bar"]), trials,
+                                   int(doc["trajectories"]))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _keep_choice(path: Optional[str], choice):
+    """Write a step choice to ``path`` (atomically; a folder that cannot be written keeps nothing, silently:
+    the compilation cache already said so)."""
+    import json
+
+    if path is None:
+        return
+    doc = {**choice._asdict(), "trials": [[h, e if math.isfinite(e) else None] for h, e in choice.trials]}
+    tmp = f"{path}.{os.getpid()}.tmp"
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(doc, f)
+        os.replace(tmp, path)  # whole or not at all: a reader never sees half a file
+    except OSError:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def unmet_tolerance(choice) -> Optional[str]:
