@@ -333,6 +333,7 @@ class RoadProgram:
     n_min_per_m: float
     n_max_per_m: float
     metrics: tuple
+    varied: tuple = ()  # per leaf of the stacked designs' params: whether the designs differ in it
 
     def road(self, road_idx, case, key, gd, speed, routes=None):
         import jax
@@ -346,13 +347,33 @@ class RoadProgram:
             return wheel
         return dataclasses.replace(wheel, route=jax.tree.map(lambda v: v[case], routes))
 
+    def designs(self, params, design):
+        """Each item's parameters: a leaf in which the designs differ is taken per item ((items,) leaves); one
+        they share stays one value, shared by the batch. A run with per-trajectory parameters costs about 1.5x
+        one with shared ones (docs/performance.md), and most designs change one or two keys."""
+        import jax
+
+        leaves, tree = jax.tree.flatten(params)
+        varied = self.varied or (True,) * len(leaves)
+        n = design.shape[0]
+
+        def one(a, differs):
+            if differs:
+                return a[design]
+            a = a[0]
+            # A shared leaf whose first axis happens to be the batch's size would read as per trajectory
+            # (simulate.batch_axes): give it the batch axis explicitly.
+            return jax.numpy.broadcast_to(a, (n,) + a.shape) if a.ndim and a.shape[0] == n else a
+
+        return jax.tree.unflatten(tree, [one(a, d) for a, d in zip(leaves, varied)])
+
     def __call__(self, opts, road_idx, case, key, gd, speed, routes, design_of_case, params) -> dict:
         import jax
 
         from ...core.simulate import simulate
 
         wheels = jax.vmap(self.road, in_axes=(0, 0, None, None, None, None))(road_idx, case, key, gd, speed, routes)
-        p = B.take(params, design_of_case[case])  # per-item design: (items,) leaves
+        p = self.designs(params, design_of_case[case])
         res = simulate(p, wheels, opts)  # one native batch (trajectories on the trailing axis of the state)
         out = {m: res.metrics[m] for m in self.metrics}
         out["diverged_step"] = res.diverged_step
@@ -384,8 +405,12 @@ def diagnose_item(study: Study, item: int):
 
 
 def road_program(study: Study) -> RoadProgram:
+    import jax
+
     road = study.cfg["road"]
-    return RoadProgram(study.road_length_m, C.ROAD_DS_M, road["n_min_per_m"], road["n_max_per_m"], study.kept)
+    varied = tuple(bool(np.any(a != a[:1])) for a in jax.tree.leaves(study.params))
+    return RoadProgram(study.road_length_m, C.ROAD_DS_M, road["n_min_per_m"], road["n_max_per_m"], study.kept,
+                       varied)
 
 
 def compute_items(study: Study, items, batch: Optional[int] = None) -> dict:
