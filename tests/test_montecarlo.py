@@ -457,3 +457,17 @@ def test_roads_equal_direct_simulations(base, four_devices):
     for j, (case, road) in enumerate(picks):
         for m in ("peak_pressure_bar", "impact_pressure_bar", "height_change_mm", "min_pressure_bar"):
             np.testing.assert_allclose(ref[m][case, road], direct[m][j], rtol=1e-9, atol=1e-9, err_msg=m)
+
+
+def test_items_share_the_parameters_their_designs_share():
+    """RoadProgram.designs: a leaf the designs differ in is taken per item; a shared one stays one value, and a
+    shared leaf whose first axis equals the item count (3 groups, 3 items) gets the item axis explicitly, so
+    simulate cannot read it as per trajectory."""
+    import jax.numpy as jnp
+
+    prog = MC.RoadProgram(10.0, 0.05, 0.01, 10.0, ("peak_pressure_bar",), varied=(True, False, False))
+    params = {"a": jnp.array([1.0, 2.0]), "b": jnp.array([5.0, 5.0]), "c": jnp.array([[1.0, 2.0, 3.0]] * 2)}
+    out = prog.designs(params, jnp.array([1, 0, 1]))
+    np.testing.assert_array_equal(out["a"], [2.0, 1.0, 2.0])
+    assert out["b"].shape == () and float(out["b"]) == 5.0
+    np.testing.assert_array_equal(out["c"], [[1.0, 2.0, 3.0]] * 3)
