@@ -189,7 +189,10 @@ LIMITS = {
 SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x road class x speed, many random "
                          "ISO 8608 roads each", schema.with_limits((
     _mc("n_roads", "int", 100, "-", "an integer >= 1", "random roads per case", lambda v: v >= 1),
-    _mc("chunk_size", "int", 64, "-", "an integer >= 1", "simulations per chunk (one sharded call; one chunk file)",
+    # 256: two CPU devices' native blocks of 128 (Options.batch_block); on 2 cores 64, 256 and 512 ran the default
+    # study at 221, 252 and 245 roads/s (docs/performance.md). A fixed number, so that a study resumed on
+    # another machine cuts the same chunks.
+    _mc("chunk_size", "int", 256, "-", "an integer >= 1", "simulations per chunk (one sharded call; one chunk file)",
         lambda v: v >= 1),
     _mc("seed", "int", None, "-", "an integer in [0, 2^32)",
         "base random seed: road r of every case uses fold_in(PRNGKey(seed), r)", lambda v: 0 <= v < 2**32,

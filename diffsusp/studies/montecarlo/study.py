@@ -521,7 +521,9 @@ def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optiona
     reused = store.done(resume)
     todo = store.todo(reused)
     devices = jax.devices()
-    batch = B.padded_batch(study.mc["chunk_size"], len(devices))
+    # One batch size for every chunk (one compilation), no larger than the study: a small study is not padded
+    # up to a chunk it does not fill.
+    batch = B.padded_batch(min(study.mc["chunk_size"], study.n_items), len(devices))
     store.prepare(montecarlo=study.mc)
     log(f"montecarlo: {study.n_cases} case(s) x {study.n_roads} road(s) = {study.n_items} simulations of "
         f"{study.opts.duration_s:g} s ({study.opts.method}, dt {study.opts.dt_s:g} s); {len(chunks)} chunk(s) of "
