@@ -37,3 +37,16 @@ def pytest_unconfigure(config):
     if folder:
         shutil.rmtree(folder, ignore_errors=True)
         del os.environ[runtime.CACHE_ENV]
+
+
+# The files that take longest (pytest --durations, summed per file, on the 2-core host), run first: xdist's
+# loadfile scheduling hands files out in collection order as workers free up, so a long file collected last
+# (alphabetically, test_simulate.py) leaves the other worker idle at the end. The order changes no result.
+LONGEST_FIRST = ("test_simulate.py", "test_route.py", "test_linear_cli.py", "test_robustness.py", "test_cli.py",
+                 "test_multiaxle.py", "test_runtime.py", "test_paper.py", "test_linear.py", "test_design.py",
+                 "test_montecarlo.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(rank)))  # stable: keeps the rest
