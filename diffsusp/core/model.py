@@ -181,6 +181,13 @@ def statics(params: Params, opts: Options, accumulator: bool = True) -> Statics:
                    cylinder_accumulator(params.accumulator, opts) if accumulator else None)
 
 
+@functools.partial(jax.jit, static_argnums=(1,))
+def statics_compiled(params: Params, opts: Options) -> Statics:
+    """:func:`statics` as one compiled program, for callers outside a trace (the config's checks, the reports):
+    its few dozen operations run one by one would each be a program of their own."""
+    return statics(params, opts)
+
+
 def static_pressure(params: Annotated[Params, "()"], opts: Options = Options()) -> Annotated[Array, "(n_cyl,)"]:
     """Static pressure of each cylinder (gauge, Pa): ``p_g = G_g L2 / (L1 A)`` of its group's load."""
     return statics(params, opts).pressure

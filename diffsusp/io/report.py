@@ -237,7 +237,7 @@ def layout_summary(cfg: dict, params, opts) -> dict:
 
     veh = cfg["vehicle"]
     labels = labels_of(opts.n_cylinders)
-    st = model.statics(params, opts)
+    st = model.statics_compiled(params, opts)
     load_kN = np.asarray(st.load, dtype=float) / 1e3
     group_bar = np.asarray(st.group_pressure, dtype=float) / BAR
     centres = layout.group_centres(veh["axle_x_m"], veh["track_m"], opts.groups)

@@ -16,6 +16,7 @@ bad road profile; it warns for a precharge that keeps the accumulators empty and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from typing import Any, Callable, Optional, Sequence
@@ -421,8 +422,11 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = C.warn, key=None):
                  f"solver.duration_s = {duration:g} s: the road is flat beyond")
     else:
         key = jax.random.PRNGKey(road["seed"]) if key is None else key
-        wheel = R.iso8608_road(key, road["class"], length_m=R.road_length_m(1.0, travel), speed_mps=speed,
-                               ds_m=C.ROAD_DS_M, n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
+        # One compiled program rather than a few dozen operations run one by one (each its own program).
+        generate = functools.partial(R.iso8608_road, road_class=road["class"], length_m=R.road_length_m(1.0, travel),
+                                     ds_m=C.ROAD_DS_M, n_min_per_m=road["n_min_per_m"],
+                                     n_max_per_m=road["n_max_per_m"])
+        wheel = jax.jit(generate)(key, speed_mps=speed)
     route = route_of(cfg)
     return wheel if route is None else dataclasses.replace(wheel, route=route)
 
@@ -477,7 +481,7 @@ def static_bar(cfg: dict):
     from ..core import model, stepsize
 
     opts = to_options(cfg, dt_s=stepsize.REFERENCE_DT_S)  # the statics need no step
-    return np.asarray(model.statics(to_params(cfg), opts).group_pressure, dtype=float) / U.BAR
+    return np.asarray(model.statics_compiled(to_params(cfg), opts).group_pressure, dtype=float) / U.BAR
 
 
 def at_rest(cfg: dict, refuse_unstable: bool = True, **options) -> Run:
@@ -525,7 +529,7 @@ def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[
     # Memory first: a road or a series that cannot fit is refused before it is allocated.
     budget.check(cfg, budget.size(cfg, trace=opts.save_every > 0), yes=True)
     pending = C.implausible(cfg)  # the warnings, printed only once every check has passed (none before an error)
-    group_bar = np.asarray(model.statics(params, opts).group_pressure, dtype=float) / U.BAR
+    group_bar = np.asarray(model.statics_compiled(params, opts).group_pressure, dtype=float) / U.BAR
     if not np.all(np.isfinite(group_bar)):
         raise ConfigError("vehicle.sprung_mass_kg", cfg["vehicle"]["sprung_mass_kg"],
                           f"a load and geometry giving a finite static pressure (got {group_bar.tolist()} bar)")
