@@ -324,6 +324,10 @@ def test_stability_criteria_and_constraints_need_the_centre_of_gravitys_height()
     with pytest.raises(ConfigError) as e:
         MC.load(None, ['montecarlo.criteria=["min_stability_angle_deg < 7"]'], warn=lambda text: None)
     assert e.value.key == "vehicle.cg_z_m" and "min_stability_angle_deg" in str(e.value)
+    tall = MC.load(None, ["solver.dt_s=0.001", 'montecarlo.criteria=["min_stability_angle_deg < 7"]',
+                          'montecarlo.designs=[{name="tall", "vehicle.cg_z_m"=2.0}]'], warn=lambda text: None)
+    assert tall.opts.support  # the base config's height is 0, the design's is not
+    assert not MC.load(None, ["solver.dt_s=0.001", "vehicle.cg_z_m=2.0"], warn=lambda text: None).opts.support
     with pytest.raises(ConfigError) as e:
         MC.load(None, ["vehicle.cg_z_m=2.0", "route.segments=[{length_m=10.0}]", "solver.dt_s=0.001",
                        'montecarlo.designs=[{name="a"}, {name="b", "route.segments"=[{length_m=5.0}, {length_m=5.0}]}]'],

@@ -338,13 +338,7 @@ def finish(r: Running, static_bar, opts, dt=None):
     ``opts.dt_s``)."""
     tb, tm = opts.smooth_bar, opts.smooth_mm
     dt = opts.dt_s if dt is None else dt
-    (pmax, pmax_s), (nmin, nmin_s) = r.p_max.value(tb), r.p_min.value(tb)
-    (nlow, nlow_s), (peak, peak_s) = r.p_low.value(tb), r.p_peak.value(tb)
-    (imax, imax_s) = r.imp_max.value(tb)
     pre_mean = r.pre_sum / jnp.maximum(r.pre_count, 1.0)
-    (zmax, zmax_s), (nzmin, nzmin_s) = r.z_max.value(tm), r.z_min.value(tm)
-    (xmax, xmax_s), (nxmin, nxmin_s) = r.x_max.value(tm), r.x_min.value(tm)
-    whole, whole_s = (v.reshape(4, -1) for v in r.whole.value(_whole_tau(opts)))  # rows as in update
     n = jnp.maximum(r.window_count, 1.0)
     has_imp = r.imp_max.count > 0
     common = {
@@ -352,41 +346,32 @@ def finish(r: Running, static_bar, opts, dt=None):
         "wk_rms_accel_mps2": jnp.sqrt(r.wk_sq / n),
         "dynamic_tyre_load": jnp.sqrt(r.tyre_sq / n),
     }
-    hard, smooth = {}, {}
+    # Each reduction's (hard, smooth) pair; one mapping below names both sets of metrics.
+    pairs = zip(r.p_max.value(tb), r.p_min.value(tb), r.p_low.value(tb), r.p_peak.value(tb), r.imp_max.value(tb),
+                r.z_max.value(tm), r.z_min.value(tm), r.x_max.value(tm), r.x_min.value(tm),
+                (v.reshape(4, -1) for v in r.whole.value(_whole_tau(opts))),  # rows as in update
+                (r.empty_steps, r.empty_soft), r.lift)
+
+    def named(pmax, nmin, nlow, peak, imax, zmax, nzmin, xmax, nxmin, whole, empty, lift):
+        return dict(
+            common,
+            pressure_band_bar=pmax + nmin,
+            impact_pressure_bar=jnp.where(has_imp, imax - pre_mean, 0.0),
+            min_pressure_bar=-nlow,
+            peak_pressure_bar=peak,
+            height_change_mm=zmax + nzmin,
+            suspension_travel_mm=xmax + nxmin,
+            empty_time_s=empty * dt,
+            min_accumulator_oil_L=-whole[1],
+            max_accumulator_oil_L=whole[0],
+            min_stroke_mm=-whole[3],
+            max_stroke_mm=whole[2],
+            lift_off_time_s=lift * dt,
+        )
+
+    hard, smooth = (named(*values) for values in pairs)
     if r.stability is not None:  # given Options.support (docs/model.md section 10)
         at = {"min_stability_time_s": r.stability_at[0], "min_stability_edge": r.stability_at[1]}
-        hard, smooth = ({"min_stability_angle_deg": -v[0], "min_group_load_fraction": -v[1:], **at}
-                        for v in r.stability.value(_stability_tau(opts, r.stability.hard.ndim)))
-    hard = dict(
-        common,
-        **hard,
-        pressure_band_bar=pmax + nmin,
-        impact_pressure_bar=jnp.where(has_imp, imax - pre_mean, 0.0),
-        min_pressure_bar=-nlow,
-        peak_pressure_bar=peak,
-        height_change_mm=zmax + nzmin,
-        suspension_travel_mm=xmax + nxmin,
-        empty_time_s=r.empty_steps * dt,
-        min_accumulator_oil_L=-whole[1],
-        max_accumulator_oil_L=whole[0],
-        min_stroke_mm=-whole[3],
-        max_stroke_mm=whole[2],
-        lift_off_time_s=r.lift[0] * dt,
-    )
-    smooth = dict(
-        common,
-        **smooth,
-        pressure_band_bar=pmax_s + nmin_s,
-        impact_pressure_bar=jnp.where(has_imp, imax_s - pre_mean, 0.0),
-        min_pressure_bar=-nlow_s,
-        peak_pressure_bar=peak_s,
-        height_change_mm=zmax_s + nzmin_s,
-        suspension_travel_mm=xmax_s + nxmin_s,
-        empty_time_s=r.empty_soft * dt,
-        min_accumulator_oil_L=-whole_s[1],
-        max_accumulator_oil_L=whole_s[0],
-        min_stroke_mm=-whole_s[3],
-        max_stroke_mm=whole_s[2],
-        lift_off_time_s=r.lift[1] * dt,
-    )
+        for out, v in zip((hard, smooth), r.stability.value(_stability_tau(opts, r.stability.hard.ndim))):
+            out.update({"min_stability_angle_deg": -v[0], "min_group_load_fraction": -v[1:], **at})
     return hard, smooth

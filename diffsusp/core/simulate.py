@@ -172,8 +172,7 @@ def _prepare(params: Params, wheel, opts: Options, p_axes, dt) -> _Run:
         st = st_b = model.statics(params, opts)
     scale = model.state_scale(model.layout(opts), ref.dtype)
     tyre_static = st.load + params.vehicle.unsprung_mass_kg * GRAVITY
-    group_static = (H.group_sum(tyre_static * jnp.ones(tyre_static.shape[:1] + ref.shape[1:], ref.dtype),
-                                opts.corner_group, len(opts.groups)) if opts.support else None)
+    group_static = _group_static(params, st, opts, ref.shape[1:]) if opts.support else None
     sections = M.wk_sections(dt)
     scale_b = scale[:, None] if batched else scale  # per-entry constants broadcast against the batch axis
     return _Run(params, wheel, st, st_b, ref, scale_b, tyre_static, group_static, _route_table(wheel, st, opts),
@@ -286,13 +285,26 @@ def _fold(run: _Run, opts: Options, running: M.Running, t, x, fr, road) -> M.Run
     ground = road[3] if len(road) > 3 else None
     if ground is not None:  # heights from the route's ground under the vehicle (docs/model.md section 10)
         Z, Zd = Z - ground.height, Zd - ground.rate
-    stability = None
-    if opts.support:  # the stability angles and each group's load (the sum of its tyres' forces) over its static one
-        accel = None if ground is None else (ground.a_x, ground.a_y)
-        angles = V.stability_angles(veh, run.statics.arms, opts.groups, opts.support, (x[1], x[2]), accel)
-        stability = (angles, H.group_sum(fr.tyre_force, opts.corner_group, len(opts.groups)) / run.group_static)
+    stability = _stability(veh, run.statics.arms, opts, x, fr, ground, run.group_static) if opts.support else None
     return M.update(running, t, fr, Z, run.tyre_static, run.statics.accumulator.volume_m3,
                     run.params.impact.time_s, opts, run.sections, Zd=Zd, dt=run.dt, stability=stability)
+
+
+def _stability(veh, arms, opts: Options, x, fr, ground, group_static):
+    """(the stability angle of every edge of the support (deg), each group's load over its static one) of the SI
+    state x with its frame: the groups' loads are the sums of their tyres' vertical forces (docs/model.md
+    section 10); ``ground`` the route's under the vehicle (its accelerations), or None."""
+    accel = None if ground is None else (ground.a_x, ground.a_y)
+    angles = V.stability_angles(veh, arms, opts.groups, opts.support, (x[1], x[2]), accel)
+    return angles, H.group_sum(fr.tyre_force, opts.corner_group, len(opts.groups)) / group_static
+
+
+def _group_static(params: Params, st, opts: Options, batch_shape=()):
+    """Each group's static load, N (G, *batch_shape): the sum of its tyres' static forces (the suspension's load
+    and its unsprung mass), against a native batch's trailing axis where given."""
+    tyre = st.load + params.vehicle.unsprung_mass_kg * GRAVITY
+    return H.group_sum(tyre * jnp.ones(tyre.shape[:1] + tuple(batch_shape), tyre.dtype), opts.corner_group,
+                       len(opts.groups))
 
 
 def _guard(c: _Carry, k, y_new):
@@ -345,13 +357,10 @@ def _sample(opts: Options, t, x, wheel, params: Params, st):
                     "grade_percent": 100 * ground.grade, "cross_slope_percent": 100 * ground.cross_slope,
                     "a_x_mps2": ground.a_x, "a_y_mps2": ground.a_y})
     if opts.support:  # where the resultant meets the ground, the support's smallest angle, each group's load
-        accel = None if ground is None else (ground.a_x, ground.a_y)
-        theta = (x[1], x[2])
-        px, py = V.resultant_point(veh, theta, accel)
-        angles = V.stability_angles(veh, st.arms, opts.groups, opts.support, theta, accel)
-        static = H.group_sum(st.load + veh.unsprung_mass_kg * GRAVITY, opts.corner_group, len(opts.groups))
+        px, py = V.resultant_point(veh, (x[1], x[2]), None if ground is None else (ground.a_x, ground.a_y))
+        angles, loads = _stability(veh, st.arms, opts, x, fr, ground, _group_static(params, st, opts))
         out.update({"resultant_x_m": px, "resultant_y_m": py, "stability_angle_deg": jnp.min(angles, axis=0),
-                    "group_load_fraction": H.group_sum(fr.tyre_force, opts.corner_group, len(opts.groups)) / static})
+                    "group_load_fraction": loads})
     return out
 
 
@@ -577,8 +586,8 @@ def diagnose(result: Result, params: Params, opts: Options, wheel=None) -> tuple
     if opts.support:  # the angles of the last good state, with the route's accelerations then
         t = int(np.asarray(result.diverged_step)) * opts.dt_s
         accel = None if wheel is None else model.route_accelerations(wheel, t, params.vehicle)
-        angles = np.asarray(V.stability_angles(params.vehicle, model.statics(params, opts).arms, opts.groups,
-                                               opts.support, (x[1], x[2]), accel))
+        angles = np.asarray(V.stability_angles(params.vehicle, model.statics_compiled(params, opts).arms,
+                                               opts.groups, opts.support, (x[1], x[2]), accel))
         if np.min(angles) < 0:
             k, m = int(np.argmin(angles)), len(opts.support)
             edge = f"G{opts.support[k] + 1}-G{opts.support[(k + 1) % m] + 1}"

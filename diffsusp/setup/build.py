@@ -295,12 +295,9 @@ def _read_choice(path: Optional[str]):
         return None
     try:
         with open(path, encoding="utf-8") as f:
-            doc = json.load(f)
-        trials = tuple((float(h), math.inf if e is None else float(e)) for h, e in doc["trials"])
-        return stepsize.StepChoice(float(doc["dt_s"]), float(doc["error_bar"]), float(doc["tolerance_bar"]),
-                                   float(doc["reference_dt_s"]), float(doc["reference_error_bar"]), trials,
-                                   int(doc["trajectories"]))
-    except (OSError, ValueError, KeyError, TypeError):
+            doc = json.load(f)  # Python's json reads back the Infinity of a diverged trial
+        return stepsize.StepChoice(**{**doc, "trials": tuple(tuple(map(float, t)) for t in doc["trials"])})
+    except (OSError, ValueError, TypeError):
         return None
 
 
@@ -311,7 +308,7 @@ def _keep_choice(path: Optional[str], choice):
 
     if path is None:
         return
-    doc = {**choice._asdict(), "trials": [[h, e if math.isfinite(e) else None] for h, e in choice.trials]}
+    doc = choice._asdict()
     tmp = f"{path}.{os.getpid()}.tmp"
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)

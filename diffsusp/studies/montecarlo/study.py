@@ -241,7 +241,8 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
         params.append(jax.tree.map(lambda a: np.asarray(a, dtype=float), p))
         resolved.append({k: dcfg[k.split(".")[0]][k.split(".")[1]] for k in d["set"]})
 
-    _stability_needs(mc, designs, opts)
+    support = _stability_needs(mc, designs)
+    opts, fallback = (o and dataclasses.replace(o, support=support) for o in (opts, fallback))
     # An "auto" step: every design on the roughest class at the fastest speed (a route's speeds scaled with it),
     # whose roads excite the fastest content.
     fastest = float(max(mc["speeds_kmh"]))
@@ -284,21 +285,25 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     )
 
 
-def _stability_needs(mc: dict, designs: list, opts):
-    """A study that lists a stability metric needs a centre of gravity's height and a support polygon in every
-    design: without them the metric is absent, so the criterion or the column is refused (naming the key)."""
+def _stability_needs(mc: dict, designs: list) -> tuple:
+    """The support (``Options.support``) of a study that lists a stability metric, () otherwise. It needs a centre
+    of gravity's height and a support polygon in every design (the base config's height may be 0 where the
+    designs set theirs): without them the metric is absent, so the criterion or the column is refused (naming
+    the key)."""
     if "min_stability_angle_deg" not in mc["metrics"]:
-        return
+        return ()
     for i, d in enumerate(designs):
         if not d["vehicle"]["cg_z_m"] > 0:
             where = f"montecarlo.designs[{i}].vehicle.cg_z_m" if "vehicle.cg_z_m" in mc["designs"][i]["set"] \
                 else "vehicle.cg_z_m"
             raise ConfigError(where, d["vehicle"]["cg_z_m"], "> 0 (m, the centre of gravity's height above the "
                               "ground) for the metric min_stability_angle_deg (montecarlo.metrics or criteria)")
-    if not opts.support:
+    support = build.to_options(designs[0], dt_s=1e-3).support  # any step: the grouping is read
+    if not support:
         raise ConfigError("hydraulics.groups", designs[0]["hydraulics"]["groups"],
                           "three or more groups whose load centres span a support polygon, for the metric "
                           "min_stability_angle_deg (montecarlo.metrics or montecarlo.criteria)")
+    return support
 
 
 def _case_routes(cases: tuple, case_cfgs: list):
