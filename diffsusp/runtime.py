@@ -100,8 +100,8 @@ def with_devices(flags: str, n: int) -> str:
 
 # Physics sources whose change changes a run's numbers: chunks record their hash (stale-chunk check), and the
 # step's pilot keys its kept answers with it.
-MODEL_MODULES = ("params", "units", "road", "route", "kinematics", "hydraulics", "vehicle", "model", "integrate",
-                 "simulate", "metrics", "stepsize")
+MODEL_MODULES = ("params", "units", "road", "route", "operation", "kinematics", "hydraulics", "vehicle", "model",
+                 "integrate", "simulate", "metrics", "stepsize")
 
 
 @functools.lru_cache(maxsize=1)

@@ -33,8 +33,9 @@ DIMENSIONS = {
     "n_cyl": "cylinders, 2 n_lines, in cylinder order: line by line from the front, left before right "
              "(diffsusp.cylinder_labels; Options.n_cylinders)",
     "G": "hydraulic groups, len(Options.groups)",
-    "n_states": "entries of the state vector, 6 + 5 n_cyl + G, and 2 n_cyl more with links "
-                "(the table of diffsusp.model; model.layout(opts).size)",
+    "E": "lift and lower events of a run (Params.operation.event_start_s), in time order",
+    "n_states": "entries of the state vector, 6 + 5 n_cyl + G, 2 n_cyl more with links and 3 G + 4 more with "
+                "the supply circuit (the table of diffsusp.model; model.layout(opts).size)",
     "n_saved": "samples of a trace, ceil(Options.n_steps / Options.save_every), at t = k save_every dt_s",
     "n_road": "samples of a wheel-input grid (a road: ceil(length_m / ds_m) + 1)",
     "n_tracks": "rows of a wheel-input grid: 2 for a road (left, right), n_cyl for an explicit history",
@@ -53,6 +54,7 @@ PerRunIndex = Annotated[Array, "(B?,)", "int"]
 PerCylinder = Annotated[Array, "(B?, n_cyl)"]
 PerLine = Annotated[Array, "(B?, n_lines)"]
 PerGroup = Annotated[Array, "(B?, G?)"]
+PerEvent = Annotated[Array, "(B?, E)"]
 GroupValues = Annotated[Array, "(B?, G)"]  # one number per hydraulic group, in group order
 State = Annotated[Array, "(B?, n_states)"]
 Series = Annotated[Array, "(B?, n_saved)"]

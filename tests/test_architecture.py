@@ -16,7 +16,7 @@ PACKAGE = ROOT / "diffsusp"
 BASE = frozenset(f"diffsusp.{m}" for m in ("units", "errors", "shapes", "runtime"))
 CORE = BASE | frozenset(f"diffsusp.core.{m}" for m in (
     "params", "kinematics", "hydraulics", "vehicle", "road", "model", "integrate", "metrics", "simulate",
-    "stepsize", "linear", "reference_numpy", "layout", "route")) | {"diffsusp.core"}
+    "stepsize", "linear", "reference_numpy", "layout", "route", "operation")) | {"diffsusp.core"}
 LABELS = ("FL", "FR", "RL", "RR")
 
 

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..units import P_ATM
+from . import operation as OP
 
 
 def piston_area(cyl):
@@ -190,22 +191,39 @@ def accumulator_pressure(gas_volume, temperature, acc):
     return gas_pressure_abs(gas_volume, temperature, acc) - P_ATM + stop_pressure(acc.volume_m3 - gas_volume, acc)
 
 
-def valve_open(t, acc):
-    """Opening of the 2/2 valve at time t: ``connected`` unless inside the isolation window."""
+def valve_open(t, acc, op=None):
+    """Opening of the 2/2 valve at time t: ``connected`` unless inside the isolation window or, given the supply
+    circuit's ``op`` (:class:`diffsusp.params.Operation`), inside a lift or lower event that isolates the
+    accumulators. One law for both (docs/model.md section 11): the valve closes and opens at once, the line's
+    flow dying with ``valve_time_constant_s`` after it closes."""
     isolated = (t >= acc.isolated_from_s) & (t < acc.isolated_until_s)
-    return acc.connected * jnp.where(isolated, 0.0, 1.0)
+    open_ = acc.connected * jnp.where(isolated, 0.0, 1.0)
+    if op is not None:
+        open_ = open_ * (1.0 - op.isolate * OP.in_event(t, op))
+    return open_
 
 
-def branch_rates(p_node, Q, gas_volume, temperature, open_, acc, oil):
+def pilot_flow(p_node, gas_volume, temperature, gate, acc, op):
+    """The compensating pilot flow into each isolated accumulator (m^3/s, from the supply, not the node;
+    docs/model.md section 11): ``(p_node - p_acc) / R_comp`` with ``R_comp = tau_comp / C_gas`` and ``C_gas =
+    V_g / (gamma p_gas_abs)`` the gas's adiabatic compliance, so that the accumulator follows its cylinder's
+    pressure with the time constant ``compensation_s``; ``gate``: 1 where compensation runs, else 0."""
+    p_gas = gas_pressure_abs(gas_volume, temperature, acc)
+    p_acc = p_gas - P_ATM + stop_pressure(acc.volume_m3 - gas_volume, acc)
+    return gate * (p_node - p_acc) * gas_volume / (acc.gamma * p_gas * op.compensation_s)
+
+
+def branch_rates(p_node, Q, gas_volume, temperature, open_, acc, oil, pilot=None):
     """Right-hand side of one accumulator branch (line + orifice + gas), arrays per accumulator.
 
     Returns (dQ/dt, dV_g/dt, dT/dt). When the valve is closed the line flow decays with
-    ``valve_time_constant_s`` and no oil reaches the gas.
+    ``valve_time_constant_s`` and no oil reaches the gas but the compensating ``pilot`` flow (m^3/s,
+    :func:`pilot_flow`; None: none).
     """
     p_acc = accumulator_pressure(gas_volume, temperature, acc)
     drive = p_node - p_acc - line_resistance(acc, oil) * Q - orifice_drop(Q, acc, oil)
     dQ = open_ * drive / line_inertance(acc, oil) - (1.0 - open_) * Q / acc.valve_time_constant_s
-    dVg = -open_ * Q
+    dVg = -open_ * Q if pilot is None else -open_ * Q - pilot
     dT = (acc.wall_temperature_K - temperature) / acc.thermal_time_constant_s - (
         acc.gamma - 1.0
     ) * temperature * dVg / gas_volume

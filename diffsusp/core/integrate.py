@@ -206,7 +206,7 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
 
     ``links``: the chain of a linked group (docs/model.md section 9), ``(p_index, q_index, J_pq, J_qp, J_qq, J_qm,
     J_mq)``: leaf i hangs from a node p_i of its own (``J_leaf_hub`` / ``J_hub_leaf`` then couple the leaf to
-    p_i; ``J_hub_leaf`` holds dp_i/d leaf, ``J_hub`` must be zero), p_i from a flow q_i (dp_i/dq_i = J_pq),
+    p_i; ``J_hub_leaf`` holds dp_i/d leaf, ``J_hub`` is the manifold's own diagonal), p_i from a flow q_i (dp_i/dq_i = J_pq),
     and q_i from hub ``leaf_hub[i]`` (dq_i/dp_i = J_qp, dq_i/dq_i = J_qq, dq_i/dhub = J_qm,
     dhub/dq_i = J_mq); p_i has no diagonal. Eliminating leaf, p_i and q_i in turn leaves a scalar
     equation per hub, as without links.
@@ -230,7 +230,7 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
     hub_of_leaf = [int(k) for k in leaf_hub]
     covered = set(hub_index.tolist()) | set(leaf_index.ravel().tolist())
     if links is not None:
-        return _linked_solver(hub_index, leaf_index, leaf_hub, B, h, w, c, links, covered, dot3)
+        return _linked_solver(hub_index, leaf_index, leaf_hub, B, h, w, c, links, covered, dot3, J_hub)
     denom = c - J_hub - _segment_sum(dot3(h, w), leaf_hub, n_hub)
 
     def solve(v):
@@ -247,11 +247,12 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
     return solve
 
 
-def _linked_solver(hub_index, leaf_index, leaf_hub, B, h, w, c, links, covered, dot3):
+def _linked_solver(hub_index, leaf_index, leaf_hub, B, h, w, c, links, covered, dot3, J_hub=0.0):
     """:func:`arrow_solver`'s solve with a link chain hub - q_i - p_i - leaf_i (see there): per cylinder
     ``x_leaf = u + w x_p`` (u = B^-1 v_leaf), ``x_p = (r_p + J_pq x_q) / d_p`` with ``d_p = c - h . w``,
     ``r_p = v_p + h . u``; ``x_q = (r_q + J_qm x_hub) / d_q`` with ``d_q = c - J_qq - J_qp J_pq / d_p``,
-    ``r_q = v_q + J_qp r_p / d_p``; and per hub ``x_hub = (v_hub + sum J_mq r_q / d_q) / (c - sum J_mq J_qm / d_q)``."""
+    ``r_q = v_q + J_qp r_p / d_p``; and per hub ``x_hub = (v_hub + sum J_mq r_q / d_q) / (c - J_hub - sum J_mq J_qm
+    / d_q)``."""
     p_index, q_index, J_pq, J_qp, J_qq, J_qm, J_mq = links
     p_index, q_index = np.asarray(p_index), np.asarray(q_index)
     n_hub = np.asarray(hub_index).shape[0]
@@ -259,7 +260,7 @@ def _linked_solver(hub_index, leaf_index, leaf_hub, B, h, w, c, links, covered, 
     covered = covered | set(p_index.tolist()) | set(q_index.tolist())
     d_p = c - dot3(h, w)
     d_q = c - J_qq - J_qp * J_pq / d_p
-    denom = c - _segment_sum(J_mq * J_qm / d_q, leaf_hub, n_hub)
+    denom = c - J_hub - _segment_sum(J_mq * J_qm / d_q, leaf_hub, n_hub)
 
     def solve(v):
         n = v.shape[0]

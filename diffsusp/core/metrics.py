@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..units import BAR, LITRE, MM
+from . import operation as OP
 from .params import Accumulator
 
 EMPTY_FRACTION = 0.01
@@ -218,6 +219,97 @@ class Running(NamedTuple):
     # (deg) and minus each group's load fraction, and (time s, edge) of the smallest angle.
     stability: Optional[SoftExtreme] = None
     stability_at: Optional[jax.Array] = None
+    # With the supply circuit (Options.operation): its events' errors and each group's relief oil.
+    operation: Optional["Events"] = None
+
+
+class Events(NamedTuple):
+    """The reductions of the lift and lower events (docs/model.md section 11), per event (axis E, after the
+    cylinders' axis where there is one; batch axes trailing)."""
+
+    start: jax.Array  # (E,): each event's start, s
+    end: jax.Array  # (E,): its end, when the 2/2 valve reopens, s
+    following: jax.Array  # (E,): the next event's start (inf for the last), s
+    attitude_ref: jax.Array  # (2, E): roll and pitch at the event's start, rad
+    lift_ref: jax.Array  # (E,): h_mean - Z_ref at its start, m
+    attitude: SoftExtreme  # (E,): |attitude - at start| over the event's window, mrad
+    height: SoftExtreme  # (E,): |(h_mean - Z_ref) - at start| over it, mm
+    last_off: jax.Array  # (E,): the last time after its end (before the next event) with |h_mean - Z_ref| >= 1 mm
+    p_open: jax.Array  # (n, E): each cylinder's pressure as the 2/2 valve reopens, bar
+    step: jax.Array  # (n, E): p_acc - p_node then, bar
+    surge: SoftExtreme  # (n, E): |p - p_open| over the second after, bar
+    relief: jax.Array  # (G,): the oil out through each group's relief valve so far, L
+
+
+SMOOTH_MRAD = 0.05  # temperature of the event's smooth attitude error
+_TINY = 1e-6  # the smooth absolute values' width (in the metric's unit): |x| ~ sqrt(x^2 + tiny^2) - tiny, smooth at 0
+
+
+def _start_events(n, n_groups, op):
+    """The events' reductions before the first sample, with each event's start, end and the next one's start (s)
+    from one trajectory's :class:`diffsusp.params.Operation`."""
+    start = jnp.asarray(op.event_start_s, dtype=float)
+    e = start.shape[-1]
+    following = jnp.concatenate([start[1:], jnp.full((1,), jnp.inf)])[:e]
+    zeros = lambda *shape: jnp.zeros(shape)  # noqa: E731
+    return Events(start, OP.event_ends(op) + 0 * start, following, zeros(2, e), zeros(e), SoftExtreme.none(e),
+                  SoftExtreme.none(e), jnp.full(e, -1e30), zeros(n, e), zeros(n, e), SoftExtreme.none((n, e)),
+                  zeros(n_groups))
+
+
+def _smooth_abs(v):
+    return jnp.sqrt(v * v + _TINY * _TINY) - _TINY
+
+
+def _event_update(ev: Events, t, dt, fr, attitude, relief_m3, opts) -> Events:
+    """Fold the sample at time t into the events' reductions: ``attitude`` (roll, pitch) in rad, ``relief_m3``
+    the relief oil state (G,), m^3."""
+    start, end, following = ev.start, ev.end, ev.following
+    eps = 1e-9 * opts.dt_s
+    first = (t >= start - eps) & (t < start + dt - eps)  # the sample at the event's start sets its references
+    opens = (t >= end - eps) & (t < end + dt - eps)  # the valve reopens
+    lift = fr.lift - fr.command
+    att_ref = jnp.where(first, jnp.stack([attitude[0] + 0 * start, attitude[1] + 0 * start]), ev.attitude_ref)
+    lift_ref = jnp.where(first, lift + 0 * start, ev.lift_ref)
+    window = jnp.where((t >= start - eps) & (t <= end + OP.EVENT_TAIL_S + eps), 1.0, 0.0)
+    roll, pitch = 1e3 * (attitude[0] - att_ref[0]), 1e3 * (attitude[1] - att_ref[1])  # mrad
+    d_att = jnp.sqrt(roll * roll + pitch * pitch + _TINY * _TINY) - _TINY  # a norm with a gradient at 0
+    d_lift = _smooth_abs((lift - lift_ref) / MM)
+    off = (jnp.abs(lift) >= OP.LEVEL_TOLERANCE_M) & (t >= end - eps) & (t < following - eps)
+    p, p_acc = fr.corner_pressure / BAR, fr.accumulator_pressure / BAR
+    p_open = jnp.where(opens, p[:, None] + 0 * end, ev.p_open)
+    step = jnp.where(opens, (p_acc - p)[:, None] + 0 * end, ev.step)
+    after = jnp.where((t > end + eps) & (t <= end + OP.SURGE_WINDOW_S + eps), 1.0, 0.0)
+    return Events(start, end, following, att_ref, lift_ref, ev.attitude.add(d_att, window, SMOOTH_MRAD),
+                  ev.height.add(d_lift, window, opts.smooth_mm), jnp.where(off, t, ev.last_off), p_open, step,
+                  ev.surge.add(_smooth_abs(p[:, None] - p_open), after + 0 * p_open, opts.smooth_bar),
+                  relief_m3 / LITRE)
+
+
+def _over_events(hard, smooth, tau, axis=0):
+    """The largest over the events: (hard max, mean-log-sum-exp of the smooth values)."""
+    count = hard.shape[axis]
+    return jnp.max(hard, axis=axis), tau * (jax.nn.logsumexp(smooth / tau, axis=axis) - np.log(count))
+
+
+def _event_metrics(ev: Events, opts, dt):
+    """(hard, smooth) dicts of the event metrics (docs/model.md section 11)."""
+    hard = {"relief_oil_L": ev.relief}
+    smooth = dict(hard)
+    if ev.lift_ref.shape[0] == 0:  # no events: the relief oil alone
+        return hard, smooth
+    for name, red, tau in (("event_attitude_error_mrad", ev.attitude, SMOOTH_MRAD),
+                           ("event_height_error_mm", ev.height, opts.smooth_mm)):
+        h, s = red.value(tau)
+        hard[name], smooth[name] = _over_events(h, s, tau)
+    end = ev.end
+    settle = jnp.where(ev.last_off > -1e29, jnp.maximum(ev.last_off + dt - end, 0.0), 0.0)
+    hard["event_settle_s"] = smooth["event_settle_s"] = jnp.max(settle, axis=0)  # a time: no smooth version
+    h, s = ev.surge.value(opts.smooth_bar)
+    hard["reconnect_surge_bar"], smooth["reconnect_surge_bar"] = _over_events(h, s, opts.smooth_bar, axis=1)
+    largest = jnp.argmax(jnp.abs(ev.step), axis=1)[:, None]  # per cylinder, the event of the largest step
+    hard["reconnect_step_bar"] = smooth["reconnect_step_bar"] = jnp.take_along_axis(ev.step, largest, 1)[:, 0]
+    return hard, smooth
 
 
 SMOOTH_FRACTION = 1e-3  # temperature of the smooth minimum of a group's load fraction
@@ -234,8 +326,9 @@ def _whole_tau(opts):
     return np.repeat([SMOOTH_OIL_L, opts.smooth_mm], 2 * opts.n_cylinders)
 
 
-def start(p_bar, z_mm, x_mm, opts) -> Running:
-    """The reductions before the first sample: p_bar the static pressure of each cylinder (n,), bar."""
+def start(p_bar, z_mm, x_mm, opts, operation=None) -> Running:
+    """The reductions before the first sample: p_bar the static pressure of each cylinder (n,), bar;
+    ``operation``: the run's :class:`diffsusp.params.Operation` where ``opts.operation``."""
     tb, tm = opts.smooth_bar, opts.smooth_mm
     n = opts.n_cylinders
     p = jnp.asarray(p_bar) * jnp.ones(n)
@@ -249,6 +342,7 @@ def start(p_bar, z_mm, x_mm, opts) -> Running:
         jnp.zeros((2, n + 1)), jnp.zeros(3),
         SoftExtreme.none(1 + len(opts.groups)) if opts.support else None,
         jnp.zeros(2) if opts.support else None,
+        _start_events(n, len(opts.groups), operation) if opts.operation else None,
     )  # fmt: skip
 
 
@@ -266,7 +360,7 @@ def dense(opts, dt) -> bool:
 
 
 def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sections, Zd=None, dt=None,
-           stability=None) -> Running:
+           stability=None, events=None) -> Running:
     """Fold the sample at time t (a :class:`diffsusp.model.Frame`, the heave Z, m, and its rate Zd, m/s) and,
     where :func:`dense`, the cubic since the previous sample, a step ``dt`` earlier (default ``opts.dt_s``),
     into the reductions. ``sections``: :func:`wk_sections` at ``dt``."""
@@ -316,6 +410,7 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
                             jax.nn.sigmoid((LIFT_OFF_FRACTION - tyre) / INDICATOR_WIDTH)]),
         now, jnp.stack([w * jnp.ones_like(z) for w in (win, imp, pre)]) if dense(opts, dt) else r.last_weights,
         *_stability_update(r, t, stability, opts),
+        None if r.operation is None else _event_update(r.operation, t, dt, fr, *events, opts),
     )  # fmt: skip
 
 
@@ -374,4 +469,7 @@ def finish(r: Running, static_bar, opts, dt=None):
         at = {"min_stability_time_s": r.stability_at[0], "min_stability_edge": r.stability_at[1]}
         for out, v in zip((hard, smooth), r.stability.value(_stability_tau(opts, r.stability.hard.ndim))):
             out.update({"min_stability_angle_deg": -v[0], "min_group_load_fraction": -v[1:], **at})
+    if r.operation is not None:  # given Options.operation (docs/model.md section 11)
+        for out, extra in zip((hard, smooth), _event_metrics(r.operation, opts, dt)):
+            out.update(extra)
     return hard, smooth

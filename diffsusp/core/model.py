@@ -14,6 +14,11 @@ State (SI, before scaling), for n = 2N cylinders and G hydraulic groups:
 | next n             | gas temperatures T_i                   | K     | 1      |
 | with links: next n | cylinder pressures p_i (gauge)         | Pa    | 1e5    |
 | with links: next n | link flows q_i (cylinder to manifold)  | m^3/s | 1e-3   |
+| with the supply circuit (``Options.operation``, docs/model.md section 11):         |
+| next G             | valve sections' spool flows Q_v        | m^3/s | 1e-3   |
+| next G             | the levelling errors' integrals        | m s   | 1e-3   |
+| next 4             | filtered roll, pitch, mean lift, command | rad, m | 1e-3 |
+| next G             | oil out through each relief valve      | m^3   | 1e-3   |
 
 The integrator advances ``y = (x - x_static) / scale``: deviations from the static equilibrium in mm,
 mrad, cm/s, bar, L/s, L and K, all O(1), which keeps float32 usable and the Jacobian well conditioned.
@@ -22,7 +27,7 @@ mrad, cm/s, bar, L/s, L and K, all O(1), which keeps float32 usable and the Jaco
 # Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
 import dataclasses
 import functools
-from typing import Annotated, NamedTuple
+from typing import Annotated, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +36,7 @@ import numpy as np
 from ..shapes import Array, Jacobian
 from . import hydraulics as H
 from . import kinematics as K
+from . import operation as OP
 from . import road as R
 from . import route as RT
 from . import vehicle as V
@@ -38,19 +44,47 @@ from .params import Accumulator, Options, Params, cylinder_labels, replace
 
 
 class Layout(NamedTuple):
-    """Index slices of the state for n cylinders, G hydraulic groups and links on or off."""
+    """Index slices of the state for n cylinders, G hydraulic groups, links on or off and the supply circuit."""
 
     n_groups: int
     n_cylinders: int = 4
     links: bool = False
+    operation: bool = False
 
     @property
     def n_mech(self):
         return 6 + 2 * self.n_cylinders
 
     @property
-    def size(self):
+    def n_hydraulic(self):
+        """The entries up to and including the links: the state without the supply circuit."""
         return self.n_mech + self.n_groups + (5 if self.links else 3) * self.n_cylinders
+
+    @property
+    def size(self):
+        return self.n_hydraulic + (3 * self.n_groups + 4 if self.operation else 0)
+
+    def _supply(self, k, count):  # the k-th block of the supply circuit, after the hydraulics
+        start = self.n_hydraulic + k * self.n_groups
+        return slice(start, start + count)
+
+    @property
+    def valve_flow(self):
+        return self._supply(0, self.n_groups)
+
+    @property
+    def level_integral(self):
+        return self._supply(1, self.n_groups)
+
+    @property
+    def filters(self):
+        """The filtered roll, pitch, mean lift and command of the levelling loop."""
+        return self._supply(2, 4)
+
+    @property
+    def relief_oil(self):
+        start = self.n_hydraulic + 2 * self.n_groups + 4
+        return slice(start, start + self.n_groups)
 
     def _block(self, k):  # the k-th per-cylinder block after the node pressures
         start = self.n_mech + self.n_groups + k * self.n_cylinders
@@ -103,11 +137,18 @@ class Layout(NamedTuple):
             + [f"V_gas_{k} [m^3]" for k in c]
             + [f"T_gas_{k} [K]" for k in c]
             + ([f"p_{k} [Pa]" for k in c] + [f"q_link_{k} [m^3/s]" for k in c] if self.links else [])
+            + (self._supply_names() if self.operation else [])
         )
+
+    def _supply_names(self):
+        g = range(1, self.n_groups + 1)
+        return ([f"Q_valve_G{k} [m^3/s]" for k in g] + [f"level_integral_G{k} [m s]" for k in g]
+                + ["theta_x_filtered [rad]", "theta_y_filtered [rad]", "lift_filtered [m]", "command_filtered [m]"]
+                + [f"relief_oil_G{k} [m^3]" for k in g])
 
 
 def layout(opts: Options) -> Layout:
-    return Layout(len(opts.groups), opts.n_cylinders, opts.links)
+    return Layout(len(opts.groups), opts.n_cylinders, opts.links, opts.operation)
 
 
 def _scale_entries(lay: Layout) -> np.ndarray:
@@ -117,6 +158,8 @@ def _scale_entries(lay: Layout) -> np.ndarray:
              np.full(n, 1e-3), np.full(n, 1.0)]
     if lay.links:
         parts += [np.full(n, 1e5), np.full(n, 1e-3)]
+    if lay.operation:
+        parts += [np.full(3 * lay.n_groups + 4, 1e-3)]
     return np.concatenate(parts)
 
 
@@ -206,6 +249,8 @@ def static_state(params: Params, opts: Options):
              jnp.ones(n, dt) * acc.wall_temperature_K]
     if lay.links:
         parts += [st.pressure.astype(dt), jnp.zeros(n, dt)]
+    if lay.operation:  # the valves shut, the loop at rest, no relief oil yet
+        parts += [jnp.zeros(3 * lay.n_groups + 4, dt)]
     return jnp.concatenate(parts)
 
 
@@ -248,6 +293,14 @@ class Frame(NamedTuple):
     accumulator_oil: jax.Array  # (n,) V_oil, m^3
     platform_accel: jax.Array  # Z'', m/s^2
     pressure_rate: jax.Array  # (n,) d(corner_pressure)/dt, Pa/s: the metrics' cubic between steps
+    # With the supply circuit (Options.operation), else None: the command Z_ref (m) and its rate (m/s), the
+    # platform's mean lift above its wheels h_mean (m), each group's delivered valve flow (G,) (m^3/s), and each
+    # accumulator's pressure (n,) (Pa), for the event metrics.
+    command: Optional[jax.Array] = None
+    command_rate: Optional[jax.Array] = None
+    lift: Optional[jax.Array] = None
+    valve_flow: Optional[jax.Array] = None
+    accumulator_pressure: Optional[jax.Array] = None
 
 
 def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, valve=None, statics_=None) -> Frame:
@@ -292,22 +345,63 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     accel = road[2] if len(road) > 2 else route_accelerations(wheel, t, veh)
     Zdd, thxdd, thydd, zdd = V.accelerations(G, F_tyre, F_ext, veh, imp, st.arms, (thx, thy), accel)
 
-    open_ = H.valve_open(t, acc) if valve is None else valve
-    dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil)
+    op = params.operation if lay.operation else None
+    open_ = H.valve_open(t, acc, op) if valve is None else valve
+    pilot = None
+    if lay.operation:  # the compensated accumulators follow their cylinders while an event isolates them
+        gate = acc.connected * op.isolate * op.compensate * OP.in_event(t, op)
+        pilot = H.pilot_flow(p, vg, T, gate, acc, op)
+    dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil, pilot)
     out = area * stroke_rate + open_ * Q  # oil leaving each cylinder's chamber but through its link
     if lay.links:
         q = x[lay.link_flow]
         dp_cyl = -oil.bulk_modulus_Pa / H.cylinder_volumes(stroke, cyl) * (out + q)
         dq = (p - H.group_take(p_node, cg) - H.line_resistance(params.link, oil) * q) / H.line_inertance(params.link, oil)
-        dp = oil.bulk_modulus_Pa / params.link.manifold_volume_m3 * H.group_sum(q, cg, lay.n_groups)
+        stiffness = oil.bulk_modulus_Pa / params.link.manifold_volume_m3
+        dp = stiffness * H.group_sum(q, cg, lay.n_groups)
         tail = [dp_cyl, dq]
     else:
-        dp = -oil.bulk_modulus_Pa / H.node_volumes(stroke, cyl, cg, lay.n_groups) * H.group_sum(out, cg, lay.n_groups)
+        stiffness = oil.bulk_modulus_Pa / H.node_volumes(stroke, cyl, cg, lay.n_groups)
+        dp = -stiffness * H.group_sum(out, cg, lay.n_groups)
         tail = []
+    supply = {}
+    if lay.operation:
+        q_in, q_relief, supply_rates, supply = _supply(t, x, opts, params, st, p_node, u, area * ratio)
+        supply["accumulator_pressure"] = H.accumulator_pressure(vg, T, acc)
+        dp = dp + stiffness * (q_in - q_relief)
+        tail = tail + supply_rates
 
     rates = _rows([jnp.stack([Zd, thxd, thyd]), zd, jnp.stack([Zdd, thxdd, thydd]), zdd, dp, dQ, dvg, dT] + tail)
     p_rate = dp_cyl if lay.links else H.group_take(dp, cg)
-    return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd, p_rate)
+    return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd, p_rate, **supply)
+
+
+def group_lever_arms(arms, opts: Options):
+    """(a_g, b_g): the lateral and longitudinal lever arms of each group's load centre about the centre of gravity
+    (its cylinders' mean), (G, *batch), so that ``a_g theta_x + b_g theta_y`` is the platform's height there."""
+    return tuple(jnp.stack([sum(v[i] for i in g) / len(g) for g in opts.groups]) for v in (arms.a, arms.b))
+
+
+def _supply(t, x, opts: Options, params: Params, st: Statics, p_node, u, oil_per_lift):
+    """The supply circuit's flows into the nodes and its states' rates (docs/model.md section 11): (delivered flow,
+    relief flow) per group (m^3/s), the rates of the valve flows, integrals, filters and relief oil, and the
+    :class:`Frame` entries it adds. ``p_node``: the pressures the sections feed (the nodes, or with links the
+    manifolds); ``u``: each wheel's height below its attachment (m); ``oil_per_lift``: each cylinder's oil per
+    unit of wheel lift at its present stroke, A dx/du (m^2)."""
+    lay, op, cg = layout(opts), params.operation, opts.corner_group
+    q_valve, integral = x[lay.valve_flow], x[lay.level_integral]
+    filtered, thx, thy = x[lay.filters], x[1], x[2]
+    z_ref, v_ref = OP.command(t, op)
+    lift = -jnp.mean(u, axis=0)  # the platform above its wheels, as the stroke sensors see it
+    a_g, b_g = group_lever_arms(st.arms, opts)
+    error = a_g * filtered[0] + b_g * filtered[1] + (filtered[2] - filtered[3])  # > 0: the group's corner too high
+    command = H.group_sum(oil_per_lift, cg, lay.n_groups) * (v_ref - op.k_p_per_s * error - op.k_i_per_s2 * integral)
+    d_valve = (OP.saturate(command, op.valve_flow_m3s) - q_valve) / op.valve_lag_s
+    signal = jnp.stack([thx, thy, lift, z_ref + jnp.zeros_like(lift)])
+    d_filtered = (signal - filtered) / op.filter_s
+    q_in, q_relief = OP.delivered(p_node, q_valve, op), OP.relief_flow(p_node, op)
+    entries = dict(command=z_ref, command_rate=v_ref, lift=lift, valve_flow=q_in)
+    return q_in, q_relief, [d_valve, error, d_filtered, q_relief], entries
 
 
 def _at_centre_of_gravity(route, t, veh, motion=None):
@@ -462,8 +556,15 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
         reach = dt * jnp.abs(rates[lay.flow])
         extra = open_ * 2.0 * H.orifice_coefficient(acc, oil) * reach / H.line_inertance(acc, oil)
         J_leaf[0][0] = J_leaf[0][0] - extra
+    J_hub = jnp.zeros_like(x[lay.pressure])
+    if lay.operation:  # a relief valve that opens is stiff (its node's rate falls steeply with the pressure above it)
+        p_hub = x[lay.pressure]
+        _, slope = jax.jvp(lambda v: OP.relief_flow(v, params.operation), (p_hub,), (jnp.ones_like(p_hub),))
+        hub_volume = (params.link.manifold_volume_m3 if lay.links
+                      else H.node_volumes(stroke, cyl, cg, lay.n_groups))
+        J_hub = -oil.bulk_modulus_Pa / hub_volume * slope
     if not lay.links:
-        return J_leaf, J_leaf_hub, J_hub_leaf, jnp.zeros_like(x[lay.pressure])
+        return J_leaf, J_leaf_hub, J_hub_leaf, J_hub
     s_q = float(entry[lay.link_flow][0])
     inertance, K_eff = H.line_inertance(params.link, oil), oil.bulk_modulus_Pa
     zero = jnp.zeros_like(x[lay.link_flow])
@@ -472,7 +573,7 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
              zero - H.line_resistance(params.link, oil) / inertance,  # dq_i/dq_i
              zero - s_p / (inertance * s_q),  # dq_i/dp_manifold
              zero + K_eff / params.link.manifold_volume_m3 * s_q / s_p)  # dp_manifold/dq_i
-    return J_leaf, J_leaf_hub, J_hub_leaf, jnp.zeros_like(x[lay.pressure]), chain
+    return J_leaf, J_leaf_hub, J_hub_leaf, J_hub, chain
 
 
 @functools.partial(jax.jit, static_argnames=("opts",))

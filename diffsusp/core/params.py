@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import units as U
-from ..shapes import PerGroup, PerLine
+from ..shapes import PerEvent, PerGroup, PerLine
 
 
 def _pytree(cls):
@@ -134,6 +134,41 @@ class Link:
 
 
 @_pytree
+class Operation:
+    """The supply circuit of lifting, lowering and levelling (docs/model.md section 11), used only with
+    ``Options.operation``: one pressure-compensated valve section per hydraulic group fed by a load-sensing pump,
+    a relief valve per group, the levelling loop and the lift and lower events.
+
+    ``k_p_per_s`` and ``k_i_per_s2`` are the loop's gains as the model uses them (0 with levelling off: the events
+    run on their feed-forward alone). The events are arrays with one entry per event (shape (E,), E >= 0; a native
+    batch may give (B, E)): start, height change (+ raises) and rate. ``isolate`` closes the 2/2 valves for an
+    event (1: the accumulators "isolated" or "compensated"), ``compensate`` feeds the isolated accumulators to
+    their cylinders' pressure (1: "compensated"); numeric so that a study can vmap over them.
+    """
+
+    k_p_per_s: float = 0.0
+    k_i_per_s2: float = 0.0
+    filter_s: float = 1.0  # the levelling sensors' first-order filter
+    blend_s: float = 2.0  # the command's raised-cosine velocity blend at each end of an event
+    valve_lag_s: float = 0.05  # the valve section's first-order lag behind its command
+    valve_flow_m3s: float = 80.0 * U.LITRE / 60.0  # each section's rated flow
+    pump_flow_m3s: float = 160.0 * U.LITRE / 60.0  # the pump's largest flow, shared by the raising sections
+    pump_margin_Pa: float = 20.0 * U.BAR  # load sensing: the pump runs at the highest group's pressure plus this
+    pump_max_Pa: float = 350.0 * U.BAR
+    compensator_Pa: float = 10.0 * U.BAR  # the pressure drop a section's compensator needs to deliver its command
+    lowering_min_Pa: float = 5.0 * U.BAR  # lowering is compensated down to about this group pressure
+    relief_Pa: float = 300.0 * U.BAR  # each group's relief valve opens here...
+    relief_override_Pa: float = 10.0 * U.BAR  # ...and passes its rated flow this far above it
+    relief_flow_m3s: float = 80.0 * U.LITRE / 60.0
+    compensation_s: float = 0.5  # the compensated accumulator's time constant behind its cylinder's pressure
+    isolate: float = 1.0
+    compensate: float = 1.0
+    event_start_s: PerEvent = dataclasses.field(default_factory=lambda: np.zeros(0))
+    event_height_m: PerEvent = dataclasses.field(default_factory=lambda: np.zeros(0))
+    event_rate_mps: PerEvent = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+
+@_pytree
 class Params:
     vehicle: Vehicle = dataclasses.field(default_factory=Vehicle)
     linkage: Linkage = dataclasses.field(default_factory=Linkage)
@@ -142,6 +177,7 @@ class Params:
     accumulator: Accumulator = dataclasses.field(default_factory=Accumulator)
     impact: Impact = dataclasses.field(default_factory=Impact)
     link: Link = dataclasses.field(default_factory=Link)
+    operation: Operation = dataclasses.field(default_factory=Operation)
 
 
 def default_params() -> Params:
@@ -232,6 +268,9 @@ class Options:
         stability angle and each group's smallest load, docs/model.md section 10; needs ``vehicle.cg_z_m`` > 0).
         (): none.
     smooth_deg: temperature of the smooth minimum of the stability angle.
+    operation: the supply circuit of lifting, lowering and levelling is in the model (``Params.operation``,
+        docs/model.md section 11): its valve sections, relief valves, levelling loop and events add 3 G + 4
+        states. False: the nodes are closed to the supply, as in the seed's driving mode.
     """
 
     groups: Groups = THREE_POINT
@@ -249,6 +288,7 @@ class Options:
     cubic_extremes: Optional[bool] = None
     support: Tuple[int, ...] = ()
     smooth_deg: float = 0.05
+    operation: bool = False
 
     @property
     def n_steps(self) -> int:

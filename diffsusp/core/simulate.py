@@ -210,7 +210,7 @@ def _start(run: _Run, opts: Options, p_axes) -> _Carry:
 def _rest_carry(opts: Options, wheel, params: Params, x0, st) -> _Carry:
     """One trajectory's carry at rest, without the valves (which the whole batch computes at once)."""
     fr0 = model.frame(jnp.asarray(0.0), x0, params, wheel, opts, statics_=st)
-    running = M.start(st.pressure / BAR, 0.0, fr0.travel / MM, opts)
+    running = M.start(st.pressure / BAR, 0.0, fr0.travel / MM, opts, params.operation)
     return _Carry(jnp.zeros(model.layout(opts).size, x0.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
 
 
@@ -285,9 +285,15 @@ def _fold(run: _Run, opts: Options, running: M.Running, t, x, fr, road) -> M.Run
     ground = road[3] if len(road) > 3 else None
     if ground is not None:  # heights from the route's ground under the vehicle (docs/model.md section 10)
         Z, Zd = Z - ground.height, Zd - ground.rate
+    if fr.command is not None:  # and from the commanded height during a lift (docs/model.md section 11)
+        Z, Zd = Z - fr.command, Zd - fr.command_rate
     stability = _stability(veh, run.statics.arms, opts, x, fr, ground, run.group_static) if opts.support else None
+    events = None
+    if opts.operation:
+        events = ((x[1], x[2]), x[model.layout(opts).relief_oil])
     return M.update(running, t, fr, Z, run.tyre_static, run.statics.accumulator.volume_m3,
-                    run.params.impact.time_s, opts, run.sections, Zd=Zd, dt=run.dt, stability=stability)
+                    run.params.impact.time_s, opts, run.sections, Zd=Zd, dt=run.dt, stability=stability,
+                    events=events)
 
 
 def _stability(veh, arms, opts: Options, x, fr, ground, group_static):
@@ -356,6 +362,9 @@ def _sample(opts: Options, t, x, wheel, params: Params, st):
         out.update({"route_s_m": ground.s, "speed_kmh": ground.speed / KMH, "ground_mm": ground.height / MM,
                     "grade_percent": 100 * ground.grade, "cross_slope_percent": 100 * ground.cross_slope,
                     "a_x_mps2": ground.a_x, "a_y_mps2": ground.a_y})
+    if fr.command is not None:  # the supply circuit: heights from the commanded one, the sections' flows
+        out.update({"height_mm": out["height_mm"] - fr.command / MM, "height_command_mm": fr.command / MM,
+                    "valve_flow_L_per_min": fr.valve_flow / LITRE * 60.0})
     if opts.support:  # where the resultant meets the ground, the support's smallest angle, each group's load
         px, py = V.resultant_point(veh, (x[1], x[2]), None if ground is None else (ground.a_x, ground.a_y))
         angles, loads = _stability(veh, st.arms, opts, x, fr, ground, _group_static(params, st, opts))
@@ -446,12 +455,14 @@ def _road_ahead(run: _Run, opts: Options, ks):
 
 def _valves_at(run: _Run, opts: Options, k):
     """The valves' opening at the stage times of step k: (4 stages[, 1 or B])."""
-    return H.valve_open(_stage_times(run, opts, k), run.params.accumulator)
+    return H.valve_open(_stage_times(run, opts, k), run.params.accumulator,
+                        run.params.operation if opts.operation else None)
 
 
 # Params fields with an axis of their own, last (diffsusp.params): always (per line) or optionally (per group).
 _PER_LINE = ("axle_x_m",)
 _PER_GROUP = model.PER_GROUP
+_PER_EVENT = ("event_start_s", "event_height_m", "event_rate_mps")  # one value per event, last
 
 
 def batch_axes(params: Params, opts: Options, n_batch=None):
@@ -465,6 +476,8 @@ def batch_axes(params: Params, opts: Options, n_batch=None):
             allowed = {(lines,): None, (n, lines): 0}
         elif name in _PER_GROUP:  # (G,) shared by a batch unless G = B: then (B,) is per trajectory
             allowed = {(): None, (groups,): None, (n,): 0, (n, groups): 0}
+        elif name in _PER_EVENT:  # (E,) shared, (B, E) per trajectory
+            allowed = {shape: None} if len(shape) == 1 else {(n, shape[-1]): 0} if len(shape) == 2 else {(n, 0): 0}
         else:
             allowed = {(): None, (n,): 0}
         allowed = {k: v for k, v in allowed.items() if None not in k}  # a single run: no batch shapes

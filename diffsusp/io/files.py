@@ -28,7 +28,7 @@ import numpy as np
 from ..errors import toml_value  # noqa: F401  (the TOML spelling of a value, shared with the messages)
 
 # Suffix of a name -> its unit, longest suffix first where two end alike.
-UNIT_SUFFIXES = (("_bar", "bar"), ("_mm", "mm"), ("_mps2", "m/s^2"), ("_kN", "kN"), ("_mrad", "mrad"),
+UNIT_SUFFIXES = (("_L_per_min", "L/min"), ("_bar", "bar"), ("_mm", "mm"), ("_mps2", "m/s^2"), ("_kN", "kN"), ("_mrad", "mrad"),
                  ("_L", "L"), ("_s", "s"), ("_m", "m"), ("_deg", "deg"), ("_kmh", "km/h"), ("_percent", "%"),
                  ("_fraction", "-"))
 

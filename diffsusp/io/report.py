@@ -20,6 +20,8 @@ from .files import unit_of
 _TRACE_ORDER = ("t_s", "pressure_bar", "height_mm", "roll_mrad", "pitch_mrad", "road_mm", "wheel_mm",
                 "stroke_mm", "tyre_force_kN", "accumulator_oil_L")
 _ALIAS = {"pressure": "p"}
+# Per-group series whose unit has more than one word: (quantity, unit) of their columns, e.g. valve_flow_G1_L_per_min.
+_GROUP_SERIES = {"valve_flow_L_per_min": ("valve_flow", "L_per_min")}
 
 
 def labels_of(n_cylinders: int):
@@ -72,9 +74,10 @@ def timeseries_columns(trace: dict):
             names.append(k)
             cols.append(v)
         elif v.ndim == 2:
-            quantity, unit = k.rsplit("_", 1)
+            quantity, unit = _GROUP_SERIES[k] if k in _GROUP_SERIES else k.rsplit("_", 1)
             quantity = _ALIAS.get(quantity, quantity)
-            labels = group_labels(v.shape[1]) if k.startswith("group_") else labels_of(v.shape[1])
+            per_group = k.startswith("group_") or k in _GROUP_SERIES
+            labels = group_labels(v.shape[1]) if per_group else labels_of(v.shape[1])
             names += [f"{quantity}_{c}_{unit}" for c in labels]
             cols += list(v.T)
     return names, np.stack(cols, axis=1)

@@ -177,7 +177,27 @@ def to_params(cfg: dict):
             if k.name == "hydraulics.link_length_m" and value == 0:
                 continue  # no links: the library's default link stays (Options.links is off)
             changes[f"{section}__{field}"] = jnp.asarray(np.asarray(value, dtype=float) * factor, dtype=float)
+    changes.update(_operation_changes(cfg["operation"]))
     return P.replace(P.default_params(), **changes)
+
+
+def _operation_changes(op: dict) -> dict:
+    """The ``Params.operation`` entries of the [operation] section that are no plain number: the gains (0 with
+    levelling off), the accumulators' mode and the events' arrays, SI."""
+    import jax.numpy as jnp
+
+    from .. import units as U
+
+    on = 1.0 if op["levelling"] else 0.0
+    mode = op["accumulators"]
+    column = lambda key, factor: jnp.asarray([e[key] * factor for e in op["events"]], dtype=float)  # noqa: E731
+    return {"operation__k_p_per_s": jnp.asarray(on * op["k_p_per_s"]),
+            "operation__k_i_per_s2": jnp.asarray(on * op["k_i_per_s2"]),
+            "operation__isolate": jnp.asarray(0.0 if mode == "connected" else 1.0),
+            "operation__compensate": jnp.asarray(1.0 if mode == "compensated" else 0.0),
+            "operation__event_start_s": column("start_s", 1.0),
+            "operation__event_height_m": column("height_mm", U.MM),
+            "operation__event_rate_mps": column("rate_mm_s", U.MM)}
 
 
 def to_options(cfg: dict, dt_s: Optional[float] = None) -> P.Options:
@@ -192,7 +212,7 @@ def to_options(cfg: dict, dt_s: Optional[float] = None) -> P.Options:
                      dt_s=dt, method=sol["method"],
                      save_every=save_every, sensitivity=sol["sensitivity"], metrics_from_s=sol["metrics_from_s"],
                      cubic_extremes=True if sol["dt_s"] == C.AUTO else None,  # a chosen step: as its pilot measured
-                     support=support_of(cfg, groups))
+                     support=support_of(cfg, groups), operation=C.operation_active(cfg))
 
 
 def support_of(cfg: dict, groups) -> tuple:

@@ -122,6 +122,54 @@ def at_speed(cfg: dict, speed_kmh: float) -> dict:
     return out
 
 
+EVENT_KEYS = {  # key: (unit, bound, allowed) of a lift or lower event; all required
+    "start_s": ("s", (0.0, 1e6), ">= 0"),
+    "height_mm": ("mm", (-2000.0, 2000.0), "a height change (mm) other than 0, + raises"),
+    "rate_mm_s": ("mm/s", (0.0, 1000.0), "> 0"),
+}
+_EVENTS_ALLOWED = "a list of tables {start_s = ..., height_mm = ..., rate_mm_s = ...}"
+ACCUMULATOR_MODES = ("connected", "isolated", "compensated")
+
+
+def _parse_events(k: Key, v) -> list:
+    """operation.events: every event a table of EVENT_KEYS, each number finite, within its bound, a rate > 0 and a
+    height change other than 0; returned in the order given (:func:`_check_events` checks their times)."""
+    if not isinstance(v, list) or not all(isinstance(e, dict) for e in v):
+        raise ConfigError(k.name, v, _EVENTS_ALLOWED)
+    out = []
+    for i, event in enumerate(v):
+        where = f"{k.name}[{i}]"
+        unknown = sorted(set(event) - set(EVENT_KEYS))
+        if unknown:
+            raise ConfigError(f"{where}.{unknown[0]}", event[unknown[0]], "one of the keys " + ", ".join(EVENT_KEYS))
+        row = {}
+        for name, (unit, bound, allowed) in EVENT_KEYS.items():
+            value = event.get(name)
+            if value is None:
+                raise ConfigError(f"{where}.{name}", NO_VALUE, f"{allowed} ({unit}), required")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"{where}.{name}", value, f"a finite number, {allowed} ({unit})")
+            bad = value < bound[0] or value > bound[1] or (name == "rate_mm_s" and value <= 0) or \
+                (name == "height_mm" and value == 0)
+            if bad:
+                raise ConfigError(f"{where}.{name}", value, f"{allowed} ({unit}), within {bound[0]:g}..{bound[1]:g}")
+            row[name] = float(value)
+        out.append(row)
+    return out
+
+
+def operation_active(cfg: dict) -> bool:
+    """Whether the supply circuit is in the model (``Options.operation``): levelling on or an event given. Without
+    either its valves stay shut and it is left out, so that today's runs are unchanged (docs/model.md section 11)."""
+    op = cfg.get("operation", {})
+    return bool(op.get("levelling")) or bool(op.get("events"))
+
+
+def event_end_s(event: dict, blend_s: float) -> float:
+    """When an event ends (s): its start, |height| / rate at full rate and the blend (docs/model.md section 11)."""
+    return event["start_s"] + abs(event["height_mm"]) / event["rate_mm_s"] + blend_s
+
+
 def _range(lo, hi, lo_open=True, hi_open=True):
     text = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
     return (lambda v: (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)), f"in {text}"
@@ -226,6 +274,41 @@ SCHEMA: tuple[Key, ...] = (
         "cross-slope and curvature, centred on each segment boundary (overlapping ones add)", _NONNEG[0]),
     Key("route", "stability_limit_deg", "float", 7.0, "deg", "in (0, 90)", "smallest stability angle of the "
         "support a run may reach before a warning (needs vehicle.cg_z_m)", lambda v: 0 < v < 90),
+    # operation: lifting, lowering and levelling (docs/model.md section 11)
+    Key("operation", "levelling", "bool", False, "-", "true or false", "closed-loop levelling per group on the "
+        "platform's filtered tilt and mean height; false: lift and lower events run on their feed-forward alone"),
+    Key("operation", "k_p_per_s", "float", round(1.0 / 3.0, 4), "1/s", ">= 0", "the levelling loop's proportional "
+        "gain (default 1/(3 filter_s) for filter_s = 1 s)", _NONNEG[0]),
+    Key("operation", "k_i_per_s2", "float", round(1.0 / 27.0, 4), "1/s^2", ">= 0", "its integral gain (default "
+        "1/(27 filter_s^2))", _NONNEG[0]),
+    _p("operation", "filter_s", "s", _POS, "time constant of the first-order filter on the levelling sensors "
+       "(inclinometer, strokes) and the command"),
+    _p("operation", "blend_s", "s", _POS, "raised-cosine blend of the command's velocity at each end of an event"),
+    Key("operation", "accumulators", "str", "compensated", "-", "one of " + ", ".join(ACCUMULATOR_MODES),
+        "the accumulators during an event: connected (2/2 valve open), isolated (closed), compensated (closed, "
+        "their pressure kept at the cylinders' by a pilot flow: the seed's circuit)",
+        lambda v: v in ACCUMULATOR_MODES),
+    Key("operation", "events", "any", [], "-", _EVENTS_ALLOWED, "lift and lower events: start_s, height_mm "
+        "(+ raises, - lowers), rate_mm_s; the commanded height holds after each", parse=lambda v, k: _parse_events(k, v)),
+    _p("operation", "compensation_s", "s", _POS, "time constant of the compensated accumulators behind their "
+       "cylinders' pressure"),
+    _p("operation", "valve_flow_L_per_min", "L/min", _POS, "rated flow of each group's proportional valve section",
+       "valve_flow_m3s", U.LITRE / 60.0),
+    _p("operation", "valve_lag_s", "s", _POS, "first-order lag of a valve section behind its command"),
+    _p("operation", "pump_flow_L_per_min", "L/min", _POS, "largest flow of the load-sensing pump, shared by the "
+       "raising sections", "pump_flow_m3s", U.LITRE / 60.0),
+    _p("operation", "pump_margin_bar", "bar", _POS, "load sensing: the pump runs at the highest group pressure "
+       "plus this", "pump_margin_Pa", U.BAR),
+    _p("operation", "pump_max_bar", "bar", _POS, "the pump's maximum pressure", "pump_max_Pa", U.BAR),
+    _p("operation", "compensator_bar", "bar", _POS, "pressure drop a section's compensator needs to deliver its "
+       "command (below the pump's margin)", "compensator_Pa", U.BAR),
+    _p("operation", "lowering_min_bar", "bar", _POS, "group pressure down to which lowering is compensated",
+       "lowering_min_Pa", U.BAR),
+    _p("operation", "relief_bar", "bar", _POS, "set pressure of each group's relief valve", "relief_Pa", U.BAR),
+    _p("operation", "relief_override_bar", "bar", _POS, "pressure above the set one at the relief valve's rated "
+       "flow", "relief_override_Pa", U.BAR),
+    _p("operation", "relief_flow_L_per_min", "L/min", _POS, "the relief valve's rated flow", "relief_flow_m3s",
+       U.LITRE / 60.0),
     # impact: external load on the platform
     Key("impact", "force_N", "float", _si_default("impact", "force_N"), "N", "of any sign",
         "downward force on the platform (rectangular pulse); 0: none", None,
@@ -269,6 +352,7 @@ SECTION_TITLES = {
     "hydraulics": "hydraulic grouping of the cylinders, and the links within a group",
     "road": "road input",
     "route": "the route on top of the road: ramps, camber, bends, speed changes",
+    "operation": "lifting, lowering and levelling: the pump, the valve sections, relief valves, events",
     "impact": "external load pressing down on the platform",
     "solver": "fixed-step integration",
 }
@@ -319,6 +403,21 @@ LIMITS = {
     "road.n_max_per_m": ((0.0, 0.5 / ROAD_DS_M), (0.5, 0.5 / ROAD_DS_M)),
     "route.transition_m": ((None, 1e4), (0.0, 200.0)),
     "route.stability_limit_deg": ((0.0, 90.0), (3.0, 20.0)),
+    "operation.k_p_per_s": ((None, 1e3), (0.0, 5.0)),
+    "operation.k_i_per_s2": ((None, 1e3), (0.0, 2.0)),
+    "operation.filter_s": ((None, 1e3), (0.05, 10.0)),
+    "operation.blend_s": ((None, 1e3), (0.1, 10.0)),
+    "operation.compensation_s": ((None, 1e3), (0.05, 5.0)),
+    "operation.valve_flow_L_per_min": ((None, 1e5), (5.0, 1000.0)),
+    "operation.valve_lag_s": ((None, 10.0), (0.005, 0.5)),
+    "operation.pump_flow_L_per_min": ((None, 1e5), (5.0, 2000.0)),
+    "operation.pump_margin_bar": ((None, 1000.0), (5.0, 50.0)),
+    "operation.pump_max_bar": ((None, 1000.0), (50.0, 700.0)),
+    "operation.compensator_bar": ((None, 1000.0), (2.0, 30.0)),
+    "operation.lowering_min_bar": ((None, 1000.0), (1.0, 30.0)),
+    "operation.relief_bar": ((None, 1000.0), (50.0, 700.0)),
+    "operation.relief_override_bar": ((None, 1000.0), (1.0, 50.0)),
+    "operation.relief_flow_L_per_min": ((None, 1e5), (5.0, 1000.0)),
     "impact.force_N": ((-1e8, 1e8), (-1e6, 1e6)),  # 1e6 N: 100 t dropped on the platform
     "impact.longitudinal_m": ((-200.0, 200.0), (-50.0, 50.0)),
     "impact.lateral_m": ((-20.0, 20.0), (-3.0, 3.0)),
@@ -592,6 +691,7 @@ def _check_relations(cfg: dict):
             raise ConfigError(f"route.segments[{i}].radius_m", seg["radius_m"],
                               f"0 (straight) or a radius (m) of at least the track vehicle.track_m = {track:g} m")
 
+    _check_events(cfg)
     _check_geometry(cfg["linkage"])
     n_groups = len(groups_of(cfg))
     for name in ("accumulator.volume_L", "accumulator.precharge_bar"):
@@ -600,6 +700,28 @@ def _check_relations(cfg: dict):
         if isinstance(v, list) and len(v) != n_groups:
             raise ConfigError(name, v, f"one number, or a list of one per hydraulic group ({n_groups} groups, "
                                        f"got {len(v)})")
+
+
+def _check_events(cfg: dict):
+    """The events inside the run, in time order and apart, and the pump's pressures in their order."""
+    op, dur = cfg["operation"], cfg["solver"]["duration_s"]
+    previous_end = -math.inf
+    for i, event in enumerate(op["events"]):
+        end = event_end_s(event, op["blend_s"])
+        if event["start_s"] < previous_end:
+            raise ConfigError(f"operation.events[{i}].start_s", event["start_s"],
+                              f"a start (s) at or after the end of the event before it, {previous_end:g} s (events "
+                              "in time order, none overlapping another)")
+        if end > dur * (1 + DT_TOLERANCE):
+            raise ConfigError(f"operation.events[{i}].start_s", event["start_s"],
+                              f"a start (s) at most {dur - (end - event['start_s']):g} s, so that the event (|height| "
+                              f"/ rate + operation.blend_s = {end - event['start_s']:g} s) ends inside the run of "
+                              f"solver.duration_s = {dur:g} s")
+        previous_end = end
+    if not op["compensator_bar"] < op["pump_margin_bar"]:
+        raise ConfigError("operation.compensator_bar", op["compensator_bar"],
+                          f"a drop (bar) below operation.pump_margin_bar = {op['pump_margin_bar']:g} bar, or the "
+                          "highest group is throttled by construction")
 
 
 def _check_geometry(link: dict):
