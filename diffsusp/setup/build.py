@@ -45,7 +45,7 @@ def jacobian_at_rest(params, opts):
 
     if _LINEARISE is None:
         _LINEARISE = jax.jit(model.linearise, static_argnums=1)
-    return np.asarray(_LINEARISE(params, P.Options(groups=opts.groups, links=opts.links)))
+    return np.asarray(_LINEARISE(params, P.Options(groups=opts.groups, links=opts.links, operation=opts.operation)))
 
 
 def _linearised(params, opts):
@@ -76,6 +76,10 @@ def step_check(params, opts, warn: Callable[[str], None] = C.warn, chosen: bool 
     from ..core import model
     from ..core.integrate import STABILITY_LIMIT
 
+    if _isolates(params, opts):  # an event shuts the accumulators: the step must also hold the stiffer oil columns
+        step_check(P.replace(params, accumulator__connected=0.0 * params.accumulator.connected), opts,
+                   lambda text: warn(f"with the accumulators shut for an event (operation.accumulators): {text}"),
+                   chosen)
     lam = _linearised(params, opts)
     unstable_check(params, opts, lam)
     limit = STABILITY_LIMIT[opts.method]
@@ -119,6 +123,13 @@ def step_check(params, opts, warn: Callable[[str], None] = C.warn, chosen: bool 
     return ratio
 
 
+def _isolates(params, opts) -> bool:
+    """Whether some event of the supply circuit closes the connected accumulators' 2/2 valves."""
+    op = params.operation
+    return bool(opts.operation and float(params.accumulator.connected) > 0 and float(op.isolate) > 0
+                and op.event_start_s.shape[-1] > 0)
+
+
 def unstable_check(params, opts, lam=None):
     """Refuse a design that is unstable at rest (an eigenvalue of the linearised model with a positive real
     part): it departs from rest by itself, so no time step can follow it and no metric means anything."""
@@ -136,11 +147,70 @@ def unstable_check(params, opts, lam=None):
     names = model.layout(opts).names()
     main = [names[i].split(" [")[0] for i in np.argsort(mode)[::-1][:3] if mode[i] > 0.3 * mode.max()]
     kind = "a static divergence" if abs(lam[np.argmax(lam.real)].imag) < 1e-9 * growth else "a growing oscillation"
+    if opts.operation and float(params.operation.k_p_per_s) + float(params.operation.k_i_per_s2) > 0:
+        open_loop = P.replace(params, operation__k_p_per_s=0.0 * params.operation.k_p_per_s,
+                              operation__k_i_per_s2=0.0 * params.operation.k_i_per_s2)
+        if float(np.max(_linearised(open_loop, opts).real)) <= UNSTABLE_RATE:  # the loop makes it unstable
+            op = params.operation
+            raise ConfigError("operation.k_p_per_s", float(op.k_p_per_s),
+                              f"gains that keep the levelling loop stable: with k_p = {float(op.k_p_per_s):g} /s, "
+                              f"k_i = {float(op.k_i_per_s2):g} /s^2 and operation.filter_s = {float(op.filter_s):g} s "
+                              f"the loop's linearisation grows at +{growth:.3g} 1/s ({kind}); lower the gains "
+                              "(operation.k_p_per_s, k_i_per_s2) or filter the sensors more (a longer filter_s)")
     raise ConfigError("the design", NO_VALUE,
                       f"unstable at rest: the linearised model has an eigenvalue with real part +{growth:.3g} 1/s "
                       f"({kind}, mostly {', '.join(main)}), so any disturbance grows e-fold every {1 / growth:.3g} s "
                       f"whatever the time step; change the vehicle (e.g. stiffer tyres, vehicle.tyre_stiffness_N_per_m,"
                       f" or a lighter load) or the linkage geometry")
+
+
+def lift_range_mm(params):
+    """(lowest, highest) height change of the platform above its wheels (mm) that keeps every stroke inside the
+    margins the validity checks use (:func:`diffsusp.io.report.validity`: 10 % of the linkage's stroke range from
+    either end, 10 % of the oil column from the cylinder's bottom), from the static position."""
+    import numpy as np
+
+    from ..core import kinematics as K
+    from ..io.report import CYLINDER_MARGIN, LINKAGE_MARGIN
+
+    link, x0 = params.linkage, float(params.cylinder.oil_column_m)
+    lo, hi = (float(v) for v in K.travel_range(link))
+    x_min, x_max = (float(v) for v in K.stroke_range(link))
+    margin = LINKAGE_MARGIN * (x_max - x_min)
+    u = np.linspace(lo, hi, 4001)[1:-1]
+    x = np.asarray(K.stroke_and_ratio(u, link)[0], dtype=float)
+    ok = (x > x_min + margin) & (x < x_max - margin) & (x > -(1.0 - CYLINDER_MARGIN) * x0)
+    rest = int(np.argmin(np.abs(u)))
+    left, right = rest, rest  # the connected stretch of allowed wheel travel around rest
+    while left > 0 and ok[left - 1]:
+        left -= 1
+    while right < len(u) - 1 and ok[right + 1]:
+        right += 1
+    # the platform rising by h moves each wheel down by h relative to it: u = -h
+    return -u[right] / U.MM, -u[left] / U.MM
+
+
+def operation_check(cfg, params, group_bar):
+    """Refuse a supply circuit that cannot work (docs/model.md section 11): a relief valve set at or below a
+    group's static pressure (the vehicle would sink onto it), or events whose commanded height takes a stroke
+    beyond the margins the validity checks use."""
+    import numpy as np
+
+    op = cfg["operation"]
+    if op["relief_bar"] <= np.max(group_bar):
+        g = int(np.argmax(group_bar))
+        raise ConfigError("operation.relief_bar", op["relief_bar"],
+                          f"a set pressure (bar) above every group's static pressure: group G{g + 1} carries "
+                          f"{group_bar[g]:.1f} bar at rest, so its relief valve would open and the vehicle sink")
+    low, high = lift_range_mm(params)
+    height = 0.0
+    for i, event in enumerate(op["events"]):
+        height += event["height_mm"]
+        if not low <= height <= high:
+            raise ConfigError(f"operation.events[{i}].height_mm", event["height_mm"],
+                              f"a height change that keeps the commanded height ({height:+.1f} mm after this "
+                              f"event) within {low:+.1f} .. {high:+.1f} mm of the static position, where the "
+                              "strokes stay clear of the linkage's limits and the cylinder's bottom")
 
 
 def _amplification_check(params, opts, warn, margin=True):
@@ -161,7 +231,7 @@ def _amplification_check(params, opts, warn, margin=True):
 def _structure(opts):
     """The options the linearised model's programs depend on (layout and method), so that they are compiled
     once for every run length and step (the step is an argument of theirs)."""
-    return P.Options(groups=opts.groups, links=opts.links, method=opts.method)
+    return P.Options(groups=opts.groups, links=opts.links, method=opts.method, operation=opts.operation)
 
 
 def to_params(cfg: dict):
@@ -557,6 +627,8 @@ def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[
                           f"support of the hydraulic groups: group {g + 1} would carry {group_bar[g]:.1f} bar at "
                           "rest (<= 0), so the payload is outside the support polygon of the groups' load centres; "
                           "move vehicle.cg_x_m / cg_y_m or regroup (hydraulics.groups)")
+    if opts.operation:
+        operation_check(cfg, params, group_bar)
     acc = cfg["accumulator"]
     precharge = np.broadcast_to(np.asarray(acc["precharge_bar"], dtype=float), group_bar.shape)
     if acc["connected"] and np.any(low := precharge >= group_bar):

@@ -712,11 +712,15 @@ def _check_events(cfg: dict):
             raise ConfigError(f"operation.events[{i}].start_s", event["start_s"],
                               f"a start (s) at or after the end of the event before it, {previous_end:g} s (events "
                               "in time order, none overlapping another)")
+        length = end - event["start_s"]
+        if length > dur * (1 + DT_TOLERANCE):
+            raise ConfigError(f"operation.events[{i}].rate_mm_s", event["rate_mm_s"],
+                              f"a rate (mm/s) at which the event fits in the run: |height| / rate + operation.blend_s"
+                              f" = {length:g} s is longer than solver.duration_s = {dur:g} s")
         if end > dur * (1 + DT_TOLERANCE):
             raise ConfigError(f"operation.events[{i}].start_s", event["start_s"],
-                              f"a start (s) at most {dur - (end - event['start_s']):g} s, so that the event (|height| "
-                              f"/ rate + operation.blend_s = {end - event['start_s']:g} s) ends inside the run of "
-                              f"solver.duration_s = {dur:g} s")
+                              f"a start (s) at most {dur - length:g} s, so that the event (|height| / rate + "
+                              f"operation.blend_s = {length:g} s) ends inside the run of solver.duration_s = {dur:g} s")
         previous_end = end
     if not op["compensator_bar"] < op["pump_margin_bar"]:
         raise ConfigError("operation.compensator_bar", op["compensator_bar"],

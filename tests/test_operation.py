@@ -1,0 +1,210 @@
+"""Lifting, lowering and levelling (docs/model.md section 11): the supply circuit against its closed forms, the
+levelling loop's stability, the event metrics and their gradients, and the refusals of a circuit that cannot
+work. Runs are short (a few seconds at 2.5 ms) and share one set of options where the physics allows."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffsusp.core import hydraulics as H
+from diffsusp.core import kinematics as K
+from diffsusp.core import model
+from diffsusp.core import operation as OP
+from diffsusp.core import params as P
+from diffsusp.core import road as R
+from diffsusp.core.simulate import simulate
+from diffsusp.errors import ConfigError
+from diffsusp.setup import build
+from diffsusp.setup import config as C
+from diffsusp.units import BAR, LITRE, MM
+
+DT = 2.5e-3
+OPTS = P.Options(dt_s=DT, duration_s=4.0, save_every=4, operation=True)
+
+
+def lift(params=None, start=0.5, height=0.02, rate=0.02, mode="compensated", gains=(0.0, 0.0), **changes):
+    """The params with one event and the accumulators' mode (connected, isolated, compensated)."""
+    p = P.default_params() if params is None else params
+    iso, comp = {"connected": (0.0, 0.0), "isolated": (1.0, 0.0), "compensated": (1.0, 1.0)}[mode]
+    f = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731
+    return P.replace(p, operation__event_start_s=f([start]), operation__event_height_m=f([height]),
+                     operation__event_rate_mps=f([rate]), operation__isolate=f(iso), operation__compensate=f(comp),
+                     operation__k_p_per_s=f(gains[0]), operation__k_i_per_s2=f(gains[1]), impact__force_N=f(0.0),
+                     **changes)
+
+
+def test_the_command_changes_the_height_by_exactly_the_events_with_a_smooth_velocity():
+    op = lift(height=0.1, rate=0.01).operation
+    t = np.linspace(0.0, 20.0, 20001)
+    z, v = (np.asarray(a) for a in OP.command(jnp.asarray(t), op))
+    end = 0.5 + 10.0 + 2.0  # start + |h| / rate + blend
+    assert float(OP.event_ends(op)[0]) == pytest.approx(end)
+    assert z[t >= end] == pytest.approx(0.1, abs=1e-12) and np.all(z[t <= 0.5] == 0)
+    assert np.max(v) == pytest.approx(0.01, rel=1e-12)  # the hold at the rate
+    np.testing.assert_allclose(np.gradient(z, t), v, atol=1e-6)  # v is z's rate
+    assert np.max(np.abs(np.diff(v))) < 0.01 * np.pi / 4.0 * 1e-3 * 1.01  # no velocity step: a blend of 2 s
+    short = lift(height=0.005, rate=0.01).operation  # shorter than its blend: never at full rate, same height
+    zs, vs = OP.command(jnp.asarray([30.0]), short)
+    assert float(zs[0]) == pytest.approx(0.005, abs=1e-12) and float(OP.event_ends(short)[0]) == pytest.approx(3.0)
+
+
+def test_without_levelling_events_and_relief_flow_todays_runs_are_unchanged():
+    """The circuit with its valves shut adds states that stay at rest: the two-line default and the 6-line preset
+    give today's metrics (to 1e-12 of the static pressure) on a road with an impact."""
+    for cfg in (C.load_config(), C.load_config("configs/module_6_lines.toml")):
+        params, opts = build.to_params(cfg), dataclasses.replace(build.to_options(cfg, dt_s=DT), duration_s=2.0,
+                                                                   save_every=0, metrics_from_s=0.5)
+        assert not opts.operation  # no [operation] asked for: the circuit is not in the model
+        params = P.replace(params, impact__time_s=jnp.asarray(1.0))
+        wheel = R.iso8608_road(jax.random.PRNGKey(0), "C", length_m=10.0, speed_mps=3.0)
+        base = simulate(params, wheel, opts).metrics
+        on = simulate(params, wheel, dataclasses.replace(opts, operation=True)).metrics
+        for k, v in base.items():
+            np.testing.assert_allclose(on[k], v, atol=1e-12 * 300.0, rtol=0, err_msg=k)
+        assert np.all(np.asarray(on["relief_oil_L"]) < 1e-12)
+
+
+def _state_with(opts, params, **entries):
+    lay = model.layout(opts)
+    x = model.static_state(params, opts)
+    for name, value in entries.items():
+        x = x.at[getattr(lay, name)].set(value)
+    return x
+
+
+def test_a_constant_valve_flow_into_a_blocked_node_raises_its_pressure_at_k_q_over_v():
+    """Cylinders held, accumulators shut off: dp/dt = K_eff Q_v / V_node in the group the valve feeds."""
+    params = P.replace(P.default_params(), accumulator__connected=jnp.asarray(0.0))
+    q = 20.0 * LITRE / 60.0
+    x = _state_with(OPTS, params, valve_flow=jnp.asarray([q, 0.0, 0.0]))
+    fr = model.frame(jnp.asarray(0.0), x, params, R.flat_road(), OPTS)
+    lay = model.layout(OPTS)
+    v_node = H.node_volumes(jnp.zeros(4), params.cylinder, OPTS.corner_group, 3)
+    expected = params.oil.bulk_modulus_Pa * q / v_node[0]
+    np.testing.assert_allclose(fr.rates[lay.pressure], [expected, 0.0, 0.0], rtol=1e-9, atol=1e-9 * expected)
+
+
+def test_a_relief_valve_holds_its_set_pressure_plus_the_override_at_its_rated_flow():
+    op = P.Operation()
+    at = jnp.asarray([op.relief_Pa + op.relief_override_Pa])
+    assert float(OP.relief_flow(at, op)[0]) == pytest.approx(op.relief_flow_m3s, rel=1e-9)
+    assert float(OP.relief_flow(jnp.asarray([op.relief_Pa - 5 * BAR]), op)[0]) < 1e-12 * op.relief_flow_m3s  # shut
+    # the equilibrium of a node fed its rated flow: the relief's flow out equals it
+    params = P.replace(P.default_params(), accumulator__connected=jnp.asarray(0.0),
+                       operation__pump_flow_m3s=jnp.asarray(1.0))  # no sharing of the pump's flow
+    p_hold = op.relief_Pa + op.relief_override_Pa
+    x = _state_with(OPTS, params, valve_flow=jnp.full(3, op.relief_flow_m3s), pressure=jnp.full(3, p_hold))
+    fr = model.frame(jnp.asarray(0.0), x, params, R.flat_road(), OPTS)
+    rates = fr.rates[model.layout(OPTS).pressure] / (params.oil.bulk_modulus_Pa / 4e-3)
+    assert np.max(np.abs(np.asarray(rates))) < 1e-3 * op.relief_flow_m3s  # the pump still delivers at 310 bar
+
+
+def test_the_compensated_accumulator_follows_its_cylinder_with_the_stated_time_constant():
+    """Adiabatic gas (no wall exchange): dp_acc/dt = (p_node - p_acc) / compensation_s while an event isolates
+    the accumulators; with the wall exchange at its default 3 s the rate differs by the heat term only."""
+    params = lift(mode="compensated", accumulator__thermal_time_constant_s=jnp.asarray(1e12))
+    lay = model.layout(OPTS)
+    x = model.static_state(params, OPTS)
+    x = x.at[lay.pressure].add(5.0 * BAR)  # a step of the nodes above the accumulators
+    t = jnp.asarray(1.0)  # inside the event
+    fr = model.frame(t, x, params, R.flat_road(), OPTS)
+    acc = model.statics(params, OPTS).accumulator
+    vg, T = x[lay.gas_volume], x[lay.temperature]
+    p_acc = lambda v, T: H.accumulator_pressure(v, T, acc)  # noqa: E731
+    dp_acc = jax.jvp(p_acc, (vg, T), (fr.rates[lay.gas_volume], fr.rates[lay.temperature]))[1]
+    expected = (fr.corner_pressure - fr.accumulator_pressure) / params.operation.compensation_s
+    np.testing.assert_allclose(dp_acc, expected, rtol=1e-9)
+    assert float(H.valve_open(t, params.accumulator, params.operation)) == 0.0  # the 2/2 valve is shut
+
+
+def test_a_slow_isolated_lift_takes_the_valve_flow_of_its_cylinders_oil_per_lift():
+    """At the event's full rate r, each group's valve delivers n_g A (L1/L2) r (accumulators isolated)."""
+    params = lift(start=0.2, height=0.03, rate=0.02, mode="isolated", operation__blend_s=jnp.asarray(0.5))
+    res = simulate(params, R.flat_road(), OPTS)
+    tr = res.trace
+    t = np.asarray(tr["t_s"])
+    mid = np.argmin(np.abs(t - 1.2))  # the middle of the hold at the full rate, from 0.7 to 1.7 s
+    _, v_ref = OP.command(jnp.asarray(t[mid]), params.operation)
+    assert float(v_ref) == pytest.approx(0.02, rel=1e-9)
+    stroke = np.asarray(tr["stroke_mm"][mid]) * MM
+    area = float(H.piston_area(params.cylinder))
+    ratios = []
+    for x_i in stroke:  # the lever ratio at the present stroke: invert x(u) by bisection
+        lo, hi = -0.2, 0.2
+        for _ in range(60):
+            mid_u = 0.5 * (lo + hi)
+            lo, hi = (mid_u, hi) if float(K.stroke_and_ratio(mid_u, params.linkage)[0]) > x_i else (lo, mid_u)
+        ratios.append(float(K.stroke_and_ratio(0.5 * (lo + hi), params.linkage)[1]))
+    groups = OPTS.groups
+    expected = [sum(area * ratios[i] for i in g) * float(v_ref) / LITRE * 60.0 for g in groups]
+    np.testing.assert_allclose(tr["valve_flow_L_per_min"][mid], expected, rtol=0.02)
+
+
+def test_the_default_levelling_loop_is_stable_with_the_documented_poles():
+    params = lift(gains=(1.0 / 3.0, 1.0 / 27.0))
+    lam = np.linalg.eigvals(np.asarray(model.linearise(params, OPTS)))
+    assert np.max(lam.real) <= 1e-9
+    slow = lam[(np.abs(lam) > 0.1) & (np.abs(lam) < 0.6)]
+    assert np.any(np.isclose(slow, -0.37 + 0.12j, atol=0.03)) and np.any(np.isclose(slow, -0.22, atol=0.03))
+    loud = P.replace(params, operation__k_p_per_s=jnp.asarray(30.0))
+    assert np.max(np.linalg.eigvals(np.asarray(model.linearise(loud, OPTS))).real) > 0.1  # beyond ~14 /s
+
+
+def test_an_isolated_lift_reconnects_with_a_step_and_a_compensated_one_without():
+    """The seed's second claim on the default vehicle: the isolated gas keeps its pressure while the lift changes
+    the lever ratio and the static pressure, so the valve reopens across a step; compensated, there is none."""
+    out = {mode: simulate(lift(height=0.05, rate=0.05, mode=mode), R.flat_road(), OPTS).metrics
+           for mode in ("isolated", "compensated")}
+    iso, comp = (np.abs(np.asarray(out[m]["reconnect_step_bar"])) for m in ("isolated", "compensated"))
+    assert np.all(iso > 0.5) and np.all(comp < 0.1 * iso)
+    assert np.all(np.asarray(out["compensated"]["reconnect_surge_bar"]) <
+                  0.2 * np.asarray(out["isolated"]["reconnect_surge_bar"]))
+
+
+def test_the_event_metrics_have_the_gradients_of_their_finite_differences():
+    """d/d(k_p, V0) of the reconnection step and surge and of the attitude error of an off-centre lift."""
+    base = lift(P.replace(P.default_params(), vehicle__cg_y_m=jnp.asarray(0.1)), height=0.02, rate=0.04,
+                mode="isolated", gains=(1.0 / 3.0, 1.0 / 27.0))
+    opts = dataclasses.replace(OPTS, duration_s=3.5, save_every=0)
+    keys = ("reconnect_step_bar", "reconnect_surge_bar", "event_attitude_error_mrad")
+
+    def f(theta):
+        p = P.replace(base, operation__k_p_per_s=theta[0], accumulator__volume_m3=theta[1])
+        m = simulate(p, R.flat_road(), opts).smooth
+        return jnp.stack([m[keys[0]][0], m[keys[1]][0], m[keys[2]]])
+
+    theta = jnp.asarray([1.0 / 3.0, 0.75e-3])
+    J = np.asarray(jax.jacfwd(f)(theta))
+    for j, h in enumerate((1e-3, 1e-7)):
+        e = jnp.zeros(2).at[j].set(h)
+        fd = (np.asarray(f(theta + e)) - np.asarray(f(theta - e))) / (2 * h)
+        np.testing.assert_allclose(J[:, j], fd, rtol=2e-3, atol=1e-6 * np.max(np.abs(fd)) + 1e-9, err_msg=str(j))
+
+
+def _run_cfg(tmp_path, events, **operation):
+    path = tmp_path / "lift.toml"
+    rows = ", ".join("{" + ", ".join(f"{k} = {v}" for k, v in e.items()) + "}" for e in events)
+    extra = "".join(f"{k} = {v}\n" for k, v in operation.items())
+    path.write_text(f'[road]\nkind = "flat"\n[solver]\nduration_s = 20.0\ndt_s = 0.0025\n[impact]\nforce_N = 0.0\n'
+                    f"[operation]\nevents = [{rows}]\n{extra}")
+    return str(path)
+
+
+@pytest.mark.parametrize("events, operation, key", [
+    ([{"start_s": 1.0, "height_mm": 50.0, "rate_mm_s": -5.0}], {}, "operation.events[0].rate_mm_s"),
+    ([{"start_s": 1.0, "height_mm": 0.0, "rate_mm_s": 5.0}], {}, "operation.events[0].height_mm"),
+    ([{"start_s": 15.0, "height_mm": 50.0, "rate_mm_s": 10.0}], {}, "operation.events[0].start_s"),
+    ([{"start_s": 1.0, "height_mm": 50.0, "rate_mm_s": 10.0}, {"start_s": 5.0, "height_mm": -50.0, "rate_mm_s": 10.0}],
+     {}, "operation.events[1].start_s"),
+    ([{"start_s": 1.0, "height_mm": -400.0, "rate_mm_s": 50.0}], {}, "operation.events[0].height_mm"),
+    ([{"start_s": 1.0, "height_mm": 50.0, "rate_mm_s": 10.0}], {"relief_bar": 150.0}, "operation.relief_bar"),
+    ([{"start_s": 1.0, "height_mm": 50.0, "rate_mm_s": 10.0}], {"levelling": "true", "k_p_per_s": 40.0},
+     "operation.k_p_per_s"),
+])
+def test_a_circuit_that_cannot_work_is_refused_naming_the_key(tmp_path, events, operation, key):
+    with pytest.raises(ConfigError) as err:
+        build.run(C.load_config(_run_cfg(tmp_path, events, **operation)), warn=lambda m: None)
+    assert err.value.key == key and "\n" not in str(err.value), str(err.value)
