@@ -46,6 +46,7 @@ def _with_others(k, x) -> list:
     extra = {"solver.metrics_from_s": [f"solver.duration_s={x + 1:g}"],
              "solver.dt_s": [f"solver.duration_s={40 * x:g}", f"solver.metrics_from_s={x:g}"],
              "road.n_min_per_m": [f"road.n_max_per_m={C.LIMITS['road.n_max_per_m'][0][1]:g}"],
+             "operation.compensator_bar": [f"operation.pump_margin_bar={x + 10:g}"],
              # a linkage that keeps a static position: cos(a - j) > 0 and sin(a - b) > 0
              "linkage.a_deg": [f"linkage.j_deg={x - 20:g}"],
              "linkage.b_deg": [f"linkage.a_deg={x + 20:g}", f"linkage.j_deg={x:g}"]}.get(k.name, [])

@@ -29,6 +29,8 @@ PROFILE = '[road]\nkind = "profile"\nprofile_csv = "{}"\n'
 BAD = {
     "unknown section": ("[accumulators]\nvolume_L = 1.0\n", [], "accumulators"),
     "unknown key": ("[accumulator]\nvolume_l = 1.0\n", [], "accumulator.volume_l"),
+    "lift of no rate": (None, ["--set", "operation.events=[{start_s=1.0, height_mm=50.0, rate_mm_s=0.0}]"],
+                        "operation.events[0].rate_mm_s"),
     "route segment of no length": ("[route]\nsegments = [{length_m = 0.0}]\n", [], "route.segments[0].length_m"),
     "route grade too steep": (None, ["--set", "route.segments=[{length_m=10.0, grade_percent=40.0}]"],
                               "route.segments[0].grade_percent"),

@@ -208,3 +208,20 @@ def test_a_circuit_that_cannot_work_is_refused_naming_the_key(tmp_path, events, 
     with pytest.raises(ConfigError) as err:
         build.run(C.load_config(_run_cfg(tmp_path, events, **operation)), warn=lambda m: None)
     assert err.value.key == key and "\n" not in str(err.value), str(err.value)
+
+
+def test_a_native_batch_of_lifts_gives_each_lifts_metrics():
+    """Events per trajectory ((B, E)) in one native batch: each trajectory's event metrics are its single run's
+    (to 1e-9 bar: the batch and the single run are different programs)."""
+    p = lift(height=0.02, rate=0.04, mode="isolated")
+    heights = (0.02, 0.03)
+    batch = P.replace(p, operation__event_height_m=jnp.asarray([[h] for h in heights]),
+                      operation__event_start_s=jnp.asarray([[0.5], [0.5]]),
+                      operation__event_rate_mps=jnp.asarray([[0.04], [0.04]]))
+    opts = dataclasses.replace(OPTS, save_every=0)
+    out = simulate(batch, jax.tree.map(lambda a: jnp.stack([a, a]), R.flat_road()), opts).metrics
+    for i, h in enumerate(heights):
+        one = simulate(P.replace(p, operation__event_height_m=jnp.asarray([h])), R.flat_road(), opts).metrics
+        for k in ("reconnect_step_bar", "reconnect_surge_bar", "event_attitude_error_mrad", "event_height_error_mm"):
+            np.testing.assert_allclose(out[k][i], one[k], atol=1e-9, rtol=1e-9, err_msg=k)
+    assert float(out["reconnect_step_bar"][1][0]) > 1.5 * float(out["reconnect_step_bar"][0][0])  # a taller lift

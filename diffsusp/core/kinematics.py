@@ -28,6 +28,9 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 
+LINKAGE_MARGIN = 0.10  # share of the linkage's stroke range a run keeps clear at each end (the validity checks)
+CYLINDER_MARGIN = 0.10  # share of the oil column x0 kept clear at the cylinder's bottom
+
 def arm_rotation(u, link):
     """Arm rotation c (rad) for a wheel displacement u (m, up relative to the frame)."""
     a, j = link.a_rad, link.j_rad

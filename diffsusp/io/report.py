@@ -96,8 +96,7 @@ CAVITATION_ABS_BAR = 0.1  # oil releases air and cavitates near this absolute pr
 CAVITATION_BAR = (CAVITATION_ABS_BAR * BAR - P_ATM) / BAR  # the same threshold, gauge
 STOP_OVERRUN = 0.01  # fraction of V0: the diaphragm stops are built to hold the oil volume within this
 LIFT_OFF_SHARE = 0.10  # share of the run a tyre may spend lifted off
-LINKAGE_MARGIN = 0.10  # share of the linkage's stroke range kept clear at each end
-CYLINDER_MARGIN = 0.10  # share of the oil column x0 kept clear at the cylinder's bottom
+LINKAGE_MARGIN, CYLINDER_MARGIN = K.LINKAGE_MARGIN, K.CYLINDER_MARGIN  # the strokes' margins (kinematics)
 # The metrics the checks read (a Monte-Carlo study keeps them for every road).
 VALIDITY_METRICS = ("min_pressure_bar", "min_accumulator_oil_L", "max_accumulator_oil_L", "lift_off_time_s",
                     "min_stroke_mm", "max_stroke_mm")

@@ -171,8 +171,8 @@ def lift_range_mm(params):
     import numpy as np
 
     from ..core import kinematics as K
-    from ..io.report import CYLINDER_MARGIN, LINKAGE_MARGIN
 
+    LINKAGE_MARGIN, CYLINDER_MARGIN = K.LINKAGE_MARGIN, K.CYLINDER_MARGIN
     link, x0 = params.linkage, float(params.cylinder.oil_column_m)
     lo, hi = (float(v) for v in K.travel_range(link))
     x_min, x_max = (float(v) for v in K.stroke_range(link))

@@ -413,7 +413,7 @@ LIMITS = {
     "operation.pump_flow_L_per_min": ((None, 1e5), (5.0, 2000.0)),
     "operation.pump_margin_bar": ((None, 1000.0), (5.0, 50.0)),
     "operation.pump_max_bar": ((None, 1000.0), (50.0, 700.0)),
-    "operation.compensator_bar": ((None, 1000.0), (2.0, 30.0)),
+    "operation.compensator_bar": ((None, 1000.0), (2.0, 30.0)),  # and below operation.pump_margin_bar
     "operation.lowering_min_bar": ((None, 1000.0), (1.0, 30.0)),
     "operation.relief_bar": ((None, 1000.0), (50.0, 700.0)),
     "operation.relief_override_bar": ((None, 1000.0), (1.0, 50.0)),
