@@ -51,10 +51,11 @@ def test_the_command_changes_the_height_by_exactly_the_events_with_a_smooth_velo
     assert float(zs[0]) == pytest.approx(0.005, abs=1e-12) and float(OP.event_ends(short)[0]) == pytest.approx(3.0)
 
 
-def test_without_levelling_events_and_relief_flow_todays_runs_are_unchanged():
+@pytest.mark.parametrize("preset", [None, pytest.param("configs/module_6_lines.toml", marks=pytest.mark.slow)])
+def test_without_levelling_events_and_relief_flow_todays_runs_are_unchanged(preset):
     """The circuit with its valves shut adds states that stay at rest: the two-line default and the 6-line preset
-    give today's metrics (to 1e-12 of the static pressure) on a road with an impact."""
-    for cfg in (C.load_config(), C.load_config("configs/module_6_lines.toml")):
+    (slow; the same code as the default's) give today's metrics (to 1e-12 of the static pressure) on a road."""
+    for cfg in (C.load_config(preset),):
         params, opts = build.to_params(cfg), dataclasses.replace(build.to_options(cfg, dt_s=DT), duration_s=2.0,
                                                                    save_every=0, metrics_from_s=0.5)
         assert not opts.operation  # no [operation] asked for: the circuit is not in the model
@@ -164,6 +165,9 @@ def test_an_isolated_lift_reconnects_with_a_step_and_a_compensated_one_without()
                   0.2 * np.asarray(out["isolated"]["reconnect_surge_bar"]))
 
 
+# Slow (about 30 s of compilation); the fast siblings: the closed forms of the circuit above, and
+# tests/test_simulate.py::test_gradients_match_central_differences for the gradient through a run.
+@pytest.mark.slow
 def test_the_event_metrics_have_the_gradients_of_their_finite_differences():
     """d/d(k_p, V0) of the reconnection step and surge and of the attitude error of an off-centre lift."""
     base = lift(P.replace(P.default_params(), vehicle__cg_y_m=jnp.asarray(0.1)), height=0.02, rate=0.04,
@@ -225,3 +229,21 @@ def test_a_native_batch_of_lifts_gives_each_lifts_metrics():
         for k in ("reconnect_step_bar", "reconnect_surge_bar", "event_attitude_error_mrad", "event_height_error_mm"):
             np.testing.assert_allclose(out[k][i], one[k], atol=1e-9, rtol=1e-9, err_msg=k)
     assert float(out["reconnect_step_bar"][1][0]) > 1.5 * float(out["reconnect_step_bar"][0][0])  # a taller lift
+
+
+# Slow (a minute on a route); the fast sibling: the loop's stability at rest above.
+@pytest.mark.slow
+def test_levelling_on_a_steady_cross_slope_levels_the_platform_and_the_strokes_take_the_slope():
+    """3 % cross-slope reached over 4 m at 3 km/h, levelling on: the platform ends level (roll below 0.1 mrad) and
+    each stroke is the linkage's at the ground's height under its wheel, u_i = slope y_i, to the 0.3 mm that the
+    remaining 0.1 mrad of attitude allows at the 2.5 m lever arm of the lines."""
+    cfg = C.load_config(None, ["road.kind=flat", "impact.force_N=0", "solver.duration_s=60", "solver.dt_s=0.005",
+                               "operation.levelling=true", "road.speed_kmh=3", "route.transition_m=4",
+                               "route.segments=[{length_m=4.0}, {length_m=200.0, cross_slope_percent=3.0}]"])
+    params, opts = build.to_params(cfg), dataclasses.replace(build.to_options(cfg), save_every=400)
+    res = simulate(params, build.wheel_input(cfg), opts)
+    assert int(res.diverged_step) < 0
+    assert abs(float(res.trace["roll_mrad"][-1])) < 0.1
+    lateral = np.array([1.2, -1.2, 1.2, -1.2])
+    expected = np.asarray(K.stroke_and_ratio(jnp.asarray(0.03 * lateral), params.linkage)[0]) / MM
+    np.testing.assert_allclose(res.trace["stroke_mm"][-1], expected, atol=0.3)
