@@ -247,3 +247,26 @@ def test_levelling_on_a_steady_cross_slope_levels_the_platform_and_the_strokes_t
     lateral = np.array([1.2, -1.2, 1.2, -1.2])
     expected = np.asarray(K.stroke_and_ratio(jnp.asarray(0.03 * lateral), params.linkage)[0]) / MM
     np.testing.assert_allclose(res.trace["stroke_mm"][-1], expected, atol=0.3)
+
+
+def test_the_files_and_figure_of_a_lift(tmp_path):
+    """timeseries.csv names the commanded height and each group's valve flow with their units; summary.json's
+    units know L/min; lift.png draws (synthetic trace, no run); configs/lift.toml loads with its one event."""
+    from diffsusp.io import files, plots, report
+
+    n = 300
+    t = np.linspace(0.0, 24.0, n)
+    command = np.clip((t - 2.0) * 10.0, 0.0, 100.0)
+    trace = {"t_s": t, "pressure_bar": np.full((n, 4), 210.0), "height_mm": 0.1 * np.sin(t), "roll_mrad": 0.01 * t,
+             "pitch_mrad": np.zeros(n), "height_command_mm": command,
+             "valve_flow_L_per_min": np.stack([np.gradient(command, t)] * 3, axis=1)}
+    names, data = report.timeseries_columns(trace)
+    assert {"height_command_mm", "valve_flow_G1_L_per_min", "valve_flow_G3_L_per_min"} <= set(names)
+    assert data.shape == (n, len(names)) and files.unit_of("valve_flow_G1_L_per_min") == "L/min"
+    metrics = {"reconnect_step_bar": np.full(4, 3.0), "reconnect_surge_bar": np.full(4, 1.4),
+               "event_attitude_error_mrad": np.asarray(0.15), "event_height_error_mm": np.asarray(0.5)}
+    plots.plot_lift(trace, metrics, [(2.0, 14.0)], tmp_path / "lift.png", mode="isolated", groups=OPTS.groups)
+    assert (tmp_path / "lift.png").stat().st_size > 20_000
+    cfg = C.load_config("configs/lift.toml")
+    assert len(cfg["operation"]["events"]) == 1 and build.to_options(cfg, dt_s=DT).operation
+    assert C.event_end_s(cfg["operation"]["events"][0], cfg["operation"]["blend_s"]) <= cfg["solver"]["duration_s"]

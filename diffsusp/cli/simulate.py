@@ -37,13 +37,18 @@ outputs (in --out DIR, default results/):
                   stroke, tyre force, accumulator oil; on a route route_s_m, speed_kmh, ground_mm,
                   grade_percent, cross_slope_percent, a_x_mps2, a_y_mps2 (heights then from the
                   route's ground under the centre of gravity); given vehicle.cg_z_m
-                  stability_angle_deg, resultant_x_m/_y_m, group_load_G1_fraction..
+                  stability_angle_deg, resultant_x_m/_y_m, group_load_G1_fraction..; with the
+                  supply circuit ([operation]) height_command_mm and valve_flow_G1_L_per_min..
+                  (height_mm then from the commanded height)
   simulate.png    cylinder pressures and platform height against time; given vehicle.cg_z_m also
                   the support's stability angle and each group's load, a route's segments shaded
   layout.png      plan view: axle lines, cylinders by group, load centres, support polygon, CG;
                   given vehicle.cg_z_m the resultant's ground point over the run and the polygon of
                   route.stability_limit_deg
   route.png       with [route]: height, grade, cross-slope, curvature and speed against distance
+  lift.png        with [operation] events: commanded and reached height, attitude, valve flows and
+                  group pressures against time, the 2/2 valves' shut intervals shaded, the
+                  reconnection's step and surge in the legend
 
 examples:
   diffsusp simulate
@@ -81,7 +86,7 @@ def road_text(road: dict, short: bool = False) -> str:
 def run(args) -> int:
     t0 = time.perf_counter()
     loading(args)
-    check_out(args.out, OUTPUTS + ("route.png",))
+    check_out(args.out, OUTPUTS + ("route.png", "lift.png"))
 
     import jax
 
@@ -136,7 +141,10 @@ def run(args) -> int:
         out.write("layout.png", lambda f: plan_view(f, cfg, opts, trace), "wb")
         if cfg["route"]["segments"]:
             out.write("route.png", lambda f: route_figure(f, trace, cfg), "wb")
-    for name in OUTPUTS + (("route.png",) if cfg["route"]["segments"] else ()):
+        if cfg["operation"]["events"]:
+            out.write("lift.png", lambda f: lift_figure(f, trace, metrics, cfg, opts), "wb")
+    extra = (("route.png",) if cfg["route"]["segments"] else ()) + (("lift.png",) if cfg["operation"]["events"] else ())
+    for name in OUTPUTS + extra:
         stage(f"      {os.path.join(args.out, name)}")
     stage(f"done in {time.perf_counter() - t0:.1f} s")
     return EXIT_OK
@@ -180,6 +188,21 @@ def route_figure(f, trace, cfg):
     n = len(cfg["route"]["segments"])
     plots.plot_route(build.route_of(cfg), trace, f, title=f"the route: {n} segment{'s' * (n != 1)} (dotted: their ends), transitions "
                      f"{cfg['route']['transition_m']:g} m")
+
+
+def lift_figure(f, trace, metrics, cfg, opts):
+    """lift.png: the lift and lower events (``plots.plot_lift``)."""
+    from ..io import plots
+    from ..setup import config
+
+    op = cfg["operation"]
+    events = [(e["start_s"], config.event_end_s(e, op["blend_s"])) for e in op["events"]]
+    mode = op["accumulators"] if cfg["accumulator"]["connected"] else "isolated"
+    loop = (f"levelling on (k_p {op['k_p_per_s']:g} /s, k_i {op['k_i_per_s2']:g} /s^2, filter {op['filter_s']:g} s)"
+            if op["levelling"] else "levelling off (feed-forward alone)")
+    text = ", ".join(f"{e['height_mm']:+g} mm at {e['rate_mm_s']:g} mm/s from {e['start_s']:g} s" for e in op["events"])
+    plots.plot_lift(trace, metrics, events, f, mode=mode, groups=opts.groups,
+                    title=f"{len(events)} event{'s' * (len(events) != 1)}: {text}\naccumulators {mode}, {loop}")
 
 
 def plan_view(f, cfg, opts, trace=None):

@@ -214,3 +214,58 @@ def plot_route(route, trace, path, title="the route", fmt="png", dpi=130):
             ax.axvline(e, color="0.5", lw=0.8, ls=":")
     fig.savefig(path, format=fmt, dpi=dpi)
     return path
+
+
+def plot_lift(trace, metrics, events, path, mode="compensated", title="lift and lower events", fmt="png", dpi=130,
+              groups=None):
+    """Write the events' figure to ``path`` (docs/model.md section 11): the commanded and the reached height, the
+    platform's attitude, each valve section's flow and each group's pressure against time, the 2/2 valves' shut
+    intervals shaded (``mode`` isolated or compensated) and the reconnection's step and surge marked.
+    ``events``: (start, end) of each event, s; ``groups``: the cylinders of each group (one pressure drawn a
+    group: its first cylinder's)."""
+    t = np.asarray(trace["t_s"], dtype=float)
+    command = np.asarray(trace["height_command_mm"], dtype=float)
+    reached = np.asarray(trace["height_mm"], dtype=float) + command  # height_mm is measured from the command
+    flows = np.asarray(trace["valve_flow_L_per_min"], dtype=float)
+    p = np.asarray(trace["pressure_bar"], dtype=float)
+    groups = groups or tuple((i,) for i in range(p.shape[1]))
+    fig, axes = figure(10.0, 9.0, 4, 1, sharex=True)
+    fig.suptitle(title, fontsize=12)
+    ax_h, ax_a, ax_q, ax_p = axes
+    ax_h.plot(t, command, color="0.4", lw=1.2, ls="--", label="commanded")
+    ax_h.plot(t, reached, color="#1f77b4", lw=1.4, label="platform (heave above its start)")
+    ax_h.set_ylabel("height [mm]")
+    err = _value(metrics, "event_height_error_mm")
+    ax_h.set_title("height" + (f" (largest error against the command {err:.2f} mm)" if err is not None else ""),
+                   fontsize=10, loc="left")
+    ax_a.plot(t, np.asarray(trace["roll_mrad"], dtype=float), color="#2ca02c", lw=1.3, label="roll (> 0 lifts the left)")
+    ax_a.plot(t, np.asarray(trace["pitch_mrad"], dtype=float), color="#d62728", lw=1.3, ls="--",
+              label="pitch (> 0 lifts the rear)")
+    ax_a.set_ylabel("attitude [mrad]")
+    att = _value(metrics, "event_attitude_error_mrad")
+    ax_a.set_title("attitude" + (f" (largest change in an event's window {att:.3f} mrad)" if att is not None else ""),
+                   fontsize=10, loc="left")
+    for g in range(flows.shape[1]):
+        ax_q.plot(t, flows[:, g], color=_GROUP_COLOURS[g % len(_GROUP_COLOURS)], lw=1.3, label=f"G{g + 1}")
+    ax_q.set_ylabel("valve flow [L/min]")
+    ax_q.set_title("each group's valve section (+ into the group)", fontsize=10, loc="left")
+    steps = np.asarray(metrics.get("reconnect_step_bar", np.zeros(p.shape[1])), dtype=float)
+    surges = np.asarray(metrics.get("reconnect_surge_bar", np.zeros(p.shape[1])), dtype=float)
+    for g, members in enumerate(groups):
+        i = members[0]
+        ax_p.plot(t, p[:, i], color=_GROUP_COLOURS[g % len(_GROUP_COLOURS)], lw=1.3,
+                  label=f"G{g + 1}  (step {steps[i]:+.2f} bar, surge {surges[i]:.2f} bar)")
+    ax_p.set_ylabel("pressure [bar]")
+    ax_p.set_xlabel("time [s]")
+    ax_p.set_title("each group's pressure; at the dotted line the 2/2 valves reopen", fontsize=10, loc="left")
+    for start, end in events:
+        for ax in axes:
+            if mode != "connected":
+                ax.axvspan(start, end, color="#ffcc80", alpha=0.35, lw=0,
+                           label="2/2 valves shut" if ax is ax_h and start == events[0][0] else None)
+            ax.axvline(end, color="0.3", lw=0.9, ls=":")
+    for ax in axes:
+        ax.grid(True, alpha=0.35)
+        ax.legend(fontsize=8, loc="best")
+    fig.savefig(path, format=fmt, dpi=dpi)
+    return path
