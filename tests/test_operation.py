@@ -270,3 +270,40 @@ def test_the_files_and_figure_of_a_lift(tmp_path):
     cfg = C.load_config("configs/lift.toml")
     assert len(cfg["operation"]["events"]) == 1 and build.to_options(cfg, dt_s=DT).operation
     assert C.event_end_s(cfg["operation"]["events"][0], cfg["operation"]["blend_s"]) <= cfg["solver"]["duration_s"]
+
+
+_MC = ["road.class=A", "road.speed_kmh=0.5", "impact.force_N=0", "solver.duration_s=4", "solver.dt_s=0.0025",
+       "solver.metrics_from_s=0.5", "montecarlo.n_roads=2", 'montecarlo.classes=["A"]',
+       "operation.events=[{start_s=0.5, height_mm=20.0, rate_mm_s=20.0}]",
+       'montecarlo.metrics=["reconnect_step_bar", "reconnect_surge_bar", "event_attitude_error_mrad"]']
+
+
+def test_a_montecarlo_study_reports_the_event_metrics_of_each_design(tmp_path):
+    """Designs may set [operation] keys and the study reports the event metrics per road: on a smooth road at
+    walking pace the isolated lift's reconnection step is the larger on every road; the step's worst cylinder is
+    the signed value of the largest magnitude."""
+    from diffsusp.studies.montecarlo import study as MC
+    from diffsusp.studies.montecarlo.section import worst
+
+    designs = ('montecarlo.designs=[{name = "iso", "operation.accumulators" = "isolated"}, '
+               '{name = "comp", "operation.accumulators" = "compensated"}]')
+    study = MC.load(None, _MC + [designs], warn=lambda m: None)
+    assert study.opts.operation
+    out = MC.run(study, str(tmp_path / "mc"), log=lambda text: None).results
+    steps = np.asarray(out["reconnect_step_bar"])  # (cases, roads, cylinders)
+    assert np.all(np.max(np.abs(steps[0]), -1) > 3 * np.max(np.abs(steps[1]), -1)), steps  # isolated, compensated
+    assert worst("reconnect_step_bar", np.array([[1.0, -3.0, 2.0]]))[0] == -3.0
+
+
+@pytest.mark.parametrize("extra, key", [
+    (['montecarlo.designs=[{name = "one"}, {name = "two", "operation.events" = '
+      '[{start_s=0.5, height_mm=10.0, rate_mm_s=20.0}, {start_s=2.5, height_mm=-10.0, rate_mm_s=20.0}]}]'],
+     "montecarlo.designs[1].operation.events[1].start_s"),
+    (["operation.events=[]"], "operation.events"),
+])
+def test_a_montecarlo_study_refuses_events_it_cannot_run(extra, key):
+    from diffsusp.studies.montecarlo import study as MC
+
+    with pytest.raises(ConfigError) as err:
+        MC.load(None, _MC + extra, warn=lambda m: None)
+    assert err.value.key == key, str(err.value)

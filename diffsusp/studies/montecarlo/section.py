@@ -28,7 +28,14 @@ METRICS = {
     "dynamic_tyre_load": (True, "max", "dynamic tyre load coefficient"),
     "empty_time_s": (True, "max", "time with an empty accumulator"),
     "min_stability_angle_deg": (False, "min", "smallest stability angle"),  # needs vehicle.cg_z_m (docs/model.md 10)
+    # the lift and lower events' (docs/model.md section 11): need [operation] events
+    "event_attitude_error_mrad": (False, "max", "event attitude error"),
+    "event_height_error_mm": (False, "max", "event height error"),
+    "event_settle_s": (False, "max", "time to settle"),
+    "reconnect_step_bar": (True, "absmax", "reconnection step"),  # p_acc - p_node as the 2/2 valve reopens
+    "reconnect_surge_bar": (True, "max", "reconnection surge"),
 }
+EVENT_METRICS = tuple(m for m in METRICS if m.startswith(("event_", "reconnect_")))
 
 
 def _quantity(name: str) -> str:
@@ -56,10 +63,10 @@ class Criterion:
 
 _CRITERION = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=|>|<)\s*([-+]?[0-9.]+(?:[eE][-+]?[0-9]+)?)\s*$")
 
-_DESIGN_SECTIONS = ("vehicle", "linkage", "cylinder", "oil", "accumulator", "impact", "route")
+_DESIGN_SECTIONS = ("vehicle", "linkage", "cylinder", "oil", "accumulator", "impact", "route", "operation")
 
 _DESIGNS_ALLOWED = ('a non-empty list of tables {name = "...", "section.key" = value, ...} with distinct names and '
-                    "keys of the vehicle, linkage, cylinder, oil, accumulator, impact or route sections")
+                    "keys of the vehicle, linkage, cylinder, oil, accumulator, impact, route or operation sections")
 
 _CRITERIA_ALLOWED = 'a list of "metric > value" or "metric < value" strings (value in the metric\'s unit)'
 
@@ -230,9 +237,12 @@ def parse_criterion(text: str, key: str = "montecarlo.criteria") -> Criterion:
 
 
 def worst(name: str, values) -> np.ndarray:
-    """Worst-cylinder value of a metric (max over the cylinders, min for min_pressure_bar); scalars as they are."""
+    """Worst-cylinder value of a metric (max over the cylinders, min for min_pressure_bar, the signed value of the
+    largest magnitude for reconnect_step_bar); scalars as they are."""
     per_corner, how, _ = METRICS[name]
     v = np.asarray(values, dtype=float)
     if not per_corner:
         return v
+    if how == "absmax":
+        return np.take_along_axis(v, np.argmax(np.abs(v), axis=-1)[..., None], axis=-1)[..., 0]
     return v.min(axis=-1) if how == "min" else v.max(axis=-1)

@@ -189,7 +189,8 @@ def _design_config(cfg: dict, design: dict, where: str) -> dict:
     try:
         return C.with_values(cfg, design["set"])
     except ConfigError as e:
-        raise ConfigError(f"{where}.{e.key}" if e.key.count(".") == 1 else where, e.value, e.allowed) from None
+        named = e.key.split(".")[0] in C.SECTIONS and "." in e.key  # a section's key, or a row of its table's
+        raise ConfigError(f"{where}.{e.key}" if named else where, e.value, e.allowed) from None
 
 
 def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: bool = True) -> Study:
@@ -213,7 +214,8 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     budget.check({**cfg, SECTION.name: mc}, size(cfg, mc), yes=yes)  # before any road or compilation (the step's pilot)
     designs = [_design_config(cfg, d, f"montecarlo.designs[{i}]") for i, d in enumerate(mc["designs"])]
     auto = cfg["solver"]["dt_s"] == C.AUTO  # the step is chosen once every design has passed its checks
-    opts = dataclasses.replace(build.to_options(cfg, dt_s=1e-3 if auto else None), save_every=0)
+    opts = dataclasses.replace(build.to_options(cfg, dt_s=1e-3 if auto else None), save_every=0,
+                               operation=_operation_needs(mc, designs))  # the designs' checks see the circuit
     fallback = dataclasses.replace(opts, method=mc["fallback_method"]) if mc["fallback_method"] else None
     params, resolved = [], []
     pending = C.implausible({**cfg, SECTION.name: mc})  # printed once every design has passed its checks
@@ -304,6 +306,26 @@ def _stability_needs(mc: dict, designs: list) -> tuple:
                           "three or more groups whose load centres span a support polygon, for the metric "
                           "min_stability_angle_deg (montecarlo.metrics or montecarlo.criteria)")
     return support
+
+
+def _operation_needs(mc: dict, designs: list) -> bool:
+    """Whether the study's runs carry the supply circuit (``Options.operation``): where some design has levelling
+    on or events (docs/model.md section 11). Every design then needs as many events (one program runs them all),
+    and an event metric needs events in every design (refused naming the key otherwise)."""
+    from .section import EVENT_METRICS
+
+    counts = [len(d["operation"]["events"]) for d in designs]
+    if len(set(counts)) > 1:
+        i = next(i for i, c in enumerate(counts) if c != counts[0])
+        where = f"montecarlo.designs[{i}].operation.events" if "operation.events" in mc["designs"][i]["set"] \
+            else "operation.events"
+        raise ConfigError(where, designs[i]["operation"]["events"],
+                          f"as many events as every other design ({counts[0]}): one program runs them all")
+    asked = [m for m in mc["metrics"] if m in EVENT_METRICS]
+    if asked and not counts[0]:
+        raise ConfigError("operation.events", [], f"at least one lift or lower event for the metric {asked[0]} "
+                          "(montecarlo.metrics or montecarlo.criteria)")
+    return any(C.operation_active(d) for d in designs)
 
 
 def _case_routes(cases: tuple, case_cfgs: list):
