@@ -58,7 +58,11 @@ def _jax_rates(opts):
     return jax.jit(jax.vmap(both, in_axes=(0, 0, 0, None, None)))
 
 
-# name: (parameter changes, groups, links, wheel input)
+# An event of 3 + 5 s raising 30 mm, one lowering it again, and the levelling loop on (docs/model.md section 11).
+SUPPLY = {"operation__event_start_s": [3.0, 10.0], "operation__event_height_m": [0.03, -0.03],
+          "operation__event_rate_mps": [0.01, 0.01], "operation__k_p_per_s": 1.0 / 3.0, "operation__k_i_per_s2": 1 / 27}
+
+# name: (parameter changes, groups, links, wheel input); parameters of the supply circuit turn it on
 CASES = {
     "default": ({}, P.THREE_POINT, False, "road"),
     "4-point, valve closed 3-8 s, smooth off-centre impact": (
@@ -84,6 +88,13 @@ CASES = {
         {**SIX_LINES, "vehicle__cg_z_m": 2.0}, P.three_point(6), False, "route"),
     "route, default vehicle, CG 1.5 m high, 4-point: braking to a stop on a right bend": (
         {"vehicle__cg_z_m": 1.5, "vehicle__cg_y_m": 0.1}, P.FOUR_POINT, False, "route-stop"),
+    # the supply circuit (docs/model.md section 11): its rates at random states, which exercise every clip
+    "supply, levelling on, an isolated lift at 3-8 s and a lowering at 10-15 s": (
+        {**SUPPLY, "operation__isolate": 1.0, "operation__compensate": 0.0},
+        P.THREE_POINT, False, "road"),
+    "supply, links, 6 lines, 4-point, compensated, a small pump (flow sharing), relief at 250 bar": (
+        {**SIX_LINES, **SUPPLY, "operation__pump_flow_m3s": 0.5e-3, "operation__relief_Pa": 250e5},
+        P.four_point(6), True, "road"),
 }
 ROUTES = {  # (lengths, grades, cross-slopes, curvatures, end speeds, transition), docs/model.md section 10
     "route": ([12.0, 15.0, 40.0], [0.0, 0.08, 0.03], [0.0, 0.02, -0.03], [0.0, 1 / 40.0, 1 / 25.0],
@@ -104,7 +115,7 @@ def _route_wheel(name):
 def _case(case):
     changes, groups, links, wheel = CASES[case]
     p = _params(**changes)
-    opts = diffsusp.Options(groups=groups, links=links)
+    opts = diffsusp.Options(groups=groups, links=links, operation=any(k.startswith("operation__") for k in changes))
     if wheel.startswith("route"):
         return p, opts, groups, links, _route_wheel(wheel)
     return p, opts, groups, links, _wheel() if wheel == "road" else _history(2 * len(np.atleast_1d(
@@ -113,14 +124,16 @@ def _case(case):
 
 def _assert_close(a, b, what):
     err = np.abs(np.asarray(a) - np.asarray(b))
-    bad = err > RTOL * np.abs(np.asarray(b))
+    # An absolute floor far below any physical rate: a relief valve's softplus far below its set pressure is a
+    # subnormal in one implementation and 0 in the other.
+    bad = err > RTOL * np.abs(np.asarray(b)) + 1e-290
     assert not bad.any(), f"{what}: entries {np.flatnonzero(bad)} differ, rel {np.max(err / np.abs(b))}"
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_static_state_matches(case):
     p, opts, groups, links, _ = _case(case)
-    c = RN.Constants(p, groups, links)
+    c = RN.Constants(p, groups, links, opts.operation)
     _assert_close(c.static_state(), model.static_state(p, opts), "static state")
 
 
@@ -130,7 +143,7 @@ def test_rates_match_at_random_states_on_a_road(case):
     volumes within +-50 % of rest (the empty case then presses the diaphragm against its stop), at random
     times on a road and at the edges of the impact and of the valve's isolation window."""
     p, opts, groups, links, wheel = _case(case)
-    f = RN.ScaledRHS(p, wheel, groups, links)
+    f = RN.ScaledRHS(p, wheel, groups, links, opts.operation)
     rng = np.random.default_rng(sum(map(ord, case)))
     times = np.concatenate([rng.uniform(0.0, 20.0, N_TIMES - 6), [0.0, 3.0, 8.0, 10.0, 10.01, 10.1]])
     spread = np.where(np.arange(times.size) % 2 == 0, 1.0, 30.0)
@@ -148,8 +161,8 @@ def test_rates_match_at_random_states_on_a_road(case):
 def test_rest_is_an_equilibrium(case):
     """Every rate of the NumPy model vanishes at its static state on flat ground before the impact: the load
     split, the static pressures, the tyre deflections and the accumulators' charge agree with each other."""
-    p, _, groups, links, _ = _case(case)
-    f = RN.ScaledRHS(p, road.flat_road(), groups, links)
+    p, opts, groups, links, _ = _case(case)
+    f = RN.ScaledRHS(p, road.flat_road(), groups, links, opts.operation)
     np.testing.assert_allclose(f(1.0, np.zeros(f.size)), 0.0, atol=1e-9)
 
 

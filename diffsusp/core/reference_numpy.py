@@ -57,7 +57,13 @@ Equations (SI; ISO 8855 axes x forward, y left, z up; cylinder i at (x_i, y_i), 
   a road (``tracks`` None) gives cylinder 2k track 0 and 2k + 1 track 1, line i at s = v t - (x_1 - x_i);
   explicit histories give cylinder i row ``tracks[i]`` with no lag;
 - route (section 10): line 1 at s(t) instead of v t (constant acceleration along each segment), the ground
-  ``integral of grade ds + y cross_slope(s)`` added at every wheel, ``a_y = v^2 kappa`` at the CG's distance.
+  ``integral of grade ds + y cross_slope(s)`` added at every wheel, ``a_y = v^2 kappa`` at the CG's distance;
+- supply circuit (section 11, ``operation``): 3 G + 4 more states (spool flows, the loop's integrals, the
+  filtered roll, pitch, mean lift and command, relief oil); the command a sum over the events of
+  ``sign r (ramp(t - t0) - ramp(t - t0 - |h|/r))``, ramp the integral of the raised-cosine step over the blend;
+  ``e_g = a_g th_x,f + b_g th_y,f + h_f - Z_f``; the spool ``Q_v' = (sat(Q_cmd) - Q_v) / tau_v``; the delivered
+  flow through the compensators, the pump's flow sharing and the lowering clip; the relief's softplus; the
+  compensated accumulators' pilot flow into the gas while an event shuts the valve.
 """
 
 from __future__ import annotations
@@ -123,10 +129,13 @@ class Constants:
     with the derived constants computed once. ``links``: cylinders joined to their group's manifold by lines
     (``params.link``) rather than forming one node."""
 
-    def __init__(self, params, groups, links=False):
+    def __init__(self, params, groups, links=False, operation=False):
         for name in ("vehicle", "linkage", "cylinder", "oil", "accumulator", "impact"):
             setattr(self, name, _numbers(getattr(params, name)))
         self.links = bool(links)
+        self.operation = bool(operation)
+        self.op = {f.name: np.asarray(getattr(params.operation, f.name), dtype=float)
+                   for f in dataclasses.fields(params.operation)} if self.operation else None
         self.link = _numbers(params.link) if self.links else None
         veh, link, cyl, oil, acc = self.vehicle, self.linkage, self.cylinder, self.oil, self.accumulator
         self.axle_x = np.atleast_1d(np.asarray(veh["axle_x_m"], dtype=float))
@@ -181,7 +190,8 @@ class Constants:
     # --- state layout ---
     @property
     def size(self):
-        return 6 + 5 * self.n_cylinders + self.n_groups + (2 * self.n_cylinders if self.links else 0)
+        base = 6 + 5 * self.n_cylinders + self.n_groups + (2 * self.n_cylinders if self.links else 0)
+        return base + (3 * self.n_groups + 4 if self.operation else 0)
 
     def slices(self):
         """Index slices of the state: positions, velocities, node pressures, Q, V_g, T, and with links p_cyl, q."""
@@ -190,6 +200,9 @@ class Constants:
         start = 6 + 2 * n + G
         for name in ("Q", "vg", "T") + (("p_cyl", "q") if self.links else ()):
             s[name], start = slice(start, start + n), start + n
+        if self.operation:
+            for name, count in (("valve", G), ("integral", G), ("filters", 4), ("relief", G)):
+                s[name], start = slice(start, start + count), start + count
         return s
 
     # --- linkage (seed Eqs. 1-6) ---
@@ -256,6 +269,8 @@ class Constants:
                  np.full(n, self.accumulator["wall_temperature_K"])]
         if self.links:
             parts += [p[cg], np.zeros(n)]
+        if self.operation:
+            parts += [np.zeros(3 * self.n_groups + 4)]
         return np.concatenate(parts)
 
     def scale(self):
@@ -264,7 +279,53 @@ class Constants:
                  np.full(n, 1e-3), np.ones(n)]
         if self.links:
             parts += [np.full(n, 1e5), np.full(n, 1e-3)]
+        if self.operation:
+            parts += [np.full(3 * self.n_groups + 4, 1e-3)]
         return np.concatenate(parts)
+
+    # --- the supply circuit (section 11) ---
+    def _events(self):
+        op = self.op
+        start, height, rate = (np.atleast_1d(op[k]) for k in ("event_start_s", "event_height_m", "event_rate_mps"))
+        return start, height, rate, start + np.abs(height) / rate + float(op["blend_s"])
+
+    def in_event(self, t):
+        start, _, _, end = self._events()
+        return float(np.any((t >= start) & (t < end)))
+
+    def command(self, t):
+        """(Z_ref, dZ_ref/dt) at time t: each event's velocity a raised-cosine step up over the blend, held, and
+        the same step down |h| / r later."""
+        b = float(self.op["blend_s"])
+        z = v = 0.0
+        for t0, h, r, _ in zip(*self._events()):
+            for sign, tau in ((1.0, t - t0), (-1.0, t - t0 - abs(h) / r)):
+                if tau <= 0:
+                    continue
+                if tau < b:
+                    step, ramp = 0.5 * (1 - math.cos(math.pi * tau / b)), 0.5 * (tau - b / math.pi * math.sin(math.pi * tau / b))
+                else:
+                    step, ramp = 1.0, tau - 0.5 * b
+                z += sign * np.sign(h) * r * ramp
+                v += sign * np.sign(h) * r * step
+        return z, v
+
+    def supply(self, p_node, q_valve):
+        """(delivered flow, relief flow) of each group, m^3/s."""
+        op = self.op
+        sp = lambda a: np.logaddexp(a, 0.0)  # noqa: E731 (softplus)
+        clip01 = lambda a: 0.02 * (sp(a / 0.02) - sp((a - 1.0) / 0.02))  # noqa: E731
+        w = 0.5e5
+        highest = w * np.log(np.sum(np.exp((p_node - p_node.max()) / w))) + p_node.max()
+        pump = -w * np.logaddexp(-(highest + op["pump_margin_Pa"]) / w, -op["pump_max_Pa"] / w)
+        share_up = 0.5 * (1.0 + np.tanh(0.5 * q_valve / (1e-3 * op["valve_flow_m3s"])))
+        up = q_valve * share_up * clip01((pump - p_node) / op["compensator_Pa"])
+        down = q_valve * (1.0 - share_up) * clip01(p_node / op["lowering_min_Pa"])
+        demand = up.sum() / op["pump_flow_m3s"]
+        delivered = up / (1.0 + 0.02 * sp((demand - 1.0) / 0.02)) + down
+        width = 0.02 * op["relief_override_Pa"]
+        relief = op["relief_flow_m3s"] * width * sp((p_node - op["relief_Pa"]) / width) / op["relief_override_Pa"]
+        return delivered, relief
 
     def impact_force(self, t):
         imp = self.impact
@@ -278,7 +339,8 @@ class Constants:
     def valve_open(self, t):
         acc = self.accumulator
         isolated = acc["isolated_from_s"] <= t < acc["isolated_until_s"]
-        return acc["connected"] * (0.0 if isolated else 1.0)
+        lifting = self.operation and float(self.op["isolate"]) > 0 and self.in_event(t) > 0
+        return acc["connected"] * (0.0 if isolated or lifting else 1.0)
 
 
 class Route:
@@ -434,9 +496,13 @@ def rates(t, x, c: Constants, road: Road):
     zdd = (F_tyre - G) / veh["unsprung_mass_kg"] - GRAVITY
 
     open_ = c.valve_open(t)
-    drive = p - c.accumulator_pressure(vg, T) - c.resistance * Q - c.orifice_k * Q * np.abs(Q)
+    p_acc = c.accumulator_pressure(vg, T)
+    drive = p - p_acc - c.resistance * Q - c.orifice_k * Q * np.abs(Q)
     dQ = open_ * drive / c.inertance - (1.0 - open_) * Q / acc["valve_time_constant_s"]
     dvg = -open_ * Q
+    if c.operation and float(c.op["compensate"]) * float(c.op["isolate"]) > 0 and c.in_event(t) > 0:
+        p_gas = c.gas_mR * T / vg  # absolute: the gas's adiabatic compliance V_g / (gamma p)
+        dvg = dvg - acc["connected"] * (p - p_acc) * vg / (acc["gamma"] * p_gas * float(c.op["compensation_s"]))
     dT = (acc["wall_temperature_K"] - T) / acc["thermal_time_constant_s"] - (acc["gamma"] - 1.0) * T * dvg / vg
     chamber = cyl["dead_volume_m3"] + c.area * (cyl["oil_column_m"] + stroke)  # oil in each cylinder, m^3
     out = c.area * stroke_rate + open_ * Q  # oil leaving each cylinder's chamber towards the plunger and accumulator
@@ -450,6 +516,24 @@ def rates(t, x, c: Constants, road: Road):
     else:
         dp = -K / (c.membership @ chamber) * (c.membership @ out)
         tail = []
+    if c.operation:
+        op = c.op
+        q_valve, integral, filt = x[sl["valve"]], x[sl["integral"]], x[sl["filters"]]
+        z_ref, v_ref = c.command(t)
+        lift = -np.mean(u)
+        a_g = (c.membership @ c.arm_x) / c.membership.sum(axis=1)
+        b_g = (c.membership @ c.arm_y) / c.membership.sum(axis=1)
+        error = a_g * filt[0] + b_g * filt[1] + filt[2] - filt[3]
+        q_cmd = (c.membership @ (c.area * ratio)) * (v_ref - op["k_p_per_s"] * error - op["k_i_per_s2"] * integral)
+        rated = op["valve_flow_m3s"]
+        sp = lambda a: np.logaddexp(a, 0.0)  # noqa: E731
+        w = 0.02 * rated
+        sat = -rated + w * (sp((q_cmd + rated) / w) - sp((q_cmd - rated) / w))
+        delivered, relief = c.supply(p_node, q_valve)
+        stiffness = K / c.manifold_volume if c.links else K / (c.membership @ chamber)
+        dp = dp + stiffness * (delivered - relief)
+        tail += [(sat - q_valve) / op["valve_lag_s"], error, (np.array([thx, thy, lift, z_ref]) - filt) / op["filter_s"],
+                 relief]
 
     return np.concatenate([[Zd, thxd, thyd], zd, [Zdd, thxdd, thydd], zdd, dp, dQ, dvg, dT] + tail)
 
@@ -462,8 +546,8 @@ class ScaledRHS:
     state; ``corner_pressure_bar(y)`` gives the pressure in each cylinder, bar.
     """
 
-    def __init__(self, params, wheel, groups, links=False):
-        self.constants = Constants(params, groups, links)
+    def __init__(self, params, wheel, groups, links=False, operation=False):
+        self.constants = Constants(params, groups, links, operation)
         self.road = Road(wheel, self.constants.axle_x, self.constants.vehicle["track_m"])
         self.ref = self.constants.static_state()
         self.scale_ = self.constants.scale()
