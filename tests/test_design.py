@@ -352,8 +352,9 @@ def test_cli_run_writes_outputs(capsys, tmp_path):
     names = [r["name"] for r in doc["constraints"]]
     assert names[:len(D.CONSTRAINTS)] == list(D.CONSTRAINTS) and "accumulator.volume_L bounds" in names
     assert all(isinstance(r["active"], bool) for r in doc["constraints"])
-    # every value is there but the stability angle's, absent (null) without vehicle.cg_z_m
-    assert [r["name"] for r in doc["constraints"] if r["value"] is None] == ["stability"]
+    # every value is there but the stability angle's, absent (null) without vehicle.cg_z_m, and the reconnection
+    # surge's, absent without lift or lower events
+    assert [r["name"] for r in doc["constraints"] if r["value"] is None] == ["stability", "reconnect"]
     assert set(doc["design"]) == {"accumulator.volume_L", "accumulator.precharge_bar"}
     assert "pressure_band_bar" in doc["metrics"]["hard"] and "fixed_by" in doc["degeneracy"]
     rows = (out / "history.csv").read_text().strip().splitlines()

@@ -307,3 +307,17 @@ def test_a_montecarlo_study_refuses_events_it_cannot_run(extra, key):
     with pytest.raises(ConfigError) as err:
         MC.load(None, _MC + extra, warn=lambda m: None)
     assert err.value.key == key, str(err.value)
+
+
+@pytest.mark.parametrize("extra, key", [
+    (['design.constraints=["reconnect"]'], "operation.events"),
+    (['design.free=["operation.k_p_per_s"]', "operation.events=[{start_s=0.5, height_mm=20.0, rate_mm_s=20.0}]"],
+     "operation.levelling"),
+])
+def test_a_sizing_refuses_lift_constraints_and_gains_it_cannot_use(extra, key):
+    """The reconnection constraint needs events; the levelling gains are free variables only with levelling on."""
+    from diffsusp.studies.design.section import SECTION
+
+    with pytest.raises(ConfigError) as err:
+        C.load_config(None, extra, sections=(SECTION,))
+    assert err.value.key == key, str(err.value)

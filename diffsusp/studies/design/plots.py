@@ -18,7 +18,7 @@ from .study import Problem
 DPI = 130
 
 _COLOURS = {"impact": "#d62728", "height": "#9467bd", "ratio": "#8c564b", "precharge": "#1f77b4",
-            "empty": "#e377c2", "stability": "#17becf"}
+            "empty": "#e377c2", "stability": "#17becf", "reconnect": "#bcbd22"}
 
 
 def plot_map(problem: Problem, out: Outcome, axes=None, values=None, extra_points=(), title="", scan=None):

@@ -34,13 +34,16 @@ def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
         "empty": float(np.max(h["empty_time_s"])),
         # absent (NaN) without a support: no vehicle.cg_z_m
         "stability": float(np.min(h["min_stability_angle_deg"])) if "min_stability_angle_deg" in h else math.nan,
+        # absent (NaN) without lift or lower events
+        "reconnect": float(np.max(h["reconnect_surge_bar"])) if "reconnect_surge_bar" in h else math.nan,
     }
     smooth = {"impact": float(np.max(val["impact_bar"])), "height": float(np.max(val["height_mm"])),
               "ratio": float(np.max(val["ratio"])), "precharge": float(np.max(val["precharge_over_pmin"])),
-              "empty": float(np.max(val["empty_s"])), "stability": float(np.min(val["stability_deg"]))}
+              "empty": float(np.max(val["empty_s"])), "stability": float(np.min(val["stability_deg"])),
+              "reconnect": float(np.max(val["surge_bar"]))}
     limit = {"impact": float(c["impact_limit_bar"]), "height": float(c["height_limit_mm"]),
              "ratio": float(c["pressure_ratio_max"]), "precharge": float(c["precharge_fraction"]), "empty": 0.0,
-             "stability": float(c["stability_limit_deg"])}
+             "stability": float(c["stability_limit_deg"]), "reconnect": float(c["reconnect_limit_bar"])}
     rows = []
     for i, name in enumerate(CONSTRAINTS):
         text, unit, op = CONSTRAINT_TEXT[name]
@@ -48,7 +51,8 @@ def constraint_table(problem: Problem, e: Evaluation, lam=None) -> list[dict]:
         g = float(e.g[i])
         # an empty time below half a step is none: its smooth form leaves values like 1e-40 s, not a step
         ok = {"empty": lambda v: v <= 0.5 * problem.spec.opts.dt_s,
-              "stability": lambda v: not v < limit[name]}.get(name, lambda v: v <= limit[name])(hard[name])
+              "stability": lambda v: not v < limit[name],  # NaN (none to check): met
+              "reconnect": lambda v: not v > limit[name]}.get(name, lambda v: v <= limit[name])(hard[name])
         lam_i = 0.0 if lam is None else float(lam[i])
         active = enforced and (lam_i > 0 or abs(g) <= 10 * d["tolerance"])
         rows.append({"name": name, "what": text, "unit": unit, "limit": limit[name], "relation": op,

@@ -11,8 +11,9 @@ from ...errors import ConfigError
 from ...setup import config as C
 from ...setup import schema
 
-CONSTRAINTS = ("impact", "height", "ratio", "precharge", "empty", "stability")
-# Enforced unless design.constraints says otherwise; "stability" needs vehicle.cg_z_m and is only asked for.
+CONSTRAINTS = ("impact", "height", "ratio", "precharge", "empty", "stability", "reconnect")
+# Enforced unless design.constraints says otherwise; "stability" needs vehicle.cg_z_m, "reconnect" lift or lower
+# events ([operation], docs/model.md section 11): both only asked for.
 DEFAULT_CONSTRAINTS = ("impact", "height", "ratio", "precharge", "empty")
 
 OBJECTIVES = {
@@ -61,6 +62,13 @@ FREE = {f.name: f for f in (
          "line bore"),
     Free("accumulator.line_length_m", "accumulator__line_length_m", 1.0, "m", "line_length_bounds_m", (0.2, 3.0),
          "line length"),
+    # the supply circuit's (docs/model.md section 11): the levelling loop's gains need operation.levelling = true
+    Free("operation.k_p_per_s", "operation__k_p_per_s", 1.0, "1/s", "k_p_bounds_per_s", (0.05, 5.0),
+         "levelling gain k_p"),
+    Free("operation.k_i_per_s2", "operation__k_i_per_s2", 1.0, "1/s^2", "k_i_bounds_per_s2", (0.005, 2.0),
+         "levelling gain k_i"),
+    Free("operation.valve_flow_L_per_min", "operation__valve_flow_m3s", U.LITRE / 60.0, "L/min",
+         "valve_flow_bounds_L_per_min", (10.0, 400.0), "rated valve flow"),
 )}
 
 VOLUME, PRECHARGE = "accumulator.volume_L", "accumulator.precharge_bar"
@@ -90,7 +98,10 @@ KEYS: tuple[schema.Key, ...] = (
          "cost added per litre of accumulator volume (mass, price); 0: none", lambda v: v >= 0),
     _key("constraints", "names", list(DEFAULT_CONSTRAINTS), "-", "a list of distinct names among "
          + ", ".join(CONSTRAINTS), "constraints enforced (all are reported; stability, the smallest stability angle "
-         "at least route.stability_limit_deg, needs vehicle.cg_z_m)", choices=CONSTRAINTS),
+         "at least route.stability_limit_deg, needs vehicle.cg_z_m; reconnect, the surge as the 2/2 valves reopen "
+         "after an event at most reconnect_limit_bar, needs operation.events)", choices=CONSTRAINTS),
+    _key("reconnect_limit_bar", "float", 1.0, "bar", "> 0", "limit of the pressure surge in the second after the "
+         "2/2 valves reopen at an event's end (every cylinder, every road)", lambda v: v > 0),
     _key("impact_limit_bar", "float", 20.0, "bar", "> 0", "impact pressure limit (every cylinder, every road)",
          lambda v: v > 0),
     _key("height_limit_mm", "float", 50.0, "mm", "> 0", "platform height change limit", lambda v: v > 0),
@@ -130,6 +141,7 @@ LIMITS = {
     "design.volume_cost_per_L": ((None, 1e6), (0.0, 1e3)),
     "design.impact_limit_bar": ((None, 1000.0), (1.0, 200.0)),
     "design.height_limit_mm": ((None, 1e4), (1.0, 500.0)),
+    "design.reconnect_limit_bar": ((None, 1000.0), (0.01, 50.0)),
     "design.pressure_ratio_max": ((None, 1000.0), (2.0, 20.0)),
     "design.precharge_fraction": ((0.0, 1.0), (0.5, 1.0)),
     "design.scan_points": ((1, 8), (1, 8)),
@@ -167,6 +179,13 @@ def _check(values: dict, cfg: dict) -> dict:
                           f"an integer with scan_points^{n_free} <= 256 ({n_free} free variables)")
     if not cfg["accumulator"]["connected"]:
         raise ConfigError("accumulator.connected", False, "true: the accumulators must be connected to be sized")
+    gains = [n for n in free if n in ("operation.k_p_per_s", "operation.k_i_per_s2")]
+    if gains and not cfg["operation"]["levelling"]:
+        raise ConfigError("operation.levelling", False, f"true to free {gains[0]} (design.free): with levelling off "
+                          "the loop's gains are 0")
+    if "reconnect" in values["constraints"] and not cfg["operation"]["events"]:
+        raise ConfigError("operation.events", [], "at least one lift or lower event for the constraint reconnect in "
+                          "design.constraints")
     kind = cfg["road"]["kind"]
     if kind != "iso8608" and values["n_roads"] != 1:
         raise ConfigError("design.n_roads", values["n_roads"],
@@ -216,4 +235,5 @@ CONSTRAINT_TEXT = {
     "precharge": ("precharge / lowest working pressure", "-", "<="),
     "empty": ("time with an empty accumulator", "s", "="),
     "stability": ("smallest stability angle of the support", "deg", ">="),
+    "reconnect": ("surge as the 2/2 valves reopen", "bar", "<="),
 }

@@ -204,6 +204,7 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn, estimate: str 
         "impact_limit_bar": design["impact_limit_bar"], "height_limit_mm": design["height_limit_mm"],
         "pressure_ratio_max": ratio, "precharge_fraction": frac,
         "volume_cost_per_L": design["volume_cost_per_L"], "stability_limit_deg": cfg["route"]["stability_limit_deg"],
+        "reconnect_limit_bar": design["reconnect_limit_bar"],
         "enforce": [1.0 if c in enforce else 0.0 for c in CONSTRAINTS],
     }
     consts = {k: np.asarray(v, dtype=float) for k, v in consts.items()}
@@ -325,6 +326,12 @@ def _outputs(z, base, wheels, consts, spec: Spec):
     # Without a support (no vehicle.cg_z_m) there is no angle: the row reads -1 (met) and cannot be enforced.
     stable = "min_stability_angle_deg" in s
     angle = s["min_stability_angle_deg"] - opts.smooth_deg * log_n if stable else jnp.full_like(height, jnp.nan)
+    # The smooth surge (a mean-log-sum-exp over the samples, then over the events) plus its margin bounds the hard
+    # one above. Without events there is none: the row reads -1 (met) and cannot be enforced.
+    events = "reconnect_surge_bar" in s
+    n_events = max(int(np.shape(params.operation.event_start_s)[-1]), 1)  # the soft max over the events: log E more
+    surge = (jnp.max(s["reconnect_surge_bar"], axis=-1) + tb * (log_n + math.log(n_events)) if events
+             else jnp.full_like(height, jnp.nan))
     g_road = jnp.stack([
         impact / consts["impact_limit_bar"] - 1.0,
         height / consts["height_limit_mm"] - 1.0,
@@ -332,6 +339,7 @@ def _outputs(z, base, wheels, consts, spec: Spec):
         pre / consts["precharge_fraction"] - 1.0,
         jnp.log2(1.0 + empty / (0.5 * opts.dt_s)) - 1.0,
         1.0 - angle / consts["stability_limit_deg"] if stable else -jnp.ones_like(height),
+        surge / consts["reconnect_limit_bar"] - 1.0 if events else -jnp.ones_like(height),
     ])
     g = _logsumexp_max(g_road, ROAD_TEMPERATURE, axis=1)
     aux = {
@@ -341,7 +349,7 @@ def _outputs(z, base, wheels, consts, spec: Spec):
         "hard": dict(h),
         "smooth": dict(s),
         "value": {"impact_bar": impact, "height_mm": height, "ratio": ratio, "precharge_over_pmin": pre,
-                  "empty_s": empty, "stability_deg": angle},
+                  "empty_s": empty, "stability_deg": angle, "surge_bar": surge},
     }
     return jnp.concatenate([f[None], g]), aux
 
