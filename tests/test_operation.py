@@ -92,7 +92,7 @@ def test_a_relief_valve_holds_its_set_pressure_plus_the_override_at_its_rated_fl
     op = P.Operation()
     at = jnp.asarray([op.relief_Pa + op.relief_override_Pa])
     assert float(OP.relief_flow(at, op)[0]) == pytest.approx(op.relief_flow_m3s, rel=1e-9)
-    assert float(OP.relief_flow(jnp.asarray([op.relief_Pa - 5 * BAR]), op)[0]) < 1e-12 * op.relief_flow_m3s  # shut
+    assert float(OP.relief_flow(jnp.asarray([op.relief_Pa - 5 * BAR]), op)[0]) == 0.0  # shut below
     # the equilibrium of a node fed its rated flow: the relief's flow out equals it
     params = P.replace(P.default_params(), accumulator__connected=jnp.asarray(0.0),
                        operation__pump_flow_m3s=jnp.asarray(1.0))  # no sharing of the pump's flow

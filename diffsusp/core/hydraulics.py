@@ -203,27 +203,25 @@ def valve_open(t, acc, op=None):
     return open_
 
 
-def pilot_flow(p_node, gas_volume, temperature, gate, acc, op):
-    """The compensating pilot flow into each isolated accumulator (m^3/s, from the supply, not the node;
-    docs/model.md section 11): ``(p_node - p_acc) / R_comp`` with ``R_comp = tau_comp / C_gas`` and ``C_gas =
-    V_g / (gamma p_gas_abs)`` the gas's adiabatic compliance, so that the accumulator follows its cylinder's
-    pressure with the time constant ``compensation_s``; ``gate``: 1 where compensation runs, else 0."""
-    p_gas = gas_pressure_abs(gas_volume, temperature, acc)
-    p_acc = p_gas - P_ATM + stop_pressure(acc.volume_m3 - gas_volume, acc)
-    return gate * (p_node - p_acc) * gas_volume / (acc.gamma * p_gas * op.compensation_s)
+def pilot_conductance(gas_volume, temperature, acc, compensation_s):
+    """``1 / R_comp = C_gas / tau_comp`` of the compensating pilot flow into an isolated accumulator (m^3/s per Pa;
+    docs/model.md section 11): ``C_gas = V_g / (gamma p_gas_abs)``, the gas's adiabatic compliance, so that the
+    accumulator follows its cylinder's pressure with the time constant ``compensation_s``. The flow
+    ``(p_node - p_acc) / R_comp`` comes from the supply, not from the node."""
+    return gas_volume / (acc.gamma * gas_pressure_abs(gas_volume, temperature, acc) * compensation_s)
 
 
 def branch_rates(p_node, Q, gas_volume, temperature, open_, acc, oil, pilot=None):
     """Right-hand side of one accumulator branch (line + orifice + gas), arrays per accumulator.
 
     Returns (dQ/dt, dV_g/dt, dT/dt). When the valve is closed the line flow decays with
-    ``valve_time_constant_s`` and no oil reaches the gas but the compensating ``pilot`` flow (m^3/s,
-    :func:`pilot_flow`; None: none).
+    ``valve_time_constant_s`` and no oil reaches the gas but the compensating pilot flow: ``pilot`` its
+    conductance (:func:`pilot_conductance`, times 1 where compensation runs and 0 elsewhere; None: none).
     """
     p_acc = accumulator_pressure(gas_volume, temperature, acc)
     drive = p_node - p_acc - line_resistance(acc, oil) * Q - orifice_drop(Q, acc, oil)
     dQ = open_ * drive / line_inertance(acc, oil) - (1.0 - open_) * Q / acc.valve_time_constant_s
-    dVg = -open_ * Q if pilot is None else -open_ * Q - pilot
+    dVg = -open_ * Q if pilot is None else -open_ * Q - pilot * (p_node - p_acc)
     dT = (acc.wall_temperature_K - temperature) / acc.thermal_time_constant_s - (
         acc.gamma - 1.0
     ) * temperature * dVg / gas_volume

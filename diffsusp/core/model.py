@@ -350,7 +350,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     pilot = None
     if lay.operation:  # the compensated accumulators follow their cylinders while an event isolates them
         gate = acc.connected * op.isolate * op.compensate * OP.in_event(t, op)
-        pilot = H.pilot_flow(p, vg, T, gate, acc, op)
+        pilot = gate * H.pilot_conductance(vg, T, acc, op.compensation_s)
     dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil, pilot)
     out = area * stroke_rate + open_ * Q  # oil leaving each cylinder's chamber but through its link
     if lay.links:
@@ -399,7 +399,7 @@ def _supply(t, x, opts: Options, params: Params, st: Statics, p_node, u, oil_per
     d_valve = (OP.saturate(command, op.valve_flow_m3s) - q_valve) / op.valve_lag_s
     signal = jnp.stack([thx, thy, lift, z_ref + jnp.zeros_like(lift)])
     d_filtered = (signal - filtered) / op.filter_s
-    q_in, q_relief = OP.delivered(p_node, q_valve, op), OP.relief_flow(p_node, op)
+    q_in, q_relief = OP.supply_flows(p_node, q_valve, op)
     entries = dict(command=z_ref, command_rate=v_ref, lift=lift, valve_flow=q_in)
     return q_in, q_relief, [d_valve, error, d_filtered, q_relief], entries
 
@@ -558,8 +558,7 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
         J_leaf[0][0] = J_leaf[0][0] - extra
     J_hub = jnp.zeros_like(x[lay.pressure])
     if lay.operation:  # a relief valve that opens is stiff (its node's rate falls steeply with the pressure above it)
-        p_hub = x[lay.pressure]
-        _, slope = jax.jvp(lambda v: OP.relief_flow(v, params.operation), (p_hub,), (jnp.ones_like(p_hub),))
+        slope = OP.relief_slope(x[lay.pressure], params.operation)
         hub_volume = (params.link.manifold_volume_m3 if lay.links
                       else H.node_volumes(stroke, cyl, cg, lay.n_groups))
         J_hub = -oil.bulk_modulus_Pa / hub_volume * slope

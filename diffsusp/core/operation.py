@@ -11,10 +11,10 @@ arrays of :class:`diffsusp.params.Operation` have the events on their LAST axis,
 - The supply: each valve section delivers its flow while the load-sensing pump's pressure exceeds its group's
   by the compensator's drop, smoothly less below; raising sections share the pump's flow by one common factor;
   lowering to tank is compensated down to ``lowering_min_Pa``; each group's relief valve passes its rated flow
-  at ``relief_override_Pa`` above its set pressure. Smooth clips everywhere, so that gradients pass.
+  at ``relief_override_Pa`` above its set pressure. Smooth clips everywhere (quadratic corners, continuous with
+  their slopes and exact away from them), so that gradients pass.
 """
 
-import jax
 import jax.numpy as jnp
 
 from ..units import BAR
@@ -71,9 +71,22 @@ def in_event(t, op):
     return jnp.any(inside, axis=-1).astype(jnp.result_type(float))
 
 
+def smooth_relu(x, width):
+    """max(x, 0) with a quadratic corner |x| <= width wide: 0 below -width, x above +width, (x + w)^2 / (4 w)
+    between. Continuous with its slope (so that gradients and the W-method's Jacobian pass), exact away from
+    the corner, and cheap: no exponential or logarithm at every stage of every step (docs/performance.md)."""
+    inside = (x + width) ** 2 / (4.0 * width)
+    return jnp.where(x >= width, x, jnp.where(x <= -width, 0.0, inside))
+
+
+def smooth_step(x, width):
+    """The slope of :func:`smooth_relu`: 0 below -width, 1 above, linear between."""
+    return jnp.clip((x + width) / (2.0 * width), 0.0, 1.0)
+
+
 def smooth_clip(x, lo, hi, width):
-    """x clipped to [lo, hi] with softplus corners ``width`` wide (hi > lo)."""
-    return lo + width * (jax.nn.softplus((x - lo) / width) - jax.nn.softplus((x - hi) / width))
+    """x clipped to [lo, hi] with :func:`smooth_relu` corners ``width`` wide (hi - lo > 2 width)."""
+    return lo + smooth_relu(x - lo, width) - smooth_relu(x - hi, width)
 
 
 def saturate(q, rated):
@@ -83,26 +96,42 @@ def saturate(q, rated):
 
 def pump_pressure(p_node, op):
     """The load-sensing pump's pressure (Pa): the highest group pressure plus the margin, at most the maximum
-    (smooth max over the groups, axis 0, and smooth min against the maximum)."""
+    (smooth max over the groups, axis 0, and smooth min against the maximum; exact where they differ by more
+    than ``PRESSURE_SMOOTHING_PA``)."""
     w = PRESSURE_SMOOTHING_PA
-    highest = w * jax.nn.logsumexp(p_node / w, axis=0)
-    return -w * jnp.logaddexp(-(highest + op.pump_margin_Pa) / w, -op.pump_max_Pa / w)
+    highest = p_node[0]
+    for g in range(1, p_node.shape[0]):  # max(a, b) = b + relu(a - b), pairwise
+        highest = p_node[g] + smooth_relu(highest - p_node[g], w)
+    wanted = highest + op.pump_margin_Pa
+    return wanted - smooth_relu(wanted - op.pump_max_Pa, w)
 
 
 def relief_flow(p_node, op):
-    """Each group's relief flow to tank (m^3/s): 0 below the set pressure, its rated flow at the override above."""
-    width = CLIP_WIDTH * op.relief_override_Pa
-    return op.relief_flow_m3s * width * jax.nn.softplus((p_node - op.relief_Pa) / width) / op.relief_override_Pa
+    """Each group's relief flow to tank (m^3/s): 0 below the set pressure, its rated flow at the override above
+    (linear beyond a corner 2 % of the override wide)."""
+    return op.relief_flow_m3s * smooth_relu(p_node - op.relief_Pa, CLIP_WIDTH * op.relief_override_Pa) / (
+        op.relief_override_Pa)
+
+
+def relief_slope(p_node, op):
+    """d relief_flow / d p_node (m^3/s per Pa), for the W-method's hub diagonal."""
+    return op.relief_flow_m3s * smooth_step(p_node - op.relief_Pa, CLIP_WIDTH * op.relief_override_Pa) / (
+        op.relief_override_Pa)
 
 
 def delivered(p_node, valve_flow, op):
     """The flow each valve section delivers into its group's node (m^3/s, + raises, - lowers to tank) for its
     spool's flow ``valve_flow``: the compensators' throttling, the pump's flow shared by the raising sections."""
-    raising_share = jax.nn.sigmoid(valve_flow / (FLOW_SIGN_WIDTH * op.valve_flow_m3s))
+    raising_share = smooth_step(valve_flow, FLOW_SIGN_WIDTH * op.valve_flow_m3s)
     up, down = valve_flow * raising_share, valve_flow * (1.0 - raising_share)  # zero at zero flow, smooth
     drop = (pump_pressure(p_node, op) - p_node) / op.compensator_Pa
     up = up * smooth_clip(drop, 0.0, 1.0, CLIP_WIDTH)
     demand = jnp.sum(up, axis=0) / op.pump_flow_m3s
-    share = 1.0 / (1.0 + CLIP_WIDTH * jax.nn.softplus((demand - 1.0) / CLIP_WIDTH))  # 1 / max(demand, 1)
+    share = 1.0 / (1.0 + smooth_relu(demand - 1.0, CLIP_WIDTH))  # 1 / max(demand, 1)
     down = down * smooth_clip(p_node / op.lowering_min_Pa, 0.0, 1.0, CLIP_WIDTH)
     return up * share + down
+
+
+def supply_flows(p_node, valve_flow, op):
+    """(delivered flow, relief flow) of each group (:func:`delivered`, :func:`relief_flow`)."""
+    return delivered(p_node, valve_flow, op), relief_flow(p_node, op)

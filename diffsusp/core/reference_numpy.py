@@ -62,7 +62,8 @@ Equations (SI; ISO 8855 axes x forward, y left, z up; cylinder i at (x_i, y_i), 
   filtered roll, pitch, mean lift and command, relief oil); the command a sum over the events of
   ``sign r (ramp(t - t0) - ramp(t - t0 - |h|/r))``, ramp the integral of the raised-cosine step over the blend;
   ``e_g = a_g th_x,f + b_g th_y,f + h_f - Z_f``; the spool ``Q_v' = (sat(Q_cmd) - Q_v) / tau_v``; the delivered
-  flow through the compensators, the pump's flow sharing and the lowering clip; the relief's softplus; the
+  flow through the compensators, the pump's flow sharing and the lowering clip; the relief valve; every clip
+  with a quadratic corner (0 below -w, x above w, (x + w)^2 / 4w between); the
   compensated accumulators' pilot flow into the gas while an event shuts the valve.
 """
 
@@ -311,20 +312,23 @@ class Constants:
         return z, v
 
     def supply(self, p_node, q_valve):
-        """(delivered flow, relief flow) of each group, m^3/s."""
+        """(delivered flow, relief flow) of each group, m^3/s; every clip with a quadratic corner (section 11)."""
         op = self.op
-        sp = lambda a: np.logaddexp(a, 0.0)  # noqa: E731 (softplus)
-        clip01 = lambda a: 0.02 * (sp(a / 0.02) - sp((a - 1.0) / 0.02))  # noqa: E731
+        relu = lambda a, w: np.where(a >= w, a, np.where(a <= -w, 0.0, (a + w) ** 2 / (4 * w)))  # noqa: E731
+        step = lambda a, w: np.clip((a + w) / (2 * w), 0.0, 1.0)  # noqa: E731
+        clip01 = lambda a: relu(a, 0.02) - relu(a - 1.0, 0.02)  # noqa: E731
         w = 0.5e5
-        highest = w * np.log(np.sum(np.exp((p_node - p_node.max()) / w))) + p_node.max()
-        pump = -w * np.logaddexp(-(highest + op["pump_margin_Pa"]) / w, -op["pump_max_Pa"] / w)
-        share_up = 0.5 * (1.0 + np.tanh(0.5 * q_valve / (1e-3 * op["valve_flow_m3s"])))
+        highest = p_node[0]
+        for g in range(1, p_node.size):
+            highest = p_node[g] + relu(highest - p_node[g], w)
+        pump = highest + op["pump_margin_Pa"] - relu(highest + op["pump_margin_Pa"] - op["pump_max_Pa"], w)
+        share_up = step(q_valve, 1e-3 * op["valve_flow_m3s"])
         up = q_valve * share_up * clip01((pump - p_node) / op["compensator_Pa"])
         down = q_valve * (1.0 - share_up) * clip01(p_node / op["lowering_min_Pa"])
         demand = up.sum() / op["pump_flow_m3s"]
-        delivered = up / (1.0 + 0.02 * sp((demand - 1.0) / 0.02)) + down
-        width = 0.02 * op["relief_override_Pa"]
-        relief = op["relief_flow_m3s"] * width * sp((p_node - op["relief_Pa"]) / width) / op["relief_override_Pa"]
+        delivered = up / (1.0 + relu(demand - 1.0, 0.02)) + down
+        relief = op["relief_flow_m3s"] * relu(p_node - op["relief_Pa"], 0.02 * op["relief_override_Pa"]) / (
+            op["relief_override_Pa"])
         return delivered, relief
 
     def impact_force(self, t):
@@ -526,9 +530,9 @@ def rates(t, x, c: Constants, road: Road):
         error = a_g * filt[0] + b_g * filt[1] + filt[2] - filt[3]
         q_cmd = (c.membership @ (c.area * ratio)) * (v_ref - op["k_p_per_s"] * error - op["k_i_per_s2"] * integral)
         rated = op["valve_flow_m3s"]
-        sp = lambda a: np.logaddexp(a, 0.0)  # noqa: E731
         w = 0.02 * rated
-        sat = -rated + w * (sp((q_cmd + rated) / w) - sp((q_cmd - rated) / w))
+        relu = lambda a: np.where(a >= w, a, np.where(a <= -w, 0.0, (a + w) ** 2 / (4 * w)))  # noqa: E731
+        sat = -rated + relu(q_cmd + rated) - relu(q_cmd - rated)
         delivered, relief = c.supply(p_node, q_valve)
         stiffness = K / c.manifold_volume if c.links else K / (c.membership @ chamber)
         dp = dp + stiffness * (delivered - relief)
