@@ -20,17 +20,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import diffsusp  # noqa: E402
-from benchmarks.timing import rotated_calls  # noqa: E402
+from benchmarks.timing import rotated_calls, scenario_arguments  # noqa: E402
 from diffsusp.core import road as R  # noqa: E402
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batch", type=int, default=128, help="roads simulated together (default 128)")
-    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
-    ap.add_argument("--dt", type=float, default=2.5e-3, help="step, s (default 2.5e-3: the chosen default)")
-    ap.add_argument("--method", default="rosenbrock", help="integrator (default rosenbrock)")
-    ap.add_argument("--repeats", type=int, default=9, help="rounds of calls in rotation (default 9)")
+    ap = scenario_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]), batch=128, repeats=9)
     args = ap.parse_args(argv)
     diffsusp.configure()
 

@@ -8,24 +8,25 @@ process, the calls alternated, medians over repeats, compilation excluded.
 
 import argparse
 import dataclasses
+import os
 import statistics
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
+if __package__ in (None, ""):  # run as a script: the repository root holds the benchmarks package
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import diffsusp
-from diffsusp.core import road as R
-from diffsusp.core import route as RT
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import diffsusp  # noqa: E402
+from benchmarks.timing import scenario_arguments  # noqa: E402
+from diffsusp.core import road as R  # noqa: E402
+from diffsusp.core import route as RT  # noqa: E402
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batch", type=int, default=64, help="roads simulated together (default 64)")
-    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
-    ap.add_argument("--dt", type=float, default=2.5e-3, help="step, s (default 2.5e-3: the chosen default)")
-    ap.add_argument("--method", default="rosenbrock", help="integrator (default rosenbrock)")
-    ap.add_argument("--repeats", type=int, default=15, help="rounds of alternated calls (default 15)")
+    ap = scenario_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]), batch=64, repeats=15)
     args = ap.parse_args(argv)
     diffsusp.configure()
 

@@ -104,6 +104,17 @@ def available_memory_bytes():
     return None
 
 
+def scenario_arguments(ap, batch: int, repeats: int):
+    """The options of a side-by-side cost script (benchmarks/route_cost.py, lift_cost.py): the batch of class B
+    roads, the simulated time, the step, the method and the rounds of calls in rotation."""
+    ap.add_argument("--batch", type=int, default=batch, help=f"roads simulated together (default {batch})")
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
+    ap.add_argument("--dt", type=float, default=2.5e-3, help="step, s (default 2.5e-3: the chosen default)")
+    ap.add_argument("--method", default="rosenbrock", help="integrator (default rosenbrock)")
+    ap.add_argument("--repeats", type=int, default=repeats, help=f"rounds of calls in rotation (default {repeats})")
+    return ap
+
+
 def rotated_calls(calls, repeats):
     """Wall times of ``repeats`` rounds in which each (compiled, args) of ``calls`` is called once, in turn:
     a spell in which this shared machine runs slower falls on all of them alike, not on one."""

@@ -321,3 +321,14 @@ def test_a_sizing_refuses_lift_constraints_and_gains_it_cannot_use(extra, key):
     with pytest.raises(ConfigError) as err:
         C.load_config(None, extra, sections=(SECTION,))
     assert err.value.key == key, str(err.value)
+
+
+def test_levelling_on_a_ramp_steeper_than_the_strokes_allow_warns_naming_the_segment():
+    """The 6-line module levelled on a 12 % ramp: its end lines' wheels sit 450 mm above and below the mean plane,
+    beyond the -315 mm the strokes have downwards; an 8 % ramp (300 mm) is within them."""
+    said = []
+    for grade in (12.0, 8.0):
+        cfg = C.load_config("configs/ramp.toml", ["operation.levelling=true", "solver.dt_s=0.005",
+                                                  f"route.segments=[{{length_m=10.0}}, {{length_m=25.0, grade_percent={grade}}}]"])
+        build.operation_check(cfg, build.to_params(cfg), np.full(3, 100.0), said.append)
+    assert len(said) == 1 and said[0].startswith("route.segments[1]: levelling on its 12 % grade"), said

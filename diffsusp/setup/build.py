@@ -190,11 +190,14 @@ def lift_range_mm(params):
     return -u[right] / U.MM, -u[left] / U.MM
 
 
-def operation_check(cfg, params, group_bar):
+def operation_check(cfg, params, group_bar, warn: Callable[[str], None] = C.warn):
     """Refuse a supply circuit that cannot work (docs/model.md section 11): a relief valve set at or below a
     group's static pressure (the vehicle would sink onto it), or events whose commanded height takes a stroke
-    beyond the margins the validity checks use."""
+    beyond the margins the validity checks use; warn where levelling on a route's slopes would (the platform
+    kept level, each wheel's stroke takes its ground's height under the vehicle's mean plane)."""
     import numpy as np
+
+    from ..core import layout
 
     op = cfg["operation"]
     if op["relief_bar"] <= np.max(group_bar):
@@ -211,6 +214,20 @@ def operation_check(cfg, params, group_bar):
                               f"a height change that keeps the commanded height ({height:+.1f} mm after this "
                               f"event) within {low:+.1f} .. {high:+.1f} mm of the static position, where the "
                               "strokes stay clear of the linkage's limits and the cylinder's bottom")
+    if not op["levelling"]:
+        return
+    x, y = (np.asarray(v, dtype=float) for v in layout.cylinder_positions(cfg["vehicle"]["axle_x_m"],
+                                                                          cfg["vehicle"]["track_m"]))
+    heights = [0.0] + list(np.cumsum([e["height_mm"] for e in op["events"]]))
+    for i, seg in enumerate(cfg["route"]["segments"]):
+        # a wheel's ground above the vehicle's mean plane, mm: the platform's lift above it is the command less it
+        ground = (seg["grade_percent"] * (x - x.mean()) + seg["cross_slope_percent"] * (y - y.mean())) * 10.0
+        need = [h - g for h in heights for g in (ground.min(), ground.max())]
+        if min(need) < low or max(need) > high:
+            warn(f"route.segments[{i}]: levelling on its {seg['grade_percent']:g} % grade and "
+                 f"{seg['cross_slope_percent']:g} % cross-slope needs each suspension's lift between "
+                 f"{min(need):+.0f} and {max(need):+.0f} mm, beyond the {low:+.0f} .. {high:+.0f} mm the strokes "
+                 "have inside the validity checks' margins: the loop will run a cylinder to its limit there")
 
 
 def _amplification_check(params, opts, warn, margin=True):
@@ -628,7 +645,7 @@ def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[
                           "rest (<= 0), so the payload is outside the support polygon of the groups' load centres; "
                           "move vehicle.cg_x_m / cg_y_m or regroup (hydraulics.groups)")
     if opts.operation:
-        operation_check(cfg, params, group_bar)
+        operation_check(cfg, params, group_bar, pending.append)
     acc = cfg["accumulator"]
     precharge = np.broadcast_to(np.asarray(acc["precharge_bar"], dtype=float), group_bar.shape)
     if acc["connected"] and np.any(low := precharge >= group_bar):

@@ -74,31 +74,39 @@ _SEGMENTS_ALLOWED = ("a list of tables {length_m = ..., grade_percent = ..., cro
                      "speed_kmh = ...}")
 
 
-def _parse_segments(k: Key, v) -> list:
-    """route.segments: every segment a table of SEGMENT_KEYS, each number finite and within its bound; a missing
-    speed_kmh is None here (the previous segment's end speed, resolved in :func:`route_segments`)."""
-    if not isinstance(v, list) or not all(isinstance(seg, dict) for seg in v):
-        raise ConfigError(k.name, v, _SEGMENTS_ALLOWED)
+def _parse_rows(k: Key, v, keys: dict, allowed: str, required=(), excluded=None) -> list:
+    """A list of tables (route.segments, operation.events): every table's keys among ``keys`` ({name: (default,
+    unit, bound, plausible, rule)}), each number finite and within its bound, the ``required`` ones given (the
+    others None where their default is None); ``excluded``: {name: a value refused beside the bound}. Errors
+    name ``key[i].name``."""
+    if not isinstance(v, list) or not all(isinstance(row, dict) for row in v):
+        raise ConfigError(k.name, v, allowed)
     out = []
-    for i, seg in enumerate(v):
+    for i, table in enumerate(v):
         where = f"{k.name}[{i}]"
-        unknown = sorted(set(seg) - set(SEGMENT_KEYS))
+        unknown = sorted(set(table) - set(keys))
         if unknown:
-            raise ConfigError(f"{where}.{unknown[0]}", seg[unknown[0]], "one of the keys " + ", ".join(SEGMENT_KEYS))
+            raise ConfigError(f"{where}.{unknown[0]}", table[unknown[0]], "one of the keys " + ", ".join(keys))
         row = {}
-        for name, (default, unit, bound, _, allowed) in SEGMENT_KEYS.items():
-            value = seg.get(name, default)
-            if value is None and name == "length_m":
-                raise ConfigError(f"{where}.length_m", NO_VALUE, "a segment length (m) > 0")
+        for name, (default, unit, bound, _, rule) in keys.items():
+            value = table.get(name, default)
+            if value is None and name in required:
+                raise ConfigError(f"{where}.{name}", NO_VALUE, f"{rule} ({unit}), required")
             if value is not None:
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                    raise ConfigError(f"{where}.{name}", value, f"a finite number, {allowed} ({unit})")
-                if value < bound[0] or value > bound[1] or (name == "length_m" and value <= 0):
-                    raise ConfigError(f"{where}.{name}", value, f"{allowed} ({unit})")
+                    raise ConfigError(f"{where}.{name}", value, f"a finite number, {rule} ({unit})")
+                if value < bound[0] or value > bound[1] or (excluded or {}).get(name) == value:
+                    raise ConfigError(f"{where}.{name}", value, f"{rule} ({unit})")
                 value = float(value)
             row[name] = value
         out.append(row)
     return out
+
+
+def _parse_segments(k: Key, v) -> list:
+    """route.segments: every segment a table of SEGMENT_KEYS; a missing speed_kmh is None here (the previous
+    segment's end speed, resolved in :func:`route_segments`)."""
+    return _parse_rows(k, v, SEGMENT_KEYS, _SEGMENTS_ALLOWED, required=("length_m",), excluded={"length_m": 0.0})
 
 
 def route_segments(cfg: dict) -> list:
@@ -122,40 +130,20 @@ def at_speed(cfg: dict, speed_kmh: float) -> dict:
     return out
 
 
-EVENT_KEYS = {  # key: (unit, bound, allowed) of a lift or lower event; all required
-    "start_s": ("s", (0.0, 1e6), ">= 0"),
-    "height_mm": ("mm", (-2000.0, 2000.0), "a height change (mm) other than 0, + raises"),
-    "rate_mm_s": ("mm/s", (0.0, 1000.0), "> 0"),
+EVENT_KEYS = {  # key: (default, unit, bound, plausible, rule) of a lift or lower event; all required
+    "start_s": (None, "s", (0.0, 1e6), (0.0, 3600.0), ">= 0"),
+    "height_mm": (None, "mm", (-2000.0, 2000.0), (-500.0, 500.0), "a height change other than 0 within +-2000, + raises"),
+    "rate_mm_s": (None, "mm/s", (0.0, 1000.0), (1.0, 100.0), "> 0 and at most 1000"),
 }
 _EVENTS_ALLOWED = "a list of tables {start_s = ..., height_mm = ..., rate_mm_s = ...}"
 ACCUMULATOR_MODES = ("connected", "isolated", "compensated")
 
 
 def _parse_events(k: Key, v) -> list:
-    """operation.events: every event a table of EVENT_KEYS, each number finite, within its bound, a rate > 0 and a
-    height change other than 0; returned in the order given (:func:`_check_events` checks their times)."""
-    if not isinstance(v, list) or not all(isinstance(e, dict) for e in v):
-        raise ConfigError(k.name, v, _EVENTS_ALLOWED)
-    out = []
-    for i, event in enumerate(v):
-        where = f"{k.name}[{i}]"
-        unknown = sorted(set(event) - set(EVENT_KEYS))
-        if unknown:
-            raise ConfigError(f"{where}.{unknown[0]}", event[unknown[0]], "one of the keys " + ", ".join(EVENT_KEYS))
-        row = {}
-        for name, (unit, bound, allowed) in EVENT_KEYS.items():
-            value = event.get(name)
-            if value is None:
-                raise ConfigError(f"{where}.{name}", NO_VALUE, f"{allowed} ({unit}), required")
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ConfigError(f"{where}.{name}", value, f"a finite number, {allowed} ({unit})")
-            bad = value < bound[0] or value > bound[1] or (name == "rate_mm_s" and value <= 0) or \
-                (name == "height_mm" and value == 0)
-            if bad:
-                raise ConfigError(f"{where}.{name}", value, f"{allowed} ({unit}), within {bound[0]:g}..{bound[1]:g}")
-            row[name] = float(value)
-        out.append(row)
-    return out
+    """operation.events: every event a table of EVENT_KEYS, all given, a rate > 0 and a height change other than 0;
+    in the order given (:func:`_check_events` checks their times)."""
+    return _parse_rows(k, v, EVENT_KEYS, _EVENTS_ALLOWED, required=tuple(EVENT_KEYS),
+                       excluded={"rate_mm_s": 0.0, "height_mm": 0.0})
 
 
 def operation_active(cfg: dict) -> bool:
@@ -760,13 +748,15 @@ def implausible(cfg: dict) -> list:
             text = S.implausible(k, values[k.key]) if k.key in values else None
             if text:
                 out.append(text)
-    for i, seg in enumerate(cfg.get("route", {}).get("segments", [])):
-        for name, (_, unit, _, plausible, _) in SEGMENT_KEYS.items():
-            value = seg[name]
-            if value is not None and not plausible[0] <= value <= plausible[1]:
-                what = " (the small-angle model's range)" if unit == "%" else ""
-                out.append(f"route.segments[{i}].{name} = {value:g} {unit} is outside the plausible range "
-                           f"[{plausible[0]:g}, {plausible[1]:g}] {unit}{what}; the run goes on")
+    for key, rows, keys in (("route.segments", cfg.get("route", {}).get("segments", []), SEGMENT_KEYS),
+                            ("operation.events", cfg.get("operation", {}).get("events", []), EVENT_KEYS)):
+        for i, row in enumerate(rows):
+            for name, (_, unit, _, plausible, _) in keys.items():
+                value = row[name]
+                if value is not None and not plausible[0] <= value <= plausible[1]:
+                    what = " (the small-angle model's range)" if unit == "%" else ""
+                    out.append(f"{key}[{i}].{name} = {value:g} {unit} is outside the plausible range "
+                               f"[{plausible[0]:g}, {plausible[1]:g}] {unit}{what}; the run goes on")
     return out
 
 
