@@ -244,4 +244,12 @@ def summary_table(metrics: dict, opts) -> str:
             lines.append(f"      {label + ' [' + unit + ']':<{width}}" + "".join(f"{x:9.2f}" for x in metrics[key]))
     if "height_change_mm" in metrics:
         lines.append(f"      {'height change [mm]':<{width}}{float(metrics['height_change_mm']):9.2f}")
+    if "reconnect_step_bar" in metrics:  # lift and lower events (docs/model.md section 11): the worst cylinder
+        step, surge = (np.asarray(metrics[k], dtype=float) for k in ("reconnect_step_bar", "reconnect_surge_bar"))
+        lines.append(f"      events: attitude error {float(metrics['event_attitude_error_mrad']):.3g} mrad, height error "
+                     f"{float(metrics['event_height_error_mm']):.3g} mm, settled {float(metrics['event_settle_s']):.3g} s "
+                     f"after; as the 2/2 valves reopen a step of {step[np.argmax(np.abs(step))]:+.3g} bar and a surge of "
+                     f"{np.max(surge):.3g} bar (worst cylinder)")
+    if "relief_oil_L" in metrics and np.max(metrics["relief_oil_L"]) > 0:
+        lines.append("      relief valves: " + ", ".join(f"G{g + 1} {v:.3g} L" for g, v in enumerate(metrics["relief_oil_L"])))
     return "\n".join(lines)
