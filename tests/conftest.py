@@ -42,7 +42,7 @@ def pytest_unconfigure(config):
 # The files that take longest (pytest --durations, summed per file, on the 2-core host), run first: xdist's
 # loadfile scheduling hands files out in collection order as workers free up, so a long file collected last
 # (alphabetically, test_simulate.py) leaves the other worker idle at the end. The order changes no result.
-LONGEST_FIRST = ("test_simulate.py", "test_route.py", "test_linear_cli.py", "test_robustness.py", "test_cli.py",
+LONGEST_FIRST = ("test_simulate.py", "test_route.py", "test_operation.py", "test_linear_cli.py", "test_robustness.py", "test_cli.py",
                  "test_multiaxle.py", "test_runtime.py", "test_paper.py", "test_linear.py", "test_design.py",
                  "test_montecarlo.py")
 

@@ -214,6 +214,9 @@ def test_a_circuit_that_cannot_work_is_refused_naming_the_key(tmp_path, events, 
     assert err.value.key == key and "\n" not in str(err.value), str(err.value)
 
 
+# Slow (a batched program of its own); the fast siblings: tests/test_simulate.py's native batch against vmap, and
+# the Monte-Carlo study below, which runs its roads as one native batch with the events.
+@pytest.mark.slow
 def test_a_native_batch_of_lifts_gives_each_lifts_metrics():
     """Events per trajectory ((B, E)) in one native batch: each trajectory's event metrics are its single run's
     (to 1e-9 bar: the batch and the single run are different programs)."""
