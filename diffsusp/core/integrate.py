@@ -206,8 +206,8 @@ def arrow_solver(hub_index, leaf_index, leaf_hub, J_leaf, J_leaf_hub, J_hub_leaf
 
     ``links``: the chain of a linked group (docs/model.md section 9), ``(p_index, q_index, J_pq, J_qp, J_qq, J_qm,
     J_mq)``: leaf i hangs from a node p_i of its own (``J_leaf_hub`` / ``J_hub_leaf`` then couple the leaf to
-    p_i; ``J_hub_leaf`` holds dp_i/d leaf, ``J_hub`` is the manifold's own diagonal), p_i from a flow q_i (dp_i/dq_i = J_pq),
-    and q_i from hub ``leaf_hub[i]`` (dq_i/dp_i = J_qp, dq_i/dq_i = J_qq, dq_i/dhub = J_qm,
+    p_i; ``J_hub_leaf`` holds dp_i/d leaf, ``J_hub`` is the manifold's own diagonal), p_i from a flow q_i
+    (dp_i/dq_i = J_pq), and q_i from hub ``leaf_hub[i]`` (dq_i/dp_i = J_qp, dq_i/dq_i = J_qq, dq_i/dhub = J_qm,
     dhub/dq_i = J_mq); p_i has no diagonal. Eliminating leaf, p_i and q_i in turn leaves a scalar
     equation per hub, as without links.
     """

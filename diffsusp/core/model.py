@@ -386,8 +386,8 @@ def _supply(t, x, opts: Options, params: Params, st: Statics, p_node, u, oil_per
     """The supply circuit's flows into the nodes and its states' rates (docs/model.md section 11): (delivered flow,
     relief flow) per group (m^3/s), the rates of the valve flows, integrals, filters and relief oil, and the
     :class:`Frame` entries it adds. ``p_node``: the pressures the sections feed (the nodes, or with links the
-    manifolds); ``u``: each wheel's height below its attachment (m); ``oil_per_lift``: each cylinder's oil per
-    unit of wheel lift at its present stroke, A dx/du (m^2)."""
+    manifolds); ``u``: each wheel's height relative to its attachment (m, + up); ``oil_per_lift``: each cylinder's
+    oil per unit of wheel lift at its present stroke, A dx/du (m^2)."""
     lay, op, cg = layout(opts), params.operation, opts.corner_group
     q_valve, integral = x[lay.valve_flow], x[lay.level_integral]
     filtered, thx, thy = x[lay.filters], x[1], x[2]

@@ -304,7 +304,8 @@ class Constants:
                 if tau <= 0:
                     continue
                 if tau < b:
-                    step, ramp = 0.5 * (1 - math.cos(math.pi * tau / b)), 0.5 * (tau - b / math.pi * math.sin(math.pi * tau / b))
+                    u = math.pi * tau / b
+                    step, ramp = 0.5 * (1 - math.cos(u)), 0.5 * (tau - b / math.pi * math.sin(u))
                 else:
                     step, ramp = 1.0, tau - 0.5 * b
                 z += sign * np.sign(h) * r * ramp
