@@ -23,6 +23,9 @@ from diffsusp.units import BAR, LITRE, MM
 
 DT = 2.5e-3
 OPTS = P.Options(dt_s=DT, duration_s=4.0, save_every=4, operation=True)
+# One compiled program each for the frame and the linearisation of OPTS (op by op they take seconds per call).
+frame = jax.jit(model.frame, static_argnums=4)
+linearise = jax.jit(model.linearise, static_argnums=1)
 
 
 def lift(params=None, start=0.5, height=0.02, rate=0.02, mode="compensated", gains=(0.0, 0.0), **changes):
@@ -81,7 +84,7 @@ def test_a_constant_valve_flow_into_a_blocked_node_raises_its_pressure_at_k_q_ov
     params = P.replace(P.default_params(), accumulator__connected=jnp.asarray(0.0))
     q = 20.0 * LITRE / 60.0
     x = _state_with(OPTS, params, valve_flow=jnp.asarray([q, 0.0, 0.0]))
-    fr = model.frame(jnp.asarray(0.0), x, params, R.flat_road(), OPTS)
+    fr = frame(jnp.asarray(0.0), x, params, R.flat_road(), OPTS)
     lay = model.layout(OPTS)
     v_node = H.node_volumes(jnp.zeros(4), params.cylinder, OPTS.corner_group, 3)
     expected = params.oil.bulk_modulus_Pa * q / v_node[0]
@@ -98,7 +101,7 @@ def test_a_relief_valve_holds_its_set_pressure_plus_the_override_at_its_rated_fl
                        operation__pump_flow_m3s=jnp.asarray(1.0))  # no sharing of the pump's flow
     p_hold = op.relief_Pa + op.relief_override_Pa
     x = _state_with(OPTS, params, valve_flow=jnp.full(3, op.relief_flow_m3s), pressure=jnp.full(3, p_hold))
-    fr = model.frame(jnp.asarray(0.0), x, params, R.flat_road(), OPTS)
+    fr = frame(jnp.asarray(0.0), x, params, R.flat_road(), OPTS)
     rates = fr.rates[model.layout(OPTS).pressure] / (params.oil.bulk_modulus_Pa / 4e-3)
     assert np.max(np.abs(np.asarray(rates))) < 1e-3 * op.relief_flow_m3s  # the pump still delivers at 310 bar
 
@@ -111,7 +114,7 @@ def test_the_compensated_accumulator_follows_its_cylinder_with_the_stated_time_c
     x = model.static_state(params, OPTS)
     x = x.at[lay.pressure].add(5.0 * BAR)  # a step of the nodes above the accumulators
     t = jnp.asarray(1.0)  # inside the event
-    fr = model.frame(t, x, params, R.flat_road(), OPTS)
+    fr = frame(t, x, params, R.flat_road(), OPTS)
     acc = model.statics(params, OPTS).accumulator
     vg, T = x[lay.gas_volume], x[lay.temperature]
     p_acc = lambda v, T: H.accumulator_pressure(v, T, acc)  # noqa: E731
@@ -146,12 +149,12 @@ def test_a_slow_isolated_lift_takes_the_valve_flow_of_its_cylinders_oil_per_lift
 
 def test_the_default_levelling_loop_is_stable_with_the_documented_poles():
     params = lift(gains=(1.0 / 3.0, 1.0 / 27.0))
-    lam = np.linalg.eigvals(np.asarray(model.linearise(params, OPTS)))
+    lam = np.linalg.eigvals(np.asarray(linearise(params, OPTS)))
     assert np.max(lam.real) <= 1e-9
     slow = lam[(np.abs(lam) > 0.1) & (np.abs(lam) < 0.6)]
     assert np.any(np.isclose(slow, -0.37 + 0.12j, atol=0.03)) and np.any(np.isclose(slow, -0.22, atol=0.03))
     loud = P.replace(params, operation__k_p_per_s=jnp.asarray(30.0))
-    assert np.max(np.linalg.eigvals(np.asarray(model.linearise(loud, OPTS))).real) > 0.1  # beyond ~14 /s
+    assert np.max(np.linalg.eigvals(np.asarray(linearise(loud, OPTS))).real) > 0.1  # beyond ~14 /s
 
 
 def test_an_isolated_lift_reconnects_with_a_step_and_a_compensated_one_without():
@@ -281,6 +284,8 @@ _MC = ["road.class=A", "road.speed_kmh=0.5", "impact.force_N=0", "solver.duratio
        'montecarlo.metrics=["reconnect_step_bar", "reconnect_surge_bar", "event_attitude_error_mrad"]']
 
 
+# Slow (a study's program of its own); the fast siblings: the refusals below and tests/test_montecarlo.py's studies.
+@pytest.mark.slow
 def test_a_montecarlo_study_reports_the_event_metrics_of_each_design(tmp_path):
     """Designs may set [operation] keys and the study reports the event metrics per road: on a smooth road at
     walking pace the isolated lift's reconnection step is the larger on every road; the step's worst cylinder is
