@@ -34,6 +34,7 @@ DIMENSIONS = {
              "(diffsusp.cylinder_labels; Options.n_cylinders)",
     "G": "hydraulic groups, len(Options.groups)",
     "E": "lift and lower events of a run (Params.operation.event_start_s), in time order",
+    "n_supply": "state entries of the supply circuit, 3 G + 4 with Options.operation, else 0",
     "n_states": "entries of the state vector, 6 + 5 n_cyl + G, 2 n_cyl more with links and 3 G + 4 more with "
                 "the supply circuit (the table of diffsusp.model; model.layout(opts).size)",
     "n_saved": "samples of a trace, ceil(Options.n_steps / Options.save_every), at t = k save_every dt_s",

@@ -340,3 +340,24 @@ def test_levelling_on_a_ramp_steeper_than_the_strokes_allow_warns_naming_the_seg
                                                   f"route.segments=[{{length_m=10.0}}, {{length_m=25.0, grade_percent={grade}}}]"])
         build.operation_check(cfg, build.to_params(cfg), np.full(3, 100.0), said.append)
     assert len(said) == 1 and said[0].startswith("route.segments[1]: levelling on its 12 % grade"), said
+
+
+def test_the_linear_analysis_sees_the_levelling_loop_and_solves_its_state_space_exactly():
+    """With the circuit in the model (levelling on, a lift in the config) the state space is the model at rest
+    without the event, its fast frequency response equals the dense transfer function (as tests/test_linear.py
+    checks without the circuit), and its slow modes are the loop's."""
+    from diffsusp.core import linear as L
+    from test_linear import dense_response
+
+    params = lift(start=0.0, gains=(1.0 / 3.0, 1.0 / 27.0))  # an event running at t = 0: not in the linearisation
+    ss = jax.jit(L.state_space, static_argnums=1)(params, OPTS)
+    assert ss.supply.shape == (13,) and L._layout_of(ss) == model.layout(OPTS)
+    a = np.asarray(ss.a)
+    J = np.asarray(linearise(params, OPTS))  # the same model at the same rest, another program: to rounding
+    np.testing.assert_allclose(a, J, rtol=0, atol=1e-12 * np.abs(J).max())
+    p = L.eliminated(model.layout(OPTS))
+    block = a[np.ix_(p, p)]
+    assert np.count_nonzero(block - np.diag(np.diag(block))) == 0
+    f = np.array([0.02, 0.3, 3.3, 50.0])
+    got, want = np.asarray(jax.jit(L.frequency_response)(ss, f)), dense_response(ss, f)
+    np.testing.assert_array_less(np.abs(got - want) / np.abs(want).max(axis=2, keepdims=True), 1e-9)

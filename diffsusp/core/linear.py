@@ -103,10 +103,13 @@ class StateSpace(NamedTuple):
     orifice: Annotated[Array, "(n_cyl,)"]  # k of each orifice (drop k Q |Q|), Pa s^2/m^6
     laminar: Annotated[Array, "(n_cyl,)"]  # R of each line, Pa s/m^3
     connected: Annotated[Array, "(n_cyl,)"]  # each branch's valve, 0 or 1
+    supply: Annotated[Array, "(n_supply,)"]  # zeros, one per state entry of the supply circuit: its size tells the layout
 
 
 def state_space(params: Annotated[Params, "()"], opts: Options) -> StateSpace:
-    """The model linearised at its static state on flat ground (the orifice at its zero tangent)."""
+    """The model linearised at its static state on flat ground (the orifice at its zero tangent; no lift or lower
+    event, the levelling loop with its gains)."""
+    params = M.without_events(params)
     lay = M.layout(opts)
     st = M.statics(params, opts)
     ref = M.static_state(params, opts)
@@ -135,7 +138,8 @@ def state_space(params: Annotated[Params, "()"], opts: Options) -> StateSpace:
     return StateSpace(a, jnp.stack([by, byd], axis=-1), bf, c, jnp.stack([dy, dyd], axis=-1), df, static, st.lag,
                       H.line_inertance(acc, oil) * jnp.ones(n, ref.dtype),
                       H.orifice_coefficient(acc, oil) * jnp.ones(n, ref.dtype),
-                      H.line_resistance(acc, oil) * jnp.ones(n, ref.dtype), connected)
+                      H.line_resistance(acc, oil) * jnp.ones(n, ref.dtype), connected,
+                      jnp.zeros(lay.size - lay.n_hydraulic, ref.dtype))
 
 
 def with_resistance(ss: StateSpace, resistance: Annotated[Array, "(n_cyl,)"], opts: Options) -> StateSpace:
@@ -175,10 +179,12 @@ def eliminated(lay: M.Layout) -> np.ndarray:
 
 
 def _layout_of(ss: StateSpace) -> M.Layout:
-    """The state layout from the state's size: 6 + 5 n + G entries, or 6 + 7 n + G with links (G <= n)."""
-    size, n = ss.a.shape[0], ss.lag_m.shape[0]
+    """The state layout from the state's size: 6 + 5 n + G entries, or 6 + 7 n + G with links (G <= n), and the
+    supply circuit's 3 G + 4 after them (``ss.supply``'s length)."""
+    extra, n = ss.supply.shape[0], ss.lag_m.shape[0]
+    size = ss.a.shape[0] - extra
     links = size > 6 + 6 * n
-    return M.Layout(size - 6 - (7 if links else 5) * n, n, links)
+    return M.Layout(size - 6 - (7 if links else 5) * n, n, links, extra > 0)
 
 
 def _response(ss: StateSpace, s, speed_mps=None, rows=None):

@@ -471,12 +471,20 @@ def scaled_rhs(params: Params, wheel, opts: Options):
     return f, to_si
 
 
+def without_events(params: Params) -> Params:
+    """The parameters with no lift or lower event (docs/model.md section 11): the model at rest, whatever the time,
+    as the linearisations read it (the levelling loop stays, with its gains)."""
+    none = jnp.zeros(jnp.shape(params.operation.event_start_s)[:-1] + (0,))
+    return replace(params, operation__event_start_s=none, operation__event_height_m=none, operation__event_rate_mps=none)
+
+
 def linearise(params: Annotated[Params, "()"], opts: Options) -> Jacobian:
-    """Jacobian of the scaled right-hand side at rest on a flat road with no impact (``jax.jacfwd``).
+    """Jacobian of the scaled right-hand side at rest on a flat road with no impact and no lift or lower event
+    (``jax.jacfwd``).
 
     Its eigenvalues are those of the SI model (the scaling is a similarity transform).
     """
-    quiet = replace(params, impact__force_N=0.0 * params.impact.force_N)
+    quiet = without_events(replace(params, impact__force_N=0.0 * params.impact.force_N))
     f, _ = scaled_rhs(quiet, R.flat_road(), opts)
     return jax.jacfwd(f, argnums=1)(jnp.asarray(0.0), jnp.zeros(layout(opts).size))
 
