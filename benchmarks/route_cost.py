@@ -9,9 +9,7 @@ process, the calls alternated, medians over repeats, compilation excluded.
 import argparse
 import dataclasses
 import os
-import statistics
 import sys
-import time
 
 if __package__ in (None, ""):  # run as a script: the repository root holds the benchmarks package
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -20,8 +18,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import diffsusp  # noqa: E402
-from benchmarks.timing import scenario_arguments  # noqa: E402
-from diffsusp.core import road as R  # noqa: E402
+from benchmarks.timing import class_b_roads, compare_forward_programs, scenario_arguments  # noqa: E402
 from diffsusp.core import route as RT  # noqa: E402
 
 
@@ -36,34 +33,14 @@ def main(argv=None):
     # 20 m level, 30 m of 8 % grade and 2 % cross-slope in a 30 m bend, then level; 5 m transitions
     route = RT.make([20.0, 30.0, 200.0], [0.0, 0.08, 0.0], [0.0, 0.02, 0.0], [0.0, 1 / 30, 0.0], [speed] * 3, speed,
                     5.0)
-    keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
-    length = R.road_length_m(args.duration, speed)
-    roads = jax.vmap(lambda k: R.iso8608_road(k, "B", length_m=length, speed_mps=speed))(keys)
+    roads = class_b_roads(args, speed)
     routed = dataclasses.replace(roads, route=jax.tree.map(lambda a: jnp.broadcast_to(a, (args.batch,) + a.shape),
                                                            route))
     p = diffsusp.default_params()
     tall = diffsusp.replace(p, vehicle__cg_z_m=jnp.asarray(2.0))
     support = dataclasses.replace(opts, support=(0, 2, 1))  # (FL+FR) (RR) (RL), counter-clockwise
-    cases = {"no route": (p, roads, opts), "route": (p, routed, opts),
-             "route + stability (cg_z_m = 2 m)": (tall, routed, support)}
-    programs = {}
-    for name, (params, wheel, o) in cases.items():
-        fn = jax.jit(lambda pp, w, o=o: diffsusp.simulate(pp, w, o).metrics["pressure_band_bar"])
-        jax.block_until_ready(fn(params, wheel))
-        programs[name] = (fn, params, wheel)
-    times = {name: [] for name in cases}
-    for _ in range(args.repeats):
-        for name, (fn, params, wheel) in programs.items():
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(params, wheel))
-            times[name].append(time.perf_counter() - t0)
-    base = statistics.median(times["no route"])
-    print(f"{args.batch} class B roads x {args.duration:g} s at dt {args.dt:g} s, {args.method}, "
-          f"{jax.device_count()} device(s); medians of {args.repeats} alternated calls")
-    print(f"{'run':<36}{'s per call':>12}{'simulated s per s':>20}{'vs no route':>14}")
-    for name, ts in times.items():
-        m = statistics.median(ts)
-        print(f"{name:<36}{m:>12.3f}{args.batch * args.duration / m:>20.0f}{100 * (m / base - 1):>+13.0f}%")
+    compare_forward_programs({"no route": (p, roads, opts), "route": (p, routed, opts),
+                              "route + stability (cg_z_m = 2 m)": (tall, routed, support)}, args, "no route")
 
 
 if __name__ == "__main__":

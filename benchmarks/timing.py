@@ -115,6 +115,38 @@ def scenario_arguments(ap, batch: int, repeats: int):
     return ap
 
 
+def class_b_roads(args, speed_mps=10 / 3.6):
+    """The batch of ``args.batch`` class B roads (keys split from PRNGKey(0)) a cost script drives, long enough for
+    ``args.duration`` at ``speed_mps``."""
+    from diffsusp.core import road as R
+
+    keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
+    length = R.road_length_m(args.duration, speed_mps)
+    return jax.vmap(lambda k: R.iso8608_road(k, "B", length_m=length, speed_mps=speed_mps))(keys)
+
+
+def compare_forward_programs(cases: dict, args, against: str):
+    """Compile the forward program of each case {name: (params, wheel input, Options)} (its pressure band), call
+    them in rotation ``args.repeats`` times (:func:`rotated_calls`) and print a table of the medians, each against
+    the first case's (``against`` names it in the header)."""
+    import diffsusp
+
+    calls = []
+    for params, wheel, o in cases.values():
+        fn = jax.jit(lambda pp, w, o=o: diffsusp.simulate(pp, w, o).metrics["pressure_band_bar"])
+        jax.block_until_ready(fn(params, wheel))
+        calls.append((fn, (params, wheel)))
+    walls = rotated_calls(calls, args.repeats)
+    base = statistics.median(walls[0])
+    width = max(map(len, cases)) + 4
+    print(f"{args.batch} class B roads x {args.duration:g} s at dt {args.dt:g} s, {args.method}, "
+          f"{jax.device_count()} device(s); medians of {args.repeats} rounds in rotation")
+    print(f"{'run':<{width}}{'s per call':>12}{'simulated s per s':>20}{'vs ' + against:>16}")
+    for name, ts in zip(cases, walls):
+        m = statistics.median(ts)
+        print(f"{name:<{width}}{m:>12.3f}{args.batch * args.duration / m:>20.0f}{100 * (m / base - 1):>+15.0f}%")
+
+
 def rotated_calls(calls, repeats):
     """Wall times of ``repeats`` rounds in which each (compiled, args) of ``calls`` is called once, in turn:
     a spell in which this shared machine runs slower falls on all of them alike, not on one."""
