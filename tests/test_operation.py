@@ -319,11 +319,13 @@ def test_a_montecarlo_study_refuses_events_it_cannot_run(extra, key):
 
 @pytest.mark.parametrize("extra, key", [
     (['design.constraints=["reconnect"]'], "operation.events"),
+    (["design.objective=event_attitude"], "operation.events"),
     (['design.free=["operation.k_p_per_s"]', "operation.events=[{start_s=0.5, height_mm=20.0, rate_mm_s=20.0}]"],
      "operation.levelling"),
 ])
 def test_a_sizing_refuses_lift_constraints_and_gains_it_cannot_use(extra, key):
-    """The reconnection constraint needs events; the levelling gains are free variables only with levelling on."""
+    """The reconnection constraint and the attitude objective need events; the levelling gains are free variables
+    only with levelling on."""
     from diffsusp.studies.design.section import SECTION
 
     with pytest.raises(ConfigError) as err:

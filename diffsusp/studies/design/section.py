@@ -22,6 +22,8 @@ OBJECTIVES = {
     "wk_accel": ("mean over the roads of the ISO 2631-1 Wk-weighted RMS platform acceleration", "m/s^2"),
     "cvar": ("CVaR: mean smooth pressure band of the worst cylinder over the worst cvar_fraction of roads",
              "bar"),
+    "event_attitude": ("mean over the roads of the smooth largest attitude error in a lift or lower event (needs "
+                       "operation.events)", "mrad"),
 }
 
 METHODS = ("bfgs", "lbfgs", "adam")
@@ -183,6 +185,9 @@ def _check(values: dict, cfg: dict) -> dict:
     if gains and not cfg["operation"]["levelling"]:
         raise ConfigError("operation.levelling", False, f"true to free {gains[0]} (design.free): with levelling off "
                           "the loop's gains are 0")
+    if values["objective"] == "event_attitude" and not cfg["operation"]["events"]:
+        raise ConfigError("operation.events", [], "at least one lift or lower event for design.objective = "
+                          "event_attitude")
     if "reconnect" in values["constraints"] and not cfg["operation"]["events"]:
         raise ConfigError("operation.events", [], "at least one lift or lower event for the constraint reconnect in "
                           "design.constraints")

@@ -189,6 +189,11 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn, estimate: str 
         picks = [[s[0] for s in spans], [s[1] for s in spans]] + [[end] for s in spans for end in s]
     corners = [C.with_values(cfg, dict(pick)) for pick in picks]
     spectrum = None
+    if estimate == "linear" and (design["objective"] == "event_attitude" or "reconnect" in enforce):
+        raise ConfigError("design.objective" if design["objective"] == "event_attitude" else "design.constraints",
+                          design["objective"] if design["objective"] == "event_attitude" else enforce,
+                          "no lift or lower event for the linear estimate (--estimate linear): it is the model at "
+                          "rest on a road spectrum; use --estimate time")
     if estimate == "linear":  # no step to choose and no roads: a flat road stands for the batch of one estimate
         run = build.at_rest(cfg, save_every=0)
         spectrum = run.spectrum()
@@ -244,6 +249,8 @@ def _objective_per_road(spec: Spec, res):
         return jnp.max(res.smooth["pressure_band_bar"], axis=-1)
     if spec.objective == "wk_accel":
         return res.smooth["wk_rms_accel_mps2"]
+    if spec.objective == "event_attitude":  # lift and lower events (docs/model.md section 11)
+        return res.smooth["event_attitude_error_mrad"]
     if spec.spectrum is not None:  # rms: the estimate's window RMS of the pressure
         return jnp.max(res.rms_bar, axis=-1)
     # rms: the pressure sampled every RMS_SAMPLE_EVERY steps. The mean square of a stationary signal sampled
