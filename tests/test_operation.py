@@ -150,7 +150,7 @@ def test_a_slow_isolated_lift_takes_the_valve_flow_of_its_cylinders_oil_per_lift
 def test_the_default_levelling_loop_is_stable_with_the_documented_poles():
     params = lift(gains=(1.0 / 3.0, 1.0 / 27.0))
     lam = np.linalg.eigvals(np.asarray(linearise(params, OPTS)))
-    assert np.max(lam.real) <= 1e-9
+    assert np.max(lam.real) <= 1e-9 * np.max(np.abs(lam))  # the relief oil's integrators: zeros, to rounding
     slow = lam[(np.abs(lam) > 0.1) & (np.abs(lam) < 0.6)]
     assert np.any(np.isclose(slow, -0.37 + 0.12j, atol=0.03)) and np.any(np.isclose(slow, -0.22, atol=0.03))
     loud = P.replace(params, operation__k_p_per_s=jnp.asarray(30.0))

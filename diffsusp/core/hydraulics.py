@@ -211,14 +211,15 @@ def pilot_conductance(gas_volume, temperature, acc, compensation_s):
     return gas_volume / (acc.gamma * gas_pressure_abs(gas_volume, temperature, acc) * compensation_s)
 
 
-def branch_rates(p_node, Q, gas_volume, temperature, open_, acc, oil, pilot=None):
+def branch_rates(p_node, Q, gas_volume, temperature, open_, acc, oil, pilot=None, p_acc=None):
     """Right-hand side of one accumulator branch (line + orifice + gas), arrays per accumulator.
 
     Returns (dQ/dt, dV_g/dt, dT/dt). When the valve is closed the line flow decays with
     ``valve_time_constant_s`` and no oil reaches the gas but the compensating pilot flow: ``pilot`` its
     conductance (:func:`pilot_conductance`, times 1 where compensation runs and 0 elsewhere; None: none).
+    ``p_acc``: :func:`accumulator_pressure` of the state, if the caller needs it too (computed here otherwise).
     """
-    p_acc = accumulator_pressure(gas_volume, temperature, acc)
+    p_acc = accumulator_pressure(gas_volume, temperature, acc) if p_acc is None else p_acc
     drive = p_node - p_acc - line_resistance(acc, oil) * Q - orifice_drop(Q, acc, oil)
     dQ = open_ * drive / line_inertance(acc, oil) - (1.0 - open_) * Q / acc.valve_time_constant_s
     dVg = -open_ * Q if pilot is None else -open_ * Q - pilot * (p_node - p_acc)

@@ -14,7 +14,10 @@ Like the seed's 1 ms sampling, every metric sees every step, never the decimated
 - range of validity (whole run, for :func:`diffsusp.io.report.validity`): the lowest and highest accumulator
   oil volume ``min_accumulator_oil_L`` / ``max_accumulator_oil_L``, L; the lowest and highest cylinder
   stroke ``min_stroke_mm`` / ``max_stroke_mm``, mm; the lift-off time ``lift_off_time_s``: time with the
-  tyre force below 1% of its static value, s.
+  tyre force below 1% of its static value, s;
+- with the supply circuit (``Options.operation``, docs/model.md section 11): the lift and lower events'
+  ``event_attitude_error_mrad``, ``event_height_error_mm``, ``event_settle_s`` (one each, the largest over the
+  events), ``reconnect_step_bar`` and ``reconnect_surge_bar`` per cylinder, and ``relief_oil_L`` per group.
 
 Above the seed's 1 ms sampling (:data:`WK_DT_S`) the step points alone would miss the crests of the fastest
 pressure ringing, so the hard pressure and height extremes (band, peak, minimum, impact maximum, height

@@ -347,11 +347,12 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
 
     op = params.operation if lay.operation else None
     open_ = H.valve_open(t, acc, op) if valve is None else valve
-    pilot = None
+    pilot = p_acc = None
     if lay.operation:  # the compensated accumulators follow their cylinders while an event isolates them
         gate = acc.connected * op.isolate * op.compensate * OP.in_event(t, op)
         pilot = gate * H.pilot_conductance(vg, T, acc, op.compensation_s)
-    dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil, pilot)
+        p_acc = H.accumulator_pressure(vg, T, acc)  # once: the branch and the event metrics read it
+    dQ, dvg, dT = H.branch_rates(p, Q, vg, T, open_, acc, oil, pilot, p_acc)
     out = area * stroke_rate + open_ * Q  # oil leaving each cylinder's chamber but through its link
     if lay.links:
         q = x[lay.link_flow]
@@ -367,7 +368,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
     supply = {}
     if lay.operation:
         q_in, q_relief, supply_rates, supply = _supply(t, x, opts, params, st, p_node, u, area * ratio)
-        supply["accumulator_pressure"] = H.accumulator_pressure(vg, T, acc)
+        supply["accumulator_pressure"] = p_acc
         dp = dp + stiffness * (q_in - q_relief)
         tail = tail + supply_rates
 

@@ -476,8 +476,9 @@ def batch_axes(params: Params, opts: Options, n_batch=None):
             allowed = {(lines,): None, (n, lines): 0}
         elif name in _PER_GROUP:  # (G,) shared by a batch unless G = B: then (B,) is per trajectory
             allowed = {(): None, (groups,): None, (n,): 0, (n, groups): 0}
-        elif name in _PER_EVENT:  # (E,) shared, (B, E) per trajectory
-            allowed = {shape: None} if len(shape) == 1 else {(n, shape[-1]): 0} if len(shape) == 2 else {(n, 0): 0}
+        elif name in _PER_EVENT:  # (E,) shared, (B, E) per trajectory: E is the leaf's own last axis
+            events = shape[-1] if shape else "E"
+            allowed = {(events,): None, (n, events): 0}
         else:
             allowed = {(): None, (n,): 0}
         allowed = {k: v for k, v in allowed.items() if None not in k}  # a single run: no batch shapes
