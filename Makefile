@@ -3,7 +3,8 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 OUT ?= results
-# The fast suite runs on this many worker processes (pytest-xdist), a test file per worker at a time.
+# The fast suite runs on this many worker processes (pytest-xdist), a test file per worker at a time, in the
+# order tests/conftest.py gives (longest first).
 TEST_WORKERS ?= 2
 
 .PHONY: run test test-all venv clean
@@ -23,10 +24,10 @@ run: venv
 	MPLBACKEND=Agg $(BIN)/diffsusp paper --out $(OUT)/paper
 
 test: venv
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
 
 test-all: venv
-	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m '' -n $(TEST_WORKERS) --dist loadfile
+	MPLBACKEND=Agg $(BIN)/python -m pytest -q -m '' -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 clean:
 	rm -rf $(VENV) $(OUT) .pytest_cache

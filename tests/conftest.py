@@ -39,12 +39,15 @@ def pytest_unconfigure(config):
         del os.environ[runtime.CACHE_ENV]
 
 
-# The files that take longest (pytest --durations, summed per file, on the 2-core host), run first: xdist's
-# loadfile scheduling hands files out in collection order as workers free up, so a long file collected last
-# (alphabetically, test_simulate.py) leaves the other worker idle at the end. The order changes no result.
-LONGEST_FIRST = ("test_simulate.py", "test_route.py", "test_operation.py", "test_linear_cli.py", "test_robustness.py", "test_cli.py",
-                 "test_multiaxle.py", "test_runtime.py", "test_paper.py", "test_linear.py", "test_design.py",
-                 "test_montecarlo.py")
+# The files that take longest (pytest --durations, summed per file, a cold cache, on the 2-core host), run first:
+# xdist's loadfile scheduling hands files out in collection order as workers free up (the Makefile turns off
+# its own reordering by test count, `--no-loadscope-reorder`, which put the 75 quick tests of test_cli.py
+# first and could leave a long file for the end), so a long file collected last leaves the other worker idle.
+# The order changes no result.
+LONGEST_FIRST = ("test_simulate.py", "test_operation.py", "test_route.py", "test_cli.py", "test_linear.py",
+                 "test_linear_cli.py", "test_reference_numpy.py", "test_robustness.py", "test_multiaxle.py",
+                 "test_road.py", "test_paper.py", "test_hydraulics.py", "test_montecarlo.py", "test_design.py",
+                 "test_runtime.py", "test_architecture.py", "test_config.py", "test_eigen.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
