@@ -54,7 +54,7 @@ def test_schema_defaults_in_engineering_units():
     assert d["impact"] == {"force_N": 1e4, "longitudinal_m": 0.0, "lateral_m": 0.0, "time_s": 10.0,
                            "duration_s": 0.1}
     assert d["solver"] == {"duration_s": 20.0, "dt_s": "auto", "tolerance_bar": 0.05, "metrics_from_s": 5.0,
-                           "method": "rosenbrock", "sensitivity": "exact"}
+                           "method": "auto", "sensitivity": "exact"}
     assert len({k.name for k in C.SCHEMA}) == len(C.SCHEMA)
 
 
@@ -181,6 +181,23 @@ def test_auto_step_is_chosen_for_the_tolerance_and_reads_back():
     assert build.step_choice(C.load_config(overrides=["solver.dt_s=0.002"])) is None
     loose = build.step_choice(C.load_config(overrides=["solver.tolerance_bar=0.5"]))
     assert loose.dt_s > choice.dt_s and loose.error_bar <= 0.25
+    # solver.method = "auto" (the default): the method is chosen with the step, the cheapest per simulated
+    # second (budget.STEP_SECONDS over the step) of the candidates that met the tolerance; a candidate left
+    # untried could not have been cheaper even at its largest step.
+    for c in (choice, loose):
+        assert c.method in build.AUTO_METHODS and build.method_of(C.load_config(
+            overrides=[f"solver.tolerance_bar={c.tolerance_bar}"])) == c.method
+        rows = {m: (h, e, cost, note) for m, h, e, cost, note in c.methods}
+        assert set(rows) == set(build.AUTO_METHODS) and c.method in c.why
+        assert rows[c.method][0] == c.dt_s and rows[c.method][2] == pytest.approx(build.cost_of(c))
+        for m, (h, e, cost, note) in rows.items():
+            if h is not None and e <= c.tolerance_bar:
+                assert cost >= build.cost_of(c) * (1 - 1e-12), (m, c.why)
+            elif h is None:
+                assert note.startswith("not tried") and cost >= build.cost_of(c), (m, c.why)
+    assert C.load_config()["solver"]["method"] == "auto"
+    assert build.to_options(C.load_config(overrides=["solver.dt_s=0.002"])).method == build.PROVISIONAL_METHOD
+    assert build.to_options(C.load_config(overrides=["solver.method=rk4"])).method == "rk4"  # given: kept
     assert "dt_s = \"auto\"" in C.to_toml(cfg) or 'dt_s = "auto"' in C.to_toml(cfg)
 
 

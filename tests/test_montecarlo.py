@@ -162,7 +162,10 @@ BAD = {
     "precision": ("montecarlo.precision_probability=0", "montecarlo.precision_probability"),
     "figures": ('montecarlo.figures="yes"', "montecarlo.figures"),
     "fallback method": ("montecarlo.fallback_method=euler", "montecarlo.fallback_method"),
-    "fallback = method": ("montecarlo.fallback_method=rosenbrock", "montecarlo.fallback_method"),
+    "fallback = method": (("solver.method=rk4", "montecarlo.fallback_method=rk4"), "montecarlo.fallback_method"),
+    # "auto" with a given step runs rosenbrock (an "auto" step's pilot leaves the fallback out instead)
+    "fallback = provisional": (("solver.dt_s=0.002", "montecarlo.fallback_method=rosenbrock"),
+                               "montecarlo.fallback_method"),
     "design solver key": ('montecarlo.designs=[{name="x", "solver.method"="rk4"}]',
                           "montecarlo.designs[0].solver.method"),
     "design unknown key": ('montecarlo.designs=[{name="x", "accumulator.volume"=1.0}]',
@@ -177,7 +180,7 @@ BAD = {
 def test_bad_montecarlo_input_names_the_key(case):
     override, key = BAD[case]
     with pytest.raises(ConfigError) as e:
-        MC.load(None, [override])
+        MC.load(None, list(override) if isinstance(override, tuple) else [override])
     assert e.value.key == key, str(e.value)
 
 

@@ -112,7 +112,7 @@ def _search(problem, cfg, out_dir, t_all, label):
                       for f in problem.free)
     where = (f"the spectrum of ISO 8608 class {road['class']} at {road['speed_kmh']:g} km/h (linear estimate)" if linear
              else f"{problem.n_roads} road(s) ISO 8608 class {road['class']} at {road['speed_kmh']:g} km/h")
-    stage(f"      {where}, {cfg['solver']['duration_s']:g} s ({cfg['solver']['method']}); objective {design['objective']}; "
+    stage(f"      {where}, {cfg['solver']['duration_s']:g} s ({problem.spec.opts.method}); objective {design['objective']}; "
           f"free: {names}; constraints: {', '.join(design['constraints'])}")
     stage(f"[2/4] compiling the evaluator ({label}: objective, constraints and forward-mode derivatives) ...")
     _, compile_s = D.evaluator(problem, derivatives=True)

@@ -111,6 +111,8 @@ def run(args) -> int:
     stage(f"      ok in {time.perf_counter() - t0:.1f} s: {opts.duration_s:g} s at dt {opts.dt_s:.4g} s{chosen} "
           f"({opts.n_steps} steps, {opts.method}), {road_text(road)} at {road['speed_kmh']:g} km/h, "
           f"groups {groups_text(config.groups_of(cfg))}")
+    if choice and choice.why:
+        stage(f"      method chosen (solver.method = \"{config.AUTO}\"): {choice.why}")
 
     stage("[2/3] compiling and running ...")
     t1 = time.perf_counter()

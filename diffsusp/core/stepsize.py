@@ -50,13 +50,21 @@ class StepChoice(NamedTuple):
     reference_error_bar: float  # the reference's own estimated error, bar
     trials: tuple  # ((dt_s, error_bar), ...) of the ladder, ascending; inf where the run diverged
     trajectories: int  # runs in the pilot
+    method: str = "rosenbrock"  # the method the step is for
+    why: str = ""  # where the method was chosen too (solver.method = "auto"): why this one, in a sentence
+    methods: tuple = ()  # and then ((method, dt_s or None, error_bar or None, cost, note), ...) of each candidate
 
     def summary(self) -> dict:
         """The choice for summary.json: the step, its error estimate and how it was found."""
-        return {"dt_s": self.dt_s, "error_bar": self.error_bar, "tolerance_bar": self.tolerance_bar,
-                "reference_dt_s": self.reference_dt_s, "reference_error_bar": self.reference_error_bar,
-                "pilot_trajectories": self.trajectories,
-                "trials": [{"dt_s": h, "error_bar": (e if math.isfinite(e) else None)} for h, e in self.trials]}
+        out = {"dt_s": self.dt_s, "method": self.method, "error_bar": self.error_bar,
+               "tolerance_bar": self.tolerance_bar, "reference_dt_s": self.reference_dt_s,
+               "reference_error_bar": self.reference_error_bar, "pilot_trajectories": self.trajectories,
+               "trials": [{"dt_s": h, "error_bar": (e if math.isfinite(e) else None)} for h, e in self.trials]}
+        if self.why:
+            out["method_chosen"] = {"why": self.why, "candidates": [
+                {"method": m, "dt_s": h, "error_bar": e, "cost_s_per_simulated_s": c, "note": n}
+                for m, h, e, c, n in self.methods]}
+        return out
 
 
 def impact_edges(params: Params, duration_s: float) -> np.ndarray:
@@ -108,7 +116,8 @@ def _pilot(opts: Options):
 
 
 def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
-                max_dt_s: float = MAX_DT_S, log: Optional[Callable[[str], None]] = None) -> StepChoice:
+                max_dt_s: float = MAX_DT_S, log: Optional[Callable[[str], None]] = None,
+                stability_margin: float = 1.0) -> StepChoice:
     """The largest step whose pressure band and peak errors stay within ``tolerance_bar`` (see the module).
 
     Args:
@@ -118,6 +127,9 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
         tolerance_bar: the error allowed on the band and peak, bar.
         max_dt_s: the largest step to try (the stability limit of the linearised model, from the caller).
         log: called with one line per trial.
+        stability_margin: where the ladder ends at an instability (a step that diverged or whose error grew
+            past :data:`GROWTH`), the chosen step is at most that step over this factor (an explicit method's
+            margin for the roads the pilot did not see).
     """
     duration = opts.duration_s
     steps = lattice(duration, impact_edges(params, duration), hi=min(max_dt_s, MAX_DT_S))
@@ -162,7 +174,7 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
         h_ref = float(smaller[-1])
     if log:
         log(f"      reference step {h_ref * 1e3:.4g} ms (its own error about {ref_err:.2g} bar)")
-    chosen, err, trials = h_ref, ref_err, []
+    chosen, err, trials, passed = h_ref, ref_err, [], []
     for h in _ladder(steps, h_ref):
         e = difference(h, ref) + ref_err
         trials.append((h, e))
@@ -171,9 +183,16 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
                 f"      step {h * 1e3:.4g} ms: diverged")
         expected = GROWTH * max(err, 1e-3 * tolerance_bar) * (h / chosen) ** p
         if not (e <= SAFETY * tolerance_bar and e <= expected):
+            if stability_margin > 1 and not e <= expected:  # an instability at h: keep the margin below it
+                inside = [(hp, ep) for hp, ep in passed if hp * stability_margin <= h * (1 + 1e-9)]
+                chosen, err = inside[-1] if inside else (h_ref, ref_err)
+                if log:
+                    log(f"      unstable at {h * 1e3:.4g} ms: a step {stability_margin:g}x inside it, "
+                        f"{chosen * 1e3:.4g} ms")
             break
         chosen, err = h, e
-    return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel))
+        passed.append((h, e))
+    return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel), opts.method)
 
 
 def _count(wheel) -> int:

@@ -27,6 +27,10 @@ from ..errors import NO_VALUE, ConfigError
 from . import config as C
 
 WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
+# solver.method = "auto": the methods it chooses from, in the order their pilots run (rosenbrock-dense, A-stable
+# but about 30x the cost of a step, is never the cheapest within the chooser's largest step, 20 ms).
+AUTO_METHODS = ("rosenbrock", "rk4")
+PROVISIONAL_METHOD = "rosenbrock"  # "auto" before the pilot, and with a given step (no pilot measures a method)
 PILOT_ROADS = 8  # roads of the step chooser's pilot: the configured one and as many more of its class
 UNSTABLE_RATE = 1e-3  # 1/s: a positive real part beyond this (e-fold in under 1000 s) is an unstable design
 
@@ -287,16 +291,19 @@ def _operation_changes(op: dict) -> dict:
             "operation__event_rate_mps": column("rate_mm_s", U.MM)}
 
 
-def to_options(cfg: dict, dt_s: Optional[float] = None) -> P.Options:
+def to_options(cfg: dict, dt_s: Optional[float] = None, method: Optional[str] = None) -> P.Options:
     """``Options`` from a resolved config; outputs are saved about every 10 ms of simulated time. ``dt_s``: the
     step, in place of the config's (default: its number, or the chosen one where it is "auto",
-    :func:`step_of`)."""
+    :func:`step_of`); ``method`` likewise (default: :func:`method_of`, or with a ``dt_s`` given, the config's
+    method, :data:`PROVISIONAL_METHOD` where that is "auto": a study replaces it with the choice's)."""
     sol = cfg["solver"]
     dt = step_of(cfg) if dt_s is None else dt_s
+    if method is None:
+        method = method_of(cfg) if dt_s is None else (PROVISIONAL_METHOD if sol["method"] == C.AUTO else sol["method"])
     groups = tuple(tuple(c - 1 for c in g) for g in C.groups_of(cfg))
     save_every = max(1, int(round(0.01 / dt)))
     return P.Options(groups=groups, links=cfg["hydraulics"]["link_length_m"] > 0, duration_s=sol["duration_s"],
-                     dt_s=dt, method=sol["method"],
+                     dt_s=dt, method=method,
                      save_every=save_every, sensitivity=sol["sensitivity"], metrics_from_s=sol["metrics_from_s"],
                      cubic_extremes=True if sol["dt_s"] == C.AUTO else None,  # a chosen step: as its pilot measured
                      support=support_of(cfg, groups), operation=C.operation_active(cfg))
@@ -319,6 +326,15 @@ def step_of(cfg: dict) -> float:
     return step_choice(cfg).dt_s if dt == C.AUTO else dt
 
 
+def method_of(cfg: dict) -> str:
+    """The method of a resolved config: solver.method, or where it is "auto" the method :func:`step_choice`
+    chose with the step (:data:`PROVISIONAL_METHOD` where the step is a number: no pilot measures a method)."""
+    method = cfg["solver"]["method"]
+    if method != C.AUTO:
+        return method
+    return step_choice(cfg).method if cfg["solver"]["dt_s"] == C.AUTO else PROVISIONAL_METHOD
+
+
 def pilot_roads(cfg: dict):
     """The step chooser's roads for a config, as a batch: the configured road and, for a random road,
     ``PILOT_ROADS - 1`` more of its class and speed (keys folded from road.seed's)."""
@@ -335,21 +351,24 @@ def pilot_roads(cfg: dict):
 _CHOICES: dict = {}
 
 
-def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optional[Callable[[str], None]] = None):
+def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optional[Callable[[str], None]] = None,
+                exclude: Sequence[str] = ()):
     """The step that solver.dt_s = "auto" stands for (a :class:`diffsusp.stepsize.StepChoice`), None where it
     is a number: :func:`diffsusp.stepsize.choose_step` on :func:`pilot_roads` of each config of ``variants``
     (default: ``cfg`` alone; a study passes the designs and roads of its range), the smallest of their steps,
-    each within the stability limit of the linearised model. Kept per process for the same configs, and on
+    each within the stability limit of the linearised model. Where solver.method is "auto" too, the method
+    is chosen with it (:func:`_auto_method`), from :data:`AUTO_METHODS` but those in ``exclude`` (a
+    Monte-Carlo study's fallback method). Kept per process for the same configs, and on
     disk beside the compiled programs (:func:`diffsusp.runtime.step_cache_dir`) for the same configs and model
     code: a second command with the same vehicle and road reads the step instead of running the pilot."""
     import json
 
-    from ..core import stepsize
-
     if cfg["solver"]["dt_s"] != C.AUTO:
         return None
     variants = [cfg] if variants is None else list(variants)
-    key = json.dumps([[v[name] for name in C.SECTIONS] for v in variants], sort_keys=True, default=str)
+    exclude = tuple(m for m in exclude if m != cfg["solver"]["method"])
+    key = json.dumps([[v[name] for name in C.SECTIONS] for v in variants] + [list(exclude)], sort_keys=True,
+                     default=str)
     if key in _CHOICES:
         return _CHOICES[key]
     path = _kept_choice_path(key, variants)
@@ -360,14 +379,102 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
                 f"(kept in {os.path.dirname(path)})")
         _CHOICES[key] = best
         return best
-    for v in variants:
-        params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S)
-        choice = stable_choice(params, pilot_roads(v), opts, v["solver"]["tolerance_bar"], log)
-        if best is None or choice.dt_s < best.dt_s:
-            best = choice
+    method = cfg["solver"]["method"]
+    best = _auto_method(variants, log, exclude) if method == C.AUTO else _smallest_step(variants, method, log)
     _CHOICES[key] = best
     _keep_choice(path, best)
     return best
+
+
+def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None, stability_margin: float = 1.0):
+    """The smallest of the steps :func:`stable_choice` chooses for ``method`` on each config of ``variants``."""
+    from ..core import stepsize
+
+    best = None
+    for v in variants:
+        params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S, method=method)
+        choice = stable_choice(params, pilot_roads(v), opts, v["solver"]["tolerance_bar"], log, max_dt_s,
+                               stability_margin)
+        if best is None or choice.dt_s < best.dt_s:
+            best = choice
+    return best
+
+
+def cost_of(choice) -> float:
+    """Wall seconds of one trajectory per simulated second at a choice's method and step, on one core
+    (:data:`diffsusp.setup.budget.STEP_SECONDS`: the measured cost of a step of each method)."""
+    from . import budget
+
+    return budget.STEP_SECONDS[choice.method] / choice.dt_s
+
+
+def method_cap(variants, method: str) -> float:
+    """The largest step ``method`` may take under solver.method = "auto" (s): for rk4, a factor
+    :data:`WARN_FACTOR` inside its stability limit over the fastest mode of every config (with the
+    accumulators shut too where an event shuts them), the margin a given step is warned within; for the
+    rosenbrock methods the pilot's own largest step (their stability is checked at the step they choose).
+    The linearisation at rest can overstate rk4's limit (6.6 ms on the default vehicle, whose runs on class B
+    roads become unstable near 3 ms): its pilot also keeps the factor inside the first step at which it saw an
+    instability (:func:`diffsusp.stepsize.choose_step`'s ``stability_margin``)."""
+    import numpy as np
+
+    from ..core import stepsize
+    from ..core.integrate import STABILITY_LIMIT
+
+    if method != "rk4":
+        return stepsize.MAX_DT_S
+    rate = 0.0
+    for v in variants:
+        params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S, method=method)
+        cases = [params] + ([P.replace(params, accumulator__connected=0.0 * params.accumulator.connected)]
+                            if _isolates(params, opts) else [])
+        rate = max([rate] + [float(np.max(np.abs(_linearised(p, opts)))) for p in cases])
+    return min(stepsize.MAX_DT_S, STABILITY_LIMIT[method] / WARN_FACTOR / rate) if rate > 0 else stepsize.MAX_DT_S
+
+
+def _auto_method(variants, log, exclude=()):
+    """solver.method = "auto": the step choice of the cheapest method (:func:`cost_of`) among
+    :data:`AUTO_METHODS` whose pilot meets solver.tolerance_bar within :func:`method_cap` (where none
+    does, the most accurate). A method is tried only if it could be cheaper than the best so far at its
+    largest step (:func:`method_cap`). The choice says why."""
+    from ..core import stepsize
+
+    tolerance = variants[0]["solver"]["tolerance_bar"]
+    rows, best, refused = [], None, None
+
+    def meets(c):
+        return c.error_bar <= tolerance
+
+    for method in (m for m in AUTO_METHODS if m not in exclude):
+        cap = method_cap(variants, method)
+        bound = stepsize.StepChoice(cap, 0.0, tolerance, cap, 0.0, (), 0, method)
+        if best is not None and cost_of(bound) >= cost_of(best):
+            rows.append((method, None, None, cost_of(bound), f"not tried: at its largest step, {cap * 1e3:.3g} ms, "
+                         f"it costs {cost_of(bound) / cost_of(best):.2f}x {best.method} at {best.dt_s * 1e3:.3g} ms"))
+            continue
+        if log:
+            log(f"      method {method} (solver.method = \"{C.AUTO}\"): steps up to {cap * 1e3:.3g} ms")
+        try:
+            choice = _smallest_step(variants, method, log, cap, WARN_FACTOR if method == "rk4" else 1.0)
+        except ConfigError as e:
+            refused = refused or e
+            rows.append((method, None, None, None, f"no step: {e.allowed}"))
+            continue
+        error = choice.error_bar if math.isfinite(choice.error_bar) else None
+        rows.append((method, choice.dt_s, error, cost_of(choice),
+                     "meets the tolerance" if meets(choice) else "misses the tolerance"))
+        if best is None or ((meets(choice), -cost_of(choice) if meets(choice) else -choice.error_bar)
+                            > (meets(best), -cost_of(best) if meets(best) else -best.error_bar)):
+            best = choice
+    if best is None:
+        raise refused
+    others = [r for r in rows if r[0] != best.method]
+    why = (f"{best.method} at {best.dt_s * 1e3:.4g} ms: " +
+           ("the cheapest of the methods that meet " if meets(best) else "no method met ") +
+           f"solver.tolerance_bar = {tolerance:g} bar" + ("" if meets(best) else ", and its error is the smallest") +
+           "".join(f"; {m}: " + (note if h is None else f"{h * 1e3:.4g} ms, {note}, {c / cost_of(best):.2f}x the cost")
+                   for m, h, _, c, note in others))
+    return best._replace(why=why, methods=tuple(rows))
 
 
 def _kept_choice_path(key: str, variants) -> Optional[str]:
@@ -403,7 +510,8 @@ def _read_choice(path: Optional[str]):
     try:
         with open(path, encoding="utf-8") as f:
             doc = json.load(f)  # Python's json reads back the Infinity of a diverged trial
-        return stepsize.StepChoice(**{**doc, "trials": tuple(tuple(map(float, t)) for t in doc["trials"])})
+        return stepsize.StepChoice(**{**doc, "trials": tuple(tuple(map(float, t)) for t in doc["trials"]),
+                                      "methods": tuple(tuple(m) for m in doc.get("methods", ()))})
     except (OSError, ValueError, TypeError):
         return None
 
@@ -439,17 +547,20 @@ def unmet_tolerance(choice) -> Optional[str]:
             "larger tolerance")
 
 
-def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Callable[[str], None]] = None):
+def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Callable[[str], None]] = None,
+                  max_dt_s: Optional[float] = None, stability_margin: float = 1.0):
     """:func:`diffsusp.stepsize.choose_step` within the stability limit of the linearised model: each step
-    :func:`step_check` refuses lowers the cap below it and the pilot (its program kept) tries again. A design
-    unstable at rest is refused first: no step would pass, and every try would run the pilot again."""
+    :func:`step_check` refuses lowers the cap (``max_dt_s``, default the chooser's own) below it and the pilot
+    (its program kept) tries again. A design unstable at rest is refused first: no step would pass, and every
+    try would run the pilot again."""
     from ..core import stepsize
 
     unstable_check(params, opts)
-    cap = stepsize.MAX_DT_S
+    cap = stepsize.MAX_DT_S if max_dt_s is None else max_dt_s
     for attempt in range(4):
         try:
-            choice = stepsize.choose_step(params, wheels, opts, tolerance_bar, max_dt_s=cap, log=log)
+            choice = stepsize.choose_step(params, wheels, opts, tolerance_bar, max_dt_s=cap, log=log,
+                                          stability_margin=stability_margin)
         except ValueError as e:
             raise ConfigError("solver.dt_s", C.AUTO, f"a step given as a number: {e}") from None
         try:
@@ -625,8 +736,9 @@ def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[
 
     auto = cfg["solver"]["dt_s"] == C.AUTO
 
-    def options_at(dt):  # a study's save_every may be a function of the step
-        return dataclasses.replace(to_options(cfg, dt_s=dt), **{k: (v(dt) if callable(v) else v) for k, v in options.items()})
+    def options_at(dt, method=None):  # a study's save_every may be a function of the step
+        return dataclasses.replace(to_options(cfg, dt_s=dt, method=method),
+                                   **{k: (v(dt) if callable(v) else v) for k, v in options.items()})
 
     # An "auto" step is chosen once every check that needs no simulation has passed (at the reference step).
     params, opts = to_params(cfg), options_at(stepsize.REFERENCE_DT_S if auto else cfg["solver"]["dt_s"])
@@ -657,7 +769,7 @@ def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[
     if auto:  # the chooser checked its step's stability (no margin warning for a chosen step)
         unstable_check(params, opts)
         choice = step_choice(cfg, variants, log)
-        opts = options_at(choice.dt_s)
+        opts = options_at(choice.dt_s, choice.method)
         pending += [text] if (text := unmet_tolerance(choice)) else []
     else:
         step_check(params, opts, pending.append)

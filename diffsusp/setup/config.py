@@ -321,10 +321,12 @@ SCHEMA: tuple[Key, ...] = (
     Key("solver", "metrics_from_s", "float", _OPT.metrics_from_s, "s", ">= 0 and below solver.duration_s",
         "start of the window of the pressure band, height change, Wk RMS, tyre load and travel (seed: after "
         "5 s, once the start has settled)", _NONNEG[0], ("options", "metrics_from_s")),
-    Key("solver", "method", "str", _OPT.method, "-", "one of " + ", ".join(METHODS),
+    Key("solver", "method", "str", AUTO, "-", f'"{AUTO}", or one of ' + ", ".join(METHODS),
+        f'"{AUTO}": with solver.dt_s = "{AUTO}", the cheapest method that meets solver.tolerance_bar (rosenbrock or '
+        "rk4, chosen by the pilot with the step, reported in summary.json), rosenbrock with a given step; "
         "rosenbrock: linearly implicit in the hydraulics (stiff orifices, stops), explicit in the mechanics; "
         "rosenbrock-dense: the same with the full Jacobian (slower reference); rk4: explicit",
-        lambda v: v in METHODS, ("options", "method")),
+        lambda v: v == AUTO or v in METHODS),
     Key("solver", "sensitivity", "str", _OPT.sensitivity, "-", "one of " + ", ".join(SENSITIVITIES),
         "derivatives of the rosenbrock methods (sizing, calibration): exact: of the computed solution; "
         "w-method: the W-matrix held constant, the same order 3, about 3x cheaper in forward mode",

@@ -142,7 +142,7 @@ def answer_doc(problem: Problem, out: Outcome, timing: dict, rows, degen) -> dic
                      if problem.spec.spectrum is not None else "time domain: simulations of the road batch"),
         "roads": {"n": problem.n_roads, "class": problem.cfg["road"]["class"],
                   "speed_kmh": problem.cfg["road"]["speed_kmh"], "seed": problem.cfg["road"]["seed"],
-                  "duration_s": problem.cfg["solver"]["duration_s"], "method": problem.cfg["solver"]["method"]},
+                  "duration_s": problem.cfg["solver"]["duration_s"], "method": problem.spec.opts.method},
         "run": timing,
         "design_config": d,
         "config": problem.core_config(),
@@ -200,7 +200,7 @@ def figure_title(problem: Problem) -> str:
     """The title of the figures: the road batch, the run and the objective."""
     road, sol = problem.cfg["road"], problem.cfg["solver"]
     return (f"{problem.n_roads} ISO 8608 class {road['class']} roads at {road['speed_kmh']:g} km/h, "
-            f"{sol['duration_s']:g} s ({sol['method']})\nobjective: {OBJECTIVES[problem.design['objective']][0]}")
+            f"{sol['duration_s']:g} s ({problem.spec.opts.method})\nobjective: {OBJECTIVES[problem.design['objective']][0]}")
 
 
 def write_outputs(out_dir: str, problem: Problem, out: Outcome, timing: dict, rows, degen, axes=None,

@@ -12,6 +12,7 @@ import numpy as np
 
 from ...errors import ConfigError
 from ...io import files
+from ...setup import build
 from ...setup import config as C
 from ...setup import schema
 
@@ -171,9 +172,13 @@ def _check(mc: dict, cfg: dict) -> dict:
     # a criterion's metric is kept even if montecarlo.metrics does not list it
     mc["metrics"] = mc["metrics"] + [c.metric for c in map(parse_criterion, mc["criteria"])
                                      if c.metric not in mc["metrics"]]
-    fb = mc["fallback_method"]
-    if fb == cfg["solver"]["method"]:
-        raise ConfigError("montecarlo.fallback_method", fb, f"a method other than solver.method = {fb!r}, or \"\"")
+    fb, sol = mc["fallback_method"], cfg["solver"]
+    # The run's method: solver.method, where it is "auto" with a given step the provisional one (an "auto"
+    # step's choice leaves the fallback out, build.step_choice).
+    method = build.PROVISIONAL_METHOD if sol["method"] == C.AUTO and sol["dt_s"] != C.AUTO else sol["method"]
+    if fb == method:
+        which = f"solver.method = {fb!r}" + ("" if method == sol["method"] else f' ("{C.AUTO}" with a given step)')
+        raise ConfigError("montecarlo.fallback_method", fb, f'a method other than {which}, or ""')
     mc["designs"] = _parse_designs(mc["designs"], "montecarlo.designs")
     return mc
 

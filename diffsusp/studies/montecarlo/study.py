@@ -249,9 +249,12 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     # whose roads excite the fastest content.
     fastest = float(max(mc["speeds_kmh"]))
     worst = {"road.class": max(mc["classes"], key=R.class_roughness)}
-    choice = build.step_choice(cfg, [C.at_speed(C.with_values(d, worst), fastest) for d in designs], log)
+    # solver.method = "auto" chooses from the methods but the fallback (which recomputes the diverged roads).
+    choice = build.step_choice(cfg, [C.at_speed(C.with_values(d, worst), fastest) for d in designs], log,
+                               exclude=(mc["fallback_method"],) if mc["fallback_method"] else ())
     if choice:
-        opts, fallback = (o and dataclasses.replace(o, dt_s=choice.dt_s) for o in (opts, fallback))
+        opts = dataclasses.replace(opts, dt_s=choice.dt_s, method=choice.method)
+        fallback = fallback and dataclasses.replace(fallback, dt_s=choice.dt_s)
         pending += [text] if (text := build.unmet_tolerance(choice)) else []
         for p in params if fallback else ():  # the fallback method runs at the same step: stable there too
             build.step_check(p, fallback, pending.append, chosen=True)
@@ -273,6 +276,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
         "metrics": list(mc["metrics"]),
         "metrics_from_s": cfg["solver"]["metrics_from_s"],
         "dt_s": opts.dt_s,
+        "method": opts.method,
         "fallback_method": mc["fallback_method"],
         "road_length_m": length,
         "road_ds_m": C.ROAD_DS_M,

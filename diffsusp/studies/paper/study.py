@@ -283,7 +283,8 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
             "units": {"pressure": "bar (gauge)", "volume": "L", "height": "mm", "time": "s"},
             "cylinders": list(labels),
         })
-        drawn = paper_plots.draw(traces, sweeps, study.corner, cfg, stage_list)
+        drawn = paper_plots.draw(traces, sweeps, study.corner, C.with_values(cfg, {"solver.method": opts.method}),
+                                 stage_list)  # the titles name the method the runs took
         figures = [o.figure(name, fig, study.dpi) for name, fig in drawn.items()]
         summary["run"] = {"wall_time_s": time.perf_counter() - t_start, "stage_wall_time_s": timing}
         written.append(o.json("summary.json", summary))
