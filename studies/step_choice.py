@@ -1,6 +1,6 @@
 """The step chosen from a tolerance, checked on roads the pilot did not see (docs/model.md quotes the table).
 
-    python studies/step_choice.py [--tolerance BAR] [--roads N] [--cases NAME ...]
+    python studies/step_choice.py [--tolerance BAR] [--roads N] [--method M] [--stability-margin F] [--cases NAME ...]
 
 For each case: ``diffsusp.stepsize.choose_step`` on the case's pilot roads (the first eight, as
 ``diffsusp.setup.build.PILOT_ROADS``, or the one profile), then the run at the chosen step on ``--roads`` roads (the pilot's and as many unseen ones) and
@@ -81,6 +81,9 @@ def main(argv=None):
     ap.add_argument("--tolerance", type=float, default=stepsize.TOLERANCE_BAR, help="bar (default %(default)g)")
     ap.add_argument("--roads", type=int, default=24, help="roads checked per random-road case (default %(default)d)")
     ap.add_argument("--method", default="rosenbrock", help="rosenbrock or rk4 (default %(default)s)")
+    ap.add_argument("--stability-margin", type=float, default=1.0,
+                    help="the chosen step this factor inside the first unstable step of the ladder (solver.method = "
+                         "\"auto\" gives rk4 2; default %(default)g)")
     ap.add_argument("--cases", nargs="*", default=None, help="names (default all)")
     args = ap.parse_args(argv)
     rows = []
@@ -89,7 +92,8 @@ def main(argv=None):
             continue
         opts = dataclasses.replace(opts, method=args.method)
         t0 = time.perf_counter()
-        choice = stepsize.choose_step(params, first(wheels, PILOT_ROADS), opts, args.tolerance)
+        choice = stepsize.choose_step(params, first(wheels, PILOT_ROADS), opts, args.tolerance,
+                                      stability_margin=args.stability_margin)
         pilot_s = time.perf_counter() - t0
         # As solver.dt_s = "auto" runs it: the extremes between steps and the end sample at any chosen step.
         chosen = simulate(params, wheels, dataclasses.replace(opts, dt_s=choice.dt_s, cubic_extremes=True))
@@ -100,7 +104,8 @@ def main(argv=None):
         print(f"{name}: dt {choice.dt_s * 1e3:.4g} ms (pilot estimate {choice.error_bar:.3g} bar, {pilot_s:.0f} s), "
               f"{'stable' if stable else 'DIVERGED'}, " + ", ".join(f"{m} {e:.2g}" for m, e in err.items()), flush=True)
     print()
-    print(f"| case ({args.method}, tolerance {args.tolerance:g} bar) | dt chosen | pilot estimate | roads | "
+    margin = f", margin {args.stability_margin:g}" if args.stability_margin != 1 else ""
+    print(f"| case ({args.method}{margin}, tolerance {args.tolerance:g} bar) | dt chosen | pilot estimate | roads | "
           "band | peak | min | impact | height | travel | Wk | tyre load |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, choice, err, stable, _, n in rows:

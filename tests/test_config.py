@@ -211,9 +211,11 @@ def test_the_chosen_step_is_kept_on_disk_and_read_back(tmp_path, monkeypatch):
     monkeypatch.setattr(runtime, "step_cache_dir", lambda: str(tmp_path))
     monkeypatch.setattr(build, "_CHOICES", {})
     # The pilot itself is tested elsewhere: here it answers at once (a diverged trial included).
-    first = stepsize.StepChoice(2.5e-3, 0.022, 0.05, 5e-4, 3e-4, ((2.5e-3, 0.022), (5e-3, math.inf)), 4)
+    first = stepsize.StepChoice(2.5e-3, 0.022, 0.05, 5e-4, 3e-4, ((2.5e-3, 0.022), (5e-3, math.inf)), 4, "rosenbrock",
+                                "rosenbrock at 2.5 ms: ...", (("rosenbrock", 2.5e-3, 0.022, 2e-3, "meets the tolerance"),
+                                                              ("rk4", None, None, 2.6e-3, "not tried: ...")))
     ran = []
-    monkeypatch.setattr(build, "stable_choice", lambda *a, **k: ran.append(1) or first)
+    monkeypatch.setattr(build, "_auto_method", lambda *a, **k: ran.append(1) or first)
     cfg = C.load_config(overrides=["road.kind=flat"])
     assert build.step_choice(cfg) == first and len(ran) == 1
     kept = list(tmp_path.glob("*.json"))

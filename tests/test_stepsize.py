@@ -114,7 +114,7 @@ def test_rk4_step_stops_before_its_instability():
     # With a stability margin (solver.method = "auto" gives rk4 a factor 2): the step stays that factor inside
     # the first step of the ladder that was unstable (diverged, or its error grew past GROWTH x the order).
     kept = stepsize.choose_step(PARAMS, PILOT, dataclasses.replace(OPTS, method="rk4"), 5.0, stability_margin=2.0)
-    assert kept.trials == choice.trials  # the same ladder, read the same way
+    assert kept.trials[:len(choice.trials)] == choice.trials  # the same ladder, read the same way
     unstable = [h for (h, e), (h0, e0) in zip(kept.trials[1:], kept.trials)
                 if not e <= stepsize.GROWTH * max(e0, 5e-3) * (h / h0) ** 4]
     assert unstable, kept.trials  # this pilot does reach rk4's instability

@@ -132,7 +132,10 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
             margin for the roads the pilot did not see).
     """
     duration = opts.duration_s
-    steps = lattice(duration, impact_edges(params, duration), hi=min(max_dt_s, MAX_DT_S))
+    hi = min(max_dt_s, MAX_DT_S)
+    # With a stability margin the ladder goes on past the tolerance and the cap, for stability only.
+    probed = lattice(duration, impact_edges(params, duration), hi=hi * max(1.0, stability_margin))
+    steps = probed[probed <= hi * (1 + 1e-9)]
     if steps.size == 0:
         raise ValueError(f"no step up to {max_dt_s:g} s divides solver.duration_s = {duration:g} s and lands "
                          "on the impact's edges")
@@ -174,24 +177,28 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
         h_ref = float(smaller[-1])
     if log:
         log(f"      reference step {h_ref * 1e3:.4g} ms (its own error about {ref_err:.2g} bar)")
-    chosen, err, trials, passed = h_ref, ref_err, [], []
-    for h in _ladder(steps, h_ref):
+    trials, passed = [], []  # every step run; those that may be chosen (within the tolerance and the cap)
+    prev_h, prev_e, choosing, unstable_at = h_ref, ref_err, True, math.inf
+    for h in _ladder(probed, h_ref):
         e = difference(h, ref) + ref_err
         trials.append((h, e))
         if log:
             log(f"      step {h * 1e3:.4g} ms: band and peak error {e:.2g} bar" if math.isfinite(e) else
                 f"      step {h * 1e3:.4g} ms: diverged")
-        expected = GROWTH * max(err, 1e-3 * tolerance_bar) * (h / chosen) ** p
-        if not (e <= SAFETY * tolerance_bar and e <= expected):
-            if stability_margin > 1 and not e <= expected:  # an instability at h: keep the margin below it
-                inside = [(hp, ep) for hp, ep in passed if hp * stability_margin <= h * (1 + 1e-9)]
-                chosen, err = inside[-1] if inside else (h_ref, ref_err)
-                if log:
-                    log(f"      unstable at {h * 1e3:.4g} ms: a step {stability_margin:g}x inside it, "
-                        f"{chosen * 1e3:.4g} ms")
+        if not e <= GROWTH * max(prev_e, 1e-3 * tolerance_bar) * (h / prev_h) ** p:
+            unstable_at = h
             break
-        chosen, err = h, e
-        passed.append((h, e))
+        choosing = choosing and e <= SAFETY * tolerance_bar and h <= hi * (1 + 1e-9)
+        if choosing:
+            passed.append((h, e))
+        elif h >= (passed[-1][0] if passed else h_ref) * stability_margin * (1 - 1e-9):
+            break  # stable this far above the largest step that may be chosen: far enough
+        prev_h, prev_e = h, e
+    inside = [(h, e) for h, e in passed if h * stability_margin <= unstable_at * (1 + 1e-9)]
+    chosen, err = inside[-1] if inside else (h_ref, ref_err)
+    if log and len(inside) < len(passed):
+        log(f"      unstable at {unstable_at * 1e3:.4g} ms: the step {stability_margin:g}x inside it, "
+            f"{chosen * 1e3:.4g} ms")
     return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel), opts.method)
 
 
