@@ -138,3 +138,30 @@ def test_one_mm_orifice_over_a_bump_stays_stable_and_within_tolerance():
     assert np.all(np.asarray(run.diverged_step) < 0)
     for k in stepsize.METRICS:
         assert np.max(np.abs(np.asarray(run.metrics[k]) - np.asarray(ref.metrics[k]))) <= 0.05, k
+
+
+@pytest.mark.parametrize("unstable_ms, error_per_ms4, margin, expected_ms", [
+    (3.0, 1e-5, 1.0, 2.5),   # no margin: the largest step below the instability (errors tiny)
+    (3.0, 1e-5, 2.0, 1.43),  # a factor 2 inside the first unstable step, 3.03 ms: at most 1.515 ms
+    (8.0, 2e-3, 2.0, 1.72),  # the tolerance ends the choice at 1.72 ms; stable when probed up to 3.45 ms
+])
+def test_the_ladder_keeps_its_stability_margin(monkeypatch, unstable_ms, error_per_ms4, margin, expected_ms):
+    """The ladder's rule on a pilot whose answers are known (error = c dt^4 on the band and peak, diverged from
+    ``unstable_ms`` on): with a stability margin it probes past the tolerance until it is that factor above the
+    largest step it may choose, and keeps the chosen step that factor inside the first unstable one."""
+    def fake_pilot(opts):
+        def run(params, wheel, dt):
+            h_ms = float(dt) * 1e3
+            value = jnp.full((2, 4), 100.0 + error_per_ms4 * h_ms ** 4)
+            return {k: value for k in stepsize.METRICS}, jnp.full((2,), 7 if h_ms >= unstable_ms else -1)
+        return run
+
+    monkeypatch.setattr(stepsize, "_pilot", fake_pilot)
+    opts = dataclasses.replace(OPTS, duration_s=20.0, method="rk4")
+    params = diffsusp.replace(PARAMS, impact__time_s=jnp.asarray(10.0))
+    choice = stepsize.choose_step(params, PILOT, opts, 0.05, stability_margin=margin)
+    assert choice.dt_s * 1e3 == pytest.approx(expected_ms, rel=0.01)
+    probed = max(h for h, _ in choice.trials)
+    unstable = [h for h, e in choice.trials if not np.isfinite(e)]
+    assert choice.dt_s * margin <= (unstable[0] if unstable else probed) * (1 + 1e-9)
+    assert choice.error_bar <= 0.5 * 0.05
