@@ -294,3 +294,49 @@ def test_docs_config_md_is_the_schema():
     assert doc.read_text(encoding="utf-8") == expected
     for section in ("vehicle", "solver", "design", "montecarlo", "calibrate"):
         assert f"## `[{section}]`" in expected
+
+
+def test_auto_method_takes_the_cheapest_that_meets_the_tolerance(monkeypatch):
+    """solver.method = "auto" on pilots whose answers are known: the cheapest per simulated second of the
+    methods that meet the tolerance; a method that cannot be cheaper at its largest step is not run; one
+    without a step is passed over; where none meets the tolerance, the most accurate; the excluded left out."""
+    from diffsusp.core import stepsize
+    from diffsusp.setup import budget
+
+    def choice(method, dt, error):
+        return stepsize.StepChoice(dt, error, 0.05, 1e-3, 1e-5, ((dt, error),), 8, method)
+
+    def pick(answers, caps, exclude=()):
+        ran = []
+
+        def smallest(variants, method, log, cap, margin):
+            ran.append(method)
+            assert cap == caps[method] and margin == (build.WARN_FACTOR if method == "rk4" else 1.0)
+            if isinstance(answers[method], Exception):
+                raise answers[method]
+            return answers[method]
+
+        monkeypatch.setattr(build, "_smallest_step", smallest)
+        monkeypatch.setattr(build, "method_cap", lambda variants, method: caps[method])
+        return build._auto_method([C.defaults()], None, exclude), ran
+
+    ros = choice("rosenbrock", 2.5e-3, 0.022)
+    caps = {"rosenbrock": stepsize.MAX_DT_S, "rk4": 1.5e-3}
+    best, ran = pick({"rosenbrock": ros}, caps)  # rk4 at 1.5 ms costs more than rosenbrock at 2.5 ms: not run
+    assert best.method == "rosenbrock" and ran == ["rosenbrock"]
+    assert budget.STEP_SECONDS["rk4"] / 1.5e-3 > budget.STEP_SECONDS["rosenbrock"] / 2.5e-3
+    assert best.methods[1][0] == "rk4" and best.methods[1][4].startswith("not tried") and "rk4" in best.why
+    caps = {"rosenbrock": stepsize.MAX_DT_S, "rk4": 6e-3}
+    best, ran = pick({"rosenbrock": ros, "rk4": choice("rk4", 3.03e-3, 5e-4)}, caps)
+    assert best.method == "rk4" and ran == ["rosenbrock", "rk4"] and best.why.startswith("rk4 at 3.03 ms")
+    best, _ = pick({"rosenbrock": ros, "rk4": choice("rk4", 3.03e-3, 0.08)}, caps)  # cheaper, but misses
+    assert best.method == "rosenbrock"
+    best, _ = pick({"rosenbrock": choice("rosenbrock", 1e-4, 0.2), "rk4": choice("rk4", 1e-4, 0.1)}, caps)
+    assert best.method == "rk4" and "no method met" in best.why  # neither meets: the more accurate
+    refused = ConfigError("solver.dt_s", "auto", "a step given as a number")
+    best, _ = pick({"rosenbrock": refused, "rk4": choice("rk4", 1e-3, 1e-4)}, caps)
+    assert best.method == "rk4" and best.methods[0][4].startswith("no step")
+    best, ran = pick({"rk4": choice("rk4", 1e-3, 1e-4)}, caps, exclude=("rosenbrock",))
+    assert best.method == "rk4" and ran == ["rk4"]
+    with pytest.raises(ConfigError):
+        pick({"rosenbrock": refused, "rk4": refused}, caps)
