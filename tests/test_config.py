@@ -197,7 +197,7 @@ def test_auto_step_is_chosen_for_the_tolerance_and_reads_back():
                 assert note.startswith("not tried") and cost >= build.cost_of(c), (m, c.why)
     assert C.load_config()["solver"]["method"] == "auto"
     assert build.to_options(C.load_config(overrides=["solver.dt_s=0.002"])).method == build.PROVISIONAL_METHOD
-    assert build.to_options(C.load_config(overrides=["solver.method=rk4"])).method == "rk4"  # given: kept
+    assert build.to_options(C.load_config(overrides=["solver.method=rk4", "solver.dt_s=0.001"])).method == "rk4"  # given
     assert "dt_s = \"auto\"" in C.to_toml(cfg) or 'dt_s = "auto"' in C.to_toml(cfg)
 
 
