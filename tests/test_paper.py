@@ -133,6 +133,8 @@ def test_summary_is_computed_from_the_csv(study):
     reported = summary["paper_reported"]
     assert reported == paper.PAPER_REPORTED
     assert summary["ours"]["static_pressure_bar"] == pytest.approx(reported["static_pressure_bar"], abs=0.05)
+    step = summary["step"]  # how the step (and, where "auto", the method) was chosen, as simulate reports it
+    assert step["dt_s"] == summary["study"]["dt_s"] and step.get("method", summary["study"]["method"]) == summary["study"]["method"]
     assert summary["ours"]["static_cylinder_force_kN"] == pytest.approx(reported["static_cylinder_force_kN"], abs=0.1)
 
 

@@ -7,7 +7,10 @@ cylinders, of its pressure band and peak from the reference's, plus the referenc
 step doubling with the method's order). The chosen step is the largest of the ladder such that it and every
 smaller one keep that error within ``SAFETY`` times the tolerance (the margin is for the roads and designs
 the pilot did not see); a step that diverges, or whose error grows much faster than the method's order
-predicts from the step below (the onset of an instability, :data:`GROWTH`), fails. Every step of the ladder divides the run and lands on
+predicts from the step below (the onset of an instability, :data:`GROWTH`), fails. With a stability margin
+(an explicit method under solver.method = "auto") the ladder goes on past the tolerance, for stability
+only, until it is that factor above the largest step it may choose, and the chosen step stays that factor
+inside the first unstable one. Every step of the ladder divides the run and lands on
 the impact's edges, so a rectangular pulse acts on whole steps. docs/model.md says why this mechanism and
 what it measured.
 

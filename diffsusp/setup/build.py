@@ -366,7 +366,7 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     if cfg["solver"]["dt_s"] != C.AUTO:
         return None
     variants = [cfg] if variants is None else list(variants)
-    exclude = tuple(m for m in exclude if m != cfg["solver"]["method"])
+    exclude = tuple(exclude) if cfg["solver"]["method"] == C.AUTO else ()  # a given method is run as given
     key = json.dumps([[v[name] for name in C.SECTIONS] for v in variants] + [list(exclude)], sort_keys=True,
                      default=str)
     if key in _CHOICES:

@@ -9,7 +9,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from ...core.params import cylinder_labels
-from ...io import files
+from ...io import files, report
 from . import plots as P
 from .optimiser import Evaluation, Outcome
 from .section import CONSTRAINT_TEXT, CONSTRAINTS, OBJECTIVES, P_ATM_BAR, PRECHARGE, VOLUME
@@ -143,6 +143,7 @@ def answer_doc(problem: Problem, out: Outcome, timing: dict, rows, degen) -> dic
         "roads": {"n": problem.n_roads, "class": problem.cfg["road"]["class"],
                   "speed_kmh": problem.cfg["road"]["speed_kmh"], "seed": problem.cfg["road"]["seed"],
                   "duration_s": problem.cfg["solver"]["duration_s"], "method": problem.spec.opts.method},
+        "step": report.step_summary(problem.step, problem.spec.opts.dt_s),  # how the step and the method were chosen
         "run": timing,
         "design_config": d,
         "config": problem.core_config(),

@@ -102,6 +102,7 @@ class Problem:
     design: dict  # the [design] section
     cfg: dict  # the resolved config (core sections and [design])
     static_bar: np.ndarray  # static pressure of each hydraulic group, bar
+    step: Any = None  # the diffsusp.stepsize.StepChoice of an "auto" step (None: given, or the linear estimate)
 
     @property
     def n_roads(self) -> int:
@@ -216,7 +217,7 @@ def make_problem(cfg: dict, warn: Callable[[str], None] = C.warn, estimate: str 
     spec = Spec(opts, tuple(f.field for f in free), tuple(f.factor for f in free), tuple(f.group for f in free),
                 design["objective"], float(design["cvar_fraction"]), spectrum)
     return Problem(spec, free, params, wheels, consts, np.array(lower), np.array(upper), np.array(start),
-                   design, cfg, group_bar)
+                   design, cfg, group_bar, run.choice)
 
 
 # ----------------------------------------------------------------------------------------------- evaluation

@@ -54,7 +54,7 @@ from ...core.params import cylinder_labels
 from ...core.stepsize import REFERENCE_DT_S
 from ...errors import ConfigError
 from ...io import batch as B
-from ...io import files, store
+from ...io import files, report, store
 from ...units import BAR, LITRE
 from .report import (_LINEAR_PER_CYLINDER, _LINEAR_SCALAR, TRACE_DIGITS, linear_columns, linear_summary, read_csv,
                      summarise, sweep_columns, sweep_rows, trace_columns, trace_rows)
@@ -279,6 +279,7 @@ def run_study(cfg: dict, study: Study, out: str, log: Callable[[str], None] = pr
             "study": {**dataclasses.asdict(study), "road_seeds": seeds, "duration_s": opts.duration_s,
                       "dt_s": opts.dt_s, "method": opts.method, "metrics_from_s": opts.metrics_from_s,
                       "stages": {s.name: [d.label for d in s.designs] for s in stage_list}},
+            "step": report.step_summary(run.choice, opts.dt_s),  # how the step and the method were chosen
             "config": cfg,
             "units": {"pressure": "bar (gauge)", "volume": "L", "height": "mm", "time": "s"},
             "cylinders": list(labels),
