@@ -5,6 +5,7 @@ sampled cubic, the samples of the run's own trace.
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -30,8 +31,16 @@ def _roads(keys, road_class="C", speed_kmh=15.0):
     return jax.vmap(lambda k: road.iso8608_road(k, road_class, length_m=length, speed_mps=speed, ds_m=ROAD_DS_M))(keys)
 
 
-PILOT = _roads(jnp.stack([jax.random.PRNGKey(i) for i in range(2)]))
-UNSEEN = _roads(jnp.stack([jax.random.PRNGKey(100 + i) for i in range(3)]))
+@functools.cache
+def pilot_roads():
+    """The pilot's two roads (made when a test first asks: collection, in every worker, does not)."""
+    return _roads(jnp.stack([jax.random.PRNGKey(i) for i in range(2)]))
+
+
+@functools.cache
+def unseen_roads():
+    """Three roads the pilot never sees."""
+    return _roads(jnp.stack([jax.random.PRNGKey(100 + i) for i in range(3)]))
 
 
 def test_hermite_extremes_are_those_of_the_densely_sampled_cubic():
@@ -65,8 +74,8 @@ def test_lattice_steps_divide_the_run_and_land_on_the_impact_edges():
 def test_simulate_at_a_traced_step_equals_simulate_at_that_step():
     """One program for every step: the pilot's metrics at a step are simulate's at that step."""
     for h in (1.5e-3, 2.5e-3):
-        at = simulate_at(PARAMS, PILOT, dataclasses.replace(OPTS, dt_s=FINE_S), h)
-        fixed = simulate(PARAMS, PILOT, dataclasses.replace(OPTS, dt_s=h))
+        at = simulate_at(PARAMS, pilot_roads(), dataclasses.replace(OPTS, dt_s=FINE_S), h)
+        fixed = simulate(PARAMS, pilot_roads(), dataclasses.replace(OPTS, dt_s=h))
         for k in ("pressure_band_bar", "peak_pressure_bar", "impact_pressure_bar", "height_change_mm", "empty_time_s"):
             np.testing.assert_allclose(np.asarray(at.metrics[k]), np.asarray(fixed.metrics[k]), rtol=1e-9, atol=1e-9,
                                        err_msg=f"{k} at {h}")
@@ -77,8 +86,8 @@ def test_extremes_between_steps_beat_the_samples():
     """At a 4 ms step the band from the cubic is nearer the fine reference than the band of the step points."""
     h = 4e-3
     opts = dataclasses.replace(OPTS, dt_s=h, save_every=1)
-    res = simulate(PARAMS, UNSEEN, opts)
-    ref = simulate_at(PARAMS, UNSEEN, dataclasses.replace(OPTS, dt_s=FINE_S), FINE_S)
+    res = simulate(PARAMS, unseen_roads(), opts)
+    ref = simulate_at(PARAMS, unseen_roads(), dataclasses.replace(OPTS, dt_s=FINE_S), FINE_S)
     p, t = np.asarray(res.trace["pressure_bar"]), np.asarray(res.trace["t_s"])[0]
     window = p[:, t >= OPTS.metrics_from_s - 1e-9]
     sampled = window.max(axis=1) - window.min(axis=1)
@@ -90,30 +99,30 @@ def test_extremes_between_steps_beat_the_samples():
 @pytest.mark.slow  # 24 s: the auto step's choice and read-back (test_config) and the command's auto step (test_cli) stay in the fast suite; `make test-all` runs it
 def test_chosen_step_keeps_the_tolerance_on_roads_the_pilot_did_not_see():
     tol = 0.05
-    choice = stepsize.choose_step(PARAMS, PILOT, OPTS, tol)
+    choice = stepsize.choose_step(PARAMS, pilot_roads(), OPTS, tol)
     assert 1e-3 < choice.dt_s <= stepsize.MAX_DT_S and choice.error_bar <= stepsize.SAFETY * tol
     assert all(h < choice.dt_s or not e <= stepsize.SAFETY * tol or h == choice.dt_s for h, e in choice.trials)
-    run = simulate(PARAMS, UNSEEN, dataclasses.replace(OPTS, dt_s=choice.dt_s))
-    ref = simulate_at(PARAMS, UNSEEN, dataclasses.replace(OPTS, dt_s=FINE_S), FINE_S)
+    run = simulate(PARAMS, unseen_roads(), dataclasses.replace(OPTS, dt_s=choice.dt_s))
+    ref = simulate_at(PARAMS, unseen_roads(), dataclasses.replace(OPTS, dt_s=FINE_S), FINE_S)
     assert np.all(np.asarray(run.diverged_step) < 0)
     for k in stepsize.METRICS:
         assert np.max(np.abs(np.asarray(run.metrics[k]) - np.asarray(ref.metrics[k]))) <= tol, k
-    loose = stepsize.choose_step(PARAMS, PILOT, OPTS, 1.0)
-    tight = stepsize.choose_step(PARAMS, PILOT, OPTS, 0.005)
+    loose = stepsize.choose_step(PARAMS, pilot_roads(), OPTS, 1.0)
+    tight = stepsize.choose_step(PARAMS, pilot_roads(), OPTS, 0.005)
     assert tight.dt_s < choice.dt_s < loose.dt_s
     assert tight.reference_dt_s <= 1e-3 and tight.error_bar <= stepsize.SAFETY * 0.005
 
 
 def test_rk4_step_stops_before_its_instability():
     """RK4's error explodes past its stability limit: the chooser stops below it even at a loose tolerance."""
-    choice = stepsize.choose_step(PARAMS, PILOT, dataclasses.replace(OPTS, method="rk4"), 5.0)
+    choice = stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method="rk4"), 5.0)
     from diffsusp.setup import build
 
     build.step_check(PARAMS, dataclasses.replace(OPTS, method="rk4", dt_s=choice.dt_s), chosen=True)  # raises beyond
     assert choice.error_bar < 0.5
     # With a stability margin (solver.method = "auto" gives rk4 a factor 2): the step stays that factor inside
     # the first step of the ladder that was unstable (diverged, or its error grew past GROWTH x the order).
-    kept = stepsize.choose_step(PARAMS, PILOT, dataclasses.replace(OPTS, method="rk4"), 5.0, stability_margin=2.0)
+    kept = stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method="rk4"), 5.0, stability_margin=2.0)
     assert kept.trials[:len(choice.trials)] == choice.trials  # the same ladder, read the same way
     unstable = [h for (h, e), (h0, e0) in zip(kept.trials[1:], kept.trials)
                 if not e <= stepsize.GROWTH * max(e0, 5e-3) * (h / h0) ** 4]
@@ -159,7 +168,7 @@ def test_the_ladder_keeps_its_stability_margin(monkeypatch, unstable_ms, error_p
     monkeypatch.setattr(stepsize, "_pilot", fake_pilot)
     opts = dataclasses.replace(OPTS, duration_s=20.0, method="rk4")
     params = diffsusp.replace(PARAMS, impact__time_s=jnp.asarray(10.0))
-    choice = stepsize.choose_step(params, PILOT, opts, 0.05, stability_margin=margin)
+    choice = stepsize.choose_step(params, pilot_roads(), opts, 0.05, stability_margin=margin)
     assert choice.dt_s * 1e3 == pytest.approx(expected_ms, rel=0.01)
     probed = max(h for h, _ in choice.trials)
     unstable = [h for h, e in choice.trials if not np.isfinite(e)]
