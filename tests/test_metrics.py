@@ -36,8 +36,8 @@ def test_online_metrics_equal_offline_ones(setup):
     np.testing.assert_allclose(res.metrics["pressure_band_bar"], np.ptp(p[win], axis=0), rtol=1e-12)
     np.testing.assert_allclose(res.metrics["height_change_mm"], np.ptp(z[win]), rtol=1e-12)
     np.testing.assert_allclose(res.metrics["min_pressure_bar"], p.min(axis=0), rtol=1e-12)
-    imp = (t >= 2.0) & (t <= 3.0)
-    pre = (t >= 1.0) & (t < 2.0)
+    imp = (t >= 2.0 - 1e-12) & (t <= 3.0 + 1e-12)  # the windows' edges within rounding of a step time
+    pre = (t >= 1.0 - 1e-12) & (t < 2.0 - 1e-12)
     expect = p[imp].max(axis=0) - p[pre].mean(axis=0)
     np.testing.assert_allclose(res.metrics["impact_pressure_bar"], expect, rtol=1e-10)
     stroke = np.asarray(res.trace["stroke_mm"])
@@ -101,3 +101,19 @@ def test_wk_weighting_matches_iso_2631(dt, rel):
     assert float(M.wk_gain(5.0)) == pytest.approx(1.036, abs=0.02)
     assert float(M.wk_gain(25.0)) == pytest.approx(0.513, abs=0.005)
     assert float(M.wk_gain(31.5)) == pytest.approx(0.405, abs=0.005)
+
+
+def test_the_impact_window_keeps_a_step_time_that_rounds_past_its_end():
+    """A step time k dt can land an ulp past the window's end (9240 x 20/16800 s = 11.000000000000002 with the
+    impact at 10 s): that sample is the window's last, not outside it (at that step on a class B road it held
+    the impact maximum: 0.3 bar lost before); one an ulp before the impact is its first, not the pre-window's."""
+    from diffsusp.core import metrics as MT
+
+    dt = 20.0 / 16800
+    for k, (in_imp, in_pre) in {8400: (1, 0), 9240: (1, 0), 9241: (0, 0), 8399: (0, 1), 7560: (0, 1)}.items():
+        t = k * dt
+        imp, pre = MT.impact_windows(jnp.asarray(t), 10.0, dt)
+        assert (float(imp), float(pre)) == (in_imp, in_pre), (k, t)
+    assert 9240 * dt > 11.0  # the rounding the window must absorb
+    imp, _ = MT.impact_windows(jnp.asarray(11.0 + 1e-6), 10.0, dt)  # a microsecond past: outside
+    assert float(imp) == 0.0

@@ -362,6 +362,16 @@ def dense(opts, dt) -> bool:
     return opts.cubic_extremes if opts.cubic_extremes is not None else dt > WK_DT_S * (1.0 + 1e-9)
 
 
+def impact_windows(t, impact_time_s, dt_s):
+    """The weights (1 or 0) of a sample at time t in the impact's window [t_imp, t_imp + 1 s] and in the one
+    before it, [t_imp - 1 s, t_imp). Their edges hold within 1e-9 of a step: a step time k dt can land an ulp
+    past the window's end (8400 x 20/16800 s is 10.000000000000002), whose sample belongs to it."""
+    eps = 1e-9 * dt_s
+    imp = jnp.where((t >= impact_time_s - eps) & (t <= impact_time_s + IMPACT_WINDOW_S + eps), 1.0, 0.0)
+    pre = jnp.where((t >= impact_time_s - IMPACT_WINDOW_S - eps) & (t < impact_time_s - eps), 1.0, 0.0)
+    return imp, pre
+
+
 def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sections, Zd=None, dt=None,
            stability=None, events=None) -> Running:
     """Fold the sample at time t (a :class:`diffsusp.model.Frame`, the heave Z, m, and its rate Zd, m/s) and,
@@ -374,8 +384,7 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
     x = fr.travel / MM
     win = jnp.where(t >= opts.metrics_from_s - 1e-9 * opts.dt_s, 1.0, 0.0)
     one = jnp.ones(())
-    imp = jnp.where((t >= impact_time_s) & (t <= impact_time_s + IMPACT_WINDOW_S), 1.0, 0.0)
-    pre = jnp.where((t >= impact_time_s - IMPACT_WINDOW_S) & (t < impact_time_s), 1.0, 0.0)
+    imp, pre = impact_windows(t, impact_time_s, opts.dt_s)
 
     # The cubic since the previous sample (none before the first) of the pressures and the heave: its interior
     # extremes, each weighted by the window holding both its ends. (The strokes, slower, keep their samples.)
