@@ -115,17 +115,19 @@ def test_chosen_step_keeps_the_tolerance_on_roads_the_pilot_did_not_see():
 
 def test_rk4_step_stops_before_its_instability():
     """RK4's error explodes past its stability limit: the chooser stops below it even at a loose tolerance."""
-    choice = stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method="rk4"), 5.0)
+    loose = 5.0  # bar: far above rk4's error until its instability, so that the instability ends the ladder
+    choice = stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method="rk4"), loose)
     from diffsusp.setup import build
 
     build.step_check(PARAMS, dataclasses.replace(OPTS, method="rk4", dt_s=choice.dt_s), chosen=True)  # raises beyond
     assert choice.error_bar < 0.5
     # With a stability margin (solver.method = "auto" gives rk4 a factor 2): the step stays that factor inside
     # the first step of the ladder that was unstable (diverged, or its error grew past GROWTH x the order).
-    kept = stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method="rk4"), 5.0, stability_margin=2.0)
+    kept = stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method="rk4"), loose,
+                                stability_margin=2.0)
     assert kept.trials[:len(choice.trials)] == choice.trials  # the same ladder, read the same way
     unstable = [h for (h, e), (h0, e0) in zip(kept.trials[1:], kept.trials)
-                if not e <= stepsize.GROWTH * max(e0, 5e-3) * (h / h0) ** 4]
+                if not e <= stepsize.GROWTH * max(e0, 1e-3 * loose) * (h / h0) ** stepsize.ORDER["rk4"]]
     assert unstable, kept.trials  # this pilot does reach rk4's instability
     assert kept.dt_s * 2.0 <= unstable[0] * (1 + 1e-9) and kept.dt_s < choice.dt_s
     assert (kept.dt_s, kept.error_bar) in ((h, e) for h, e in kept.trials) or kept.dt_s == kept.reference_dt_s

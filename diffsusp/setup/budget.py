@@ -40,7 +40,7 @@ BYTES_PER_GRADIENT_STEP = 8192
 BYTES_PER_RUN = 1024
 # Seconds of one step of one trajectory, by method (the default vehicle, one core, rounded down so that the
 # time estimate does not overstate); a native batch shares the work over up to BATCH_SPEEDUP trajectories.
-STEP_SECONDS = {"rosenbrock": 5e-6, "rk4": 4e-6, "rosenbrock-dense": 1.5e-4}  # "auto": rosenbrock's
+STEP_SECONDS = {"rosenbrock": 5e-6, "rk4": 4e-6, "rosenbrock-dense": 1.5e-4}
 BATCH_SPEEDUP = 8
 GRADIENT_COST = 4.0  # a gradient costs about this many forward runs
 TYPICAL_BATCH, TYPICAL_FFT = 64, 8192  # a chunk's roads, and the FFT points of the default 20 s road
@@ -122,7 +122,8 @@ def size(cfg: dict, *, runs: int = 1, batch: int = 1, trace: bool = True, gradie
         (runs_key or "solver.duration_s", BYTES_PER_RUN * runs),
     ]
     memory_key = max(terms, key=lambda t: t[1])[0]
-    seconds = steps * runs * STEP_SECONDS.get(sol["method"], STEP_SECONDS["rosenbrock"]) / min(batch, BATCH_SPEEDUP) * (GRADIENT_COST if gradient else 1)
+    step_s = STEP_SECONDS.get(sol["method"], STEP_SECONDS["rosenbrock"])  # "auto": before its pilot chose
+    seconds = steps * runs * step_s / min(batch, BATCH_SPEEDUP) * (GRADIENT_COST if gradient else 1)
     time_key = runs_key if runs_key and runs > 1000 else ("solver.dt_s" if dt < 1e-4 else "solver.duration_s")
     return Size(steps, runs, samples, sum(b for _, b in terms), seconds, memory_key, time_key)
 

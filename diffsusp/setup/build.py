@@ -400,12 +400,17 @@ def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None,
     return best
 
 
-def cost_of(choice) -> float:
-    """Wall seconds of one trajectory per simulated second at a choice's method and step, on one core
+def cost(method: str, dt_s: float) -> float:
+    """Wall seconds of one trajectory per simulated second at a method and step, on one core
     (:data:`diffsusp.setup.budget.STEP_SECONDS`: the measured cost of a step of each method)."""
     from . import budget
 
-    return budget.STEP_SECONDS[choice.method] / choice.dt_s
+    return budget.STEP_SECONDS[method] / dt_s
+
+
+def cost_of(choice) -> float:
+    """:func:`cost` of a step choice's method and step."""
+    return cost(choice.method, choice.dt_s)
 
 
 def method_cap(variants, method: str) -> float:
@@ -437,20 +442,21 @@ def _auto_method(variants, log, exclude=()):
     :data:`AUTO_METHODS` whose pilot meets solver.tolerance_bar within :func:`method_cap` (where none
     does, the most accurate). A method is tried only if it could be cheaper than the best so far at its
     largest step (:func:`method_cap`). The choice says why."""
-    from ..core import stepsize
-
     tolerance = variants[0]["solver"]["tolerance_bar"]
     rows, best, refused = [], None, None
 
     def meets(c):
         return c.error_bar <= tolerance
 
+    def rank(c):  # higher is better: meeting the tolerance first, then the cheaper, or (none meets) the more accurate
+        return (meets(c), -cost_of(c) if meets(c) else -c.error_bar)
+
     for method in (m for m in AUTO_METHODS if m not in exclude):
         cap = method_cap(variants, method)
-        bound = stepsize.StepChoice(cap, 0.0, tolerance, cap, 0.0, (), 0, method)
-        if best is not None and cost_of(bound) >= cost_of(best):
-            rows.append((method, None, None, cost_of(bound), f"not tried: at its largest step, {cap * 1e3:.3g} ms, "
-                         f"it costs {cost_of(bound) / cost_of(best):.2f}x {best.method} at {best.dt_s * 1e3:.3g} ms"))
+        bound = cost(method, cap)  # its cost at its largest step: the least it could cost
+        if best is not None and bound >= cost_of(best):
+            rows.append((method, None, None, bound, f"not tried: at its largest step, {cap * 1e3:.3g} ms, "
+                         f"it costs {bound / cost_of(best):.2f}x {best.method} at {best.dt_s * 1e3:.3g} ms"))
             continue
         if log:
             log(f"      method {method} (solver.method = \"{C.AUTO}\"): steps up to {cap * 1e3:.3g} ms")
@@ -463,8 +469,7 @@ def _auto_method(variants, log, exclude=()):
         error = choice.error_bar if math.isfinite(choice.error_bar) else None
         rows.append((method, choice.dt_s, error, cost_of(choice),
                      "meets the tolerance" if meets(choice) else "misses the tolerance"))
-        if best is None or ((meets(choice), -cost_of(choice) if meets(choice) else -choice.error_bar)
-                            > (meets(best), -cost_of(best) if meets(best) else -best.error_bar)):
+        if best is None or rank(choice) > rank(best):
             best = choice
     if best is None:
         raise refused
