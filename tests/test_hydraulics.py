@@ -124,14 +124,18 @@ def test_stops_softplus_difference_matches_two_softplus():
     larger term, and its derivatives are the sigmoids, also at exactly 0 (an empty accumulator at rest
     sits there), to second order."""
     a = np.concatenate([np.linspace(-60.0, 60.0, 1201), [0.0, -0.0, 1e-300, -1e-300]])
+    f = H._softplus_difference
+
+    @jax.jit  # the values and derivatives in one program, b an argument (as in a run)
+    def values_and_derivatives(a, b):
+        grads = (jax.grad(f), jax.grad(f, 1), jax.grad(jax.grad(f)))
+        return (f(a, b),) + tuple(jax.vmap(g, in_axes=(0, None))(a, b) for g in grads)
+
     for b in [-50.0, -3.0, 0.0, 1.5, 40.0]:
         want = np.logaddexp(a, 0.0) - np.logaddexp(b, 0.0)
-        got = np.asarray(H._softplus_difference(jnp.asarray(a), b))
+        got, da, db, d2a = (np.asarray(v) for v in values_and_derivatives(jnp.asarray(a), jnp.asarray(b)))
         np.testing.assert_array_less(np.abs(got - want), 1e-13 * np.maximum(np.logaddexp(a, 0.0), np.logaddexp(b, 0.0)))
         sig_a, sig_b = 1.0 / (1.0 + np.exp(-a)), 1.0 / (1.0 + np.exp(-b))
-        da = jax.vmap(jax.grad(H._softplus_difference), in_axes=(0, None))(jnp.asarray(a), b)
-        db = jax.vmap(jax.grad(H._softplus_difference, 1), in_axes=(0, None))(jnp.asarray(a), b)
-        d2a = jax.vmap(jax.grad(jax.grad(H._softplus_difference)), in_axes=(0, None))(jnp.asarray(a), b)
         np.testing.assert_allclose(np.asarray(da), sig_a, rtol=1e-14, atol=1e-300)
         np.testing.assert_allclose(np.asarray(db), -sig_b, rtol=1e-14, atol=0)
         np.testing.assert_allclose(np.asarray(d2a), sig_a * (1.0 - sig_a), rtol=1e-12, atol=1e-300)
@@ -193,13 +197,14 @@ def test_branch_jacobian_equals_forward_mode(p, open_):
     def both(*x):
         exact = jax.jacfwd(lambda z: jnp.stack(H.branch_rates(*z, open_, acc, oil)))(jnp.stack(x))
         rows = H.branch_jacobian(*x, open_, acc, oil)
-        structural = [[e is None for e in row] for row in rows]  # None: zero by the branch's structure
         return exact, jnp.stack([jnp.stack([jnp.zeros(()) if e is None else jnp.broadcast_to(e, ()) for e in row])
-                                 for row in rows]), structural
+                                 for row in rows])
 
-    zeros = np.array(both(pn[0], q[0], vg[0], temp[0])[2])
+    # None: zero by the branch's structure (read from the shapes alone; the values in one compiled program)
+    rows = jax.eval_shape(lambda *x: H.branch_jacobian(*x, open_, acc, oil), pn[0], q[0], vg[0], temp[0])
+    zeros = np.array([[e is None for e in row] for row in rows])
     assert zeros.sum() == 4  # dV_g/dt on p, V_g and T; dT/dt on p; and none else
-    exact, written = (np.asarray(a) for a in jax.vmap(lambda *x: both(*x)[:2])(pn, q, vg, temp))
+    exact, written = (np.asarray(a) for a in jax.jit(jax.vmap(both))(pn, q, vg, temp))
     assert np.all(exact[:, zeros] == 0.0)
     # Entries relative to themselves, with a floor at 1e-12 of the largest of each column.
     floor = 1e-12 * np.max(np.abs(exact), axis=(0, 1))

@@ -87,25 +87,31 @@ def test_stroke_and_ratio_derivatives_equal_those_of_the_direct_formulas(link, b
 
     link = dataclasses.replace(link, b_rad=b_deg * U.DEG)
     us = jnp.linspace(-0.15, 0.15, 61)
-    ones = jnp.ones_like(us)
-    got = jax.jvp(lambda u: K.stroke_and_ratio(u, link), (us,), (ones,))[1]
-    want = jax.jvp(lambda u: _direct(u, link), (us,), (ones,))[1]
-    for g, w in zip(got, want):
-        np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-14)
-    h = 1e-6
-    fd = (K.stroke_and_ratio(us + h, link)[1] - K.stroke_and_ratio(us - h, link)[1]) / (2 * h)
-    np.testing.assert_allclose(got[1], fd, rtol=1e-6)
-    # Two tangents at once (as jax.jacfwd of a sizing objective carries), and reverse mode.
-    basis = jnp.stack([ones, 2.0 * ones])
-    two = jax.vmap(lambda t: jax.jvp(lambda u: K.stroke_and_ratio(u, link), (us,), (t,))[1])(basis)
-    for g, w in zip(two, want):  # (x, ratio), each (2 tangents, 61)
-        np.testing.assert_allclose(g, np.stack([w, 2.0 * w]), rtol=1e-9, atol=1e-14)
-    grad = jax.grad(lambda u: jnp.sum(K.stroke_and_ratio(u, link)[1] + K.stroke_and_ratio(u, link)[0]))(us)
-    np.testing.assert_allclose(grad, want[0] + want[1], rtol=1e-9, atol=1e-14)
-    # The linkage's parameters (all of them at once, in a random direction).
     rng = np.random.default_rng(1)
     dlink = jax.tree.map(lambda a: jnp.asarray(rng.normal() * 1e-2), link)
-    got = jax.jvp(lambda lk: K.stroke_and_ratio(us, lk), (link,), (dlink,))[1]
-    want = jax.jvp(lambda lk: _direct(us, lk), (link,), (dlink,))[1]
+
+    @jax.jit  # every derivative in one compiled program (the linkage an argument: one for both angles)
+    def derivatives(us, link, dlink):
+        ones = jnp.ones_like(us)
+        got = jax.jvp(lambda u: K.stroke_and_ratio(u, link), (us,), (ones,))[1]
+        want = jax.jvp(lambda u: _direct(u, link), (us,), (ones,))[1]
+        h = 1e-6
+        fd = (K.stroke_and_ratio(us + h, link)[1] - K.stroke_and_ratio(us - h, link)[1]) / (2 * h)
+        # Two tangents at once (as jax.jacfwd of a sizing objective carries), and reverse mode.
+        basis = jnp.stack([ones, 2.0 * ones])
+        two = jax.vmap(lambda t: jax.jvp(lambda u: K.stroke_and_ratio(u, link), (us,), (t,))[1])(basis)
+        grad = jax.grad(lambda u: jnp.sum(K.stroke_and_ratio(u, link)[1] + K.stroke_and_ratio(u, link)[0]))(us)
+        # The linkage's parameters (all of them at once, in a random direction).
+        got_link = jax.jvp(lambda lk: K.stroke_and_ratio(us, lk), (link,), (dlink,))[1]
+        want_link = jax.jvp(lambda lk: _direct(us, lk), (link,), (dlink,))[1]
+        return got, want, fd, two, grad, got_link, want_link
+
+    got, want, fd, two, grad, got_link, want_link = derivatives(us, link, dlink)
     for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(got[1], fd, rtol=1e-6)
+    for g, w in zip(two, want):  # (x, ratio), each (2 tangents, 61)
+        np.testing.assert_allclose(g, np.stack([w, 2.0 * w]), rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(grad, want[0] + want[1], rtol=1e-9, atol=1e-14)
+    for g, w in zip(got_link, want_link):
         np.testing.assert_allclose(g, w, rtol=1e-9, atol=1e-14)

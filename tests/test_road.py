@@ -161,7 +161,8 @@ def test_hermite_evaluate_against_direct_sum_and_derivatives():
     key = KEYS[5]
     wheel = road.iso8608_road(key, "C", length_m=length, speed_mps=v, ds_m=ds, fade_m=0.0)
     _, m = road._grid(length, ds, N1, N2)
-    x = np.asarray(road._spectra(key, jnp.asarray(64e-6 * 4), m, ds, N1, N2, False, 2.4))
+    spectra = jax.jit(road._spectra, static_argnums=(2, 3, 4, 5, 6, 7))  # one program, not one per operation
+    x = np.asarray(spectra(key, jnp.asarray(64e-6 * 4), m, ds, N1, N2, False, 2.4))
     weights = np.full(m // 2 + 1, 2.0 / m)
     weights[[0, -1]] = 1.0 / m
     n_k = np.arange(m // 2 + 1) / (m * ds)
@@ -186,7 +187,7 @@ def test_hermite_evaluate_against_direct_sum_and_derivatives():
         eps = 1e-6
         fd = (ev(wheel, t + eps, wb)[0] - ev(wheel, t - eps, wb)[0]) / (2 * eps)
         np.testing.assert_allclose(ydot, fd, rtol=1e-5, atol=1e-9)
-        np.testing.assert_allclose(jax.jacfwd(lambda tt: ev(wheel, tt, wb)[0])(t), ydot, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(jax.jit(jax.jacfwd(lambda tt: ev(wheel, tt, wb)[0]))(t), ydot, rtol=1e-10, atol=1e-14)
         g = jax.grad(lambda tt: ev(wheel, tt, wb)[0][2])(t)
         assert g == pytest.approx(float(ydot[2]), rel=1e-10, abs=1e-14)
     # grad w.r.t. h, speed and wheelbase exists and is finite; vmap over time works

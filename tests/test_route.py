@@ -233,11 +233,14 @@ def test_the_route_table_the_steps_read_is_the_route():
     evaluating its transitions at every step: on a 70 m ramp with 5 m transitions the table's height is within
     1e-8 m of the closed form, its grade and cross-slope within 1e-6, and its curvature within 1e-6 of 1/30 m."""
     r = RT.make([20.0, 30.0, 200.0], [0.0, 0.08, -0.02], [0.0, 0.02, 0.0], [0.0, 1 / 30, 0.0], [3.0] * 3, 3.0, 5.0)
-    tab = RT.table(r, -8.0, 61.0)
     s = jnp.linspace(-7.9, 60.9, 7001)
-    z, grade, cross, dcross = RT.surface(r, s)
-    got = RT.lookup(tab, s)
-    for value, want, tol in zip(got, (z, grade, cross, dcross, RT.curvature(r, s)), (1e-8, 1e-6, 1e-6, 1e-4, 1e-6 / 30)):
+
+    @jax.jit  # the table, its lookup and the closed form in one program
+    def table_and_closed_form(r, s):
+        return RT.lookup(RT.table(r, -8.0, 61.0), s), RT.surface(r, s) + (RT.curvature(r, s),)
+
+    got, closed = table_and_closed_form(r, s)
+    for value, want, tol in zip(got, closed, (1e-8, 1e-6, 1e-6, 1e-4, 1e-6 / 30)):
         assert float(jnp.max(jnp.abs(value - want))) < tol
 
 

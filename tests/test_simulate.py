@@ -36,8 +36,8 @@ def test_rest_on_flat_road(groups):
     of 4 s) on the 3- and 4-point supports."""
     p = diffsusp.replace(diffsusp.default_params(), impact__force_N=jnp.asarray(0.0))
     opts = diffsusp.Options(groups=groups, duration_s=10.0, save_every=100)
-    x0 = model.static_state(p, opts)
-    rates = model.frame(jnp.asarray(0.0), x0, p, R.flat_road(), opts).rates
+    x0 = jax.jit(model.static_state, static_argnums=1)(p, opts)  # one program each, not one per operation
+    rates = jax.jit(lambda x: model.frame(jnp.asarray(0.0), x, p, R.flat_road(), opts).rates)(x0)
     assert np.max(np.abs(rates / model.state_scale(model.layout(opts), x0.dtype))) < 1e-9
     growing = np.linalg.eigvals(np.asarray(diffsusp.linearise(p, opts))).real > 1e-6
     assert growing.sum() == 0

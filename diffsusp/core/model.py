@@ -231,8 +231,10 @@ def statics_compiled(params: Params, opts: Options) -> Statics:
     return statics(params, opts)
 
 
+@functools.partial(jax.jit, static_argnames=("opts",))
 def static_pressure(params: Annotated[Params, "()"], opts: Options = Options()) -> Annotated[Array, "(n_cyl,)"]:
-    """Static pressure of each cylinder (gauge, Pa): ``p_g = G_g L2 / (L1 A)`` of its group's load."""
+    """Static pressure of each cylinder (gauge, Pa): ``p_g = G_g L2 / (L1 A)`` of its group's load (jitted,
+    ``opts`` static, as :func:`linearise`)."""
     return statics(params, opts).pressure
 
 
@@ -479,11 +481,13 @@ def without_events(params: Params) -> Params:
     return replace(params, operation__event_start_s=none, operation__event_height_m=none, operation__event_rate_mps=none)
 
 
+@functools.partial(jax.jit, static_argnames=("opts",))
 def linearise(params: Annotated[Params, "()"], opts: Options) -> Jacobian:
     """Jacobian of the scaled right-hand side at rest on a flat road with no impact and no lift or lower event
     (``jax.jacfwd``).
 
-    Its eigenvalues are those of the SI model (the scaling is a similarity transform).
+    Its eigenvalues are those of the SI model (the scaling is a similarity transform). Jitted (``opts``
+    static): called outside a trace it runs as one compiled program rather than operation by operation.
     """
     quiet = without_events(replace(params, impact__force_N=0.0 * params.impact.force_N))
     f, _ = scaled_rhs(quiet, R.flat_road(), opts)
