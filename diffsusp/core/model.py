@@ -588,17 +588,22 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
     return J_leaf, J_leaf_hub, J_hub_leaf, J_hub, chain
 
 
-@functools.partial(jax.jit, static_argnames=("opts",))
 def step_amplification(params: Params, opts: Options, dt: float):
     """Spectral radius of one step of ``opts.method`` on the model linearised at rest, step dt.
 
     A linear system ``y' = J y`` advances by ``y_{n+1} = R y_n``; the step is stable for the linearised
     model when every eigenvalue of R lies in the unit disc. This measures the method actually used (for
-    "rosenbrock", its partly explicit W) rather than a bound for one eigenvalue at a time.
+    "rosenbrock", its partly explicit W) rather than a bound for one eigenvalue at a time. Two compiled
+    programs: :func:`linearise` (the one the other checks at rest run too, compiled once) and the step's matrix.
     """
+    return _step_amplification(linearise(params, opts), params, opts, dt)
+
+
+@functools.partial(jax.jit, static_argnames=("opts",))
+def _step_amplification(J, params: Params, opts: Options, dt):
+    """:func:`step_amplification` of the Jacobian at rest ``J`` (:func:`linearise`'s)."""
     from . import integrate as I
 
-    J = linearise(params, opts)
     n = J.shape[0]
 
     def f(t, y):

@@ -35,21 +35,14 @@ PILOT_ROADS = 8  # roads of the step chooser's pilot: the configured one and as 
 UNSTABLE_RATE = 1e-3  # 1/s: a positive real part beyond this (e-fold in under 1000 s) is an unstable design
 
 
-_LINEARISE = None
-
-
 def jacobian_at_rest(params, opts):
-    """The Jacobian of the model linearised at rest (``model.linearise``) for the structure of ``opts``
-    (groups, links), jitted once and kept."""
-    global _LINEARISE
-    import jax
+    """The Jacobian of the model linearised at rest (``model.linearise``, one compiled program) for the structure
+    of ``opts`` (groups, links, the supply circuit): the program the rosenbrock step check runs too."""
     import numpy as np
 
     from ..core import model
 
-    if _LINEARISE is None:
-        _LINEARISE = jax.jit(model.linearise, static_argnums=1)
-    return np.asarray(_LINEARISE(params, P.Options(groups=opts.groups, links=opts.links, operation=opts.operation)))
+    return np.asarray(model.linearise(params, _structure(opts, method=P.Options().method)))
 
 
 def _linearised(params, opts):
@@ -249,10 +242,11 @@ def _amplification_check(params, opts, warn, margin=True):
              f"of the linearised model")
 
 
-def _structure(opts):
-    """The options the linearised model's programs depend on (layout and method), so that they are compiled
-    once for every run length and step (the step is an argument of theirs)."""
-    return P.Options(groups=opts.groups, links=opts.links, method=opts.method, operation=opts.operation)
+def _structure(opts, method=None):
+    """The options the linearised model's programs depend on (layout and method, or ``method``), so that they
+    are compiled once for every run length and step (the step is an argument of theirs)."""
+    return P.Options(groups=opts.groups, links=opts.links, method=opts.method if method is None else method,
+                     operation=opts.operation)
 
 
 def to_params(cfg: dict):
