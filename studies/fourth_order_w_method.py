@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
 import sys
 
@@ -51,28 +52,13 @@ PW3_NODES = np.array([0.0, 2.5155456020628817, 1.2577728010314408, 0.62888640051
 PW3_M = np.array([2.5468758076906703, 0.5527809704437551, 0.920521963049926, 0.7201674983256354])
 
 
-def _pw3_step(f, t, y, dt, J=None, k1=None, solve=None, inputs=None):
-    """One ROS34PW3 step, as integrate.rosenbrock_step (its solve built with the patched gamma), with the
-    general update ``y + sum_i m_i u_i`` (the method is not stiffly accurate)."""
-    g = I._staged(f, inputs)
-    us = []
-    for i in range(4):
-        yi, extra = y, None
-        for j in range(i):
-            yi = yi + float(PW3_A[i, j]) * us[j]
-            term = (float(PW3_C[i, j]) / dt) * us[j]
-            extra = term if extra is None else extra + term
-        fi = k1 if (i == 0 and k1 is not None) else g(i, t + float(PW3_NODES[i]) * dt if i else t, yi)
-        us.append(solve(fi if extra is None else fi + extra))
-    return y + sum(float(m) * u for m, u in zip(PW3_M, us))
-
-
 def use_pw3():
     """Swap ROS34PW3 in for "rosenbrock" in this process; the programs traced before are dropped (same options)."""
     jax.clear_caches()
-    I._GAMMA, I.ROS_A, I.ROS_C, I.ROS_NODES = PW3_GAMMA, PW3_A, PW3_C, PW3_NODES
-    I.NODES["rosenbrock"] = tuple(float(a) for a in PW3_NODES)
-    I.rosenbrock_step = I.STEPPERS["rosenbrock"] = _pw3_step
+    I._GAMMA = PW3_GAMMA  # the W-matrix's 1 / (dt gamma), which the solvers read
+    I.NODES["rosenbrock"] = tuple(float(a) for a in PW3_NODES)  # the road and valves read at its stage times
+    step = functools.partial(I.rosenbrock_step, tableau=(PW3_A, PW3_C, PW3_NODES, PW3_M))
+    I.rosenbrock_step = I.STEPPERS["rosenbrock"] = step
 
 
 def errors(params, wheels, opts, dt_s, ref):

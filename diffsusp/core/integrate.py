@@ -279,14 +279,17 @@ def _linked_solver(hub_index, leaf_index, leaf_hub, B, h, w, c, links, covered, 
     return solve
 
 
-def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None, inputs=None):
+def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None, inputs=None, tableau=None):
     """One ROS34PW2 step of ``y' = f(t, y)``.
 
     The linear solves use ``solve`` (``v -> (I / (dt gamma) - A)^-1 v`` for a Jacobian approximation A: a
     W-method keeps order 3 for any A), else the dense exact Jacobian ``J`` (default ``jax.jacfwd`` of f).
     ``k1 = f(t, y)`` may be passed in if already known. ``inputs``: optional per-stage inputs, as for
-    :func:`rk4_step`.
+    :func:`rk4_step`. ``tableau``: another 4-stage method's ``(a, c, nodes, m)`` in the same transformed
+    form (m None: stiffly accurate), for comparisons (studies/fourth_order_w_method.py); its gamma is the
+    solver's, which ``solve`` holds.
     """
+    a_, c_, nodes, m = (ROS_A, ROS_C, ROS_NODES, None) if tableau is None else tableau
     g = _staged(f, inputs)
     if solve is None:
         if J is None and inputs is not None:
@@ -297,11 +300,13 @@ def rosenbrock_step(f, t, y, dt, J=None, k1=None, solve=None, inputs=None):
         yi, extra = y, None  # the stage's state and its sum_j (c_ij / h) u_j (none at the first stage)
         for j in range(i):
             # Python floats (weakly typed) so that a float32 state stays float32.
-            yi = yi + float(ROS_A[i, j]) * us[j]
-            term = (float(ROS_C[i, j]) / dt) * us[j]
+            yi = yi + float(a_[i, j]) * us[j]
+            term = (float(c_[i, j]) / dt) * us[j]
             extra = term if extra is None else extra + term
-        fi = k1 if (i == 0 and k1 is not None) else g(i, t + float(ROS_NODES[i]) * dt if i else t, yi)
+        fi = k1 if (i == 0 and k1 is not None) else g(i, t + float(nodes[i]) * dt if i else t, yi)
         us.append(solve(fi if extra is None else fi + extra))
+    if m is not None:
+        return y + sum(float(w) * u for w, u in zip(m, us))
     return yi + us[3]  # yi is the last stage's state: y + sum_i m_i u_i, m = (a_41, a_42, a_43, 1)
 
 
