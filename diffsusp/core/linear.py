@@ -523,7 +523,7 @@ def _energy_weights(params: Params, opts: Options) -> np.ndarray:
     entries without one."""
     lay = M.layout(opts)
     veh = params.vehicle
-    st = M.statics(params, opts)
+    st = M.statics_compiled(params, opts)  # outside a trace (floats below): one program, not one per operation
     n = lay.n_cylinders
     w = np.zeros(lay.size)
     w[3 + n:6 + n] = [float(veh.sprung_mass_kg), float(veh.roll_inertia_kgm2), float(veh.pitch_inertia_kgm2)]
