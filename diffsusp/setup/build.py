@@ -636,13 +636,24 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = C.warn, key=None):
                  f"solver.duration_s = {duration:g} s: the road is flat beyond")
     else:
         key = jax.random.PRNGKey(road["seed"]) if key is None else key
-        # One compiled program rather than a few dozen operations run one by one (each its own program).
-        generate = functools.partial(R.iso8608_road, road_class=road["class"], length_m=R.road_length_m(1.0, travel),
-                                     ds_m=C.ROAD_DS_M, n_min_per_m=road["n_min_per_m"],
-                                     n_max_per_m=road["n_max_per_m"])
-        wheel = jax.jit(generate)(key, speed_mps=speed)
+        generate = _road_generator(road["class"], R.road_length_m(1.0, travel), road["n_min_per_m"],
+                                   road["n_max_per_m"])
+        wheel = generate(key, speed_mps=speed)
     route = route_of(cfg)
     return wheel if route is None else dataclasses.replace(wheel, route=route)
+
+
+@functools.lru_cache(maxsize=None)
+def _road_generator(road_class: str, length_m: float, n_min_per_m: float, n_max_per_m: float):
+    """The ISO 8608 road's generator as one compiled program (rather than a few dozen operations run one by one,
+    each its own program), one jitted function per road shape and kept: the pilot's roads, the run's and a
+    study's batches of the same shape then share its program instead of tracing and compiling it again."""
+    import jax
+
+    from ..core import road as R
+
+    return jax.jit(functools.partial(R.iso8608_road, road_class=road_class, length_m=length_m, ds_m=C.ROAD_DS_M,
+                                     n_min_per_m=n_min_per_m, n_max_per_m=n_max_per_m))
 
 
 def road_spectrum(cfg: dict, bins: Optional[int] = None):
