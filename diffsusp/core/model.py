@@ -224,10 +224,15 @@ def statics(params: Params, opts: Options, accumulator: bool = True) -> Statics:
                    cylinder_accumulator(params.accumulator, opts) if accumulator else None)
 
 
-@functools.partial(jax.jit, static_argnums=(1,))
 def statics_compiled(params: Params, opts: Options) -> Statics:
     """:func:`statics` as one compiled program, for callers outside a trace (the config's checks, the reports):
-    its few dozen operations run one by one would each be a program of their own."""
+    its few dozen operations run one by one would each be a program of their own. The statics read the groups
+    alone, so the program is keyed by them: runs of other steps, lengths or methods share it."""
+    return _statics_of_groups(params, Options(groups=opts.groups))
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _statics_of_groups(params: Params, opts: Options) -> Statics:
     return statics(params, opts)
 
 
