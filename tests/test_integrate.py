@@ -60,6 +60,13 @@ def test_rosenbrock_step_is_the_textbook_ros34pw2_step():
     got = I.rosenbrock_step(f, 0.0, jnp.asarray(y0), h, J=jnp.asarray(J))
     np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-13, atol=1e-13)
     assert np.max(np.abs(expected - y0)) > 1e-2  # a step that moves
+    # The general update y + sum_i m_i u_i of a tableau given as an argument (the path a method that is not
+    # stiffly accurate takes, studies/fourth_order_w_method.py), here with ROS34PW2's own m = b Gamma^-1.
+    own = (I.ROS_A, I.ROS_C, I.ROS_NODES, I.ROS_M)
+    general = I.rosenbrock_step(f, 0.0, jnp.asarray(y0), h, J=jnp.asarray(J), tableau=own)
+    np.testing.assert_allclose(np.asarray(general), expected, rtol=1e-13, atol=1e-13)
+    still = I.rosenbrock_step(f, 0.0, jnp.asarray(y0), h, J=jnp.asarray(J), tableau=own[:3] + (np.zeros(4),))
+    np.testing.assert_array_equal(np.asarray(still), y0)  # m = 0: the update reads m, not the last stage
 
 
 def test_arrow_solver_equals_a_dense_solve():
