@@ -207,3 +207,145 @@ def configure(x64: bool = True, xla_options: bool = True, cpu_devices: Optional[
         flags = with_devices(flags, int(cpu_devices))
     if flags != os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = flags
+
+
+PROGRAM_CACHE = "diffsusp-programs"  # compiled programs kept whole (:func:`kept_jit`), inside the cache's folder
+
+
+def program_cache_dir() -> Optional[str]:
+    """Where :func:`kept_jit` keeps its compiled programs: a folder inside the compilation cache's while
+    :func:`enable_compilation_cache` has turned that cache on, else None (nothing is kept)."""
+    import jax
+
+    path = jax.config.jax_compilation_cache_dir
+    return os.path.join(path, PROGRAM_CACHE) if path else None
+
+
+@functools.lru_cache(maxsize=1)
+def package_hash() -> str:
+    """SHA-256 of every source file of the package: a kept program is the code's that compiled it."""
+    h = hashlib.sha256()
+    package = os.path.dirname(os.path.abspath(__file__))
+    for folder, dirs, names in sorted(os.walk(package)):
+        dirs.sort()
+        for name in sorted(n for n in names if n.endswith(".py")):
+            path = os.path.join(folder, name)
+            with open(path, "rb") as f:
+                h.update(os.path.relpath(path, package).encode() + b"\0" + f.read() + b"\0")
+    return h.hexdigest()
+
+
+
+def kept_jit(fun=None, *, static_argnames: tuple = ()):
+    """``jax.jit(fun, static_argnames=...)`` whose traced programs are kept on disk (:func:`program_cache_dir`)
+    as ``jax.export`` modules: called outside a trace, a later process with the same code, static arguments
+    and argument shapes loads the module instead of tracing and lowering the function again, and JAX's
+    compilation cache then loads its compiled program (that cache, keyed by the lowered program, saves only
+    the compile; tracing and lowering a simulation take a second of a cached command). Inside a trace
+    (``jax.grad``, ``jax.vmap``, another jit), without a cache folder, in float32 (whose warning is given at
+    trace time) or for arguments on several devices it is the jitted function; ``.lower``, ``.trace`` and
+    ``.eval_shape`` are its. A function that cannot be exported, or a file that cannot be read back, runs
+    as the jitted function does."""
+    import inspect
+
+    import jax
+
+    if fun is None:
+        return functools.partial(kept_jit, static_argnames=static_argnames)
+    jitted = jax.jit(fun, static_argnames=static_argnames)
+    signature = inspect.signature(fun)
+    name = f"{fun.__module__}.{fun.__qualname__}"
+    loaded: dict = {}
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        folder = program_cache_dir()
+        if folder is None or not jax.config.jax_enable_x64 or not _can_export():
+            return jitted(*args, **kwargs)
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
+        names = tuple(k for k in bound.arguments if k not in static_argnames)
+        leaves, tree = jax.tree_util.tree_flatten(tuple(bound.arguments[k] for k in names))
+        if not all(_on_one_device(x) for x in leaves):
+            return jitted(*args, **kwargs)
+        avals = [jax.typeof(x) for x in leaves]
+        key = hashlib.sha256(repr((name, sorted(static.items()), names, str(tree), [str(a) for a in avals],
+                                   package_hash(), jax.__version__, jax.default_backend(),
+                                   [getattr(jax.config, k, None) for k in _TRACING_OPTIONS])).encode()).hexdigest()
+        if key not in loaded:
+            loaded[key] = _kept_program(jitted, names, tree, avals, static, os.path.join(folder, key[:40] + ".jaxexp"))
+        if loaded[key] is None:
+            return jitted(*args, **kwargs)
+        program, out_tree = loaded[key]
+        return out_tree.unflatten(program.call(*leaves))
+
+    call.lower, call.trace, call.eval_shape, call.jitted = jitted.lower, jitted.trace, jitted.eval_shape, jitted
+    return call
+
+
+@functools.lru_cache(maxsize=1)
+def _can_export() -> bool:
+    """Whether this JAX can export and serialise a program (``jax.export`` with its flatbuffers)."""
+    import importlib.util
+
+    import jax
+
+    return hasattr(jax, "typeof") and hasattr(jax, "export") and importlib.util.find_spec("flatbuffers") is not None
+
+
+
+# JAX's settings that change what a trace produces (a program traced under others is not the same program).
+_TRACING_OPTIONS = ("jax_default_matmul_precision", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion",
+                    "jax_debug_nans", "jax_debug_infs", "jax_enable_checks")
+
+
+def _on_one_device(x) -> bool:
+    """A concrete argument on the host or on one device (not a tracer, not an array sharded over several)."""
+    import jax
+    import numpy as np
+
+    if isinstance(x, (np.ndarray, np.generic, bool, int, float, complex)):
+        return True
+    return isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) and len(x.sharding.device_set) == 1
+
+
+def _kept_program(jitted, names: tuple, tree, avals, static: dict, path: str):
+    """(the exported module, the tree of its outputs) of ``jitted`` at these arguments: read from ``path``, else
+    exported and written there (atomically; a folder that cannot be written keeps nothing); None where the
+    function cannot be exported (a host callback, flatbuffers missing)."""
+    import pickle
+
+    import jax
+
+    if os.path.exists(path):
+        try:
+            with open(path, "rb") as f:
+                blob, out_tree = pickle.load(f)
+            return jax.export.deserialize(bytearray(blob)), out_tree
+        except Exception:  # noqa: BLE001 - a stale or damaged file: exported again and rewritten
+            pass
+    box = {}
+
+    def flat(*xs):
+        out = jitted(**dict(zip(names, tree.unflatten(xs))), **static)
+        leaves, box["tree"] = jax.tree_util.tree_flatten(out)
+        return leaves
+
+    try:
+        specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
+        blob = bytes(jax.export.export(jax.jit(flat))(*specs).serialize())
+        data = pickle.dumps((blob, box["tree"]))
+        program = jax.export.deserialize(bytearray(blob))  # as a later process reads it: the same program to compile
+    except Exception:  # noqa: BLE001 - not exportable here: the jitted function runs instead
+        return None
+    tmp = f"{path}.{os.getpid()}.tmp"
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)  # whole or not at all: a reader never sees half a file
+    except OSError:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return program, box["tree"]

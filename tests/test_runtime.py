@@ -172,3 +172,52 @@ def test_jax_cache_warnings_come_once_a_run(capsys):
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 3 and all(line.startswith("warning: ") for line in lines), lines
     assert "cannot be read" in lines[0] and "cannot be written" in lines[1] and lines[2] == "warning: something else"
+
+
+def _body(x, y, scale):
+    """A function with a tuple output, a dict in it, and a static argument."""
+    return {"sum": (x * scale).sum() + y.sum(), "x": x * scale}, y ** 2
+
+
+def test_a_kept_program_is_loaded_by_a_later_process_without_a_trace(monkeypatch, tmp_path):
+    """:func:`runtime.kept_jit`: the first call exports the program and writes it; a fresh wrapper of the same
+    function (as a later process holds) reads it back, exports nothing and gives the same numbers; another
+    static value or argument shape is another program; a damaged file is exported and written again."""
+    import jax
+    import jax.numpy as jnp
+
+    monkeypatch.setattr(runtime, "program_cache_dir", lambda: str(tmp_path))
+    exports = []
+    export = jax.export.export
+    monkeypatch.setattr(jax.export, "export", lambda f: exports.append(1) or export(f))
+    x, y = np.linspace(0.0, 1.0, 5), np.arange(3.0)
+    expected = _body(x, y, 2.0)  # the function itself, in NumPy
+    first = runtime.kept_jit(_body, static_argnames=("scale",))(x, y, scale=2.0)
+    assert len(exports) == 1 and len(list(tmp_path.iterdir())) == 1
+    later = runtime.kept_jit(_body, static_argnames=("scale",))
+    for out in (first, later(x, y, scale=2.0), later(x, y, 2.0)):
+        np.testing.assert_allclose(out[0]["x"], expected[0]["x"], rtol=1e-15)
+        np.testing.assert_allclose(out[0]["sum"], expected[0]["sum"], rtol=1e-15)
+        np.testing.assert_allclose(out[1], expected[1], rtol=1e-15)
+    assert len(exports) == 1  # read back, not exported again
+    later(x, y, scale=3.0)
+    later(x[:4], y, scale=2.0)
+    assert len(exports) == 3 and len(list(tmp_path.iterdir())) == 3
+    for f in tmp_path.iterdir():
+        f.write_bytes(b"damaged")
+    again = runtime.kept_jit(_body, static_argnames=("scale",))
+    np.testing.assert_allclose(again(x, y, scale=2.0)[1], expected[1], rtol=1e-15)
+    assert len(exports) == 4 and sum(f.read_bytes() != b"damaged" for f in tmp_path.iterdir()) == 1
+    # Inside a trace it is the jitted function: transformations see through it.
+    grad = jax.grad(lambda v: again(v, y, scale=2.0)[0]["sum"])(jnp.asarray(x))
+    np.testing.assert_allclose(grad, np.full(5, 2.0), rtol=1e-15)
+    batched = jax.vmap(lambda v: again(v, y, scale=2.0)[0]["sum"])(jnp.stack([x, 2 * x]))
+    np.testing.assert_allclose(batched, [expected[0]["sum"], 2 * x.sum() * 2.0 + y.sum()], rtol=1e-14)
+    assert len(exports) == 4
+
+
+def test_no_program_is_kept_without_a_cache_folder(monkeypatch, tmp_path):
+    monkeypatch.setattr(runtime, "program_cache_dir", lambda: None)
+    f = runtime.kept_jit(_body, static_argnames=("scale",))
+    np.testing.assert_allclose(f(np.ones(2), np.ones(2), scale=1.5)[1], np.ones(2), rtol=1e-15)
+    assert not list(tmp_path.iterdir())

@@ -111,6 +111,22 @@ def loading(args, step: str = "[1/3]"):
     stage(f"{step} loading {args.config or 'defaults'}{extra}")
 
 
+def prefetch(*modules: str) -> None:
+    """Import ``modules`` (the figures' matplotlib, half a second) on a thread while the command computes: the
+    simulation's programs run outside Python's lock. A module that fails to import fails again, and says
+    so, where the command imports it."""
+    import threading
+
+    def load():
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - reported by the command's own import
+                return
+
+    threading.Thread(target=load, name="prefetch", daemon=True).start()
+
+
 def parser() -> argparse.ArgumentParser:
     from .. import __version__
 

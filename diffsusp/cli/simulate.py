@@ -9,7 +9,7 @@ import numpy as np
 
 from ..core.params import cylinder_labels
 from ..errors import EXIT_DIVERGED, EXIT_OK
-from . import EXIT_CODES, add_command, check_out, fail, loading, stage, within_budget
+from . import EXIT_CODES, add_command, check_out, fail, loading, prefetch, stage, within_budget
 
 OUTPUTS = ("summary.json", "timeseries.csv", "simulate.png", "layout.png")
 
@@ -87,6 +87,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     loading(args)
     check_out(args.out, OUTPUTS + ("route.png", "lift.png"))
+    prefetch("diffsusp.io.plots", "diffsusp.io.layout_plots", "matplotlib.figure", "matplotlib.backends.backend_agg")
 
     import jax
 

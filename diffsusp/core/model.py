@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..runtime import kept_jit
 from ..shapes import Array, Jacobian
 from . import hydraulics as H
 from . import kinematics as K
@@ -231,12 +232,12 @@ def statics_compiled(params: Params, opts: Options) -> Statics:
     return _statics_of_groups(params, Options(groups=opts.groups))
 
 
-@functools.partial(jax.jit, static_argnums=(1,))
+@kept_jit(static_argnames=("opts",))
 def _statics_of_groups(params: Params, opts: Options) -> Statics:
     return statics(params, opts)
 
 
-@functools.partial(jax.jit, static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",))
 def static_pressure(params: Annotated[Params, "()"], opts: Options = Options()) -> Annotated[Array, "(n_cyl,)"]:
     """Static pressure of each cylinder (gauge, Pa): ``p_g = G_g L2 / (L1 A)`` of its group's load (jitted,
     ``opts`` static, as :func:`linearise`)."""
@@ -486,7 +487,7 @@ def without_events(params: Params) -> Params:
     return replace(params, operation__event_start_s=none, operation__event_height_m=none, operation__event_rate_mps=none)
 
 
-@functools.partial(jax.jit, static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",))
 def linearise(params: Annotated[Params, "()"], opts: Options) -> Jacobian:
     """Jacobian of the scaled right-hand side at rest on a flat road with no impact and no lift or lower event
     (``jax.jacfwd``).
@@ -604,7 +605,7 @@ def step_amplification(params: Params, opts: Options, dt: float):
     return _step_amplification(linearise(params, opts), params, opts, dt)
 
 
-@functools.partial(jax.jit, static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",))
 def _step_amplification(J, params: Params, opts: Options, dt):
     """:func:`step_amplification` of the Jacobian at rest ``J`` (:func:`linearise`'s)."""
     from . import integrate as I

@@ -31,6 +31,7 @@ from . import route as RT
 from . import vehicle as V
 from .params import Options, Params
 from .road import WheelInput
+from ..runtime import kept_jit
 from ..shapes import Metrics, PerRunIndex, State, Trace
 from ..units import BAR, GRAVITY, KMH, LITRE, MM
 
@@ -104,7 +105,7 @@ class Float32Warning(UserWarning):
     """A simulation traced with x64 off (float32)."""
 
 
-@functools.partial(jax.jit, static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",))
 def simulate(params: Params, wheel: WheelInput, opts: Options = Options()) -> Result:
     """Simulate the vehicle on ``wheel`` inputs for ``opts.duration_s`` from rest.
 
@@ -127,7 +128,7 @@ def simulate(params: Params, wheel: WheelInput, opts: Options = Options()) -> Re
     return _simulate(params, wheel, opts, None)
 
 
-@functools.partial(jax.jit, static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",))
 def simulate_at(params: Params, wheel: WheelInput, opts: Options, dt_s: Annotated[jax.Array, "()"]) -> Result:
     """:func:`simulate` with the step ``dt_s`` an argument: one compiled program runs at any step (the step
     chooser's pilot, :mod:`diffsusp.stepsize`). ``opts.dt_s`` is the finest step it may be given (the program

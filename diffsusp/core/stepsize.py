@@ -21,6 +21,7 @@ that its designs share one compiled program and its objective stays smooth.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable, NamedTuple, Optional
 
@@ -31,6 +32,7 @@ import numpy as np
 from .integrate import ORDER
 from .params import Options, Params
 from .road import WheelInput
+from ..runtime import kept_jit
 
 TOLERANCE_BAR = 0.05  # the default: a band is read to about 0.1 bar
 SAFETY = 0.5  # the pilot's error must stay within this fraction of the tolerance
@@ -103,19 +105,19 @@ def _ladder(steps: np.ndarray, start: float) -> list:
     return out[1:]
 
 
-_PILOTS: dict = {}
-
-
 def _pilot(opts: Options):
     """The compiled pilot of ``opts`` (its dt_s the finest step): (params, wheel, dt) -> metrics, diverged."""
+    return functools.partial(_pilot_run, opts=opts)
+
+
+@kept_jit(static_argnames=("opts",))
+def _pilot_run(params: Params, wheel: WheelInput, dt, opts: Options):
+    """:func:`diffsusp.simulate.simulate_at`'s metrics the tolerance is on and its divergence, one program per
+    ``opts`` (kept on disk, as the run's own: :func:`diffsusp.runtime.kept_jit`)."""
     from .simulate import simulate_at
 
-    if opts not in _PILOTS:
-        def run(params, wheel, dt):
-            res = simulate_at(params, wheel, opts, dt)
-            return {k: res.metrics[k] for k in METRICS}, res.diverged_step
-        _PILOTS[opts] = jax.jit(run)
-    return _PILOTS[opts]
+    res = simulate_at(params, wheel, opts, dt)
+    return {k: res.metrics[k] for k in METRICS}, res.diverged_step
 
 
 def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,

@@ -24,6 +24,7 @@ from typing import Any, Callable, Optional, Sequence
 from .. import units as U
 from ..core import params as P
 from ..errors import NO_VALUE, ConfigError
+from ..runtime import kept_jit
 from . import config as C
 
 WARN_FACTOR = 2.0  # warn when |lambda| dt is within this factor of the method's stability limit
@@ -643,17 +644,21 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = C.warn, key=None):
     return wheel if route is None else dataclasses.replace(wheel, route=route)
 
 
-@functools.lru_cache(maxsize=None)
 def _road_generator(road_class: str, length_m: float, n_min_per_m: float, n_max_per_m: float):
     """The ISO 8608 road's generator as one compiled program (rather than a few dozen operations run one by one,
-    each its own program), one jitted function per road shape and kept: the pilot's roads, the run's and a
-    study's batches of the same shape then share its program instead of tracing and compiling it again."""
-    import jax
+    each its own program), one per road shape, kept in memory and on disk (:func:`diffsusp.runtime.kept_jit`):
+    the pilot's roads, the run's and a study's batches of the same shape then share its program instead of
+    tracing and compiling it again."""
+    return functools.partial(_iso8608_road, road_class=road_class, length_m=length_m, n_min_per_m=n_min_per_m,
+                             n_max_per_m=n_max_per_m)
 
+
+@kept_jit(static_argnames=("road_class", "length_m", "n_min_per_m", "n_max_per_m"))
+def _iso8608_road(key, speed_mps, road_class: str, length_m: float, n_min_per_m: float, n_max_per_m: float):
     from ..core import road as R
 
-    return jax.jit(functools.partial(R.iso8608_road, road_class=road_class, length_m=length_m, ds_m=C.ROAD_DS_M,
-                                     n_min_per_m=n_min_per_m, n_max_per_m=n_max_per_m))
+    return R.iso8608_road(key, road_class, length_m=length_m, ds_m=C.ROAD_DS_M, speed_mps=speed_mps,
+                          n_min_per_m=n_min_per_m, n_max_per_m=n_max_per_m)
 
 
 def road_spectrum(cfg: dict, bins: Optional[int] = None):
