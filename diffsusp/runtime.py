@@ -236,7 +236,10 @@ def package_hash() -> str:
 
 
 
-def kept_jit(fun=None, *, static_argnames: tuple = ()):
+QUICK_BUILD = {"xla_backend_optimization_level": 0}  # LLVM's optimisation off: kept_jit's quick programs
+
+
+def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
     """``jax.jit(fun, static_argnames=...)`` whose traced programs are kept on disk (:func:`program_cache_dir`)
     as ``jax.export`` modules: called outside a trace, a later process with the same code, static arguments
     and argument shapes loads the module instead of tracing and lowering the function again, and JAX's
@@ -245,40 +248,51 @@ def kept_jit(fun=None, *, static_argnames: tuple = ()):
     (``jax.grad``, ``jax.vmap``, another jit), without a cache folder, in float32 (whose warning is given at
     trace time) or for arguments on several devices it is the jitted function; ``.lower``, ``.trace`` and
     ``.eval_shape`` are its. A function that cannot be exported, or a file that cannot be read back, runs
-    as the jitted function does."""
+    as the jitted function does.
+
+    quick: True, or a function of the call's arguments (a dict by name) that says when: the program compiles
+    with LLVM's optimisation off (:data:`QUICK_BUILD`, about 60 % of the compile time, the same HLO; it then
+    runs several times slower), for programs that run once and briefly (the checks at rest, a short single
+    trajectory: docs/performance.md). A level the user sets in ``XLA_FLAGS`` is kept."""
     import inspect
 
     import jax
 
     if fun is None:
-        return functools.partial(kept_jit, static_argnames=static_argnames)
+        return functools.partial(kept_jit, static_argnames=static_argnames, quick=quick)
     jitted = jax.jit(fun, static_argnames=static_argnames)
+    jitted_quick = jax.jit(fun, static_argnames=static_argnames, compiler_options=QUICK_BUILD)
     signature = inspect.signature(fun)
     name = f"{fun.__module__}.{fun.__qualname__}"
     loaded: dict = {}
 
     @functools.wraps(fun)
     def call(*args, **kwargs):
-        folder = program_cache_dir()
-        if folder is None or not jax.config.jax_enable_x64 or not _can_export():
-            return jitted(*args, **kwargs)
         bound = signature.bind(*args, **kwargs)
         bound.apply_defaults()
+        fast = bool(quick(bound.arguments) if callable(quick) else quick)
+        fast = fast and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")
+        plain = jitted_quick if fast else jitted
+        folder = program_cache_dir()
+        if folder is None or not jax.config.jax_enable_x64 or not _can_export():
+            return plain(*args, **kwargs)
         static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
         names = tuple(k for k in bound.arguments if k not in static_argnames)
         leaves, tree = jax.tree_util.tree_flatten(tuple(bound.arguments[k] for k in names))
         if not all(_on_one_device(x) for x in leaves):
-            return jitted(*args, **kwargs)
+            return plain(*args, **kwargs)
         avals = [jax.typeof(x) for x in leaves]
         key = hashlib.sha256(repr((name, sorted(static.items()), names, str(tree), [str(a) for a in avals],
                                    package_hash(), jax.__version__, jax.default_backend(),
                                    [getattr(jax.config, k, None) for k in _TRACING_OPTIONS])).encode()).hexdigest()
-        if key not in loaded:
-            loaded[key] = _kept_program(jitted, names, tree, avals, static, os.path.join(folder, key[:40] + ".jaxexp"))
-        if loaded[key] is None:
-            return jitted(*args, **kwargs)
-        program, out_tree = loaded[key]
-        return out_tree.unflatten(program.call(*leaves))
+        if (key, fast) not in loaded:
+            kept = _kept_program(jitted, names, tree, avals, static, os.path.join(folder, key[:40] + ".jaxexp"))
+            loaded[key, fast] = kept and (jax.jit(kept[0].call, compiler_options=QUICK_BUILD if fast else None),
+                                          kept[1])
+        if loaded[key, fast] is None:
+            return plain(*args, **kwargs)
+        program, out_tree = loaded[key, fast]
+        return out_tree.unflatten(program(*leaves))
 
     call.lower, call.trace, call.eval_shape, call.jitted = jitted.lower, jitted.trace, jitted.eval_shape, jitted
     return call

@@ -221,3 +221,19 @@ def test_no_program_is_kept_without_a_cache_folder(monkeypatch, tmp_path):
     f = runtime.kept_jit(_body, static_argnames=("scale",))
     np.testing.assert_allclose(f(np.ones(2), np.ones(2), scale=1.5)[1], np.ones(2), rtol=1e-15)
     assert not list(tmp_path.iterdir())
+
+
+def test_a_quick_program_is_asked_with_the_arguments_by_name_and_gives_the_same_numbers(monkeypatch, tmp_path):
+    """``kept_jit(quick=...)`` asks with the call's arguments by name; its program (LLVM's optimisation off,
+    the same HLO) gives the optimised one's numbers to rounding, kept on disk or not."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)  # the fast suite's own level would make every program quick
+    asked = []
+    x, y = np.linspace(0.0, 1.0, 5), np.arange(3.0)
+    expected = _body(x, y, 2.0)
+    for folder in (str(tmp_path), None):
+        monkeypatch.setattr(runtime, "program_cache_dir", lambda: folder)
+        f = runtime.kept_jit(_body, static_argnames=("scale",), quick=lambda a: asked.append(sorted(a)) or True)
+        out = f(x, y, scale=2.0)
+        np.testing.assert_allclose(out[0]["sum"], expected[0]["sum"], rtol=1e-14)
+        np.testing.assert_allclose(out[1], expected[1], rtol=1e-14)
+    assert asked == [["scale", "x", "y"]] * 2

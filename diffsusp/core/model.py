@@ -232,12 +232,12 @@ def statics_compiled(params: Params, opts: Options) -> Statics:
     return _statics_of_groups(params, Options(groups=opts.groups))
 
 
-@kept_jit(static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",), quick=True)  # run once, briefly: compiled quickly
 def _statics_of_groups(params: Params, opts: Options) -> Statics:
     return statics(params, opts)
 
 
-@kept_jit(static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",), quick=True)  # run once, briefly: compiled quickly
 def static_pressure(params: Annotated[Params, "()"], opts: Options = Options()) -> Annotated[Array, "(n_cyl,)"]:
     """Static pressure of each cylinder (gauge, Pa): ``p_g = G_g L2 / (L1 A)`` of its group's load (jitted,
     ``opts`` static, as :func:`linearise`)."""
@@ -487,7 +487,7 @@ def without_events(params: Params) -> Params:
     return replace(params, operation__event_start_s=none, operation__event_height_m=none, operation__event_rate_mps=none)
 
 
-@kept_jit(static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",), quick=True)  # run once, briefly: compiled quickly
 def linearise(params: Annotated[Params, "()"], opts: Options) -> Jacobian:
     """Jacobian of the scaled right-hand side at rest on a flat road with no impact and no lift or lower event
     (``jax.jacfwd``).
@@ -605,7 +605,7 @@ def step_amplification(params: Params, opts: Options, dt: float):
     return _step_amplification(linearise(params, opts), params, opts, dt)
 
 
-@kept_jit(static_argnames=("opts",))
+@kept_jit(static_argnames=("opts",), quick=True)  # run once, briefly: compiled quickly
 def _step_amplification(J, params: Params, opts: Options, dt):
     """:func:`step_amplification` of the Jacobian at rest ``J`` (:func:`linearise`'s)."""
     from . import integrate as I

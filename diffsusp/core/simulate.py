@@ -105,7 +105,16 @@ class Float32Warning(UserWarning):
     """A simulation traced with x64 off (float32)."""
 
 
-@kept_jit(static_argnames=("opts",))
+# A single trajectory of up to this many steps runs in well under a second even as LLVM's unoptimised build,
+# which compiles about 2 s sooner (docs/performance.md): diffsusp simulate's run.
+QUICK_STEPS = 50_000
+
+
+def _short_single(arguments) -> bool:
+    return arguments["wheel"].h.ndim == 2 and arguments["opts"].n_steps <= QUICK_STEPS
+
+
+@kept_jit(static_argnames=("opts",), quick=_short_single)
 def simulate(params: Params, wheel: WheelInput, opts: Options = Options()) -> Result:
     """Simulate the vehicle on ``wheel`` inputs for ``opts.duration_s`` from rest.
 

@@ -653,7 +653,7 @@ def _road_generator(road_class: str, length_m: float, n_min_per_m: float, n_max_
                              n_max_per_m=n_max_per_m)
 
 
-@kept_jit(static_argnames=("road_class", "length_m", "n_min_per_m", "n_max_per_m"))
+@kept_jit(static_argnames=("road_class", "length_m", "n_min_per_m", "n_max_per_m"), quick=True)
 def _iso8608_road(key, speed_mps, road_class: str, length_m: float, n_min_per_m: float, n_max_per_m: float):
     from ..core import road as R
 
