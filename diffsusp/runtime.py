@@ -270,16 +270,16 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
     def call(*args, **kwargs):
         bound = signature.bind(*args, **kwargs)
         bound.apply_defaults()
+        static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
+        names = tuple(k for k in bound.arguments if k not in static_argnames)
+        leaves, tree = jax.tree_util.tree_flatten(tuple(bound.arguments[k] for k in names))
+        if not all(_on_one_device(x) for x in leaves):  # inside a trace (compiled with it), or sharded
+            return jitted(*args, **kwargs)
         fast = bool(quick(bound.arguments) if callable(quick) else quick)
         fast = fast and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")
         plain = jitted_quick if fast else jitted
         folder = program_cache_dir()
         if folder is None or not jax.config.jax_enable_x64 or not _can_export():
-            return plain(*args, **kwargs)
-        static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
-        names = tuple(k for k in bound.arguments if k not in static_argnames)
-        leaves, tree = jax.tree_util.tree_flatten(tuple(bound.arguments[k] for k in names))
-        if not all(_on_one_device(x) for x in leaves):
             return plain(*args, **kwargs)
         avals = [jax.typeof(x) for x in leaves]
         key = hashlib.sha256(repr((name, sorted(static.items()), names, str(tree), [str(a) for a in avals],

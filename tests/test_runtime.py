@@ -237,3 +237,16 @@ def test_a_quick_program_is_asked_with_the_arguments_by_name_and_gives_the_same_
         np.testing.assert_allclose(out[0]["sum"], expected[0]["sum"], rtol=1e-14)
         np.testing.assert_allclose(out[1], expected[1], rtol=1e-14)
     assert asked == [["scale", "x", "y"]] * 2
+
+
+def test_a_quick_program_inside_a_trace_is_traced_into_it(monkeypatch):
+    """A quick kept function called inside ``jax.jit`` (or vmap, grad) is part of that program, compiled as
+    it is: no options of its own (JAX refuses them on a nested jit)."""
+    import jax
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    for folder in ("unused", None):
+        monkeypatch.setattr(runtime, "program_cache_dir", lambda: folder)
+        f = runtime.kept_jit(_body, static_argnames=("scale",), quick=True)
+        out = jax.jit(lambda x, y: f(x, y, scale=2.0)[0]["sum"])(np.ones(3), np.ones(2))
+        np.testing.assert_allclose(out, 8.0, rtol=1e-15)
