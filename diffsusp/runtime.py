@@ -23,6 +23,7 @@ import functools
 import hashlib
 import os
 import re
+import sys
 from typing import Optional
 
 # Above the step loop of a 128-trajectory block and below the checkpointed chunk around it, whose road lookup
@@ -283,7 +284,7 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
             return plain(*args, **kwargs)
         avals = [jax.typeof(x) for x in leaves]
         key = hashlib.sha256(repr((name, sorted(static.items()), names, str(tree), [str(a) for a in avals],
-                                   package_hash(), jax.__version__, jax.default_backend(),
+                                   package_hash(), jax.__version__, sys.version_info[:2], jax.default_backend(),
                                    [getattr(jax.config, k, None) for k in _TRACING_OPTIONS])).encode()).hexdigest()
         if (key, fast) not in loaded:
             kept = _kept_program(jitted, names, tree, avals, static, os.path.join(folder, key[:40] + ".jaxexp"))
