@@ -334,13 +334,16 @@ def pilot_roads(cfg: dict):
     """The step chooser's roads for a config, as a batch: the configured road and, for a random road,
     ``PILOT_ROADS - 1`` more of its class and speed (keys folded from road.seed's)."""
     import jax
+    import numpy as np
 
     quiet = lambda m: None  # noqa: E731 (the run itself reports on its road)
     if cfg["road"]["kind"] != "iso8608":
         return jax.tree.map(lambda a: a[None], wheel_input(cfg, quiet))
     base = jax.random.PRNGKey(cfg["road"]["seed"])
-    keys = jax.numpy.stack([base] + [jax.random.fold_in(base, i) for i in range(1, PILOT_ROADS)])
-    return jax.vmap(lambda k: wheel_input(cfg, quiet, key=k))(keys)
+    keys = [base] + [jax.random.fold_in(base, i) for i in range(1, PILOT_ROADS)]
+    # One road at a time through the run's own generator (one program for both, kept), stacked on the host.
+    roads = [wheel_input(cfg, quiet, key=k) for k in keys]
+    return jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *roads)
 
 
 _CHOICES: dict = {}
