@@ -255,7 +255,9 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
     with LLVM's optimisation off (:data:`QUICK_BUILD`, about 60 % of the compile time, the same HLO; it then
     runs several times slower), for programs that run once and briefly (the checks at rest, a short single
     trajectory: docs/performance.md). A level the user sets in ``XLA_FLAGS`` is kept."""
+    import concurrent.futures
     import inspect
+    import threading
 
     import jax
 
@@ -265,37 +267,63 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
     jitted_quick = jax.jit(fun, static_argnames=static_argnames, compiler_options=QUICK_BUILD)
     signature = inspect.signature(fun)
     name = f"{fun.__module__}.{fun.__qualname__}"
-    loaded: dict = {}
+    loaded: dict = {}  # (key, quick) -> a future of (the exported program's caller, its output tree) or None
+    lock = threading.Lock()
 
-    @functools.wraps(fun)
-    def call(*args, **kwargs):
+    def resolve(args, kwargs, compile_now=False):
+        """(the jitted function to call, None, None), or (it, the kept program's future, the leaves); with
+        ``compile_now`` the program this call makes is compiled before its future is set."""
         bound = signature.bind(*args, **kwargs)
         bound.apply_defaults()
         static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
         names = tuple(k for k in bound.arguments if k not in static_argnames)
         leaves, tree = jax.tree_util.tree_flatten(tuple(bound.arguments[k] for k in names))
         if not all(_on_one_device(x) for x in leaves):  # inside a trace (compiled with it), or sharded
-            return jitted(*args, **kwargs)
+            return jitted, None, None
         fast = bool(quick(bound.arguments) if callable(quick) else quick)
         fast = fast and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")
         plain = jitted_quick if fast else jitted
         folder = program_cache_dir()
         if folder is None or not jax.config.jax_enable_x64 or not _can_export():
-            return plain(*args, **kwargs)
+            return plain, None, None
         avals = [jax.typeof(x) for x in leaves]
         key = hashlib.sha256(repr((name, sorted(static.items()), names, str(tree), [str(a) for a in avals],
                                    package_hash(), jax.__version__, sys.version_info[:2], jax.default_backend(),
                                    [getattr(jax.config, k, None) for k in _TRACING_OPTIONS])).encode()).hexdigest()
-        if (key, fast) not in loaded:
-            kept = _kept_program(jitted, names, tree, avals, static, os.path.join(folder, key[:40] + ".jaxexp"))
-            loaded[key, fast] = kept and (jax.jit(kept[0].call, compiler_options=QUICK_BUILD if fast else None),
-                                          kept[1])
-        if loaded[key, fast] is None:
+        with lock:
+            mine = (key, fast) not in loaded
+            if mine:
+                loaded[key, fast] = concurrent.futures.Future()
+            future = loaded[key, fast]
+        if mine:
+            try:
+                kept = _kept_program(jitted, names, tree, avals, static, os.path.join(folder, key[:40] + ".jaxexp"))
+                caller = kept and jax.jit(kept[0].call, compiler_options=QUICK_BUILD if fast else None)
+                if caller and compile_now:
+                    caller.lower(*leaves).compile()  # a later call of the same arguments reuses it
+            except BaseException:
+                future.set_result(None)  # whoever waits runs the jitted function
+                raise
+            future.set_result(kept and (caller, kept[1]))
+        return plain, future, leaves
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        plain, future, leaves = resolve(args, kwargs)
+        program = future and future.result()  # waits for a compile that another thread started (precompile)
+        if program is None:
             return plain(*args, **kwargs)
-        program, out_tree = loaded[key, fast]
-        return out_tree.unflatten(program(*leaves))
+        caller, out_tree = program
+        return out_tree.unflatten(caller(*leaves))
+
+    def precompile(*args, **kwargs) -> None:
+        """Compile the program ``call(*args, **kwargs)`` would run, without running it (on a thread, while the
+        caller computes something else: a later call waits for it, then runs it). Nothing where no program is
+        kept (the call then compiles as jit does) or where a call already made it."""
+        resolve(args, kwargs, compile_now=True)
 
     call.lower, call.trace, call.eval_shape, call.jitted = jitted.lower, jitted.trace, jitted.eval_shape, jitted
+    call.precompile = precompile
     return call
 
 

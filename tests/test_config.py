@@ -329,6 +329,9 @@ def test_auto_method_takes_the_cheapest_that_meets_the_tolerance(monkeypatch):
     caps = {"rosenbrock": stepsize.MAX_DT_S, "rk4": 6e-3}
     best, ran = pick({"rosenbrock": ros, "rk4": choice("rk4", 3.03e-3, 5e-4)}, caps)
     assert best.method == "rk4" and ran == ["rosenbrock", "rk4"] and best.why.startswith("rk4 at 3.03 ms")
+    told = []  # each better choice is told as it is found (the command line compiles its run meanwhile)
+    build._auto_method([C.defaults()], None, (), lambda c: told.append((c.method, c.dt_s)))
+    assert told == [("rosenbrock", 2.5e-3), ("rk4", 3.03e-3)]
     best, _ = pick({"rosenbrock": ros, "rk4": choice("rk4", 3.03e-3, 0.08)}, caps)  # cheaper, but misses
     assert best.method == "rosenbrock"
     best, _ = pick({"rosenbrock": choice("rosenbrock", 1e-4, 0.2), "rk4": choice("rk4", 1e-4, 0.1)}, caps)

@@ -250,3 +250,27 @@ def test_a_quick_program_inside_a_trace_is_traced_into_it(monkeypatch):
         f = runtime.kept_jit(_body, static_argnames=("scale",), quick=True)
         out = jax.jit(lambda x, y: f(x, y, scale=2.0)[0]["sum"])(np.ones(3), np.ones(2))
         np.testing.assert_allclose(out, 8.0, rtol=1e-15)
+
+
+def test_a_program_compiled_ahead_on_a_thread_is_the_one_a_later_call_runs(monkeypatch, tmp_path):
+    """``precompile`` on a thread exports and compiles the program; the call that follows (waiting for it)
+    exports nothing more and gives the function's numbers; another static value is another program."""
+    import threading
+
+    import jax
+
+    monkeypatch.setattr(runtime, "program_cache_dir", lambda: str(tmp_path))
+    exports = []
+    export = jax.export.export
+    monkeypatch.setattr(jax.export, "export", lambda f: exports.append(1) or export(f))
+    f = runtime.kept_jit(_body, static_argnames=("scale",))
+    x, y = np.linspace(0.0, 1.0, 5), np.arange(3.0)
+    ahead = threading.Thread(target=f.precompile, args=(x, y), kwargs={"scale": 2.0})
+    ahead.start()
+    ahead.join()
+    assert len(exports) == 1 and len(list(tmp_path.iterdir())) == 1
+    np.testing.assert_allclose(f(x, y, scale=2.0)[0]["sum"], _body(x, y, 2.0)[0]["sum"], rtol=1e-15)
+    assert len(exports) == 1
+    f.precompile(x, y, scale=2.0)  # already made: nothing
+    f(x, y, scale=3.0)
+    assert len(exports) == 2

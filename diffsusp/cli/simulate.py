@@ -103,7 +103,7 @@ def run(args) -> int:
         notes.append(text)
         config.warn(text)
 
-    run = build.run(cfg, note, log=stage)
+    run = build.run(cfg, note, log=stage, ahead=_compile_ahead)
     params, opts, wheel = run.params, run.opts, run.wheel
     road = cfg["road"]
     choice = run.choice
@@ -151,6 +151,22 @@ def run(args) -> int:
         stage(f"      {os.path.join(args.out, name)}")
     stage(f"done in {time.perf_counter() - t0:.1f} s")
     return EXIT_OK
+
+
+def _compile_ahead(params, wheel, opts):
+    """Compile the run's program on a thread while the next method's pilot runs (``build.run``'s ``ahead``):
+    the run then waits for it, or compiles its own where another method won."""
+    import threading
+
+    from ..core import simulate as S
+
+    def compile_quietly():
+        try:
+            S.simulate.precompile(params, wheel, opts)
+        except Exception:  # noqa: BLE001 - the run compiles it again and reports what goes wrong
+            pass
+
+    threading.Thread(target=compile_quietly, name="compile-ahead").start()
 
 
 def _version() -> str:

@@ -350,7 +350,7 @@ _CHOICES: dict = {}
 
 
 def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optional[Callable[[str], None]] = None,
-                exclude: Sequence[str] = ()):
+                exclude: Sequence[str] = (), on_choice: Optional[Callable[[Any], None]] = None):
     """The step that solver.dt_s = "auto" stands for (a :class:`diffsusp.stepsize.StepChoice`), None where it
     is a number: :func:`diffsusp.stepsize.choose_step` on :func:`pilot_roads` of each config of ``variants``
     (default: ``cfg`` alone; a study passes the designs and roads of its range), the smallest of their steps,
@@ -378,7 +378,8 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
         _CHOICES[key] = best
         return best
     method = cfg["solver"]["method"]
-    best = _auto_method(variants, log, exclude) if method == C.AUTO else _smallest_step(variants, method, log)
+    best = (_auto_method(variants, log, exclude, on_choice) if method == C.AUTO
+            else _smallest_step(variants, method, log))
     _CHOICES[key] = best
     _keep_choice(path, best)
     return best
@@ -435,7 +436,7 @@ def method_cap(variants, method: str) -> float:
     return min(stepsize.MAX_DT_S, STABILITY_LIMIT[method] / WARN_FACTOR / rate) if rate > 0 else stepsize.MAX_DT_S
 
 
-def _auto_method(variants, log, exclude=()):
+def _auto_method(variants, log, exclude=(), on_choice=None):
     """solver.method = "auto": the step choice of the cheapest method (:func:`cost_of`) among
     :data:`AUTO_METHODS` whose pilot meets solver.tolerance_bar within :func:`method_cap` (where none
     does, the most accurate). A method is tried only if it could be cheaper than the best so far at its
@@ -469,6 +470,8 @@ def _auto_method(variants, log, exclude=()):
                      "meets the tolerance" if meets(choice) else "misses the tolerance"))
         if best is None or rank(choice) > rank(best):
             best = choice
+            if on_choice is not None:  # the best so far, while the next method's pilot runs
+                on_choice(best)
     if best is None:
         raise refused
     others = [r for r in rows if r[0] != best.method]
@@ -733,9 +736,11 @@ def at_rest(cfg: dict, refuse_unstable: bool = True, **options) -> Run:
 
 
 def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[[str], None]] = None,
-        variants: Optional[Sequence[dict]] = None, **options) -> Run:
+        variants: Optional[Sequence[dict]] = None, *, ahead: Optional[Callable] = None, **options) -> Run:
     """The :class:`Run` of a resolved config, after the checks that need the model.
 
+    ``ahead(params, wheel, opts)``: called with the run's arguments as soon as a method's pilot has chosen
+    its step ("auto"), before the next method's pilot runs: the command line starts compiling the run there.
     ``options``: fields of :class:`~diffsusp.params.Options` a study sets beyond the config (its decimation,
     or a function of the step giving it); the checks see the options the run will have. Where solver.dt_s is
     "auto", the step is chosen (:func:`step_choice` with a study's ``variants``, its trials reported through
@@ -786,7 +791,8 @@ def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[
     wheel = wheel_input(cfg, pending.append)  # before the step check: a bad profile is reported without compiling
     if auto:  # the chooser checked its step's stability (no margin warning for a chosen step)
         unstable_check(params, opts)
-        choice = step_choice(cfg, variants, log)
+        ahead_of = None if ahead is None else (lambda c: ahead(params, wheel, options_at(c.dt_s, c.method)))
+        choice = step_choice(cfg, variants, log, on_choice=ahead_of)
         opts = options_at(choice.dt_s, choice.method)
         pending += [text] if (text := unmet_tolerance(choice)) else []
     else:
