@@ -19,6 +19,7 @@ where ``XLA_FLAGS`` already sets ``xla_backend_extra_options``. Measured effects
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -238,6 +239,24 @@ def package_hash() -> str:
 
 
 QUICK_BUILD = {"xla_backend_optimization_level": 0}  # LLVM's optimisation off: kept_jit's quick programs
+_ONE_OFF = {"depth": 0}
+
+
+@contextlib.contextmanager
+def one_off_runs():
+    """Within it, the process runs each short simulation once (the command line's ``diffsusp simulate``):
+    :func:`diffsusp.simulate.simulate` of a short single trajectory is then a quick build. Outside, a library's
+    repeated calls keep the optimised one (it runs several times faster)."""
+    _ONE_OFF["depth"] += 1
+    try:
+        yield
+    finally:
+        _ONE_OFF["depth"] -= 1
+
+
+def in_one_off_runs() -> bool:
+    """Whether :func:`one_off_runs` is in effect."""
+    return _ONE_OFF["depth"] > 0
 
 
 def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):

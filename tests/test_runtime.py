@@ -274,3 +274,23 @@ def test_a_program_compiled_ahead_on_a_thread_is_the_one_a_later_call_runs(monke
     f.precompile(x, y, scale=2.0)  # already made: nothing
     f(x, y, scale=3.0)
     assert len(exports) == 2
+
+
+def test_a_short_single_run_is_built_quickly_only_where_it_runs_once():
+    """``diffsusp simulate`` runs its one simulation inside ``one_off_runs``: a short single trajectory is
+    then a quick build; a library's calls (outside), a batch or a long run keep the optimised build."""
+    import jax
+
+    import diffsusp
+    from diffsusp.core import road as R
+    from diffsusp.core import simulate as S
+
+    wheel = R.iso8608_road(jax.random.PRNGKey(0), "B", length_m=60.0, speed_mps=10 / 3.6)
+    batch = jax.tree.map(lambda a: a[None], wheel)
+    short, long = diffsusp.Options(duration_s=20.0), diffsusp.Options(duration_s=60.0, dt_s=1e-3)
+    assert not S._short_single({"wheel": wheel, "opts": short})
+    with runtime.one_off_runs():
+        assert S._short_single({"wheel": wheel, "opts": short})
+        assert not S._short_single({"wheel": batch, "opts": short})
+        assert not S._short_single({"wheel": wheel, "opts": long})  # 60 000 steps
+    assert not S._short_single({"wheel": wheel, "opts": short})

@@ -84,6 +84,13 @@ def road_text(road: dict, short: bool = False) -> str:
 
 
 def run(args) -> int:
+    from ..runtime import one_off_runs
+
+    with one_off_runs():  # one run: its program is built quickly (runtime.kept_jit)
+        return _run(args)
+
+
+def _run(args) -> int:
     t0 = time.perf_counter()
     loading(args)
     check_out(args.out, OUTPUTS + ("route.png", "lift.png"))

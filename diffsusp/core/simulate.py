@@ -31,6 +31,7 @@ from . import route as RT
 from . import vehicle as V
 from .params import Options, Params
 from .road import WheelInput
+from .. import runtime
 from ..runtime import kept_jit
 from ..shapes import Metrics, PerRunIndex, State, Trace
 from ..units import BAR, GRAVITY, KMH, LITRE, MM
@@ -106,12 +107,13 @@ class Float32Warning(UserWarning):
 
 
 # A single trajectory of up to this many steps runs in well under a second even as LLVM's unoptimised build,
-# which compiles about 2 s sooner (docs/performance.md): diffsusp simulate's run.
+# which compiles about 2 s sooner (docs/performance.md): diffsusp simulate's run, which runs once.
 QUICK_STEPS = 50_000
 
 
 def _short_single(arguments) -> bool:
-    return arguments["wheel"].h.ndim == 2 and arguments["opts"].n_steps <= QUICK_STEPS
+    return (runtime.in_one_off_runs() and arguments["wheel"].h.ndim == 2
+            and arguments["opts"].n_steps <= QUICK_STEPS)
 
 
 @kept_jit(static_argnames=("opts",), quick=_short_single)
