@@ -26,7 +26,6 @@ mrad, cm/s, bar, L/s, L and K, all O(1), which keeps float32 usable and the Jaco
 
 # Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
 import dataclasses
-import functools
 from typing import Annotated, NamedTuple, Optional
 
 import jax

@@ -25,7 +25,6 @@ import functools
 import math
 from typing import Callable, NamedTuple, Optional
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
