@@ -211,11 +211,11 @@ def configure(x64: bool = True, xla_options: bool = True, cpu_devices: Optional[
         os.environ["XLA_FLAGS"] = flags
 
 
-PROGRAM_CACHE = "diffsusp-programs"  # compiled programs kept whole (:func:`kept_jit`), inside the cache's folder
+PROGRAM_CACHE = "diffsusp-programs"  # traced programs kept whole (:func:`kept_jit`), inside the cache's folder
 
 
 def program_cache_dir() -> Optional[str]:
-    """Where :func:`kept_jit` keeps its compiled programs: a folder inside the compilation cache's while
+    """Where :func:`kept_jit` keeps its traced programs: a folder inside the compilation cache's while
     :func:`enable_compilation_cache` has turned that cache on, else None (nothing is kept)."""
     import jax
 
@@ -235,7 +235,6 @@ def package_hash() -> str:
             with open(path, "rb") as f:
                 h.update(os.path.relpath(path, package).encode() + b"\0" + f.read() + b"\0")
     return h.hexdigest()
-
 
 
 QUICK_BUILD = {"xla_backend_optimization_level": 0}  # LLVM's optimisation off: kept_jit's quick programs
@@ -354,7 +353,6 @@ def _can_export() -> bool:
     import jax
 
     return hasattr(jax, "typeof") and hasattr(jax, "export") and importlib.util.find_spec("flatbuffers") is not None
-
 
 
 # JAX's settings that change what a trace produces (a program traced under others is not the same program).
