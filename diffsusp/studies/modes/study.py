@@ -7,7 +7,6 @@ import os
 import time
 from typing import Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -15,6 +14,7 @@ from ...core import linear as L
 from ...core.params import cylinder_labels, default_params, replace
 from ...errors import ConfigError
 from ...io import files
+from ...runtime import kept_jit
 from ...setup import build
 from ...setup import config as C
 from ...units import KMH
@@ -27,13 +27,11 @@ from .report import METHOD, OUTPUTS, mode_record, mode_table, road_table  # noqa
 # Jitted, because dispatching these operations one by one takes longer than compiling them; the road's statistics
 # and the estimate are one program (linear.analysis), which computes the orifices' fixed point once.
 # Each program runs once for milliseconds, so XLA's backend optimisation (LLVM's passes), which more than
-# doubles their compile time, is left out.
-COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
-
-_state_space = jax.jit(L.state_space, static_argnums=1, compiler_options=COMPILER_OPTIONS)
-_frequency_response = jax.jit(L.frequency_response, compiler_options=COMPILER_OPTIONS)
+# doubles their compile time, is left out (quick), and a later command loads them (runtime.kept_jit).
+_state_space = kept_jit(L.state_space, static_argnames=("opts",), quick=True)
+_frequency_response = kept_jit(L.frequency_response, quick=True)
 # one chain of solves: XLA:CPU running two independent chains of LAPACK calls side by side has stalled
-_road_analysis = jax.jit(L.analysis, static_argnums=1, compiler_options=COMPILER_OPTIONS)
+_road_analysis = kept_jit(L.analysis, static_argnames=("opts",), quick=True)
 
 
 def _with_connected(params, value: float):
