@@ -282,7 +282,7 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
     if fun is None:
         return functools.partial(kept_jit, static_argnames=static_argnames, quick=quick)
     jitted = jax.jit(fun, static_argnames=static_argnames)
-    jitted_quick = jax.jit(fun, static_argnames=static_argnames, compiler_options=QUICK_BUILD)
+    jitted_quick = jax.jit(fun, static_argnames=static_argnames, compiler_options=QUICK_BUILD) if quick else jitted
     signature = inspect.signature(fun)
     name = f"{fun.__module__}.{fun.__qualname__}"
     loaded: dict = {}  # (key, quick) -> a future of (the exported program's caller, its output tree) or None

@@ -541,3 +541,17 @@ def test_expected_max_against_monte_carlo():
     print("Monte Carlo", maxima.mean(), "+-", maxima.std() / math.sqrt(maxima.size), "Rice", want,
           maxima.mean() / want - 1)
     assert maxima.mean() == pytest.approx(want, rel=0.03)
+
+
+def test_the_linearisation_reads_the_structure_alone():
+    """``model.linearise`` keys its one program by ``model.structure(opts)`` (groups, links, the supply circuit):
+    traced with every other field of the options changed, the Jacobian is the same, so runs of any step,
+    length, method or output share the program."""
+    p = diffsusp.default_params()
+    for base in (diffsusp.Options(), diffsusp.Options(groups=((0,), (1,), (2, 3)), links=True)):
+        other = dataclasses.replace(base, method="rk4", duration_s=3.0, dt_s=2e-3, save_every=3,
+                                    metrics_from_s=1.0, cubic_extremes=True, smooth_bar=0.1, checkpoint_every=7)
+        assert M.structure(other) == M.structure(base) != other
+        full = np.asarray(M._linearise.jitted(p, opts=other))
+        keyed = np.asarray(M.linearise(p, other))
+        np.testing.assert_allclose(full, keyed, rtol=1e-12, atol=1e-12 * np.max(np.abs(keyed)))

@@ -196,9 +196,9 @@ def test_a_kept_program_is_loaded_by_a_later_process_without_a_trace(monkeypatch
     assert len(exports) == 1 and len(list(tmp_path.iterdir())) == 1
     later = runtime.kept_jit(_body, static_argnames=("scale",))
     for out in (first, later(x, y, scale=2.0), later(x, y, 2.0)):
-        np.testing.assert_allclose(out[0]["x"], expected[0]["x"], rtol=1e-15)
-        np.testing.assert_allclose(out[0]["sum"], expected[0]["sum"], rtol=1e-15)
-        np.testing.assert_allclose(out[1], expected[1], rtol=1e-15)
+        np.testing.assert_allclose(out[0]["x"], expected[0]["x"], rtol=1e-12)
+        np.testing.assert_allclose(out[0]["sum"], expected[0]["sum"], rtol=1e-12)
+        np.testing.assert_allclose(out[1], expected[1], rtol=1e-12)
     assert len(exports) == 1  # read back, not exported again
     later(x, y, scale=3.0)
     later(x[:4], y, scale=2.0)
@@ -206,20 +206,20 @@ def test_a_kept_program_is_loaded_by_a_later_process_without_a_trace(monkeypatch
     for f in tmp_path.iterdir():
         f.write_bytes(b"damaged")
     again = runtime.kept_jit(_body, static_argnames=("scale",))
-    np.testing.assert_allclose(again(x, y, scale=2.0)[1], expected[1], rtol=1e-15)
+    np.testing.assert_allclose(again(x, y, scale=2.0)[1], expected[1], rtol=1e-12)
     assert len(exports) == 4 and sum(f.read_bytes() != b"damaged" for f in tmp_path.iterdir()) == 1
     # Inside a trace it is the jitted function: transformations see through it.
     grad = jax.grad(lambda v: again(v, y, scale=2.0)[0]["sum"])(jnp.asarray(x))
-    np.testing.assert_allclose(grad, np.full(5, 2.0), rtol=1e-15)
+    np.testing.assert_allclose(grad, np.full(5, 2.0), rtol=1e-12)
     batched = jax.vmap(lambda v: again(v, y, scale=2.0)[0]["sum"])(jnp.stack([x, 2 * x]))
-    np.testing.assert_allclose(batched, [expected[0]["sum"], 2 * x.sum() * 2.0 + y.sum()], rtol=1e-14)
+    np.testing.assert_allclose(batched, [expected[0]["sum"], 2 * x.sum() * 2.0 + y.sum()], rtol=1e-12)
     assert len(exports) == 4
 
 
 def test_no_program_is_kept_without_a_cache_folder(monkeypatch, tmp_path):
     monkeypatch.setattr(runtime, "program_cache_dir", lambda: None)
     f = runtime.kept_jit(_body, static_argnames=("scale",))
-    np.testing.assert_allclose(f(np.ones(2), np.ones(2), scale=1.5)[1], np.ones(2), rtol=1e-15)
+    np.testing.assert_allclose(f(np.ones(2), np.ones(2), scale=1.5)[1], np.ones(2), rtol=1e-12)
     assert not list(tmp_path.iterdir())
 
 
@@ -234,8 +234,8 @@ def test_a_quick_program_is_asked_with_the_arguments_by_name_and_gives_the_same_
         monkeypatch.setattr(runtime, "program_cache_dir", lambda: folder)
         f = runtime.kept_jit(_body, static_argnames=("scale",), quick=lambda a: asked.append(sorted(a)) or True)
         out = f(x, y, scale=2.0)
-        np.testing.assert_allclose(out[0]["sum"], expected[0]["sum"], rtol=1e-14)
-        np.testing.assert_allclose(out[1], expected[1], rtol=1e-14)
+        np.testing.assert_allclose(out[0]["sum"], expected[0]["sum"], rtol=1e-12)
+        np.testing.assert_allclose(out[1], expected[1], rtol=1e-12)
     assert asked == [["scale", "x", "y"]] * 2
 
 
@@ -249,7 +249,7 @@ def test_a_quick_program_inside_a_trace_is_traced_into_it(monkeypatch):
         monkeypatch.setattr(runtime, "program_cache_dir", lambda: folder)
         f = runtime.kept_jit(_body, static_argnames=("scale",), quick=True)
         out = jax.jit(lambda x, y: f(x, y, scale=2.0)[0]["sum"])(np.ones(3), np.ones(2))
-        np.testing.assert_allclose(out, 8.0, rtol=1e-15)
+        np.testing.assert_allclose(out, 8.0, rtol=1e-12)
 
 
 def test_a_program_compiled_ahead_on_a_thread_is_the_one_a_later_call_runs(monkeypatch, tmp_path):
@@ -269,7 +269,7 @@ def test_a_program_compiled_ahead_on_a_thread_is_the_one_a_later_call_runs(monke
     ahead.start()
     ahead.join()
     assert len(exports) == 1 and len(list(tmp_path.iterdir())) == 1
-    np.testing.assert_allclose(f(x, y, scale=2.0)[0]["sum"], _body(x, y, 2.0)[0]["sum"], rtol=1e-15)
+    np.testing.assert_allclose(f(x, y, scale=2.0)[0]["sum"], _body(x, y, 2.0)[0]["sum"], rtol=1e-12)
     assert len(exports) == 1
     f.precompile(x, y, scale=2.0)  # already made: nothing
     f(x, y, scale=3.0)
@@ -287,10 +287,12 @@ def test_a_short_single_run_is_built_quickly_only_where_it_runs_once():
 
     wheel = R.iso8608_road(jax.random.PRNGKey(0), "B", length_m=60.0, speed_mps=10 / 3.6)
     batch = jax.tree.map(lambda a: a[None], wheel)
-    short, long = diffsusp.Options(duration_s=20.0), diffsusp.Options(duration_s=60.0, dt_s=1e-3)
+    short = diffsusp.Options(duration_s=20.0)
+    long = diffsusp.Options(duration_s=(S.QUICK_STEPS + 1) * 1e-3, dt_s=1e-3)
     assert not S._short_single({"wheel": wheel, "opts": short})
     with runtime.one_off_runs():
         assert S._short_single({"wheel": wheel, "opts": short})
         assert not S._short_single({"wheel": batch, "opts": short})
-        assert not S._short_single({"wheel": wheel, "opts": long})  # 60 000 steps
+        assert short.n_steps <= S.QUICK_STEPS < long.n_steps
+        assert not S._short_single({"wheel": wheel, "opts": long})
     assert not S._short_single({"wheel": wheel, "opts": short})

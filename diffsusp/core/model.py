@@ -486,14 +486,25 @@ def without_events(params: Params) -> Params:
     return replace(params, operation__event_start_s=none, operation__event_height_m=none, operation__event_rate_mps=none)
 
 
-@kept_jit(static_argnames=("opts",), quick=True)  # run once, briefly: compiled quickly
+def structure(opts: Options) -> Options:
+    """The fields of ``opts`` the right-hand side reads (the groups, the links, the supply circuit), the rest
+    at their defaults: programs of the model alone are keyed by them, shared by runs of any step, length,
+    method or output."""
+    return Options(groups=opts.groups, links=opts.links, operation=opts.operation)
+
+
 def linearise(params: Annotated[Params, "()"], opts: Options) -> Jacobian:
     """Jacobian of the scaled right-hand side at rest on a flat road with no impact and no lift or lower event
     (``jax.jacfwd``).
 
-    Its eigenvalues are those of the SI model (the scaling is a similarity transform). Jitted (``opts``
-    static): called outside a trace it runs as one compiled program rather than operation by operation.
+    Its eigenvalues are those of the SI model (the scaling is a similarity transform). One compiled program per
+    :func:`structure` of ``opts`` (called outside a trace it runs as one, not operation by operation).
     """
+    return _linearise(params, structure(opts))
+
+
+@kept_jit(static_argnames=("opts",), quick=True)  # run once, briefly: compiled quickly
+def _linearise(params: Params, opts: Options) -> Jacobian:
     quiet = without_events(replace(params, impact__force_N=0.0 * params.impact.force_N))
     f, _ = scaled_rhs(quiet, R.flat_road(), opts)
     return jax.jacfwd(f, argnums=1)(jnp.asarray(0.0), jnp.zeros(layout(opts).size))

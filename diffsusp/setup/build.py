@@ -16,7 +16,6 @@ bad road profile; it warns for a precharge that keeps the accumulators empty and
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import os
 from typing import Any, Callable, Optional, Sequence
@@ -43,7 +42,7 @@ def jacobian_at_rest(params, opts):
 
     from ..core import model
 
-    return np.asarray(model.linearise(params, _structure(opts, method=P.Options().method)))
+    return np.asarray(model.linearise(params, opts))
 
 
 def _linearised(params, opts):
@@ -243,11 +242,12 @@ def _amplification_check(params, opts, warn, margin=True):
              f"of the linearised model")
 
 
-def _structure(opts, method=None):
-    """The options the linearised model's programs depend on (layout and method, or ``method``), so that they
-    are compiled once for every run length and step (the step is an argument of theirs)."""
-    return P.Options(groups=opts.groups, links=opts.links, method=opts.method if method is None else method,
-                     operation=opts.operation)
+def _structure(opts):
+    """The options the step check's programs depend on (the model's structure and the method), so that they are
+    compiled once for every run length and step (the step is an argument of theirs)."""
+    from ..core import model
+
+    return dataclasses.replace(model.structure(opts), method=opts.method)
 
 
 def to_params(cfg: dict):
@@ -643,24 +643,17 @@ def wheel_input(cfg: dict, warn: Callable[[str], None] = C.warn, key=None):
                  f"solver.duration_s = {duration:g} s: the road is flat beyond")
     else:
         key = jax.random.PRNGKey(road["seed"]) if key is None else key
-        generate = _road_generator(road["class"], R.road_length_m(1.0, travel), road["n_min_per_m"],
-                                   road["n_max_per_m"])
-        wheel = generate(key, speed_mps=speed)
+        wheel = _iso8608_road(key, speed, road_class=road["class"], length_m=R.road_length_m(1.0, travel),
+                              n_min_per_m=road["n_min_per_m"], n_max_per_m=road["n_max_per_m"])
     route = route_of(cfg)
     return wheel if route is None else dataclasses.replace(wheel, route=route)
 
 
-def _road_generator(road_class: str, length_m: float, n_min_per_m: float, n_max_per_m: float):
-    """The ISO 8608 road's generator as one compiled program (rather than a few dozen operations run one by one,
-    each its own program), one per road shape, kept in memory and on disk (:func:`diffsusp.runtime.kept_jit`):
-    the pilot's roads, the run's and a study's batches of the same shape then share its program instead of
-    tracing and compiling it again."""
-    return functools.partial(_iso8608_road, road_class=road_class, length_m=length_m, n_min_per_m=n_min_per_m,
-                             n_max_per_m=n_max_per_m)
-
-
 @kept_jit(static_argnames=("road_class", "length_m", "n_min_per_m", "n_max_per_m"), quick=True)
 def _iso8608_road(key, speed_mps, road_class: str, length_m: float, n_min_per_m: float, n_max_per_m: float):
+    """The ISO 8608 road as one compiled program per road shape (a few dozen operations run one by one would
+    each be a program of their own), kept (:func:`diffsusp.runtime.kept_jit`): the pilot's roads and the run's
+    share it."""
     from ..core import road as R
 
     return R.iso8608_road(key, road_class, length_m=length_m, ds_m=C.ROAD_DS_M, speed_mps=speed_mps,
