@@ -216,6 +216,28 @@ def test_a_kept_program_is_loaded_by_a_later_process_without_a_trace(monkeypatch
     assert len(exports) == 4
 
 
+def test_a_weakly_typed_float_runs_the_strongly_typed_program(monkeypatch, tmp_path):
+    """``jnp.asarray(0.5)`` and a Python float are weakly typed: in float64 they run the program of a float64
+    array (one export, the same numbers), not a second one compiled alike; beside a float32 argument, where a
+    weak type changes the result's dtype, they keep their own."""
+    import jax
+    import jax.numpy as jnp
+
+    monkeypatch.setattr(runtime, "program_cache_dir", lambda: str(tmp_path))
+    exports = []
+    export = jax.export.export
+    monkeypatch.setattr(jax.export, "export", lambda f: exports.append(1) or export(f))
+    f = runtime.kept_jit(lambda x, y: x * y)
+    y = np.arange(3.0)
+    outs = [f(np.float64(0.5), y), f(jnp.asarray(0.5), y), f(0.5, y)]
+    assert len(exports) == 1 and len(list(tmp_path.iterdir())) == 1
+    for out in outs:
+        assert out.dtype == np.float64
+        np.testing.assert_allclose(out, 0.5 * y, rtol=1e-15)
+    narrow = f(jnp.asarray(0.5), np.arange(3.0, dtype=np.float32))
+    assert narrow.dtype == np.float32 and len(exports) == 2  # the weak scalar yields to float32, as jit does
+
+
 def test_no_program_is_kept_without_a_cache_folder(monkeypatch, tmp_path):
     monkeypatch.setattr(runtime, "program_cache_dir", lambda: None)
     f = runtime.kept_jit(_body, static_argnames=("scale",))
