@@ -190,10 +190,12 @@ def test_benchmarks_and_studies_are_neither_installed_nor_imported():
     assert not {n: found for n, found in imported.items() if found}
 
 
-def _in_fresh_python(probe):
-    """The stdout lines of ``probe`` run by a fresh Python on the CPU, with no XLA_FLAGS or JAX_ENABLE_X64 of
-    this process (tests/conftest.py configured this one)."""
+def _in_fresh_python(probe, xla_flags=None):
+    """The stdout lines of ``probe`` run by a fresh Python on the CPU, with no XLA_FLAGS (but ``xla_flags``) or
+    JAX_ENABLE_X64 of this process (tests/conftest.py configured this one)."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_ENABLE_X64")}
+    if xla_flags:
+        env["XLA_FLAGS"] = xla_flags
     env["JAX_PLATFORMS"] = "cpu"
     out = subprocess.run([sys.executable, "-c", probe], env=env, cwd=ROOT, capture_output=True, text=True,
                          timeout=300)
@@ -235,7 +237,8 @@ print(sum(issubclass(w.category, Float32Warning) for w in caught), [w.category._
 def test_a_float32_simulation_warns_once():
     """With x64 off (diffsusp not configured) a short simulation emits exactly one ``Float32Warning``, with
     every warning shown (no filter folding repeats)."""
-    count, categories = _in_fresh_python(_FLOAT32_PROBE)[-1].split(" ", 1)
+    level = [f for f in os.environ.get("XLA_FLAGS", "").split() if f.startswith("--xla_backend_optimization_level")]
+    count, categories = _in_fresh_python(_FLOAT32_PROBE, " ".join(level))[-1].split(" ", 1)  # the suite's build
     assert count == "1", categories
 
 
