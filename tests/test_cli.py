@@ -159,8 +159,47 @@ def test_help(capsys):
 
 
 def test_help_as_a_process(tmp_path):
-    proc = _run([sys.executable, "-m", "diffsusp", "--help"], tmp_path)
-    assert proc.returncode == 0 and "usage: diffsusp" in proc.stdout
+    """The command as a process (``python -m diffsusp``: :func:`cli.entry`), left without the interpreter's
+    teardown: its whole output reaches the pipe, the exit handlers run, the exit code is main's."""
+    code = ("import atexit, sys; atexit.register(lambda: print('exit handler ran', flush=True)); "
+            "sys.argv = ['diffsusp'] + sys.argv[1:]; from diffsusp.cli import entry; entry()")
+    proc = _run([sys.executable, "-c", code, "--help"], tmp_path)
+    assert proc.returncode == 0 and "usage: diffsusp" in proc.stdout, proc.stderr
+    assert proc.stdout.rstrip().endswith("exit handler ran") and proc.stdout.count("exit handler ran") == 1
+
+
+def test_a_finished_command_leaves_without_the_teardown_unless_a_thread_of_its_own_runs(monkeypatch):
+    import atexit
+    import threading
+
+    ran, left = [], []
+
+    class Left(Exception):
+        pass
+
+    def leave(how):
+        def exit_(code):
+            left.append((how, code))
+            raise Left
+        return exit_
+
+    monkeypatch.setattr(cli, "main", lambda: 3)
+    monkeypatch.setattr(atexit, "_run_exitfuncs", lambda: ran.append(1))
+    monkeypatch.setattr(os, "_exit", leave("quick"))
+    monkeypatch.setattr(sys, "exit", leave("python"))
+    with pytest.raises(Left):
+        cli.entry()
+    assert left == [("quick", 3)] and ran == [1]
+    release = threading.Event()
+    worker = threading.Thread(target=release.wait)  # not a daemon: Python's exit would wait for it
+    worker.start()
+    try:
+        with pytest.raises(Left):
+            cli.entry()
+    finally:
+        release.set()
+        worker.join()
+    assert left[-1] == ("python", 3) and ran == [1]
 
 
 def test_usage_error_is_one_line(capsys):

@@ -178,6 +178,27 @@ def main(argv=None) -> int:
         warnings.showwarning = shown
 
 
+def entry() -> None:
+    """The ``diffsusp`` command (and ``python -m diffsusp``): :func:`main`, then exit with its code. A command
+    that has finished (every file written and closed, no thread of its own left) runs the exit handlers and
+    leaves without the interpreter's teardown of JAX's and XLA's objects: about 0.4 s of a 4 s call that
+    changes nothing on disk (docs/performance.md). Anywhere that is not so, Python exits as usual."""
+    import atexit
+    import threading
+
+    code = main()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed or broken pipe: Python's own exit reports it
+        sys.exit(code)
+    own = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
+    if own or not hasattr(atexit, "_run_exitfuncs"):
+        sys.exit(code)
+    atexit._run_exitfuncs()  # JAX's (a distributed run's shutdown among them), logging's flush
+    os._exit(code)
+
+
 _CACHE_TROUBLE = set()  # "reading" / "writing": JAX's per-program cache warnings already said once
 
 
