@@ -304,8 +304,7 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
         folder = program_cache_dir()
         if folder is None or not jax.config.jax_enable_x64 or not _can_export():
             return plain, None, None
-        leaves = _strongly_typed(leaves)
-        avals = [jax.typeof(x) for x in leaves]
+        leaves, avals = _strongly_typed(leaves)
         key = hashlib.sha256(repr((name, sorted(static.items()), names, str(tree), [str(a) for a in avals],
                                    package_hash(), jax.__version__, sys.version_info[:2], jax.default_backend(),
                                    [getattr(jax.config, k, None) for k in _TRACING_OPTIONS])).encode()).hexdigest()
@@ -371,8 +370,8 @@ def _on_one_device(x) -> bool:
     return isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) and len(x.sharding.device_set) == 1
 
 
-def _strongly_typed(leaves: list) -> list:
-    """The leaves with each weakly typed float (a Python float, ``jnp.asarray(0.5)``) made a strongly typed
+def _strongly_typed(leaves: list) -> tuple:
+    """(leaves, their avals): the leaves with each weakly typed float (a Python float, ``jnp.asarray(0.5)``) made a strongly typed
     array of its dtype, so that ``replace(p, x=jnp.asarray(0.5))`` and a default's float64 array run one kept
     program, not two compiled alike. Where every float is float64 (as in x64 with float64 inputs) a weak type
     changes no result (its only effect is to yield to a narrower float); with a narrower float present the
@@ -383,11 +382,11 @@ def _strongly_typed(leaves: list) -> list:
 
     avals = [jax.typeof(x) for x in leaves]
     inexact = [jnp.issubdtype(a.dtype, jnp.inexact) for a in avals]
-    if not any(a.weak_type for a, f in zip(avals, inexact) if f):
-        return leaves
-    if any(a.dtype not in (np.float64, np.complex128) for a, f in zip(avals, inexact) if f):
-        return leaves
-    return [jnp.asarray(x, dtype=a.dtype) if a.weak_type and f else x for x, a, f in zip(leaves, avals, inexact)]
+    weak = [f and a.weak_type for a, f in zip(avals, inexact)]
+    if not any(weak) or any(a.dtype not in (np.float64, np.complex128) for a, f in zip(avals, inexact) if f):
+        return leaves, avals
+    return ([jnp.asarray(x, dtype=a.dtype) if w else x for x, a, w in zip(leaves, avals, weak)],
+            [a.update(weak_type=False) if w else a for a, w in zip(avals, weak)])
 
 
 def _kept_program(jitted, names: tuple, tree, avals, static: dict, path: str):

@@ -161,9 +161,11 @@ def test_help(capsys):
 def test_help_as_a_process(tmp_path):
     """The command as a process (``python -m diffsusp``: :func:`cli.entry`), left without the interpreter's
     teardown: its whole output reaches the pipe, the exit handlers run, the exit code is main's."""
-    code = ("import atexit, sys; atexit.register(lambda: print('exit handler ran', flush=True)); "
+    code = ("import atexit, sys; atexit.register(lambda: print('exit handler ran')); "
             "sys.argv = ['diffsusp'] + sys.argv[1:]; from diffsusp.cli import entry; entry()")
-    proc = _run([sys.executable, "-c", code, "--help"], tmp_path)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout a buffered pipe, as usual
+    proc = subprocess.run([sys.executable, "-c", code, "--help"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=120, env={**env, "MPLBACKEND": "Agg", "JAX_PLATFORMS": "cpu"})
     assert proc.returncode == 0 and "usage: diffsusp" in proc.stdout, proc.stderr
     assert proc.stdout.rstrip().endswith("exit handler ran") and proc.stdout.count("exit handler ran") == 1
 

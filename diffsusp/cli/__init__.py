@@ -187,15 +187,15 @@ def entry() -> None:
     import threading
 
     code = main()
-    try:
-        sys.stdout.flush()
-        sys.stderr.flush()
-    except (OSError, ValueError):  # a closed or broken pipe: Python's own exit reports it
-        sys.exit(code)
     own = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
     if own or not hasattr(atexit, "_run_exitfuncs"):
         sys.exit(code)
     atexit._run_exitfuncs()  # JAX's (a distributed run's shutdown among them), logging's flush
+    try:  # after the handlers, which may print too
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed or broken pipe: Python's own exit reports it
+        sys.exit(code)
     os._exit(code)
 
 
