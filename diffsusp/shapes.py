@@ -84,6 +84,7 @@ class Metrics(TypedDict):
     min_stroke_mm: PerCylinder
     max_stroke_mm: PerCylinder
     lift_off_time_s: PerCylinder
+    peak_accumulator_flow_L_per_min: PerCylinder
 
 
 class Trace(TypedDict, total=False):

@@ -195,6 +195,10 @@ def test_auto_step_is_chosen_for_the_tolerance_and_reads_back():
                 assert cost >= build.cost_of(c) * (1 - 1e-12), (m, c.why)
             elif h is None:
                 assert note.startswith("not tried") and cost >= build.cost_of(c), (m, c.why)
+    # The default vehicle's rk4, capped by its throttles' stiffness at the rosenbrock pilot's peak flows
+    # (build.method_cap), could not be cheaper even at its largest step: its pilot is not run.
+    rk4 = {m: (h, note) for m, h, e, cost, note in choice.methods}["rk4"]
+    assert rk4[0] is None and rk4[1].startswith("not tried") and min(choice.peak_flow_L_per_min) > 1.0
     assert C.load_config()["solver"]["method"] == "auto"
     assert build.to_options(C.load_config(overrides=["solver.dt_s=0.002"])).method == build.PROVISIONAL_METHOD
     assert build.to_options(C.load_config(overrides=["solver.method=rk4", "solver.dt_s=0.001"])).method == "rk4"  # given
@@ -317,7 +321,7 @@ def test_auto_method_takes_the_cheapest_that_meets_the_tolerance(monkeypatch):
             return answers[method]
 
         monkeypatch.setattr(build, "_smallest_step", smallest)
-        monkeypatch.setattr(build, "method_cap", lambda variants, method: caps[method])
+        monkeypatch.setattr(build, "method_cap", lambda variants, method, flows=(): caps[method])
         return build._auto_method([C.defaults()], None, exclude), ran
 
     ros = choice("rosenbrock", 2.5e-3, 0.022)

@@ -48,6 +48,11 @@ def test_online_metrics_equal_offline_ones(setup):
     oil = np.asarray(res.trace["accumulator_oil_L"])
     np.testing.assert_allclose(res.metrics["min_accumulator_oil_L"], oil.min(axis=0), rtol=1e-12)
     np.testing.assert_allclose(res.metrics["max_accumulator_oil_L"], oil.max(axis=0), rtol=1e-12)
+    # The peak throttle flow, against the rate of the accumulator's oil (dV_oil/dt = Q with the valve open) by
+    # central differences of the trace: second order in the 1 ms step (measured 1e-4 relative).
+    flow = np.abs(np.gradient(oil, t, axis=0)).max(axis=0) * 60.0
+    assert np.all(flow > 1.0)
+    np.testing.assert_allclose(res.metrics["peak_accumulator_flow_L_per_min"], flow, rtol=2e-3)
     veh = setup[0].vehicle
     static_kN = (0.25 * veh.sprung_mass_kg * 9.81 + veh.unsprung_mass_kg * 9.81) / 1e3
     lifted = (np.asarray(res.trace["tyre_force_kN"]) < M.LIFT_OFF_FRACTION * float(static_kN)).sum(axis=0)

@@ -6,6 +6,7 @@ sampled cubic, the samples of the run's own trace.
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -131,6 +132,37 @@ def test_rk4_step_stops_before_its_instability():
     assert unstable, kept.trials  # this pilot does reach rk4's instability
     assert kept.dt_s * 2.0 <= unstable[0] * (1 + 1e-9) and kept.dt_s < choice.dt_s
     assert (kept.dt_s, kept.error_bar) in ((h, e) for h, e in kept.trials) or kept.dt_s == kept.reference_dt_s
+
+
+def test_the_throttles_at_the_pilots_peak_flow_bound_rk4s_step():
+    """solver.method = "auto" caps rk4 by the model linearised at rest with each throttle's tangent at the peak
+    flow the first pilot measured (build.throttle_tangent): that tangent is the right-hand side's own (jacfwd at a
+    state with those flows, to rounding), and the stability limit it gives does not exceed the first step at
+    which rk4's ladder is unstable."""
+    from diffsusp.core import model
+    from diffsusp.core.integrate import STABILITY_LIMIT
+    from diffsusp.setup import build
+
+    opts = dataclasses.replace(OPTS, method="rk4", dt_s=1e-3)
+    lay = model.layout(opts)
+    f, _ = model.scaled_rhs(PARAMS, road.flat_road(), model.structure(opts))
+    flows = np.array([5.0, -10.0, 20.0, 0.0])  # L/min, both directions
+    y = np.zeros(lay.size)
+    y[lay.flow] = flows / 60e3 / model._scale_entries(lay)[lay.flow]
+    rows = np.arange(lay.size)[lay.flow]
+    J0, J1 = (np.asarray(jax.jacfwd(f, argnums=1)(0.0, jnp.asarray(v))) for v in (np.zeros(lay.size), y))
+    tangent = build.throttle_tangent(PARAMS, opts, np.abs(flows))
+    np.testing.assert_allclose(np.diag(J1 - J0)[rows], tangent[rows], rtol=1e-9)
+    assert np.all(tangent[rows[:3]] < 0) and np.all(np.delete(tangent, rows) == 0)
+
+    ros = stepsize.choose_step(PARAMS, pilot_roads(), OPTS, 0.05)
+    assert len(ros.peak_flow_L_per_min) == 4 and min(ros.peak_flow_L_per_min) > 1.0
+    rk4 = stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method="rk4"), 5.0)
+    unstable = [h for h, e in rk4.trials if not math.isfinite(e)]
+    assert unstable, rk4.trials
+    rest, peak = (STABILITY_LIMIT["rk4"] / np.max(np.abs(build._linearised(PARAMS, opts, q)))
+                  for q in ((), ros.peak_flow_L_per_min))
+    assert peak < rest and peak <= unstable[0]
 
 
 @pytest.mark.slow

@@ -442,7 +442,7 @@ def analysis(params: Annotated[Params, "()"], opts: Options, spectrum: RoadSpect
       pulse response's;
     - impact pressure: the pulse response's peak plus the road's expected maximum over the 1 s window;
     - peak / minimum pressure, strokes, oil: static value +- the larger of the road's expected extreme over
-      the run and the pulse response's;
+      the run and the pulse response's; the peak throttle flow likewise, about zero;
     - empty time and lift-off time: the run's duration times the Gaussian probability of being below the
       metrics' thresholds;
     - Wk-weighted RMS acceleration and dynamic tyre load: the road response's RMS (the impact left out);
@@ -492,6 +492,9 @@ def analysis(params: Annotated[Params, "()"], opts: Options, spectrum: RoadSpect
         "min_stroke_mm": -part("stroke_m", lo) / MM,
         "max_stroke_mm": part("stroke_m", hi) / MM,
         "lift_off_time_s": opts.duration_s * below(MT.LIFT_OFF_FRACTION * tyre0, tyre0, tyre_sd),
+        # the flow is zero at rest: its peak is the larger extreme of either sign
+        "peak_accumulator_flow_L_per_min": connected * jnp.maximum(part("flow_m3ps", hi), part("flow_m3ps", lo))
+        / (LITRE / 60.0),
         "pressure_rms_bar": part("pressure_Pa", st.rms_window) / BAR,  # beyond the Metrics keys
     }
     return st, metrics

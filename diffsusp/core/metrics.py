@@ -15,6 +15,9 @@ Like the seed's 1 ms sampling, every metric sees every step, never the decimated
   oil volume ``min_accumulator_oil_L`` / ``max_accumulator_oil_L``, L; the lowest and highest cylinder
   stroke ``min_stroke_mm`` / ``max_stroke_mm``, mm; the lift-off time ``lift_off_time_s``: time with the
   tyre force below 1% of its static value, s;
+- the peak flow through the accumulator's line and throttle, ``peak_accumulator_flow_L_per_min``: max |Q| over
+  the whole run, L/min (the line's and valve's rating; the throttle's stiffness 2 k |Q| / I, which bounds an
+  explicit method's step, grows with it);
 - with the supply circuit (``Options.operation``, docs/model.md section 11): the lift and lower events'
   ``event_attitude_error_mrad``, ``event_height_error_mm``, ``event_settle_s`` (one each, the largest over the
   events), ``reconnect_step_bar`` and ``reconnect_surge_bar`` per cylinder, and ``relief_oil_L`` per group.
@@ -27,7 +30,8 @@ integral; the Wk biquads are prewarped (:func:`wk_sections`). ``Options.cubic_ex
 
 Smooth versions replace max/min by a mean-log-sum-exp ``tau log(mean exp(v / tau))`` (which lies between
 ``max - tau log n`` and ``max`` and tends to max as tau -> 0; tau = ``Options.smooth_bar`` for pressures,
-``smooth_mm`` for heights, travel and stroke, :data:`SMOOTH_OIL_L` for oil volumes) and the empty and
+``smooth_mm`` for heights, travel and stroke, :data:`SMOOTH_OIL_L` for oil volumes, :data:`SMOOTH_FLOW_L_PER_MIN`
+for flows) and the empty and
 lift-off indicators by logistics of width 0.1% of V0 and of the static tyre force.
 """
 
@@ -48,6 +52,7 @@ LIFT_OFF_FRACTION = 0.01  # a tyre force below this fraction of its static value
 INDICATOR_WIDTH = 1e-3  # width of the smooth indicators' logistics, as a fraction of V0 or of the static force
 # Temperature of the soft extremes of the oil volume: the indicators' width at the default V0, in litres.
 SMOOTH_OIL_L = INDICATOR_WIDTH * Accumulator().volume_m3 / LITRE
+SMOOTH_FLOW_L_PER_MIN = 0.05  # temperature of the soft peak flow: a fraction of a percent of a road's peaks (~10 L/min)
 IMPACT_WINDOW_S = 1.0
 # The seed's sampling interval: at and below it the step points are the samples of the extremes and the Wk
 # biquads are the plain bilinear transform; above it the cubic between steps and prewarped biquads.
@@ -211,7 +216,8 @@ class Running(NamedTuple):
     window_count: jax.Array
     empty_steps: jax.Array  # (n,)
     empty_soft: jax.Array  # (n,)
-    # Whole run, (4n,): oil L, -oil L, stroke mm, -stroke mm; one reduction, so the scan carries 4 more leaves.
+    # Whole run, (5n,): oil L, -oil L, stroke mm, -stroke mm, |flow| L/min; one reduction, so the scan carries 4
+    # more leaves.
     whole: SoftExtreme
     lift: jax.Array  # (2, n): steps with the tyre lifted off, and the sum of their logistic
     # The previous sample, for the cubic between it and this one: (2, n + 1) values and rates of the pressures
@@ -325,8 +331,9 @@ def _stability_tau(opts, ndim=1):
 
 
 def _whole_tau(opts):
-    """Temperatures of the whole-run reduction's 4n entries: oil volumes (L), then strokes (mm)."""
-    return np.repeat([SMOOTH_OIL_L, opts.smooth_mm], 2 * opts.n_cylinders)
+    """Temperatures of the whole-run reduction's 5n entries: oil volumes (L), strokes (mm), then flows (L/min)."""
+    return np.repeat([SMOOTH_OIL_L, SMOOTH_OIL_L, opts.smooth_mm, opts.smooth_mm, SMOOTH_FLOW_L_PER_MIN],
+                     opts.n_cylinders)
 
 
 def start(p_bar, z_mm, x_mm, opts, operation=None) -> Running:
@@ -341,7 +348,7 @@ def start(p_bar, z_mm, x_mm, opts, operation=None) -> Running:
         SoftExtreme.start(z_mm, tm), SoftExtreme.start(-z_mm, tm),
         SoftExtreme.start(x_mm, tm), SoftExtreme.start(-x_mm, tm),
         jnp.zeros((4, 2)), jnp.zeros(()), jnp.zeros(n), jnp.zeros(()), jnp.zeros(n), jnp.zeros(n),
-        SoftExtreme.none(4 * n), jnp.zeros((2, n)),
+        SoftExtreme.none(5 * n), jnp.zeros((2, n)),
         jnp.zeros((2, n + 1)), jnp.zeros(3),
         SoftExtreme.none(1 + len(opts.groups)) if opts.support else None,
         jnp.zeros(2) if opts.support else None,
@@ -406,7 +413,8 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
     oil = fr.accumulator_oil / v0_m3
     oil_L = fr.accumulator_oil / LITRE
     tyre = fr.tyre_force / tyre_static_N
-    tau_whole = _whole_tau(opts).reshape((4 * opts.n_cylinders,) + (1,) * (x.ndim - 1))  # against any trailing batch axis
+    flow = jnp.abs(fr.accumulator_flow) / (LITRE / 60.0)
+    tau_whole = _whole_tau(opts).reshape((5 * opts.n_cylinders,) + (1,) * (x.ndim - 1))  # against any trailing batch axis
     return Running(
         r.p_max.add(p, win, tb).also(p_hi, w_win), r.p_min.add(-p, win, tb).also(_neg(p_lo), w_win),
         r.p_low.add(-p, one, tb).also(_neg(p_lo), seen), r.p_peak.add(p, one, tb).also(p_hi, seen),
@@ -417,7 +425,7 @@ def update(r: Running, t, fr, Z, tyre_static_N, v0_m3, impact_time_s, opts, sect
         r.tyre_sq + win * (fr.tyre_force / tyre_static_N - 1.0) ** 2, r.window_count + win,
         r.empty_steps + jnp.where(oil < EMPTY_FRACTION, 1.0, 0.0),
         r.empty_soft + jax.nn.sigmoid((EMPTY_FRACTION - oil) / INDICATOR_WIDTH),
-        r.whole.add_one(jnp.concatenate([oil_L, -oil_L, x, -x]), tau_whole),
+        r.whole.add_one(jnp.concatenate([oil_L, -oil_L, x, -x, flow]), tau_whole),
         r.lift + jnp.stack([jnp.where(tyre < LIFT_OFF_FRACTION, 1.0, 0.0),
                             jax.nn.sigmoid((LIFT_OFF_FRACTION - tyre) / INDICATOR_WIDTH)]),
         now, jnp.stack([w * jnp.ones_like(z) for w in (win, imp, pre)]) if dense(opts, dt) else r.last_weights,
@@ -456,7 +464,7 @@ def finish(r: Running, static_bar, opts, dt=None):
     # Each reduction's (hard, smooth) pair; one mapping below names both sets of metrics.
     pairs = zip(r.p_max.value(tb), r.p_min.value(tb), r.p_low.value(tb), r.p_peak.value(tb), r.imp_max.value(tb),
                 r.z_max.value(tm), r.z_min.value(tm), r.x_max.value(tm), r.x_min.value(tm),
-                (v.reshape(4, -1) for v in r.whole.value(_whole_tau(opts))),  # rows as in update
+                (v.reshape(5, -1) for v in r.whole.value(_whole_tau(opts))),  # rows as in update
                 (r.empty_steps, r.empty_soft), r.lift)
 
     def named(pmax, nmin, nlow, peak, imax, zmax, nzmin, xmax, nxmin, whole, empty, lift):
@@ -473,6 +481,7 @@ def finish(r: Running, static_bar, opts, dt=None):
             max_accumulator_oil_L=whole[0],
             min_stroke_mm=-whole[3],
             max_stroke_mm=whole[2],
+            peak_accumulator_flow_L_per_min=whole[4],
             lift_off_time_s=lift * dt,
         )
 

@@ -300,6 +300,7 @@ class Frame(NamedTuple):
     accumulator_oil: jax.Array  # (n,) V_oil, m^3
     platform_accel: jax.Array  # Z'', m/s^2
     pressure_rate: jax.Array  # (n,) d(corner_pressure)/dt, Pa/s: the metrics' cubic between steps
+    accumulator_flow: jax.Array  # (n,) Q, the flow through each accumulator's line and throttle, m^3/s
     # With the supply circuit (Options.operation), else None: the command Z_ref (m) and its rate (m/s), the
     # platform's mean lift above its wheels h_mean (m), each group's delivered valve flow (G,) (m^3/s), and each
     # accumulator's pressure (n,) (Pa), for the event metrics.
@@ -381,7 +382,7 @@ def frame(t, x, params: Params, wheel, opts: Options, t_pulse=None, road=None, v
 
     rates = _rows([jnp.stack([Zd, thxd, thyd]), zd, jnp.stack([Zdd, thxdd, thydd]), zdd, dp, dQ, dvg, dT] + tail)
     p_rate = dp_cyl if lay.links else H.group_take(dp, cg)
-    return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd, p_rate, **supply)
+    return Frame(rates, p, G, F_tyre, stroke, acc.volume_m3 - vg, Zdd, p_rate, Q, **supply)
 
 
 def group_lever_arms(arms, opts: Options):

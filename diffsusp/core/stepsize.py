@@ -36,6 +36,8 @@ from ..runtime import kept_jit
 TOLERANCE_BAR = 0.05  # the default: a band is read to about 0.1 bar
 SAFETY = 0.5  # the pilot's error must stay within this fraction of the tolerance
 METRICS = ("pressure_band_bar", "peak_pressure_bar")  # the metrics the tolerance is on
+# The pilot's reference run reports it too: the throttles' stiffness on the road, for an explicit method's cap.
+FLOW = "peak_accumulator_flow_L_per_min"
 REFERENCE_DT_S = 1.0e-3  # the reference step, halved (at most twice) while its own error exceeds a tenth
 # of the tolerance
 REFERENCE_HALVINGS = 2
@@ -57,6 +59,9 @@ class StepChoice(NamedTuple):
     method: str = "rosenbrock"  # the method the step is for
     why: str = ""  # where the method was chosen too (solver.method = "auto"): why this one, in a sentence
     methods: tuple = ()  # and then ((method, dt_s or None, error_bar or None, cost, note), ...) of each candidate
+    # Each cylinder's peak flow through its accumulator's throttle, L/min, the largest of the pilot's runs at the
+    # reference step (() where unknown)
+    peak_flow_L_per_min: tuple = ()
 
     def summary(self) -> dict:
         """The choice for summary.json: the step, its error estimate and how it was found."""
@@ -64,6 +69,8 @@ class StepChoice(NamedTuple):
                "tolerance_bar": self.tolerance_bar, "reference_dt_s": self.reference_dt_s,
                "reference_error_bar": self.reference_error_bar, "pilot_trajectories": self.trajectories,
                "trials": [{"dt_s": h, "error_bar": (e if math.isfinite(e) else None)} for h, e in self.trials]}
+        if self.peak_flow_L_per_min:
+            out["pilot_peak_accumulator_flow_L_per_min"] = list(self.peak_flow_L_per_min)
         if self.why:
             out["method_chosen"] = {"why": self.why, "candidates": [
                 {"method": m, "dt_s": h, "error_bar": e, "cost_s_per_simulated_s": c, "note": n}
@@ -111,12 +118,12 @@ def _pilot(opts: Options):
 
 @kept_jit(static_argnames=("opts",))
 def _pilot_run(params: Params, wheel: WheelInput, dt, opts: Options):
-    """:func:`diffsusp.simulate.simulate_at`'s metrics the tolerance is on and its divergence, one program per
-    ``opts`` (kept on disk, as the run's own: :func:`diffsusp.runtime.kept_jit`)."""
+    """:func:`diffsusp.simulate.simulate_at`'s metrics the tolerance is on, its peak throttle flows (:data:`FLOW`) and
+    its divergence, one program per ``opts`` (kept on disk, as the run's own: :func:`diffsusp.runtime.kept_jit`)."""
     from .simulate import simulate_at
 
     res = simulate_at(params, wheel, opts, dt)
-    return {k: res.metrics[k] for k in METRICS}, res.diverged_step
+    return {k: res.metrics[k] for k in METRICS + (FLOW,)}, res.diverged_step
 
 
 def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
@@ -138,7 +145,12 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
     duration = opts.duration_s
     hi = min(max_dt_s, MAX_DT_S)
     # With a stability margin the ladder goes on past the tolerance and the cap, for stability only.
-    probed = lattice(duration, impact_edges(params, duration), hi=hi * max(1.0, stability_margin))
+    # Steps land on the impact's edges and on the start of the metrics' window: a window starting between two
+    # steps moves the band by the signal's rate times a fraction of a step, an error of order 1 in the step
+    # (0.02 bar at 0.3 ms on a 6 s run, whose 1 s window often starts at its band's extreme).
+    edges = np.concatenate([impact_edges(params, duration),
+                            [opts.metrics_from_s] if 0.0 < opts.metrics_from_s < duration else []])
+    probed = lattice(duration, edges, hi=hi * max(1.0, stability_margin))
     steps = probed[probed <= hi * (1 + 1e-9)]
     if steps.size == 0:
         raise ValueError(f"no step up to {max_dt_s:g} s divides solver.duration_s = {duration:g} s and lands "
@@ -152,13 +164,15 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
             f"{duration:g} s ({opts.method}), one program for every step tried ...")
     run = _pilot(dataclasses.replace(opts, dt_s=fine, save_every=0))
     p = ORDER[opts.method]
-    cache = {}
+    cache, flows = {}, {}
 
     def metrics(h):
         if h not in cache:
             m, diverged = run(params, wheel, jnp.asarray(h))
             ok = bool(np.all(np.asarray(diverged) < 0))
             cache[h] = (np.stack([np.asarray(m[k], float) for k in METRICS]) if ok else None)
+            flow = np.asarray(m[FLOW], float) if ok and FLOW in m else None
+            flows[h] = () if flow is None else tuple(float(q) for q in np.max(flow.reshape(-1, flow.shape[-1]), 0))
         return cache[h]
 
     def difference(h, ref):
@@ -203,7 +217,8 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
     if log and len(inside) < len(passed):
         log(f"      unstable at {unstable_at * 1e3:.4g} ms: the step {stability_margin:g}x inside it, "
             f"{chosen * 1e3:.4g} ms")
-    return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel), opts.method)
+    return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel), opts.method,
+                      peak_flow_L_per_min=flows.get(h_ref, ()))
 
 
 def _count(wheel) -> int:

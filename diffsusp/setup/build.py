@@ -45,14 +45,40 @@ def jacobian_at_rest(params, opts):
     return np.asarray(model.linearise(params, opts))
 
 
-def _linearised(params, opts):
-    """Eigenvalues (1/s) of the linearised model at rest."""
+def _linearised(params, opts, flow_L_per_min=()):
+    """Eigenvalues (1/s) of the linearised model at rest; given each cylinder's throttle flow |Q| (L/min), with
+    the throttles' tangent at that flow (:func:`throttle_tangent`) in place of the rest's zero."""
     import numpy as np
 
     J = jacobian_at_rest(params, opts)
+    if len(flow_L_per_min):
+        J = J + np.diag(throttle_tangent(params, opts, flow_L_per_min))
     if not np.all(np.isfinite(J)):
         raise ConfigError("vehicle", "non-finite Jacobian", "parameters whose model is finite at rest")
     return np.linalg.eigvals(J)
+
+
+def throttle_tangent(params, opts, flow_L_per_min):
+    """The diagonal (1/s) that each throttle's drop k Q |Q| adds to the Jacobian at rest at a flow |Q| through
+    its accumulator's line (L/min, per cylinder, or one for all): -2 k |Q| / I on the line's flow, where the
+    accumulator is connected (docs/model.md section 6). At rest Q = 0 and the tangent vanishes, which leaves
+    out the mode that bounds an explicit method's step on a road (on the default vehicle 867 1/s at the rear
+    left's 17.8 L/min, against 421 1/s, the fastest mode at rest)."""
+    import numpy as np
+
+    from ..core import hydraulics as H
+    from ..core import model
+
+    lay = model.layout(opts)
+    n = opts.n_cylinders
+    acc, oil = params.accumulator, params.oil
+    flow = np.broadcast_to(np.asarray(flow_L_per_min, float) * U.LITRE / 60.0, (n,))
+    k, inertance = (np.broadcast_to(np.asarray(v, float), (n,))
+                    for v in (H.orifice_coefficient(acc, oil), H.line_inertance(acc, oil)))
+    connected = np.broadcast_to(np.asarray(acc.connected, float), (n,))
+    diagonal = np.zeros(lay.size)
+    diagonal[np.arange(lay.size)[lay.flow]] = -2.0 * k * connected * flow / inertance
+    return diagonal
 
 
 def step_check(params, opts, warn: Callable[[str], None] = C.warn, chosen: bool = False) -> float:
@@ -386,17 +412,23 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
 
 
 def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None, stability_margin: float = 1.0):
-    """The smallest of the steps :func:`stable_choice` chooses for ``method`` on each config of ``variants``."""
+    """The smallest of the steps :func:`stable_choice` chooses for ``method`` on each config of ``variants``, with
+    the largest of their peak throttle flows."""
+    import numpy as np
+
     from ..core import stepsize
 
-    best = None
+    best, flows = None, []
     for v in variants:
         params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S, method=method)
         choice = stable_choice(params, pilot_roads(v), opts, v["solver"]["tolerance_bar"], log, max_dt_s,
                                stability_margin)
+        flows.append(choice.peak_flow_L_per_min)
         if best is None or choice.dt_s < best.dt_s:
             best = choice
-    return best
+    if len({len(q) for q in flows}) == 1:  # one layout: cylinder by cylinder
+        return best._replace(peak_flow_L_per_min=tuple(float(q) for q in np.max(np.asarray(flows), axis=0)))
+    return best._replace(peak_flow_L_per_min=(max(max(q, default=0.0) for q in flows),))
 
 
 def cost(method: str, dt_s: float) -> float:
@@ -412,14 +444,17 @@ def cost_of(choice) -> float:
     return cost(choice.method, choice.dt_s)
 
 
-def method_cap(variants, method: str) -> float:
+def method_cap(variants, method: str, flow_L_per_min=()) -> float:
     """The largest step ``method`` may take under solver.method = "auto" (s): for rk4, a factor
     :data:`WARN_FACTOR` inside its stability limit over the fastest mode of every config (with the
     accumulators shut too where an event shuts them), the margin a given step is warned within; for the
     rosenbrock methods the pilot's own largest step (their stability is checked at the step they choose).
-    The linearisation at rest can overstate rk4's limit (6.6 ms on the default vehicle, whose runs on class B
-    roads become unstable near 3 ms): its pilot also keeps the factor inside the first step at which it saw an
-    instability (:func:`diffsusp.stepsize.choose_step`'s ``stability_margin``)."""
+    At rest no oil flows and the throttles add no stiffness, so the linearisation there overstates rk4's limit
+    (6.6 ms on the default vehicle, whose runs on class B roads become unstable near 2.5 ms): given the peak
+    throttle flows an earlier pilot measured (``flow_L_per_min``, per cylinder or one for all), the connected
+    case takes the throttles' tangent at them (:func:`throttle_tangent`; 1.6 ms on that vehicle). Its pilot
+    also keeps the factor inside the first step at which it saw an instability
+    (:func:`diffsusp.stepsize.choose_step`'s ``stability_margin``)."""
     import numpy as np
 
     from ..core import stepsize
@@ -430,9 +465,10 @@ def method_cap(variants, method: str) -> float:
     rate = 0.0
     for v in variants:
         params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S, method=method)
-        cases = [params] + ([P.replace(params, accumulator__connected=0.0 * params.accumulator.connected)]
-                            if _isolates(params, opts) else [])
-        rate = max([rate] + [float(np.max(np.abs(_linearised(p, opts)))) for p in cases])
+        flows = flow_L_per_min if len(flow_L_per_min) in (1, opts.n_cylinders) else [max(flow_L_per_min, default=0.0)]
+        cases = [(params, flows)] + ([(P.replace(params, accumulator__connected=0.0 * params.accumulator.connected), ())]
+                                     if _isolates(params, opts) else [])
+        rate = max([rate] + [float(np.max(np.abs(_linearised(p, opts, q)))) for p, q in cases])
     return min(stepsize.MAX_DT_S, STABILITY_LIMIT[method] / WARN_FACTOR / rate) if rate > 0 else stepsize.MAX_DT_S
 
 
@@ -451,7 +487,7 @@ def _auto_method(variants, log, exclude=(), on_choice=None):
         return (meets(c), -cost_of(c) if meets(c) else -c.error_bar)
 
     for method in (m for m in AUTO_METHODS if m not in exclude):
-        cap = method_cap(variants, method)
+        cap = method_cap(variants, method, best.peak_flow_L_per_min if best is not None else ())
         bound = cost(method, cap)  # its cost at its largest step: the least it could cost
         if best is not None and bound >= cost_of(best):
             rows.append((method, None, None, bound, f"not tried: at its largest step, {cap * 1e3:.3g} ms, "
@@ -517,6 +553,7 @@ def _read_choice(path: Optional[str]):
         with open(path, encoding="utf-8") as f:
             doc = json.load(f)  # Python's json reads back the Infinity of a diverged trial
         return stepsize.StepChoice(**{**doc, "trials": tuple(tuple(map(float, t)) for t in doc["trials"]),
+                                      "peak_flow_L_per_min": tuple(doc.get("peak_flow_L_per_min", ())),
                                       "methods": tuple(tuple(m) for m in doc.get("methods", ()))})
     except (OSError, ValueError, TypeError):
         return None
