@@ -9,9 +9,9 @@ TEST_WORKERS ?= 2
 
 .PHONY: run test test-all venv clean
 
+# The venv's own pip (Python 3.11's is 22.3 or later) installs the project as it is: no upgrade of pip first.
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install --upgrade pip
 
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install -e '.[test]'

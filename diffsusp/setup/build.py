@@ -71,7 +71,7 @@ def throttle_tangent(params, opts, flow_L_per_min):
 
     lay = model.layout(opts)
     n = opts.n_cylinders
-    acc, oil = params.accumulator, params.oil
+    acc, oil = model.cylinder_accumulator(params.accumulator, opts), params.oil  # per-group values spread
     flow = np.broadcast_to(np.asarray(flow_L_per_min, float) * U.LITRE / 60.0, (n,))
     k, inertance = (np.broadcast_to(np.asarray(v, float), (n,))
                     for v in (H.orifice_coefficient(acc, oil), H.line_inertance(acc, oil)))
