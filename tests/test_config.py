@@ -347,3 +347,17 @@ def test_auto_method_takes_the_cheapest_that_meets_the_tolerance(monkeypatch):
     assert best.method == "rk4" and ran == ["rk4"]
     with pytest.raises(ConfigError):
         pick({"rosenbrock": refused, "rk4": refused}, caps)
+
+
+@pytest.mark.slow  # 5 s of float32 compiles; the float64 refusals: test_step_limit_refused_and_warned; `make test-all` runs it
+def test_the_rosenbrock_step_check_holds_in_float32():
+    """A library run in float32 (diffsusp not configured): the step check's margin on the spectral radius is
+    float32's rounding, not float64's, so the conserved oil volume's eigenvalue 1 (1 + 1e-7 in float32) does not
+    refuse the default step; a step that does amplify is still refused."""
+    import jax
+
+    with jax.enable_x64(False):
+        run = build.run(C.load_config(overrides=["solver.dt_s=0.0025", "solver.method=rosenbrock"]), lambda w: None)
+        assert run.opts.dt_s == 0.0025
+        with pytest.raises(ConfigError, match="does not amplify"):
+            build.run(C.load_config(overrides=["solver.dt_s=0.02"]), lambda w: None)

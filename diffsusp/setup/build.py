@@ -258,12 +258,17 @@ def _amplification_check(params, opts, warn, margin=True):
     warn when twice the step would (``margin``)."""
     from ..core.model import step_amplification
 
+    import numpy as np
+
     structure = _structure(opts)
-    rho = float(step_amplification(params, structure, opts.dt_s))
-    if rho > 1.0 + 1e-9:
+    radius = step_amplification(params, structure, opts.dt_s)
+    # A group's conserved oil volume is an eigenvalue 1 of every step: in float32 its rounding alone is 1e-7
+    slack = max(1e-9, 100.0 * float(np.finfo(np.asarray(radius).dtype).eps))
+    rho = float(radius)
+    if rho > 1.0 + slack:
         raise ConfigError("solver.dt_s", opts.dt_s, f"a step that does not amplify the linearised model for method "
                           f"rosenbrock (spectral radius {rho:.6f} > 1): halve dt_s or use method rosenbrock-dense")
-    if margin and float(step_amplification(params, structure, WARN_FACTOR * opts.dt_s)) > 1.0 + 1e-9:
+    if margin and float(step_amplification(params, structure, WARN_FACTOR * opts.dt_s)) > 1.0 + slack:
         warn(f"solver.dt_s = {opts.dt_s:g} s is within a factor {WARN_FACTOR:g} of the rosenbrock stability limit "
              f"of the linearised model")
 
