@@ -349,7 +349,8 @@ def test_auto_method_takes_the_cheapest_that_meets_the_tolerance(monkeypatch):
         pick({"rosenbrock": refused, "rk4": refused}, caps)
 
 
-@pytest.mark.slow  # 5 s of float32 compiles; the float64 refusals: test_step_limit_refused_and_warned; `make test-all` runs it
+# 5 s of float32 compiles; the float64 refusals: test_step_limit_refused_and_warned; `make test-all` runs it
+@pytest.mark.slow
 def test_the_rosenbrock_step_check_holds_in_float32():
     """A library run in float32 (diffsusp not configured): the step check's margin on the spectral radius is
     float32's rounding, not float64's, so the conserved oil volume's eigenvalue 1 (1 + 1e-7 in float32) does not

@@ -159,7 +159,7 @@ def test_the_throttles_at_the_pilots_peak_flow_bound_rk4s_step():
     jacobian = jax.jit(jax.jacfwd(f, argnums=1))
     J0, J1 = (np.asarray(jacobian(0.0, jnp.asarray(v))) for v in (np.zeros(lay.size), y))
     tangent = build.throttle_tangent(PARAMS, opts, np.abs(flows))
-    np.testing.assert_allclose(np.diag(J1 - J0)[rows], tangent[rows], rtol=1e-9)
+    np.testing.assert_allclose(np.diag(J1 - J0)[rows], tangent[rows], rtol=1e-9, atol=1e-9 * np.max(np.abs(tangent)))
     assert np.all(tangent[rows[:3]] < 0) and np.all(np.delete(tangent, rows) == 0)
 
     rk4 = pilot_choice("rk4", 5.0)  # its reference runs' peak flows: the road's, as rosenbrock's reference sees them

@@ -470,9 +470,9 @@ def method_cap(variants, method: str, flow_L_per_min=()) -> float:
     rate = 0.0
     for v in variants:
         params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S, method=method)
-        flows = flow_L_per_min if len(flow_L_per_min) in (1, opts.n_cylinders) else [max(flow_L_per_min, default=0.0)]
-        cases = [(params, flows)] + ([(P.replace(params, accumulator__connected=0.0 * params.accumulator.connected), ())]
-                                     if _isolates(params, opts) else [])
+        flows = flow_L_per_min if len(flow_L_per_min) in (0, 1, opts.n_cylinders) else [max(flow_L_per_min)]
+        shut = P.replace(params, accumulator__connected=0.0 * params.accumulator.connected)  # no flow, no throttle
+        cases = [(params, flows)] + ([(shut, ())] if _isolates(params, opts) else [])
         rate = max([rate] + [float(np.max(np.abs(_linearised(p, opts, q)))) for p, q in cases])
     return min(stepsize.MAX_DT_S, STABILITY_LIMIT[method] / WARN_FACTOR / rate) if rate > 0 else stepsize.MAX_DT_S
 
