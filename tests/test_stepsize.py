@@ -39,12 +39,6 @@ def pilot_roads():
 
 
 @functools.cache
-def pilot_choice(method="rosenbrock", tolerance_bar=0.05):
-    """The pilot's choice on :func:`pilot_roads` (made once for the tests that read it)."""
-    return stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method=method), tolerance_bar)
-
-
-@functools.cache
 def unseen_roads():
     """Three roads the pilot never sees."""
     return _roads(jnp.stack([jax.random.PRNGKey(100 + i) for i in range(3)]))
@@ -106,7 +100,7 @@ def test_extremes_between_steps_beat_the_samples():
 @pytest.mark.slow  # 24 s: the auto step's choice and read-back (test_config) and the command's auto step (test_cli) stay in the fast suite; `make test-all` runs it
 def test_chosen_step_keeps_the_tolerance_on_roads_the_pilot_did_not_see():
     tol = 0.05
-    choice = pilot_choice("rosenbrock", tol)
+    choice = stepsize.choose_step(PARAMS, pilot_roads(), OPTS, tol)
     assert 1e-3 < choice.dt_s <= stepsize.MAX_DT_S and choice.error_bar <= stepsize.SAFETY * tol
     assert all(h < choice.dt_s or not e <= stepsize.SAFETY * tol or h == choice.dt_s for h, e in choice.trials)
     run = simulate(PARAMS, unseen_roads(), dataclasses.replace(OPTS, dt_s=choice.dt_s))
@@ -123,7 +117,7 @@ def test_chosen_step_keeps_the_tolerance_on_roads_the_pilot_did_not_see():
 def test_rk4_step_stops_before_its_instability():
     """RK4's error explodes past its stability limit: the chooser stops below it even at a loose tolerance."""
     loose = 5.0  # bar: far above rk4's error until its instability, so that the instability ends the ladder
-    choice = pilot_choice("rk4", loose)
+    choice = stepsize.choose_step(PARAMS, pilot_roads(), dataclasses.replace(OPTS, method="rk4"), loose)
     from diffsusp.setup import build
 
     build.step_check(PARAMS, dataclasses.replace(OPTS, method="rk4", dt_s=choice.dt_s), chosen=True)  # raises beyond
@@ -144,7 +138,7 @@ def test_the_throttles_at_the_pilots_peak_flow_bound_rk4s_step():
     """solver.method = "auto" caps rk4 by the model linearised at rest with each throttle's tangent at the peak
     flow the first pilot measured (build.throttle_tangent): that tangent is the right-hand side's own (jacfwd at a
     state with those flows, to rounding), and the stability limit it gives at a pilot's peak flows does not
-    exceed the first step at which rk4's ladder is unstable."""
+    exceed the first step at which rk4's ladder diverges, which the rest state's limit does."""
     from diffsusp.core import model
     from diffsusp.core.integrate import STABILITY_LIMIT
     from diffsusp.setup import build
@@ -159,16 +153,21 @@ def test_the_throttles_at_the_pilots_peak_flow_bound_rk4s_step():
     jacobian = jax.jit(jax.jacfwd(f, argnums=1))
     J0, J1 = (np.asarray(jacobian(0.0, jnp.asarray(v))) for v in (np.zeros(lay.size), y))
     tangent = build.throttle_tangent(PARAMS, opts, np.abs(flows))
-    np.testing.assert_allclose(np.diag(J1 - J0)[rows], tangent[rows], rtol=1e-9, atol=1e-9 * np.max(np.abs(tangent)))
+    np.testing.assert_allclose(np.diag(J1 - J0)[rows], tangent[rows], rtol=1e-9,
+                               atol=1e-9 * np.max(np.abs(tangent)))
     assert np.all(tangent[rows[:3]] < 0) and np.all(np.delete(tangent, rows) == 0)
 
-    rk4 = pilot_choice("rk4", 5.0)  # its reference runs' peak flows: the road's, as rosenbrock's reference sees them
+    # Class D roads (the pilot's program: the same shapes): flows near 30 L/min, at which rk4 diverges at 2.5 ms
+    # where the rest state puts its limit at 6.6 ms. Its reference runs' peak flows are the road's, as the
+    # rosenbrock reference sees them.
+    rough = _roads(jnp.stack([jax.random.PRNGKey(i) for i in range(2)]), "D")
+    rk4 = stepsize.choose_step(PARAMS, rough, dataclasses.replace(OPTS, method="rk4"), 5.0)
     assert len(rk4.peak_flow_L_per_min) == 4 and min(rk4.peak_flow_L_per_min) > 1.0
     unstable = [h for h, e in rk4.trials if not math.isfinite(e)]
     assert unstable, rk4.trials
     rest, peak = (STABILITY_LIMIT["rk4"] / np.max(np.abs(build._linearised(PARAMS, opts, q)))
                   for q in ((), rk4.peak_flow_L_per_min))
-    assert peak < rest and peak <= unstable[0]
+    assert peak <= unstable[0] < rest, (peak, unstable, rest)
 
 
 @pytest.mark.slow

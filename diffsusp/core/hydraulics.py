@@ -90,6 +90,12 @@ def orifice_coefficient(acc, oil):
     return oil.density_kg_m3 / (2.0 * acc.discharge_coefficient**2 * area**2)
 
 
+def throttle_stiffness(Q, acc, oil):
+    """``2 k |Q| / I``, 1/s: how fast the throttle's drop ``k Q |Q|`` damps the line's flow about a flow Q (the
+    tangent of the drop over the line's inertance; zero at Q = 0, the rest state)."""
+    return 2.0 * orifice_coefficient(acc, oil) * jnp.abs(Q) / line_inertance(acc, oil)
+
+
 def orifice_drop(Q, acc, oil):
     """Pressure drop over the throttle orifice for flow Q (m^3/s), Pa (seed Eq. 15 inverted)."""
     return orifice_coefficient(acc, oil) * Q * jnp.abs(Q)

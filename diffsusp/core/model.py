@@ -584,7 +584,7 @@ def hydraulic_jacobian(t, x, params: Params, opts: Options, rates=None, dt=None,
         # grows. A W-method keeps its order for any approximation, so W takes the orifice at the largest
         # flow the step can reach, |Q| + dt |dQ/dt|, which errs on the damped side.
         reach = dt * jnp.abs(rates[lay.flow])
-        extra = open_ * 2.0 * H.orifice_coefficient(acc, oil) * reach / H.line_inertance(acc, oil)
+        extra = open_ * H.throttle_stiffness(reach, acc, oil)
         J_leaf[0][0] = J_leaf[0][0] - extra
     J_hub = jnp.zeros_like(x[lay.pressure])
     if lay.operation:  # a relief valve that opens is stiff (its node's rate falls steeply with the pressure above it)

@@ -60,8 +60,9 @@ def _linearised(params, opts, flow_L_per_min=()):
 
 def throttle_tangent(params, opts, flow_L_per_min):
     """The diagonal (1/s) that each throttle's drop k Q |Q| adds to the Jacobian at rest at a flow |Q| through
-    its accumulator's line (L/min, per cylinder, or one for all): -2 k |Q| / I on the line's flow, where the
-    accumulator is connected (docs/model.md section 6). At rest Q = 0 and the tangent vanishes, which leaves
+    its accumulator's line (L/min, per cylinder, or one for all): -2 k |Q| / I
+    (:func:`diffsusp.hydraulics.throttle_stiffness`) on the line's flow, where the accumulator is connected
+    (docs/model.md section 6). At rest Q = 0 and the tangent vanishes, which leaves
     out the mode that bounds an explicit method's step on a road (on the default vehicle 867 1/s at the rear
     left's 17.8 L/min, against 421 1/s, the fastest mode at rest)."""
     import numpy as np
@@ -73,11 +74,8 @@ def throttle_tangent(params, opts, flow_L_per_min):
     n = opts.n_cylinders
     acc, oil = model.cylinder_accumulator(params.accumulator, opts), params.oil  # per-group values spread
     flow = np.broadcast_to(np.asarray(flow_L_per_min, float) * U.LITRE / 60.0, (n,))
-    k, inertance = (np.broadcast_to(np.asarray(v, float), (n,))
-                    for v in (H.orifice_coefficient(acc, oil), H.line_inertance(acc, oil)))
-    connected = np.broadcast_to(np.asarray(acc.connected, float), (n,))
     diagonal = np.zeros(lay.size)
-    diagonal[np.arange(lay.size)[lay.flow]] = -2.0 * k * connected * flow / inertance
+    diagonal[np.arange(lay.size)[lay.flow]] = -np.asarray(acc.connected * H.throttle_stiffness(flow, acc, oil))
     return diagonal
 
 
