@@ -13,8 +13,11 @@ TEST_WORKERS ?= 2
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
 
+# pip compiles the installed packages' bytecode one file at a time (about 16 s of a fresh install); compileall
+# does it on every core. A file it cannot compile is compiled on import, as without it.
 $(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/python -m pip install -e '.[test]'
+	$(BIN)/python -m pip install --no-compile -e '.[test]'
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true
 	touch $@
 
 venv: $(VENV)/.installed
