@@ -92,7 +92,7 @@ def orifice_coefficient(acc, oil):
 
 def throttle_stiffness(Q, acc, oil):
     """``2 k |Q| / I``, 1/s: how fast the throttle's drop ``k Q |Q|`` damps the line's flow about a flow Q (the
-    tangent of the drop over the line's inertance; zero at Q = 0, the rest state)."""
+    tangent of the drop, seed Eq. 15, over the line's inertance, Eq. 17; zero at Q = 0, the rest state)."""
     return 2.0 * orifice_coefficient(acc, oil) * jnp.abs(Q) / line_inertance(acc, oil)
 
 
