@@ -50,6 +50,12 @@ LONGEST_FIRST = ("test_simulate.py", "test_operation.py", "test_route.py", "test
                  "test_runtime.py", "test_architecture.py", "test_config.py", "test_eigen.py")
 
 
+# With the slow tests (`make test-all`) tests/test_bench.py is the longest file by far (its quick benchmark alone
+# about 7 minutes): first, so that the other worker takes the rest meanwhile instead of waiting at the end.
+LONGEST_FIRST_ALL = ("test_bench.py",) + LONGEST_FIRST
+
+
 def pytest_collection_modifyitems(session, config, items):
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    with_slow = "not slow" not in (config.option.markexpr or "")
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST_ALL if with_slow else LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(rank)))  # stable: keeps the rest
