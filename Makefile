@@ -14,10 +14,13 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 
 # pip compiles the installed packages' bytecode one file at a time (about 16 s of a fresh install); compileall
-# does it on every core. A file it cannot compile is compiled on import, as without it.
+# does it on every core, but for the packages' own tests and the tools no diffsusp process imports (pip,
+# setuptools, pygments, fontTools: a third of the source). A file it skips or cannot compile is compiled on
+# import, as without it.
+NOT_IMPORTED := '/site-packages/(pip|setuptools|pkg_resources|_distutils_hack|pygments|fontTools)/|/tests/'
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --no-compile -e '.[test]'
-	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null || true
+	$(BIN)/python -m compileall -q -j 0 -x $(NOT_IMPORTED) $(VENV)/lib > /dev/null || true
 	touch $@
 
 venv: $(VENV)/.installed
