@@ -324,8 +324,10 @@ def dense_response(ss, f_hz):
     return np.stack(out)
 
 
-@pytest.mark.parametrize("links", [False, True], ids=["nodes", "links"])
-@pytest.mark.parametrize("name", VEHICLES)
+# The default vehicle with links is slow: the 6-line vehicle with links runs the same code on more lines.
+@pytest.mark.parametrize("name, links", [("default", False), ("6-line", False), ("6-line", True),
+                                         pytest.param("default", True, marks=pytest.mark.slow)],
+                         ids=["default-nodes", "6-line-nodes", "6-line-links", "default-links"])
 def test_fast_solve_structure_and_dense_response(name, links):
     """2. The rows that the fast solve eliminates are first-order lags: the block of ``a`` on
     ``linear.eliminated`` is diagonal (off-diagonal entries exactly 0); and ``frequency_response`` equals the

@@ -124,7 +124,7 @@ def test_static_loads_four_groups_minimum_energy():
     assert np.ptp(got) > 0.05 * np.mean(got)  # off centre: the groups carry different loads
 
 
-@pytest.mark.parametrize("preset", ["3-point", "4-point"])
+@pytest.mark.parametrize("preset", [pytest.param("3-point", marks=pytest.mark.slow), "4-point"])  # the same code
 def test_off_centre_start_stays_at_rest(preset):
     """A 2 s run on a flat road from the static state of an off-centre payload: the pressure bands stay below
     0.01 bar and the platform within a micrometre (the state is an exact equilibrium)."""

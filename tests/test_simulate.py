@@ -68,12 +68,14 @@ def test_vmap_over_keys_equals_single_runs():
 
 @pytest.mark.parametrize("method", ["rk4", pytest.param("rosenbrock", marks=pytest.mark.slow)])  # rk4: the fast suite
 def test_native_batch_equals_vmap(method):
-    """simulate on a batch of wheel inputs (the state batch-last, per-trajectory design parameters) equals
-    jax.vmap of single runs to 1e-12 in metrics, smooth metrics, traces, final state and divergence."""
+    """simulate on a batch of wheel inputs (the state batch-last, per-trajectory design parameters, the valve
+    open or closed among them) equals jax.vmap of single runs to 1e-12 in metrics, smooth metrics, traces,
+    final state and divergence."""
     opts = diffsusp.Options(duration_s=3.0, save_every=50, metrics_from_s=1.0, method=method)
     p = diffsusp.replace(diffsusp.default_params(), impact__time_s=jnp.asarray(2.0),
                          accumulator__volume_m3=jnp.array([0.4e-3, 0.75e-3, 1.5e-3]),
-                         accumulator__precharge_Pa=jnp.array([2e6, 3e6, 8e6]))
+                         accumulator__precharge_Pa=jnp.array([2e6, 3e6, 8e6]),
+                         accumulator__connected=jnp.array([1.0, 0.0, 1.0]))  # isolated in one: a number per trajectory
     wheels = jax.vmap(lambda k: _road(k, 3.0, "C"))(jax.random.split(jax.random.PRNGKey(3), 3))
     axes = batch_axes(p, opts, 3)
     ref = jax.vmap(diffsusp.simulate, in_axes=(axes, 0, None))(p, wheels, opts)
@@ -197,6 +199,7 @@ def test_rates_written_in_place_equal_their_concatenation(batch):
     np.testing.assert_array_equal(grads[0], grads[1])
 
 
+@pytest.mark.slow  # the fast sibling: test_native_batch_equals_vmap (vmap over volume, precharge and connected)
 def test_vmap_over_a_parameter():
     """vmap over a numeric parameter (volume) equals the loop; connected on/off is vmappable too."""
     opts = diffsusp.Options(duration_s=2.0, save_every=0, metrics_from_s=0.5, method="rk4")

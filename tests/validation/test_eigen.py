@@ -231,8 +231,10 @@ def closed_form_n(params, groups):
     return np.sort(np.sqrt(w2.real))
 
 
-@pytest.mark.parametrize("n_lines", [3, 6])
-@pytest.mark.parametrize("preset", ["3-point", "4-point"])
+# Two of the four in the fast suite, each preset and line count once; the other two (the same code) are slow.
+@pytest.mark.parametrize("n_lines, preset", [(3, "3-point"), (6, "4-point"),
+                                             pytest.param(6, "3-point", marks=pytest.mark.slow),
+                                             pytest.param(3, "4-point", marks=pytest.mark.slow)])
 def test_n_line_mechanical_modes(n_lines, preset):
     """(c) A symmetric N-line vehicle (docs/model.md section 9), accumulators isolated, no damping: all 3 + 2N
     mechanical modes against the quasi-static closed form (exact with the valves closed). Tolerance 1e-6."""
