@@ -94,21 +94,20 @@ def lattice(duration_s: float, edges=(), lo: float = 1e-5, hi: float = MAX_DT_S)
     """The steps ``duration / n`` in [lo, hi] on which every edge falls on a step boundary (within 1e-9 of a
     step), ascending."""
     n = np.arange(max(1, math.ceil(duration_s / hi - 1e-9)), math.floor(duration_s / lo + 1e-9) + 1)
-    h = duration_s / n
-    edges = np.asarray(edges, float)
-    if edges.size:
-        k = edges[None, :] / h[:, None]
-        h = h[np.all(np.abs(k - np.round(k)) < 1e-6, axis=1)]
-    return np.sort(h)
+    for edge in np.unique(np.asarray(edges, float)):  # an edge at a time on the survivors: fewer each time
+        k = edge * n / duration_s  # the steps from the start to the edge
+        n = n[np.abs(k - np.round(k)) < 1e-6]
+    return np.sort(duration_s / n)
 
 
 def _ladder(steps: np.ndarray, start: float) -> list:
     """From ``start`` up, the steps of the lattice that grow by at least :data:`LADDER_RATIO` each."""
     out = [start]
-    for h in steps:
-        if h >= out[-1] * LADDER_RATIO * (1 - 1e-9):
-            out.append(float(h))
-    return out[1:]
+    while True:  # a search per rung: the lattice holds up to millions of steps, the ladder a few dozen
+        i = np.searchsorted(steps, out[-1] * LADDER_RATIO * (1 - 1e-9))
+        if i >= len(steps):
+            return out[1:]
+        out.append(float(steps[i]))
 
 
 def _pilot(opts: Options):
@@ -124,6 +123,35 @@ def _pilot_run(params: Params, wheel: WheelInput, dt, opts: Options):
 
     res = simulate_at(params, wheel, opts, dt)
     return {k: res.metrics[k] for k in METRICS + (FLOW,)}, res.diverged_step
+
+
+def _plan(params: Params, opts: Options, max_dt_s: float, stability_margin: float):
+    """The steps the pilot may try (probed; those it may choose), its first reference step and its finest."""
+    duration = opts.duration_s
+    hi = min(max_dt_s, MAX_DT_S)
+    # With a stability margin the ladder goes on past the tolerance and the cap, for stability only.
+    # Steps land on the impact's edges and on the start of the metrics' window: a window starting between two
+    # steps moves the band by the signal's rate times a fraction of a step, an error of order 1 in the step
+    # (0.02 bar at 0.3 ms on a 6 s run, whose 1 s window often starts at its band's extreme).
+    edges = np.concatenate([impact_edges(params, duration),
+                            [opts.metrics_from_s] if 0.0 < opts.metrics_from_s < duration else []])
+    probed = lattice(duration, edges, hi=hi * max(1.0, stability_margin))
+    steps = probed[probed <= hi * (1 + 1e-9)]
+    if steps.size == 0:
+        raise ValueError(f"no step up to {max_dt_s:g} s divides solver.duration_s = {duration:g} s and lands "
+                         "on the impact's edges")
+    below = steps[steps <= REFERENCE_DT_S * (1 + 1e-9)]
+    h_ref = float(below[-1] if below.size else steps[0])
+    finest = steps[steps <= h_ref / 2**REFERENCE_HALVINGS * (1 + 1e-9)]
+    return probed, steps, h_ref, float(finest[-1]) if finest.size else h_ref
+
+
+def precompile(params: Params, wheel: WheelInput, opts: Options, max_dt_s: float = MAX_DT_S,
+               stability_margin: float = 1.0) -> None:
+    """Compile the program :func:`choose_step` with these arguments would run, without running it (on a thread,
+    while the caller checks the design: :func:`diffsusp.runtime.kept_jit`'s ``precompile``)."""
+    _, _, h_ref, fine = _plan(params, opts, max_dt_s, stability_margin)
+    _pilot_run.precompile(params, wheel, jnp.asarray(h_ref), opts=dataclasses.replace(opts, dt_s=fine, save_every=0))
 
 
 def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
@@ -144,21 +172,7 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
     """
     duration = opts.duration_s
     hi = min(max_dt_s, MAX_DT_S)
-    # With a stability margin the ladder goes on past the tolerance and the cap, for stability only.
-    # Steps land on the impact's edges and on the start of the metrics' window: a window starting between two
-    # steps moves the band by the signal's rate times a fraction of a step, an error of order 1 in the step
-    # (0.02 bar at 0.3 ms on a 6 s run, whose 1 s window often starts at its band's extreme).
-    edges = np.concatenate([impact_edges(params, duration),
-                            [opts.metrics_from_s] if 0.0 < opts.metrics_from_s < duration else []])
-    probed = lattice(duration, edges, hi=hi * max(1.0, stability_margin))
-    steps = probed[probed <= hi * (1 + 1e-9)]
-    if steps.size == 0:
-        raise ValueError(f"no step up to {max_dt_s:g} s divides solver.duration_s = {duration:g} s and lands "
-                         "on the impact's edges")
-    below = steps[steps <= REFERENCE_DT_S * (1 + 1e-9)]
-    h_ref = float(below[-1] if below.size else steps[0])
-    finest = [h for h in steps if h <= h_ref / 2**REFERENCE_HALVINGS * (1 + 1e-9)]
-    fine = float(finest[-1]) if finest else h_ref
+    probed, steps, h_ref, fine = _plan(params, opts, max_dt_s, stability_margin)
     if log:
         log(f"      choosing the step for {tolerance_bar:g} bar: a pilot of {_count(wheel)} run(s) of "
             f"{duration:g} s ({opts.method}), one program for every step tried ...")
@@ -187,10 +201,11 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
         if h2 is not None:
             ref_err = difference(h2, ref) / ((h2 / h_ref) ** p - 1.0)
         else:  # the largest step allowed (a stability cap): its error by the step below it, unknown without one
-            down = [h for h in steps if fine * (1 - 1e-9) <= h < h_ref * (1 - 1e-9)]
-            ref_err = difference(down[-1], ref) / (1.0 - (down[-1] / h_ref) ** p) if down else math.inf
-        smaller = [h for h in steps if h <= h_ref / 2 * (1 + 1e-9) and h >= fine * (1 - 1e-9)]
-        if (ref is not None and ref_err <= 0.1 * tolerance_bar) or not smaller:
+            down = steps[(steps >= fine * (1 - 1e-9)) & (steps < h_ref * (1 - 1e-9))]
+            ref_err = (difference(float(down[-1]), ref) / (1.0 - (down[-1] / h_ref) ** p) if down.size
+                       else math.inf)
+        smaller = steps[(steps <= h_ref / 2 * (1 + 1e-9)) & (steps >= fine * (1 - 1e-9))]
+        if (ref is not None and ref_err <= 0.1 * tolerance_bar) or not smaller.size:
             break
         h_ref = float(smaller[-1])
     if log:
