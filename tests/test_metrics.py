@@ -85,6 +85,17 @@ def test_smooth_metrics_converge_to_hard_ones(setup):
     assert np.all(res.smooth["lift_off_time_s"] >= 0) and np.all(res.smooth["lift_off_time_s"] < 1e-6)
 
 
+def test_a_traced_step_takes_the_wk_rule_of_its_value():
+    """The Wk biquads at a step given as an argument (simulate_at, the step chooser's pilot) are those of the
+    step given as a number: the plain bilinear transform up to 1 ms, prewarped above (to rounding: NumPy and
+    XLA's tangent)."""
+    traced = jax.jit(M.wk_sections)
+    for dt in (5e-4, 1e-3, 1.5e-3, 2.5e-3):
+        for (b, a), (bt, at) in zip(M.wk_sections(dt), traced(jnp.asarray(dt))):
+            np.testing.assert_allclose(np.asarray(bt), b, rtol=1e-12, atol=1e-15, err_msg=f"b at {dt}")
+            np.testing.assert_allclose(np.asarray(at), a, rtol=1e-12, atol=1e-15, err_msg=f"a at {dt}")
+
+
 @pytest.mark.parametrize("dt, rel", [(1e-3, 0.02), (2.5e-3, 0.025)])
 def test_wk_weighting_matches_iso_2631(dt, rel):
     """The discrete Wk biquads reproduce the analog ISO 2631-1 Wk gain up to 40 Hz: within 2 % at 1 ms steps

@@ -16,7 +16,7 @@ import pytest
 import diffsusp
 from diffsusp.core import metrics, road, stepsize
 from diffsusp.setup.config import ROAD_DS_M
-from diffsusp.core.simulate import simulate, simulate_at
+from diffsusp.core.simulate import simulate, simulate_at, traces_at
 from diffsusp.units import KMH
 
 DURATION_S = 3.0
@@ -73,13 +73,22 @@ def test_lattice_steps_divide_the_run_and_land_on_the_impact_edges():
 
 @pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_simulate_at_a_traced_step_equals_simulate_at_that_step():
-    """One program for every step: the pilot's metrics at a step are simulate's at that step."""
-    for h in (1.5e-3, 2.5e-3):
-        at = simulate_at(PARAMS, pilot_roads(), dataclasses.replace(OPTS, dt_s=FINE_S), h)
-        fixed = simulate(PARAMS, pilot_roads(), dataclasses.replace(OPTS, dt_s=h))
-        for k in ("pressure_band_bar", "peak_pressure_bar", "impact_pressure_bar", "height_change_mm", "empty_time_s"):
-            np.testing.assert_allclose(np.asarray(at.metrics[k]), np.asarray(fixed.metrics[k]), rtol=1e-9, atol=1e-9,
+    """One program for every step: the pilot's metrics at a step are simulate's at that step, every metric (the
+    Wk weighting's rule for steps up to 1 ms too); recording every step, its traces decimated by traces_at are
+    simulate's at that step and its decimation (to 1e-9: the step a number in one program, an argument in
+    the other)."""
+    program = dataclasses.replace(OPTS, dt_s=FINE_S, save_every=1)
+    for h in (1e-3, 1.5e-3, 2.5e-3):
+        at = simulate_at(PARAMS, pilot_roads(), program, h)
+        fixed = simulate(PARAMS, pilot_roads(), dataclasses.replace(OPTS, dt_s=h, save_every=4, cubic_extremes=True))
+        for k, v in fixed.metrics.items():
+            np.testing.assert_allclose(np.asarray(at.metrics[k]), np.asarray(v), rtol=1e-9, atol=1e-9,
                                        err_msg=f"{k} at {h}")
+        trace = traces_at(at.trace, program, h, 4)
+        assert set(trace) == set(fixed.trace)
+        for k, v in fixed.trace.items():
+            assert trace[k].shape == v.shape, k
+            np.testing.assert_allclose(trace[k], np.asarray(v), rtol=1e-9, atol=1e-9, err_msg=f"{k} at {h}")
 
 
 @pytest.mark.slow  # 20 s: the Hermite extremes' own test stays in the fast suite; `make test-all` runs it

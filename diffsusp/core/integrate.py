@@ -341,9 +341,9 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
 
     ``active``: a traced number of steps to take, at most n_steps (a program built for n_steps that runs
     fewer: the step chooser's pilot, whose step is an argument); the steps past it leave the carry unchanged,
-    and a chunk that starts past it is skipped whole (no sample may be recorded then).
+    and a chunk that starts past it is skipped whole. The samples still number those of n_steps: the ones
+    before steps past ``active`` are the final carry's, or zeros in a skipped chunk, and are not the run's.
     """
-    assert active is None or sample is None, "a traced number of steps records no samples"
     limit = n_steps if active is None else active
     k_save = max(save_every, 1)
     chunk = chunk_length(n_steps, k_save, checkpoint_every)
@@ -374,7 +374,11 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
         chunk_body = jax.checkpoint(chunk_body)
     if active is not None:
         taken = chunk_body
-        chunk_body = lambda c, k0: jax.lax.cond(k0 < active, taken, lambda c, k0: (c, None), c, k0)  # noqa: E731
+
+        def skipped(c, k0):  # the samples' shapes, as zeros: a chunk past the run records nothing of it
+            return c, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(taken, c, k0)[1])
+
+        chunk_body = lambda c, k0: jax.lax.cond(k0 < active, taken, skipped, c, k0)  # noqa: E731
 
     carry, outs = jax.lax.scan(chunk_body, carry, chunk * jnp.arange(n_chunks))
     if sample is None:

@@ -86,8 +86,13 @@ def wk_sections(dt):
         ([0.0, w4**2 / w3, w4**2], [1.0, w4 / q4, w4**2]),  # acceleration-velocity transition
         ([1.0, w5 / q5, w5**2], [1.0, w6 / q6, w6**2]),  # upward step: (f5/f6)^2 below, 1 above
     ]
-    prewarp = not isinstance(dt, (int, float)) or dt > WK_DT_S * (1.0 + 1e-9)
     natural = (w1, w2, w4, np.sqrt(w5 * w6))
+    if not isinstance(dt, (int, float, np.floating)):  # a traced step: the rule chosen in the program
+        longer = dt > WK_DT_S * (1.0 + 1e-9)
+        return [tuple(jnp.where(longer, warped, plain) for warped, plain in zip(_bilinear(b, a, dt, w0),
+                                                                               _bilinear(b, a, dt)))
+                for (b, a), w0 in zip(analog, natural)]
+    prewarp = dt > WK_DT_S * (1.0 + 1e-9)
     return [_bilinear(b, a, dt, w0 if prewarp else None) for (b, a), w0 in zip(analog, natural)]
 
 

@@ -145,10 +145,22 @@ def simulate_at(params: Params, wheel: WheelInput, opts: Options, dt_s: Annotate
     chooser's pilot, :mod:`diffsusp.stepsize`). ``opts.dt_s`` is the finest step it may be given (the program
     holds ``opts.n_steps`` steps); it takes ``round(opts.duration_s / dt_s)`` of them and skips the rest.
     The metrics are simulate's at that step with the extremes of the cubic between steps (as a chosen step
-    takes them, ``Options.cubic_extremes``); no traces (``opts.save_every`` must be 0)."""
-    if opts.save_every:
-        raise ValueError("simulate_at records no traces: opts.save_every must be 0")
+    takes them, ``Options.cubic_extremes``). The traces hold a sample before every ``opts.save_every``-th of
+    the program's ``opts.n_steps`` steps, the run's being those before its own steps only:
+    :func:`traces_at` takes them out at a decimation of the step's."""
     return _simulate(params, wheel, opts, jnp.asarray(dt_s, dtype=float))
+
+
+def traces_at(trace: dict, opts: Options, dt_s: float, save_every: int) -> dict:
+    """The traces of :func:`simulate_at` (run with ``opts``, ``opts.save_every`` 1, at the step ``dt_s``) as
+    :func:`simulate` at that step with ``save_every`` records them: the samples before steps 0, save_every,
+    2 save_every, ... of its round(duration / dt_s) steps. Host arrays (NumPy); a batch's time axis second."""
+    if opts.save_every != 1:
+        raise ValueError("traces_at takes the traces of a program that records every step (opts.save_every = 1)")
+    n = int(round(opts.duration_s / float(dt_s)))
+    kept = slice(0, -(-n // save_every) * save_every, save_every)
+    at = (slice(None), kept) if np.ndim(trace["t_s"]) == 2 else kept  # a batch: the time axis second
+    return {k: np.asarray(v)[at] for k, v in trace.items()}
 
 
 def _simulate(params: Params, wheel, opts: Options, step_s) -> Result:
