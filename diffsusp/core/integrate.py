@@ -376,6 +376,8 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
         taken = chunk_body
 
         def skipped(c, k0):  # the samples' shapes, as zeros: a chunk past the run records nothing of it
+            if sample is None:
+                return c, None
             return c, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(taken, c, k0)[1])
 
         chunk_body = lambda c, k0: jax.lax.cond(k0 < active, taken, skipped, c, k0)  # noqa: E731

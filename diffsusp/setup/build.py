@@ -421,8 +421,8 @@ def _choice_key(variants, exclude) -> str:
 
 def precompile_pilot(cfg: dict) -> None:
     """Compile the program of the first pilot :func:`step_choice` would run for ``cfg`` alone, without running
-    it: the command line calls it on a thread while :func:`run` checks the design (about 3 s of a first run's
-    compile on another core). Nothing where the step is a number or kept from an earlier run."""
+    it: the command line calls it on a thread while :func:`run` checks the design (the pilot's XLA compile beside
+    the checks' tracing). Nothing where the step is a number or kept from an earlier run."""
     from ..core import stepsize
 
     if cfg["solver"]["dt_s"] != C.AUTO:
