@@ -236,43 +236,6 @@ def test_the_chosen_step_is_kept_on_disk_and_read_back(tmp_path, monkeypatch):
     assert build._read_choice(str(kept[0])) == first
 
 
-def test_the_pilot_compiled_ahead_is_the_program_the_chooser_runs(tmp_path, monkeypatch):
-    """The command line compiles the first pilot's program on a thread while the design is checked
-    (build.precompile_pilot): the same function, static options and argument shapes as the chooser's first call,
-    so that the chooser waits for it instead of compiling its own; nothing where the step is kept or given."""
-    import jax
-
-    from diffsusp import runtime
-    from diffsusp.core import stepsize
-
-    class Pilot:  # records the calls; the chooser's first run ends the choice
-        def __init__(self):
-            self.calls = []
-
-        def precompile(self, *args, **kwargs):
-            self.calls.append(("precompile", args, kwargs))
-
-        def __call__(self, *args, **kwargs):
-            self.calls.append(("run", args, kwargs))
-            raise KeyboardInterrupt  # not a ValueError: the chooser's own handling lets it through
-
-    monkeypatch.setattr(runtime, "step_cache_dir", lambda: str(tmp_path))
-    monkeypatch.setattr(build, "_CHOICES", {})
-    monkeypatch.setattr(stepsize, "_pilot_run", pilot := Pilot())
-    cfg = C.load_config()
-    build.precompile_pilot(cfg)
-    with pytest.raises(KeyboardInterrupt):
-        build.step_choice(cfg)
-    (ahead, a_args, a_kw), (run, r_args, r_kw) = pilot.calls
-    assert (ahead, run) == ("precompile", "run") and a_kw == r_kw and a_kw["opts"].method == "rosenbrock"
-    shape = lambda tree: [(np.shape(x), np.asarray(x).dtype) for x in jax.tree.leaves(tree)]  # noqa: E731
-    assert shape(a_args) == shape(r_args) and float(a_args[2]) == float(r_args[2])
-    build.precompile_pilot(C.load_config(overrides=["solver.dt_s=0.002"]))  # a given step: no pilot
-    monkeypatch.setattr(build, "_read_choice", lambda path: "kept")
-    build.precompile_pilot(cfg)  # a kept step: no pilot
-    assert len(pilot.calls) == 2
-
-
 @pytest.mark.parametrize(
     "text, key",
     [

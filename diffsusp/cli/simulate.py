@@ -110,7 +110,6 @@ def _run(args) -> int:
         notes.append(text)
         config.warn(text)
 
-    _on_a_thread(build.precompile_pilot, cfg)  # while the checks below compile theirs
     run = build.run(cfg, note, log=stage, ahead=_compile_ahead)
     params, opts, wheel = run.params, run.opts, run.wheel
     road = cfg["road"]
@@ -164,23 +163,17 @@ def _run(args) -> int:
 def _compile_ahead(params, wheel, opts):
     """Compile the run's program on a thread while the next method's pilot runs (``build.run``'s ``ahead``):
     the run then waits for it, or compiles its own where another method won."""
-    from ..core import simulate as S
-
-    _on_a_thread(S.simulate.precompile, params, wheel, opts)
-
-
-def _on_a_thread(compile_, *args):
-    """``compile_(*args)`` on a thread, quietly: whoever runs the program waits for it (runtime.kept_jit), or
-    compiles it again and reports what goes wrong."""
     import threading
 
-    def quietly():
+    from ..core import simulate as S
+
+    def compile_quietly():
         try:
-            compile_(*args)
-        except Exception:  # noqa: BLE001 - the caller's own call reports it
+            S.simulate.precompile(params, wheel, opts)
+        except Exception:  # noqa: BLE001 - the run compiles it again and reports what goes wrong
             pass
 
-    threading.Thread(target=quietly, name="compile-ahead").start()
+    threading.Thread(target=compile_quietly, name="compile-ahead").start()
 
 
 def _version() -> str:

@@ -146,14 +146,6 @@ def _plan(params: Params, opts: Options, max_dt_s: float, stability_margin: floa
     return probed, steps, h_ref, float(finest[-1]) if finest.size else h_ref
 
 
-def precompile(params: Params, wheel: WheelInput, opts: Options, max_dt_s: float = MAX_DT_S,
-               stability_margin: float = 1.0) -> None:
-    """Compile the program :func:`choose_step` with these arguments would run, without running it (on a thread,
-    while the caller checks the design: :func:`diffsusp.runtime.kept_jit`'s ``precompile``)."""
-    _, _, h_ref, fine = _plan(params, opts, max_dt_s, stability_margin)
-    _pilot_run.precompile(params, wheel, jnp.asarray(h_ref), opts=dataclasses.replace(opts, dt_s=fine, save_every=0))
-
-
 def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
                 max_dt_s: float = MAX_DT_S, log: Optional[Callable[[str], None]] = None,
                 stability_margin: float = 1.0) -> StepChoice:

@@ -419,21 +419,6 @@ def _choice_key(variants, exclude) -> str:
                       default=str)
 
 
-def precompile_pilot(cfg: dict) -> None:
-    """Compile the program of the first pilot :func:`step_choice` would run for ``cfg`` alone, without running
-    it: the command line calls it on a thread while :func:`run` checks the design (the pilot's XLA compile beside
-    the checks' tracing). Nothing where the step is a number or kept from an earlier run."""
-    from ..core import stepsize
-
-    if cfg["solver"]["dt_s"] != C.AUTO:
-        return
-    key = _choice_key([cfg], ())
-    if key in _CHOICES or _read_choice(_kept_choice_path(key, [cfg])) is not None:
-        return
-    method = AUTO_METHODS[0] if cfg["solver"]["method"] == C.AUTO else cfg["solver"]["method"]
-    stepsize.precompile(to_params(cfg), pilot_roads(cfg), to_options(cfg, dt_s=stepsize.REFERENCE_DT_S, method=method))
-
-
 def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None, stability_margin: float = 1.0):
     """The smallest of the steps :func:`stable_choice` chooses for ``method`` on each config of ``variants``, with
     the largest of their peak throttle flows."""
