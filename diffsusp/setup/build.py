@@ -388,11 +388,14 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     Monte-Carlo study's fallback method). Kept per process for the same configs, and on
     disk beside the compiled programs (:func:`diffsusp.runtime.step_cache_dir`) for the same configs and model
     code: a second command with the same vehicle and road reads the step instead of running the pilot."""
+    import json
+
     if cfg["solver"]["dt_s"] != C.AUTO:
         return None
     variants = [cfg] if variants is None else list(variants)
     exclude = tuple(exclude) if cfg["solver"]["method"] == C.AUTO else ()  # a given method is run as given
-    key = _choice_key(variants, exclude)
+    key = json.dumps([[v[name] for name in C.SECTIONS] for v in variants] + [list(exclude)], sort_keys=True,
+                     default=str)
     if key in _CHOICES:
         return _CHOICES[key]
     path = _kept_choice_path(key, variants)
@@ -409,14 +412,6 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     _CHOICES[key] = best
     _keep_choice(path, best)
     return best
-
-
-def _choice_key(variants, exclude) -> str:
-    """What a step choice depends on: every section of every config, and the methods left out."""
-    import json
-
-    return json.dumps([[v[name] for name in C.SECTIONS] for v in variants] + [list(exclude)], sort_keys=True,
-                      default=str)
 
 
 def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None, stability_margin: float = 1.0):
