@@ -87,13 +87,13 @@ def test_smooth_metrics_converge_to_hard_ones(setup):
 
 def test_a_traced_step_takes_the_wk_rule_of_its_value():
     """The Wk biquads at a step given as an argument (simulate_at, the step chooser's pilot) are those of the
-    step given as a number: the plain bilinear transform up to 1 ms, prewarped above (to rounding: NumPy and
-    XLA's tangent)."""
+    step given as a number: the plain bilinear transform up to 1 ms, prewarped above (to 1e-9: NumPy's tangent
+    and XLA's may differ by ulps, amplified by the k^2 terms; the other rule is off by 1e-3 and more)."""
     traced = jax.jit(M.wk_sections)
     for dt in (5e-4, 1e-3, 1.5e-3, 2.5e-3):
         for (b, a), (bt, at) in zip(M.wk_sections(dt), traced(jnp.asarray(dt))):
-            np.testing.assert_allclose(np.asarray(bt), b, rtol=1e-12, atol=1e-15, err_msg=f"b at {dt}")
-            np.testing.assert_allclose(np.asarray(at), a, rtol=1e-12, atol=1e-15, err_msg=f"a at {dt}")
+            np.testing.assert_allclose(np.asarray(bt), b, rtol=1e-9, atol=1e-12, err_msg=f"b at {dt}")
+            np.testing.assert_allclose(np.asarray(at), a, rtol=1e-9, atol=1e-12, err_msg=f"a at {dt}")
 
 
 @pytest.mark.parametrize("dt, rel", [(1e-3, 0.02), (2.5e-3, 0.025)])

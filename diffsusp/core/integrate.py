@@ -375,10 +375,11 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
     if active is not None:
         taken = chunk_body
 
-        def skipped(c, k0):  # the samples' shapes, as zeros: a chunk past the run records nothing of it
+        def skipped(c, k0):  # zeros of a chunk's samples (n_inner of them): a chunk past the run records none
             if sample is None:
                 return c, None
-            return c, jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(taken, c, k0)[1])
+            one = jax.eval_shape(sample, c, k0)  # a sample's shapes alone: the steps are not traced again
+            return c, jax.tree.map(lambda a: jnp.zeros((n_inner,) + a.shape, a.dtype), one)
 
         chunk_body = lambda c, k0: jax.lax.cond(k0 < active, taken, skipped, c, k0)  # noqa: E731
 

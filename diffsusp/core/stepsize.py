@@ -125,27 +125,6 @@ def _pilot_run(params: Params, wheel: WheelInput, dt, opts: Options):
     return {k: res.metrics[k] for k in METRICS + (FLOW,)}, res.diverged_step
 
 
-def _plan(params: Params, opts: Options, max_dt_s: float, stability_margin: float):
-    """The steps the pilot may try (probed; those it may choose), its first reference step and its finest."""
-    duration = opts.duration_s
-    hi = min(max_dt_s, MAX_DT_S)
-    # With a stability margin the ladder goes on past the tolerance and the cap, for stability only.
-    # Steps land on the impact's edges and on the start of the metrics' window: a window starting between two
-    # steps moves the band by the signal's rate times a fraction of a step, an error of order 1 in the step
-    # (0.02 bar at 0.3 ms on a 6 s run, whose 1 s window often starts at its band's extreme).
-    edges = np.concatenate([impact_edges(params, duration),
-                            [opts.metrics_from_s] if 0.0 < opts.metrics_from_s < duration else []])
-    probed = lattice(duration, edges, hi=hi * max(1.0, stability_margin))
-    steps = probed[probed <= hi * (1 + 1e-9)]
-    if steps.size == 0:
-        raise ValueError(f"no step up to {max_dt_s:g} s divides solver.duration_s = {duration:g} s and lands "
-                         "on the impact's edges")
-    below = steps[steps <= REFERENCE_DT_S * (1 + 1e-9)]
-    h_ref = float(below[-1] if below.size else steps[0])
-    finest = steps[steps <= h_ref / 2**REFERENCE_HALVINGS * (1 + 1e-9)]
-    return probed, steps, h_ref, float(finest[-1]) if finest.size else h_ref
-
-
 def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
                 max_dt_s: float = MAX_DT_S, log: Optional[Callable[[str], None]] = None,
                 stability_margin: float = 1.0) -> StepChoice:
@@ -164,7 +143,21 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
     """
     duration = opts.duration_s
     hi = min(max_dt_s, MAX_DT_S)
-    probed, steps, h_ref, fine = _plan(params, opts, max_dt_s, stability_margin)
+    # With a stability margin the ladder goes on past the tolerance and the cap, for stability only.
+    # Steps land on the impact's edges and on the start of the metrics' window: a window starting between two
+    # steps moves the band by the signal's rate times a fraction of a step, an error of order 1 in the step
+    # (0.02 bar at 0.3 ms on a 6 s run, whose 1 s window often starts at its band's extreme).
+    edges = np.concatenate([impact_edges(params, duration),
+                            [opts.metrics_from_s] if 0.0 < opts.metrics_from_s < duration else []])
+    probed = lattice(duration, edges, hi=hi * max(1.0, stability_margin))
+    steps = probed[probed <= hi * (1 + 1e-9)]
+    if steps.size == 0:
+        raise ValueError(f"no step up to {max_dt_s:g} s divides solver.duration_s = {duration:g} s and lands "
+                         "on the impact's edges")
+    below = steps[steps <= REFERENCE_DT_S * (1 + 1e-9)]
+    h_ref = float(below[-1] if below.size else steps[0])
+    finest = steps[steps <= h_ref / 2**REFERENCE_HALVINGS * (1 + 1e-9)]
+    fine = float(finest[-1]) if finest.size else h_ref
     if log:
         log(f"      choosing the step for {tolerance_bar:g} bar: a pilot of {_count(wheel)} run(s) of "
             f"{duration:g} s ({opts.method}), one program for every step tried ...")
