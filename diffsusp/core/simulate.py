@@ -264,8 +264,9 @@ def _step(run: _Run, opts: Options, k, c: _Carry, road) -> _Carry:
 
 
 def _stage_road(road, i):
-    """Stage i's entry of a step's road read ahead: (y, ydot[, (a_x, a_y), the route's Ground])."""
-    return tuple(jax.tree.map(lambda a: a[i], part) for part in road)
+    """Stage i's entry of a step's road read ahead: (y, ydot[, (a_x, a_y), the route's Ground at the step's start,
+    which only the metrics read])."""
+    return tuple(jax.tree.map(lambda a: a[i], part) for part in road[:3]) + road[3:]
 
 
 def _advance(run: _Run, opts: Options, t, mid, y, stages):
@@ -456,7 +457,8 @@ def _stage_times(run: _Run, opts: Options, ks, nodes=None):
 
 def _road_ahead(run: _Run, opts: Options, ks):
     """The road at the 4 stages of steps ks, (len(ks), 4, n cylinders[, B]), sampled a chunk ahead of its steps;
-    on a route also its accelerations there, (a_x, a_y) of (len(ks), 4[, B]) each, as a third entry."""
+    on a route also its accelerations there, (a_x, a_y) of (len(ks), 4[, B]) each, as a third entry, and the
+    Ground under the centre of gravity at the steps' starts, (len(ks)[, B]) each field, as a fourth."""
     # One vectorised lookup at the step's distinct times only (integrate.distinct_nodes) gives the values of a
     # lookup per stage, which costs 6 % more (docs/performance.md).
     nodes, sources = I.distinct_nodes(opts.method)
@@ -472,9 +474,12 @@ def _road_ahead(run: _Run, opts: Options, ks):
     motion = RT.motion(run.wheel.route, jnp.squeeze(times, corners_axis))
     road = R.evaluate(run.wheel, times, run.statics.lag, run.segments, lateral, run.route_table,
                       tuple(jnp.expand_dims(m, corners_axis) for m in motion))
-    ground = model.route_ground(run.wheel, None, run.params.vehicle, run.route_table, motion)
-    accel = (ground.a_x, ground.a_y)
-    return tuple(pick(a) for a in road) + (tuple(pick(a) for a in accel), jax.tree.map(pick, ground))
+    veh = run.params.vehicle
+    accel = model.route_accelerations(run.wheel, None, veh, run.route_table, motion)
+    # The metrics read the ground at stage 0 only (the step's start): its height and slopes are looked up there.
+    j, ahead = sources[0]
+    ground = model.route_ground(run.wheel, None, veh, run.route_table, tuple(m[ahead : ahead + n, j] for m in motion))
+    return tuple(pick(a) for a in road) + (tuple(pick(a) for a in accel), ground)
 
 
 def _valves_at(run: _Run, opts: Options, k):
