@@ -216,16 +216,24 @@ def test_the_stability_angle_of_a_vehicle_at_rest_is_the_static_geometrys():
 @pytest.mark.slow  # two programs (batch and single, 25 s); the fast sibling: tests/test_shapes.py's route shapes
 def test_a_batch_of_routes_equals_the_single_runs():
     """A native batch of two routes (different speeds: the route's leaves with a batch axis) gives each run's
-    metrics, the stability's included, to 1e-9 of the single runs."""
+    metrics, the stability's included, to 1e-9 of the single runs; so does a batch that shares the route's ground
+    (only the speeds with a batch axis: one table over the faster run's span, whose cubic differs from each run's
+    own by far less than the tolerance), whole and in native blocks of one."""
     opts = dataclasses.replace(OPTS, duration_s=1.0, metrics_from_s=0.25, support=(0, 2, 1))
     p = diffsusp.replace(diffsusp.default_params(), vehicle__cg_z_m=jnp.asarray(2.0), impact__time_s=jnp.asarray(0.5))
     base = R.iso8608_road(jax.random.PRNGKey(1), "B", length_m=R.road_length_m(1.0, 2 * SPEED), speed_mps=SPEED)
     wheels = [dataclasses.replace(base, route=RT.make([2.0, 50.0], [0.0, 0.05], [0.0, 0.03], [0.0, 1 / 30],
                                                       [v, 0.5 * v], v, 2.0)) for v in (SPEED, 1.5 * SPEED)]
-    batch = diffsusp.simulate(p, jax.tree.map(lambda *a: jnp.stack(a), *wheels), opts)
+    stacked = jax.tree.map(lambda *a: jnp.stack(a), *wheels)
+    shared = dataclasses.replace(stacked, route=dataclasses.replace(
+        wheels[0].route, speed_mps=stacked.route.speed_mps, start_speed_mps=stacked.route.start_speed_mps))
+    assert RT.geometry_batched(stacked.route) and not RT.geometry_batched(shared.route)
+    batches = [diffsusp.simulate(p, w, o) for w, o in ((stacked, opts), (shared, opts),
+                                                      (shared, dataclasses.replace(opts, batch_block=1)))]
     for b, wheel in enumerate(wheels):
         for key, value in diffsusp.simulate(p, wheel, opts).metrics.items():
-            np.testing.assert_allclose(batch.metrics[key][b], value, rtol=1e-9, atol=1e-9, err_msg=key)
+            for batch in batches:
+                np.testing.assert_allclose(batch.metrics[key][b], value, rtol=1e-9, atol=1e-9, err_msg=key)
 
 
 def test_the_route_table_the_steps_read_is_the_route():
@@ -312,6 +320,9 @@ def test_a_montecarlo_study_scales_the_routes_speeds_and_reports_its_stability()
     np.testing.assert_allclose(speeds, [[5.0, 10.0], [10.0, 20.0]], rtol=1e-12)
     np.testing.assert_allclose(np.asarray(study.route_of_case.start_speed_mps) * 3.6, [5.0, 10.0], rtol=1e-12)
     assert study.road_length_m >= build.travel_m(C.at_speed(study.cfg, 10.0))
+    # The cases differ in their speeds only: the batch shares the route's ground (one table of it)
+    varied = MC.road_program(study).route_varied
+    assert varied == tuple(f.name in ("speed_mps", "start_speed_mps") for f in dataclasses.fields(RT.Route))
     out = MC.compute_items(study, np.arange(4))  # item = road * n_cases + case
     angle = out["min_stability_angle_deg"].reshape(2, 2)  # (road, case)
     assert np.all(np.isfinite(angle)) and np.all(angle[:, 1] < angle[:, 0] - 0.1), angle

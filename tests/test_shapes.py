@@ -195,7 +195,8 @@ def test_check_reads_a_single_result(runs):
 
 def test_a_route_with_stability_adds_the_annotated_keys(runs):
     """On a route, with ``Options.support``: the trace gains RouteTrace's and StabilityTrace's keys and the metrics
-    StabilityMetrics', each of its annotated shape, for one road and a batch of B routes (shapes only)."""
+    StabilityMetrics', each of its annotated shape, for one road, a batch of B routes and a batch that shares one
+    route's ground at B speeds (route.batch_axes), whole, in native blocks and vmapped (shapes only)."""
     import dataclasses
 
     from diffsusp.core import route as RT
@@ -210,7 +211,16 @@ def test_a_route_with_stability_adds_the_annotated_keys(runs):
     single = jax.eval_shape(lambda w: diffsusp.simulate(p, w, opts), jax.eval_shape(routed, jax.random.PRNGKey(0), SPEED))
     wheels = jax.eval_shape(jax.vmap(routed), jax.random.split(jax.random.PRNGKey(1), B), jnp.full(B, SPEED))
     batch = jax.eval_shape(lambda w: diffsusp.simulate(p, w, opts), wheels)
-    for res, batched in ((single, False), (batch, True)):
+    one = RT.make([2.0, 50.0], [0.0, 0.05], [0.0, 0.03], [0.0, 1 / 30], [SPEED, SPEED], SPEED, 1.0)
+    speeds = jnp.linspace(0.5, 1.0, B) * SPEED
+    shared = dataclasses.replace(wheels, route=dataclasses.replace(
+        one, speed_mps=jnp.stack([speeds, speeds], axis=-1), start_speed_mps=speeds))
+    assert not RT.geometry_batched(shared.route) and RT.geometry_batched(wheels.route)
+    assert RT.batch_axes(shared.route) == RT.Route(None, None, None, None, 0, 0, None)
+    in_blocks = dataclasses.replace(opts, batch_block=2)  # three blocks, the last padded
+    dense = dataclasses.replace(opts, method="rosenbrock-dense")  # a vmap of single runs
+    runs_of = [jax.eval_shape(lambda w, o=o: diffsusp.simulate(p, w, o), shared) for o in (opts, in_blocks, dense)]
+    for res, batched in ((single, False), (batch, True)) + tuple((r, True) for r in runs_of):
         assert set(res.trace) == set(_hints(shapes.Trace)) | set(_hints(shapes.RouteTrace)) | set(_hints(shapes.StabilityTrace))
         assert set(res.metrics) == set(_hints(shapes.Metrics)) | set(_hints(shapes.StabilityMetrics))
         _check_fields(res.trace, shapes.RouteTrace, runs["sizes"], batched)

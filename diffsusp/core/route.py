@@ -13,7 +13,9 @@ speed. So the route fixes s(t), v(t), a_x(t) = dv/dt and a_y(t) = v^2 kappa(s) b
 a state.
 
 Every function broadcasts: the segment arrays may carry leading batch axes ``(..., K)``, which line up with the
-trailing axes of the times or distances they are evaluated at.
+trailing axes of the times or distances they are evaluated at. In a native batch each field has the batch's
+axis or not, on its own (:func:`batch_axes`): a batch whose trajectories differ in speed only shares the route's
+geometry, and one :class:`Table` then serves every trajectory.
 """
 # Annotations are evaluated (no ``from __future__ import annotations``), so that help() shows their shapes.
 import dataclasses
@@ -39,6 +41,23 @@ class Route:
     speed_mps: jax.Array
     start_speed_mps: jax.Array
     transition_m: jax.Array
+
+
+_PER_SEGMENT = ("length_m", "grade", "cross_slope", "curvature_per_m", "speed_mps")  # (K,) each in one route
+GEOMETRY = ("length_m", "grade", "cross_slope", "curvature_per_m", "transition_m")  # what the ground depends on
+
+
+def batch_axes(route: Route) -> Route:
+    """vmap's in_axes of a route in a native batch: 0 for a field with the batch's axis (first), None for one
+    the batch shares (a field of one route's shape: (K,) per segment, () for the start speed and transitions)."""
+    return Route(**{f.name: 0 if jnp.ndim(getattr(route, f.name)) > (f.name in _PER_SEGMENT) else None
+                    for f in dataclasses.fields(Route)})
+
+
+def geometry_batched(route: Route) -> bool:
+    """Whether the route's ground differs between the trajectories of a batch (a :class:`Table` per trajectory)."""
+    axes = batch_axes(route)
+    return any(getattr(axes, name) is not None for name in GEOMETRY)
 
 
 def make(length_m, grade, cross_slope, curvature_per_m, speed_mps, start_speed_mps, transition_m=0.0) -> Route:

@@ -170,7 +170,7 @@ def _simulate(params: Params, wheel, opts: Options, step_s) -> Result:
     n_batch = wheel.h.shape[0] if batched else None
     p_axes = batch_axes(params, opts, n_batch)
     if batched and opts.method == "rosenbrock-dense":
-        return jax.vmap(_simulate, in_axes=(p_axes, 0, None, None))(params, wheel, opts, step_s)
+        return jax.vmap(_simulate, in_axes=(p_axes, _wheel_axes(wheel), None, None))(params, wheel, opts, step_s)
     if batched and 0 < opts.block < n_batch:
         return _in_blocks(params, p_axes, wheel, opts, n_batch, step_s)
     dt = opts.dt_s if step_s is None else step_s
@@ -211,9 +211,18 @@ def _route_table(wheel, st, opts: Options):
         return None
     start = -jnp.max(st.lag) - 1.0
     end = lambda r: RT.motion(r, opts.duration_s + 1.0)[0] + 1.0  # noqa: E731
-    if route.length_m.ndim == 2:  # one route per trajectory
-        return jax.vmap(lambda r: RT.table(r, start, end(r)))(route)
-    return RT.table(route, start, end(route))
+    if RT.geometry_batched(route):  # a ground per trajectory
+        return jax.vmap(lambda r: RT.table(r, start, end(r)), in_axes=(RT.batch_axes(route),))(route)
+    # One ground for the batch (its speeds may differ): one table, to past the farthest trajectory's end.
+    return RT.table(route, start, jnp.max(end(route)))
+
+
+def _wheel_axes(wheel):
+    """vmap's in_axes of a native batch of wheel inputs: 0 for every leaf but the route's fields the batch shares
+    (route.batch_axes)."""
+    axes = jax.tree.map(lambda _: 0, wheel)
+    route = getattr(wheel, "route", None)
+    return axes if route is None else dataclasses.replace(axes, route=RT.batch_axes(route))
 
 
 def _per_trajectory(f, params: Params, opts: Options, p_axes, n_batch: int):
@@ -224,7 +233,8 @@ def _per_trajectory(f, params: Params, opts: Options, p_axes, n_batch: int):
 def _start(run: _Run, opts: Options, p_axes) -> _Carry:
     """The carry at t = 0: at rest, the reductions seeded from the statics, no divergence yet."""
     if run.batched:
-        start = jax.vmap(functools.partial(_rest_carry, opts), in_axes=(0, p_axes, -1, -1), out_axes=-1)
+        start = jax.vmap(functools.partial(_rest_carry, opts), in_axes=(_wheel_axes(run.wheel), p_axes, -1, -1),
+                         out_axes=-1)
         carry = start(run.wheel, run.params, run.ref, run.statics_b)
     else:
         carry = _rest_carry(opts, run.wheel, run.params, run.ref, run.statics)
@@ -356,7 +366,7 @@ def _record(run: _Run, opts: Options, p_axes, c: _Carry, k):
     t = k.astype(run.ref.dtype) * run.dt
     x = _physical(run, c.y)
     if run.batched:
-        sample = jax.vmap(functools.partial(_sample, opts, t), in_axes=(-1, 0, p_axes, -1))
+        sample = jax.vmap(functools.partial(_sample, opts, t), in_axes=(-1, _wheel_axes(run.wheel), p_axes, -1))
         return sample(x, run.wheel, run.params, run.statics_b)
     return _sample(opts, t, x, run.wheel, run.params, run.statics)
 
@@ -553,16 +563,19 @@ def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int, step_
         return a.reshape((n_blocks, size) + a.shape[1:])
 
     # lax.map maps every leaf it is given: shared leaves stay outside, as None in the mapped tree.
-    def over_axes(f, *trees):
-        return jax.tree.map(f, p_axes, *trees, is_leaf=lambda x: x is None)
+    def over_axes(axes, f, *trees):
+        return jax.tree.map(f, axes, *trees, is_leaf=lambda x: x is None)
 
-    mapped = over_axes(lambda ax, a: None if ax is None else split(a), params)
+    w_axes = _wheel_axes(wheel)
+    mapped = [over_axes(axes, lambda ax, a: None if ax is None else split(a), tree)
+              for axes, tree in ((p_axes, params), (w_axes, wheel))]
 
     def one(block):
-        w, bp = block
-        return _simulate(over_axes(lambda ax, a, b: a if ax is None else b, params, bp), w, opts, step_s)
+        bp, bw = block
+        shared = lambda axes, tree, b: over_axes(axes, lambda ax, a, x: a if ax is None else x, tree, b)  # noqa: E731
+        return _simulate(shared(p_axes, params, bp), shared(w_axes, wheel, bw), opts, step_s)
 
-    out = jax.lax.map(one, (jax.tree.map(split, wheel), mapped))
+    out = jax.lax.map(one, tuple(mapped))
     return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n_batch], out)
 
 

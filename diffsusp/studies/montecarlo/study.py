@@ -365,6 +365,7 @@ class RoadProgram:
     n_max_per_m: float
     metrics: tuple
     varied: tuple = ()  # per leaf of the stacked designs' params: whether the designs differ in it
+    route_varied: tuple = ()  # per leaf of the stacked cases' routes: whether the cases differ in it
 
     def road(self, road_idx, case, key, gd, speed, routes=None):
         import jax
@@ -377,6 +378,16 @@ class RoadProgram:
         if routes is None:
             return wheel
         return dataclasses.replace(wheel, route=jax.tree.map(lambda v: v[case], routes))
+
+    def shared_route(self, batched, routes):
+        """The batch's route: a field in which the cases differ per trajectory, one they share taken once
+        (route.batch_axes). Cases that differ in speed only share the ground, and one table of it serves the
+        batch: a third of the route's cost is saved so (docs/performance.md)."""
+        import jax
+
+        leaves, tree = jax.tree.flatten(batched)
+        varied = self.route_varied or (True,) * len(leaves)
+        return jax.tree.unflatten(tree, [b if v else r[0] for b, r, v in zip(leaves, jax.tree.leaves(routes), varied)])
 
     def designs(self, params, design):
         """Each item's parameters: a leaf in which the designs differ is taken per item ((items,) leaves); one
@@ -404,6 +415,8 @@ class RoadProgram:
         from ...core.simulate import simulate
 
         wheels = jax.vmap(self.road, in_axes=(0, 0, None, None, None, None))(road_idx, case, key, gd, speed, routes)
+        if routes is not None:
+            wheels = dataclasses.replace(wheels, route=self.shared_route(wheels.route, routes))
         p = self.designs(params, design_of_case[case])
         res = simulate(p, wheels, opts)  # one native batch (trajectories on the trailing axis of the state)
         out = {m: res.metrics[m] for m in self.metrics}
@@ -439,9 +452,9 @@ def road_program(study: Study) -> RoadProgram:
     import jax
 
     road = study.cfg["road"]
-    varied = tuple(bool(np.any(a != a[:1])) for a in jax.tree.leaves(study.params))
+    differs = lambda tree: tuple(bool(np.any(a != a[:1])) for a in jax.tree.leaves(tree))  # noqa: E731
     return RoadProgram(study.road_length_m, C.ROAD_DS_M, road["n_min_per_m"], road["n_max_per_m"], study.kept,
-                       varied)
+                       differs(study.params), differs(study.route_of_case) if study.route_of_case is not None else ())
 
 
 def compute_items(study: Study, items, batch: Optional[int] = None) -> dict:
