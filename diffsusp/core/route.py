@@ -44,7 +44,7 @@ class Route:
 
 
 _PER_SEGMENT = ("length_m", "grade", "cross_slope", "curvature_per_m", "speed_mps")  # (K,) each in one route
-GEOMETRY = ("length_m", "grade", "cross_slope", "curvature_per_m", "transition_m")  # what the ground depends on
+_GEOMETRY = ("length_m", "grade", "cross_slope", "curvature_per_m", "transition_m")  # what the ground depends on
 
 
 def batch_axes(route: Route) -> Route:
@@ -57,7 +57,7 @@ def batch_axes(route: Route) -> Route:
 def geometry_batched(route: Route) -> bool:
     """Whether the route's ground differs between the trajectories of a batch (a :class:`Table` per trajectory)."""
     axes = batch_axes(route)
-    return any(getattr(axes, name) is not None for name in GEOMETRY)
+    return any(getattr(axes, name) is not None for name in _GEOMETRY)
 
 
 def make(length_m, grade, cross_slope, curvature_per_m, speed_mps, start_speed_mps, transition_m=0.0) -> Route:
