@@ -481,7 +481,11 @@ def _road_ahead(run: _Run, opts: Options, ks):
     if run.route_table is None:
         return tuple(pick(a) for a in R.evaluate(run.wheel, times, run.statics.lag, run.segments, lateral))
     # The route's motion and accelerations depend on time only: computed once with the road, not at every stage.
-    motion = RT.motion(run.wheel.route, jnp.squeeze(times, corners_axis))
+    # A loop over the nodes makes the motion an array: XLA would recompute it in every fusion that reads it (the
+    # road's gather, the route's, each output's), about a third of a route's cost (docs/performance.md).
+    by_node = jax.lax.map(functools.partial(RT.motion, run.wheel.route),
+                          jnp.moveaxis(jnp.squeeze(times, corners_axis), 1, 0))
+    motion = tuple(jnp.moveaxis(m, 0, 1) for m in by_node)
     road = R.evaluate(run.wheel, times, run.statics.lag, run.segments, lateral, run.route_table,
                       tuple(jnp.expand_dims(m, corners_axis) for m in motion))
     veh = run.params.vehicle
