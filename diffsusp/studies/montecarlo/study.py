@@ -382,7 +382,7 @@ class RoadProgram:
     def shared_route(self, batched, routes):
         """The batch's route: a field in which the cases differ per trajectory, one they share taken once
         (route.batch_axes). Cases that differ in speed only share the ground, and one table of it serves the
-        batch: a route costs it about half as much so (docs/performance.md)."""
+        batch: a route costs it about two thirds as much so (docs/performance.md)."""
         import jax
 
         leaves, tree = jax.tree.flatten(batched)
