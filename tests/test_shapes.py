@@ -196,7 +196,8 @@ def test_check_reads_a_single_result(runs):
 def test_a_route_with_stability_adds_the_annotated_keys(runs):
     """On a route, with ``Options.support``: the trace gains RouteTrace's and StabilityTrace's keys and the metrics
     StabilityMetrics', each of its annotated shape, for one road, a batch of B routes and a batch that shares one
-    route's ground at B speeds (route.batch_axes), whole, in native blocks and vmapped (shapes only)."""
+    route's ground at B speeds (route.batch_axes), whole, in native blocks and vmapped, and a batch on one route
+    (shapes only)."""
     import dataclasses
 
     from diffsusp.core import route as RT
@@ -220,6 +221,7 @@ def test_a_route_with_stability_adds_the_annotated_keys(runs):
     in_blocks = dataclasses.replace(opts, batch_block=2)  # three blocks, the last padded
     dense = dataclasses.replace(opts, method="rosenbrock-dense")  # a vmap of single runs
     runs_of = [jax.eval_shape(lambda w, o=o: diffsusp.simulate(p, w, o), shared) for o in (opts, in_blocks, dense)]
+    runs_of.append(jax.eval_shape(lambda w: diffsusp.simulate(p, w, opts), dataclasses.replace(wheels, route=one)))
     for res, batched in ((single, False), (batch, True)) + tuple((r, True) for r in runs_of):
         assert set(res.trace) == set(_hints(shapes.Trace)) | set(_hints(shapes.RouteTrace)) | set(_hints(shapes.StabilityTrace))
         assert set(res.metrics) == set(_hints(shapes.Metrics)) | set(_hints(shapes.StabilityMetrics))
