@@ -213,7 +213,7 @@ def test_the_stability_angle_of_a_vehicle_at_rest_is_the_static_geometrys():
     np.testing.assert_allclose(np.sort(got), np.sort(np.asarray(static.angle_deg)), rtol=1e-12)
 
 
-@pytest.mark.slow  # two programs (batch and single, 25 s); the fast sibling: tests/test_shapes.py's route shapes
+@pytest.mark.slow  # four programs (two batches, blocks, single: 40 s); the fast sibling: tests/test_shapes.py's route shapes
 def test_a_batch_of_routes_equals_the_single_runs():
     """A native batch of two routes (different speeds: the route's leaves with a batch axis) gives each run's
     metrics, the stability's included, to 1e-9 of the single runs; so does a batch that shares the route's ground
