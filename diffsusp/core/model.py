@@ -428,7 +428,7 @@ def route_accelerations(wheel, t, veh, table=None, motion=None):
     if route is None:
         return None
     _, v, ax, s_cg = _at_centre_of_gravity(route, t, veh, motion)
-    kappa = RT.curvature(route, s_cg) if table is None else RT.lookup(table, s_cg)[4]
+    kappa = RT.curvature(route, s_cg) if table is None else RT.lookup(table, s_cg, ground=False)[4]
     return ax, v * v * kappa
 
 

@@ -203,9 +203,10 @@ def table(route: Route, start_m, end_m) -> Table:
                  jnp.stack(_coefficients(kappa, dkappa, step), axis=-1))
 
 
-def lookup(tab: Table, s, curvature: bool = True):
+def lookup(tab: Table, s, curvature: bool = True, ground: bool = True):
     """(z, grade, c, dc/ds, kappa) at distances s from a :class:`Table` (its cubic, clamped to its range); the
-    table's batch axes line up with the trailing axes of s. ``curvature`` False: kappa is None (not gathered)."""
+    table's batch axes line up with the trailing axes of s. ``curvature`` False: kappa is None (not gathered);
+    ``ground`` False: z, grade, c and dc/ds are None (the accelerations read the curvature alone)."""
     u = jnp.clip((s - tab.origin_m) / tab.step_m, 0.0, TABLE_POINTS - 1.0)
     k0 = jnp.clip(jnp.floor(u), 0, TABLE_POINTS - 2)
     tau = u - k0
@@ -222,9 +223,11 @@ def lookup(tab: Table, s, curvature: bool = True):
         slope = (c[..., 1] + tau * (2.0 * c[..., 2] + tau * (3.0 * c[..., 3]))) / tab.step_m
         return value, slope
 
-    row = rows(tab.values)
-    z, grade = horner(row[..., 0:4])
-    c, dc = horner(row[..., 4:8])
+    z = grade = c = dc = None
+    if ground:
+        row = rows(tab.values)
+        z, grade = horner(row[..., 0:4])
+        c, dc = horner(row[..., 4:8])
     kappa = horner(rows(tab.curvature))[0] if curvature else None
     return z, grade, c, dc, kappa
 
