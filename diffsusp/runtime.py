@@ -318,7 +318,7 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
                 kept = _kept_program(jitted, names, tree, avals, static, os.path.join(folder, key[:40] + ".jaxexp"))
                 caller = kept and jax.jit(kept[0].call, compiler_options=QUICK_BUILD if fast else None)
                 if caller and compile_now:
-                    caller.lower(*leaves).compile()  # a later call of the same arguments reuses it
+                    caller.lower(*_committed(leaves)).compile()  # a later call of the same arguments reuses it
             except BaseException:
                 future.set_result(None)  # whoever waits runs the jitted function
                 raise
@@ -332,7 +332,7 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
         if program is None:
             return plain(*args, **kwargs)
         caller, out_tree = program
-        return out_tree.unflatten(caller(*leaves))
+        return out_tree.unflatten(caller(*_committed(leaves)))
 
     def precompile(*args, **kwargs) -> None:
         """Compile the program ``call(*args, **kwargs)`` would run, without running it (on a thread, while the
@@ -368,6 +368,17 @@ def _on_one_device(x) -> bool:
     if isinstance(x, (np.ndarray, np.generic, bool, int, float, complex)):
         return True
     return isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) and len(x.sharding.device_set) == 1
+
+
+def _committed(leaves: list) -> list:
+    """The leaves on one device, committed to it (the device of those already committed, else the default): a
+    program is compiled for how its arguments are placed, so that host arrays (uncommitted) and another
+    program's outputs (committed) would each compile the same kept program once."""
+    import jax
+
+    device = next((next(iter(x.sharding.device_set)) for x in leaves if isinstance(x, jax.Array) and x.committed),
+                  None)
+    return jax.device_put(leaves, device or jax.devices()[0])
 
 
 def _strongly_typed(leaves: list) -> tuple:

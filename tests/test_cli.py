@@ -250,7 +250,15 @@ def test_divergence_exits_3(workdir, capsys, monkeypatch):
     assert not (workdir / "out").exists()
 
 
-def test_simulate_end_to_end(workdir, capsys):
+def test_simulate_end_to_end(workdir, capsys, monkeypatch):
+    """The command's files; its run at the chosen step is the pilot's program (``simulate_at``, compiled by the
+    pilot), so that ``simulate`` is never called."""
+    sim = sys.modules["diffsusp.core.simulate"]
+
+    def no_second_program(*args, **kwargs):
+        raise AssertionError("the run compiled a program of its own")
+
+    monkeypatch.setattr(sim, "simulate", no_second_program)
     out_dir = workdir / "run"
     rc = cli.main(["simulate", "--out", str(out_dir), "--set", "solver.duration_s=2", "--set", "impact.time_s=1",
                    "--set", "solver.metrics_from_s=1"])

@@ -313,7 +313,7 @@ def test_auto_method_takes_the_cheapest_that_meets_the_tolerance(monkeypatch):
     def pick(answers, caps, exclude=()):
         ran = []
 
-        def smallest(variants, method, log, cap, margin):
+        def smallest(variants, method, log, cap, margin, outputs=False):
             ran.append(method)
             assert cap == caps[method] and margin == (build.WARN_FACTOR if method == "rk4" else 1.0)
             if isinstance(answers[method], Exception):
@@ -333,9 +333,6 @@ def test_auto_method_takes_the_cheapest_that_meets_the_tolerance(monkeypatch):
     caps = {"rosenbrock": stepsize.MAX_DT_S, "rk4": 6e-3}
     best, ran = pick({"rosenbrock": ros, "rk4": choice("rk4", 3.03e-3, 5e-4)}, caps)
     assert best.method == "rk4" and ran == ["rosenbrock", "rk4"] and best.why.startswith("rk4 at 3.03 ms")
-    told = []  # each better choice is told as it is found (the command line compiles its run meanwhile)
-    build._auto_method([C.defaults()], None, (), lambda c: told.append((c.method, c.dt_s)))
-    assert told == [("rosenbrock", 2.5e-3), ("rk4", 3.03e-3)]
     best, _ = pick({"rosenbrock": ros, "rk4": choice("rk4", 3.03e-3, 0.08)}, caps)  # cheaper, but misses
     assert best.method == "rosenbrock"
     best, _ = pick({"rosenbrock": choice("rosenbrock", 1e-4, 0.2), "rk4": choice("rk4", 1e-4, 0.1)}, caps)

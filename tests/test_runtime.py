@@ -318,3 +318,30 @@ def test_a_short_single_run_is_built_quickly_only_where_it_runs_once():
         assert short.n_steps <= S.QUICK_STEPS < long.n_steps
         assert not S._short_single({"wheel": wheel, "opts": long})
     assert not S._short_single({"wheel": wheel, "opts": short})
+
+
+def test_host_arrays_and_another_programs_outputs_run_one_compiled_program(monkeypatch, tmp_path):
+    """A program compiles for how its arguments are placed: host arrays (uncommitted) and a kept program's
+    outputs (committed to their device) would each compile it once. The kept program commits its arguments to
+    one device first, so the two calls compile it once (the step's pilot passes host roads, the command's run
+    the road generator's outputs) and give the same numbers."""
+    import jax
+
+    monkeypatch.setattr(runtime, "program_cache_dir", lambda: str(tmp_path))
+    compiles = []
+
+    def listener(name, secs, **kw):
+        if name.endswith("backend_compile_duration"):
+            compiles.append(kw.get("fun_name"))
+    f = runtime.kept_jit(_body, static_argnames=("scale",))
+    x, y = np.linspace(0.0, 1.0, 5), np.arange(3.0)
+    first = f(x, y, scale=2.0)  # host arrays
+    placed = jax.device_put(x, jax.devices()[0]), jax.device_put(y, jax.devices()[0])
+    assert all(a.committed for a in placed)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        second = f(*placed, scale=2.0)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    np.testing.assert_array_equal(second[1], first[1])  # one compiled program computes both

@@ -71,6 +71,29 @@ def test_lattice_steps_divide_the_run_and_land_on_the_impact_edges():
     assert 2.5e-3 in np.round(steps, 12) and 3e-3 not in np.round(steps, 12)  # 0.1 s / 3 ms is no whole number
 
 
+def test_a_pilot_holding_the_runs_outputs_runs_the_run_in_its_program():
+    """choose_step(..., outputs=True): the pilot's program is simulate_at itself, recording every step, its
+    samples switched off in the pilot's runs. At the chosen step, with the samples on, the same compiled program
+    gives the run: its metrics those of the samples off (bit for bit: one program computes both), its traces
+    the run's samples (zeros with them off). That they are simulate's at that step: the slow test below."""
+    choice = stepsize.choose_step(PARAMS, pilot_roads(), OPTS, 0.05, outputs=True)
+    assert 0 < choice.program_dt_s <= 1e-3 / 4 * (1 + 1e-9) and choice.dt_s > choice.program_dt_s
+    program = stepsize.program_options(OPTS, choice.program_dt_s)
+    one = jax.tree.map(lambda a: a[0], pilot_roads())
+    on, off = (simulate_at(PARAMS, one, program, choice.dt_s, record) for record in (True, False))
+    for k, v in on.metrics.items():
+        np.testing.assert_array_equal(np.asarray(off.metrics[k]), np.asarray(v), err_msg=k)
+    assert all(not np.any(np.asarray(v)) for v in off.trace.values())
+    trace = traces_at(on.trace, program, choice.dt_s, 1)
+    n = round(DURATION_S / choice.dt_s)
+    np.testing.assert_allclose(trace["t_s"], np.arange(n) * choice.dt_s, rtol=0, atol=1e-9)
+    assert np.all(np.abs(trace["pressure_bar"] - 213.0) < 100.0)  # about the static pressure, every sample
+    # Without outputs, or where the trace would be too long, the program holds the pilot's metrics alone.
+    assert stepsize._plan(PARAMS, OPTS, stepsize.MAX_DT_S, 1.0, False).program.save_every == 0
+    long = dataclasses.replace(OPTS, duration_s=stepsize.OUTPUT_SAMPLES * 1e-3 / 4 / OPTS.n_cylinders * 1.5)
+    assert stepsize._plan(PARAMS, long, stepsize.MAX_DT_S, 1.0, True).program.save_every == 0
+
+
 @pytest.mark.slow  # over 40 s on the 2-core CI machine; `make test-all` runs it
 def test_simulate_at_a_traced_step_equals_simulate_at_that_step():
     """One program for every step: the pilot's metrics at a step are simulate's at that step, every metric (the

@@ -96,9 +96,7 @@ def _run(args) -> int:
     check_out(args.out, OUTPUTS + ("route.png", "lift.png"))
     prefetch("diffsusp.io.plots", "diffsusp.io.layout_plots", "matplotlib.figure", "matplotlib.backends.backend_agg")
 
-    import jax
-
-    from ..core.simulate import SimulationError, check, simulate
+    from ..core.simulate import SimulationError, check
     from ..io import files, report
     from ..setup import build, config
 
@@ -110,7 +108,7 @@ def _run(args) -> int:
         notes.append(text)
         config.warn(text)
 
-    run = build.run(cfg, note, log=stage, ahead=_compile_ahead)
+    run = build.run(cfg, note, log=stage, outputs=True)
     params, opts, wheel = run.params, run.opts, run.wheel
     road = cfg["road"]
     choice = run.choice
@@ -124,7 +122,7 @@ def _run(args) -> int:
 
     stage("[2/3] compiling and running ...")
     t1 = time.perf_counter()
-    result = jax.block_until_ready(simulate(params, wheel, opts))
+    result = _simulate(run)
     wall = time.perf_counter() - t1
     try:
         check(result, opts, params, wheel)
@@ -160,20 +158,20 @@ def _run(args) -> int:
     return EXIT_OK
 
 
-def _compile_ahead(params, wheel, opts):
-    """Compile the run's program on a thread while the next method's pilot runs (``build.run``'s ``ahead``):
-    the run then waits for it, or compiles its own where another method won."""
-    import threading
+def _simulate(run):
+    """The run's Result: where the step's pilot recorded a run's outputs, its program at the chosen step (compiled
+    already), the traces decimated as the run's own; else :func:`diffsusp.simulate.simulate` of the run."""
+    import dataclasses
 
-    from ..core import simulate as S
+    import jax
 
-    def compile_quietly():
-        try:
-            S.simulate.precompile(params, wheel, opts)
-        except Exception:  # noqa: BLE001 - the run compiles it again and reports what goes wrong
-            pass
+    from ..core import simulate as S, stepsize
 
-    threading.Thread(target=compile_quietly, name="compile-ahead").start()
+    if not (run.choice and run.choice.program_dt_s):
+        return jax.block_until_ready(S.simulate(run.params, run.wheel, run.opts))
+    program = stepsize.program_options(run.opts, run.choice.program_dt_s)
+    result = jax.block_until_ready(S.simulate_at(run.params, run.wheel, program, run.opts.dt_s))
+    return result._replace(trace=S.traces_at(result.trace, program, run.opts.dt_s, run.opts.save_every))
 
 
 def _version() -> str:

@@ -325,7 +325,8 @@ def chunk_length(n_steps: int, save_every: int, checkpoint_every: int = 0) -> in
     return max(k, int(round(target / k)) * k)
 
 
-def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None, prepare=None, active=None):
+def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None, prepare=None, active=None,
+               record=None):
     """Run ``carry = step(k, carry)`` for k = 0..n_steps-1 in a checkpointed scan.
 
     The steps are grouped in chunks of about sqrt(n_steps); reverse mode keeps one carry per chunk and
@@ -343,6 +344,9 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
     fewer: the step chooser's pilot, whose step is an argument); the steps past it leave the carry unchanged,
     and a chunk that starts past it is skipped whole. The samples still number those of n_steps: the ones
     before steps past ``active`` are the final carry's, or zeros in a skipped chunk, and are not the run's.
+
+    ``record``: a traced switch of the samples (False: zeros, the sample not computed), so that one program
+    serves runs with and without them.
     """
     limit = n_steps if active is None else active
     k_save = max(save_every, 1)
@@ -354,9 +358,14 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
         new = step(k, c) if prepare is None else step(k, c, x)
         return jax.tree.map(lambda a, b: jnp.where(k < limit, a, b), new, c)
 
+    def zeros(c, k0):  # a sample's shapes alone: the steps are not traced again
+        return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(sample, c, k0))
+
     def block(c, k0_and_inputs):
         k0, xs = k0_and_inputs
-        out = sample(c, k0) if sample is not None else None
+        out = None
+        if sample is not None:
+            out = sample(c, k0) if record is None else jax.lax.cond(record, sample, zeros, c, k0)
         if k_save == 1:
             c = guarded(k0, c, None if xs is None else jax.tree.map(lambda a: a[0], xs))
         else:

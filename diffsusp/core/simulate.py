@@ -140,15 +140,18 @@ def simulate(params: Params, wheel: WheelInput, opts: Options = Options()) -> Re
 
 
 @kept_jit(static_argnames=("opts",))
-def simulate_at(params: Params, wheel: WheelInput, opts: Options, dt_s: Annotated[jax.Array, "()"]) -> Result:
+def simulate_at(params: Params, wheel: WheelInput, opts: Options, dt_s: Annotated[jax.Array, "()"],
+                record: Annotated[jax.Array, "()"] = True) -> Result:
     """:func:`simulate` with the step ``dt_s`` an argument: one compiled program runs at any step (the step
     chooser's pilot, :mod:`diffsusp.stepsize`). ``opts.dt_s`` is the finest step it may be given (the program
     holds ``opts.n_steps`` steps); it takes ``round(opts.duration_s / dt_s)`` of them and skips the rest.
     The metrics are simulate's at that step with the extremes of the cubic between steps (as a chosen step
     takes them, ``Options.cubic_extremes``). The traces hold a sample before every ``opts.save_every``-th of
     the program's ``opts.n_steps`` steps, the run's being those before its own steps only:
-    :func:`traces_at` takes them out at a decimation of the step's."""
-    return _simulate(params, wheel, opts, jnp.asarray(dt_s, dtype=float))
+    :func:`traces_at` takes them out at a decimation of the step's. ``record``: a traced switch of the traces
+    (False: zeros, and the steps skip their samples), so that runs that need only the metrics (the pilot's)
+    and a run that needs the traces share one program."""
+    return _simulate(params, wheel, opts, jnp.asarray(dt_s, dtype=float), jnp.asarray(record, dtype=bool))
 
 
 def traces_at(trace: dict, opts: Options, dt_s: float, save_every: int) -> dict:
@@ -163,21 +166,23 @@ def traces_at(trace: dict, opts: Options, dt_s: float, save_every: int) -> dict:
     return {k: np.asarray(v)[at] for k, v in trace.items()}
 
 
-def _simulate(params: Params, wheel, opts: Options, step_s) -> Result:
-    """:func:`simulate` at the step ``opts.dt_s`` (``step_s`` None) or at a traced ``step_s``."""
+def _simulate(params: Params, wheel, opts: Options, step_s, record=None) -> Result:
+    """:func:`simulate` at the step ``opts.dt_s`` (``step_s`` None) or at a traced ``step_s``; ``record``: None
+    (the traces recorded), or a traced switch of them."""
     _warn_if_float32()
     batched = wheel.h.ndim == 3
     n_batch = wheel.h.shape[0] if batched else None
     p_axes = batch_axes(params, opts, n_batch)
     if batched and opts.method == "rosenbrock-dense":
-        return jax.vmap(_simulate, in_axes=(p_axes, _wheel_axes(wheel), None, None))(params, wheel, opts, step_s)
+        return jax.vmap(_simulate, in_axes=(p_axes, _wheel_axes(wheel), None, None, None))(params, wheel, opts, step_s,
+                                                                                          record)
     if batched and 0 < opts.block < n_batch:
-        return _in_blocks(params, p_axes, wheel, opts, n_batch, step_s)
+        return _in_blocks(params, p_axes, wheel, opts, n_batch, step_s, record)
     dt = opts.dt_s if step_s is None else step_s
     active = None if step_s is None else jnp.round(opts.duration_s / step_s).astype(int)
     run = _prepare(params, wheel, opts, p_axes, dt)
     carry = _start(run, opts, p_axes)
-    carry, trace = _integrate(run, opts, p_axes, carry, active)
+    carry, trace = _integrate(run, opts, p_axes, carry, active, record)
     if M.dense(opts, dt):  # the end of the run is a sample too: a metric still moving there is then no step short
         carry = carry._replace(running=_end_sample(run, opts, carry, opts.n_steps if active is None else active))
     return _finish(run, opts, carry, trace)
@@ -248,7 +253,7 @@ def _rest_carry(opts: Options, wheel, params: Params, x0, st) -> _Carry:
     return _Carry(jnp.zeros(model.layout(opts).size, x0.dtype), running, jnp.asarray(-1), jnp.asarray(-1), None)
 
 
-def _integrate(run: _Run, opts: Options, p_axes, carry: _Carry, active):
+def _integrate(run: _Run, opts: Options, p_axes, carry: _Carry, active, record=None):
     """All the steps in a checkpointed scan, the road sampled a chunk ahead: (carry at the end, traces or None)."""
     return I.scan_steps(
         functools.partial(_step, run, opts),
@@ -259,6 +264,7 @@ def _integrate(run: _Run, opts: Options, p_axes, carry: _Carry, active):
         sample=functools.partial(_record, run, opts, p_axes) if opts.save_every else None,
         prepare=functools.partial(_road_ahead, run, opts),
         active=active,
+        record=record,
     )
 
 
@@ -554,7 +560,7 @@ def _step_statics(params: Params, p_axes, opts: Options, st_b: model.Statics) ->
     return st._replace(accumulator=dataclasses.replace(acc, **spread))
 
 
-def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int, step_s=None) -> Result:
+def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int, step_s=None, record=None) -> Result:
     """A batch of B trajectories as ceil(B / opts.block) equal native blocks, one after the other
     (``lax.map``), padded with copies of the last trajectory to a whole number of blocks; the padding is
     dropped from the results. ``p_axes``: 0 for the per-trajectory params leaves, None for shared ones."""
@@ -577,7 +583,7 @@ def _in_blocks(params: Params, p_axes, wheel, opts: Options, n_batch: int, step_
     def one(block):
         bp, bw = block
         shared = lambda axes, tree, b: over_axes(axes, lambda ax, a, x: a if ax is None else x, tree, b)  # noqa: E731
-        return _simulate(shared(p_axes, params, bp), shared(w_axes, wheel, bw), opts, step_s)
+        return _simulate(shared(p_axes, params, bp), shared(w_axes, wheel, bw), opts, step_s, record)
 
     out = jax.lax.map(one, tuple(mapped))
     return jax.tree.map(lambda a: a.reshape((n_blocks * size,) + a.shape[2:])[:n_batch], out)

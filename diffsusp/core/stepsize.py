@@ -20,11 +20,13 @@ that its designs share one compiled program and its objective stays smooth.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
-import functools
 import math
+import os
 from typing import Callable, NamedTuple, Optional
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -46,6 +48,11 @@ LADDER_RATIO = 2.0 ** 0.25  # successive steps tried grow by at least this facto
 # the onset of an instability (RK4 near its limit: 4e-4 -> 0.14 bar for a 21 % larger step): it fails.
 GROWTH = 4.0
 MAX_DT_S = 0.02  # no step beyond this is tried (50 Hz: the road and wheel-hop content needs more)
+# A pilot's program holds a run's outputs (choose_step's outputs) only where its trace, a sample at every finest
+# step, holds at most this many steps x cylinders (about 56 bytes each), since every pilot run writes that
+# buffer: the default vehicle's 20 s at 0.25 ms (320 000) gains its first call the run's compile; the 6-line
+# module's 20 s (960 000) took as long either way (docs/performance.md).
+OUTPUT_SAMPLES = 500_000
 
 
 class StepChoice(NamedTuple):
@@ -62,6 +69,9 @@ class StepChoice(NamedTuple):
     # Each cylinder's peak flow through its accumulator's throttle, L/min, the largest of the pilot's runs at the
     # reference step (() where unknown)
     peak_flow_L_per_min: tuple = ()
+    # The finest step of the pilot's program where it records a run's outputs (choose_step's outputs): a run at
+    # the chosen step calls that program (program_options); 0 where the program returns the pilot's metrics alone
+    program_dt_s: float = 0.0
 
     def summary(self) -> dict:
         """The choice for summary.json: the step, its error estimate and how it was found."""
@@ -111,8 +121,40 @@ def _ladder(steps: np.ndarray, start: float) -> list:
 
 
 def _pilot(opts: Options):
-    """The compiled pilot of ``opts`` (its dt_s the finest step): (params, wheel, dt) -> metrics, diverged."""
-    return functools.partial(_pilot_run, opts=opts)
+    """The pilot of ``opts`` (its dt_s the finest step): (params, wheel, dt) -> (metrics, diverged) of a batch,
+    each trajectory a call of one compiled single-run program (:func:`_pilot_one`), on a thread per core (a
+    single run's program compiles in about half the time of a native batch's: docs/performance.md)."""
+    from .simulate import _wheel_axes, batch_axes
+
+    def run(params, wheel, dt):
+        if wheel.h.ndim == 2:
+            return jax.block_until_ready(_pilot_one(params, wheel, dt, opts))
+        n = _count(wheel)
+        p_axes, w_axes = batch_axes(params, opts, n), _wheel_axes(wheel)
+        take = lambda axes, tree, i: jax.tree.map(  # noqa: E731
+            lambda ax, a: a if ax is None else a[i], axes, tree, is_leaf=lambda x: x is None)
+        with concurrent.futures.ThreadPoolExecutor(min(n, os.cpu_count() or 1)) as pool:
+            runs = list(pool.map(lambda i: jax.block_until_ready(
+                _pilot_one(take(p_axes, params, i), take(w_axes, wheel, i), dt, opts)), range(n)))
+        return jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *runs)
+
+    return run
+
+
+def _pilot_one(params: Params, wheel: WheelInput, dt, opts: Options, precompile: bool = False):
+    """One trajectory of the pilot: (metrics, diverged). With ``opts.save_every`` (:func:`program_options`) the
+    program is :func:`diffsusp.simulate.simulate_at` itself, the run's whole outputs (its traces switched off
+    here), so that a run at the chosen step calls the program the pilot compiled; else :func:`_pilot_run`'s.
+    ``precompile``: compile it, run nothing (:func:`diffsusp.runtime.kept_jit`'s precompile)."""
+    from .simulate import simulate_at
+
+    if precompile:
+        return (simulate_at.precompile(params, wheel, opts, dt, False) if opts.save_every
+                else _pilot_run.precompile(params, wheel, dt, opts=opts))
+    if not opts.save_every:
+        return _pilot_run(params, wheel, dt, opts=opts)
+    res = simulate_at(params, wheel, opts, dt, False)  # the traces' switch off: the pilot reads the metrics
+    return {k: res.metrics[k] for k in METRICS + (FLOW,)}, res.diverged_step
 
 
 @kept_jit(static_argnames=("opts",))
@@ -125,22 +167,22 @@ def _pilot_run(params: Params, wheel: WheelInput, dt, opts: Options):
     return {k: res.metrics[k] for k in METRICS + (FLOW,)}, res.diverged_step
 
 
-def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
-                max_dt_s: float = MAX_DT_S, log: Optional[Callable[[str], None]] = None,
-                stability_margin: float = 1.0) -> StepChoice:
-    """The largest step whose pressure band and peak errors stay within ``tolerance_bar`` (see the module).
+def program_options(opts: Options, program_dt_s: float) -> Options:
+    """The options of a pilot's program that records a run's outputs (``choose_step(..., outputs=True)``):
+    ``opts`` (the run's, at any step) built for the finest step ``program_dt_s`` (its StepChoice's), a trace
+    sample at every step, which :func:`diffsusp.simulate.traces_at` decimates as the run's ``save_every``."""
+    return dataclasses.replace(opts, dt_s=program_dt_s, save_every=1)
 
-    Args:
-        params, wheel: the pilot, as :func:`~diffsusp.simulate.simulate` takes them (a batch of roads, params
-            per trajectory for several designs).
-        opts: the run's structure (method, groups, duration, window); its dt_s is ignored.
-        tolerance_bar: the error allowed on the band and peak, bar.
-        max_dt_s: the largest step to try (the stability limit of the linearised model, from the caller).
-        log: called with one line per trial.
-        stability_margin: where the ladder ends at an instability (a step that diverged or whose error grew
-            past :data:`GROWTH`), the chosen step is at most that step over this factor (an explicit method's
-            margin for the roads the pilot did not see).
-    """
+
+class _Plan(NamedTuple):
+    probed: np.ndarray  # the lattice the ladder climbs (past the cap by a stability margin)
+    steps: np.ndarray  # those that may be chosen
+    reference_dt_s: float  # the first reference step
+    program: Options  # the pilot program's options: its dt_s the finest step it may be given
+
+
+def _plan(params: Params, opts: Options, max_dt_s: float, stability_margin: float, outputs: bool) -> _Plan:
+    """The steps :func:`choose_step` may try and the options of its program."""
     duration = opts.duration_s
     hi = min(max_dt_s, MAX_DT_S)
     # With a stability margin the ladder goes on past the tolerance and the cap, for stability only.
@@ -158,10 +200,55 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
     h_ref = float(below[-1] if below.size else steps[0])
     finest = steps[steps <= h_ref / 2**REFERENCE_HALVINGS * (1 + 1e-9)]
     fine = float(finest[-1]) if finest.size else h_ref
+    program = (program_options(opts, fine) if outputs and duration / fine * opts.n_cylinders <= OUTPUT_SAMPLES
+               else dataclasses.replace(opts, dt_s=fine, save_every=0))
+    return _Plan(probed, steps, h_ref, program)
+
+
+def precompile(params: Params, wheel: WheelInput, opts: Options, max_dt_s: float = MAX_DT_S,
+               stability_margin: float = 1.0, outputs: bool = False) -> None:
+    """Start compiling the program :func:`choose_step` with these arguments will run, on a thread (its first
+    call waits for it), so that the caller's checks run meanwhile. ``wheel``: one of the pilot's trajectories
+    (its shapes are the program's)."""
+    import threading
+
+    program = _plan(params, opts, max_dt_s, stability_margin, outputs).program
+
+    def compile_quietly():
+        try:
+            _pilot_one(params, wheel, jnp.asarray(program.dt_s), program, precompile=True)
+        except Exception:  # noqa: BLE001 - the pilot compiles it again and reports what goes wrong
+            pass
+
+    threading.Thread(target=compile_quietly, name="compile-pilot", daemon=True).start()
+
+
+def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,
+                max_dt_s: float = MAX_DT_S, log: Optional[Callable[[str], None]] = None,
+                stability_margin: float = 1.0, outputs: bool = False) -> StepChoice:
+    """The largest step whose pressure band and peak errors stay within ``tolerance_bar`` (see the module).
+
+    Args:
+        params, wheel: the pilot, as :func:`~diffsusp.simulate.simulate` takes them (a batch of roads, params
+            per trajectory for several designs).
+        opts: the run's structure (method, groups, duration, window); its dt_s is ignored.
+        tolerance_bar: the error allowed on the band and peak, bar.
+        max_dt_s: the largest step to try (the stability limit of the linearised model, from the caller).
+        log: called with one line per trial.
+        stability_margin: where the ladder ends at an instability (a step that diverged or whose error grew
+            past :data:`GROWTH`), the chosen step is at most that step over this factor (an explicit method's
+            margin for the roads the pilot did not see).
+        outputs: the pilot's program records a run's whole outputs (every metric, a trace sample every step),
+            where that trace is at most :data:`OUTPUT_SAMPLES` long: a single run at the chosen step then needs
+            no program of its own (:func:`program_options` of the choice's ``program_dt_s``).
+    """
+    duration = opts.duration_s
+    probed, steps, h_ref, program = _plan(params, opts, max_dt_s, stability_margin, outputs)
+    hi, fine = min(max_dt_s, MAX_DT_S), program.dt_s
     if log:
         log(f"      choosing the step for {tolerance_bar:g} bar: a pilot of {_count(wheel)} run(s) of "
             f"{duration:g} s ({opts.method}), one program for every step tried ...")
-    run = _pilot(dataclasses.replace(opts, dt_s=fine, save_every=0))
+    run = _pilot(program)
     p = ORDER[opts.method]
     cache, flows = {}, {}
 
@@ -218,7 +305,8 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
         log(f"      unstable at {unstable_at * 1e3:.4g} ms: the step {stability_margin:g}x inside it, "
             f"{chosen * 1e3:.4g} ms")
     return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel), opts.method,
-                      peak_flow_L_per_min=flows.get(h_ref, ()))
+                      peak_flow_L_per_min=flows.get(h_ref, ()),
+                      program_dt_s=fine if program.save_every else 0.0)
 
 
 def _count(wheel) -> int:

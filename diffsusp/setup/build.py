@@ -16,6 +16,7 @@ bad road profile; it warns for a precharge that keeps the accumulators empty and
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from typing import Any, Callable, Optional, Sequence
@@ -67,16 +68,29 @@ def throttle_tangent(params, opts, flow_L_per_min):
     left's 17.8 L/min, against 421 1/s, the fastest mode at rest)."""
     import numpy as np
 
-    from ..core import hydraulics as H
     from ..core import model
 
     lay = model.layout(opts)
-    n = opts.n_cylinders
-    acc, oil = model.cylinder_accumulator(params.accumulator, opts), params.oil  # per-group values spread
-    flow = np.broadcast_to(np.asarray(flow_L_per_min, float) * U.LITRE / 60.0, (n,))
+    flow = np.broadcast_to(np.asarray(flow_L_per_min, float) * U.LITRE / 60.0, (opts.n_cylinders,))
     diagonal = np.zeros(lay.size)
-    diagonal[np.arange(lay.size)[lay.flow]] = -np.asarray(acc.connected * H.throttle_stiffness(flow, acc, oil))
+    diagonal[np.arange(lay.size)[lay.flow]] = -np.asarray(_throttle_program()(params, flow, opts))
     return diagonal
+
+
+@functools.lru_cache(maxsize=1)
+def _throttle_program():
+    """Each cylinder's connected throttle stiffness at a flow, (params, flow m^3/s, opts) -> 1/s, as one compiled
+    program (operation by operation it compiles a program per operation: 0.3 s of a command's start)."""
+    import jax
+
+    from ..core import hydraulics as H
+    from ..core import model
+
+    def stiffness(params, flow, opts):
+        acc = model.cylinder_accumulator(params.accumulator, opts)  # per-group values spread
+        return acc.connected * H.throttle_stiffness(flow, acc, params.oil)
+
+    return jax.jit(stiffness, static_argnums=(2,))
 
 
 def step_check(params, opts, warn: Callable[[str], None] = C.warn, chosen: bool = False) -> float:
@@ -379,42 +393,62 @@ _CHOICES: dict = {}
 
 
 def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optional[Callable[[str], None]] = None,
-                exclude: Sequence[str] = (), on_choice: Optional[Callable[[Any], None]] = None):
+                exclude: Sequence[str] = (), outputs: bool = False):
     """The step that solver.dt_s = "auto" stands for (a :class:`diffsusp.stepsize.StepChoice`), None where it
     is a number: :func:`diffsusp.stepsize.choose_step` on :func:`pilot_roads` of each config of ``variants``
     (default: ``cfg`` alone; a study passes the designs and roads of its range), the smallest of their steps,
     each within the stability limit of the linearised model. Where solver.method is "auto" too, the method
     is chosen with it (:func:`_auto_method`), from :data:`AUTO_METHODS` but those in ``exclude`` (a
-    Monte-Carlo study's fallback method). Kept per process for the same configs, and on
-    disk beside the compiled programs (:func:`diffsusp.runtime.step_cache_dir`) for the same configs and model
-    code: a second command with the same vehicle and road reads the step instead of running the pilot."""
-    import json
-
+    Monte-Carlo study's fallback method). ``outputs``: the pilot's program records a run's whole outputs, so
+    that a single run at the chosen step calls it (:func:`diffsusp.stepsize.program_options`). Kept per process
+    for the same configs, and on disk beside the compiled programs (:func:`diffsusp.runtime.step_cache_dir`)
+    for the same configs and model code: a second command with the same vehicle and road reads the step
+    instead of running the pilot."""
     if cfg["solver"]["dt_s"] != C.AUTO:
         return None
     variants = [cfg] if variants is None else list(variants)
     exclude = tuple(exclude) if cfg["solver"]["method"] == C.AUTO else ()  # a given method is run as given
-    key = json.dumps([[v[name] for name in C.SECTIONS] for v in variants] + [list(exclude)], sort_keys=True,
-                     default=str)
-    if key in _CHOICES:
-        return _CHOICES[key]
-    path = _kept_choice_path(key, variants)
-    best = _read_choice(path)
+    key, path, best = _known_choice(variants, exclude)
     if best is not None:
-        if log is not None:
+        if log is not None and key not in _CHOICES:
             log(f"      step {best.dt_s * 1e3:.4g} ms: chosen by an earlier run of this config and model code "
                 f"(kept in {os.path.dirname(path)})")
         _CHOICES[key] = best
         return best
     method = cfg["solver"]["method"]
-    best = (_auto_method(variants, log, exclude, on_choice) if method == C.AUTO
-            else _smallest_step(variants, method, log))
+    best = (_auto_method(variants, log, exclude, outputs) if method == C.AUTO
+            else _smallest_step(variants, method, log, outputs=outputs))
     _CHOICES[key] = best
     _keep_choice(path, best)
     return best
 
 
-def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None, stability_margin: float = 1.0):
+def _known_choice(variants, exclude=()):
+    """(key, file, choice) of a step choice: the choice made already in this process or kept on disk, else None."""
+    import json
+
+    key = json.dumps([[v[name] for name in C.SECTIONS] for v in variants] + [list(exclude)], sort_keys=True,
+                     default=str)
+    if key in _CHOICES:
+        return key, None, _CHOICES[key]
+    path = _kept_choice_path(key, variants)
+    return key, path, _read_choice(path)
+
+
+def _compile_pilot_ahead(cfg: dict, params, wheel, variants, outputs: bool):
+    """Start compiling the first pilot's program (:func:`diffsusp.stepsize.precompile`) on a thread while the
+    checks at rest run; nothing where the step is known already (chosen in this process or kept)."""
+    from ..core import stepsize
+
+    if _known_choice([cfg] if variants is None else list(variants))[2] is not None:
+        return
+    method = AUTO_METHODS[0] if cfg["solver"]["method"] == C.AUTO else cfg["solver"]["method"]
+    stepsize.precompile(params, wheel, to_options(cfg, dt_s=stepsize.REFERENCE_DT_S, method=method),
+                        outputs=outputs)
+
+
+def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None, stability_margin: float = 1.0,
+                   outputs: bool = False):
     """The smallest of the steps :func:`stable_choice` chooses for ``method`` on each config of ``variants``, with
     the largest of their peak throttle flows."""
     import numpy as np
@@ -425,7 +459,7 @@ def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None,
     for v in variants:
         params, opts = to_params(v), to_options(v, dt_s=stepsize.REFERENCE_DT_S, method=method)
         choice = stable_choice(params, pilot_roads(v), opts, v["solver"]["tolerance_bar"], log, max_dt_s,
-                               stability_margin)
+                               stability_margin, outputs)
         flows.append(choice.peak_flow_L_per_min)
         if best is None or choice.dt_s < best.dt_s:
             best = choice
@@ -475,7 +509,7 @@ def method_cap(variants, method: str, flow_L_per_min=()) -> float:
     return min(stepsize.MAX_DT_S, STABILITY_LIMIT[method] / WARN_FACTOR / rate) if rate > 0 else stepsize.MAX_DT_S
 
 
-def _auto_method(variants, log, exclude=(), on_choice=None):
+def _auto_method(variants, log, exclude=(), outputs=False):
     """solver.method = "auto": the step choice of the cheapest method (:func:`cost_of`) among
     :data:`AUTO_METHODS` whose pilot meets solver.tolerance_bar within :func:`method_cap` (where none
     does, the most accurate). A method is tried only if it could be cheaper than the best so far at its
@@ -499,7 +533,7 @@ def _auto_method(variants, log, exclude=(), on_choice=None):
         if log:
             log(f"      method {method} (solver.method = \"{C.AUTO}\"): steps up to {cap * 1e3:.3g} ms")
         try:
-            choice = _smallest_step(variants, method, log, cap, WARN_FACTOR if method == "rk4" else 1.0)
+            choice = _smallest_step(variants, method, log, cap, WARN_FACTOR if method == "rk4" else 1.0, outputs)
         except ConfigError as e:
             refused = refused or e
             rows.append((method, None, None, None, f"no step: {e.allowed}"))
@@ -509,8 +543,6 @@ def _auto_method(variants, log, exclude=(), on_choice=None):
                      "meets the tolerance" if meets(choice) else "misses the tolerance"))
         if best is None or rank(choice) > rank(best):
             best = choice
-            if on_choice is not None:  # the best so far, while the next method's pilot runs
-                on_choice(best)
     if best is None:
         raise refused
     others = [r for r in rows if r[0] != best.method]
@@ -594,19 +626,22 @@ def unmet_tolerance(choice) -> Optional[str]:
 
 
 def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Callable[[str], None]] = None,
-                  max_dt_s: Optional[float] = None, stability_margin: float = 1.0):
+                  max_dt_s: Optional[float] = None, stability_margin: float = 1.0, outputs: bool = False):
     """:func:`diffsusp.stepsize.choose_step` within the stability limit of the linearised model: each step
     :func:`step_check` refuses lowers the cap (``max_dt_s``, default the chooser's own) below it and the pilot
     (its program kept) tries again. A design unstable at rest is refused first: no step would pass, and every
-    try would run the pilot again."""
+    try would run the pilot again. The check's program of the step's amplification compiles on a thread
+    while the pilot's does."""
     from ..core import stepsize
 
     unstable_check(params, opts)
+    if opts.method == "rosenbrock":
+        _precompile_amplification(params, opts)
     cap = stepsize.MAX_DT_S if max_dt_s is None else max_dt_s
     for attempt in range(4):
         try:
             choice = stepsize.choose_step(params, wheels, opts, tolerance_bar, max_dt_s=cap, log=log,
-                                          stability_margin=stability_margin)
+                                          stability_margin=stability_margin, outputs=outputs)
         except ValueError as e:
             raise ConfigError("solver.dt_s", C.AUTO, f"a step given as a number: {e}") from None
         try:
@@ -617,6 +652,25 @@ def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Call
             cap = (stable_step(params, opts, choice.dt_s) if attempt == 0 else choice.dt_s / 2) * (1 - 1e-6)
     raise ConfigError("solver.dt_s", C.AUTO, f"a step given as a number: no step up to {cap:.3g} s that the pilot tried "
                                            f"is stable for method {opts.method}")
+
+
+def _precompile_amplification(params, opts):
+    """Start compiling :func:`diffsusp.model.step_amplification`'s program on a thread (a later call waits for
+    it): the pilot's compile holds one core, this the other."""
+    import threading
+
+    from ..core import model
+
+    structure = _structure(opts)
+    J = model.linearise(params, structure)  # compiled already: the check at rest ran it
+
+    def compile_quietly():
+        try:
+            model._step_amplification.precompile(J, params, structure, opts.dt_s)
+        except Exception:  # noqa: BLE001 - the check compiles it again and reports what goes wrong
+            pass
+
+    threading.Thread(target=compile_quietly, name="compile-amplification", daemon=True).start()
 
 
 def stable_step(params, opts, dt_s: float) -> float:
@@ -769,11 +823,11 @@ def at_rest(cfg: dict, refuse_unstable: bool = True, **options) -> Run:
 
 
 def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[[str], None]] = None,
-        variants: Optional[Sequence[dict]] = None, *, ahead: Optional[Callable] = None, **options) -> Run:
+        variants: Optional[Sequence[dict]] = None, *, outputs: bool = False, **options) -> Run:
     """The :class:`Run` of a resolved config, after the checks that need the model.
 
-    ``ahead(params, wheel, opts)``: called with the run's arguments as soon as a method's pilot has chosen
-    its step ("auto"), before the next method's pilot runs: the command line starts compiling the run there.
+    ``outputs``: the pilot of an "auto" step records a run's whole outputs (:func:`step_choice`), so that the
+    run at the chosen step calls the pilot's program (the command line's single run).
     ``options``: fields of :class:`~diffsusp.params.Options` a study sets beyond the config (its decimation,
     or a function of the step giving it); the checks see the options the run will have. Where solver.dt_s is
     "auto", the step is chosen (:func:`step_choice` with a study's ``variants``, its trials reported through
@@ -823,9 +877,9 @@ def run(cfg: dict, warn: Callable[[str], None] = C.warn, log: Optional[Callable[
                        "those accumulators stay empty (inactive) at rest")
     wheel = wheel_input(cfg, pending.append)  # before the step check: a bad profile is reported without compiling
     if auto:  # the chooser checked its step's stability (no margin warning for a chosen step)
+        _compile_pilot_ahead(cfg, params, wheel, variants, outputs)
         unstable_check(params, opts)
-        ahead_of = None if ahead is None else (lambda c: ahead(params, wheel, options_at(c.dt_s, c.method)))
-        choice = step_choice(cfg, variants, log, on_choice=ahead_of)
+        choice = step_choice(cfg, variants, log, outputs=outputs)
         opts = options_at(choice.dt_s, choice.method)
         pending += [text] if (text := unmet_tolerance(choice)) else []
     else:
