@@ -161,8 +161,6 @@ def _run(args) -> int:
 def _simulate(run):
     """The run's Result: where the step's pilot recorded a run's outputs, its program at the chosen step (compiled
     already), the traces decimated as the run's own; else :func:`diffsusp.simulate.simulate` of the run."""
-    import dataclasses
-
     import jax
 
     from ..core import simulate as S, stepsize

@@ -358,8 +358,8 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
         new = step(k, c) if prepare is None else step(k, c, x)
         return jax.tree.map(lambda a, b: jnp.where(k < limit, a, b), new, c)
 
-    def zeros(c, k0):  # a sample's shapes alone: the steps are not traced again
-        return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(sample, c, k0))
+    def zeros(c, k0, lead=()):  # a sample's shapes alone (the steps are not traced again), of ``lead`` samples
+        return jax.tree.map(lambda a: jnp.zeros(lead + a.shape, a.dtype), jax.eval_shape(sample, c, k0))
 
     def block(c, k0_and_inputs):
         k0, xs = k0_and_inputs
@@ -385,10 +385,7 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
         taken = chunk_body
 
         def skipped(c, k0):  # zeros of a chunk's samples (n_inner of them): a chunk past the run records none
-            if sample is None:
-                return c, None
-            one = jax.eval_shape(sample, c, k0)  # a sample's shapes alone: the steps are not traced again
-            return c, jax.tree.map(lambda a: jnp.zeros((n_inner,) + a.shape, a.dtype), one)
+            return c, None if sample is None else zeros(c, k0, (n_inner,))
 
         chunk_body = lambda c, k0: jax.lax.cond(k0 < active, taken, skipped, c, k0)  # noqa: E731
 

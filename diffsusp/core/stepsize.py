@@ -1,6 +1,6 @@
 """The integration step chosen from a tolerance on the pressure metrics (docs/model.md section 6).
 
-:func:`choose_step` runs a pilot: the given roads and designs, as one native batch, through one compiled
+:func:`choose_step` runs a pilot: the given roads and designs, each a call of one compiled single-run
 program whose step is an argument (:func:`diffsusp.simulate.simulate_at`), at a reference step and then at
 growing steps on a ladder. The error of a step is the largest difference, over the pilot's trajectories and
 cylinders, of its pressure band and peak from the reference's, plus the reference's own error (estimated by
@@ -23,7 +23,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import math
-import os
 from typing import Callable, NamedTuple, Optional
 
 import jax
@@ -33,7 +32,7 @@ import numpy as np
 from .integrate import ORDER
 from .params import Options, Params
 from .road import WheelInput
-from ..runtime import kept_jit
+from ..runtime import kept_jit, usable_cores
 
 TOLERANCE_BAR = 0.05  # the default: a band is read to about 0.1 bar
 SAFETY = 0.5  # the pilot's error must stay within this fraction of the tolerance
@@ -133,7 +132,7 @@ def _pilot(opts: Options):
         p_axes, w_axes = batch_axes(params, opts, n), _wheel_axes(wheel)
         take = lambda axes, tree, i: jax.tree.map(  # noqa: E731
             lambda ax, a: a if ax is None else a[i], axes, tree, is_leaf=lambda x: x is None)
-        with concurrent.futures.ThreadPoolExecutor(min(n, os.cpu_count() or 1)) as pool:
+        with concurrent.futures.ThreadPoolExecutor(min(n, usable_cores())) as pool:
             runs = list(pool.map(lambda i: jax.block_until_ready(
                 _pilot_one(take(p_axes, params, i), take(w_axes, wheel, i), dt, opts)), range(n)))
         return jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *runs)
@@ -175,6 +174,8 @@ def program_options(opts: Options, program_dt_s: float) -> Options:
 
 
 class _Plan(NamedTuple):
+    """What a pilot may try: its steps and its program."""
+
     probed: np.ndarray  # the lattice the ladder climbs (past the cap by a stability margin)
     steps: np.ndarray  # those that may be chosen
     reference_dt_s: float  # the first reference step
