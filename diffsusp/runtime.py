@@ -371,14 +371,18 @@ def _on_one_device(x) -> bool:
 
 
 def _committed(leaves: list) -> list:
-    """The leaves on one device, committed to it (the device of those already committed, else the default): a
-    program is compiled for how its arguments are placed, so that host arrays (uncommitted) and another
-    program's outputs (committed) would each compile the same kept program once."""
+    """The leaves on one device, committed to it (the device of those already committed, else the process's
+    default: its first local one in a run of several processes): a program is compiled for how its arguments
+    are placed, so that host arrays (uncommitted) and another program's outputs (committed) would each compile
+    the same kept program once."""
     import jax
 
     device = next((next(iter(x.sharding.device_set)) for x in leaves if isinstance(x, jax.Array) and x.committed),
                   None)
-    return jax.device_put(leaves, device or jax.devices()[0])
+    if device is None:
+        default = jax.config.jax_default_device
+        device = default if isinstance(default, jax.Device) else jax.local_devices()[0]
+    return jax.device_put(leaves, device)
 
 
 def _strongly_typed(leaves: list) -> tuple:
