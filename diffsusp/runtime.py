@@ -289,22 +289,26 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
     lock = threading.Lock()
 
     def resolve(args, kwargs, compile_now=False):
-        """(the jitted function to call, None, None), or (it, the kept program's future, the leaves); with
-        ``compile_now`` the program this call makes is compiled before its future is set."""
+        """(a call of the jitted function with the arguments bound, None, None), or (that call, the kept
+        program's future, the leaves); with ``compile_now`` the program this call makes is compiled before its
+        future is set. Bound, defaults applied, an argument given or left at its default is one call form: jit
+        traces a call of 4 positional arguments and one of 5 as two programs."""
         bound = signature.bind(*args, **kwargs)
         bound.apply_defaults()
+        plain_call = functools.partial(_call_bound, jitted, bound)
         static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
         names = tuple(k for k in bound.arguments if k not in static_argnames)
         leaves, tree = jax.tree_util.tree_flatten(tuple(bound.arguments[k] for k in names))
         if not all(_on_one_device(x) for x in leaves):  # inside a trace (compiled with it), or sharded
-            return jitted, None, None
+            return plain_call, None, None
         fast = bool(quick(bound.arguments) if callable(quick) else quick)
         fast = fast and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", "")
-        plain = jitted_quick if fast else jitted
+        leaves, avals = _strongly_typed(leaves)  # a weak type and a strong one: one program, not two
+        bound.arguments.update(zip(names, tree.unflatten(leaves)))
+        plain = functools.partial(_call_bound, jitted_quick if fast else jitted, bound)
         folder = program_cache_dir()
         if folder is None or not jax.config.jax_enable_x64 or not _can_export():
             return plain, None, None
-        leaves, avals = _strongly_typed(leaves)
         key = hashlib.sha256(repr((name, sorted(static.items()), names, str(tree), [str(a) for a in avals],
                                    package_hash(), jax.__version__, sys.version_info[:2], jax.default_backend(),
                                    [getattr(jax.config, k, None) for k in _TRACING_OPTIONS])).encode()).hexdigest()
@@ -330,7 +334,7 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
         plain, future, leaves = resolve(args, kwargs)
         program = future and future.result()  # waits for a compile that another thread started (precompile)
         if program is None:
-            return plain(*args, **kwargs)
+            return plain()
         caller, out_tree = program
         return out_tree.unflatten(caller(*_committed(leaves)))
 
@@ -343,6 +347,11 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
     call.lower, call.trace, call.eval_shape, call.jitted = jitted.lower, jitted.trace, jitted.eval_shape, jitted
     call.precompile = precompile
     return call
+
+
+def _call_bound(jitted, bound):
+    """``jitted`` called with bound arguments, as they are bound (positional, keyword-only by name)."""
+    return jitted(*bound.args, **bound.kwargs)
 
 
 @functools.lru_cache(maxsize=1)

@@ -345,3 +345,33 @@ def test_host_arrays_and_another_programs_outputs_run_one_compiled_program(monke
         jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles == []
     np.testing.assert_array_equal(second[1], first[1])  # one compiled program computes both
+
+
+def test_without_a_cache_folder_a_default_left_out_and_a_weak_float_run_one_program(monkeypatch):
+    """With no program kept (``--no-compile-cache``, a library run) the call goes to jit with its arguments
+    bound, defaults applied, and weakly typed float64s made strong: ``f(x, y)`` and ``f(x, y, 2.0)``, a Python
+    float and a float64 array, compile one program (jit alone traces each form anew)."""
+    import jax
+    import jax.numpy as jnp
+
+    monkeypatch.setattr(runtime, "program_cache_dir", lambda: None)
+    compiles = []
+
+    def listener(name, secs, **kw):
+        if name.endswith("backend_compile_duration"):
+            compiles.append(kw.get("fun_name"))
+
+    def scaled(x, y, scale=2.0):
+        return x * scale + y
+
+    f = runtime.kept_jit(scaled)
+    x, y = np.linspace(0.0, 1.0, 5), np.arange(5.0)
+    first = f(x, y)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        outs = [f(x, y, 2.0), f(x, y, scale=jnp.asarray(2.0)), f(x, y, np.float64(2.0))]
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    for out in outs:
+        np.testing.assert_array_equal(out, first)  # one compiled program computes them all
