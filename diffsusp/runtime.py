@@ -349,6 +349,21 @@ def kept_jit(fun=None, *, static_argnames: tuple = (), quick=False):
     return call
 
 
+def precompile_in_background(kept, *args, name: str = "precompile", **kwargs) -> None:
+    """Start ``kept.precompile(*args, **kwargs)`` (a :func:`kept_jit` function's) on a daemon thread, so that the
+    caller computes something else meanwhile (a later call waits for it; the process's exit does not). A
+    failure is left to that call, which compiles the program again and reports it."""
+    import threading
+
+    def compile_quietly():
+        try:
+            kept.precompile(*args, **kwargs)
+        except Exception:  # noqa: BLE001 - the call that needs the program reports what goes wrong
+            pass
+
+    threading.Thread(target=compile_quietly, name=name, daemon=True).start()
+
+
 def _call_bound(jitted, bound):
     """``jitted`` called with bound arguments, as they are bound (positional, keyword-only by name)."""
     return jitted(*bound.args, **bound.kwargs)

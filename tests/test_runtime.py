@@ -1,6 +1,7 @@
 """Tests of diffsusp.runtime's default CPU device count: the cores this process may use, 1 where JAX computes
 on an accelerator or the user's XLA_FLAGS or JAX_NUM_CPU_DEVICES already sets the count."""
 
+import contextlib
 import os
 
 import numpy as np
@@ -320,6 +321,25 @@ def test_a_short_single_run_is_built_quickly_only_where_it_runs_once():
     assert not S._short_single({"wheel": wheel, "opts": short})
 
 
+@contextlib.contextmanager
+def _compiles(*functions):
+    """The programs of ``functions`` (their names) XLA compiles inside the block, from JAX's compile events; the
+    operations run one by one around them (a conversion compiled once a process) are not counted."""
+    import jax
+
+    names = []
+
+    def listener(name, secs, **kw):
+        if name.endswith("backend_compile_duration") and kw.get("fun_name") in [f"jit({f})" for f in functions]:
+            names.append(kw.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
 def test_host_arrays_and_another_programs_outputs_run_one_compiled_program(monkeypatch, tmp_path):
     """A program compiles for how its arguments are placed: host arrays (uncommitted) and a kept program's
     outputs (committed to their device) would each compile it once. The kept program commits its arguments to
@@ -328,21 +348,13 @@ def test_host_arrays_and_another_programs_outputs_run_one_compiled_program(monke
     import jax
 
     monkeypatch.setattr(runtime, "program_cache_dir", lambda: str(tmp_path))
-    compiles = []
-
-    def listener(name, secs, **kw):
-        if name.endswith("backend_compile_duration"):
-            compiles.append(kw.get("fun_name"))
     f = runtime.kept_jit(_body, static_argnames=("scale",))
     x, y = np.linspace(0.0, 1.0, 5), np.arange(3.0)
     first = f(x, y, scale=2.0)  # host arrays
     placed = jax.device_put(x, jax.devices()[0]), jax.device_put(y, jax.devices()[0])
     assert all(a.committed for a in placed)
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with _compiles("call", "_body") as compiles:  # the kept program's caller, or the function's own jit
         second = f(*placed, scale=2.0)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles == []
     np.testing.assert_array_equal(second[1], first[1])  # one compiled program computes both
 
@@ -355,23 +367,14 @@ def test_without_a_cache_folder_a_default_left_out_and_a_weak_float_run_one_prog
     import jax.numpy as jnp
 
     monkeypatch.setattr(runtime, "program_cache_dir", lambda: None)
-    compiles = []
-
-    def listener(name, secs, **kw):
-        if name.endswith("backend_compile_duration"):
-            compiles.append(kw.get("fun_name"))
-
     def scaled(x, y, scale=2.0):
         return x * scale + y
 
     f = runtime.kept_jit(scaled)
     x, y = np.linspace(0.0, 1.0, 5), np.arange(5.0)
     first = f(x, y)
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
+    with _compiles("scaled") as compiles:
         outs = [f(x, y, 2.0), f(x, y, scale=jnp.asarray(2.0)), f(x, y, np.float64(2.0))]
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles == []
     for out in outs:
         np.testing.assert_array_equal(out, first)  # one compiled program computes them all

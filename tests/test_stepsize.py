@@ -77,7 +77,8 @@ def test_a_pilot_holding_the_runs_outputs_runs_the_run_in_its_program():
     gives the run: its metrics those of the samples off (bit for bit: one program computes both), its traces
     the run's samples (zeros with them off). That they are simulate's at that step: the slow test below."""
     choice = stepsize.choose_step(PARAMS, pilot_roads(), OPTS, 0.05, outputs=True)
-    assert 0 < choice.program_dt_s <= 1e-3 / 4 * (1 + 1e-9) and choice.dt_s > choice.program_dt_s
+    finest = stepsize.REFERENCE_DT_S / 2 ** stepsize.REFERENCE_HALVINGS  # the program's step at most
+    assert 0 < choice.program_dt_s <= finest * (1 + 1e-9) and choice.dt_s > choice.program_dt_s
     program = stepsize.program_options(OPTS, choice.program_dt_s)
     one = jax.tree.map(lambda a: a[0], pilot_roads())
     on, off = (simulate_at(PARAMS, one, program, choice.dt_s, record) for record in (True, False))
@@ -87,10 +88,11 @@ def test_a_pilot_holding_the_runs_outputs_runs_the_run_in_its_program():
     trace = traces_at(on.trace, program, choice.dt_s, 1)
     n = round(DURATION_S / choice.dt_s)
     np.testing.assert_allclose(trace["t_s"], np.arange(n) * choice.dt_s, rtol=0, atol=1e-9)
-    assert np.all(np.abs(trace["pressure_bar"] - 213.0) < 100.0)  # about the static pressure, every sample
+    static = np.asarray(on.metrics["static_pressure_bar"])
+    assert np.all(np.abs(trace["pressure_bar"] - static) < 0.5 * static)  # every sample a run's, none a zero
     # Without outputs, or where the trace would be too long, the program holds the pilot's metrics alone.
     assert stepsize._plan(PARAMS, OPTS, stepsize.MAX_DT_S, 1.0, False).program.save_every == 0
-    long = dataclasses.replace(OPTS, duration_s=stepsize.OUTPUT_SAMPLES * 1e-3 / 4 / OPTS.n_cylinders * 1.5)
+    long = dataclasses.replace(OPTS, duration_s=1.5 * stepsize.OUTPUT_SAMPLES * finest / OPTS.n_cylinders)
     assert stepsize._plan(PARAMS, long, stepsize.MAX_DT_S, 1.0, True).program.save_every == 0
 
 

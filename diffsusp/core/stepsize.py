@@ -32,7 +32,7 @@ import numpy as np
 from .integrate import ORDER
 from .params import Options, Params
 from .road import WheelInput
-from ..runtime import kept_jit, usable_cores
+from ..runtime import kept_jit, precompile_in_background, usable_cores
 
 TOLERANCE_BAR = 0.05  # the default: a band is read to about 0.1 bar
 SAFETY = 0.5  # the pilot's error must stay within this fraction of the tolerance
@@ -140,16 +140,13 @@ def _pilot(opts: Options):
     return run
 
 
-def _pilot_one(params: Params, wheel: WheelInput, dt, opts: Options, precompile: bool = False):
+def _pilot_one(params: Params, wheel: WheelInput, dt, opts: Options):
     """One trajectory of the pilot: (metrics, diverged). With ``opts.save_every`` (:func:`program_options`) the
     program is :func:`diffsusp.simulate.simulate_at` itself, the run's whole outputs (its traces switched off
-    here), so that a run at the chosen step calls the program the pilot compiled; else :func:`_pilot_run`'s.
-    ``precompile``: compile it, run nothing (:func:`diffsusp.runtime.kept_jit`'s precompile)."""
+    here), so that a run at the chosen step calls the program the pilot compiled; else :func:`_pilot_run`'s
+    (:func:`precompile` starts either with these arguments)."""
     from .simulate import simulate_at
 
-    if precompile:
-        return (simulate_at.precompile(params, wheel, opts, dt, False) if opts.save_every
-                else _pilot_run.precompile(params, wheel, dt, opts=opts))
     if not opts.save_every:
         return _pilot_run(params, wheel, dt, opts=opts)
     res = simulate_at(params, wheel, opts, dt, False)  # the traces' switch off: the pilot reads the metrics
@@ -211,17 +208,14 @@ def precompile(params: Params, wheel: WheelInput, opts: Options, max_dt_s: float
     """Start compiling the program :func:`choose_step` with these arguments will run, on a thread (its first
     call waits for it), so that the caller's checks run meanwhile. ``wheel``: one of the pilot's trajectories
     (its shapes are the program's)."""
-    import threading
+    from .simulate import simulate_at
 
     program = _plan(params, opts, max_dt_s, stability_margin, outputs).program
-
-    def compile_quietly():
-        try:
-            _pilot_one(params, wheel, jnp.asarray(program.dt_s), program, precompile=True)
-        except Exception:  # noqa: BLE001 - the pilot compiles it again and reports what goes wrong
-            pass
-
-    threading.Thread(target=compile_quietly, name="compile-pilot", daemon=True).start()
+    dt = jnp.asarray(program.dt_s)
+    if program.save_every:  # the arguments of _pilot_one's calls, the traces switched off
+        precompile_in_background(simulate_at, params, wheel, program, dt, False, name="compile-pilot")
+    else:
+        precompile_in_background(_pilot_run, params, wheel, dt, opts=program, name="compile-pilot")
 
 
 def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar: float = TOLERANCE_BAR,

@@ -657,20 +657,13 @@ def stable_choice(params, wheels, opts, tolerance_bar: float, log: Optional[Call
 def _precompile_amplification(params, opts):
     """Start compiling :func:`diffsusp.model.step_amplification`'s program on a thread (a later call waits for
     it): the pilot's compile holds one core, this the other."""
-    import threading
-
     from ..core import model
+    from ..runtime import precompile_in_background
 
     structure = _structure(opts)
     J = model.linearise(params, structure)  # compiled already: the check at rest ran it
-
-    def compile_quietly():
-        try:
-            model._step_amplification.precompile(J, params, structure, opts.dt_s)
-        except Exception:  # noqa: BLE001 - the check compiles it again and reports what goes wrong
-            pass
-
-    threading.Thread(target=compile_quietly, name="compile-amplification", daemon=True).start()
+    precompile_in_background(model._step_amplification, J, params, structure, opts.dt_s,
+                             name="compile-amplification")
 
 
 def stable_step(params, opts, dt_s: float) -> float:
