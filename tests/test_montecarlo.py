@@ -10,6 +10,7 @@ chunk-size check there needs no second compilation; the subprocess also simulate
 
 import csv
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -132,6 +133,45 @@ def base(workspace, four_devices):
 
 def _load(path, *extra):
     return MC.load(path, list(extra))
+
+
+def test_float32_arithmetic_runs_the_same_roads_within_its_rounding(workspace, base):
+    """montecarlo.arithmetic = "float32": the same roads (drawn in float64, then rounded) and designs in float32
+    arithmetic, every kept metric within 1e-2 of float64's (bar, mm; measured 4.4e-5) and not all equal to
+    it (it ran in float32), kept as float64, and another plan (its chunks are not float64's). With a given
+    step "auto" is float64: there is no pilot to measure the difference."""
+    study64, study32 = _load(workspace[1]), _load(workspace[1], "montecarlo.arithmetic=float32")
+    assert study64.mc["arithmetic"] == "auto" and study64.arithmetic == "float64" and study32.arithmetic == "float32"
+    assert study32.spec_hash != study64.spec_hash
+    items = np.arange(4)  # a chunk of the base run's size: float64's program is the base run's
+    r64, r32 = MC.compute_items(study64, items, batch=4), MC.compute_items(study32, items, batch=4)
+    differences = []
+    for m in study64.kept:
+        assert r32[m].dtype == np.float64, m
+        differences.append(float(np.max(np.abs(r32[m] - r64[m]))))
+        assert differences[-1] < 1e-2, (m, differences[-1])
+    print(f"float32 - float64, largest over the kept metrics: {max(differences):.2e}")
+    assert max(differences) > 0
+    np.testing.assert_array_equal(r32["diverged_step"], r64["diverged_step"])
+
+
+def test_auto_arithmetic_is_float32_only_within_the_rounding_share():
+    """resolve_arithmetic: "auto" is float32 where the step's pilot measured float32 within ROUNDING_SHARE of the
+    tolerance of float64, float64 where it measured more, a diverged float32 run (inf), nothing (a given step,
+    or a choice without the measurement); a given arithmetic is as given."""
+    from diffsusp.core import stepsize
+
+    tol = 0.05
+    share = stepsize.ROUNDING_SHARE * tol
+    choice = stepsize.StepChoice(2.5e-3, 0.022, tol, 1e-3, 1e-3, (), 8)
+    assert MC.resolve_arithmetic("auto", choice._replace(float32_difference_bar=0.8 * share), tol) == "float32"
+    for difference in (1.2 * share, math.inf, None):
+        assert MC.resolve_arithmetic("auto", choice._replace(float32_difference_bar=difference), tol) == "float64"
+    assert MC.resolve_arithmetic("auto", None, tol) == "float64"
+    for given in ("float64", "float32"):
+        assert MC.resolve_arithmetic(given, choice._replace(float32_difference_bar=1.0), tol) == given
+    with pytest.raises(ConfigError, match="montecarlo.arithmetic"):
+        _load(None, "montecarlo.arithmetic=float16")
 
 
 def _results(out):

@@ -168,6 +168,19 @@ def test_rk4_step_stops_before_its_instability():
     assert (kept.dt_s, kept.error_bar) in ((h, e) for h, e in kept.trials) or kept.dt_s == kept.reference_dt_s
 
 
+def test_float32_differs_from_float64_at_a_step_by_its_rounding_only():
+    """stepsize.float32_difference: the pilot's runs in float32 (parameters and roads rounded, integers kept)
+    differ from its float64 runs at the same step by more than 0 (they ran in float32) and by less than the
+    share of the default tolerance it may take (measured: 6.5e-5 bar on these 3 s roads at 1 ms)."""
+    opts = dataclasses.replace(OPTS, method="rk4")
+    as32 = stepsize.as_float32((PARAMS, pilot_roads()))
+    assert all(a.dtype == (jnp.float32 if jnp.issubdtype(b.dtype, jnp.floating) else b.dtype)
+               for a, b in zip(jax.tree.leaves(as32), jax.tree.leaves((PARAMS, pilot_roads()))))
+    difference = stepsize.float32_difference(PARAMS, pilot_roads(), opts, 1e-3)
+    print(f"float32 - float64 at 1 ms: {difference:.2e} bar")
+    assert 0 < difference < stepsize.ROUNDING_SHARE * stepsize.TOLERANCE_BAR
+
+
 def test_the_throttles_at_the_pilots_peak_flow_bound_rk4s_step():
     """solver.method = "auto" caps rk4 by the model linearised at rest with each throttle's tangent at the peak
     flow the first pilot measured (build.throttle_tangent): that tangent is the right-hand side's own (jacfwd at a

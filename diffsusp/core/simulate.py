@@ -151,7 +151,8 @@ def simulate_at(params: Params, wheel: WheelInput, opts: Options, dt_s: Annotate
     :func:`traces_at` takes them out at a decimation of the step's. ``record``: a traced switch of the traces
     (False: zeros, and the steps skip their samples), so that runs that need only the metrics (the pilot's)
     and a run that needs the traces share one program."""
-    return _simulate(params, wheel, opts, jnp.asarray(dt_s, dtype=float), jnp.asarray(record, dtype=bool))
+    dtype = model.dtype_of(params)  # the step in the parameters' type: a float32 run stays float32
+    return _simulate(params, wheel, opts, jnp.asarray(dt_s, dtype=dtype), jnp.asarray(record, dtype=bool))
 
 
 def traces_at(trace: dict, opts: Options, dt_s: float, save_every: int) -> dict:

@@ -42,6 +42,9 @@ FLOW = "peak_accumulator_flow_L_per_min"
 REFERENCE_DT_S = 1.0e-3  # the reference step, halved (at most twice) while its own error exceeds a tenth
 # of the tolerance
 REFERENCE_HALVINGS = 2
+# The share of the tolerance float32's rounding may take at the chosen step (float32_difference), as the
+# reference's own error may: a Monte-Carlo study then runs its roads in float32 (montecarlo.arithmetic = "auto").
+ROUNDING_SHARE = 0.1
 LADDER_RATIO = 2.0 ** 0.25  # successive steps tried grow by at least this factor
 # A step whose error grows more than this factor beyond the method's order from the step below it is past
 # the onset of an instability (RK4 near its limit: 4e-4 -> 0.14 bar for a 21 % larger step): it fails.
@@ -71,6 +74,9 @@ class StepChoice(NamedTuple):
     # The finest step of the pilot's program where it records a run's outputs (choose_step's outputs): a run at
     # the chosen step calls that program (program_options); 0 where the program returns the pilot's metrics alone
     program_dt_s: float = 0.0
+    # The pilot's band and peak difference between float32 and float64 runs at dt_s, bar (float32_difference;
+    # inf where one diverged), where a Monte-Carlo study asked (montecarlo.arithmetic = "auto"); None: not run
+    float32_difference_bar: Optional[float] = None
 
     def summary(self) -> dict:
         """The choice for summary.json: the step, its error estimate and how it was found."""
@@ -78,6 +84,8 @@ class StepChoice(NamedTuple):
                "tolerance_bar": self.tolerance_bar, "reference_dt_s": self.reference_dt_s,
                "reference_error_bar": self.reference_error_bar, "pilot_trajectories": self.trajectories,
                "trials": [{"dt_s": h, "error_bar": (e if math.isfinite(e) else None)} for h, e in self.trials]}
+        if self.float32_difference_bar is not None:
+            out["float32_difference_bar"] = self.float32_difference_bar
         if self.peak_flow_L_per_min:
             out["pilot_peak_accumulator_flow_L_per_min"] = list(self.peak_flow_L_per_min)
         if self.why:
@@ -204,14 +212,16 @@ def _plan(params: Params, opts: Options, max_dt_s: float, stability_margin: floa
 
 
 def precompile(params: Params, wheel: WheelInput, opts: Options, max_dt_s: float = MAX_DT_S,
-               stability_margin: float = 1.0, outputs: bool = False) -> None:
+               stability_margin: float = 1.0, outputs: bool = False, float32: bool = False) -> None:
     """Start compiling the program :func:`choose_step` with these arguments will run, on a thread (its first
     call waits for it), so that the caller's checks run meanwhile. ``wheel``: one of the pilot's trajectories
-    (its shapes are the program's)."""
+    (its shapes are the program's). ``float32``: the program of :func:`float32_difference`'s float32 runs."""
     from .simulate import simulate_at
 
     program = _plan(params, opts, max_dt_s, stability_margin, outputs).program
     dt = jnp.asarray(program.dt_s)
+    if float32:
+        params, wheel, dt = as_float32((params, wheel, dt))
     if program.save_every:  # the arguments of _pilot_one's calls, the traces switched off
         precompile_in_background(simulate_at, params, wheel, program, dt, False, name="compile-pilot")
     else:
@@ -302,6 +312,29 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
     return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel), opts.method,
                       peak_flow_L_per_min=flows.get(h_ref, ()),
                       program_dt_s=fine if program.save_every else 0.0)
+
+
+def as_float32(tree):
+    """``tree`` with its floating leaves as float32 (its integers as they are): a run in float32 arithmetic, which
+    diffsusp takes from its parameters' type (docs/model.md section 6)."""
+    def cast(a):
+        a = jnp.asarray(a)
+        return a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree.map(cast, tree)
+
+
+def float32_difference(params: Params, wheel: WheelInput, opts: Options, dt_s: float) -> float:
+    """The largest difference, bar, of the pressure band and peak between the pilot's runs at ``dt_s`` in float32
+    and in float64 (inf where either diverged): the rounding float32 adds to a step's error. The float64 runs
+    call the program :func:`choose_step` compiled (without outputs); the float32 runs a program of their own."""
+    program = _plan(params, opts, MAX_DT_S, 1.0, False).program
+    run = _pilot(program)
+    m64, d64 = run(params, wheel, jnp.asarray(dt_s))
+    m32, d32 = run(as_float32(params), as_float32(wheel), jnp.asarray(dt_s, jnp.float32))
+    if np.any(np.asarray(d64) >= 0) or np.any(np.asarray(d32) >= 0):
+        return math.inf
+    return float(max(np.max(np.abs(np.asarray(m32[k], float) - np.asarray(m64[k], float))) for k in METRICS))
 
 
 def _count(wheel) -> int:

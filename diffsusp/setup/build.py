@@ -393,7 +393,7 @@ _CHOICES: dict = {}
 
 
 def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optional[Callable[[str], None]] = None,
-                exclude: Sequence[str] = (), outputs: bool = False):
+                exclude: Sequence[str] = (), outputs: bool = False, float32: bool = False):
     """The step that solver.dt_s = "auto" stands for (a :class:`diffsusp.stepsize.StepChoice`), None where it
     is a number: :func:`diffsusp.stepsize.choose_step` on :func:`pilot_roads` of each config of ``variants``
     (default: ``cfg`` alone; a study passes the designs and roads of its range), the smallest of their steps,
@@ -403,24 +403,44 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     that a single run at the chosen step calls it (:func:`diffsusp.stepsize.program_options`). Kept per process
     for the same configs, and on disk beside the compiled programs (:func:`diffsusp.runtime.step_cache_dir`)
     for the same configs and model code: a second command with the same vehicle and road reads the step
-    instead of running the pilot."""
+    instead of running the pilot. ``float32``: the choice also holds the pilot's difference between float32 and
+    float64 runs at the chosen step (:func:`float32_difference`), kept with it."""
     if cfg["solver"]["dt_s"] != C.AUTO:
         return None
     variants = [cfg] if variants is None else list(variants)
     exclude = tuple(exclude) if cfg["solver"]["method"] == C.AUTO else ()  # a given method is run as given
     key, path, best = _known_choice(variants, exclude)
-    if best is not None:
+    made = best is None
+    if not made:
         if log is not None and key not in _CHOICES:
             log(f"      step {best.dt_s * 1e3:.4g} ms: chosen by an earlier run of this config and model code "
                 f"(kept in {os.path.dirname(path)})")
-        _CHOICES[key] = best
-        return best
-    method = cfg["solver"]["method"]
-    best = (_auto_method(variants, log, exclude, outputs) if method == C.AUTO
-            else _smallest_step(variants, method, log, outputs=outputs))
+    else:
+        method = cfg["solver"]["method"]
+        if float32:  # its program compiles on a thread while the pilot's compiles and runs
+            _compile_float32_ahead(variants[0])
+        best = (_auto_method(variants, log, exclude, outputs) if method == C.AUTO
+                else _smallest_step(variants, method, log, outputs=outputs))
+    if float32 and best.float32_difference_bar is None:  # a choice made without it (diffsusp simulate's) gains it
+        best, made = best._replace(float32_difference_bar=float32_difference(variants, best, log)), True
     _CHOICES[key] = best
-    _keep_choice(path, best)
+    if made:
+        _keep_choice(path or _kept_choice_path(key, variants), best)
     return best
+
+
+def float32_difference(variants, choice, log: Optional[Callable[[str], None]] = None) -> float:
+    """The largest difference of the pressure band and peak, bar, between float32 and float64 runs of each config's
+    pilot roads at the chosen step and method (:func:`diffsusp.stepsize.float32_difference`)."""
+    from ..core import stepsize
+
+    worst = 0.0
+    for v in variants:
+        opts = to_options(v, dt_s=stepsize.REFERENCE_DT_S, method=choice.method)
+        worst = max(worst, stepsize.float32_difference(to_params(v), pilot_roads(v), opts, choice.dt_s))
+    if log:
+        log(f"      float32 at {choice.dt_s * 1e3:.4g} ms: band and peak within {worst:.2g} bar of float64")
+    return worst
 
 
 def _known_choice(variants, exclude=()):
@@ -445,6 +465,19 @@ def _compile_pilot_ahead(cfg: dict, params, wheel, variants, outputs: bool):
     method = AUTO_METHODS[0] if cfg["solver"]["method"] == C.AUTO else cfg["solver"]["method"]
     stepsize.precompile(params, wheel, to_options(cfg, dt_s=stepsize.REFERENCE_DT_S, method=method),
                         outputs=outputs)
+
+
+def _compile_float32_ahead(cfg: dict):
+    """Start compiling the program of :func:`float32_difference`'s float32 runs of ``cfg`` on a thread, for the
+    method the pilot most likely chooses (the given one, or the first of :data:`AUTO_METHODS`)."""
+    import jax
+
+    from ..core import stepsize
+
+    method = AUTO_METHODS[0] if cfg["solver"]["method"] == C.AUTO else cfg["solver"]["method"]
+    one = jax.tree.map(lambda a: a[0], pilot_roads(cfg))
+    stepsize.precompile(to_params(cfg), one, to_options(cfg, dt_s=stepsize.REFERENCE_DT_S, method=method),
+                        float32=True)
 
 
 def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None, stability_margin: float = 1.0,

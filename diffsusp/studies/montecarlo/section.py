@@ -227,6 +227,12 @@ SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x r
     _mc("fallback_method", "str", "", "-", "one of " + ", ".join(C.METHODS) + ', or "" (none)',
         "integrator that recomputes the roads on which solver.method diverged (e.g. rosenbrock behind rk4); "
         "without one, diverged roads are excluded from the statistics", lambda v: v == "" or v in C.METHODS),
+    # float32 ran the default study's roads about twice as fast as float64, its bands within about 1e-3 bar of
+    # float64's (docs/performance.md); "auto" asks the step's pilot for that difference first.
+    _mc("arithmetic", "str", "auto", "-", '"auto", "float64" or "float32"',
+        'floating-point arithmetic of the roads\' runs: "auto" is float32 where the step\'s pilot (solver.dt_s = '
+        '"auto") finds its band and peak within a tenth of solver.tolerance_bar of float64, else float64',
+        lambda v: v in ("auto", "float64", "float32")),
     _mc("figures", "bool", True, "-", "true or false", "write the PNG figures"),
 ), LIMITS), command="montecarlo", check=_check)
 

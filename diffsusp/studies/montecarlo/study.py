@@ -136,6 +136,7 @@ class Study:
     road_length_m: float
     spec: dict  # everything that sets a road's numbers (the chunks' specification)
     step: Any = None  # the StepChoice of solver.dt_s = "auto", None for a given step
+    arithmetic: str = "float64"  # the roads' runs': montecarlo.arithmetic resolved (chosen where it is "auto")
 
     @property
     def n_cases(self) -> int:
@@ -251,7 +252,9 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
     worst = {"road.class": max(mc["classes"], key=R.class_roughness)}
     # solver.method = "auto" chooses from the methods but the fallback (which recomputes the diverged roads).
     choice = build.step_choice(cfg, [C.at_speed(C.with_values(d, worst), fastest) for d in designs], log,
-                               exclude=(mc["fallback_method"],) if mc["fallback_method"] else ())
+                               exclude=(mc["fallback_method"],) if mc["fallback_method"] else (),
+                               float32=mc["arithmetic"] == "auto")
+    arithmetic = resolve_arithmetic(mc["arithmetic"], choice, cfg["solver"]["tolerance_bar"])
     if choice:
         opts = dataclasses.replace(opts, dt_s=choice.dt_s, method=choice.method)
         fallback = fallback and dataclasses.replace(fallback, dt_s=choice.dt_s)
@@ -278,6 +281,7 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
         "dt_s": opts.dt_s,
         "method": opts.method,
         "fallback_method": mc["fallback_method"],
+        "arithmetic": arithmetic,
         "road_length_m": length,
         "road_ds_m": C.ROAD_DS_M,
         "key_derivation": "fold_in(PRNGKey(seed), road)",
@@ -287,8 +291,20 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
         design_of_case=np.array([names.index(c.design) for c in cases], dtype=np.int32),
         gd_of_case=np.array([R.class_roughness(c.road_class) for c in cases]),
         speed_of_case=np.array([c.speed_kmh * U.KMH for c in cases]), route_of_case=routes,
-        opts=opts, fallback_opts=fallback, road_length_m=length, spec=spec, step=choice,
+        opts=opts, fallback_opts=fallback, road_length_m=length, spec=spec, step=choice, arithmetic=arithmetic,
     )
+
+
+def resolve_arithmetic(asked: str, choice, tolerance_bar: float) -> str:
+    """montecarlo.arithmetic as the roads run it: "auto" is float32 where the step's pilot found float32 within
+    :data:`diffsusp.stepsize.ROUNDING_SHARE` of the tolerance of float64 at the chosen step (about twice as fast a
+    road: docs/performance.md), else float64 (a given step has no pilot to find it)."""
+    from ...core import stepsize
+
+    if asked != "auto":
+        return asked
+    difference = None if choice is None else choice.float32_difference_bar
+    return "float32" if difference is not None and difference <= stepsize.ROUNDING_SHARE * tolerance_bar else "float64"
 
 
 def _stability_needs(mc: dict, designs: list) -> tuple:
@@ -366,6 +382,7 @@ class RoadProgram:
     metrics: tuple
     varied: tuple = ()  # per leaf of the stacked designs' params: whether the designs differ in it
     route_varied: tuple = ()  # per leaf of the stacked cases' routes: whether the cases differ in it
+    float32: bool = False  # the roads and designs run in float32 (montecarlo.arithmetic), the metrics kept in float64
 
     def road(self, road_idx, case, key, gd, speed, routes=None):
         import jax
@@ -413,13 +430,16 @@ class RoadProgram:
         import jax
 
         from ...core.simulate import simulate
+        from ...core.stepsize import as_float32
 
         wheels = jax.vmap(self.road, in_axes=(0, 0, None, None, None, None))(road_idx, case, key, gd, speed, routes)
         if routes is not None:
             wheels = dataclasses.replace(wheels, route=self.shared_route(wheels.route, routes))
         p = self.designs(params, design_of_case[case])
+        if self.float32:  # the roads drawn in float64 as always, then rounded: the same roads in either arithmetic
+            p, wheels = as_float32(p), as_float32(wheels)
         res = simulate(p, wheels, opts)  # one native batch (trajectories on the trailing axis of the state)
-        out = {m: res.metrics[m] for m in self.metrics}
+        out = {m: jax.numpy.asarray(res.metrics[m], float) for m in self.metrics}
         out["diverged_step"] = res.diverged_step
         return out
 
@@ -454,7 +474,8 @@ def road_program(study: Study) -> RoadProgram:
     road = study.cfg["road"]
     differs = lambda tree: tuple(bool(np.any(a != a[:1])) for a in jax.tree.leaves(tree))  # noqa: E731
     return RoadProgram(study.road_length_m, C.ROAD_DS_M, road["n_min_per_m"], road["n_max_per_m"], study.kept,
-                       differs(study.params), differs(study.route_of_case) if study.route_of_case is not None else ())
+                       differs(study.params), differs(study.route_of_case) if study.route_of_case is not None else (),
+                       study.arithmetic == "float32")
 
 
 def compute_items(study: Study, items, batch: Optional[int] = None) -> dict:
@@ -673,6 +694,7 @@ def statistics(study: Study, results: dict) -> dict:
         "dt_s": study.opts.dt_s,
         "step": report.step_summary(study.step, study.opts.dt_s),
         "fallback_method": study.mc["fallback_method"] or None,
+        "arithmetic": study.arithmetic,
         "confidence": CONFIDENCE,
         "z": Z95,
         "interval_of_probability": "Wilson score",

@@ -1,0 +1,76 @@
+"""The default Monte-Carlo study's throughput against the benchmark's forward program, side by side: one process
+on every CPU core (a device each, as the command line), the study's chunk of roads through
+``MC.compute_items`` (roads drawn, simulated, metrics to the host) in float64 and in float32
+(``montecarlo.arithmetic``), and the benchmark's forward program (:func:`benchmarks.programs.forward_program`)
+at the study's step, method and batch in both arithmetics; the calls in rotation, medians over the rounds,
+compilation excluded.
+
+    python benchmarks/montecarlo_throughput.py                 # the default study (its step chosen), 9 rounds
+    python benchmarks/montecarlo_throughput.py --repeats 15 --set montecarlo.speeds_kmh=[20]
+"""
+
+import argparse
+import os
+import statistics
+import sys
+
+if __package__ in (None, ""):  # run as a script: the repository root holds the benchmarks package
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=9, help="rounds of calls in rotation (default 9)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a config override of the study (as diffsusp montecarlo --set)")
+    args = ap.parse_args(argv)
+
+    import diffsusp
+    from diffsusp import runtime
+
+    diffsusp.configure(cpu_devices=runtime.default_cpu_devices())
+    runtime.enable_compilation_cache()
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import programs
+    from benchmarks.timing import rotated_calls
+    from diffsusp.core import stepsize
+    from diffsusp.studies.montecarlo import study as MC
+
+    quiet = lambda text: None  # noqa: E731
+    studies = {a: MC.load(None, [*args.set, f"montecarlo.arithmetic={a}"], warn=quiet) for a in ("float64", "float32")}
+    s64 = studies["float64"]
+    chunk, duration, dt, method = s64.mc["chunk_size"], s64.opts.duration_s, s64.opts.dt_s, s64.opts.method
+    n_dev = len(jax.devices())
+    keys = programs.road_keys(chunk)
+    params = programs.scenario_params(duration)
+    calls, labels = [], []
+    for name, study in studies.items():
+        items = np.arange(chunk)
+        labels.append(f"diffsusp montecarlo's chunk, {name} ({study.arithmetic})")
+        calls.append((lambda st=study, it=items: MC.compute_items(st, it), ()))
+    for dtype in (None, jnp.float32):
+        prog = programs.forward_program(duration, method, n_dev, dtype=dtype, dt_s=dt, peaks=True)
+        p = params if dtype is None else stepsize.as_float32(params)
+        labels.append(f"benchmark forward program, {'float64' if dtype is None else 'float32'}")
+        calls.append((prog.fn, prog.place((keys,), (p,))))
+    for fn, a in calls:  # compile and warm up
+        jax.block_until_ready(fn(*a))
+    walls = rotated_calls(calls, args.repeats)
+    base = statistics.median(walls[2])
+    print(f"{chunk} roads of {duration:g} s a call ({method}, dt {dt * 1e3:.4g} ms), {n_dev} device(s), "
+          f"{args.repeats} rounds in rotation, medians")
+    print(f"{'program':58s} {'s per call':>10s} {'sim s/s':>9s} {'vs forward float64':>19s}")
+    for label, w in zip(labels, walls):
+        m = statistics.median(w)
+        print(f"{label:58s} {m:10.3f} {chunk * duration / m:9.0f} {base / m:18.2f}x")
+    choice = s64.step
+    if choice is not None and choice.float32_difference_bar is not None:
+        print(f"the pilot's float32 - float64 difference at the chosen step: {choice.float32_difference_bar:.2g} bar")
+
+
+if __name__ == "__main__":
+    main()
