@@ -11,7 +11,6 @@ compilation excluded.
 
 import argparse
 import os
-import statistics
 import sys
 
 if __package__ in (None, ""):  # run as a script: the repository root holds the benchmarks package
@@ -36,7 +35,7 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from benchmarks import programs
-    from benchmarks.timing import rotated_calls
+    from benchmarks.timing import print_rotation, rotated_calls
     from diffsusp.core import stepsize
     from diffsusp.studies.montecarlo import study as MC
 
@@ -60,13 +59,9 @@ def main(argv=None):
     for fn, a in calls:  # compile and warm up
         jax.block_until_ready(fn(*a))
     walls = rotated_calls(calls, args.repeats)
-    base = statistics.median(walls[2])
     print(f"{chunk} roads of {duration:g} s a call ({method}, dt {dt * 1e3:.4g} ms), {n_dev} device(s), "
           f"{args.repeats} rounds in rotation, medians")
-    print(f"{'program':58s} {'s per call':>10s} {'sim s/s':>9s} {'vs forward float64':>19s}")
-    for label, w in zip(labels, walls):
-        m = statistics.median(w)
-        print(f"{label:58s} {m:10.3f} {chunk * duration / m:9.0f} {base / m:18.2f}x")
+    print_rotation(labels, walls, chunk * duration, "the forward program, float64", base=2, as_ratio=True)
     choice = s64.step
     if choice is not None and choice.float32_difference_bar is not None:
         print(f"the pilot's float32 - float64 difference at the chosen step: {choice.float32_difference_bar:.2g} bar")

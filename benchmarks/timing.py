@@ -137,14 +137,22 @@ def compare_forward_programs(cases: dict, args, against: str):
         jax.block_until_ready(fn(params, wheel))
         calls.append((fn, (params, wheel)))
     walls = rotated_calls(calls, args.repeats)
-    base = statistics.median(walls[0])
-    width = max(map(len, cases)) + 4
     print(f"{args.batch} class B roads x {args.duration:g} s at dt {args.dt:g} s, {args.method}, "
           f"{jax.device_count()} device(s); medians of {args.repeats} rounds in rotation")
-    print(f"{'run':<{width}}{'s per call':>12}{'simulated s per s':>20}{'vs ' + against:>16}")
-    for name, ts in zip(cases, walls):
+    print_rotation(list(cases), walls, args.batch * args.duration, against)
+
+
+def print_rotation(labels, walls, simulated_s: float, against: str, base: int = 0, as_ratio: bool = False):
+    """The table of calls timed in rotation (:func:`rotated_calls`): each label's median wall time, simulated
+    seconds per wall second (``simulated_s`` a call) and its time against ``walls[base]``'s (named ``against``),
+    as a percentage more or, ``as_ratio``, as that call's speed over its own."""
+    ref = statistics.median(walls[base])
+    width, last = max(map(len, labels)) + 4, len(against) + 6
+    print(f"{'run':<{width}}{'s per call':>12}{'simulated s per s':>20}{'vs ' + against:>{last}}")
+    for name, ts in zip(labels, walls):
         m = statistics.median(ts)
-        print(f"{name:<{width}}{m:>12.3f}{args.batch * args.duration / m:>20.0f}{100 * (m / base - 1):>+15.0f}%")
+        versus = f"{ref / m:>{last - 1}.2f}x" if as_ratio else f"{100 * (m / ref - 1):>+{last - 1}.0f}%"
+        print(f"{name:<{width}}{m:>12.3f}{simulated_s / m:>20.0f}{versus}")
 
 
 def rotated_calls(calls, repeats):
