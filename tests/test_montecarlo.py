@@ -137,22 +137,22 @@ def _load(path, *extra):
 
 def test_float32_arithmetic_runs_the_same_roads_within_its_rounding(workspace, base):
     """montecarlo.arithmetic = "float32": the same roads (drawn in float64, then rounded) and designs in float32
-    arithmetic, every kept metric within 1e-2 of float64's (bar, mm; measured 4.4e-5) and not all equal to
+    arithmetic, every metric within 1e-2 of the float64 run's (bar, mm; measured 4.4e-5) and not all equal to
     it (it ran in float32), kept as float64, and another plan (its chunks are not float64's). With a given
     step "auto" is float64: there is no pilot to measure the difference."""
     study64, study32 = _load(workspace[1]), _load(workspace[1], "montecarlo.arithmetic=float32")
     assert study64.mc["arithmetic"] == "auto" and study64.arithmetic == "float64" and study32.arithmetic == "float32"
     assert study32.spec_hash != study64.spec_hash
-    items = np.arange(4)  # a chunk of the base run's size: float64's program is the base run's
-    r64, r32 = MC.compute_items(study64, items, batch=4), MC.compute_items(study32, items, batch=4)
+    items = np.arange(4)  # road 0 of cases 0-3 (item = road * n_cases + case), as the base run has them
+    r32, r64 = MC.compute_items(study32, items, batch=4), _results(base)
     differences = []
-    for m in study64.kept:
+    for m in study64.metrics:
         assert r32[m].dtype == np.float64, m
-        differences.append(float(np.max(np.abs(r32[m] - r64[m]))))
+        differences.append(float(np.max(np.abs(r32[m] - r64[m][items, 0]))))
         assert differences[-1] < 1e-2, (m, differences[-1])
     print(f"float32 - float64, largest over the kept metrics: {max(differences):.2e}")
     assert max(differences) > 0
-    np.testing.assert_array_equal(r32["diverged_step"], r64["diverged_step"])
+    assert np.all(r32["diverged_step"] < 0)
 
 
 def test_auto_arithmetic_is_float32_only_within_the_rounding_share():

@@ -591,7 +591,8 @@ def run(study: Study, out_dir: str, *, resume: bool = False, max_chunks: Optiona
     batch = B.padded_batch(min(study.mc["chunk_size"], study.n_items), len(devices))
     store.prepare(montecarlo=study.mc)
     log(f"montecarlo: {study.n_cases} case(s) x {study.n_roads} road(s) = {study.n_items} simulations of "
-        f"{study.opts.duration_s:g} s ({study.opts.method}, dt {study.opts.dt_s:g} s); {len(chunks)} chunk(s) of "
+        f"{study.opts.duration_s:g} s ({study.opts.method}, dt {study.opts.dt_s:g} s, {study.arithmetic}); "
+        f"{len(chunks)} chunk(s) of "
         f"{study.mc['chunk_size']}, {len(reused)} already done; {len(devices)} device(s) "
         f"({devices[0].platform}), {batch // len(devices)} simulation(s) per device per call")
 
