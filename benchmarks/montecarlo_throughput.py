@@ -36,7 +36,7 @@ def main(argv=None):
 
     from benchmarks import programs
     from benchmarks.timing import print_rotation, rotated_calls
-    from diffsusp.core import stepsize
+    from diffsusp.core import model
     from diffsusp.studies.montecarlo import study as MC
 
     quiet = lambda text: None  # noqa: E731
@@ -53,7 +53,7 @@ def main(argv=None):
         calls.append((lambda st=study, it=items: MC.compute_items(st, it), ()))
     for dtype in (None, jnp.float32):
         prog = programs.forward_program(duration, method, n_dev, dtype=dtype, dt_s=dt, peaks=True)
-        p = params if dtype is None else stepsize.as_float32(params)
+        p = params if dtype is None else model.as_float32(params)
         labels.append(f"benchmark forward program, {'float64' if dtype is None else 'float32'}")
         calls.append((prog.fn, prog.place((keys,), (p,))))
     for fn, a in calls:  # compile and warm up

@@ -150,7 +150,7 @@ def test_float32_arithmetic_runs_the_same_roads_within_its_rounding(workspace, b
         assert r32[m].dtype == np.float64, m
         differences.append(float(np.max(np.abs(r32[m] - r64[m][items, 0]))))
         assert differences[-1] < 1e-2, (m, differences[-1])
-    print(f"float32 - float64, largest over the kept metrics: {max(differences):.2e}")
+    print(f"float32 - float64, largest over the metrics: {max(differences):.2e}")
     assert max(differences) > 0
     assert np.all(r32["diverged_step"] < 0)
 

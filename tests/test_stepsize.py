@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import diffsusp
-from diffsusp.core import metrics, road, stepsize
+from diffsusp.core import metrics, model, road, stepsize
 from diffsusp.setup.config import ROAD_DS_M
 from diffsusp.core.simulate import simulate, simulate_at, traces_at
 from diffsusp.units import KMH
@@ -173,7 +173,7 @@ def test_float32_differs_from_float64_at_a_step_by_its_rounding_only():
     differ from its float64 runs at the same step by more than 0 (they ran in float32) and by less than the
     share of the default tolerance it may take (measured: 6.5e-5 bar on these 3 s roads at 1 ms)."""
     opts = dataclasses.replace(OPTS, method="rk4")
-    as32 = stepsize.as_float32((PARAMS, pilot_roads()))
+    as32 = model.as_float32((PARAMS, pilot_roads()))
     assert all(a.dtype == (jnp.float32 if jnp.issubdtype(b.dtype, jnp.floating) else b.dtype)
                for a, b in zip(jax.tree.leaves(as32), jax.tree.leaves((PARAMS, pilot_roads()))))
     difference = stepsize.float32_difference(PARAMS, pilot_roads(), opts, 1e-3)

@@ -173,6 +173,16 @@ def dtype_of(params: Params):
     return jnp.result_type(*jax.tree.leaves(params))
 
 
+def as_float32(tree):
+    """``tree`` with its floating leaves as float32 (its integers as they are): parameters and a road so cast run
+    in float32 arithmetic, which a simulation takes from its parameters' type (:func:`dtype_of`)."""
+    def cast(a):
+        a = jnp.asarray(a)
+        return a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree.map(cast, tree)
+
+
 PER_GROUP = ("volume_m3", "precharge_Pa")  # the accumulator fields that may hold one value per group
 
 

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .integrate import ORDER
+from .model import as_float32
 from .params import Options, Params
 from .road import WheelInput
 from ..runtime import kept_jit, precompile_in_background, usable_cores
@@ -312,16 +313,6 @@ def choose_step(params: Params, wheel: WheelInput, opts: Options, tolerance_bar:
     return StepChoice(chosen, err, tolerance_bar, h_ref, ref_err, tuple(trials), _count(wheel), opts.method,
                       peak_flow_L_per_min=flows.get(h_ref, ()),
                       program_dt_s=fine if program.save_every else 0.0)
-
-
-def as_float32(tree):
-    """``tree`` with its floating leaves as float32 (its integers as they are): a run in float32 arithmetic, which
-    diffsusp takes from its parameters' type (docs/model.md section 6)."""
-    def cast(a):
-        a = jnp.asarray(a)
-        return a.astype(jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else a
-
-    return jax.tree.map(cast, tree)
 
 
 def float32_difference(params: Params, wheel: WheelInput, opts: Options, dt_s: float) -> float:

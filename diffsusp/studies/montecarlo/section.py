@@ -227,7 +227,7 @@ SECTION = schema.Section("montecarlo", "Monte-Carlo road study: cases design x r
     _mc("fallback_method", "str", "", "-", "one of " + ", ".join(C.METHODS) + ', or "" (none)',
         "integrator that recomputes the roads on which solver.method diverged (e.g. rosenbrock behind rk4); "
         "without one, diverged roads are excluded from the statistics", lambda v: v == "" or v in C.METHODS),
-    # float32 ran the default study's roads about twice as fast as float64, its bands within about 1e-3 bar of
+    # float32 ran the default study's roads about 1.7 times as fast as float64, its bands within about 1e-3 bar of
     # float64's (docs/performance.md); "auto" asks the step's pilot for that difference first.
     _mc("arithmetic", "str", "auto", "-", '"auto", "float64" or "float32"',
         'floating-point arithmetic of the roads\' runs: "auto" is float32 where the step\'s pilot (solver.dt_s = '

@@ -297,8 +297,8 @@ def load(path=None, overrides: Sequence[str] = (), warn=C.warn, log=None, yes: b
 
 def resolve_arithmetic(asked: str, choice, tolerance_bar: float) -> str:
     """montecarlo.arithmetic as the roads run it: "auto" is float32 where the step's pilot found float32 within
-    :data:`diffsusp.stepsize.ROUNDING_SHARE` of the tolerance of float64 at the chosen step (about twice as fast a
-    road: docs/performance.md), else float64 (a given step has no pilot to find it)."""
+    :data:`diffsusp.stepsize.ROUNDING_SHARE` of the tolerance of float64 at the chosen step (about 1.7 times as many
+    roads a second: docs/performance.md), else float64 (a given step has no pilot to find it)."""
     from ...core import stepsize
 
     if asked != "auto":
@@ -430,7 +430,7 @@ class RoadProgram:
         import jax
 
         from ...core.simulate import simulate
-        from ...core.stepsize import as_float32
+        from ...core.model import as_float32
 
         wheels = jax.vmap(self.road, in_axes=(0, 0, None, None, None, None))(road_idx, case, key, gd, speed, routes)
         if routes is not None:
