@@ -137,9 +137,10 @@ def _load(path, *extra):
 
 def test_float32_arithmetic_runs_the_same_roads_within_its_rounding(workspace, base):
     """montecarlo.arithmetic = "float32": the same roads (drawn in float64, then rounded) and designs in float32
-    arithmetic, every metric within 1e-2 of the float64 run's (bar, mm; measured 4.4e-5) and not all equal to
-    it (it ran in float32), kept as float64, and another plan (its chunks are not float64's). With a given
-    step "auto" is float64: there is no pilot to measure the difference."""
+    arithmetic, every metric within 2e-4 of the float64 run's (bar, mm; measured 4.4e-5; a float32 run whose
+    stages took the physical state, not the scaled one, read 1.2e-3 bar: test_simulate's slow float32 tests) and
+    not all equal to it (it ran in float32), kept as float64, and another plan (its chunks are not float64's).
+    With a given step "auto" is float64: there is no pilot to measure the difference."""
     study64, study32 = _load(workspace[1]), _load(workspace[1], "montecarlo.arithmetic=float32")
     assert study64.mc["arithmetic"] == "auto" and study64.arithmetic == "float64" and study32.arithmetic == "float32"
     assert study32.spec_hash != study64.spec_hash
@@ -149,7 +150,7 @@ def test_float32_arithmetic_runs_the_same_roads_within_its_rounding(workspace, b
     for m in study64.metrics:
         assert r32[m].dtype == np.float64, m
         differences.append(float(np.max(np.abs(r32[m] - r64[m][items, 0]))))
-        assert differences[-1] < 1e-2, (m, differences[-1])
+        assert differences[-1] < 2e-4, (m, differences[-1])
     print(f"float32 - float64, largest over the metrics: {max(differences):.2e}")
     assert max(differences) > 0
     assert np.all(r32["diverged_step"] < 0)

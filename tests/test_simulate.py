@@ -128,7 +128,10 @@ def test_valve_window_is_read_at_each_stage_time():
         assert np.max(np.abs(scaled(batch[i] - finals[i]))) < 1e-9
 
 
-@pytest.mark.parametrize("method", ["rk4", pytest.param("rosenbrock", marks=pytest.mark.slow)])  # rk4: the fast suite
+# Both slow; the fast sibling: tests/test_montecarlo.py::test_float32_arithmetic_runs_the_same_roads_within_its_rounding
+# (rk4 in a study's float32 native batch, the same bound).
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["rk4", "rosenbrock"])
 def test_float32_stays_near_float64(method):
     """float32 params and road: the pressure band within 2e-4 bar of float64's (6 s, class B). Both methods
     take their stages in physical units in float64 only: in float32 those entries would lose the digits of
