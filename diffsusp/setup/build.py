@@ -418,7 +418,10 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
     else:
         method = cfg["solver"]["method"]
         if float32:  # its program compiles on a thread while the pilot's compiles and runs
-            _compile_float32_ahead(variants[0])
+            import jax
+
+            one = jax.tree.map(lambda a: a[0], pilot_roads(variants[0]))  # a road's shapes: the program's
+            _compile_pilot_ahead(variants[0], to_params(variants[0]), one, variants, False, float32=True)
         best = (_auto_method(variants, log, exclude, outputs) if method == C.AUTO
                 else _smallest_step(variants, method, log, outputs=outputs))
     if float32 and best.float32_difference_bar is None:  # a choice made without it (diffsusp simulate's) gains it
@@ -430,14 +433,12 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
 
 
 def float32_difference(variants, choice, log: Optional[Callable[[str], None]] = None) -> float:
-    """The largest difference of the pressure band and peak, bar, between float32 and float64 runs of each config's
-    pilot roads at the chosen step and method (:func:`diffsusp.stepsize.float32_difference`)."""
+    """The largest difference of the band and peak, bar, between float32 and float64 runs of each config's pilot
+    roads at the chosen step and method (:func:`diffsusp.stepsize.float32_difference`)."""
     from ..core import stepsize
 
-    worst = 0.0
-    for v in variants:
-        opts = to_options(v, dt_s=stepsize.REFERENCE_DT_S, method=choice.method)
-        worst = max(worst, stepsize.float32_difference(to_params(v), pilot_roads(v), opts, choice.dt_s))
+    worst = max(stepsize.float32_difference(to_params(v), pilot_roads(v), to_options(
+        v, dt_s=stepsize.REFERENCE_DT_S, method=choice.method), choice.dt_s) for v in variants)
     if log:
         log(f"      float32 at {choice.dt_s * 1e3:.4g} ms: band and peak within {worst:.2g} bar of float64")
     return worst
@@ -455,29 +456,17 @@ def _known_choice(variants, exclude=()):
     return key, path, _read_choice(path)
 
 
-def _compile_pilot_ahead(cfg: dict, params, wheel, variants, outputs: bool):
-    """Start compiling the first pilot's program (:func:`diffsusp.stepsize.precompile`) on a thread while the
-    checks at rest run; nothing where the step is known already (chosen in this process or kept)."""
+def _compile_pilot_ahead(cfg: dict, params, wheel, variants, outputs: bool, float32: bool = False):
+    """Start compiling the first pilot's program (:func:`diffsusp.stepsize.precompile`; ``float32``: that of its
+    float32 runs, :func:`float32_difference`) on a thread while other work runs, for the method the pilot most
+    likely chooses; nothing where the step is known already (chosen in this process or kept)."""
     from ..core import stepsize
 
     if _known_choice([cfg] if variants is None else list(variants))[2] is not None:
         return
     method = AUTO_METHODS[0] if cfg["solver"]["method"] == C.AUTO else cfg["solver"]["method"]
     stepsize.precompile(params, wheel, to_options(cfg, dt_s=stepsize.REFERENCE_DT_S, method=method),
-                        outputs=outputs)
-
-
-def _compile_float32_ahead(cfg: dict):
-    """Start compiling the program of :func:`float32_difference`'s float32 runs of ``cfg`` on a thread, for the
-    method the pilot most likely chooses (the given one, or the first of :data:`AUTO_METHODS`)."""
-    import jax
-
-    from ..core import stepsize
-
-    method = AUTO_METHODS[0] if cfg["solver"]["method"] == C.AUTO else cfg["solver"]["method"]
-    one = jax.tree.map(lambda a: a[0], pilot_roads(cfg))
-    stepsize.precompile(to_params(cfg), one, to_options(cfg, dt_s=stepsize.REFERENCE_DT_S, method=method),
-                        float32=True)
+                        outputs=outputs, float32=float32)
 
 
 def _smallest_step(variants, method: str, log, max_dt_s: Optional[float] = None, stability_margin: float = 1.0,
