@@ -203,11 +203,18 @@ def test_roads_and_scipy_sections_end_to_end(tmp_path):
 @pytest.mark.slow
 def test_quick_benchmark_runs_end_to_end_on_two_devices(tmp_path):
     """``python benchmarks/benchmark.py --quick --devices 2``: starts JAX with two CPU devices, runs every
-    section and prints every target with PASS or MISS."""
+    section and prints every target with PASS or MISS. It checks the script, not its numbers: its programs
+    compile with LLVM's optimisation off, as the fast suite's (tests/conftest.py), unless the caller set a
+    level (the quick run 182 s against 384 s, one each, on the 2-core host)."""
+    from conftest import FAST_SUITE_XLA_FLAG
+
     out = tmp_path / "bench"
     script = str(ROOT / "benchmarks" / "benchmark.py")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        flags = f"{flags} {FAST_SUITE_XLA_FLAG}".strip()
     proc = subprocess.run([sys.executable, script, "--quick", "--devices", "2", "--out", str(out)],
-                          capture_output=True, text=True, env=dict(os.environ, MPLBACKEND="Agg"))
+                          capture_output=True, text=True, env=dict(os.environ, MPLBACKEND="Agg", XLA_FLAGS=flags))
     assert proc.returncode == 0, proc.stderr[-2000:]
     doc = json.loads((out / "benchmark.json").read_text())
     assert set(doc["sections"]) == set(benchmark.SECTIONS)
