@@ -233,7 +233,7 @@ def test_the_chosen_step_is_kept_on_disk_and_read_back(tmp_path, monkeypatch):
     kept[0].write_text("{not json")
     monkeypatch.setattr(build, "_CHOICES", {})
     assert build.step_choice(cfg) == first and len(ran) == 3  # unreadable: the pilot runs and rewrites it
-    assert build._read_choice(str(kept[0])) == first
+    assert stepsize.StepChoice.read(str(kept[0])) == first
     # A Monte-Carlo study asks for float32's difference too (montecarlo.arithmetic = "auto"): a choice kept without
     # it gains it, without the pilot again, and keeps it on disk for the next.
     checked = []
@@ -243,7 +243,7 @@ def test_the_chosen_step_is_kept_on_disk_and_read_back(tmp_path, monkeypatch):
     assert with_it.summary()["float32_difference_bar"] == 6e-4 and "float32_difference_bar" not in first.summary()
     monkeypatch.setattr(build, "_CHOICES", {})
     assert build.step_choice(cfg, float32=True) == with_it and len(ran) == 3 and len(checked) == 1
-    assert build._read_choice(str(kept[0])) == with_it
+    assert stepsize.StepChoice.read(str(kept[0])) == with_it
 
 
 @pytest.mark.parametrize(

@@ -79,6 +79,42 @@ class StepChoice(NamedTuple):
     # inf where one diverged), where a Monte-Carlo study asked (montecarlo.arithmetic = "auto"); None: not run
     float32_difference_bar: Optional[float] = None
 
+    @classmethod
+    def read(cls, path: Optional[str]) -> Optional["StepChoice"]:
+        """The choice kept in ``path`` (:meth:`write`); None where there is none or it is unreadable (the pilot
+        then runs again and rewrites it)."""
+        import json
+        import os
+
+        if path is None or not os.path.exists(path):
+            return None
+        try:
+            with open(path, encoding="utf-8") as f:
+                doc = json.load(f)  # Python's json reads back the Infinity of a diverged trial
+            return cls(**{**doc, "trials": tuple(tuple(map(float, t)) for t in doc["trials"]),
+                          "peak_flow_L_per_min": tuple(doc.get("peak_flow_L_per_min", ())),
+                          "methods": tuple(tuple(m) for m in doc.get("methods", ()))})
+        except (OSError, ValueError, TypeError):
+            return None
+
+    def write(self, path: Optional[str]) -> None:
+        """Keep the choice in ``path`` as JSON, atomically (a reader never sees half a file); a folder that
+        cannot be written, or no path, keeps nothing, silently (the compilation cache already said so)."""
+        import json
+        import os
+
+        if path is None:
+            return
+        tmp = f"{path}.{os.getpid()}.tmp"
+        try:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with open(tmp, "w", encoding="utf-8") as f:
+                json.dump(self._asdict(), f)
+            os.replace(tmp, path)
+        except OSError:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+
     def summary(self) -> dict:
         """The choice for summary.json: the step, its error estimate and how it was found."""
         out = {"dt_s": self.dt_s, "method": self.method, "error_bar": self.error_bar,

@@ -428,7 +428,7 @@ def step_choice(cfg: dict, variants: Optional[Sequence[dict]] = None, log: Optio
         best, made = best._replace(float32_difference_bar=float32_difference(variants, best, log)), True
     _CHOICES[key] = best
     if made:
-        _keep_choice(path or _kept_choice_path(key, variants), best)
+        best.write(path or _kept_choice_path(key, variants))
     return best
 
 
@@ -452,8 +452,10 @@ def _known_choice(variants, exclude=()):
                      default=str)
     if key in _CHOICES:
         return key, None, _CHOICES[key]
+    from ..core.stepsize import StepChoice
+
     path = _kept_choice_path(key, variants)
-    return key, path, _read_choice(path)
+    return key, path, StepChoice.read(path)
 
 
 def _compile_pilot_ahead(cfg: dict, params, wheel, variants, outputs: bool, float32: bool = False):
@@ -595,44 +597,6 @@ def _kept_choice_path(key: str, variants) -> Optional[str]:
                 h.update(hashlib.sha256(f.read()).digest())
     h.update(f"{runtime.code_hash()} {jax.__version__} x64={jax.config.jax_enable_x64}".encode())
     return os.path.join(folder, h.hexdigest()[:32] + ".json")
-
-
-def _read_choice(path: Optional[str]):
-    """The :class:`diffsusp.stepsize.StepChoice` kept in ``path``; None where there is none or it is unreadable
-    (the pilot then runs again and rewrites it)."""
-    import json
-
-    from ..core import stepsize
-
-    if path is None or not os.path.exists(path):
-        return None
-    try:
-        with open(path, encoding="utf-8") as f:
-            doc = json.load(f)  # Python's json reads back the Infinity of a diverged trial
-        return stepsize.StepChoice(**{**doc, "trials": tuple(tuple(map(float, t)) for t in doc["trials"]),
-                                      "peak_flow_L_per_min": tuple(doc.get("peak_flow_L_per_min", ())),
-                                      "methods": tuple(tuple(m) for m in doc.get("methods", ()))})
-    except (OSError, ValueError, TypeError):
-        return None
-
-
-def _keep_choice(path: Optional[str], choice):
-    """Write a step choice to ``path`` (atomically; a folder that cannot be written keeps nothing, silently:
-    the compilation cache already said so)."""
-    import json
-
-    if path is None:
-        return
-    doc = choice._asdict()
-    tmp = f"{path}.{os.getpid()}.tmp"
-    try:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(doc, f)
-        os.replace(tmp, path)  # whole or not at all: a reader never sees half a file
-    except OSError:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def unmet_tolerance(choice) -> Optional[str]:
