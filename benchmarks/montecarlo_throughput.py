@@ -6,7 +6,10 @@ at the study's step, method and batch in both arithmetics; the calls in rotation
 compilation excluded.
 
     python benchmarks/montecarlo_throughput.py                 # the default study (its step chosen), 9 rounds
-    python benchmarks/montecarlo_throughput.py --repeats 15 --set montecarlo.speeds_kmh=[20]
+    python benchmarks/montecarlo_throughput.py --repeats 15 --chunk 512
+
+The forward program is the benchmark's scenario (the default vehicle on class B roads at 10 km/h), which is the
+default study's: so the study is the default one, its chunk the only setting.
 """
 
 import argparse
@@ -22,8 +25,8 @@ import numpy as np  # noqa: E402
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=9, help="rounds of calls in rotation (default 9)")
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                    help="a config override of the study (as diffsusp montecarlo --set)")
+    ap.add_argument("--chunk", type=int, default=None, metavar="N",
+                    help="roads a call (montecarlo.chunk_size; default the study's default)")
     args = ap.parse_args(argv)
 
     import diffsusp
@@ -40,9 +43,12 @@ def main(argv=None):
     from diffsusp.studies.montecarlo import study as MC
 
     quiet = lambda text: None  # noqa: E731
-    studies = {a: MC.load(None, [*args.set, f"montecarlo.arithmetic={a}"], warn=quiet) for a in ("float64", "float32")}
+    sets = [f"montecarlo.chunk_size={args.chunk}"] if args.chunk else []
+    studies = {a: MC.load(None, [*sets, f"montecarlo.arithmetic={a}"], warn=quiet) for a in ("float64", "float32")}
     s64 = studies["float64"]
     chunk, duration, dt, method = s64.mc["chunk_size"], s64.opts.duration_s, s64.opts.dt_s, s64.opts.method
+    # The chunk's items are roads 0 .. chunk - 1 of the study's one case, drawn from their keys as in any study
+    # (a road index past montecarlo.n_roads is another road of the same kind).
     n_dev = len(jax.devices())
     keys = programs.road_keys(chunk)
     params = programs.scenario_params(duration)
