@@ -336,9 +336,10 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
     steps 0, save_every, 2 save_every, ... and returned stacked (decimated outputs).
 
     ``prepare(ks)``: optional inputs of the steps ks (an int array of one chunk's step numbers), a pytree
-    with a leading axis of len(ks), computed once per chunk, ahead of its steps, as one vectorised
-    operation (the road at every stage of every step, in place of a lookup per stage); the steps are then
-    called as ``step(k, carry, inputs_k)``.
+    with a leading axis of len(ks) + 1 (the last row the next chunk's first step's), computed once per chunk,
+    ahead of its steps, as one vectorised operation (the road at every node of every step, in place of a lookup
+    per stage); the steps are then called as ``step(k, carry, rows)``, rows the inputs' rows of steps k and k + 1
+    (leading axis 2), read in place: a stage at a step's end reads the next step's start.
 
     ``active``: a traced number of steps to take, at most n_steps (a program built for n_steps that runs
     fewer: the step chooser's pilot, whose step is an argument); the steps past it leave the carry unchanged,
@@ -361,23 +362,23 @@ def scan_steps(step, carry, n_steps, save_every, checkpoint_every=0, sample=None
     def zeros(c, k0, lead=()):  # a sample's shapes alone (the steps are not traced again), of ``lead`` samples
         return jax.tree.map(lambda a: jnp.zeros(lead + a.shape, a.dtype), jax.eval_shape(sample, c, k0))
 
-    def block(c, k0_and_inputs):
-        k0, xs = k0_and_inputs
-        out = None
-        if sample is not None:
-            out = sample(c, k0) if record is None else jax.lax.cond(record, sample, zeros, c, k0)
-        if k_save == 1:
-            c = guarded(k0, c, None if xs is None else jax.tree.map(lambda a: a[0], xs))
-        else:
-            at = lambda i: None if xs is None else jax.tree.map(lambda a: a[i], xs)  # noqa: E731
-            c = jax.lax.fori_loop(0, k_save, lambda i, cc: guarded(k0 + i, cc, at(i)), c)
-        return c, out
-
     def chunk_body(c, k0):
-        xs = None
-        if prepare is not None:
-            xs = jax.tree.map(lambda a: a.reshape((n_inner, k_save) + a.shape[1:]), prepare(k0 + jnp.arange(chunk)))
-        return jax.lax.scan(block, c, (k0 + k_save * jnp.arange(n_inner), xs))
+        # The steps read their rows of the chunk's inputs in place (a window of two: the step's and the next's).
+        table = None if prepare is None else prepare(k0 + jnp.arange(chunk))
+        window = lambda k: None if table is None else jax.tree.map(  # noqa: E731
+            lambda a: jax.lax.dynamic_slice_in_dim(a, k - k0, 2), table)
+
+        def block(c, kb):
+            out = None
+            if sample is not None:
+                out = sample(c, kb) if record is None else jax.lax.cond(record, sample, zeros, c, kb)
+            if k_save == 1:
+                c = guarded(kb, c, window(kb))
+            else:
+                c = jax.lax.fori_loop(0, k_save, lambda i, cc: guarded(kb + i, cc, window(kb + i)), c)
+            return c, out
+
+        return jax.lax.scan(block, c, k0 + k_save * jnp.arange(n_inner))
 
     if checkpoint_every >= 0:
         chunk_body = jax.checkpoint(chunk_body)

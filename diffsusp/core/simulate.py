@@ -273,17 +273,19 @@ def _step(run: _Run, opts: Options, k, c: _Carry, road) -> _Carry:
     """Step k: advance the state, fold it into the reductions, freeze a run that blew up."""
     t = k.astype(run.ref.dtype) * run.dt
     mid = t + 0.5 * run.dt  # the step's rectangular-pulse reading time (see model.frame)
-    stages = [(_stage_road(road, i), c.valves[i]) for i in range(4)]
+    stages = [(_stage_road(opts, road, i), c.valves[i]) for i in range(4)]
     y_new, x, fr = _advance(run, opts, t, mid, c.y, stages)
-    running = _fold(run, opts, c.running, t, x, fr, _stage_road(road, 0))
+    running = _fold(run, opts, c.running, t, x, fr, stages[0][0])
     y_next, bad_step, bad_entry = _guard(c, k, y_new)
     return _Carry(y_next, running, bad_step, bad_entry, _valves_at(run, opts, k + 1))
 
 
-def _stage_road(road, i):
-    """Stage i's entry of a step's road read ahead: (y, ydot[, (a_x, a_y), the route's Ground at the step's start,
-    which only the metrics read])."""
-    return tuple(jax.tree.map(lambda a: a[i], part) for part in road[:3]) + road[3:]
+def _stage_road(opts: Options, road, i):
+    """Stage i's entry of a step's road read ahead (:func:`_road_ahead`'s rows of the step and the next): (y,
+    ydot[, (a_x, a_y), the route's Ground at the step's start, which only the metrics read])."""
+    j, ahead = I.distinct_nodes(opts.method)[1][i]
+    return (tuple(jax.tree.map(lambda a: a[ahead, j], part) for part in road[:3])
+            + tuple(jax.tree.map(lambda a: a[0], part) for part in road[3:]))
 
 
 def _advance(run: _Run, opts: Options, t, mid, y, stages):
@@ -422,7 +424,7 @@ def _end_sample(run: _Run, opts: Options, c: _Carry, k_end) -> M.Running:
     road = _road_ahead(run, opts, jnp.reshape(k_end, (1,)))
     x = _physical(run, c.y)
     # The pulse is read at the last step's midpoint.
-    at_end = _stage_road(jax.tree.map(lambda a: a[0], road), 0)
+    at_end = _stage_road(opts, road, 0)
     fr = _frame(run, opts, t - 0.5 * run.dt, t, x, (at_end, _valves_at(run, opts, k_end)[0]))
     return _fold(run, opts, c.running, t, x, fr, at_end)
 
@@ -473,20 +475,19 @@ def _stage_times(run: _Run, opts: Options, ks, nodes=None):
 
 
 def _road_ahead(run: _Run, opts: Options, ks):
-    """The road at the 4 stages of steps ks, (len(ks), 4, n cylinders[, B]), sampled a chunk ahead of its steps;
-    on a route also its accelerations there, (a_x, a_y) of (len(ks), 4[, B]) each, as a third entry, and the
-    Ground under the centre of gravity at the steps' starts, (len(ks)[, B]) each field, as a fourth."""
-    # One vectorised lookup at the step's distinct times only (integrate.distinct_nodes) gives the values of a
-    # lookup per stage, which costs 6 % more (docs/performance.md).
+    """The road at the distinct nodes of steps ks and of the step after them (integrate.distinct_nodes), (len(ks)
+    + 1, nodes, n cylinders[, B]), sampled a chunk ahead of its steps; on a route also its accelerations there,
+    (a_x, a_y) of (len(ks) + 1, nodes[, B]) each, as a third entry, and the Ground under the centre of gravity at
+    the steps' starts, (len(ks) + 1[, B]) each field, as a fourth. A step reads its stages from its row and the
+    next (:func:`_stage_road`), in place: a copy laid out per stage cost about 4 % of a run (docs/performance.md)."""
+    # One vectorised lookup at the step's distinct times only gives the values of a lookup per stage, which
+    # costs 6 % more (docs/performance.md).
     nodes, sources = I.distinct_nodes(opts.method)
     corners_axis = -1 - run.batched  # (..., nodes, 1 cylinder[, 1 batch])
-    ks_ahead = jnp.concatenate([ks, ks[-1:] + 1]) if any(ahead for _, ahead in sources) else ks
-    times = jnp.expand_dims(_stage_times(run, opts, ks_ahead, nodes), corners_axis)
-    n = ks.shape[0]
-    pick = lambda a: jnp.stack([a[ahead : ahead + n, j] for j, ahead in sources], axis=1)  # noqa: E731
+    times = jnp.expand_dims(_stage_times(run, opts, jnp.concatenate([ks, ks[-1:] + 1]), nodes), corners_axis)
     lateral = V.lateral_positions(run.params.vehicle, run.statics.arms)
     if run.route_table is None:
-        return tuple(pick(a) for a in R.evaluate(run.wheel, times, run.statics.lag, run.segments, lateral))
+        return R.evaluate(run.wheel, times, run.statics.lag, run.segments, lateral)
     # The route's motion and accelerations depend on time only: computed once with the road, not at every stage.
     # A loop over the nodes makes the motion an array: XLA would recompute it in every fusion that reads it (the
     # road's gather, the route's, each output's), about a third of a route's cost (docs/performance.md).
@@ -498,9 +499,9 @@ def _road_ahead(run: _Run, opts: Options, ks):
     veh = run.params.vehicle
     accel = model.route_accelerations(run.wheel, None, veh, run.route_table, motion)
     # The metrics read the ground at stage 0 only (the step's start): its height and slopes are looked up there.
-    j, ahead = sources[0]
-    ground = model.route_ground(run.wheel, None, veh, run.route_table, tuple(m[ahead : ahead + n, j] for m in motion))
-    return tuple(pick(a) for a in road) + (tuple(pick(a) for a in accel), ground)
+    j = sources[0][0]
+    ground = model.route_ground(run.wheel, None, veh, run.route_table, tuple(m[:, j] for m in motion))
+    return road + (accel, ground)
 
 
 def _valves_at(run: _Run, opts: Options, k):
