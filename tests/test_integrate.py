@@ -99,3 +99,25 @@ def test_arrow_solver_equals_a_dense_solve():
     solve = I.arrow_solver(hubs, leaves, leaf_hub, pattern, [J_leaf_hub[:, 0], None, None],
                            [J_hub_leaf[:, 0], None, None], J_hub, dt)
     np.testing.assert_allclose(np.asarray(solve(jnp.asarray(v))), np.linalg.solve(W_sparse, v), rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("save_every", [0, 3])
+def test_each_step_reads_its_own_and_the_next_rows_of_the_prepared_inputs(save_every):
+    """scan_steps hands step k rows k and k + 1 of its chunk's prepared inputs, read in place: across the chunks'
+    and the samples' block boundaries, and past the last step (the padded chunk's steps change nothing)."""
+    n_steps = 50  # chunks of 7 (or 6 with save_every 3): the last one padded
+
+    def prepare(ks):  # a row per step and one for the step after the chunk
+        rows = jnp.concatenate([ks, ks[-1:] + 1]).astype(float)
+        return (rows, 10.0 * rows)
+
+    def step(k, c, rows):
+        ok = (rows[0][0] == k) & (rows[0][1] == k + 1) & (rows[1][1] == 10.0 * (k + 1))
+        return c.at[0].add(1.0).at[1].add(jnp.where(ok, 0.0, 1.0))
+
+    sample = (lambda c, k: c[0]) if save_every else None
+    carry, samples = jax.jit(lambda c: I.scan_steps(step, c, n_steps, save_every, sample=sample, prepare=prepare))(
+        jnp.zeros(2))
+    assert float(carry[0]) == n_steps and float(carry[1]) == 0.0  # every step ran once, on its own rows
+    if save_every:
+        np.testing.assert_array_equal(np.asarray(samples), np.arange(0, n_steps, save_every))
